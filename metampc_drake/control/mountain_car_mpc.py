@@ -1,0 +1,163 @@
+"""Mountain-car MPC as a Drake MathematicalProgram, built once and updated in place.
+
+Prediction model (paper §4.1 with the residual replaced by the feature model, Algorithm 1 line 9):
+    p_{k+1} = p_k + Ts·v_k
+    v_{k+1} = v_k + Ts·θ2·u_k + Φ(p_k)ᵀα
+Cost  Σ_{k=1..N} q·(p_k − p_ref)² + r·Σ u_k²,  |u_k| ≤ u_max.
+
+α is a vector of decision variables pinned by a bounding box (lower = upper = current estimate), so a
+new estimate only moves two bound vectors (``UpdateLowerBound/UpdateUpperBound``) and the program is
+never rebuilt.  With the known cosine basis and α = θ1 this *is* the perfect-model MPC.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
+
+from ..features.featuremap import FeatureMap
+from ..models import mountain_car as mc
+
+SOLVERS = ("snopt", "ipopt")
+
+
+def make_solver(name: str):
+    """The Drake solver object for ``name`` ∈ SOLVERS; a clear error if unknown or unavailable."""
+    if name not in SOLVERS:
+        raise ValueError(f"unknown solver {name!r}; choose one of {', '.join(SOLVERS)}")
+    solver = SnoptSolver() if name == "snopt" else IpoptSolver()
+    if not solver.available() or not solver.enabled():
+        raise RuntimeError(f"solver {name!r} is not available in this Drake build")
+    return solver
+
+
+@dataclass
+class MpcSolution:
+    u: np.ndarray  #: input to apply now (nu,)
+    U: np.ndarray  #: planned inputs (N,)
+    X: np.ndarray  #: predicted states (N+1, 2)
+    success: bool  #: the solver reported success
+    solve_ms: float  #: wall time of the Solve call
+
+
+class MountainCarMpc:
+    """Receding-horizon controller for the mountain car with a feature-based velocity residual."""
+
+    def __init__(self, features: FeatureMap, horizon: int = 40, solver: str = "snopt",
+                 q: float = 1.0, r: float = 0.01, p_ref: float = 0.6,
+                 Ts: float = mc.TS, theta2: float = mc.THETA2, u_max: float = mc.U_MAX,
+                 p_min: float = mc.P_MIN, multistart: bool = False, cost: str = "quadratic"):
+        if horizon < 1:
+            raise ValueError(f"horizon must be ≥ 1, got {horizon}")
+        self.features = features
+        self.N = int(horizon)
+        self.Ts, self.theta2, self.u_max = float(Ts), float(theta2), float(u_max)
+        self.multistart = bool(multistart)
+        self.solver_name = solver
+        self._solver = make_solver(solver)
+        self._options = SolverOptions()
+        E = features.num_features
+        prog = MathematicalProgram()
+        self.X = prog.NewContinuousVariables(self.N + 1, 2, "x")
+        self.U = prog.NewContinuousVariables(self.N, "u")
+        self.alpha = prog.NewContinuousVariables(E, "alpha")
+        self._x0 = prog.AddBoundingBoxConstraint(np.zeros(2), np.zeros(2), self.X[0]).evaluator()
+        self._alpha_box = prog.AddBoundingBoxConstraint(np.zeros(E), np.zeros(E), self.alpha).evaluator()
+        prog.AddBoundingBoxConstraint(-u_max, u_max, self.U)
+        prog.AddBoundingBoxConstraint(p_min, np.inf, self.X[1:, 0])
+        X, U = self.X, self.U
+        for k in range(self.N):
+            prog.AddLinearEqualityConstraint(X[k + 1, 0] - X[k, 0] - Ts * X[k, 1] == 0)
+            residual = features(X[k, :1]) @ self.alpha
+            prog.AddConstraint(X[k + 1, 1] - X[k, 1] - Ts * theta2 * U[k] - residual == 0)
+        if cost == "quadratic":
+            for k in range(1, self.N + 1):
+                prog.AddQuadraticCost(q * (X[k, 0] - p_ref) ** 2)
+        else:  # hinge: slack s_k ≥ p_goal − p_k, s_k ≥ 0, cost q·Σ s_k (time below the goal, weighted)
+            S = prog.NewContinuousVariables(self.N, "s")
+            prog.AddBoundingBoxConstraint(0.0, np.inf, S)
+            for k in range(self.N):
+                prog.AddLinearConstraint(S[k] + X[k + 1, 0] >= mc.P_GOAL)
+            prog.AddLinearCost(q * np.ones(self.N), 0.0, S)
+        prog.AddQuadraticCost(r * U @ U)
+        self.prog = prog
+        self.num_vars = prog.num_vars()
+        self.nx, self.nu, self.num_features = 2, 1, E
+        self._ix = np.array(prog.FindDecisionVariableIndices(self.X.ravel()))
+        self._iu = np.array(prog.FindDecisionVariableIndices(self.U))
+
+    def initial_guess(self, x0, u_const: float = 0.0, alpha=None) -> np.ndarray:
+        """A cold start: constant input ``u_const`` rolled out through the prediction model."""
+        alpha = np.zeros(self.num_features) if alpha is None else np.asarray(alpha, float)
+        X = np.empty((self.N + 1, 2))
+        X[0] = x0
+        for k in range(self.N):
+            X[k + 1] = mc.step(X[k], u_const, self.features(X[k, :1]) @ alpha, Ts=self.Ts, theta2=self.theta2)
+        guess = np.zeros(self.num_vars)
+        self.prog.SetDecisionVariableValueInVector(self.X, X, guess)
+        self.prog.SetDecisionVariableValueInVector(self.U, np.full(self.N, u_const), guess)
+        return guess
+
+    def shift(self, plan: np.ndarray) -> np.ndarray:
+        """The previous plan shifted one step (last state/input repeated): the next warm start."""
+        Xp = plan[self._ix].reshape(self.N + 1, 2)
+        Up = plan[self._iu]
+        out = plan.copy()
+        self.prog.SetDecisionVariableValueInVector(self.X, np.vstack([Xp[1:], Xp[-1:]]), out)
+        self.prog.SetDecisionVariableValueInVector(self.U, np.r_[Up[1:], Up[-1:]], out)
+        return out
+
+    def solve(self, x0, alpha, guess=None) -> tuple[MpcSolution, np.ndarray]:
+        """Solve from state x0 with weights α; returns the solution and the full decision vector.
+
+        ``guess=None`` (or ``multistart=True``) solves from several starts, see ``_multistart_solve``.
+        """
+        x0 = np.asarray(x0, dtype=float)
+        alpha = np.asarray(alpha, dtype=float).ravel()
+        if guess is None or self.multistart:
+            return self._multistart_solve(x0, alpha, guess)
+        return self._solve_from(x0, alpha, guess)
+
+    def _solve_from(self, x0, alpha, guess):
+        x0 = np.asarray(x0, dtype=float)
+        alpha = np.asarray(alpha, dtype=float).ravel()
+        self._x0.UpdateLowerBound(x0)
+        self._x0.UpdateUpperBound(x0)
+        self._alpha_box.UpdateLowerBound(alpha)
+        self._alpha_box.UpdateUpperBound(alpha)
+        guess = guess.copy()
+        self.prog.SetDecisionVariableValueInVector(self.alpha, alpha, guess)
+        t0 = time.perf_counter()
+        result = self._solver.Solve(self.prog, guess, self._options)
+        solve_ms = 1e3 * (time.perf_counter() - t0)
+        z = result.GetSolution()
+        U = z[self._iu]
+        X = z[self._ix].reshape(self.N + 1, 2)
+        ok = bool(result.is_success()) and bool(np.all(np.isfinite(z)))
+        return MpcSolution(U[:1].copy(), U, X, ok, solve_ms), z
+
+    def _multistart_solve(self, x0, alpha, warm):
+        """The problem is non-convex (swing left or right first, how many swings): solve from
+        rollouts of u ≡ −u_max, 0, +u_max (and the warm start, if any); keep the cheapest success."""
+        best = None
+        total_ms = 0.0
+        starts = [self.initial_guess(x0, u, alpha) for u in (-self.u_max, 0.0, self.u_max)]
+        for start in starts + ([warm] if warm is not None else []):
+            sol, z = self._solve_from(x0, alpha, start)
+            total_ms += sol.solve_ms
+            cost = self.prog.EvalBindings(self.prog.GetAllCosts(), z).sum() if sol.success else np.inf
+            if best is None or cost < best[0]:
+                best = (cost, sol, z)
+        best[1].solve_ms = total_ms
+        return best[1], best[2]
+
+    def inputs_of(self, z) -> np.ndarray:
+        """The planned inputs (N, 1) inside a decision vector."""
+        return np.asarray(z)[self._iu].reshape(self.N, 1)
+
+    def safe_input(self, x0) -> np.ndarray:
+        """Input once a failed plan has run out: coast (u = 0)."""
+        return np.zeros(1)

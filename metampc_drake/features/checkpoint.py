@@ -1,0 +1,361 @@
+"""Feature checkpoints: one ``torch.save`` of a plain dict (DESIGN §4 "Checkpoint").
+
+Layout (format ``metampc_drake.features``, version 1)::
+
+    {"format": str, "version": 1, "method": str, "system": str,
+     "basis": {"kind": "cosine", "omega": float, "Ts": float}
+            | {"kind": "sor", "Z": (E, d), "lengthscale": float, "outputscale": float, "jitter": float}
+            | {"kind": "neural", "weights": [(h1, d), ..., (E, h_L)], "biases": [(h1,), ..., (E,)]},
+     "input_dim": d, "output_dim": D, "num_features": E,
+     "prior": {"mean": (D, E), "cov": (D, E, E), "rule": str},   # the online (meta-test) prior of α
+     "noise_var": (D,),
+     "training": {"objective", "tasks", "steps", "seed", "final_loss", "seconds", "param_count", ...}}
+
+Everything is in original (unnormalized) units: ``basis`` evaluated by the numpy featuremap on raw
+inputs gives Φ, and Φᵀα with α from ``prior`` is the residual in raw output units.  Only tensors,
+numbers, strings, None and lists/dicts of those are allowed, so ``torch.load(weights_only=True)``
+reads it without executing anything.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pickle
+import re
+import tempfile
+import warnings
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .featuremap import CosineFeatures, FeatureMap, FeatureModel, NeuralFeatures, SoRFeatures
+
+FORMAT = "metampc_drake.features"
+VERSION = 1
+BASIS_KINDS = ("cosine", "sor", "neural")
+TOP_KEYS = ("format", "version", "method", "system", "basis", "input_dim", "output_dim", "num_features",
+            "prior", "noise_var", "training")
+TRAINING_KEYS = ("objective", "tasks", "steps", "seed", "final_loss", "seconds", "param_count")
+BASIS_KEYS = {"cosine": ("omega", "Ts"), "sor": ("Z", "lengthscale", "outputscale", "jitter"),
+              "neural": ("weights", "biases")}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file or dict that cannot be used; the message names the problem."""
+
+
+# ----------------------------------------------------------------------------- construction
+
+def _plain(obj):
+    """numpy -> torch, tuples -> lists, numpy scalars -> Python numbers (recursively)."""
+    if isinstance(obj, np.ndarray):
+        return torch.as_tensor(obj.astype(float) if obj.dtype.kind in "fiub" else obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if torch.is_tensor(obj):
+        return obj.detach().cpu().clone()
+    return obj
+
+
+def make_checkpoint(*, method: str, system: str, basis: dict, prior_mean, prior_cov, noise_var,
+                    prior_rule: str, training: dict | None = None) -> dict:
+    """Assemble and validate a checkpoint dict (missing ``training`` entries get neutral defaults)."""
+    basis = _plain(basis)
+    mean = torch.as_tensor(_plain(prior_mean), dtype=torch.float64)
+    E = mean.shape[-1]
+    mean = mean.reshape(-1, E)
+    D = mean.shape[0]
+    cov = torch.as_tensor(_plain(prior_cov), dtype=torch.float64).reshape(D, E, E)
+    nv = torch.as_tensor(_plain(noise_var), dtype=torch.float64).reshape(D)
+    if basis.get("kind") == "sor":
+        d = torch.as_tensor(basis["Z"]).reshape(E, -1).shape[1]
+    elif basis.get("kind") == "neural":
+        d = torch.as_tensor(basis["weights"][0]).shape[1]
+    else:
+        d = 1
+    train = {"objective": "none", "tasks": {"count": 0, "labels": [], "sizes": []}, "steps": 0, "seed": 0,
+             "final_loss": 0.0, "seconds": 0.0, "param_count": 0}
+    train.update(_plain(training or {}))
+    ckpt = {"format": FORMAT, "version": VERSION, "method": str(method), "system": str(system), "basis": basis,
+            "input_dim": int(d), "output_dim": int(D), "num_features": int(E),
+            "prior": {"mean": mean, "cov": cov, "rule": str(prior_rule)}, "noise_var": nv, "training": train}
+    return validate_checkpoint(ckpt)
+
+
+# ----------------------------------------------------------------------------- validation
+
+def _check_plain(obj, key):
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return
+    if torch.is_tensor(obj):
+        return
+    if isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _check_plain(v, f"{key}[{i}]")
+        return
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                raise CheckpointError(f"key {k!r} under '{key}' is not a string")
+            _check_plain(v, f"{key}.{k}" if key else k)
+        return
+    raise CheckpointError(f"'{key}' holds a {type(obj).__name__}; only tensors, numbers, strings and lists/dicts of those are allowed")
+
+
+def _check_finite(obj, key):
+    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
+        return
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise CheckpointError(f"'{key}' is not finite (NaN/inf): {obj}")
+    if torch.is_tensor(obj) and (obj.is_floating_point() or obj.is_complex()):
+        if not bool(torch.isfinite(obj).all()):
+            raise CheckpointError(f"'{key}' contains NaN/inf")
+    if isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _check_finite(v, f"{key}[{i}]")
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _check_finite(v, f"{key}.{k}" if key else k)
+
+
+def _require(d: dict, keys, where: str):
+    for k in keys:
+        if k not in d:
+            name = f"{where}.{k}" if where else k
+            raise CheckpointError(f"missing key '{name}'")
+
+
+def _dict(obj, key):
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"'{key}' must be a dict, got {type(obj).__name__}")
+    return obj
+
+
+def _int(obj, key, minimum=None):
+    if torch.is_tensor(obj) and obj.numel() == 1 and not obj.is_floating_point():
+        obj = int(obj)
+    if isinstance(obj, bool) or not isinstance(obj, int):
+        raise CheckpointError(f"'{key}' must be an integer, got {type(obj).__name__}")
+    if minimum is not None and obj < minimum:
+        raise CheckpointError(f"'{key}' must be >= {minimum}, got {obj}")
+    return obj
+
+
+def _num(obj, key, positive=False, nonneg=False):
+    if torch.is_tensor(obj):
+        if obj.numel() != 1:
+            raise CheckpointError(f"wrong shape for '{key}': expected a scalar, got {tuple(obj.shape)}")
+        obj = float(obj)
+    if isinstance(obj, bool) or not isinstance(obj, (int, float)):
+        raise CheckpointError(f"'{key}' must be a number, got {type(obj).__name__}")
+    obj = float(obj)
+    if not math.isfinite(obj):
+        raise CheckpointError(f"'{key}' is not finite (NaN/inf): {obj}")
+    if positive and not obj > 0:
+        raise CheckpointError(f"'{key}' must be positive, got {obj}")
+    if nonneg and obj < 0:
+        raise CheckpointError(f"'{key}' must be non-negative, got {obj}")
+    return obj
+
+
+def _str(obj, key):
+    if not isinstance(obj, str):
+        raise CheckpointError(f"'{key}' must be a string, got {type(obj).__name__}")
+    return obj
+
+
+def _tensor(obj, key, shape):
+    if not torch.is_tensor(obj):
+        raise CheckpointError(f"'{key}' must be a tensor, got {type(obj).__name__}")
+    if not obj.is_floating_point():
+        raise CheckpointError(f"'{key}' must be a floating-point tensor, got dtype {obj.dtype}")
+    if tuple(obj.shape) != tuple(shape):
+        raise CheckpointError(f"wrong shape for '{key}': expected {tuple(shape)}, got {tuple(obj.shape)}")
+    return obj
+
+
+def validate_checkpoint(ckpt) -> dict:
+    """Check a checkpoint dict completely; return it unchanged or raise :class:`CheckpointError`."""
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"checkpoint is not a dict (got {type(ckpt).__name__})")
+    if "format" not in ckpt:
+        raise CheckpointError("missing key 'format'")
+    if ckpt["format"] != FORMAT:
+        raise CheckpointError(f"wrong format name {ckpt['format']!r} (expected {FORMAT!r})")
+    if "version" not in ckpt:
+        raise CheckpointError("missing key 'version'")
+    if isinstance(ckpt["version"], bool) or ckpt["version"] != VERSION:
+        raise CheckpointError(f"unsupported checkpoint version {ckpt['version']!r} (expected {VERSION})")
+    _require(ckpt, TOP_KEYS, "")
+    _check_plain(ckpt, "")
+    _check_finite(ckpt, "")
+
+    _str(ckpt["method"], "method")
+    _str(ckpt["system"], "system")
+    d = _int(ckpt["input_dim"], "input_dim", 1)
+    D = _int(ckpt["output_dim"], "output_dim", 1)
+    E = _int(ckpt["num_features"], "num_features", 1)
+
+    basis = _dict(ckpt["basis"], "basis")
+    _require(basis, ("kind",), "basis")
+    kind = basis["kind"]
+    if kind not in BASIS_KINDS:
+        raise CheckpointError(f"unknown basis kind {kind!r} (expected one of {', '.join(BASIS_KINDS)})")
+    _require(basis, BASIS_KEYS[kind], "basis")
+    if kind == "cosine":
+        _num(basis["omega"], "basis.omega")
+        _num(basis["Ts"], "basis.Ts", positive=True)
+        if E != 1 or d != 1:
+            raise CheckpointError(f"cosine basis needs num_features = input_dim = 1, got num_features={E}, input_dim={d}")
+    elif kind == "sor":
+        _tensor(basis["Z"], "basis.Z", (E, d))
+        _num(basis["lengthscale"], "basis.lengthscale", positive=True)
+        _num(basis["outputscale"], "basis.outputscale", positive=True)
+        _num(basis["jitter"], "basis.jitter", nonneg=True)
+    else:
+        W, b = basis["weights"], basis["biases"]
+        if not isinstance(W, (list, tuple)) or not isinstance(b, (list, tuple)):
+            raise CheckpointError("'basis.weights' and 'basis.biases' must be lists of tensors")
+        if len(W) == 0 or len(W) != len(b):
+            raise CheckpointError(f"neural basis needs as many biases as weights (>= 1), got {len(W)} weights, {len(b)} biases")
+        fan_in = d
+        for i, (Wi, bi) in enumerate(zip(W, b)):
+            if not torch.is_tensor(Wi) or Wi.dim() != 2:
+                raise CheckpointError(f"'basis.weights[{i}]' must be a 2-D tensor")
+            out = E if i == len(W) - 1 else Wi.shape[0]
+            _tensor(Wi, f"basis.weights[{i}]", (out, fan_in))
+            _tensor(bi, f"basis.biases[{i}]", (out,))
+            fan_in = out
+
+    prior = _dict(ckpt["prior"], "prior")
+    _require(prior, ("mean", "cov", "rule"), "prior")
+    _tensor(prior["mean"], "prior.mean", (D, E))
+    cov = _tensor(prior["cov"], "prior.cov", (D, E, E))
+    _str(prior["rule"], "prior.rule")
+    c64 = cov.to(torch.float64)
+    if not torch.allclose(c64, c64.transpose(-1, -2), rtol=1e-9, atol=1e-12 * float(c64.abs().max().clamp_min(1e-300))):
+        raise CheckpointError("'prior.cov' is not symmetric")
+    _, info = torch.linalg.cholesky_ex(c64)
+    if bool((info != 0).any()):
+        bad = int(torch.nonzero(info)[0])
+        raise CheckpointError(f"'prior.cov[{bad}]' is not positive definite")
+    nv = _tensor(ckpt["noise_var"], "noise_var", (D,))
+    if not bool((nv > 0).all()):
+        raise CheckpointError("'noise_var' must be positive")
+
+    training = _dict(ckpt["training"], "training")
+    _require(training, TRAINING_KEYS, "training")
+    _str(training["objective"], "training.objective")
+    _int(training["steps"], "training.steps", 0)
+    _int(training["seed"], "training.seed")
+    _num(training["final_loss"], "training.final_loss")
+    _num(training["seconds"], "training.seconds", nonneg=True)
+    _int(training["param_count"], "training.param_count", 0)
+    return ckpt
+
+
+# ----------------------------------------------------------------------------- file I/O
+
+def save_checkpoint(ckpt: dict, path) -> Path:
+    """Validate, then write atomically: ``torch.save`` to a temp file in the same folder, then ``os.replace``."""
+    validate_checkpoint(ckpt)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(ckpt, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_checkpoint(path) -> dict:
+    """``torch.load(path, weights_only=True)`` plus :func:`validate_checkpoint`; errors are :class:`CheckpointError`."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint file not found: {path}")
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint path is a directory, not a file: {path}")
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise CheckpointError(f"cannot read checkpoint file {path}: {e}") from e
+    if size == 0:
+        raise CheckpointError(f"checkpoint file {path} is empty (truncated?)")
+    if head.startswith(b"PK") and not zipfile.is_zipfile(path):
+        raise CheckpointError(f"checkpoint file {path} is truncated: its zip archive has no central directory")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        msg = str(e)
+        if "Weights only load failed" in msg or "weights_only" in msg.lower():
+            m = re.search(r"Unsupported global: GLOBAL (\S+)", msg)
+            what = f"global '{m.group(1)}'" if m else "a construct outside the allowed plain types"
+            raise CheckpointError(
+                f"checkpoint file {path} refused: its pickle carries code or non-plain objects ({what}); "
+                "torch.load(weights_only=True) rejected it and nothing in it was executed") from None
+        raise CheckpointError(f"checkpoint file {path} is corrupted or truncated: {msg.splitlines()[0] if msg else e!r}") from None
+    except (EOFError, RuntimeError, OSError, ValueError, KeyError, IndexError) as e:
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise CheckpointError(f"checkpoint file {path} is truncated or corrupted: {first}") from None
+    try:
+        return validate_checkpoint(obj)
+    except CheckpointError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+
+
+# ----------------------------------------------------------------------------- run-time model
+
+def _np(x):
+    return x.detach().cpu().numpy().astype(float) if torch.is_tensor(x) else np.asarray(x, dtype=float)
+
+
+def _to_python(obj):
+    if torch.is_tensor(obj):
+        return obj.detach().cpu().numpy()
+    if isinstance(obj, dict):
+        return {k: _to_python(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_to_python(v) for v in obj]
+    return obj
+
+
+def features_from_spec(basis: dict) -> FeatureMap:
+    """Numpy featuremap of a checkpoint ``basis`` entry."""
+    kind = basis["kind"]
+    if kind == "cosine":
+        return CosineFeatures(float(basis["omega"]), float(basis["Ts"]))
+    if kind == "sor":
+        return SoRFeatures(_np(basis["Z"]), float(basis["lengthscale"]), float(basis["outputscale"]))
+    if kind == "neural":
+        return NeuralFeatures([_np(W) for W in basis["weights"]], [_np(b) for b in basis["biases"]])
+    raise CheckpointError(f"unknown basis kind {kind!r}")
+
+
+def feature_model_from_checkpoint(ckpt) -> FeatureModel:
+    """Run-time :class:`FeatureModel` (numpy featuremap, online prior, σ²) of a checkpoint dict or path."""
+    if isinstance(ckpt, (str, os.PathLike)):
+        ckpt = load_checkpoint(ckpt)
+    validate_checkpoint(ckpt)
+    meta = {"format": ckpt["format"], "version": ckpt["version"], "method": ckpt["method"],
+            "system": ckpt["system"], "prior_rule": ckpt["prior"]["rule"], "basis": _to_python(ckpt["basis"]),
+            "training": _to_python(ckpt["training"])}
+    return FeatureModel(features_from_spec(ckpt["basis"]), _np(ckpt["prior"]["mean"]), _np(ckpt["prior"]["cov"]),
+                        _np(ckpt["noise_var"]), meta)

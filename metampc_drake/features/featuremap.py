@@ -1,0 +1,150 @@
+"""Numpy-side feature maps Φ(x) ∈ R^E, used at run time (estimator and MPC).
+
+Each map evaluates one input ``x`` (shape ``(d,)``) whose entries may be floats, pydrake
+``AutoDiffXd`` or ``pydrake.symbolic.Expression``: only numpy operations that dispatch to the
+element type are used (``np.exp``, ``np.cos``, ``np.tanh`` on object arrays), so this module
+imports nothing from Drake.  ``batch`` is the vectorized float version for (N, d) inputs.
+
+Notation (DESIGN §1): f(x) = Φ(x)ᵀα, E = number of features.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _as_input(x, d):
+    x = np.asarray(x)
+    if x.ndim == 0:
+        x = x.reshape(1)
+    if x.shape != (d,):
+        raise ValueError(f"feature input must have shape ({d},), got {x.shape}")
+    return x
+
+
+class FeatureMap:
+    """Base class: ``__call__(x)`` -> (E,), ``batch(X)`` -> (N, E)."""
+
+    kind = "abstract"
+    input_dim: int
+    num_features: int
+
+    def __call__(self, x):
+        return self._eval(_as_input(x, self.input_dim))
+
+    def batch(self, X):
+        X = np.asarray(X, dtype=float)
+        if X.ndim == 1 and self.input_dim == 1:
+            X = X[:, None]
+        if X.ndim != 2 or X.shape[1] != self.input_dim:
+            raise ValueError(f"batch input must have shape (N, {self.input_dim}), got {X.shape}")
+        return self._batch(X)
+
+    def _eval(self, x):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _batch(self, X):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class CosineFeatures(FeatureMap):
+    """Known mountain-car basis φ(p) = −Ts·cos(ω p), E = 1 (the paper's σ is ω here)."""
+
+    kind = "cosine"
+
+    def __init__(self, omega: float, Ts: float):
+        self.omega = float(omega)
+        self.Ts = float(Ts)
+        self.input_dim = 1
+        self.num_features = 1
+
+    def _eval(self, x):
+        return np.array([-self.Ts * np.cos(self.omega * x[0])])
+
+    def _batch(self, X):
+        return -self.Ts * np.cos(self.omega * X)
+
+
+class SoRFeatures(FeatureMap):
+    """Subset of regressors φ_i(x) = s²·exp(−|x − z_i|²/(2ℓ²)), i = 1..E (DESIGN §1)."""
+
+    kind = "sor"
+
+    def __init__(self, Z, lengthscale: float, outputscale: float):
+        self.Z = np.atleast_2d(np.asarray(Z, dtype=float))
+        self.lengthscale = float(lengthscale)
+        self.outputscale = float(outputscale)
+        self.num_features, self.input_dim = self.Z.shape
+        self._c = -0.5 / self.lengthscale**2
+
+    def _eval(self, x):
+        # sum over input dims of (x_j - z_ij)^2, written elementwise so object dtypes work
+        sq = sum((x[j] - self.Z[:, j]) ** 2 for j in range(self.input_dim))
+        return self.outputscale * np.exp(self._c * sq)
+
+    def _batch(self, X):
+        sq = ((X[:, None, :] - self.Z[None, :, :]) ** 2).sum(-1)
+        return self.outputscale * np.exp(self._c * sq)
+
+
+class NeuralFeatures(FeatureMap):
+    """tanh MLP Φ(x) = W_L tanh(… tanh(W_1 x + b_1) …) + b_L (ALPaCA's basis)."""
+
+    kind = "neural"
+
+    def __init__(self, weights, biases):
+        self.weights = [np.asarray(W, dtype=float) for W in weights]
+        self.biases = [np.asarray(b, dtype=float) for b in biases]
+        if len(self.weights) != len(self.biases) or not self.weights:
+            raise ValueError("neural features need as many bias vectors as weight matrices")
+        self.input_dim = self.weights[0].shape[1]
+        self.num_features = self.weights[-1].shape[0]
+
+    def _eval(self, x):
+        h = x
+        last = len(self.weights) - 1
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = W @ h + b
+            if i < last:
+                h = np.tanh(h)
+        return h
+
+    def _batch(self, X):
+        h = X
+        last = len(self.weights) - 1
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ W.T + b
+            if i < last:
+                h = np.tanh(h)
+        return h
+
+
+class FeatureModel:
+    """A feature map with its online prior and noise, one row per learned output.
+
+    ``prior_mean`` (D_out, E), ``prior_cov`` (D_out, E, E) and ``noise_var`` (D_out,) are the
+    α prior and σ² of each output dimension (e.g. front and rear tire share Φ but have their own
+    BLR).  ``meta`` carries the checkpoint's provenance (method, training info); read-only.
+    """
+
+    def __init__(self, features: FeatureMap, prior_mean, prior_cov, noise_var, meta=None):
+        E = features.num_features
+        self.features = features
+        self.prior_mean = np.atleast_2d(np.asarray(prior_mean, dtype=float))
+        self.prior_cov = np.asarray(prior_cov, dtype=float).reshape(-1, E, E)
+        self.noise_var = np.atleast_1d(np.asarray(noise_var, dtype=float))
+        D = self.prior_mean.shape[0]
+        if self.prior_mean.shape != (D, E) or self.prior_cov.shape[0] != D or self.noise_var.shape != (D,):
+            raise ValueError(
+                f"prior/noise shapes disagree with E={E}: mean {self.prior_mean.shape}, "
+                f"cov {self.prior_cov.shape}, noise {self.noise_var.shape}"
+            )
+        self.meta = dict(meta or {})
+
+    @property
+    def output_dim(self) -> int:
+        return self.prior_mean.shape[0]
+
+    @property
+    def num_features(self) -> int:
+        return self.features.num_features

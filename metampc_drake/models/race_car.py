@@ -1,0 +1,346 @@
+"""Dynamic bicycle model of the 1:43 miniature race car (paper §4.2, DESIGN.md §2).
+
+Plain numpy; no Drake systems.  Every function here evaluates on
+
+* float numpy arrays (optionally batched: state of shape ``(6, N)``, input ``(2, N)``),
+* object arrays of ``pydrake.autodiffutils.AutoDiffXd``,
+* object arrays of ``pydrake.symbolic.Expression``,
+
+because only element-dispatching numpy operations are used (``np.sin``, ``np.cos``,
+``np.arctan2`` and arithmetic), plus an element-wise ``max`` that calls the element's own
+``.max`` method for AutoDiffXd/Expression.  Checked against pydrake 1.51: ``np.sin``,
+``np.cos``, ``np.arctan``, ``np.arctan2`` all work on object arrays of both types, but
+``np.arctan2(float, object)`` fails (numpy calls ``float.arctan2``) and ``np.maximum`` /
+``np.fmax`` fail on Expression (they need ``bool(Formula)``).  :func:`_atan2` and
+:func:`_clamp_below` work around both.  Also, with numpy 2.4 every ufunc on an object array
+of pydrake symbolic elements emits a spurious "RuntimeWarning: invalid value encountered"
+(the results are correct); the public functions silence ``invalid`` with ``np.errstate``
+while they evaluate on object inputs only (:func:`quiet_on_objects`).  pydrake is not
+imported here.
+
+Conventions
+-----------
+State ``x = [X, Y, psi, v_x, v_y, omega]``: position of the centre of mass in the world frame
+(m), yaw (rad, counter-clockwise positive), body-frame longitudinal and lateral velocity
+(m/s, ``v_y`` positive to the car's left), yaw rate (rad/s, counter-clockwise positive).
+Input ``u = [T, delta]``: drivetrain command (PWM duty, dimensionless, in [-0.1, 1] on the
+real car) and steering angle (rad, positive = steer left).
+
+Slip angles (Liniger's convention)::
+
+    s_f = delta - atan2(v_y + omega * l_f, v_x)
+    s_r =       - atan2(v_y - omega * l_r, v_x)
+
+A positive slip gives a positive lateral tire force, i.e. a force towards the car's left
+(body +y).  So a left steer (``delta > 0``) of a car driving straight produces ``s_f > 0``,
+``F_f > 0`` and a counter-clockwise yaw acceleration.
+
+Low speed
+---------
+The slip angles, and hence the model, are meaningful only for ``v_x > 0`` (the drivetrain
+friction ``-C_r0`` also has no ``sign(v_x)``).  To keep evaluation finite at or below zero
+speed, the ``v_x`` inside the slip angles is clamped from below at ``vx_min`` (default
+:data:`VX_MIN` = 0.05 m/s; ``vx_min=None`` disables the clamp, then ``v_x > 0`` is the
+caller's responsibility, e.g. an MPCC constraint ``v_x >= vx_min``).  The clamp only
+changes the slip angles (the kinematic and Coriolis terms use the true ``v_x``).  It is a
+hard ``max`` (AutoDiffXd: zero derivative below the threshold; Expression: a ``max(...)``
+node, differentiable piecewise by Drake).  Normal racing speeds are 0.5 - 3.5 m/s, so the
+clamp is inactive there.
+"""
+
+from __future__ import annotations
+
+import functools
+import numbers
+from dataclasses import dataclass, replace
+from typing import Callable, Tuple
+
+import numpy as np
+
+__all__ = [
+    "CarParams",
+    "PAPER_PARAMS",
+    "ORCA_PARAMS",
+    "VX_MIN",
+    "STATE_NAMES",
+    "INPUT_NAMES",
+    "drivetrain_force",
+    "slip_angles",
+    "tire_forces",
+    "continuous_dynamics",
+    "rk4_step",
+    "lateral_forces_from_derivatives",
+    "lateral_forces_from_states",
+    "quiet_on_objects",
+]
+
+#: Minimum longitudinal speed used inside the slip angles (m/s), see module docstring.
+VX_MIN = 0.05
+
+STATE_NAMES = ("X", "Y", "psi", "v_x", "v_y", "omega")
+INPUT_NAMES = ("T", "delta")
+
+TireFn = Callable[[object], object]
+
+
+@dataclass(frozen=True)
+class CarParams:
+    """Chassis and drivetrain parameters.
+
+    The drivetrain is the general form covering both sources::
+
+        F_x = (Cm1 - Cm2 * v_x) * T - Cr0 - Cr2 * v_x**2
+
+    The paper's ``F_x = C_m T - C_r - C_d v_x^2`` is ``Cm1 = C_m, Cm2 = 0, Cr0 = C_r,
+    Cr2 = C_d``.  Tires are not part of this set (see :mod:`metampc_drake.models.tires`).
+    """
+
+    m: float = 0.041  # mass (kg)
+    Iz: float = 2.78e-5  # yaw inertia (kg m^2)
+    lf: float = 0.029  # CoM to front axle (m)
+    lr: float = 0.033  # CoM to rear axle (m)
+    Cm1: float = 0.2443  # drivetrain gain (N per unit command)
+    Cm2: float = 0.0  # speed-dependent drivetrain loss (N s / m per unit command)
+    Cr0: float = 0.0358  # rolling friction (N)
+    Cr2: float = 0.0019  # aerodynamic drag (N s^2 / m^2)
+    name: str = "paper"
+
+    @classmethod
+    def paper(cls) -> "CarParams":
+        """The paper's parameter table (default)."""
+        return cls()
+
+    @classmethod
+    def orca(cls) -> "CarParams":
+        """Liniger's ORCA set (alexliniger/MPCC ``C++/Params/model.json``).
+
+        Its tires (Bf = 2.579, Cf = 1.2, Df = 0.192, Br = 3.3852, Cr = 1.2691, Dr = 0.1737)
+        are :meth:`metampc_drake.models.tires.TirePair.orca`.
+        """
+        return cls(Cm1=0.287, Cm2=0.0545, Cr0=0.0518, Cr2=0.00035, name="orca")
+
+    @property
+    def wheelbase(self) -> float:
+        return self.lf + self.lr
+
+    def replace(self, **changes) -> "CarParams":
+        return replace(self, **changes)
+
+
+PAPER_PARAMS = CarParams.paper()
+ORCA_PARAMS = CarParams.orca()
+
+
+# --------------------------------------------------------------------------- helpers
+def _is_real_scalar(a) -> bool:
+    return isinstance(a, numbers.Real)
+
+
+def _has_objects(a) -> bool:
+    """True for AutoDiffXd / Expression / Variable scalars or containers holding them."""
+    if isinstance(a, np.ndarray):
+        return a.dtype == object
+    if isinstance(a, (list, tuple)):
+        return any(_has_objects(e) for e in a)
+    if isinstance(a, numbers.Real):
+        return False
+    return hasattr(a, "sin") and hasattr(a, "arctan2")
+
+
+def quiet_on_objects(func):
+    """Decorator: evaluate under ``np.errstate(invalid="ignore")`` when any positional
+    argument holds Drake scalar objects (spurious numpy FP warnings, see module doc)."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        if any(_has_objects(a) for a in args):
+            with np.errstate(invalid="ignore"):
+                return func(*args, **kwargs)
+        return func(*args, **kwargs)
+
+    return wrapper
+
+
+def _clamp_below(v, lo):
+    """Element-wise ``max(v, lo)`` for float, AutoDiffXd and Expression elements.
+
+    Uses the element's own ``.max`` (``+ 0.0`` first turns a symbolic Variable, whose
+    ``max`` only takes Variables, into an Expression).
+    """
+    if isinstance(v, np.ndarray) and v.dtype != object:
+        return np.maximum(v, lo)
+    if _is_real_scalar(v):
+        return max(float(v), lo)
+    if isinstance(v, np.ndarray):  # object array
+        out = np.empty(v.shape, dtype=object)
+        for idx, a in np.ndenumerate(v):
+            out[idx] = max(float(a), lo) if _is_real_scalar(a) else (a + 0.0).max(lo)
+        return out
+    return (v + 0.0).max(lo)  # AutoDiffXd / Expression / Variable scalar
+
+
+def _is_object(a) -> bool:
+    if isinstance(a, np.ndarray):
+        return a.dtype == object
+    return not _is_real_scalar(a)
+
+
+def _atan2(y, x):
+    """``np.arctan2`` that also works when ``y`` is float and ``x`` is AutoDiff/Expression."""
+    if _is_object(x) and not _is_object(y):
+        y = y + 0.0 * x  # promote y to the element type of x (value unchanged)
+    return np.arctan2(y, x)
+
+
+def _as_array(a):
+    """asarray that keeps object arrays (AutoDiffXd / Expression) as objects.
+
+    Object arrays get ``+ 0.0`` so that symbolic Variables become Expressions (values and
+    AutoDiffXd derivatives unchanged); the outputs are then Expressions throughout.
+    """
+    a = np.asarray(a)
+    if a.dtype.kind in "iub":
+        a = a.astype(float)
+    elif a.dtype == object:
+        a = a + 0.0
+    return a
+
+
+def _split_tires(tires) -> Tuple[TireFn, TireFn]:
+    """Accept a TirePair (anything with .front/.rear) or a ``(front, rear)`` tuple."""
+    if hasattr(tires, "front") and hasattr(tires, "rear"):
+        return tires.front, tires.rear
+    front, rear = tires
+    return front, rear
+
+
+def _stack(rows):
+    return np.stack(np.broadcast_arrays(*rows))
+
+
+# --------------------------------------------------------------------------- model
+@quiet_on_objects
+def drivetrain_force(vx, T, params: CarParams = PAPER_PARAMS):
+    """Longitudinal force ``F_x = (Cm1 - Cm2 v_x) T - Cr0 - Cr2 v_x^2`` (N); valid for v_x > 0."""
+    return (params.Cm1 - params.Cm2 * vx) * T - params.Cr0 - params.Cr2 * vx * vx
+
+
+@quiet_on_objects
+def slip_angles(x, u, params: CarParams = PAPER_PARAMS, vx_min: float | None = VX_MIN):
+    """Front and rear slip angles ``(s_f, s_r)`` (rad), convention in the module docstring."""
+    x = _as_array(x)
+    u = _as_array(u)
+    vx, vy, omega = x[3], x[4], x[5]
+    delta = u[1]
+    vxs = vx if vx_min is None else _clamp_below(vx, vx_min)
+    s_f = delta - _atan2(vy + omega * params.lf, vxs)
+    s_r = -_atan2(vy - omega * params.lr, vxs)
+    return s_f, s_r
+
+
+@quiet_on_objects
+def tire_forces(x, u, tires, params: CarParams = PAPER_PARAMS, vx_min: float | None = VX_MIN):
+    """Lateral tire forces ``(F_f, F_r)`` (N) = ``(tire_front(s_f), tire_rear(s_r))``.
+
+    ``tires`` is a :class:`~metampc_drake.models.tires.TirePair` or any ``(front, rear)``
+    pair of callables ``slip -> force`` (e.g. learned ``Φ(s)ᵀμ``).
+    """
+    front, rear = _split_tires(tires)
+    s_f, s_r = slip_angles(x, u, params, vx_min)
+    return front(s_f), rear(s_r)
+
+
+@quiet_on_objects
+def continuous_dynamics(x, u, tires, params: CarParams = PAPER_PARAMS,
+                        vx_min: float | None = VX_MIN):
+    """``ẋ = f(x, u)`` of the dynamic bicycle (Liniger, Domahidi, Morari 2015)::
+
+        Ẋ = v_x cosψ − v_y sinψ          v̇_x = (F_x − F_f sinδ + m v_y ω) / m
+        Ẏ = v_x sinψ + v_y cosψ          v̇_y = (F_r + F_f cosδ − m v_x ω) / m
+        ψ̇ = ω                            ω̇  = (F_f l_f cosδ − F_r l_r) / I_z
+
+    ``x`` has shape ``(6,)`` or ``(6, N)``, ``u`` ``(2,)`` or ``(2, N)``; returns the same
+    leading shape ``(6, ...)``.  Float, AutoDiffXd or Expression elements.
+    """
+    x = _as_array(x)
+    u = _as_array(u)
+    psi, vx, vy, omega = x[2], x[3], x[4], x[5]
+    T, delta = u[0], u[1]
+    F_f, F_r = tire_forces(x, u, tires, params, vx_min)
+    F_x = drivetrain_force(vx, T, params)
+    m, Iz, lf, lr = params.m, params.Iz, params.lf, params.lr
+    cpsi, spsi = np.cos(psi), np.sin(psi)
+    cd, sd = np.cos(delta), np.sin(delta)
+    return _stack([
+        vx * cpsi - vy * spsi,
+        vx * spsi + vy * cpsi,
+        omega,
+        (F_x - F_f * sd + m * vy * omega) / m,
+        (F_r + F_f * cd - m * vx * omega) / m,
+        (F_f * lf * cd - F_r * lr) / Iz,
+    ])
+
+
+@quiet_on_objects
+def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substeps: int = 1,
+             vx_min: float | None = VX_MIN):
+    """Advance ``x`` by ``dt`` with ``n_substeps`` classical RK4 steps, ``u`` held constant.
+
+    The tires are held fixed over the step (a grip schedule that depends on the track
+    progress is re-evaluated by the caller each step).
+    """
+    if n_substeps < 1:
+        raise ValueError("n_substeps must be >= 1")
+    h = dt / n_substeps
+    x = _as_array(x)
+
+    def f(z):
+        return continuous_dynamics(z, u, tires, params, vx_min)
+
+    for _ in range(n_substeps):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+@quiet_on_objects
+def lateral_forces_from_derivatives(x, u, vy_dot, omega_dot, params: CarParams = PAPER_PARAMS):
+    """Invert the lateral dynamics: recover ``(F_f, F_r)`` from ``v̇_y`` and ``ω̇``.
+
+    Solves the 2×2 system ::
+
+        F_r + F_f cosδ        = m (v̇_y + v_x ω)  =: a
+        F_f l_f cosδ − F_r l_r = I_z ω̇            =: b
+
+    giving ``F_f = (a l_r + b) / ((l_f + l_r) cosδ)`` and ``F_r = (a l_f − b)/(l_f + l_r)``.
+    Exact for the model's own derivatives; singular only at ``cosδ = 0``.
+    """
+    x = _as_array(x)
+    u = _as_array(u)
+    vx, omega = x[3], x[5]
+    delta = u[1]
+    lf, lr = params.lf, params.lr
+    a = params.m * (vy_dot + vx * omega)
+    b = params.Iz * omega_dot
+    F_f = (a * lr + b) / ((lf + lr) * np.cos(delta))
+    F_r = (a * lf - b) / (lf + lr)
+    return F_f, F_r
+
+
+@quiet_on_objects
+def lateral_forces_from_states(x0, x1, u, dt: float, params: CarParams = PAPER_PARAMS):
+    """Tire forces observed from two consecutive states ``x0 → x1`` (``dt`` apart, ``u`` held).
+
+    Uses the finite differences ``v̇_y ≈ (v_y1 − v_y0)/dt``, ``ω̇ ≈ (ω1 − ω0)/dt`` with the
+    midpoint state ``(x0 + x1)/2`` in :func:`lateral_forces_from_derivatives`.  The result
+    is the force at the step midpoint with an O(dt²) error; return it together with the
+    midpoint slips, e.g. ``slip_angles((x0 + x1) / 2, u)``, as training/adaptation data.
+    """
+    x0 = _as_array(x0)
+    x1 = _as_array(x1)
+    xm = 0.5 * (x0 + x1)
+    return lateral_forces_from_derivatives(
+        xm, u, (x1[4] - x0[4]) / dt, (x1[5] - x0[5]) / dt, params)

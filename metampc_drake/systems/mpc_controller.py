@@ -1,0 +1,69 @@
+"""A receding-horizon controller LeafSystem around an MPC problem object.
+
+The problem (e.g. ``control.mountain_car_mpc.MountainCarMpc``) owns the MathematicalProgram; this
+system only keeps what must live in the Context: the held input, the last plan (the warm start) and
+solve statistics, and re-solves at a periodic discrete update (plus once at initialization, so the
+first input exists before the plant's first step).
+
+Problem protocol: ``num_vars``, ``nx``, ``nu``, ``num_features``, ``N``, ``shift(z)``,
+``solve(x0, alpha, guess) -> (MpcSolution, z)`` (``guess=None``: a cold start of its choosing), ``inputs_of(z) -> (N, nu)``,
+``safe_input(x0) -> (nu,)``.
+
+Failure handling: when a solve fails (solver status, non-finite result or non-finite measurement),
+the controller applies the next input of the shifted previous plan, keeps the shifted plan as the
+warm start, and counts the failure; after N consecutive failures the plan has run out and it applies
+``safe_input``.  The simulation always goes on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+#: layout of the ``solve_stats`` output
+STATS = ("solve_ms", "success", "failures", "solves", "consecutive_failures")
+
+
+class MpcController(LeafSystem):
+    """Input ports ``state`` (nx) and ``alpha`` (E); outputs ``control`` (nu), ``plan`` (z) and
+    ``solve_stats`` (see ``STATS``)."""
+
+    def __init__(self, problem, period: float, offset: float = 0.0):
+        super().__init__()
+        self.problem = problem
+        self.DeclareVectorInputPort("state", problem.nx)
+        self.DeclareVectorInputPort("alpha", problem.num_features)
+        self._u = self.DeclareDiscreteState(problem.nu)
+        self._plan = self.DeclareDiscreteState(problem.num_vars)
+        self._stats = self.DeclareDiscreteState(BasicVector(np.zeros(len(STATS))))
+        self.DeclareStateOutputPort("control", self._u)
+        self.DeclareStateOutputPort("plan", self._plan)
+        self.DeclareStateOutputPort("solve_stats", self._stats)
+        self.DeclareInitializationDiscreteUpdateEvent(self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
+
+    def _update(self, context, discrete_state):
+        problem = self.problem
+        x = self.get_input_port(0).Eval(context)
+        alpha = self.get_input_port(1).Eval(context)
+        plan = context.get_discrete_state(self._plan).get_value()
+        stats = context.get_discrete_state(self._stats).get_value().copy()
+        have_plan = stats[3] > stats[2]  # at least one successful solve so far
+        solve_ms, ok = 0.0, False
+        if np.all(np.isfinite(x)) and np.all(np.isfinite(alpha)):
+            guess = problem.shift(plan) if have_plan else None  # None: the problem's cold start
+            sol, z = problem.solve(x, alpha, guess)
+            solve_ms, ok = sol.solve_ms, sol.success
+        if ok:
+            u, new_plan, consecutive = sol.u, z, 0.0
+        else:
+            consecutive = stats[4] + 1
+            new_plan = problem.shift(plan) if have_plan else plan
+            if have_plan and consecutive < problem.N:
+                u = problem.inputs_of(new_plan)[0]
+            else:
+                u = problem.safe_input(x)
+        stats[:] = [solve_ms, float(ok), stats[2] + (not ok), stats[3] + 1, consecutive]
+        discrete_state.get_mutable_vector(self._u).SetFromVector(np.atleast_1d(u))
+        discrete_state.get_mutable_vector(self._plan).SetFromVector(new_plan)
+        discrete_state.get_mutable_vector(self._stats).SetFromVector(stats)
