@@ -82,7 +82,7 @@ def build_mountain_car_diagram(theta1: float, model: FeatureModel, *, learn: boo
         source = builder.AddNamedSystem("process_noise", RandomSource(RandomDistribution.kGaussian, 1, Ts))
         builder.Connect(source.get_output_port(), plant.GetInputPort("process_noise"))
     loggers["state"] = LogVectorOutput(plant.GetOutputPort("state"), builder, Ts)
-    loggers["control"] = LogVectorOutput(controller.GetOutputPort("control"), builder, Ts)
+    loggers["u"] = LogVectorOutput(controller.GetOutputPort("control"), builder, Ts)
     loggers["solve_stats"] = LogVectorOutput(controller.GetOutputPort("solve_stats"), builder, Ts)
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")

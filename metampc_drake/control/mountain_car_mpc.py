@@ -3,7 +3,12 @@
 Prediction model (paper §4.1 with the residual replaced by the feature model, Algorithm 1 line 9):
     p_{k+1} = p_k + Ts·v_k
     v_{k+1} = v_k + Ts·θ2·u_k + Φ(p_k)ᵀα
-Cost  Σ_{k=1..N} q·(p_k − p_ref)² + r·Σ u_k²,  |u_k| ≤ u_max.
+Cost  q·Σ_{k=1..N} max(0, p_goal − p_k) + r·Σ u_k²,  |u_k| ≤ u_max,  p_k ≥ p_min.
+
+The hinge cost is the distance still to climb, summed over the horizon: a smooth LP-style surrogate
+of the time to reach the goal.  The classic tracking cost Σ(p_k − p_ref)² was tried first and
+rejected: its swing-up strategies have near-equal costs, so 0.001 of process noise flipped the
+closed loop between 29 and 68 steps on θ1 = 1.3; with the hinge the same seeds give 25–27 steps.
 
 α is a vector of decision variables pinned by a bounding box (lower = upper = current estimate), so a
 new estimate only moves two bound vectors (``UpdateLowerBound/UpdateUpperBound``) and the program is
@@ -47,9 +52,9 @@ class MountainCarMpc:
     """Receding-horizon controller for the mountain car with a feature-based velocity residual."""
 
     def __init__(self, features: FeatureMap, horizon: int = 40, solver: str = "snopt",
-                 q: float = 1.0, r: float = 0.01, p_ref: float = 0.6,
+                 q: float = 1.0, r: float = 0.01, p_goal: float = mc.P_GOAL,
                  Ts: float = mc.TS, theta2: float = mc.THETA2, u_max: float = mc.U_MAX,
-                 p_min: float = mc.P_MIN, multistart: bool = False, cost: str = "quadratic"):
+                 p_min: float = mc.P_MIN, multistart: bool = False):
         if horizon < 1:
             raise ValueError(f"horizon must be ≥ 1, got {horizon}")
         self.features = features
@@ -73,15 +78,12 @@ class MountainCarMpc:
             prog.AddLinearEqualityConstraint(X[k + 1, 0] - X[k, 0] - Ts * X[k, 1] == 0)
             residual = features(X[k, :1]) @ self.alpha
             prog.AddConstraint(X[k + 1, 1] - X[k, 1] - Ts * theta2 * U[k] - residual == 0)
-        if cost == "quadratic":
-            for k in range(1, self.N + 1):
-                prog.AddQuadraticCost(q * (X[k, 0] - p_ref) ** 2)
-        else:  # hinge: slack s_k ≥ p_goal − p_k, s_k ≥ 0, cost q·Σ s_k (time below the goal, weighted)
-            S = prog.NewContinuousVariables(self.N, "s")
-            prog.AddBoundingBoxConstraint(0.0, np.inf, S)
-            for k in range(self.N):
-                prog.AddLinearConstraint(S[k] + X[k + 1, 0] >= mc.P_GOAL)
-            prog.AddLinearCost(q * np.ones(self.N), 0.0, S)
+        # hinge cost q·Σ max(0, p_goal − p_k) through slacks s_k ≥ p_goal − p_k, s_k ≥ 0
+        S = prog.NewContinuousVariables(self.N, "s")
+        prog.AddBoundingBoxConstraint(0.0, np.inf, S)
+        for k in range(self.N):
+            prog.AddLinearConstraint(S[k] + X[k + 1, 0] >= p_goal)
+        prog.AddLinearCost(q * np.ones(self.N), 0.0, S)
         prog.AddQuadraticCost(r * U @ U)
         self.prog = prog
         self.num_vars = prog.num_vars()
@@ -113,13 +115,20 @@ class MountainCarMpc:
     def solve(self, x0, alpha, guess=None) -> tuple[MpcSolution, np.ndarray]:
         """Solve from state x0 with weights α; returns the solution and the full decision vector.
 
-        ``guess=None`` (or ``multistart=True``) solves from several starts, see ``_multistart_solve``.
+        ``guess=None`` (or ``multistart=True``) solves from several starts, see ``_multistart_solve``;
+        a warm start that fails is retried from those cold starts.  ``solve_ms`` covers all tries.
         """
         x0 = np.asarray(x0, dtype=float)
         alpha = np.asarray(alpha, dtype=float).ravel()
         if guess is None or self.multistart:
             return self._multistart_solve(x0, alpha, guess)
-        return self._solve_from(x0, alpha, guess)
+        sol, z = self._solve_from(x0, alpha, guess)
+        if sol.success:
+            return sol, z
+        # the warm start led the solver astray: retry from the cold starts before giving up
+        retry, z_retry = self._multistart_solve(x0, alpha, None)
+        retry.solve_ms += sol.solve_ms
+        return (retry, z_retry) if retry.success else (sol, z)
 
     def _solve_from(self, x0, alpha, guess):
         x0 = np.asarray(x0, dtype=float)

@@ -1,0 +1,243 @@
+"""Command line ``metampc`` (also ``python -m metampc_drake``); DESIGN §4.
+
+Every subcommand takes ``--json PATH`` for its figures.  Bad arguments exit 2 with a message
+(argparse); bad input files (checkpoints, datasets) exit 1 with a one-line message naming the
+problem, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from importlib import resources
+from pathlib import Path
+
+METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
+SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"}}
+SHIPPED_DATASET = "mountain_car_tasks.npz"
+
+
+class UserError(Exception):
+    """A problem with the user's input: printed as one line, exit status 1."""
+
+
+def _single_thread():
+    """BLAS/OpenMP/torch to one thread inside MPC processes (oversubscription on 2 cores costs 10×)."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    import torch
+    torch.set_num_threads(1)
+
+
+def data_path(name: str) -> Path:
+    return Path(str(resources.files("metampc_drake") / "data" / name))
+
+
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _finite_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def _write_json(path, payload):
+    if path is None:
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2) + "\n")
+    os.replace(tmp, path)
+    print(f"wrote {path}")
+
+
+def _load_model(path):
+    from .features.checkpoint import CheckpointError, feature_model_from_checkpoint, load_checkpoint
+    try:
+        return feature_model_from_checkpoint(load_checkpoint(path))
+    except CheckpointError as e:
+        raise UserError(str(e)) from None
+
+
+def _load_mountain_car_data(path):
+    from .experiments import mountain_car as exp
+    try:
+        return exp.load_dataset(path)
+    except (OSError, ValueError, KeyError) as e:
+        raise UserError(f"cannot load dataset {path}: {e}") from None
+
+
+def _collected_or_shipped(args):
+    from .experiments import mountain_car as exp
+    from .models import mountain_car as mc
+    if args.data:
+        return _load_mountain_car_data(args.data)
+    if args.collect:
+        return exp.collect(mc.TRAIN_THETA1, solver=args.solver)
+    return _load_mountain_car_data(data_path(SHIPPED_DATASET))
+
+
+# ----------------------------------------------------------------------------- subcommands
+
+def cmd_collect(args):
+    from .experiments import mountain_car as exp
+    from .models import mountain_car as mc
+    data = exp.collect(mc.TRAIN_THETA1, seed0=args.seed, solver=args.solver)
+    exp.save_dataset(data, args.out)
+    summary = {"tasks": [{"theta1": t["theta1"], "seed": t["seed"], "points": len(t["y"]), "steps": t["steps"]}
+                         for t in data["tasks"]], "out": str(args.out)}
+    print(f"collected {len(data['tasks'])} tasks -> {args.out}")
+    _write_json(args.json, summary)
+
+
+def cmd_meta_train(args):
+    from .experiments import mountain_car as exp
+    from .features.checkpoint import save_checkpoint
+    from .features.training import meta_train
+    if args.system != "mountain-car":
+        raise UserError("meta-train --system race-car arrives with the tire-learning issue; only mountain-car for now")
+    data = _collected_or_shipped(args)
+    t0 = time.perf_counter()
+    ckpt = meta_train(exp.training_tasks(data), args.method, num_features=args.features, seed=args.seed,
+                      system=args.system, progress=not args.quiet)
+    save_checkpoint(ckpt, args.out)
+    info = ckpt["training"]
+    summary = {"method": args.method, "system": args.system, "features": int(ckpt["num_features"]),
+               "seed": args.seed, "steps": int(info["steps"]), "final_loss": float(info["final_loss"]),
+               "seconds": float(info["seconds"]), "param_count": int(info["param_count"]),
+               "wall_seconds": time.perf_counter() - t0, "out": str(args.out)}
+    print(f"{args.method}: {summary['steps']} steps, final loss {summary['final_loss']:.4f}, "
+          f"{summary['param_count']} parameters, {summary['seconds']:.1f} s -> {args.out}")
+    _write_json(args.json, summary)
+
+
+def cmd_elbo_landscape(args):
+    import numpy as np
+    from .experiments import mountain_car as exp
+    from .features.objectives import neg_elbo_cosine_landscape
+    from .models import mountain_car as mc
+    if args.num < 2:
+        raise UserError("--num must be at least 2")
+    if args.sigma_max <= args.sigma_min:
+        raise UserError("--sigma-max must be greater than --sigma-min")
+    data = _collected_or_shipped(args)
+    tasks = [(t["X"], t["y"]) for t in data["tasks"]]
+    sigma = np.linspace(args.sigma_min, args.sigma_max, args.num)
+    neg = neg_elbo_cosine_landscape(tasks, sigma, mc.TS, prior_var=args.prior_var, noise_var=args.noise_std**2)
+    order = np.argsort(neg)
+    minima = sorted(float(sigma[i]) for i in order[:2])
+    payload = {"sigma": sigma.tolist(), "neg_elbo": neg.tolist(), "argmin_negative": float(sigma[sigma < 0][np.argmin(neg[sigma < 0])]) if np.any(sigma < 0) else None,
+               "argmin_positive": float(sigma[sigma > 0][np.argmin(neg[sigma > 0])]) if np.any(sigma > 0) else None,
+               "prior_var": args.prior_var, "noise_std": args.noise_std, "tasks": len(tasks)}
+    print(f"-ELBO minima at sigma = {payload['argmin_negative']}, {payload['argmin_positive']} (two lowest: {minima})")
+    _write_json(args.json, payload)
+    if args.plot:
+        from .plotting import plot_elbo_landscape
+        plot_elbo_landscape(payload, args.plot)
+        print(f"wrote {args.plot}")
+
+
+def cmd_mountain_car(args):
+    from .experiments import mountain_car as exp
+    _single_thread()
+    ckpt = args.checkpoint or data_path(SHIPPED["mountain-car"]["mmpc"])
+    model = _load_model(ckpt)
+    if model.features.input_dim != 1 or model.output_dim != 1:
+        raise UserError(f"{ckpt}: not a mountain-car checkpoint (input_dim {model.features.input_dim}, "
+                        f"output_dim {model.output_dim}; expected 1 and 1)")
+    result = exp.evaluate(model, args.theta1, seed=args.seed, solver=args.solver, horizon=args.horizon)
+    result["checkpoint"] = str(ckpt)
+    cl = result["closed_loop"]
+    print(f"theta1 = {args.theta1}: residual RMSE {result['residual_rmse']:.5f} "
+          f"({100 * result['residual_rmse'] / result['residual_peak']:.2f} % of peak {result['residual_peak']:.4f}), "
+          f"±2σ coverage {100 * result['coverage_2sigma']:.1f} %, closed loop "
+          f"{'reached the goal in ' + str(cl['steps']) + ' steps' if cl['reached_goal'] else 'did NOT reach the goal'}"
+          f" (perfect model: {cl['steps_perfect_model']})")
+    _write_json(args.json, result)
+    if args.plot:
+        from .plotting import plot_mountain_car
+        plot_mountain_car(result, args.plot)
+        print(f"wrote {args.plot}")
+
+
+# ----------------------------------------------------------------------------- parser
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="metampc", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(p, solver=True):
+        p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
+        if solver:
+            p.add_argument("--solver", choices=("snopt", "ipopt"), default="snopt", help="NLP solver (default snopt)")
+
+    p = sub.add_parser("collect", help="collect mountain-car meta-training data with the perfect-model MPC")
+    p.add_argument("--out", required=True, metavar="NPZ")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of the first task (task i uses seed+i)")
+    common(p)
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("meta-train", help="meta-train features and write a checkpoint")
+    p.add_argument("--system", choices=("mountain-car", "race-car"), default="mountain-car")
+    p.add_argument("--method", choices=METHODS, default="mmpc")
+    p.add_argument("--features", type=_positive_int, default=4, metavar="E", help="number of basis functions E")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="CKPT")
+    p.add_argument("--data", metavar="NPZ", help="dataset from `metampc collect` (default: the shipped one)")
+    p.add_argument("--collect", action="store_true", help="collect the data afresh by simulation instead")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    common(p)
+    p.set_defaults(func=cmd_meta_train)
+
+    p = sub.add_parser("elbo-landscape", help="-ELBO of the known cosine basis over its frequency sigma")
+    p.add_argument("--sigma-min", type=_finite_float, default=-5.0)
+    p.add_argument("--sigma-max", type=_finite_float, default=5.0)
+    p.add_argument("--num", type=_positive_int, default=201)
+    p.add_argument("--prior-var", type=_finite_float, default=1.0, help="prior variance λ of α (fixed)")
+    p.add_argument("--noise-std", type=_finite_float, default=0.001, help="noise std σ_w (fixed)")
+    p.add_argument("--data", metavar="NPZ")
+    p.add_argument("--collect", action="store_true")
+    p.add_argument("--plot", metavar="PNG")
+    common(p)
+    p.set_defaults(func=cmd_elbo_landscape)
+
+    p = sub.add_parser("mountain-car", help="residual prediction and closed-loop MMPC on one test slope")
+    p.add_argument("--checkpoint", metavar="CKPT", help="default: the shipped MMPC (SoR, E = 4) checkpoint")
+    p.add_argument("--theta1", type=_finite_float, default=1.3)
+    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--horizon", type=_positive_int, default=40)
+    p.add_argument("--plot", metavar="PNG")
+    common(p)
+    p.set_defaults(func=cmd_mountain_car)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except UserError as e:
+        print(f"metampc: error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

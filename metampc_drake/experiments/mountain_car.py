@@ -1,0 +1,155 @@
+"""Mountain-car experiments (paper §4.1): data collection, residual prediction, closed loop.
+
+Everything here simulates the diagrams of ``builders.build_mountain_car_diagram``; the figures
+returned are plain numbers and lists (JSON-ready).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pydrake.common import RandomGenerator
+from pydrake.systems.analysis import Simulator
+
+from .. import blr
+from ..builders import build_mountain_car_diagram, perfect_model
+from ..features.featuremap import FeatureModel
+from ..models import mountain_car as mc
+
+MAX_STEPS = 100  #: 20 s; every slope here is climbed in < 40 steps
+DATASET_FORMAT = "metampc_drake.mountain_car_tasks"
+
+
+def simulate(theta1: float, model: FeatureModel, *, learn: bool, seed: int, horizon: int = 40,
+             solver: str = "snopt", max_steps: int = MAX_STEPS, stop_at_goal: bool = True) -> dict:
+    """Simulate one diagram; returns the logged signals as arrays, aligned at t_k = k·Ts.
+
+    ``x`` (K+1, 2) holds x_0..x_K; ``u`` (K, 1), ``alpha_mean``/``alpha_cov`` (K, ·) and
+    ``solve_stats`` (K, ·) the values used for step k.  ``steps`` is the first K with p_K ≥ p_goal
+    (None if never within ``max_steps``).
+    """
+    bundle = build_mountain_car_diagram(theta1, model, learn=learn, horizon=horizon, solver=solver)
+    simulator = Simulator(bundle.diagram)
+    context = simulator.get_mutable_context()
+    bundle.diagram.SetRandomContext(context, RandomGenerator(seed))
+    simulator.Initialize()
+    plant_context = bundle.plant.GetMyContextFromRoot(context)
+    state_port = bundle.plant.GetOutputPort("state")
+    steps = None
+    K = max_steps
+    for k in range(max_steps):
+        simulator.AdvanceTo((k + 1) * mc.TS)
+        if steps is None and state_port.Eval(plant_context)[0] >= mc.P_GOAL:
+            steps = k + 1
+            if stop_at_goal:
+                K = k + 1
+                break
+    logs = {name: logger.FindLog(context) for name, logger in bundle.loggers.items()}
+    out = {"t": logs["state"].sample_times()[:K + 1], "x": logs["state"].data().T[:K + 1],
+           "steps": steps, "theta1": float(theta1), "seed": int(seed)}
+    for name, log in logs.items():
+        if name != "state":
+            out[name] = log.data().T[:K]
+    return out
+
+
+def transitions(run: dict):
+    """Meta-learning data of one run: inputs p_k (K, 1) and residuals y_k (K,) (paper §4.1)."""
+    x, u = run["x"], run["u"][:, 0]
+    y = mc.residual_from_transition(x[:-1].T, u, x[1:].T)
+    return x[:-1, :1].copy(), np.asarray(y)
+
+
+def collect(theta1s, seed0: int = 0, solver: str = "snopt") -> dict:
+    """Algorithm 1, line 1: run the perfect-knowledge MPC on each slope (seed seed0 + i)."""
+    tasks = []
+    for i, theta1 in enumerate(theta1s):
+        run = simulate(theta1, perfect_model(theta1), learn=False, seed=seed0 + i, solver=solver)
+        X, y = transitions(run)
+        tasks.append({"theta1": float(theta1), "seed": seed0 + i, "x": run["x"], "u": run["u"][:, 0],
+                      "X": X, "y": y, "steps": run["steps"]})
+    return {"format": DATASET_FORMAT, "tasks": tasks}
+
+
+def save_dataset(data: dict, path) -> Path:
+    path = Path(path)
+    arrays = {}
+    for i, task in enumerate(data["tasks"]):
+        for key in ("x", "u", "X", "y"):
+            arrays[f"task{i}_{key}"] = task[key]
+        arrays[f"task{i}_meta"] = np.array([task["theta1"], task["seed"], task["steps"] or -1], dtype=float)
+    np.savez(path, format=np.array(DATASET_FORMAT), num_tasks=np.array(len(data["tasks"])), **arrays)
+    return path
+
+
+def load_dataset(path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        if "format" not in z or str(z["format"]) != DATASET_FORMAT:
+            raise ValueError(f"{path}: not a mountain-car dataset (format {DATASET_FORMAT!r} expected)")
+        tasks = []
+        for i in range(int(z["num_tasks"])):
+            theta1, seed, steps = z[f"task{i}_meta"]
+            tasks.append({"theta1": float(theta1), "seed": int(seed), "steps": None if steps < 0 else int(steps),
+                          **{key: z[f"task{i}_{key}"] for key in ("x", "u", "X", "y")}})
+    return {"format": DATASET_FORMAT, "tasks": tasks}
+
+
+def training_tasks(data: dict):
+    """(X, y, label) triples for ``features.training.meta_train``."""
+    return [(t["X"], t["y"], f"theta1={t['theta1']:g}") for t in data["tasks"]]
+
+
+def residual_prediction(model: FeatureModel, task: dict) -> dict:
+    """Batch BLR on the task's data from the model's prior, predicted along the same trajectory.
+
+    This is the paper's MC7–9 figure.  The band is the predictive of the measured residual y,
+    ``mean ± 2·sqrt(φᵀΣφ + σ²)``; ``coverage_2sigma`` counts measured residuals inside it.
+    """
+    Phi = model.features.batch(task["X"])
+    mean, cov = blr.batch_posterior(model.prior_mean[0], model.prior_cov[0], model.noise_var[0], Phi, task["y"])
+    pred = Phi @ mean
+    std = np.sqrt(np.einsum("ni,ij,nj->n", Phi, cov, Phi) + model.noise_var[0])
+    y = np.asarray(task["y"])
+    f_true = mc.true_residual(task["X"][:, 0], task["theta1"])
+    return {
+        "k": list(range(len(y))), "y": y.tolist(), "mean": pred.tolist(), "std": std.tolist(),
+        "residual_rmse": float(np.sqrt(np.mean((pred - y) ** 2))),
+        "residual_rmse_noise_free": float(np.sqrt(np.mean((pred - f_true) ** 2))),
+        "residual_peak": float(np.max(np.abs(y))),
+        "coverage_2sigma": float(np.mean(np.abs(y - pred) <= 2 * std)),
+    }
+
+
+def evaluate(model: FeatureModel, theta1: float, *, seed: int = 100, solver: str = "snopt",
+             horizon: int = 40) -> dict:
+    """The ``metampc mountain-car`` figures for one test slope.
+
+    The test trajectory is collected by the perfect-model MPC (seed ``seed``); the residual is
+    predicted along it after BLR on its data; then the MMPC diagram (estimator + MPC, adapting
+    online from the model's prior) and the perfect-model MPC each drive from the start with the
+    same noise seed.
+    """
+    truth = simulate(theta1, perfect_model(theta1), learn=False, seed=seed, solver=solver, horizon=horizon)
+    X, y = transitions(truth)
+    prediction = residual_prediction(model, {"X": X, "y": y, "theta1": theta1})
+    adaptive = simulate(theta1, model, learn=True, seed=seed, solver=solver, horizon=horizon)
+    return {
+        "theta1": float(theta1),
+        "method": model.meta.get("method", "unknown"),
+        **{k: prediction[k] for k in ("residual_rmse", "residual_rmse_noise_free", "residual_peak",
+                                      "coverage_2sigma")},
+        "closed_loop": {
+            "reached_goal": adaptive["steps"] is not None,
+            "steps": adaptive["steps"],
+            "steps_perfect_model": truth["steps"],
+            "solver_failures": int(adaptive["solve_stats"][-1, 2]) if len(adaptive["solve_stats"]) else 0,
+            "solve_ms_median": float(np.median(adaptive["solve_stats"][:, 0])),
+            "p": adaptive["x"][:, 0].tolist(),
+            "p_perfect_model": truth["x"][:, 0].tolist(),
+        },
+        "prediction": {k: prediction[k] for k in ("k", "y", "mean", "std")},
+        "seed": int(seed),
+        "solver": solver,
+        "horizon": int(horizon),
+    }

@@ -1,0 +1,45 @@
+"""Matplotlib figures from the commands' JSON payloads (Agg backend, files only)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def plot_elbo_landscape(payload: dict, path):
+    """−ELBO vs the cosine frequency σ (paper Fig. 1c)."""
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(payload["sigma"], payload["neg_elbo"])
+    ax.set_xlabel("σ (cosine frequency)")
+    ax.set_ylabel("−ELBO")
+    ax.set_title("known basis −Ts·cos(σp), 7 training slopes")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_mountain_car(result: dict, path):
+    """Residual prediction with ±2σ (paper MC7–9) and the closed-loop positions."""
+    import numpy as np
+    pred = result["prediction"]
+    k, y, m, s = (np.asarray(pred[key]) for key in ("k", "y", "mean", "std"))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.4))
+    a1.fill_between(k, m - 2 * s, m + 2 * s, alpha=0.4, label="±2σ")
+    a1.plot(k, y, "k--", label="true residual")
+    a1.plot(k, m, lw=2, label="predicted mean")
+    a1.set_xlabel("k")
+    a1.set_ylabel("y")
+    a1.set_title(f"θ1 = {result['theta1']} ({result['method']})")
+    a1.legend(fontsize=8)
+    cl = result["closed_loop"]
+    a2.plot(cl["p_perfect_model"], "k--", label=f"perfect model ({cl['steps_perfect_model']} steps)")
+    a2.plot(cl["p"], lw=2, label=f"MMPC adapting online ({cl['steps']} steps)")
+    a2.axhline(0.5236, color="gray", lw=0.8)
+    a2.set_xlabel("k")
+    a2.set_ylabel("p")
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
