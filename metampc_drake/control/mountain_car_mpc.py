@@ -64,6 +64,8 @@ class MountainCarMpc:
         self.solver_name = solver
         self._solver = make_solver(solver)
         self._options = SolverOptions()
+        # the default (1e-6, scaled) leaves the dynamics violated by ~2e-6; 1e-9 costs no time
+        self._options.SetOption(SnoptSolver.id(), "Major feasibility tolerance", 1e-9)
         E = features.num_features
         prog = MathematicalProgram()
         self.X = prog.NewContinuousVariables(self.N + 1, 2, "x")

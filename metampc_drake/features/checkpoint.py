@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import struct
 import re
 import tempfile
 import warnings
@@ -312,7 +313,7 @@ def load_checkpoint(path) -> dict:
                 f"checkpoint file {path} refused: its pickle carries code or non-plain objects ({what}); "
                 "torch.load(weights_only=True) rejected it and nothing in it was executed") from None
         raise CheckpointError(f"checkpoint file {path} is corrupted or truncated: {msg.splitlines()[0] if msg else e!r}") from None
-    except (EOFError, RuntimeError, OSError, ValueError, KeyError, IndexError) as e:
+    except (EOFError, RuntimeError, OSError, ValueError, KeyError, IndexError, struct.error) as e:
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise CheckpointError(f"checkpoint file {path} is truncated or corrupted: {first}") from None
     try:

@@ -99,7 +99,10 @@ class BlrEstimator(LeafSystem):
         if not np.all(np.isfinite(phi)):
             return None
         n = blr.state_size(self._E)
-        return np.concatenate([
-            blr.info_update(info[d * n:(d + 1) * n], phi, y[d], self.model.noise_var[d],
-                            self.forgetting, self._prior_info[d])
-            for d in range(self._D)])
+        try:
+            return np.concatenate([
+                blr.info_update(info[d * n:(d + 1) * n], phi, y[d], self.model.noise_var[d],
+                                self.forgetting, self._prior_info[d])
+                for d in range(self._D)])
+        except ValueError:  # e.g. |φ|²/σ² overflows: reject, as for any meaningless measurement
+            return None
