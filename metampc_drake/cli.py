@@ -56,6 +56,13 @@ def _finite_float(text):
     return value
 
 
+def _positive_float(text):
+    value = _finite_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    return value
+
+
 def _write_json(path, payload):
     if path is None:
         return
@@ -115,7 +122,7 @@ def cmd_meta_train(args):
     data = _collected_or_shipped(args)
     t0 = time.perf_counter()
     ckpt = meta_train(exp.training_tasks(data), args.method, num_features=args.features, seed=args.seed,
-                      system=args.system, progress=not args.quiet)
+                      system=args.system, progress=not args.quiet, prior_spread=args.prior_spread)
     save_checkpoint(ckpt, args.out)
     info = ckpt["training"]
     summary = {"method": args.method, "system": args.system, "features": int(ckpt["num_features"]),
@@ -161,14 +168,16 @@ def cmd_mountain_car(args):
     if model.features.input_dim != 1 or model.output_dim != 1:
         raise UserError(f"{ckpt}: not a mountain-car checkpoint (input_dim {model.features.input_dim}, "
                         f"output_dim {model.output_dim}; expected 1 and 1)")
-    result = exp.evaluate(model, args.theta1, seed=args.seed, solver=args.solver, horizon=args.horizon)
+    result = exp.evaluate(model, args.theta1, seed=args.seed, realizations=args.realizations,
+                          solver=args.solver, horizon=args.horizon, noise=args.noise)
     result["checkpoint"] = str(ckpt)
     cl = result["closed_loop"]
-    print(f"theta1 = {args.theta1}: residual RMSE {result['residual_rmse']:.5f} "
-          f"({100 * result['residual_rmse'] / result['residual_peak']:.2f} % of peak {result['residual_peak']:.4f}), "
-          f"±2σ coverage {100 * result['coverage_2sigma']:.1f} %, closed loop "
-          f"{'reached the goal in ' + str(cl['steps']) + ' steps' if cl['reached_goal'] else 'did NOT reach the goal'}"
-          f" (perfect model: {cl['steps_perfect_model']})")
+    steps = ", ".join(f"{r['steps']}/{r['steps_perfect_model']}" for r in result["realizations"])
+    print(f"theta1 = {args.theta1} ({args.realizations} noise realizations): residual RMSE "
+          f"{result['residual_rmse']:.5f} ({100 * result['residual_rmse'] / result['residual_peak']:.2f} % of peak "
+          f"{result['residual_peak']:.4f}), ±2σ coverage {100 * result['coverage_2sigma']:.1f} %; closed loop "
+          f"{'reached the goal every time' if cl['reached_goal'] else 'did NOT always reach the goal'}, "
+          f"steps MMPC/perfect model: {steps} (worst ratio {cl['max_step_ratio']})")
     _write_json(args.json, result)
     if args.plot:
         from .plotting import plot_mountain_car
@@ -201,6 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="CKPT")
     p.add_argument("--data", metavar="NPZ", help="dataset from `metampc collect` (default: the shipped one)")
     p.add_argument("--collect", action="store_true", help="collect the data afresh by simulation instead")
+    p.add_argument("--prior-spread", type=_positive_float, default=4.0, metavar="K",
+                   help="widen the between-task spread of the online prior by K (std factor; default 4)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     common(p)
     p.set_defaults(func=cmd_meta_train)
@@ -220,7 +231,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("mountain-car", help="residual prediction and closed-loop MMPC on one test slope")
     p.add_argument("--checkpoint", metavar="CKPT", help="default: the shipped MMPC (SoR, E = 4) checkpoint")
     p.add_argument("--theta1", type=_finite_float, default=1.3)
-    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--seed", type=int, default=100, help="noise seed of the first realization")
+    p.add_argument("--realizations", type=_positive_int, default=10, metavar="R",
+                   help="noise realizations (seeds seed..seed+R-1); residual figures pool them")
+    p.add_argument("--noise", choices=("evidence", "meta"), default="evidence",
+                   help="σ² of the residual prediction: re-estimated on the task by type-II ML (default) "
+                        "or the meta-trained one")
     p.add_argument("--horizon", type=_positive_int, default=40)
     p.add_argument("--plot", metavar="PNG")
     common(p)

@@ -159,8 +159,11 @@ def test_estimator_ports_and_prior(shipped_model):
     assert ctx.num_numeric_parameter_groups() == 0
     mean, cov = est_moments(est, ctx, E)
     raw = shipped_raw()
-    np.testing.assert_allclose(mean, raw["prior"]["mean"].numpy()[0], rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(cov, raw["prior"]["cov"].numpy()[0], rtol=1e-7, atol=1e-12)
+    prior_cov = raw["prior"]["cov"].numpy()[0]
+    # the estimator stores the prior in information form: the round trip costs ~cond(Σ_p)·eps
+    rtol = 10 * np.linalg.cond(prior_cov) * np.finfo(float).eps
+    np.testing.assert_allclose(mean, raw["prior"]["mean"].numpy()[0], rtol=rtol, atol=1e-12)
+    np.testing.assert_allclose(cov, prior_cov, rtol=max(rtol, 1e-7), atol=1e-12)
 
 
 def test_estimator_single_update_equals_batch_blr(shipped_model):

@@ -3,7 +3,15 @@
 Prediction model (paper §4.1 with the residual replaced by the feature model, Algorithm 1 line 9):
     p_{k+1} = p_k + Ts·v_k
     v_{k+1} = v_k + Ts·θ2·u_k + Φ(p_k)ᵀα
-Cost  q·Σ_{k=1..N} max(0, p_goal − p_k) + r·Σ u_k²,  |u_k| ≤ u_max,  p_k ≥ p_min.
+Cost  q·Σ_{k=1..N} max(0, p_goal − p_k) + r·Σ u_k²,  |u_0| ≤ u_max,  |u_k| ≤ (1 − ε)·u_max for
+k ≥ 1,  p_k ≥ p_min.
+
+The input bound is tightened along the horizon (ε = ``tighten``, 0.1): the plan keeps 10 % of the
+actuator in reserve for model error while the applied input u_0 may use all of it — the standard
+constraint tightening of robust MPC.  Without it a time-optimal plan is knife-edge: a learned
+slope 8 % too gentle in a region not yet visited made the MMPC turn back one step early on
+θ1 = 0.65 and need 33 steps instead of 25; with it the MMPC is within 17 % of the perfect model on
+all three test slopes and 30 noise seeds (see the issue's closing note).
 
 The hinge cost is the distance still to climb, summed over the horizon: a smooth LP-style surrogate
 of the time to reach the goal.  The classic tracking cost Σ(p_k − p_ref)² was tried first and
@@ -54,7 +62,8 @@ class MountainCarMpc:
     def __init__(self, features: FeatureMap, horizon: int = 40, solver: str = "snopt",
                  q: float = 1.0, r: float = 0.01, p_goal: float = mc.P_GOAL,
                  Ts: float = mc.TS, theta2: float = mc.THETA2, u_max: float = mc.U_MAX,
-                 p_min: float = mc.P_MIN, multistart: bool = False):
+                 p_min: float = mc.P_MIN, multistart: bool = False,
+                 tighten: float = 0.1):
         if horizon < 1:
             raise ValueError(f"horizon must be ≥ 1, got {horizon}")
         self.features = features
@@ -73,7 +82,10 @@ class MountainCarMpc:
         self.alpha = prog.NewContinuousVariables(E, "alpha")
         self._x0 = prog.AddBoundingBoxConstraint(np.zeros(2), np.zeros(2), self.X[0]).evaluator()
         self._alpha_box = prog.AddBoundingBoxConstraint(np.zeros(E), np.zeros(E), self.alpha).evaluator()
-        prog.AddBoundingBoxConstraint(-u_max, u_max, self.U)
+        prog.AddBoundingBoxConstraint(-u_max, u_max, self.U[:1])
+        if self.N > 1:
+            u_tight = u_max * (1.0 - tighten)
+            prog.AddBoundingBoxConstraint(-u_tight, u_tight, self.U[1:])
         prog.AddBoundingBoxConstraint(p_min, np.inf, self.X[1:, 0])
         X, U = self.X, self.U
         for k in range(self.N):

@@ -100,16 +100,37 @@ def training_tasks(data: dict):
     return [(t["X"], t["y"], f"theta1={t['theta1']:g}") for t in data["tasks"]]
 
 
-def residual_prediction(model: FeatureModel, task: dict) -> dict:
+def evidence_noise_var(model: FeatureModel, Phi, y) -> float:
+    """Type-II ML σ² of one task: argmax_σ² log N(y | Φμ_p, ΦΣ_pΦᵀ + σ²I), prior fixed (DESIGN §1)."""
+    from scipy.optimize import minimize_scalar
+    from scipy.stats import multivariate_normal
+    mu = Phi @ model.prior_mean[0]
+    S = Phi @ model.prior_cov[0] @ Phi.T
+    eye = np.eye(len(y))
+
+    def neg_log_evidence(log_var):
+        return -multivariate_normal.logpdf(y, mu, S + np.exp(log_var) * eye)
+
+    center = np.log(model.noise_var[0])
+    best = minimize_scalar(neg_log_evidence, bounds=(center - 10, center + 10), method="bounded")
+    return float(np.exp(best.x))
+
+
+def residual_prediction(model: FeatureModel, task: dict, noise: str = "meta") -> dict:
     """Batch BLR on the task's data from the model's prior, predicted along the same trajectory.
 
     This is the paper's MC7–9 figure.  The band is the predictive of the measured residual y,
     ``mean ± 2·sqrt(φᵀΣφ + σ²)``; ``coverage_2sigma`` counts measured residuals inside it.
+    ``noise="meta"`` uses the meta-trained σ²; ``noise="evidence"`` re-estimates σ² on this task
+    by type-II maximum likelihood (the basis and prior stay the meta-trained ones).
     """
     Phi = model.features.batch(task["X"])
-    mean, cov = blr.batch_posterior(model.prior_mean[0], model.prior_cov[0], model.noise_var[0], Phi, task["y"])
+    if noise not in ("meta", "evidence"):
+        raise ValueError(f"noise must be 'meta' or 'evidence', got {noise!r}")
+    noise_var = model.noise_var[0] if noise == "meta" else evidence_noise_var(model, Phi, np.asarray(task["y"]))
+    mean, cov = blr.batch_posterior(model.prior_mean[0], model.prior_cov[0], noise_var, Phi, task["y"])
     pred = Phi @ mean
-    std = np.sqrt(np.einsum("ni,ij,nj->n", Phi, cov, Phi) + model.noise_var[0])
+    std = np.sqrt(np.einsum("ni,ij,nj->n", Phi, cov, Phi) + noise_var)
     y = np.asarray(task["y"])
     f_true = mc.true_residual(task["X"][:, 0], task["theta1"])
     return {
@@ -118,36 +139,69 @@ def residual_prediction(model: FeatureModel, task: dict) -> dict:
         "residual_rmse_noise_free": float(np.sqrt(np.mean((pred - f_true) ** 2))),
         "residual_peak": float(np.max(np.abs(y))),
         "coverage_2sigma": float(np.mean(np.abs(y - pred) <= 2 * std)),
+        "noise_std": float(np.sqrt(noise_var)),
+        "noise": noise,
     }
 
 
-def evaluate(model: FeatureModel, theta1: float, *, seed: int = 100, solver: str = "snopt",
-             horizon: int = 40) -> dict:
-    """The ``metampc mountain-car`` figures for one test slope.
+def evaluate(model: FeatureModel, theta1: float, *, seed: int = 100, realizations: int = 10,
+             solver: str = "snopt", horizon: int = 40, noise: str = "evidence") -> dict:
+    """The ``metampc mountain-car`` figures for one test slope, over noise seeds seed..seed+R−1.
 
-    The test trajectory is collected by the perfect-model MPC (seed ``seed``); the residual is
-    predicted along it after BLR on its data; then the MMPC diagram (estimator + MPC, adapting
-    online from the model's prior) and the perfect-model MPC each drive from the start with the
-    same noise seed.
+    Per realization r: the perfect-model MPC drives the test slope (its trajectory is the ground
+    truth, as in the paper's MC7–9); the residual is predicted along it after BLR on its data;
+    then the MMPC diagram (estimator + MPC, adapting online from the model's prior) drives from
+    the start with the same noise seed.  Residual figures pool the R trajectories: on one
+    ~23-point trajectory even a calibrated ±2σ band misses two or more points 28 % of the time,
+    so a single trajectory cannot tell calibration from luck.  The first realization's curves are
+    kept for plotting, every realization's figures are listed.
     """
-    truth = simulate(theta1, perfect_model(theta1), learn=False, seed=seed, solver=solver, horizon=horizon)
-    X, y = transitions(truth)
-    prediction = residual_prediction(model, {"X": X, "y": y, "theta1": theta1})
-    adaptive = simulate(theta1, model, learn=True, seed=seed, solver=solver, horizon=horizon)
+    if realizations < 1:
+        raise ValueError(f"realizations must be ≥ 1, got {realizations}")
+    per, errors, inside, peaks, first = [], [], [], [], None
+    for r in range(realizations):
+        truth = simulate(theta1, perfect_model(theta1), learn=False, seed=seed + r, solver=solver, horizon=horizon)
+        X, y = transitions(truth)
+        task = {"X": X, "y": y, "theta1": theta1}
+        prediction = residual_prediction(model, task, noise=noise)
+        fixed = residual_prediction(model, task, noise="meta") if noise != "meta" else prediction
+        adaptive = simulate(theta1, model, learn=True, seed=seed + r, solver=solver, horizon=horizon)
+        stats = adaptive["solve_stats"]
+        row = {"seed": seed + r, "residual_rmse": prediction["residual_rmse"],
+               "residual_peak": prediction["residual_peak"], "coverage_2sigma": prediction["coverage_2sigma"],
+               "coverage_2sigma_meta_noise": fixed["coverage_2sigma"], "noise_std": prediction["noise_std"],
+               "steps": adaptive["steps"], "steps_perfect_model": truth["steps"],
+               "solver_failures": int(stats[-1, 2]) if len(stats) else 0}
+        per.append(row)
+        err = np.asarray(prediction["mean"]) - np.asarray(prediction["y"])
+        errors.append(err)
+        inside.append(np.abs(err) <= 2 * np.asarray(prediction["std"]))
+        peaks.append(prediction["residual_peak"])
+        if first is None:
+            first = (prediction, truth, adaptive)
+    errors, inside = np.concatenate(errors), np.concatenate(inside)
+    ratios = [row["steps"] / row["steps_perfect_model"] if row["steps"] and row["steps_perfect_model"] else None
+              for row in per]
+    prediction, truth, adaptive = first
     return {
         "theta1": float(theta1),
         "method": model.meta.get("method", "unknown"),
-        **{k: prediction[k] for k in ("residual_rmse", "residual_rmse_noise_free", "residual_peak",
-                                      "coverage_2sigma")},
+        "residual_rmse": float(np.sqrt(np.mean(errors**2))),
+        "residual_peak": float(np.max(peaks)),
+        "coverage_2sigma": float(np.mean(inside)),
+        "coverage_2sigma_meta_noise": float(np.mean([row["coverage_2sigma_meta_noise"] for row in per])),
+        "noise": noise,
         "closed_loop": {
-            "reached_goal": adaptive["steps"] is not None,
-            "steps": adaptive["steps"],
-            "steps_perfect_model": truth["steps"],
-            "solver_failures": int(adaptive["solve_stats"][-1, 2]) if len(adaptive["solve_stats"]) else 0,
+            "reached_goal": all(row["steps"] is not None for row in per),
+            "steps": per[0]["steps"],
+            "steps_perfect_model": per[0]["steps_perfect_model"],
+            "max_step_ratio": None if None in ratios else float(max(ratios)),
+            "solver_failures": int(sum(row["solver_failures"] for row in per)),
             "solve_ms_median": float(np.median(adaptive["solve_stats"][:, 0])),
             "p": adaptive["x"][:, 0].tolist(),
             "p_perfect_model": truth["x"][:, 0].tolist(),
         },
+        "realizations": per,
         "prediction": {k: prediction[k] for k in ("k", "y", "mean", "std")},
         "seed": int(seed),
         "solver": solver,

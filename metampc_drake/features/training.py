@@ -29,9 +29,9 @@ from .posterior import blr_posterior
 
 METHODS = ("mmpc", "mmpc-gp", "alpaca", "cosine")
 TASK_MOMENTS_RULE = (
-    "task-moments: mean = average of the meta-training task posterior means mu_m; cov = sample covariance "
-    "(ddof=1; 0 for one task) of the mu_m + average task posterior covariance Sigma_m + 1e-9*(trace/E)*I; "
-    "per output dim, in original units")
+    "task-moments: mean = average of the meta-training task posterior means mu_m; cov = spread^2 * sample "
+    "covariance (ddof=1; 0 for one task) of the mu_m + average task posterior covariance Sigma_m "
+    "+ 1e-9*(trace/E)*I, with spread = {spread:g}; per output dim, in original units")
 ALPACA_RULE = "learned: N(alpha0, sigma^2 Lambda0^-1) (ALPaCA prior), per output dim, in original units"
 
 
@@ -70,13 +70,17 @@ def alpaca_hidden(input_dim: int, num_features: int, output_dim: int, target: in
     return [best] * layers
 
 
-def _task_moments(means: torch.Tensor, covs: torch.Tensor):
-    """Task-moments online prior from task posteriors means (M, D, E), covs (M, D, E, E)."""
+def _task_moments(means: torch.Tensor, covs: torch.Tensor, spread: float = 1.0):
+    """Task-moments online prior from task posteriors means (M, D, E), covs (M, D, E, E).
+
+    The between-task covariance is widened by ``spread²``: seven task means underestimate the
+    spread of the task distribution, and meta-test tasks may lie outside the training range.
+    """
     M, D, E = means.shape
     mean = means.mean(0)
     dev = means - mean
     scov = torch.einsum("mdi,mdj->dij", dev, dev) / (M - 1) if M > 1 else torch.zeros(D, E, E, dtype=DTYPE)
-    cov = scov + covs.mean(0)
+    cov = spread**2 * scov + covs.mean(0)
     cov = 0.5 * (cov + cov.transpose(-1, -2))
     tr = torch.diagonal(cov, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)
     cov = cov + 1e-9 * tr.reshape(D, 1, 1) * torch.eye(E, dtype=DTYPE)
@@ -89,7 +93,8 @@ def meta_train(tasks, method: str, num_features: int = 4, seed: int = 0, system:
                lengthscale_init: float = 1.0, outputscale_init: float = 1.0, omega_init: float = 2.0,
                prior_var_init: float = 1.0, expectation: str = "analytic", num_samples: int = 16,
                trace_term: bool = True, context_max: int | None = None, shuffle_context: bool = False,
-               alpaca_layers: int = 2, alpaca_param_ratio: float = 100.0, standardize: bool = True) -> dict:
+               alpaca_layers: int = 2, alpaca_param_ratio: float = 100.0, standardize: bool = True,
+               prior_spread: float = 4.0) -> dict:
     """Meta-train a basis on ``tasks`` and return a checkpoint dict (see ``checkpoint.py``).
 
     ``tasks``: list of (X (N_m, d), Y (N_m,) or (N_m, D)) or (X, Y, label), numpy or torch.
@@ -97,7 +102,10 @@ def meta_train(tasks, method: str, num_features: int = 4, seed: int = 0, system:
     are in the normalized units (data scaled to unit RMS output, unit-scale inputs); ``omega_init`` in
     original units.  Adam with step ``lr``; stops when the best loss has not improved by a relative
     ``tol`` for ``patience`` steps, or after ``max_steps``.  Bit-for-bit reproducible for a seed.
+    ``prior_spread`` widens the between-task part of the online task-moments prior (std factor).
     """
+    if not prior_spread > 0:
+        raise ValueError(f"prior_spread must be positive, got {prior_spread}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     data, labels = _split_tasks(tasks, task_labels)
@@ -123,7 +131,7 @@ def meta_train(tasks, method: str, num_features: int = 4, seed: int = 0, system:
         return _meta_train(data, labels, method, E, d, D, seed, system, Ts, max_steps, lr, patience, progress,
                            hidden, tol, jitter, noise_var_init, lengthscale_init, outputscale_init, omega_init,
                            prior_var_init, expectation, num_samples, trace_term, context_max, shuffle_context,
-                           alpaca_layers, alpaca_param_ratio, standardize)
+                           alpaca_layers, alpaca_param_ratio, standardize, prior_spread)
     finally:
         torch.set_num_threads(old_threads)
 
@@ -131,7 +139,7 @@ def meta_train(tasks, method: str, num_features: int = 4, seed: int = 0, system:
 def _meta_train(data, labels, method, E, d, D, seed, system, Ts, max_steps, lr, patience, progress, hidden, tol,
                 jitter, noise_var_init, lengthscale_init, outputscale_init, omega_init, prior_var_init,
                 expectation, num_samples, trace_term, context_max, shuffle_context, alpaca_layers,
-                alpaca_param_ratio, standardize):
+                alpaca_param_ratio, standardize, prior_spread):
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
@@ -264,8 +272,8 @@ def _meta_train(data, labels, method, E, d, D, seed, system, Ts, max_steps, lr, 
         if method == "alpaca":
             prior_mean, prior_cov, rule = bp_mean.clone(), 0.5 * (bp_cov + bp_cov.transpose(-1, -2)), ALPACA_RULE
         else:
-            prior_mean, prior_cov = _task_moments(means, covs)
-            rule = TASK_MOMENTS_RULE
+            prior_mean, prior_cov = _task_moments(means, covs, prior_spread)
+            rule = TASK_MOMENTS_RULE.format(spread=prior_spread)
         noise_orig = nv * c2
         spec = basis.spec()
         if method in ("mmpc", "mmpc-gp"):
