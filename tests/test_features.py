@@ -183,3 +183,34 @@ def test_bases_handle_batched_inputs(kind):
              "neural": NeuralBasis(1, 3, hidden=(4,))}[kind]
     X = torch.randn(2, 5, 1, dtype=D64)
     torch.testing.assert_close(basis.phi(X)[1], basis.phi(X[1]))
+
+
+def test_featuremap_batch_derivative_matches_torch_autograd():
+    """dΦ/dx of the numpy maps (used by the numeric MPC constraints) against torch autograd."""
+    from metampc_drake.features.featuremap import CosineFeatures, NeuralFeatures, SoRFeatures
+    rng = np.random.default_rng(5)
+    Z = rng.normal(size=(4, 1))
+    Ws = [rng.normal(size=(6, 1)), rng.normal(size=(6, 6)), rng.normal(size=(3, 6))]
+    bs = [rng.normal(size=6), rng.normal(size=6), rng.normal(size=3)]
+
+    def torch_phi(kind, x):
+        if kind == "cosine":
+            return -0.2 * torch.cos(3.0 * x)[:, None]
+        if kind == "sor":
+            return 1.7 * torch.exp(-(x[:, None] - torch.tensor(Z[:, 0])) ** 2 / (2 * 0.6**2))
+        h = x[:, None]
+        for i, (W, b) in enumerate(zip(Ws, bs)):
+            h = h @ torch.tensor(W).T + torch.tensor(b)
+            if i < len(Ws) - 1:
+                h = torch.tanh(h)
+        return h
+
+    maps = {"cosine": CosineFeatures(3.0, 0.2), "sor": SoRFeatures(Z, 0.6, 1.7), "neural": NeuralFeatures(Ws, bs)}
+    x = np.linspace(-1.2, 0.8, 9)
+    for kind, fm in maps.items():
+        xt = torch.tensor(x, requires_grad=True)
+        out = torch_phi(kind, xt)
+        jac = np.stack([torch.autograd.grad(out[:, e].sum(), xt, retain_graph=True)[0].numpy()
+                        for e in range(out.shape[1])], axis=1)
+        np.testing.assert_allclose(fm.batch(x), out.detach().numpy(), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(fm.batch_derivative(x), jac, rtol=1e-10, atol=1e-13)

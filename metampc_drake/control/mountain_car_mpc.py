@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
 
 from ..features.featuremap import FeatureMap
@@ -90,8 +91,12 @@ class MountainCarMpc:
         X, U = self.X, self.U
         for k in range(self.N):
             prog.AddLinearEqualityConstraint(X[k + 1, 0] - X[k, 0] - Ts * X[k, 1] == 0)
-            residual = features(X[k, :1]) @ self.alpha
-            prog.AddConstraint(X[k + 1, 1] - X[k, 1] - Ts * theta2 * U[k] - residual == 0)
+        # velocity update of all stages as ONE numeric constraint with an analytic Jacobian:
+        # a symbolic Φ(p)ᵀα per stage is fine for 4 SoR features but takes seconds per solve
+        # for a 700-parameter ALPaCA network
+        self._dyn_vars = np.concatenate([X[:-1, 0], X[:, 1], U, self.alpha])
+        prog.AddConstraint(self._velocity_residual, np.zeros(self.N), np.zeros(self.N),
+                           self._dyn_vars, "velocity_dynamics")
         # hinge cost q·Σ max(0, p_goal − p_k) through slacks s_k ≥ p_goal − p_k, s_k ≥ 0
         S = prog.NewContinuousVariables(self.N, "s")
         prog.AddBoundingBoxConstraint(0.0, np.inf, S)
@@ -104,6 +109,30 @@ class MountainCarMpc:
         self.nx, self.nu, self.num_features = 2, 1, E
         self._ix = np.array(prog.FindDecisionVariableIndices(self.X.ravel()))
         self._iu = np.array(prog.FindDecisionVariableIndices(self.U))
+
+    def velocity_residual_values(self, v, jacobian: bool = False):
+        """r_k = v_{k+1} − v_k − Ts·θ2·u_k − Φ(p_k)ᵀα (k < N) at ``v`` = [p_0..p_{N−1}, v_0..v_N,
+        u_0..u_{N−1}, α], and with ``jacobian`` also ∂r/∂v (N, len(v))."""
+        N = self.N
+        p, vel, u, alpha = v[:N], v[N:2 * N + 1], v[2 * N + 1:3 * N + 1], v[3 * N + 1:]
+        Phi = self.features.batch(p)
+        r = vel[1:] - vel[:-1] - self.Ts * self.theta2 * u - Phi @ alpha
+        if not jacobian:
+            return r
+        J = np.zeros((N, len(v)))
+        k = np.arange(N)
+        J[k, k] = -self.features.batch_derivative(p) @ alpha
+        J[k, N + k] = -1.0
+        J[k, N + 1 + k] = 1.0
+        J[k, 2 * N + 1 + k] = -self.Ts * self.theta2
+        J[:, 3 * N + 1:] = -Phi
+        return r, J
+
+    def _velocity_residual(self, z):
+        if z.dtype != object:
+            return self.velocity_residual_values(np.asarray(z, dtype=float))
+        r, J = self.velocity_residual_values(ExtractValue(z).ravel(), True)
+        return InitializeAutoDiff(r, J @ ExtractGradient(z))[:, 0]
 
     def initial_guess(self, x0, u_const: float = 0.0, alpha=None) -> np.ndarray:
         """A cold start: constant input ``u_const`` rolled out through the prediction model."""

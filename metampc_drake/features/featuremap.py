@@ -40,10 +40,19 @@ class FeatureMap:
             raise ValueError(f"batch input must have shape (N, {self.input_dim}), got {X.shape}")
         return self._batch(X)
 
+    def batch_derivative(self, x) -> np.ndarray:
+        """dΦ/dx (N, E) at N scalar inputs x (1-D maps only): analytic, for numeric solvers."""
+        if self.input_dim != 1:
+            raise ValueError("batch_derivative is defined for 1-D inputs only")
+        return self._batch_derivative(np.asarray(x, dtype=float).reshape(-1, 1))
+
     def _eval(self, x):  # pragma: no cover - abstract
         raise NotImplementedError
 
     def _batch(self, X):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _batch_derivative(self, X):  # pragma: no cover - abstract
         raise NotImplementedError
 
 
@@ -63,6 +72,9 @@ class CosineFeatures(FeatureMap):
 
     def _batch(self, X):
         return -self.Ts * np.cos(self.omega * X)
+
+    def _batch_derivative(self, X):
+        return self.Ts * self.omega * np.sin(self.omega * X)
 
 
 class SoRFeatures(FeatureMap):
@@ -85,6 +97,10 @@ class SoRFeatures(FeatureMap):
     def _batch(self, X):
         sq = ((X[:, None, :] - self.Z[None, :, :]) ** 2).sum(-1)
         return self.outputscale * np.exp(self._c * sq)
+
+    def _batch_derivative(self, X):
+        diff = X - self.Z[:, 0][None, :]  # (N, E)
+        return self._batch(X) * (2.0 * self._c) * diff
 
 
 class NeuralFeatures(FeatureMap):
@@ -117,6 +133,16 @@ class NeuralFeatures(FeatureMap):
             if i < last:
                 h = np.tanh(h)
         return h
+
+    def _batch_derivative(self, X):
+        h, dh = X, np.ones_like(X)  # forward mode: dh = dh/dx, (N, width)
+        last = len(self.weights) - 1
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h, dh = h @ W.T + b, dh @ W.T
+            if i < last:
+                h = np.tanh(h)
+                dh = dh * (1.0 - h * h)
+        return dh
 
 
 class FeatureModel:
