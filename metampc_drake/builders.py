@@ -89,3 +89,60 @@ def build_mountain_car_diagram(theta1: float, model: FeatureModel, *, learn: boo
     diagram = builder.Build()
     diagram.set_name("mountain_car_mmpc" if learn else "mountain_car_mpc")
     return MountainCarDiagram(diagram, plant, controller, estimator, loggers)
+
+
+# ----------------------------------------------------------------------------- race car
+
+#: rates of the paper's ROS set-up: car model 120 Hz, controller 30 Hz
+RACE_PLANT_DT = 1.0 / 120.0
+RACE_CONTROL_DT = 1.0 / 30.0
+
+
+@dataclass
+class RaceDiagram:
+    diagram: object
+    plant: object
+    controller: MpcController
+    loggers: dict  #: name -> VectorLogSink; plant signals at 120 Hz, controller signals at 30 Hz
+
+
+def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noise: bool = True,
+                       noise_std=None) -> RaceDiagram:
+    """Race-car plant (120 Hz) + MPCC controller (30 Hz) + process noise + loggers.
+
+    ``mpcc`` is a problem object of the controller protocol (``control.mpcc.Mpcc``) whose tire
+    features are fed the fixed weights ``alpha`` (ground truth: the true Pacejka pair; nominal:
+    the base tire).  Timeline: the plant steps at k/120 s; the controller solves at
+    j/30 + 1/180 s from the state the plant has just produced, and its input is applied from the
+    plant's next step on (no extra delay), so the loggers (sampling just before the updates at
+    their period) see aligned pairs (x_k, u_k).
+    """
+    from .models.race_car import PAPER_PARAMS
+    from .systems.race_car import RaceCarPlant
+
+    builder = DiagramBuilder()
+    plant = builder.AddNamedSystem("plant", RaceCarPlant(
+        track, params or PAPER_PARAMS, tires=tires, grip=grip, time_step=RACE_PLANT_DT, offset=0.0,
+        noise_std=noise_std))
+    controller = builder.AddNamedSystem("mpcc", MpcController(mpcc, RACE_CONTROL_DT,
+                                                              offset=RACE_PLANT_DT * 2 / 3))
+    builder.Connect(plant.GetOutputPort("state"), controller.GetInputPort("state"))
+    builder.Connect(controller.GetOutputPort("control"), plant.GetInputPort("u"))
+    weights = builder.AddNamedSystem("alpha", ConstantVectorSource(np.asarray(alpha, dtype=float)))
+    builder.Connect(weights.get_output_port(), controller.GetInputPort("alpha"))
+    if noise:
+        source = builder.AddNamedSystem(
+            "process_noise", RandomSource(RandomDistribution.kGaussian, 3, RACE_PLANT_DT))
+        builder.Connect(source.get_output_port(), plant.GetInputPort("process_noise"))
+    loggers = {
+        "state": LogVectorOutput(plant.GetOutputPort("state"), builder, RACE_PLANT_DT),
+        "progress": LogVectorOutput(plant.GetOutputPort("progress"), builder, RACE_PLANT_DT),
+        "tire": LogVectorOutput(plant.GetOutputPort("tire"), builder, RACE_PLANT_DT),
+        "u": LogVectorOutput(controller.GetOutputPort("control"), builder, RACE_PLANT_DT),
+        "solve_stats": LogVectorOutput(controller.GetOutputPort("solve_stats"), builder, RACE_CONTROL_DT),
+    }
+    for name, logger in loggers.items():
+        logger.set_name(f"log_{name}")
+    diagram = builder.Build()
+    diagram.set_name("race_mpcc")
+    return RaceDiagram(diagram, plant, controller, loggers)

@@ -185,16 +185,67 @@ def cmd_mountain_car(args):
         print(f"wrote {args.plot}")
 
 
+def _tire_arg(text):
+    parts = text.split(",")
+    try:
+        values = [float(v) for v in parts]
+    except ValueError:
+        values = []
+    if len(values) != 3 or not all(v == v and abs(v) != float("inf") and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected three positive numbers B,C,D, got {text!r}")
+    return values
+
+
+def _load_track(path):
+    from .models.track import Track, TrackError
+    if path is None:
+        return Track.paper()
+    try:
+        return Track.from_orca_json(path)
+    except TrackError as e:
+        raise UserError(str(e)) from None
+
+
+def cmd_race(args):
+    from .experiments import race as exp
+    from .models.race_car import PAPER_PARAMS
+    from .models.tires import GripSchedule, PacejkaTire, TirePair, base_tire_pair, front_from_rear
+    _single_thread()
+    track = _load_track(args.track)
+    if args.tire is None:
+        tires = base_tire_pair(PAPER_PARAMS)
+    else:
+        rear = PacejkaTire(*args.tire)
+        tires = TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
+    grip = None if args.grip_change is None else GripSchedule(args.grip_change, 0.5, 1.0)
+    result, run = exp.race(args.controller, track, tires, laps=args.laps, seed=args.seed, solver=args.solver,
+                           grip=grip, horizon=args.horizon)
+    laps = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
+    ms = result["solve_ms"] or {}
+    print(f"{args.controller} on {track.name} ({track.length:.2f} m): "
+          f"{'completed' if result['completed'] else 'did NOT complete'} {result['laps_completed']}/{args.laps} laps "
+          f"[{laps}], peak speed {result['peak_speed']:.2f} m/s, max boundary violation "
+          f"{result['max_boundary_violation_m']:.4f} m, solve ms median {ms.get('median', float('nan')):.1f} "
+          f"p95 {ms.get('p95', float('nan')):.1f} max {ms.get('max', float('nan')):.1f}, "
+          f"{result['solver_failures']} solver failures")
+    _write_json(args.json, result)
+    if args.plot:
+        from .plotting import plot_race
+        plot_race(track, run, result, args.plot)
+        print(f"wrote {args.plot}")
+
+
 # ----------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="metampc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def common(p, solver=True):
+    def common(p, solvers=("snopt", "ipopt")):
         p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
-        if solver:
-            p.add_argument("--solver", choices=("snopt", "ipopt"), default="snopt", help="NLP solver (default snopt)")
+        p.add_argument("--solver", choices=solvers, default="snopt",
+                       help="snopt or ipopt: the full NLP" + (", rti: one QP per step (real-time iteration)"
+                                                              if "rti" in solvers else "") + " (default snopt)")
 
     p = sub.add_parser("collect", help="collect mountain-car meta-training data with the perfect-model MPC")
     p.add_argument("--out", required=True, metavar="NPZ")
@@ -241,6 +292,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG")
     common(p)
     p.set_defaults(func=cmd_mountain_car)
+
+    p = sub.add_parser("race", help="race the miniature car with an MPCC on a track")
+    p.add_argument("--controller", choices=("ground-truth", "nominal"), default="ground-truth",
+                   help="ground-truth: perfect tire knowledge; nominal: the base tire, no learning")
+    p.add_argument("--track", metavar="JSON", help="track in the ORCA format {X,Y,X_i,Y_i,X_o,Y_o} "
+                                                   "(default: the paper's track)")
+    p.add_argument("--tire", type=_tire_arg, metavar="B,C,D",
+                   help="rear Pacejka tire of the plant (front: same B, C and D·l_r/l_f); default: base tire")
+    p.add_argument("--grip-change", type=_positive_float, metavar="F",
+                   help="scale tire D by F over the second half of every lap (paper: 0.64)")
+    p.add_argument("--laps", type=_positive_int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=_positive_int, metavar="N", help="MPCC horizon (default: the MPCC's)")
+    p.add_argument("--plot", metavar="PNG")
+    common(p, solvers=("snopt", "ipopt", "rti"))
+    p.set_defaults(func=cmd_race)
     return parser
 
 

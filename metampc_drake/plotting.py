@@ -43,3 +43,24 @@ def plot_mountain_car(result: dict, path):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_race(track, run: dict, result: dict, path):
+    """The car's path over the track (boundaries, centre line), coloured by speed."""
+    import numpy as np
+    fig, ax = plt.subplots(figsize=(7, 6))
+    for poly, style in ((track.inner, "k-"), (track.outer, "k-"), (track.centre, "k:")):
+        P = np.vstack([poly, poly[:1]])
+        ax.plot(P[:, 0], P[:, 1], style, lw=0.8)
+    x = run["state"]
+    speed = np.hypot(x[:, 3], x[:, 4])
+    sc = ax.scatter(x[:, 0], x[:, 1], c=speed, s=2, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label="speed (m/s)")
+    laps = ", ".join(f"{t:.2f}" for t in result["lap_times"])
+    ax.set_title(f"{result['controller']}: laps [{laps}] s, max violation {result['max_boundary_violation_m']:.3f} m")
+    ax.set_aspect("equal")
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("Y (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,1064 @@
+"""Model predictive contouring control (MPCC, Liniger, Domahidi & Morari 2015) as a Drake
+MathematicalProgram that is built once and updated in place (DESIGN.md §2, paper §4.2).
+
+:class:`Mpcc` implements the problem protocol of
+:class:`metampc_drake.systems.mpc_controller.MpcController` (``num_vars``, ``nx`` = 6,
+``nu`` = 2, ``num_features``, ``N``, ``shift``, ``solve``, ``inputs_of``, ``safe_input``), so
+``MpcController(Mpcc(...), period=1/30)`` runs it unchanged.
+
+Prediction model
+----------------
+The dynamic bicycle of :mod:`metampc_drake.models.race_car` (same equations, slip convention,
+drivetrain and low-speed clamp of the slip angles at ``vx_min``) with the lateral tire forces
+replaced by the feature model::
+
+    F_f = Φ_f(s_f)ᵀ α_f,      F_r = Φ_r(s_r)ᵀ α_r,      α = [α_f (E_f), α_r (E_r)]
+
+Φ_f, Φ_r are :class:`~metampc_drake.features.featuremap.FeatureMap` objects of the 1-D slip.
+α is a vector of decision variables pinned by a bounding box (lower = upper) that
+:meth:`Mpcc.solve` moves each step (``UpdateLowerBound/UpdateUpperBound``), so a new estimate
+never rebuilds the program.  With :class:`PacejkaFeatures` (φ(s) = sin(C atan(B s)), E = 1)
+and α = [D_f, D_r] the model *is* the true Pacejka pair: :func:`ground_truth_mpcc`.
+
+Discretization: explicit RK4 of the continuous dynamics over each Ts = 1/30 s stage, input
+held (multiple shooting: every stage's state is a decision variable, ``x_{k+1} =
+RK4(x_k, u_k, α)`` are equality constraints).  One RK4 step per stage at racing speed.
+Against ``models.race_car.rk4_step`` with 128 substeps, on 1000 states of a closed-loop run
+at 0.3–2.5 m/s (with slides), the one-step position error is median 6e-6 m, max 2e-4 m
+(2 substeps: 2e-7 / 4e-6 m; the plant's 4 × 1/120 s: 1e-8 / 2e-7 m); implicit midpoint and
+trapezoidal collocation were 3–5× less accurate at 1/30 s.  The lateral/yaw modes are stiff at
+low speed (eigenvalues ≈ −53/v_x 1/s with the base tire) and RK4 is stable only for
+|λ|h ≤ 2.78, i.e. v_x ≳ 0.64 m/s at one step per stage; so each solve picks the number of RK4
+substeps from the spectral radius of the lateral Jacobian along the guess
+(:meth:`Mpcc.stable_substeps`: 1 at racing speed, up to ``max_substeps`` = 16 at the standing
+start).  The discretization is thus the same for every stage of one solve but may differ
+between solves; the program is not rebuilt for it.
+
+Evaluation: the dynamics constraint is ONE Python evaluator over all stages (states, inputs
+and α), vectorized in numpy across the stages, with an analytic Jacobian (the continuous-time
+Jacobians propagated through the RK4 stages in forward mode) and a declared gradient sparsity
+pattern; ~0.7 ms per evaluation with Jacobian for N = 25 (+0.4 ms of AutoDiff conversion in
+pydrake).  The slip derivative of the features is ``features.batch_derivative`` if the map has
+one (:class:`PacejkaFeatures` does) and otherwise a central difference of ``features.batch``
+(relative error ~1e-9).  Symbolic ``Expression`` constraints were not used: the nested RK4
+expression and its symbolic Jacobian are far too large to evaluate in the time budget, and
+per-stage Python constraints pay the Python call overhead N times per evaluation.
+
+Variables
+---------
+Per stage: the plant state ``x_k = [X, Y, ψ, v_x, v_y, ω]`` (k = 0..N), the progress ``θ_k``
+(k = 0..N), the applied input ``u_k = [T_k, δ_k]`` and the virtual speed ``v_θ,k``
+(k = 0..N−1), a track slack ``σ_k ≥ 0`` (k = 1..N); plus ``u_prev`` (the input applied during
+the previous control period) and α.  ``θ_{k+1} = θ_k + Ts v_θ,k``.  The rate penalties and rate
+bounds act on ``u_k − u_{k−1}`` with ``u_{−1} = u_prev``: Liniger's augmented state
+[x, θ, T, δ] with inputs [ΔT, Δδ, v_θ], written with the inputs themselves as variables (the
+same program with fewer equality constraints).  ``x_0``, ``θ_0``, ``u_prev`` and α are pinned
+by bounding boxes.
+
+The controller passes only the measured 6-state and α.  ``θ_0`` and ``u_prev`` come from the
+guess, the shifted previous plan (:meth:`Mpcc.shift`: ``θ_0`` ← the plan's ``θ_1``, ``u_prev``
+← the plan's ``u_0``, which is what was applied).  If the lag error of the measured position
+at that ``θ_0`` exceeds ``reproject_lag`` (0.05 m; e.g. after failures) ``θ_0`` is re-projected
+locally.  On a cold start (``guess=None``) ``θ_0`` is the projection of the position on the
+centre line, ``u_prev = [0, 0]``, and the guess a pure-pursuit rollout of the prediction model
+at a curvature-dependent speed; the NLP is solved ``cold_iterations`` times, re-linearizing
+the track about the previous answer (RTI: ``rti_cold_iterations`` QPs).
+
+Cost (e_c, e_l linearized about the guess's θ̄_k)
+------------------------------------------------
+::
+
+    Σ_{k=1..N}   q_c e_c,k² + q_l e_l,k²             (stage N × terminal_factor)
+    Σ_{k=0..N-1} − q_v Ts v_θ,k                      (progress = θ_N − θ_0)
+               + r_T T_k² + r_δ δ_k² + r_v v_θ,k²    (inputs)
+               + r_dT ΔT_k² + r_dδ Δδ_k²             (rates, ΔT_0 = T_0 − T_prev)
+               + r_dv Δv_θ,k²                         (k ≥ 1)
+    Σ_{k=1..N}   ρ_1 σ_k + ρ_2 σ_k²                  (soft track constraint)
+
+Weights in :class:`MpccWeights` (tuned on both tracks, see ``benchmarks/mpcc_lap.py``).  The
+centre line is linearized about θ̄_k: reference point ``c̄ = c(θ̄)``, unit tangent ``t̄`` and
+left normal ``n̄`` at θ̄, ``c(θ) ≈ c̄ + t̄ (θ − θ̄)``, so (signs of
+:mod:`metampc_drake.models.track`: e_c > 0 left of the centre line, e_l > 0 behind)::
+
+    e_c = n̄ᵀ(p − c̄),      e_l = −t̄ᵀ(p − c̄) + (θ − θ̄)
+
+both affine in (X, Y, θ).  Each stage has its own 3-variable QuadraticCost whose (Q, b, c) are
+replaced each step with ``Binding.evaluator().UpdateCoefficients``.  A trust region
+``|θ_k − θ̄_k| ≤ trust_region`` (0.2 m, a bounding box moved in place) keeps the solution where
+the linearization holds (Liniger's ORCA code uses the same 0.2 m).
+
+Constraints
+-----------
+* dynamics (above); ``θ_{k+1} = θ_k + Ts v_θ,k``;
+* track, soft, k = 1..N:  ``−(w_r(θ̄_k) − margin) − σ_k ≤ e_c,k ≤ w_l(θ̄_k) − margin + σ_k``,
+  a 2-row LinearConstraint on (X_k, Y_k, σ_k) updated in place (``UpdateCoefficients``).
+  ``margin`` (0.03 m) keeps the car's centre that far from each edge: about half the width of
+  the 1:43 car (Liniger's ORCA parameters: ``car_w`` = 0.03 m; the Kyosho dNaNo body is
+  ~0.045 m wide) plus a few millimetres for the linearization of the edges and the yaw of the
+  car's corners;
+* inputs (Liniger's ORCA ``bounds.json``): T ∈ [−0.1, 1], |δ| ≤ 0.35 rad,
+  |ΔT|, |Δδ| ≤ 15/s · Ts (0.5 per step); v_θ ∈ [0, v_max]; v_x ∈ [0.05, v_max] for k = 1..N
+  (the measured x_0 is never bounded); v_max = 5 m/s.  An optional low-speed steering limit
+  (``MpccBounds.steer_speed_lo/hi``) is off by default.
+
+Solvers
+-------
+``solver=`` ``"snopt"`` (default) or ``"ipopt"`` solve the full NLP (options:
+:data:`DEFAULT_SNOPT_OPTIONS`, :data:`DEFAULT_IPOPT_OPTIONS`, each overridable through the
+``solver_options`` dict); ``"rti"`` is the real-time iteration of DESIGN §2: the same program
+with the dynamics replaced by their linearization about the guess (a 6-row linear equality per
+stage, updated in place) is a convex QP, solved by Clarabel (default) or OSQP
+(``qp_solver``), ``rti_iterations`` times per control step (2 by default; the track and the
+dynamics are re-linearized about each QP solution), with step bounds on the inputs and the
+velocities (``rti_step_u``, ``rti_step_x``) moved with the iterate, because the linearized tire
+force has no saturation and the unbounded QP step would exploit it.
+
+Why RTI: SNOPT and IPOPT only get first derivatives from Drake and build their Hessian by
+quasi-Newton updates from scratch at every solve; with the stiff lag term and the input→position
+integrator chains the reduced Hessian is badly conditioned, so even a warm start from the
+shifted optimal plan needs ~40 (SNOPT, optimality 1e-2) to ~100 (1e-3) major iterations, and
+SNOPT needs 45 even on the linearized QP.  At ~2.5 ms per major iteration (1.1 ms evaluator,
+1.4 ms SNOPT) that is ~100–250 ms per solve, against ~10 ms for RTI with the exact (constant)
+cost Hessian.  See the report of ``benchmarks/mpcc_lap.py`` for closed-loop numbers.
+
+Failures: a solve that the solver does not report as successful (or with non-finite values)
+returns ``success=False``; it never raises.  ``accept_feasible_iterate`` (default on): an NLP
+stopped by its iteration limit at a point that satisfies every constraint to
+``feasibility_tol`` counts as a success (status suffix "(feasible iterate)").  RTI fails if the
+QP fails or the plan's nonlinear dynamics residual exceeds ``rti_max_residual``.  After
+``cold_restart_after`` consecutive failures the next solve is retried from a cold start.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Optional
+
+import numpy as np
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.solvers import (ClarabelSolver, MathematicalProgram, OsqpSolver, SolutionResult,
+                             SolverOptions)
+
+from ..features.featuremap import FeatureMap
+from ..models.race_car import PAPER_PARAMS, VX_MIN, CarParams
+from ..models.tires import PacejkaTire, TirePair
+from ..models.track import Track
+from .mountain_car_mpc import MpcSolution, make_solver
+
+__all__ = [
+    "PacejkaFeatures",
+    "MpccWeights",
+    "MpccBounds",
+    "MpccSolution",
+    "Mpcc",
+    "ground_truth_mpcc",
+    "pacejka_alpha",
+    "feature_tire",
+    "SOLVERS",
+    "QP_SOLVERS",
+    "DEFAULT_SNOPT_OPTIONS",
+    "DEFAULT_IPOPT_OPTIONS",
+    "DEFAULT_QP_OPTIONS",
+]
+
+#: SNOPT options (names as in the SNOPT manual) set unless ``solver_options`` overrides them.
+#: The optimality tolerance is loose on purpose: the cost is O(1) and SNOPT's quasi-Newton
+#: Hessian needs 2-3x more major iterations for 1e-3 (the plans differ by < 0.1 %).
+DEFAULT_SNOPT_OPTIONS = {
+    "Major optimality tolerance": 1e-2,
+    "Major feasibility tolerance": 1e-6,
+    "Minor feasibility tolerance": 1e-6,
+    "Major iterations limit": 300,
+    "Iterations limit": 20000,
+}
+#: IPOPT options set unless ``solver_options`` overrides them: a warm-start-friendly
+#: monotone barrier started at a small μ with small bound pushes (the default μ_init = 0.1
+#: throws the warm start away), and "acceptable" termination after 2 iterations at 1e-2.
+DEFAULT_IPOPT_OPTIONS = {
+    "tol": 1e-4,
+    "acceptable_tol": 1e-2,
+    "acceptable_iter": 2,
+    "acceptable_constr_viol_tol": 1e-5,
+    "max_iter": 500,
+    "mu_strategy": "monotone",
+    "mu_init": 1e-5,
+    "bound_push": 1e-8,
+    "bound_frac": 1e-8,
+    "print_level": 0,
+}
+#: ``solver`` choices: the full NLP with SNOPT or IPOPT, or the real-time iteration (QP).
+SOLVERS = ("snopt", "ipopt", "rti")
+#: QP solvers of the RTI mode.
+QP_SOLVERS = ("clarabel", "osqp")
+#: QP solver options of the RTI mode.
+DEFAULT_QP_OPTIONS = {
+    "clarabel": {},
+    "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
+}
+
+
+# --------------------------------------------------------------------------- features
+class PacejkaFeatures(FeatureMap):
+    """Known Pacejka basis ``φ(s) = [sin(C atan(B s))]`` (E = 1): ``φ(s)·D`` is
+    :class:`~metampc_drake.models.tires.PacejkaTire` ``(B, C, D)``.
+
+    Works on float, AutoDiffXd and Expression inputs like the other feature maps; also has
+    the vectorized slip derivative :meth:`batch_derivative` that :class:`Mpcc` uses.
+    """
+
+    kind = "pacejka"
+
+    def __init__(self, B: float, C: float):
+        self.B = float(B)
+        self.C = float(C)
+        self.input_dim = 1
+        self.num_features = 1
+        self._unit = PacejkaTire(self.B, self.C, 1.0)  # the curve itself lives in models.tires
+
+    def _eval(self, x):
+        return np.array([self._unit(x[0])])
+
+    def _batch(self, X):
+        return self._unit(X)
+
+    def batch_derivative(self, X) -> np.ndarray:
+        """``dφ/ds`` at the slips ``X`` (N,) or (N, 1) -> (N, 1)."""
+        return self._unit.derivative(np.asarray(X, dtype=float).reshape(-1, 1))
+
+    @classmethod
+    def of(cls, tire: PacejkaTire) -> "PacejkaFeatures":
+        return cls(tire.B, tire.C)
+
+
+def pacejka_alpha(tires: TirePair) -> np.ndarray:
+    """α = [D_f, D_r] of the ground-truth MPCC for ``tires``."""
+    return np.array([tires.front.D, tires.rear.D], dtype=float)
+
+
+def feature_tire(features: FeatureMap, alpha_part):
+    """The callable ``s ↦ Φ(s)ᵀα`` (float arrays), e.g. to feed ``race_car.rk4_step``."""
+    a = np.asarray(alpha_part, dtype=float)
+
+    def tire(s):
+        s = np.asarray(s, dtype=float)
+        return (features.batch(s.reshape(-1)) @ a).reshape(s.shape)
+
+    return tire
+
+
+def _features_with_derivative(features: FeatureMap, s: np.ndarray, fd_step: float = 2e-6):
+    """``Φ(s)`` (B, E) and ``dΦ/ds`` (B, E) for a batch of slips ``s`` (B,)."""
+    if hasattr(features, "batch_derivative"):
+        return features.batch(s), features.batch_derivative(s)
+    h = fd_step * np.maximum(1.0, np.abs(s))
+    P = features.batch(np.concatenate([s - h, s, s + h]))
+    B = len(s)
+    return P[B:2 * B], (P[2 * B:] - P[:B]) / (2.0 * h)[:, None]
+
+
+# --------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class MpccWeights:
+    """Cost weights (see the module docstring); errors in m, θ in m, v_θ in m/s, T unitless,
+    δ in rad, rates per control step."""
+
+    q_c: float = 0.3  #: contouring error² (1/m²)
+    q_l: float = 100.0  #: lag error²
+    q_v: float = 1.0  #: progress reward per metre
+    terminal_factor: float = 1.0  #: multiplies q_c, q_l at stage N
+    r_T: float = 1e-3
+    r_delta: float = 1e-2
+    r_vs: float = 1e-4
+    r_dT: float = 1e-2
+    r_ddelta: float = 1.0
+    r_dvs: float = 1e-3
+    slack_l1: float = 100.0  #: ρ_1, exact-penalty weight of the track slack
+    slack_l2: float = 1e4  #: ρ_2
+
+    def replace(self, **changes) -> "MpccWeights":
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class MpccBounds:
+    """Input, rate and speed bounds (Liniger's ORCA ``bounds.json`` for T, δ and the rates)."""
+
+    T_min: float = -0.1
+    T_max: float = 1.0
+    delta_max: float = 0.35  #: rad
+    dT_max: float = 15.0  #: 1/s  (× Ts per step)
+    ddelta_max: float = 15.0  #: rad/s
+    vx_min: float = 0.05  #: m/s, k = 1..N
+    #: low-speed steering limit: |δ_k| ≤ delta_max · clip((v̄_k − lo)/(hi − lo), 0, 1) with v̄_k
+    #: the guess's speed at stage k (the dynamic model is stiff and meaningless near v_x = 0)
+    steer_speed_lo: float = 0.0
+    steer_speed_hi: float = 0.0
+    v_max: float = 5.0  #: m/s, bounds v_x (k = 1..N) and v_θ
+
+    def replace(self, **changes) -> "MpccBounds":
+        return replace(self, **changes)
+
+
+@dataclass
+class MpccSolution(MpcSolution):
+    """:class:`MpcSolution` plus the MPCC's own plan."""
+
+    theta: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: progress (N+1,)
+    vs: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: virtual speed (N,)
+    slack: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: track slack (N,)
+    cost: float = float("nan")
+    status: str = ""  #: solver result ("SolutionFound", ...) of the last Solve
+    solves: int = 0  #: number of Solve calls made
+    cold: bool = False  #: the answer came from a cold start
+    dynamics_residual: float = float("nan")  #: max |x_{k+1} − RK4(x_k, u_k)| of the plan
+
+
+# --------------------------------------------------------------------------- the MPCC
+class Mpcc:
+    """MPCC with a feature-based tire model (see the module docstring).
+
+    Parameters (all but the first three have defaults):
+
+    * ``track``: :class:`~metampc_drake.models.track.Track`; ``front_features``,
+      ``rear_features``: FeatureMaps of the slip; α = [α_f, α_r] arrives in :meth:`solve`.
+    * ``params``: chassis/drivetrain (:class:`~metampc_drake.models.race_car.CarParams`),
+      ``horizon`` N = 25 stages of ``Ts`` = 1/30 s (0.83 s ahead), ``vx_min`` the slip clamp.
+    * ``solver``: "snopt" | "ipopt" (full NLP) | "rti" (QP per iteration, ``qp_solver``
+      "clarabel" | "osqp"); ``solver_options`` override the defaults of the chosen solver.
+    * ``weights`` (:class:`MpccWeights`), ``bounds`` (:class:`MpccBounds`), ``margin`` (m).
+    * ``substeps`` / ``max_substeps``: range of RK4 substeps per stage (chosen per solve by
+      :meth:`stable_substeps`); ``trust_region``: |θ − θ̄| bound (m).
+    * cold start: ``cold_iterations`` NLP re-linearizations (stop once θ moves < 1 cm),
+      ``cold_speed`` (m/s on the tightest corner of the guess), ``cold_restart_after``
+      consecutive failures trigger a cold retry (0: never); ``reproject_lag`` (m).
+    * ``accept_feasible_iterate``, ``feasibility_tol``: see "Failures" in the module docstring.
+    * RTI: ``rti_iterations`` QPs per step, ``rti_cold_iterations`` on a cold start,
+      ``rti_step_tol`` (early stop), ``rti_max_residual`` (failure), ``rti_step_u`` = (|ΔT|,
+      |Δδ|) and ``rti_step_x`` = (|Δv_x|, |Δv_y|, |Δω|) step bounds per QP.
+    """
+
+    nx = 6
+    nu = 2
+
+    def __init__(self, track: Track, front_features: FeatureMap, rear_features: FeatureMap,
+                 params: CarParams = PAPER_PARAMS, horizon: int = 25, Ts: float = 1.0 / 30.0,
+                 solver: str = "snopt", weights: Optional[MpccWeights] = None,
+                 bounds: Optional[MpccBounds] = None, margin: float = 0.03, substeps: int = 1,
+                 solver_options: Optional[dict] = None, vx_min: Optional[float] = VX_MIN,
+                 max_substeps: int = 16, trust_region: float = 0.2,
+                 cold_iterations: int = 5, cold_speed: float = 1.0,
+                 cold_restart_after: int = 3, reproject_lag: float = 0.05,
+                 accept_feasible_iterate: bool = True, feasibility_tol: float = 1e-5,
+                 qp_solver: str = "clarabel", rti_iterations: int = 2,
+                 rti_cold_iterations: int = 30, rti_step_tol: float = 1e-4,
+                 rti_max_residual: float = 0.5, rti_step_u=(0.3, 0.05),
+                 rti_step_x=(0.3, 0.1, 1.0)):
+        if horizon < 2:
+            raise ValueError(f"horizon must be ≥ 2, got {horizon}")
+        if substeps < 1:
+            raise ValueError("substeps must be ≥ 1")
+        for name, fm in (("front", front_features), ("rear", rear_features)):
+            if getattr(fm, "input_dim", None) != 1:
+                raise ValueError(f"{name} tire features must take the 1-D slip, got input_dim="
+                                 f"{getattr(fm, 'input_dim', None)}")
+        self.track = track
+        self.features_front, self.features_rear = front_features, rear_features
+        self.params = params
+        self.N = N = int(horizon)
+        self.Ts = float(Ts)
+        self.min_substeps = self.substeps = int(substeps)
+        self.max_substeps = max(int(max_substeps), self.min_substeps)
+        self.vx_min = vx_min
+        self.weights = weights or MpccWeights()
+        self.bounds = bounds or MpccBounds()
+        self.margin = float(margin)
+        self.cold_iterations = int(cold_iterations)
+        self.cold_theta_tol = 0.01  #: m; stop re-linearizing a cold start once θ moves less
+        self.cold_speed = float(cold_speed)
+        self.reproject_lag = float(reproject_lag)
+        self.cold_restart_after = int(cold_restart_after)
+        self.consecutive_failures = 0  #: failed solves since the last success
+        self.trust_region = float(trust_region)
+        self.accept_feasible_iterate = bool(accept_feasible_iterate)
+        self.feasibility_tol = float(feasibility_tol)
+        self.safe_stop_speed = 0.2  #: m/s, see safe_input
+        self.E_f, self.E_r = front_features.num_features, rear_features.num_features
+        self.num_features = E = self.E_f + self.E_r
+
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
+        if qp_solver not in QP_SOLVERS:
+            raise ValueError(f"unknown qp_solver {qp_solver!r}; choose one of "
+                             f"{', '.join(QP_SOLVERS)}")
+        self.solver_name = solver
+        self.rti = solver == "rti"
+        self.qp_solver_name = qp_solver if self.rti else None
+        self.rti_iterations = int(rti_iterations)
+        self.rti_cold_iterations = int(rti_cold_iterations)
+        self.rti_step_tol = float(rti_step_tol)
+        self.rti_max_residual = float(rti_max_residual)
+        self.rti_step_u = np.asarray(rti_step_u, dtype=float)  #: |ΔT|, |Δδ| per RTI step
+        self.rti_step_x = np.asarray(rti_step_x, dtype=float)  #: |Δv_x|, |Δv_y|, |Δω|
+        if self.rti:
+            self._solver = ClarabelSolver() if qp_solver == "clarabel" else OsqpSolver()
+            if not self._solver.available() or not self._solver.enabled():
+                raise RuntimeError(f"QP solver {qp_solver!r} is not available in this Drake build")
+            defaults = DEFAULT_QP_OPTIONS[qp_solver]
+        else:
+            self._solver = make_solver(solver)
+            defaults = DEFAULT_SNOPT_OPTIONS if solver == "snopt" else DEFAULT_IPOPT_OPTIONS
+        self._solver_id = self._solver.solver_id()
+        self._options_dict = dict(defaults)
+        self._options_dict.update(solver_options or {})
+        self._options = SolverOptions()
+        for k, v in self._options_dict.items():
+            self._options.SetOption(self._solver_id, k, v)
+
+        w, b = self.weights, self.bounds
+        prog = MathematicalProgram()
+        self.x = prog.NewContinuousVariables(N + 1, 6, "x")
+        self.th = prog.NewContinuousVariables(N + 1, "theta")
+        self.u = prog.NewContinuousVariables(N, 2, "u")
+        self.vs = prog.NewContinuousVariables(N, "vs")
+        self.sl = prog.NewContinuousVariables(N, "slack")
+        self.u_prev = prog.NewContinuousVariables(2, "u_prev")
+        self.alpha = prog.NewContinuousVariables(E, "alpha")
+
+        # pinned parameters (bounding boxes moved by solve)
+        self._x0_box = prog.AddBoundingBoxConstraint(np.zeros(6), np.zeros(6), self.x[0]).evaluator()
+        self._th0_box = prog.AddBoundingBoxConstraint(0.0, 0.0, self.th[0]).evaluator()
+        self._uprev_box = prog.AddBoundingBoxConstraint(np.zeros(2), np.zeros(2), self.u_prev).evaluator()
+        self._alpha_box = prog.AddBoundingBoxConstraint(np.zeros(E), np.zeros(E), self.alpha).evaluator()
+
+        # dynamics: one vectorized evaluator with analytic Jacobian (NLP), or its
+        # linearization, one 6-row linear equality per stage updated in place (RTI)
+        self._dyn_vars = np.concatenate([self.x.ravel(), self.u.ravel(), self.alpha])
+        self._build_dynamics_pattern()
+        self._dyn_binding = None
+        self._dyn_lin = []
+        if self.rti:
+            # step bounds (trust region) of the RTI iterations, moved with the iterate
+            self._rti_u_box = prog.AddBoundingBoxConstraint(
+                -np.inf * np.ones(2 * N), np.inf * np.ones(2 * N), self.u.ravel()).evaluator()
+            self._rti_x_box = prog.AddBoundingBoxConstraint(
+                -np.inf * np.ones(3 * N), np.inf * np.ones(3 * N), self.x[1:, 3:].ravel()).evaluator()
+            A0 = np.zeros((6, 14 + E))
+            A0[:, 8:14] = np.eye(6)
+            for k in range(N):
+                v = np.concatenate([self.x[k], self.u[k], self.x[k + 1], self.alpha])
+                self._dyn_lin.append(prog.AddLinearEqualityConstraint(A0, np.zeros(6), v).evaluator())
+        else:
+            dyn = prog.AddConstraint(self._dynamics_constraint, np.zeros(6 * N), np.zeros(6 * N),
+                                     self._dyn_vars, "rk4_dynamics")
+            dyn.evaluator().SetGradientSparsityPattern(self._pattern)
+            self._dyn_binding = dyn
+
+        # progress integrator θ_{k+1} = θ_k + Ts v_θ,k
+        A = np.zeros((N, 2 * N + 1))
+        for k in range(N):
+            A[k, k], A[k, k + 1], A[k, N + 1 + k] = -1.0, 1.0, -self.Ts
+        prog.AddLinearEqualityConstraint(A, np.zeros(N), np.concatenate([self.th, self.vs]))
+
+        # bounds
+        prog.AddBoundingBoxConstraint(b.T_min, b.T_max, self.u[:, 0])
+        self._delta_box = prog.AddBoundingBoxConstraint(-b.delta_max * np.ones(N),
+                                                        b.delta_max * np.ones(N),
+                                                        self.u[:, 1]).evaluator()
+        prog.AddBoundingBoxConstraint(0.0, b.v_max, self.vs)
+        prog.AddBoundingBoxConstraint(b.vx_min, b.v_max, self.x[1:, 3])
+        prog.AddBoundingBoxConstraint(0.0, np.inf, self.sl)
+        # trust region of the track linearization: |θ_k − θ̄_k| ≤ trust_region (k = 1..N)
+        self._th_box = prog.AddBoundingBoxConstraint(-np.inf * np.ones(N), np.inf * np.ones(N),
+                                                     self.th[1:]).evaluator()
+        # rate bounds on [u_prev, u_0, ..., u_{N-1}]
+        D = np.zeros((2 * N, 2 * (N + 1)))
+        for k in range(N):
+            for j in range(2):
+                D[2 * k + j, 2 * (k + 1) + j] = 1.0
+                D[2 * k + j, 2 * k + j] = -1.0
+        rate_max = np.tile([b.dT_max * self.Ts, b.ddelta_max * self.Ts], N)
+        useq = np.concatenate([self.u_prev, self.u.ravel()])
+        prog.AddLinearConstraint(D, -rate_max, rate_max, useq)
+
+        # constant costs: inputs, rates, progress, slack
+        R = np.tile([w.r_T, w.r_delta], N)
+        Rd = np.tile([w.r_dT, w.r_ddelta], N)
+        Qu = 2.0 * (np.diag(np.r_[0.0, 0.0, R]) + D.T @ np.diag(Rd) @ D)
+        prog.AddQuadraticCost(Qu, np.zeros(len(useq)), useq, is_convex=True)
+        Dv = np.diff(np.eye(N), axis=0)
+        Qv = 2.0 * (w.r_vs * np.eye(N) + w.r_dvs * Dv.T @ Dv)
+        prog.AddQuadraticCost(Qv, -w.q_v * self.Ts * np.ones(N), self.vs, is_convex=True)
+        prog.AddQuadraticCost(2.0 * w.slack_l2 * np.eye(N), w.slack_l1 * np.ones(N), self.sl,
+                              is_convex=True)
+
+        # per-stage contouring/lag costs and track constraints, updated each step
+        self._err_costs, self._track_cons = [], []
+        for k in range(1, N + 1):
+            v = np.array([self.x[k, 0], self.x[k, 1], self.th[k]])
+            self._err_costs.append(prog.AddQuadraticCost(np.eye(3), np.zeros(3), v,
+                                                         is_convex=True).evaluator())
+            vc = np.array([self.x[k, 0], self.x[k, 1], self.sl[k - 1]])
+            self._track_cons.append(prog.AddLinearConstraint(
+                np.array([[1.0, 0.0, -1.0], [1.0, 0.0, 1.0]]), [-np.inf, -1.0], [1.0, np.inf],
+                vc).evaluator())
+
+        self.prog = prog
+        self.num_vars = prog.num_vars()
+        idx = lambda v: np.asarray(prog.FindDecisionVariableIndices(np.ravel(v)))  # noqa: E731
+        self._ix, self._ith, self._iu = idx(self.x), idx(self.th), idx(self.u)
+        self._ivs, self._isl, self._iup, self._ia = idx(self.vs), idx(self.sl), idx(self.u_prev), idx(self.alpha)
+        self.theta_bar = np.zeros(N + 1)  #: linearization points of the last solve
+
+    # ------------------------------------------------------------------ options
+    @property
+    def solver_options(self) -> dict:
+        return dict(self._options_dict)
+
+    def set_solver_option(self, name: str, value) -> None:
+        self._options_dict[name] = value
+        self._options.SetOption(self._solver_id, name, value)
+
+    # ------------------------------------------------------------------ model
+    def _split_alpha(self, alpha):
+        alpha = np.asarray(alpha, dtype=float).ravel()
+        if alpha.shape != (self.num_features,):
+            raise ValueError(f"alpha must have {self.num_features} entries, got {alpha.shape}")
+        return alpha[:self.E_f], alpha[self.E_f:]
+
+    def continuous(self, x, u, alpha, jacobian: bool = True):
+        """``f(x, u)`` (6, B) of the feature model for x (6, B), u (2, B); with ``jacobian``
+        also ``∂f/∂x`` (B, 6, 6), ``∂f/∂u`` (B, 6, 2), ``∂f/∂α`` (B, 6, E)."""
+        p = self.params
+        a_f, a_r = self._split_alpha(alpha)
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        psi, vx, vy, om = x[2], x[3], x[4], x[5]
+        T, d = u[0], u[1]
+        nb = x.shape[1]
+        lf, lr, m, Iz = p.lf, p.lr, p.m, p.Iz
+        if self.vx_min is None:
+            vxs, dvxs = vx, np.ones(nb)
+        else:
+            vxs, dvxs = np.maximum(vx, self.vx_min), (vx > self.vx_min).astype(float)
+        yf, yr = vy + om * lf, vy - om * lr
+        s_f = d - np.arctan2(yf, vxs)
+        s_r = -np.arctan2(yr, vxs)
+        if jacobian:
+            Pf, dPf = _features_with_derivative(self.features_front, s_f)
+            Pr, dPr = _features_with_derivative(self.features_rear, s_r)
+        else:
+            Pf, Pr = self.features_front.batch(s_f), self.features_rear.batch(s_r)
+        Ff, Fr = Pf @ a_f, Pr @ a_r
+        Fx = (p.Cm1 - p.Cm2 * vx) * T - p.Cr0 - p.Cr2 * vx * vx
+        c, s = np.cos(psi), np.sin(psi)
+        cd, sd = np.cos(d), np.sin(d)
+        f = np.stack([vx * c - vy * s, vx * s + vy * c, om,
+                      (Fx - Ff * sd) / m + vy * om,
+                      (Fr + Ff * cd) / m - vx * om,
+                      (Ff * lf * cd - Fr * lr) / Iz])
+        if not jacobian:
+            return f
+        Ffp, Frp = dPf @ a_f, dPr @ a_r
+        rf, rr = 1.0 / (yf * yf + vxs * vxs), 1.0 / (yr * yr + vxs * vxs)
+        sf_vx, sf_vy = yf * rf * dvxs, -vxs * rf
+        sf_om = lf * sf_vy
+        sr_vx, sr_vy = yr * rr * dvxs, -vxs * rr
+        sr_om = -lr * sr_vy
+        A = np.zeros((nb, 6, 6))
+        A[:, 0, 2] = -vx * s - vy * c
+        A[:, 0, 3] = c
+        A[:, 0, 4] = -s
+        A[:, 1, 2] = vx * c - vy * s
+        A[:, 1, 3] = s
+        A[:, 1, 4] = c
+        A[:, 2, 5] = 1.0
+        g = Ffp * sd / m
+        A[:, 3, 3] = (-p.Cm2 * T - 2.0 * p.Cr2 * vx) / m - g * sf_vx
+        A[:, 3, 4] = -g * sf_vy + om
+        A[:, 3, 5] = -g * sf_om + vy
+        h = Ffp * cd
+        A[:, 4, 3] = (Frp * sr_vx + h * sf_vx) / m - om
+        A[:, 4, 4] = (Frp * sr_vy + h * sf_vy) / m
+        A[:, 4, 5] = (Frp * sr_om + h * sf_om) / m - vx
+        A[:, 5, 3] = (lf * h * sf_vx - lr * Frp * sr_vx) / Iz
+        A[:, 5, 4] = (lf * h * sf_vy - lr * Frp * sr_vy) / Iz
+        A[:, 5, 5] = (lf * h * sf_om - lr * Frp * sr_om) / Iz
+        Bu = np.zeros((nb, 6, 2))
+        Bu[:, 3, 0] = (p.Cm1 - p.Cm2 * vx) / m
+        Bu[:, 3, 1] = -(Ffp * sd + Ff * cd) / m
+        dd = Ffp * cd - Ff * sd
+        Bu[:, 4, 1] = dd / m
+        Bu[:, 5, 1] = lf * dd / Iz
+        G = np.zeros((nb, 6, self.num_features))
+        G[:, 3, :self.E_f] = -(sd / m)[:, None] * Pf
+        G[:, 4, :self.E_f] = (cd / m)[:, None] * Pf
+        G[:, 4, self.E_f:] = Pr / m
+        G[:, 5, :self.E_f] = (lf * cd / Iz)[:, None] * Pf
+        G[:, 5, self.E_f:] = -(lr / Iz) * Pr
+        return f, A, Bu, G
+
+    def discrete(self, x, u, alpha, jacobian: bool = False):
+        """One stage ``x⁺ = RK4(x, u)`` over ``Ts`` (``substeps`` RK4 steps) for x (6, B),
+        u (2, B).  With ``jacobian`` also ``∂x⁺/∂[x, u, α]`` (B, 6, 8 + E)."""
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        h = self.Ts / self.substeps
+        if not jacobian:
+            for _ in range(self.substeps):
+                k1 = self.continuous(x, u, alpha, False)
+                k2 = self.continuous(x + 0.5 * h * k1, u, alpha, False)
+                k3 = self.continuous(x + 0.5 * h * k2, u, alpha, False)
+                k4 = self.continuous(x + h * k3, u, alpha, False)
+                x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            return x
+        nb = x.shape[1]
+        nz = 8 + self.num_features
+        S = np.zeros((nb, 6, nz))
+        S[:, :, :6] = np.eye(6)
+
+        def stage(xs, dxs):
+            f, A, Bu, G = self.continuous(xs, u, alpha, True)
+            dk = np.matmul(A, dxs)
+            dk[:, :, 6:8] += Bu
+            dk[:, :, 8:] += G
+            return f, dk
+
+        for _ in range(self.substeps):
+            k1, d1 = stage(x, S)
+            k2, d2 = stage(x + 0.5 * h * k1, S + 0.5 * h * d1)
+            k3, d3 = stage(x + 0.5 * h * k2, S + 0.5 * h * d2)
+            k4, d4 = stage(x + h * k3, S + h * d3)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            S = S + (h / 6.0) * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
+        return x, S
+
+    def stable_substeps(self, X, U, alpha) -> int:
+        """RK4 substeps per stage for stability along the states X (K, 6), inputs U (K, 2).
+
+        The lateral/yaw modes of the bicycle are stiff at low speed (eigenvalues ≈ −53/v_x 1/s
+        with the base tire), and explicit RK4 is stable for |λ| h ≤ 2.78.  This returns the
+        smallest M in [substeps, max_substeps] with ρ(∂f/∂(v_x, v_y, ω)) · Ts / M ≤ 2.5 over
+        the given stages (so the count is 1 at racing speed and grows at launch)."""
+        X = np.asarray(X, dtype=float)
+        U = np.asarray(U, dtype=float)
+        with np.errstate(all="ignore"):
+            _, A, _, _ = self.continuous(X.T, U.T, alpha, True)
+            rho = np.abs(np.linalg.eigvals(A[:, 3:, 3:])).max(axis=1)
+        rho = float(np.nanmax(rho)) if np.any(np.isfinite(rho)) else np.inf
+        M = int(np.ceil(rho * self.Ts / 2.5)) if np.isfinite(rho) else self.max_substeps
+        return int(np.clip(M, self.min_substeps, self.max_substeps))
+
+    def step(self, x, u, alpha) -> np.ndarray:
+        """The discretized prediction model for one state (6,) and input (2,)."""
+        return self.discrete(np.asarray(x, float).reshape(6, 1),
+                             np.asarray(u, float).reshape(2, 1), alpha)[:, 0]
+
+    def dynamics_residual(self, z) -> np.ndarray:
+        """``x_{k+1} − RK4(x_k, u_k, α)`` (N, 6) of a decision vector ``z``."""
+        z = np.asarray(z, dtype=float)
+        X = z[self._ix].reshape(self.N + 1, 6)
+        U = z[self._iu].reshape(self.N, 2)
+        return X[1:] - self.discrete(X[:-1].T, U.T, z[self._ia]).T
+
+    # ------------------------------------------------------------------ dynamics evaluator
+    def _build_dynamics_pattern(self):
+        N, E = self.N, self.num_features
+        nxv = 6 * (N + 1)
+        rows, cols = [], []
+        for k in range(N):
+            for i in range(6):
+                r = 6 * k + i
+                rows.append(r)  # +I on x_{k+1}
+                cols.append(6 * (k + 1) + i)
+                for j in range(6):  # x_k block
+                    rows.append(r)
+                    cols.append(6 * k + j)
+                for j in range(2):  # u_k block
+                    rows.append(r)
+                    cols.append(nxv + 2 * k + j)
+                for j in range(E):  # α block
+                    rows.append(r)
+                    cols.append(nxv + 2 * N + j)
+        self._jrows = np.array(rows)
+        self._jcols = np.array(cols)
+        self._pattern = list(zip(rows, cols))
+        self._nv_dyn = nxv + 2 * N + E
+
+    def _dynamics_values(self, v, jacobian):
+        N = self.N
+        X = v[:6 * (N + 1)].reshape(N + 1, 6)
+        U = v[6 * (N + 1):6 * (N + 1) + 2 * N].reshape(N, 2)
+        a = v[6 * (N + 1) + 2 * N:]
+        if not jacobian:
+            return (X[1:] - self.discrete(X[:-1].T, U.T, a).T).ravel()
+        xn, S = self.discrete(X[:-1].T, U.T, a, jacobian=True)
+        r = (X[1:] - xn.T).ravel()
+        vals = np.concatenate([np.ones((N, 6, 1)), -S], axis=2).ravel()
+        J = np.zeros((6 * N, self._nv_dyn))
+        J[self._jrows, self._jcols] = vals
+        return r, J
+
+    def _dynamics_constraint(self, z):
+        if z.dtype != object:
+            return self._dynamics_values(np.asarray(z, dtype=float), False)
+        v = ExtractValue(z).ravel()
+        r, J = self._dynamics_values(v, True)
+        n = len(v)
+        d0, d1 = z[0].derivatives(), z[-1].derivatives()
+        identity = (d0.size == n and d0[0] == 1.0 and np.count_nonzero(d0) == 1
+                    and d1[-1] == 1.0 and np.count_nonzero(d1) == 1)
+        if not identity:  # general chain rule (solvers always pass the identity)
+            grad = ExtractGradient(z)
+            J = J @ grad if grad.size else np.zeros((len(r), 0))
+        return InitializeAutoDiff(r, J)[:, 0]
+
+    # ------------------------------------------------------------------ track linearization
+    def _linearize(self, theta_bar):
+        """Update the contouring/lag costs and track constraints about θ̄_1..θ̄_N."""
+        w = self.weights
+        tb = np.asarray(theta_bar, dtype=float)[1:]
+        c = self.track.position(tb)
+        t = self.track.tangent(tb)
+        wl, wr = self.track.half_widths(tb)
+        n = np.stack([-t[:, 1], t[:, 0]], axis=1)
+        nc = np.sum(n * c, axis=1)
+        tc = np.sum(t * c, axis=1)
+        for k in range(self.N):
+            qc, ql = w.q_c, w.q_l
+            if k == self.N - 1:
+                qc, ql = qc * w.terminal_factor, ql * w.terminal_factor
+            a_c = np.array([n[k, 0], n[k, 1], 0.0])
+            b_c = -nc[k]
+            a_l = np.array([-t[k, 0], -t[k, 1], 1.0])
+            b_l = tc[k] - tb[k]
+            Q = 2.0 * (qc * np.outer(a_c, a_c) + ql * np.outer(a_l, a_l))
+            bvec = 2.0 * (qc * b_c * a_c + ql * b_l * a_l)
+            self._err_costs[k].UpdateCoefficients(Q, bvec, qc * b_c ** 2 + ql * b_l ** 2,
+                                                  is_convex=True)
+            A = np.array([[n[k, 0], n[k, 1], -1.0], [n[k, 0], n[k, 1], 1.0]])
+            lb = np.array([-np.inf, nc[k] - (wr[k] - self.margin)])
+            ub = np.array([nc[k] + (wl[k] - self.margin), np.inf])
+            self._track_cons[k].UpdateCoefficients(A, lb, ub)
+        self._th_box.UpdateLowerBound(tb - self.trust_region)
+        self._th_box.UpdateUpperBound(tb + self.trust_region)
+        self.theta_bar = np.asarray(theta_bar, dtype=float).copy()
+
+    # ------------------------------------------------------------------ guesses
+    def steer_limit(self, vx) -> np.ndarray:
+        """Low-speed steering limit |δ| ≤ δ_max·clip((v − lo)/(hi − lo), 0, 1) (MpccBounds)."""
+        b = self.bounds
+        vx = np.asarray(vx, dtype=float)
+        if b.steer_speed_hi <= b.steer_speed_lo:
+            return np.full(vx.shape, b.delta_max)
+        r = (vx - b.steer_speed_lo) / (b.steer_speed_hi - b.steer_speed_lo)
+        return b.delta_max * np.clip(r, 0.0, 1.0)
+
+    def cold_start(self, x0, alpha, theta0: Optional[float] = None) -> np.ndarray:
+        """A guess from scratch: a pure-pursuit rollout of the prediction model with a speed
+        target from the curvature ahead (``cold_speed`` on the tightest corner, scaled by
+        sqrt of the radius), progress from projecting it, zero slack."""
+        x0 = np.asarray(x0, dtype=float)
+        if theta0 is None:
+            theta0 = float(self.track.project(x0[0], x0[1])[0])
+        b, N, p = self.bounds, self.N, self.params
+        X = np.zeros((N + 1, 6))
+        U = np.zeros((N, 2))
+        th = np.zeros(N + 1)
+        X[0], th[0] = x0, theta0
+        kmax = 1.0 / self.track.min_radius
+        self.substeps = self.stable_substeps(x0[None, :], np.zeros((1, 2)), alpha)
+        for k in range(N):
+            ahead = th[k] + np.linspace(0.0, 0.5 + 0.3 * max(X[k, 3], 0.0), 8)
+            kappa = float(np.max(np.abs(self.track.curvature(ahead))))
+            v_ref = self.cold_speed * np.sqrt(kmax / max(kappa, 1e-3))
+            v_ref = min(v_ref, b.v_max)
+            U[k] = _pure_pursuit(self.track, X[k], th[k], v_ref, p.lf + p.lr, b,
+                                 float(self.steer_limit(X[k, 3])))
+            if k > 0:  # respect the rate bounds
+                du = np.array([b.dT_max, b.ddelta_max]) * self.Ts
+                U[k] = np.clip(U[k], U[k - 1] - du, U[k - 1] + du)
+            X[k + 1] = self.step(X[k], U[k], alpha)
+            X[k + 1, 3] = max(X[k + 1, 3], b.vx_min)
+            s, _, _ = self.track.project(X[k + 1, 0], X[k + 1, 1], s_guess=th[k], window=0.5)
+            th[k + 1] = th[k] + max(_wrap_diff(float(s) - th[k], self.track.length), 0.0)
+        vs = np.clip(np.diff(th) / self.Ts, 0.0, b.v_max)
+        th = theta0 + np.concatenate([[0.0], np.cumsum(vs * self.Ts)])
+        z = np.zeros(self.num_vars)
+        self.prog.SetDecisionVariableValueInVector(self.x, X, z)
+        self.prog.SetDecisionVariableValueInVector(self.th, th, z)
+        self.prog.SetDecisionVariableValueInVector(self.u, U, z)
+        self.prog.SetDecisionVariableValueInVector(self.vs, vs, z)
+        self.prog.SetDecisionVariableValueInVector(self.alpha, np.asarray(alpha, float), z)
+        return z
+
+    def shift(self, z) -> np.ndarray:
+        """The plan ``z`` shifted by one stage: the next warm start.
+
+        States, progress, inputs, v_θ and slacks move one stage forward; the last stage is
+        extended by propagating the prediction model with the last input (and θ with the last
+        v_θ).  ``u_prev`` becomes the plan's first input (the one that was applied) and
+        ``θ_0`` the plan's ``θ_1``.
+        """
+        z = np.asarray(z, dtype=float)
+        out = z.copy()
+        N = self.N
+        X = z[self._ix].reshape(N + 1, 6)
+        th = z[self._ith]
+        U = z[self._iu].reshape(N, 2)
+        vs, sl, a = z[self._ivs], z[self._isl], z[self._ia]
+        with np.errstate(all="ignore"):
+            x_ext = self.step(X[-1], U[-1], a)
+        if not np.all(np.isfinite(x_ext)):
+            x_ext = X[-1].copy()
+        out[self._ix] = np.vstack([X[1:], x_ext]).ravel()
+        out[self._ith] = np.r_[th[1:], th[-1] + self.Ts * vs[-1]]
+        out[self._iu] = np.vstack([U[1:], U[-1:]]).ravel()
+        out[self._ivs] = np.r_[vs[1:], vs[-1]]
+        out[self._isl] = np.r_[sl[1:], sl[-1]]
+        out[self._iup] = U[0]
+        return out
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, x0, alpha, guess=None):
+        """Solve from the measured state ``x0`` (6,) with tire weights ``alpha`` (E,).
+
+        ``guess``: a shifted previous plan (supplies θ_0, u_prev and the linearization
+        points), or None for a cold start.  Returns ``(MpccSolution, z)``; ``solve_ms`` is
+        the wall time of this call (all Solve calls and the in-place updates).
+        """
+        t_start = time.perf_counter()
+        x0 = np.asarray(x0, dtype=float).ravel()
+        alpha = np.asarray(alpha, dtype=float).ravel()
+        self._split_alpha(alpha)
+        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(alpha))):
+            z = np.asarray(guess, float) if guess is not None else np.zeros(self.num_vars)
+            return self._failure(x0, t_start, "non-finite input"), z
+        sol = z = None
+        if guess is not None:
+            guess = np.asarray(guess, dtype=float)
+            if guess.shape == (self.num_vars,) and np.all(np.isfinite(guess)):
+                sol, z = self._warm_solve(x0, alpha, guess)
+                restart = (self.cold_restart_after > 0
+                           and self.consecutive_failures + 1 >= self.cold_restart_after)
+                if sol.success or not restart:
+                    return self._done(sol, z, t_start)
+        sol2, z2 = self._cold_solve(x0, alpha)
+        if sol is not None:
+            sol2.solves += sol.solves
+            if not sol2.success:  # keep the warm attempt's answer
+                sol2, z2 = replace(sol, solves=sol2.solves), z
+        return self._done(sol2, z2, t_start)
+
+    def _done(self, sol, z, t_start):
+        self.consecutive_failures = 0 if sol.success else self.consecutive_failures + 1
+        sol.solve_ms = 1e3 * (time.perf_counter() - t_start)
+        return sol, z
+
+    def _prepare(self, z, x0, theta0, u_prev, alpha):
+        """Pin the parameters, linearize about z's θ, steering limits from z's speeds."""
+        z[self._ix[:6]] = x0
+        z[self._ia] = alpha
+        z[self._iup] = u_prev
+        self._x0_box.UpdateLowerBound(x0)
+        self._x0_box.UpdateUpperBound(x0)
+        self._th0_box.UpdateLowerBound([theta0])
+        self._th0_box.UpdateUpperBound([theta0])
+        self._uprev_box.UpdateLowerBound(u_prev)
+        self._uprev_box.UpdateUpperBound(u_prev)
+        self._alpha_box.UpdateLowerBound(alpha)
+        self._alpha_box.UpdateUpperBound(alpha)
+        X = z[self._ix].reshape(self.N + 1, 6)
+        self.substeps = self.stable_substeps(X[:-1], z[self._iu].reshape(self.N, 2), alpha)
+        lim = self.steer_limit(X[:-1, 3])
+        self._delta_box.UpdateLowerBound(-lim)
+        self._delta_box.UpdateUpperBound(lim)
+        # make the guess's inputs satisfy the bounds and the rate bounds (from u_prev)
+        b = self.bounds
+        U = z[self._iu].reshape(self.N, 2).copy()
+        du = np.array([b.dT_max, b.ddelta_max]) * self.Ts
+        prev = np.asarray(u_prev, dtype=float)
+        for k in range(self.N):
+            U[k] = np.clip(U[k], prev - du, prev + du)
+            U[k, 0] = np.clip(U[k, 0], b.T_min, b.T_max)
+            U[k, 1] = np.clip(U[k, 1], -lim[k], lim[k])
+            prev = U[k]
+        z[self._iu] = U.ravel()
+        z[self._ivs] = np.clip(z[self._ivs], 0.0, b.v_max)
+        self._linearize(z[self._ith])
+
+    def _warm_solve(self, x0, alpha, guess):
+        z = guess.copy()
+        theta0 = float(guess[self._ith[0]])
+        _, e_l = self.track.errors(x0[0], x0[1], theta0)
+        e_l = float(e_l)
+        if abs(e_l) > self.reproject_lag:
+            s, _, _ = self.track.project(x0[0], x0[1], s_guess=theta0, window=1.0)
+            shift = _wrap_diff(float(s) - theta0, self.track.length)
+        else:
+            shift = 0.0
+        if shift != 0.0:
+            z[self._ith] += shift
+            theta0 += shift
+        z[self._ith[0]] = theta0
+        self._prepare(z, x0, theta0, guess[self._iup], alpha)
+        return self._run(z, cold=False)
+
+    def _cold_solve(self, x0, alpha):
+        theta0 = float(self.track.project(x0[0], x0[1])[0])
+        z = self.cold_start(x0, alpha, theta0)
+        solves = 0
+        sol = z_new = None
+        for _ in range(1 if self.rti else max(1, self.cold_iterations)):
+            self._prepare(z, x0, theta0, np.zeros(2), alpha)
+            sol, z_new = self._run(z, cold=True)
+            solves += sol.solves
+            if sol.success:
+                moved = float(np.max(np.abs(z_new[self._ith] - z[self._ith])))
+                z = z_new
+                if moved < self.cold_theta_tol:  # the track linearization is consistent
+                    break
+        sol.solves = solves
+        return sol, (z if sol.success else z_new)
+
+    def _linearize_dynamics(self, z):
+        """RTI: replace each stage's dynamics by its linearization about ``z``:
+        ``x_{k+1} = F(x̄_k, ū_k, ᾱ) + S_k ([x_k, u_k, α] − [x̄_k, ū_k, ᾱ])``."""
+        N = self.N
+        X = z[self._ix].reshape(N + 1, 6)
+        U = z[self._iu].reshape(N, 2)
+        a = z[self._ia]
+        F, S = self.discrete(X[:-1].T, U.T, a, jacobian=True)
+        zbar = np.concatenate([X[:-1], U, np.tile(a, (N, 1))], axis=1)  # (N, 8 + E)
+        b = F.T - np.einsum("kij,kj->ki", S, zbar)
+        A = np.zeros((6, 14 + self.num_features))
+        A[:, 8:14] = np.eye(6)
+        for k in range(N):
+            A[:, :8] = -S[k, :, :8]
+            A[:, 14:] = -S[k, :, 8:]
+            self._dyn_lin[k].UpdateCoefficients(A, b[k])
+        du = np.tile(self.rti_step_u, N)
+        self._rti_u_box.UpdateLowerBound(U.ravel() - du)
+        self._rti_u_box.UpdateUpperBound(U.ravel() + du)
+        dx = np.tile(self.rti_step_x, N)
+        xv = X[1:, 3:].ravel()
+        self._rti_x_box.UpdateLowerBound(xv - dx)
+        self._rti_x_box.UpdateUpperBound(xv + dx)
+
+    def _run(self, guess, cold):
+        if self.rti:
+            return self._run_rti(guess, cold)
+        result = self._solver.Solve(self.prog, guess, self._options)
+        z = result.GetSolution()
+        return self._pack(result, z, cold, 1)
+
+    def _run_rti(self, z, cold):
+        """Sequential QP with the exact (convex quadratic) cost Hessian and the dynamics
+        linearized about the current iterate: ``rti_iterations`` QPs (``rti_cold_iterations``
+        on a cold start), stopping early once a step moves no state or input by more than
+        ``rti_step_tol``.  The track is re-linearized about each new iterate."""
+        n_iter = max(1, self.rti_cold_iterations if cold else self.rti_iterations)
+        result = None
+        for it in range(n_iter):
+            if it > 0:
+                self._linearize(z[self._ith])
+            self._linearize_dynamics(z)
+            result = self._solver.Solve(self.prog, z, self._options)
+            z_new = result.GetSolution()
+            if not (result.is_success() and np.all(np.isfinite(z_new))):
+                return self._pack(result, z_new, cold, it + 1)
+            idx = np.concatenate([self._ix, self._iu])
+            step = float(np.max(np.abs(z_new[idx] - z[idx])))
+            z = z_new
+            if step < self.rti_step_tol:
+                break
+        return self._pack(result, z, cold, it + 1)
+
+    def _pack(self, result, z, cold, solves):
+        N = self.N
+        X = z[self._ix].reshape(N + 1, 6)
+        U = z[self._iu].reshape(N, 2)
+        ok = bool(result.is_success()) and bool(np.all(np.isfinite(z)))
+        status = result.get_solution_result().name
+        residual = float(np.max(np.abs(self.dynamics_residual(z)))) if np.all(np.isfinite(z)) \
+            else float("inf")
+        if self.rti and ok and residual > self.rti_max_residual:
+            ok, status = False, status + f"(dynamics residual {residual:.2g})"
+        if (not ok and self.accept_feasible_iterate and np.all(np.isfinite(z))
+                and result.get_solution_result() == SolutionResult.kIterationLimit
+                and self.is_feasible(z)):
+            ok, status = True, status + "(feasible iterate)"
+        cost = self.cost(z) if ok else float("nan")
+        sol = MpccSolution(U[0].copy(), U, X, ok, 0.0, theta=z[self._ith], vs=z[self._ivs],
+                           slack=z[self._isl], cost=cost, status=status, solves=solves,
+                           cold=cold, dynamics_residual=residual)
+        return sol, z
+
+    def is_feasible(self, z, tol: Optional[float] = None) -> bool:
+        """All constraints of the program hold at ``z`` within ``tol`` (default
+        ``feasibility_tol``); in RTI mode the nonlinear dynamics are checked too."""
+        tol = self.feasibility_tol if tol is None else tol
+        ok = bool(self.prog.CheckSatisfied(self.prog.GetAllConstraints(), z, tol))
+        if self.rti:
+            ok = ok and float(np.max(np.abs(self.dynamics_residual(z)))) <= tol
+        return ok
+
+    def cost(self, z) -> float:
+        """Total cost of the decision vector ``z`` (the current linearization)."""
+        return float(np.sum(self.prog.EvalBindings(self.prog.GetAllCosts(), z)))
+
+    def _failure(self, x0, t_start, status):
+        N = self.N
+        return MpccSolution(self.safe_input(x0), np.tile(self.safe_input(x0), (N, 1)),
+                            np.full((N + 1, 6), np.nan), False,
+                            1e3 * (time.perf_counter() - t_start), status=status)
+
+    # ------------------------------------------------------------------ protocol helpers
+    def inputs_of(self, z) -> np.ndarray:
+        """The planned inputs (N, 2) inside a decision vector."""
+        return np.asarray(z)[self._iu].reshape(self.N, 2)
+
+    def states_of(self, z) -> np.ndarray:
+        return np.asarray(z)[self._ix].reshape(self.N + 1, 6)
+
+    def theta_of(self, z) -> np.ndarray:
+        return np.asarray(z)[self._ith]
+
+    def safe_input(self, x0) -> np.ndarray:
+        """Brake (T = T_min) and steer straight; below ``safe_stop_speed`` instead the
+        throttle that cancels the drivetrain resistance (the model's rolling friction has no
+        sign(v_x), so braking at standstill would drive the car backwards)."""
+        x0 = np.asarray(x0, dtype=float).ravel()
+        vx = float(x0[3]) if x0.size > 3 and np.isfinite(x0[3]) else 0.0
+        if vx > self.safe_stop_speed:
+            return np.array([self.bounds.T_min, 0.0])
+        p = self.params
+        v = max(vx, 0.0)
+        T = (p.Cr0 + p.Cr2 * v * v) / (p.Cm1 - p.Cm2 * v)
+        return np.array([float(np.clip(T, self.bounds.T_min, self.bounds.T_max)), 0.0])
+
+
+# --------------------------------------------------------------------------- helpers
+def _wrap_diff(d: float, length: float) -> float:
+    """``d`` wrapped into ``(−length/2, length/2]``."""
+    return float((d + 0.5 * length) % length - 0.5 * length)
+
+
+def _pure_pursuit(track: Track, x, theta, v_ref, wheelbase, bounds: MpccBounds,
+                  steer_max: float, lookahead: float = 0.25):
+    goal = track.position(theta + lookahead)
+    a = np.arctan2(goal[1] - x[1], goal[0] - x[0]) - x[2]
+    a = (a + np.pi) % (2.0 * np.pi) - np.pi
+    d = float(np.clip(np.arctan(2.0 * wheelbase * np.sin(a) / lookahead),
+                      -steer_max, steer_max))
+    T = float(np.clip(0.2 + 2.0 * (v_ref - x[3]), bounds.T_min, bounds.T_max))
+    return np.array([T, d])
+
+
+def ground_truth_mpcc(track: Track, tires: TirePair, params: CarParams = PAPER_PARAMS,
+                      **kwargs):
+    """The perfect-model MPCC for ``tires``: Pacejka features of the true (B, C) and
+    α = [D_f, D_r].  Returns ``(mpcc, alpha)``; keyword arguments go to :class:`Mpcc`."""
+    mpcc = Mpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
+                params=params, **kwargs)
+    return mpcc, pacejka_alpha(tires)

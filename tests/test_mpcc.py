@@ -1,0 +1,256 @@
+"""MPCC as a Drake MathematicalProgram (control/mpcc.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.symbolic import Variable
+
+from metampc_drake.control.mpcc import (Mpcc, MpccSolution, PacejkaFeatures, feature_tire,
+                                        ground_truth_mpcc, pacejka_alpha)
+from metampc_drake.features.featuremap import SoRFeatures
+from metampc_drake.models import race_car as rc
+from metampc_drake.models import tires as tr
+from metampc_drake.models.track import Track
+from metampc_drake.systems.mpc_controller import MpcController
+
+TIRES = tr.base_tire_pair()
+S0 = 0.2  # on the start straight of the paper track (curvature 0 up to s ≈ 1.1 m)
+
+
+@pytest.fixture(scope="module")
+def track():
+    return Track.paper()
+
+
+def straight_state(track, vx=1.5, s=S0, offset=0.0):
+    p = track.position(s) + offset * track.normal(s)
+    return np.array([p[0], p[1], float(track.heading(s)), vx, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def solved(track):
+    """One SNOPT MPCC (built once for the module) and a cold solve on the straight."""
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=20)
+    x0 = straight_state(track)
+    sol, z = mpcc.solve(x0, alpha)
+    return mpcc, alpha, x0, sol, z
+
+
+# ------------------------------------------------------------------ features and model
+def test_pacejka_features_times_alpha_is_the_tire():
+    tire = TIRES.rear
+    phi = PacejkaFeatures.of(tire)
+    s = np.linspace(-0.6, 0.6, 41)
+    np.testing.assert_allclose(phi.batch(s)[:, 0] * tire.D, tire(s), rtol=0, atol=1e-15)
+    for si in (-0.3, 0.0, 0.17):
+        assert phi(np.array([si]))[0] * tire.D == pytest.approx(float(tire(si)), abs=1e-15)
+    np.testing.assert_allclose(phi.batch_derivative(s)[:, 0] * tire.D, tire.derivative(s),
+                               rtol=1e-12, atol=1e-15)
+    # AutoDiffXd and symbolic inputs
+    ad = phi(InitializeAutoDiff(np.array([0.1])).ravel())
+    assert ExtractValue(ad).ravel()[0] * tire.D == pytest.approx(float(tire(0.1)), abs=1e-15)
+    assert ExtractGradient(ad)[0, 0] * tire.D == pytest.approx(float(tire.derivative(0.1)), rel=1e-12)
+    v = Variable("s")
+    expr = phi(np.array([v]))[0]
+    assert expr.Evaluate({v: 0.23}) * tire.D == pytest.approx(float(tire(0.23)), abs=1e-15)
+    np.testing.assert_allclose(pacejka_alpha(TIRES), [TIRES.front.D, TIRES.rear.D])
+
+
+def _race_car_jacobian(x, u, tires):
+    z = InitializeAutoDiff(np.r_[x, u])
+    f = rc.continuous_dynamics(z[:6, 0], z[6:, 0], tires)
+    return ExtractValue(f).ravel(), ExtractGradient(f)
+
+
+def test_model_and_jacobians_match_race_car(track):
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=3, solver="rti")
+    rng = np.random.default_rng(3)
+    X = np.column_stack([rng.normal(size=(5, 3)), rng.uniform(0.3, 3.0, 5),
+                         rng.normal(0, 0.2, 5), rng.normal(0, 2.0, 5)])
+    U = np.column_stack([rng.uniform(-0.1, 1.0, 5), rng.uniform(-0.35, 0.35, 5)])
+    f, A, B, _ = mpcc.continuous(X.T, U.T, alpha)
+    for k in range(5):
+        fv, J = _race_car_jacobian(X[k], U[k], TIRES)
+        np.testing.assert_allclose(f[:, k], fv, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(A[k], J[:, :6], rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(B[k], J[:, 6:], rtol=1e-10, atol=1e-9)
+    # one stage of the discretization is race_car.rk4_step; its Jacobian that of rk4_step
+    for M in (1, 3):
+        mpcc.substeps = M
+        xn, S = mpcc.discrete(X.T, U.T, alpha, jacobian=True)
+        np.testing.assert_allclose(xn.T, rc.rk4_step(X.T, U.T, mpcc.Ts, TIRES, n_substeps=M).T,
+                                   rtol=1e-12, atol=1e-12)
+        z = InitializeAutoDiff(np.r_[X[0], U[0]])
+        ref = rc.rk4_step(z[:6, 0], z[6:, 0], mpcc.Ts, TIRES, n_substeps=M)
+        np.testing.assert_allclose(S[0, :, :8], ExtractGradient(ref), rtol=1e-9, atol=1e-8)
+    # ∂/∂α: α scales the Pacejka peaks
+    h = 1e-6
+    scaled = tr.TirePair(TIRES.front.scaled(1 + h), TIRES.rear)
+    fd = (rc.rk4_step(X[0], U[0], mpcc.Ts, scaled, n_substeps=3)
+          - rc.rk4_step(X[0], U[0], mpcc.Ts, TIRES, n_substeps=3)) / (TIRES.front.D * h)
+    np.testing.assert_allclose(S[0, :, 8], fd, rtol=1e-4, atol=1e-6)
+
+
+def test_generic_features_use_finite_difference_slip_derivative(track):
+    """A FeatureMap without batch_derivative (SoR) gives the Jacobian of its own AutoDiff."""
+    sor = SoRFeatures(np.linspace(-0.4, 0.4, 5)[:, None], lengthscale=0.15, outputscale=1.0)
+    mpcc = Mpcc(track, sor, sor, horizon=3, solver="rti")
+    alpha = np.r_[np.linspace(-0.2, 0.2, 5), np.linspace(-0.15, 0.15, 5)]
+    x, u = np.array([0.1, -0.2, 0.3, 1.2, 0.1, 1.5]), np.array([0.4, 0.12])
+    tires = (feature_tire(sor, alpha[:5]), feature_tire(sor, alpha[5:]))
+    f, A, B, G = mpcc.continuous(x[:, None], u[:, None], alpha)
+    np.testing.assert_allclose(f[:, 0], rc.continuous_dynamics(x, u, tires), rtol=1e-12)
+    ad_tires = tuple(lambda s, a=a: sor(np.array([s])) @ a for a in (alpha[:5], alpha[5:]))
+    _, J = _race_car_jacobian(x, u, ad_tires)
+    np.testing.assert_allclose(A[0], J[:, :6], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(B[0], J[:, 6:], rtol=1e-6, atol=1e-6)
+    assert G.shape == (1, 6, 10)
+
+
+def test_nlp_dynamics_constraint_gradient_matches_finite_differences(solved):
+    mpcc, alpha, x0, sol, z = solved
+    evaluator = mpcc._dyn_binding.evaluator()
+    idx = np.asarray(mpcc.prog.FindDecisionVariableIndices(mpcc._dyn_binding.variables()))
+    rng = np.random.default_rng(0)
+    v = z[idx] + 1e-3 * rng.normal(size=len(idx))
+    J = ExtractGradient(evaluator.Eval(InitializeAutoDiff(v)))
+    h = 1e-6
+    cols = rng.choice(len(v), 40, replace=False)
+    for j in cols:
+        e = np.zeros(len(v))
+        e[j] = h
+        fd = (evaluator.Eval(v + e) - evaluator.Eval(v - e)) / (2 * h)
+        np.testing.assert_allclose(J[:, j], fd, rtol=1e-5, atol=1e-6)
+    pattern = np.zeros(J.shape, bool)
+    for r, c in evaluator.gradient_sparsity_pattern():
+        pattern[r, c] = True
+    assert np.all(J[~pattern] == 0.0)
+
+
+# ------------------------------------------------------------------ the program
+def test_protocol_attributes(solved):
+    mpcc, alpha, *_ = solved
+    assert (mpcc.nx, mpcc.nu, mpcc.N, mpcc.num_features) == (6, 2, 20, 2)
+    assert mpcc.num_vars == mpcc.prog.num_vars()
+    np.testing.assert_allclose(mpcc.safe_input(straight_state(mpcc.track)), [-0.1, 0.0])
+    T_hold, d = mpcc.safe_input(straight_state(mpcc.track, vx=0.05))
+    assert d == 0.0 and 0.0 < T_hold < 0.3  # no braking (reversing) at standstill
+
+
+def test_step_on_straight_makes_progress_within_bounds(solved, track):
+    mpcc, alpha, x0, sol, z = solved
+    assert isinstance(sol, MpccSolution) and sol.success, sol.status
+    assert sol.u.shape == (2,) and sol.U.shape == (20, 2) and sol.X.shape == (21, 6)
+    np.testing.assert_allclose(sol.X[0], x0)
+    assert sol.theta[0] == pytest.approx(S0, abs=1e-6)
+    assert np.all(np.diff(sol.theta) > 0) and sol.theta[-1] - sol.theta[0] > 0.5
+    assert np.all(sol.vs > 0)
+    b = mpcc.bounds
+    assert np.all(sol.U[:, 0] >= b.T_min - 1e-6) and np.all(sol.U[:, 0] <= b.T_max + 1e-6)
+    assert np.all(np.abs(sol.U[:, 1]) <= b.delta_max + 1e-6)
+    assert np.all(np.abs(np.diff(sol.U, axis=0)) <= np.array([b.dT_max, b.ddelta_max]) * mpcc.Ts + 1e-6)
+    e_c, e_l = track.errors(sol.X[1:, 0], sol.X[1:, 1], sol.theta[1:])
+    wl, wr = track.half_widths(sol.theta[1:])
+    assert np.all(e_c <= wl - mpcc.margin + 1e-4) and np.all(-e_c <= wr - mpcc.margin + 1e-4)
+    on_straight = sol.theta[1:] < 1.0  # the linearization is exact on the straight
+    assert np.max(np.abs(e_l[on_straight])) < 0.01  # θ tracks the car
+    assert np.all(sol.slack < 1e-6)
+
+
+def test_plan_satisfies_the_discretized_dynamics(solved):
+    mpcc, alpha, x0, sol, z = solved
+    assert np.max(np.abs(mpcc.dynamics_residual(z))) < 1e-5
+    # and that discretization is race_car.rk4_step with the true tires
+    X = rc.rk4_step(sol.X[:-1].T, sol.U.T, mpcc.Ts, TIRES, n_substeps=mpcc.substeps).T
+    np.testing.assert_allclose(sol.X[1:], X, atol=1e-5)
+
+
+def test_program_is_built_once_and_reused(solved, track):
+    mpcc, alpha, x0, sol, z = solved
+    prog = mpcc.prog
+    n_cost, n_con = len(prog.GetAllCosts()), len(prog.GetAllConstraints())
+    guess = mpcc.shift(z)
+    x1 = rc.rk4_step(x0, sol.u, mpcc.Ts, TIRES, n_substeps=4)
+    sol_a, z_a = mpcc.solve(x1, alpha, guess)
+    sol_b, z_b = mpcc.solve(x1, 0.7 * alpha, guess)  # 30 % less grip
+    sol_c, z_c = mpcc.solve(x1 + np.array([0, 0, 0, 0.3, 0, 0]), alpha, guess)  # faster
+    assert mpcc.prog is prog and mpcc.num_vars == prog.num_vars()
+    assert (len(prog.GetAllCosts()), len(prog.GetAllConstraints())) == (n_cost, n_con)
+    assert sol_a.success and sol_b.success and sol_c.success
+    np.testing.assert_allclose(z_b[mpcc._ia], 0.7 * alpha)
+    assert np.max(np.abs(z_b - z_a)) > 1e-3 and np.max(np.abs(z_c - z_a)) > 1e-3
+    np.testing.assert_allclose(sol_c.X[0], x1 + np.array([0, 0, 0, 0.3, 0, 0]))
+
+
+def test_shift_is_a_valid_warm_start(solved, track):
+    mpcc, alpha, x0, sol, z = solved
+    g = mpcc.shift(z)
+    X, Xg = mpcc.states_of(z), mpcc.states_of(g)
+    np.testing.assert_allclose(Xg[:-1], X[1:])
+    np.testing.assert_allclose(Xg[-1], mpcc.step(X[-1], sol.U[-1], alpha))
+    np.testing.assert_allclose(mpcc.inputs_of(g)[:-1], sol.U[1:])
+    np.testing.assert_allclose(g[mpcc._iup], sol.U[0])  # the applied input → rate penalty
+    th = mpcc.theta_of(g)
+    np.testing.assert_allclose(th[:-1], sol.theta[1:])
+    assert th[-1] == pytest.approx(sol.theta[-1] + mpcc.Ts * sol.vs[-1])
+    # the shifted plan is dynamically consistent (extension by the model itself) ...
+    assert np.max(np.abs(mpcc.dynamics_residual(g))) < 1e-5
+    # ... and, from the state the plant reaches, warm-starts a successful solve with θ_0 and
+    # u_prev taken from it
+    x1 = rc.rk4_step(x0, sol.u, mpcc.Ts, TIRES, n_substeps=4)
+    sol1, z1 = mpcc.solve(x1, alpha, g)
+    assert sol1.success and not sol1.cold and sol1.solves == 1
+    assert sol1.theta[0] == pytest.approx(sol.theta[1])
+    np.testing.assert_allclose(z1[mpcc._iup], sol.U[0])
+    assert sol1.theta[-1] > sol.theta[-1]
+
+
+def test_failure_is_reported_not_raised(track):
+    # an iteration limit that stops SNOPT before it converges
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, cold_iterations=1,
+                                    accept_feasible_iterate=False,
+                                    solver_options={"Major iterations limit": 1,
+                                                    "Major optimality tolerance": 1e-9})
+    sol, z = mpcc.solve(straight_state(track), alpha)
+    assert not sol.success and "IterationLimit" in sol.status
+    assert z.shape == (mpcc.num_vars,)
+    # an infeasible problem: far too fast to stay within v_max = 5 m/s
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, cold_iterations=1)
+    sol, z = mpcc.solve(straight_state(track, vx=8.0), alpha)
+    assert not sol.success
+    sol, z = mpcc.solve(np.full(6, np.nan), alpha)
+    assert not sol.success and sol.u.shape == (2,)
+    with pytest.raises(ValueError):
+        mpcc.solve(straight_state(track), np.ones(3))
+
+
+def test_rti_step(track):
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti")
+    x0 = straight_state(track)
+    sol, z = mpcc.solve(x0, alpha)
+    assert sol.success, sol.status
+    x1 = rc.rk4_step(x0, sol.u, mpcc.Ts, TIRES, n_substeps=4)
+    sol1, z1 = mpcc.solve(x1, alpha, mpcc.shift(z))
+    assert sol1.success and sol1.theta[-1] > sol1.theta[0] + 0.5
+    assert sol1.dynamics_residual < 0.05
+    assert np.all(np.abs(sol1.U[:, 1]) <= mpcc.bounds.delta_max + 1e-6)
+
+
+def test_wrapped_by_mpc_controller(track):
+    from pydrake.systems.analysis import Simulator
+
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=15, solver="rti")
+    controller = MpcController(mpcc, period=1.0 / 30.0)
+    context = controller.CreateDefaultContext()
+    controller.GetInputPort("state").FixValue(context, straight_state(track))
+    controller.GetInputPort("alpha").FixValue(context, alpha)
+    sim = Simulator(controller, context)
+    sim.Initialize()  # the initialization event solves once
+    sim.AdvanceTo(2.5 / 30.0)  # two periodic solves (warm)
+    stats = controller.GetOutputPort("solve_stats").Eval(context)
+    u = controller.GetOutputPort("control").Eval(context)
+    assert stats[3] == 4 and stats[2] == 0  # solves (initialization, t = 0, 1/30, 2/30), failures
+    assert -0.1 <= u[0] <= 1.0 and abs(u[1]) <= 0.35
+    assert controller.GetOutputPort("plan").Eval(context).shape == (mpcc.num_vars,)
