@@ -202,8 +202,8 @@ def _load_track(path):
         return Track.paper()
     try:
         return Track.from_orca_json(path)
-    except TrackError as e:
-        raise UserError(str(e)) from None
+    except (TrackError, ValueError, FloatingPointError) as e:  # geometry failures too, named
+        raise UserError(str(e) if isinstance(e, TrackError) else f"track {path}: degenerate geometry: {e}") from None
 
 
 def cmd_race(args):

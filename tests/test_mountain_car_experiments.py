@@ -81,3 +81,19 @@ def test_tightened_input_bounds(tighten):
     assert np.max(np.abs(U[1:])) <= 1 - tighten + 1e-9
     # a bang-bang swing-up uses the whole (tightened) range
     assert np.max(np.abs(U[1:])) > 1 - tighten - 1e-3
+
+
+def test_solve_stats_report_solver_iterations():
+    """The controller's solve_stats carry the solver's iteration count (gradient evaluations of the
+    nonlinear dynamics), equal to what a direct solve of the same problem reports."""
+    from metampc_drake.systems.mpc_controller import STATS, MpcController
+    problem = MountainCarMpc(perfect_model(0.9).features, horizon=20)
+    direct, _ = MountainCarMpc(perfect_model(0.9).features, horizon=20).solve(np.array([-0.5, 0.0]), [0.9])
+    assert direct.success and direct.iterations > 0
+    controller = MpcController(problem, period=0.2)
+    context = controller.CreateDefaultContext()
+    controller.GetInputPort("state").FixValue(context, [-0.5, 0.0])
+    controller.GetInputPort("alpha").FixValue(context, [0.9])
+    context.SetDiscreteState(controller.EvalUniquePeriodicDiscreteUpdate(context))
+    stats = dict(zip(STATS, controller.GetOutputPort("solve_stats").Eval(context)))
+    assert stats["success"] == 1 and stats["iterations"] == direct.iterations

@@ -422,7 +422,8 @@ def test_controller_update_applies_first_input_of_plan():
     assert abs(u[0]) > 0.1
     ctx.SetDiscreteState(values)
     assert ctrl_stats(ctrl, ctx) | {"solve_ms": 0} == {"solve_ms": 0, "success": 1, "failures": 0, "solves": 1,
-                                                       "consecutive_failures": 0}
+                                                       "consecutive_failures": 0, "iterations": sol.iterations}
+    assert sol.iterations > 0
     np.testing.assert_array_equal(ctrl.GetOutputPort("control").Eval(ctx), u)
     # initialization computes the first input by the same rule
     ctx2 = ctrl.CreateDefaultContext()

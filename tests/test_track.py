@@ -273,3 +273,16 @@ def test_good_ring_file_loads(tmp_path):
     p.write_text(json.dumps(tolists(ring(n=100))))
     tr = Track.from_orca_json(p)
     assert tr.length == pytest.approx(2 * math.pi, rel=1e-5)
+
+
+def test_track_refuses_absurd_extent_and_double_loops(tmp_path):
+    """Extreme coordinates (wrong units) and a centre line drawn twice are refused by name."""
+    import json as _json
+    from metampc_drake.models.track import Track, TrackError
+    base = _json.loads((__import__("pathlib").Path(__file__).parent / "data" / "orca_track.json").read_text())
+    huge = {k: [v * 1e300 for v in vals] for k, vals in base.items()}
+    with pytest.raises(TrackError, match="extent"):
+        Track.from_dict(huge)
+    twice = {k: vals + vals for k, vals in base.items()}
+    with pytest.raises(TrackError, match="more than once"):
+        Track.from_dict(twice)

@@ -55,6 +55,7 @@ class MpcSolution:
     X: np.ndarray  #: predicted states (N+1, 2)
     success: bool  #: the solver reported success
     solve_ms: float  #: wall time of the Solve call
+    iterations: int = 0  #: solver iterations: gradient evaluations of the nonlinear dynamics (NLP), QPs (RTI)
 
 
 class MountainCarMpc:
@@ -107,6 +108,7 @@ class MountainCarMpc:
         self.prog = prog
         self.num_vars = prog.num_vars()
         self.nx, self.nu, self.num_features = 2, 1, E
+        self._gradient_evaluations = 0
         self._ix = np.array(prog.FindDecisionVariableIndices(self.X.ravel()))
         self._iu = np.array(prog.FindDecisionVariableIndices(self.U))
 
@@ -131,6 +133,7 @@ class MountainCarMpc:
     def _velocity_residual(self, z):
         if z.dtype != object:
             return self.velocity_residual_values(np.asarray(z, dtype=float))
+        self._gradient_evaluations += 1
         r, J = self.velocity_residual_values(ExtractValue(z).ravel(), True)
         return InitializeAutoDiff(r, J @ ExtractGradient(z))[:, 0]
 
@@ -171,6 +174,7 @@ class MountainCarMpc:
         # the warm start led the solver astray: retry from the cold starts before giving up
         retry, z_retry = self._multistart_solve(x0, alpha, None)
         retry.solve_ms += sol.solve_ms
+        retry.iterations += sol.iterations
         return (retry, z_retry) if retry.success else (sol, z)
 
     def _solve_from(self, x0, alpha, guess):
@@ -182,6 +186,7 @@ class MountainCarMpc:
         self._alpha_box.UpdateUpperBound(alpha)
         guess = guess.copy()
         self.prog.SetDecisionVariableValueInVector(self.alpha, alpha, guess)
+        self._gradient_evaluations = 0
         t0 = time.perf_counter()
         result = self._solver.Solve(self.prog, guess, self._options)
         solve_ms = 1e3 * (time.perf_counter() - t0)
@@ -189,21 +194,23 @@ class MountainCarMpc:
         U = z[self._iu]
         X = z[self._ix].reshape(self.N + 1, 2)
         ok = bool(result.is_success()) and bool(np.all(np.isfinite(z)))
-        return MpcSolution(U[:1].copy(), U, X, ok, solve_ms), z
+        return MpcSolution(U[:1].copy(), U, X, ok, solve_ms, self._gradient_evaluations), z
 
     def _multistart_solve(self, x0, alpha, warm):
         """The problem is non-convex (swing left or right first, how many swings): solve from
         rollouts of u ≡ −u_max, 0, +u_max (and the warm start, if any); keep the cheapest success."""
         best = None
-        total_ms = 0.0
+        total_ms, total_iterations = 0.0, 0
         starts = [self.initial_guess(x0, u, alpha) for u in (-self.u_max, 0.0, self.u_max)]
         for start in starts + ([warm] if warm is not None else []):
             sol, z = self._solve_from(x0, alpha, start)
             total_ms += sol.solve_ms
+            total_iterations += sol.iterations
             cost = self.prog.EvalBindings(self.prog.GetAllCosts(), z).sum() if sol.success else np.inf
             if best is None or cost < best[0]:
                 best = (cost, sol, z)
         best[1].solve_ms = total_ms
+        best[1].iterations = total_iterations
         return best[1], best[2]
 
     def inputs_of(self, z) -> np.ndarray:

@@ -379,6 +379,7 @@ class Mpcc:
         self.reproject_lag = float(reproject_lag)
         self.cold_restart_after = int(cold_restart_after)
         self.consecutive_failures = 0  #: failed solves since the last success
+        self._gradient_evaluations = 0  #: of the dynamics constraint during the current Solve
         self.trust_region = float(trust_region)
         self.accept_feasible_iterate = bool(accept_feasible_iterate)
         self.feasibility_tol = float(feasibility_tol)
@@ -702,6 +703,7 @@ class Mpcc:
     def _dynamics_constraint(self, z):
         if z.dtype != object:
             return self._dynamics_values(np.asarray(z, dtype=float), False)
+        self._gradient_evaluations += 1
         v = ExtractValue(z).ravel()
         r, J = self._dynamics_values(v, True)
         n = len(v)
@@ -846,8 +848,9 @@ class Mpcc:
         sol2, z2 = self._cold_solve(x0, alpha)
         if sol is not None:
             sol2.solves += sol.solves
+            sol2.iterations += sol.iterations
             if not sol2.success:  # keep the warm attempt's answer
-                sol2, z2 = replace(sol, solves=sol2.solves), z
+                sol2, z2 = replace(sol, solves=sol2.solves, iterations=sol2.iterations), z
         return self._done(sol2, z2, t_start)
 
     def _done(self, sol, z, t_start):
@@ -907,18 +910,19 @@ class Mpcc:
     def _cold_solve(self, x0, alpha):
         theta0 = float(self.track.project(x0[0], x0[1])[0])
         z = self.cold_start(x0, alpha, theta0)
-        solves = 0
+        solves = iterations = 0
         sol = z_new = None
         for _ in range(1 if self.rti else max(1, self.cold_iterations)):
             self._prepare(z, x0, theta0, np.zeros(2), alpha)
             sol, z_new = self._run(z, cold=True)
             solves += sol.solves
+            iterations += sol.iterations
             if sol.success:
                 moved = float(np.max(np.abs(z_new[self._ith] - z[self._ith])))
                 z = z_new
                 if moved < self.cold_theta_tol:  # the track linearization is consistent
                     break
-        sol.solves = solves
+        sol.solves, sol.iterations = solves, iterations
         return sol, (z if sol.success else z_new)
 
     def _linearize_dynamics(self, z):
@@ -948,9 +952,12 @@ class Mpcc:
     def _run(self, guess, cold):
         if self.rti:
             return self._run_rti(guess, cold)
+        self._gradient_evaluations = 0
         result = self._solver.Solve(self.prog, guess, self._options)
         z = result.GetSolution()
-        return self._pack(result, z, cold, 1)
+        sol, z = self._pack(result, z, cold, 1)
+        sol.iterations = self._gradient_evaluations
+        return sol, z
 
     def _run_rti(self, z, cold):
         """Sequential QP with the exact (convex quadratic) cost Hessian and the dynamics
@@ -990,7 +997,7 @@ class Mpcc:
             ok, status = True, status + "(feasible iterate)"
         cost = self.cost(z) if ok else float("nan")
         sol = MpccSolution(U[0].copy(), U, X, ok, 0.0, theta=z[self._ith], vs=z[self._ivs],
-                           slack=z[self._isl], cost=cost, status=status, solves=solves,
+                           slack=z[self._isl], cost=cost, status=status, solves=solves, iterations=solves,
                            cold=cold, dynamics_residual=residual)
         return sol, z
 

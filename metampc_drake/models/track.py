@@ -67,6 +67,10 @@ _DENSE_SPACING = 0.005
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 
 
+#: plausible size of a track's centre line (diagonal of its bounding box), in metres
+MIN_EXTENT_M, MAX_EXTENT_M = 0.1, 1e4
+
+
 class TrackError(ValueError):
     """A track file or track data is unusable; the message names the problem."""
 
@@ -251,6 +255,9 @@ class Track:
         scale = float(np.hypot(*np.ptp(C, axis=0)))
         if not scale > 0.0:
             raise TrackError("track centre line has zero extent")
+        if not MIN_EXTENT_M <= scale <= MAX_EXTENT_M:
+            raise TrackError(f"track extent {scale:.3g} m is outside [{MIN_EXTENT_M:g}, {MAX_EXTENT_M:g}] m "
+                             "(wrong units?)")
         # repeated closing point (accepted, dropped)
         if np.hypot(*(C[0] - C[-1])) <= 1e-9 * scale:
             C, inner, outer = C[:-1], inner[:-1], outer[:-1]
@@ -271,6 +278,9 @@ class Track:
             hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(P), same=True)
             if hit is not None:
                 raise TrackError(f"{label} self-intersects (segments {hit[0]} and {hit[1]})")
+        if len(_first_loop(C)) < len(C) - 1:
+            raise TrackError("centre line goes round more than once (it passes its start point again "
+                             f"at index {len(_first_loop(C))})")
         for label, P in (("inner boundary", inner), ("outer boundary", outer)):
             hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(C), same=False)
             if hit is not None:

@@ -21,7 +21,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 #: layout of the ``solve_stats`` output
-STATS = ("solve_ms", "success", "failures", "solves", "consecutive_failures")
+STATS = ("solve_ms", "success", "failures", "solves", "consecutive_failures", "iterations")
 
 
 class MpcController(LeafSystem):
@@ -49,11 +49,11 @@ class MpcController(LeafSystem):
         plan = context.get_discrete_state(self._plan).get_value()
         stats = context.get_discrete_state(self._stats).get_value().copy()
         have_plan = stats[3] > stats[2]  # at least one successful solve so far
-        solve_ms, ok = 0.0, False
+        solve_ms, ok, iterations = 0.0, False, 0
         if np.all(np.isfinite(x)) and np.all(np.isfinite(alpha)):
             guess = problem.shift(plan) if have_plan else None  # None: the problem's cold start
             sol, z = problem.solve(x, alpha, guess)
-            solve_ms, ok = sol.solve_ms, sol.success
+            solve_ms, ok, iterations = sol.solve_ms, sol.success, getattr(sol, "iterations", 0)
         if ok:
             u, new_plan, consecutive = sol.u, z, 0.0
         else:
@@ -63,7 +63,7 @@ class MpcController(LeafSystem):
                 u = problem.inputs_of(new_plan)[0]
             else:
                 u = problem.safe_input(x)
-        stats[:] = [solve_ms, float(ok), stats[2] + (not ok), stats[3] + 1, consecutive]
+        stats[:] = [solve_ms, float(ok), stats[2] + (not ok), stats[3] + 1, consecutive, iterations]
         discrete_state.get_mutable_vector(self._u).SetFromVector(np.atleast_1d(u))
         discrete_state.get_mutable_vector(self._plan).SetFromVector(new_plan)
         discrete_state.get_mutable_vector(self._stats).SetFromVector(stats)
