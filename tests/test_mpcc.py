@@ -254,3 +254,19 @@ def test_wrapped_by_mpc_controller(track):
     assert stats[3] == 4 and stats[2] == 0  # solves (initialization, t = 0, 1/30, 2/30), failures
     assert -0.1 <= u[0] <= 1.0 and abs(u[1]) <= 0.35
     assert controller.GetOutputPort("plan").Eval(context).shape == (mpcc.num_vars,)
+
+
+def test_mpcc_controller_periodic_update_equals_direct_solve(track):
+    """One periodic update of the MPCC controller applies the first input of a direct solve of the
+    same problem from the same state (cold start, both deterministic)."""
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=15, solver="rti")
+    twin, _ = ground_truth_mpcc(track, TIRES, horizon=15, solver="rti")
+    x0 = straight_state(track)
+    direct, _ = twin.solve(x0, alpha, None)
+    controller = MpcController(mpcc, period=1.0 / 30.0)
+    context = controller.CreateDefaultContext()
+    controller.GetInputPort("state").FixValue(context, x0)
+    controller.GetInputPort("alpha").FixValue(context, alpha)
+    context.SetDiscreteState(controller.EvalUniquePeriodicDiscreteUpdate(context))
+    np.testing.assert_allclose(controller.GetOutputPort("control").Eval(context), direct.u, atol=1e-9)
+    assert direct.success and direct.u[0] > 0  # accelerating along the straight
