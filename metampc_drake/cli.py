@@ -162,7 +162,6 @@ def cmd_elbo_landscape(args):
 
 def cmd_mountain_car(args):
     from .experiments import mountain_car as exp
-    _single_thread()
     ckpt = args.checkpoint or data_path(SHIPPED["mountain-car"]["mmpc"])
     model = _load_model(ckpt)
     if model.features.input_dim != 1 or model.output_dim != 1:
@@ -210,7 +209,6 @@ def cmd_race(args):
     from .experiments import race as exp
     from .models.race_car import PAPER_PARAMS
     from .models.tires import GripSchedule, PacejkaTire, TirePair, base_tire_pair, front_from_rear
-    _single_thread()
     track = _load_track(args.track)
     if args.tire is None:
         tires = base_tire_pair(PAPER_PARAMS)
@@ -314,6 +312,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in ("collect", "mountain-car", "race"):
+        _single_thread()  # before numpy/torch load their thread pools
     try:
         args.func(args)
     except UserError as e:
