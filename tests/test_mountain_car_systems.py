@@ -398,7 +398,8 @@ def ctrl_stats(ctrl, ctx):
 def test_controller_ports(shipped_model):
     problem, ctrl = make_controller(horizon=10, features=shipped_model.features)
     assert ports(ctrl, "in") == {"state": 2, "alpha": 4}
-    assert ports(ctrl, "out") == {"control": 1, "plan": problem.num_vars, "solve_stats": len(MPC_STATS)}
+    assert ports(ctrl, "out") == {"control": 1, "plan": problem.num_vars, "solve_stats": len(MPC_STATS),
+                                  "predicted_states": 11 * 2}
     assert problem.num_vars == 11 * 2 + 10 + 4 + 10  # X, U, α, slacks
     attr = ctrl.GetUniquePeriodicDiscreteUpdateAttribute()
     assert attr.period_sec() == pytest.approx(TS) and attr.offset_sec() == pytest.approx(2 * TS / 3)
@@ -421,6 +422,8 @@ def test_controller_update_applies_first_input_of_plan():
     np.testing.assert_allclose(u, sol.u, atol=1e-9)
     assert abs(u[0]) > 0.1
     ctx.SetDiscreteState(values)
+    # the predicted horizon port is the plan's states, starting at the measured state
+    np.testing.assert_array_equal(ctrl.GetOutputPort("predicted_states").Eval(ctx).reshape(-1, 2), X)
     assert ctrl_stats(ctrl, ctx) | {"solve_ms": 0} == {"solve_ms": 0, "success": 1, "failures": 0, "solves": 1,
                                                        "consecutive_failures": 0, "iterations": sol.iterations}
     assert sol.iterations > 0

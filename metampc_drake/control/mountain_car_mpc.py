@@ -217,6 +217,10 @@ class MountainCarMpc:
         """The planned inputs (N, 1) inside a decision vector."""
         return np.asarray(z)[self._iu].reshape(self.N, 1)
 
+    def states_of(self, z) -> np.ndarray:
+        """The predicted states (N+1, 2) inside a decision vector."""
+        return np.asarray(z)[self._ix].reshape(self.N + 1, 2)
+
     def safe_input(self, x0) -> np.ndarray:
         """Input once a failed plan has run out: coast (u = 0)."""
         return np.zeros(1)

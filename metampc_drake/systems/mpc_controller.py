@@ -7,6 +7,7 @@ first input exists before the plant's first step).
 
 Problem protocol: ``num_vars``, ``nx``, ``nu``, ``num_features``, ``N``, ``shift(z)``,
 ``solve(x0, alpha, guess) -> (MpcSolution, z)`` (``guess=None``: a cold start of its choosing), ``inputs_of(z) -> (N, nu)``,
+``states_of(z) -> (N+1, nx)``,
 ``safe_input(x0) -> (nu,)``.
 
 Failure handling: when a solve fails (solver status, non-finite result or non-finite measurement),
@@ -25,8 +26,9 @@ STATS = ("solve_ms", "success", "failures", "solves", "consecutive_failures", "i
 
 
 class MpcController(LeafSystem):
-    """Input ports ``state`` (nx) and ``alpha`` (E); outputs ``control`` (nu), ``plan`` (z) and
-    ``solve_stats`` (see ``STATS``)."""
+    """Input ports ``state`` (nx) and ``alpha`` (E); outputs ``control`` (nu), ``plan`` (the
+    decision vector z), ``predicted_states`` ((N+1)·nx, the plan's predicted horizon, row-major)
+    and ``solve_stats`` (see ``STATS``)."""
 
     def __init__(self, problem, period: float, offset: float = 0.0):
         super().__init__()
@@ -39,8 +41,14 @@ class MpcController(LeafSystem):
         self.DeclareStateOutputPort("control", self._u)
         self.DeclareStateOutputPort("plan", self._plan)
         self.DeclareStateOutputPort("solve_stats", self._stats)
+        self.DeclareVectorOutputPort("predicted_states", (problem.N + 1) * problem.nx, self._calc_predicted,
+                                     prerequisites_of_calc={self.discrete_state_ticket(self._plan)})
         self.DeclareInitializationDiscreteUpdateEvent(self._update)
         self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
+
+    def _calc_predicted(self, context, output):
+        plan = context.get_discrete_state(self._plan).get_value()
+        output.SetFromVector(np.asarray(self.problem.states_of(plan), dtype=float).ravel())
 
     def _update(self, context, discrete_state):
         problem = self.problem
