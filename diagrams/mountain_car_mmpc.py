@@ -9,10 +9,7 @@ Simulator and prints the logged trajectory summary.
 import argparse
 
 import numpy as np
-from pydrake.common import RandomGenerator
-from pydrake.systems.analysis import Simulator
-
-from metampc_drake.builders import build_mountain_car_diagram
+from metampc_drake.builders import build_mountain_car_diagram, make_simulator
 from metampc_drake.cli import SHIPPED, data_path
 from metampc_drake.features.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from metampc_drake.models import mountain_car as mc
@@ -32,9 +29,7 @@ def main():
     if args.graphviz:
         with open(args.graphviz, "w") as f:
             f.write(bundle.diagram.GetGraphvizString())
-    simulator = Simulator(bundle.diagram)
-    context = simulator.get_mutable_context()
-    bundle.diagram.SetRandomContext(context, RandomGenerator(args.seed))
+    simulator, context = make_simulator(bundle.diagram, args.seed)
     simulator.AdvanceTo(args.duration)
     x = bundle.loggers["state"].FindLog(context).data()
     reached = np.flatnonzero(x[0] >= mc.P_GOAL)

@@ -9,10 +9,7 @@ prints the laps driven and the controller's solve statistics.
 import argparse
 
 import numpy as np
-from pydrake.common import RandomGenerator
-from pydrake.systems.analysis import Simulator
-
-from metampc_drake.builders import build_race_diagram
+from metampc_drake.builders import build_race_diagram, make_simulator
 from metampc_drake.control.mpcc import ground_truth_mpcc
 from metampc_drake.models.tires import base_tire_pair
 from metampc_drake.models.track import Track
@@ -34,9 +31,7 @@ def main():
     if args.graphviz:
         with open(args.graphviz, "w") as f:
             f.write(bundle.diagram.GetGraphvizString())
-    simulator = Simulator(bundle.diagram)
-    context = simulator.get_mutable_context()
-    bundle.diagram.SetRandomContext(context, RandomGenerator(args.seed))
+    simulator, context = make_simulator(bundle.diagram, args.seed)
     simulator.AdvanceTo(args.seconds)
     progress = bundle.loggers["progress"].FindLog(context).data()
     stats = bundle.loggers["solve_stats"].FindLog(context).data()

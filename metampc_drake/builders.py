@@ -16,7 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.common import RandomDistribution
+from pydrake.common import RandomDistribution, RandomGenerator
+from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput, RandomSource
 
@@ -26,6 +27,18 @@ from .models import mountain_car as mc
 from .systems.blr_estimator import BlrEstimator
 from .systems.mountain_car import MountainCarPlant
 from .systems.mpc_controller import MpcController
+
+
+def make_simulator(diagram, seed: int):
+    """A Simulator of ``diagram`` whose random sources are seeded by ``seed``, initialized.
+
+    Returns ``(simulator, context)``; the same seed gives bit-identical runs.
+    """
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    diagram.SetRandomContext(context, RandomGenerator(seed))
+    simulator.Initialize()
+    return simulator, context
 
 
 def mountain_car_observation(x_prev, u_prev, x):

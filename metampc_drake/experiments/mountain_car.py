@@ -9,11 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from pydrake.common import RandomGenerator
-from pydrake.systems.analysis import Simulator
-
 from .. import blr
-from ..builders import build_mountain_car_diagram, perfect_model
+from ..builders import build_mountain_car_diagram, make_simulator, perfect_model
 from ..features.featuremap import FeatureModel
 from ..models import mountain_car as mc
 
@@ -30,10 +27,7 @@ def simulate(theta1: float, model: FeatureModel, *, learn: bool, seed: int, hori
     (None if never within ``max_steps``).
     """
     bundle = build_mountain_car_diagram(theta1, model, learn=learn, horizon=horizon, solver=solver)
-    simulator = Simulator(bundle.diagram)
-    context = simulator.get_mutable_context()
-    bundle.diagram.SetRandomContext(context, RandomGenerator(seed))
-    simulator.Initialize()
+    simulator, context = make_simulator(bundle.diagram, seed)
     plant_context = bundle.plant.GetMyContextFromRoot(context)
     state_port = bundle.plant.GetOutputPort("state")
     steps = None

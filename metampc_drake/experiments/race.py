@@ -17,10 +17,7 @@ Figures of one race (``metampc race`` JSON):
 from __future__ import annotations
 
 import numpy as np
-from pydrake.common import RandomGenerator
-from pydrake.systems.analysis import Simulator
-
-from ..builders import RACE_PLANT_DT, build_race_diagram
+from ..builders import RACE_PLANT_DT, build_race_diagram, make_simulator
 from ..control.mpcc import Mpcc, PacejkaFeatures, pacejka_alpha
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
@@ -51,10 +48,7 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
                   time_limit: float | None = None, chunk: float = 0.5) -> dict:
     """Simulate the race diagram until ``laps`` laps are done (or the time limit); logged arrays."""
     bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise)
-    simulator = Simulator(bundle.diagram)
-    context = simulator.get_mutable_context()
-    bundle.diagram.SetRandomContext(context, RandomGenerator(seed))
-    simulator.Initialize()
+    simulator, context = make_simulator(bundle.diagram, seed)
     plant_context = bundle.plant.GetMyContextFromRoot(context)
     limit = time_limit if time_limit is not None else LAP_TIME_LIMIT_S * laps
     t = 0.0
