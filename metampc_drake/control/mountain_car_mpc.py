@@ -64,14 +64,13 @@ class MountainCarMpc:
     def __init__(self, features: FeatureMap, horizon: int = 40, solver: str = "snopt",
                  q: float = 1.0, r: float = 0.01, p_goal: float = mc.P_GOAL,
                  Ts: float = mc.TS, theta2: float = mc.THETA2, u_max: float = mc.U_MAX,
-                 p_min: float = mc.P_MIN, multistart: bool = False,
+                 p_min: float = mc.P_MIN,
                  tighten: float = 0.1):
         if horizon < 1:
             raise ValueError(f"horizon must be ≥ 1, got {horizon}")
         self.features = features
         self.N = int(horizon)
         self.Ts, self.theta2, self.u_max = float(Ts), float(theta2), float(u_max)
-        self.multistart = bool(multistart)
         self.solver_name = solver
         self._solver = make_solver(solver)
         self._options = SolverOptions()
@@ -161,18 +160,18 @@ class MountainCarMpc:
     def solve(self, x0, alpha, guess=None) -> tuple[MpcSolution, np.ndarray]:
         """Solve from state x0 with weights α; returns the solution and the full decision vector.
 
-        ``guess=None`` (or ``multistart=True``) solves from several starts, see ``_multistart_solve``;
+        ``guess=None`` solves from several starts, see ``_multistart_solve``;
         a warm start that fails is retried from those cold starts.  ``solve_ms`` covers all tries.
         """
         x0 = np.asarray(x0, dtype=float)
         alpha = np.asarray(alpha, dtype=float).ravel()
-        if guess is None or self.multistart:
-            return self._multistart_solve(x0, alpha, guess)
+        if guess is None:
+            return self._multistart_solve(x0, alpha)
         sol, z = self._solve_from(x0, alpha, guess)
         if sol.success:
             return sol, z
         # the warm start led the solver astray: retry from the cold starts before giving up
-        retry, z_retry = self._multistart_solve(x0, alpha, None)
+        retry, z_retry = self._multistart_solve(x0, alpha)
         retry.solve_ms += sol.solve_ms
         retry.iterations += sol.iterations
         return (retry, z_retry) if retry.success else (sol, z)
@@ -196,14 +195,13 @@ class MountainCarMpc:
         ok = bool(result.is_success()) and bool(np.all(np.isfinite(z)))
         return MpcSolution(U[:1].copy(), U, X, ok, solve_ms, self._gradient_evaluations), z
 
-    def _multistart_solve(self, x0, alpha, warm):
+    def _multistart_solve(self, x0, alpha):
         """The problem is non-convex (swing left or right first, how many swings): solve from
-        rollouts of u ≡ −u_max, 0, +u_max (and the warm start, if any); keep the cheapest success."""
+        rollouts of u ≡ −u_max, 0, +u_max and keep the cheapest success."""
         best = None
         total_ms, total_iterations = 0.0, 0
-        starts = [self.initial_guess(x0, u, alpha) for u in (-self.u_max, 0.0, self.u_max)]
-        for start in starts + ([warm] if warm is not None else []):
-            sol, z = self._solve_from(x0, alpha, start)
+        for u_const in (-self.u_max, 0.0, self.u_max):
+            sol, z = self._solve_from(x0, alpha, self.initial_guess(x0, u_const, alpha))
             total_ms += sol.solve_ms
             total_iterations += sol.iterations
             cost = self.prog.EvalBindings(self.prog.GetAllCosts(), z).sum() if sol.success else np.inf
