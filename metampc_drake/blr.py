@@ -34,6 +34,7 @@ __all__ = [
     "info_to_moments",
     "RecursiveBLR",
     "SequentialMeanBLR",
+    "sequential_mean_update",
     "time_update_us",
 ]
 
@@ -445,6 +446,30 @@ def _predict(mean, cov, phi, E):
         return phi @ mean, np.einsum("ni,ij,nj->n", phi, cov, phi)
     phi = _as_phi(phi, E)
     return float(phi @ mean), float(phi @ cov @ phi)
+
+
+def sequential_mean_update(mean, phi, y, eta=0.0005, sigma_w=0.02):
+    """Pure form of :meth:`SequentialMeanBLR.update`; returns a new vector.
+
+    ``μ ← μ + η((y − μᵀφ)φ − σ_w²μ)`` (MINUS sign, see :class:`SequentialMeanBLR`), evaluated
+    in the same order as the class (``μ(1 − ησ_w²) + (ηr)φ``), so the two agree bit for bit.
+    Raises ValueError on non-finite phi, y or residual, or a non-finite result.
+    """
+    mu = np.array(mean, dtype=float).reshape(-1)        # copy: the input is not mutated
+    E = mu.size
+    phi = _as_phi(phi, E)
+    y = _as_scalar(y)
+    eta = _as_scalar(eta, "eta")
+    sigma_w = _as_scalar(sigma_w, "sigma_w")
+    r = y - float(mu.dot(phi))
+    if not math.isfinite(r):
+        raise ValueError(_phi_problem(phi))
+    step = phi * (eta * r)
+    mu *= 1.0 - eta * sigma_w ** 2
+    mu += step
+    if not np.all(np.isfinite(mu)):
+        raise ValueError("sequential mean update overflowed")
+    return mu
 
 
 class SequentialMeanBLR:

@@ -117,12 +117,27 @@ def cmd_meta_train(args):
     from .experiments import mountain_car as exp
     from .features.checkpoint import save_checkpoint
     from .features.training import meta_train
-    if args.system != "mountain-car":
-        raise UserError("meta-train --system race-car arrives with the tire-learning issue; only mountain-car for now")
-    data = _collected_or_shipped(args)
     t0 = time.perf_counter()
-    ckpt = meta_train(exp.training_tasks(data), args.method, num_features=args.features, seed=args.seed,
-                      system=args.system, progress=not args.quiet, prior_spread=args.prior_spread)
+    if args.system == "race-car":
+        # 14 single-output tasks (7 front + 7 rear) over one basis -> 2-output checkpoint (experiments/tires.py)
+        from .experiments import tires
+        if args.method not in tires.METHODS:
+            raise UserError(f"--system race-car supports --method {', '.join(tires.METHODS)}, not {args.method}")
+        if args.data:
+            try:
+                data = tires.load_tire_data(args.data)
+            except (OSError, ValueError, KeyError) as e:
+                raise UserError(f"cannot load dataset {args.data}: {e}") from None
+        elif args.collect:
+            data = tires.collect_tire_data(seed0=args.seed, solver=args.solver, progress=not args.quiet)
+        else:
+            data = tires.load_tire_data(data_path("race_car_tire_tasks.npz"))
+        ckpt = tires.meta_train_tires(data, args.method, num_features=args.features, seed=args.seed,
+                                      prior_spread=args.prior_spread, progress=not args.quiet)
+    else:
+        data = _collected_or_shipped(args)
+        ckpt = meta_train(exp.training_tasks(data), args.method, num_features=args.features, seed=args.seed,
+                          system=args.system, progress=not args.quiet, prior_spread=args.prior_spread)
     save_checkpoint(ckpt, args.out)
     info = ckpt["training"]
     summary = {"method": args.method, "system": args.system, "features": int(ckpt["num_features"]),
@@ -131,6 +146,19 @@ def cmd_meta_train(args):
                "wall_seconds": time.perf_counter() - t0, "out": str(args.out)}
     print(f"{args.method}: {summary['steps']} steps, final loss {summary['final_loss']:.4f}, "
           f"{summary['param_count']} parameters, {summary['seconds']:.1f} s -> {args.out}")
+    _write_json(args.json, summary)
+
+
+def cmd_collect_tires(args):
+    _single_thread()  # numpy/torch are not loaded yet at this point
+    from .experiments import tires
+    data = tires.collect_tire_data(seed0=args.seed, points_per_task=args.points, solver=args.solver,
+                                   progress=not args.quiet)
+    tires.save_tire_data(data, args.out)
+    summary = {"tasks": [{"tires": t["tires"].tolist(), "seed": t["seed"], "points": int(len(t["s"])),
+                          "steps": int(len(t["t"])), "valid_steps": t["valid"], "progress_m": t["lap_progress_m"]}
+                         for t in data["tasks"]], "info": data["info"], "out": str(args.out)}
+    print(f"collected {len(data['tasks'])} tire tasks x {args.points} points -> {args.out}")
     _write_json(args.json, summary)
 
 
@@ -250,6 +278,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="noise seed of the first task (task i uses seed+i)")
     common(p)
     p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("collect-tires", help="collect race-car tire (slip, force) data: nominal MPCC, 7 tasks, 1 lap")
+    p.add_argument("--out", required=True, metavar="NPZ")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of the first task (task i uses seed+i)")
+    p.add_argument("--points", type=_positive_int, default=200, help="samples per task (default 200)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
+    p.add_argument("--solver", choices=("snopt", "ipopt", "rti"), default="rti",
+                   help="MPCC solver (default rti, as for the shipped dataset)")
+    p.set_defaults(func=cmd_collect_tires)
 
     p = sub.add_parser("meta-train", help="meta-train features and write a checkpoint")
     p.add_argument("--system", choices=("mountain-car", "race-car"), default="mountain-car")

@@ -1,13 +1,34 @@
 """Online BLR estimator LeafSystem (paper Algorithm 1, line 11).
 
 At each periodic update it forms a measurement from consecutive states and the input applied in
-between, ``(z, y) = observe(x_prev, u_prev, x)`` (z: the feature input, y: one value per learned
-output), and applies the exact recursive BLR update of ``blr.info_update`` to one information
-state per output, all over the shared feature map Φ.  The information states ``[b, vec(Λ)]`` live
-in the Context's discrete state, so a Context fully describes the estimate.
+between, ``(z, y) = observe(x_prev, u_prev, x)`` (z: the feature input(s), y: one value per
+learned output), and updates one estimate per output, all over the shared feature map Φ.
 
-Measurements with a non-finite state, input, z or y, or that ``observe`` declares meaningless by
-returning ``None``, are rejected and counted; the estimate is left unchanged.
+Feature inputs
+--------------
+* shared: ``z`` of shape ``(d,)`` (or a scalar when d = 1) — one Φ(z) for all D outputs (the
+  mountain car);
+* per output: ``z`` of shape ``(D, d)`` — row k is output k's feature input, φ_k = Φ(z[k]) (the
+  race car's front/rear tire: ``z = [[s_f], [s_r]]``).
+
+A 2-D ``z`` is always read as per-output rows (its first dimension must be D).
+
+Update rules
+------------
+* default, exact recursive BLR (``blr.info_update``, optional exponential forgetting
+  λ = ``forgetting``): the discrete state holds one information state ``[b, vec(Λ)]`` per
+  output; ``alpha_mean``/``alpha_cov`` are the exact posterior moments (``blr.info_to_moments``).
+* ``sequential=(eta, sigma_w)``: the paper's sequential mean update
+  ``μ ← μ + η((y − μᵀφ)φ − σ_w²μ)`` (``blr.sequential_mean_update``; MINUS sign, DESIGN §1);
+  the discrete state holds the D means, starting at the prior means; ``alpha_cov`` is the prior
+  covariance, NOT updated (as ``blr.SequentialMeanBLR.cov``).  Forgetting does not apply
+  (``forgetting`` must be 1).
+
+Either way the Context fully describes the estimate.
+
+Measurements with a non-finite state, input, z or y, of the wrong shape, or that ``observe``
+declares meaningless by returning ``None``, are rejected and counted; the estimate is left
+unchanged (bit for bit).
 """
 
 from __future__ import annotations
@@ -27,19 +48,40 @@ class BlrEstimator(LeafSystem):
 
     Outputs ``alpha_mean`` (D·E, output d's weights at [d·E:(d+1)·E]), ``alpha_cov`` (D·E·E,
     row-major per output) and ``estimator_stats`` (see ``STATS``).
+
+    ``sequential=None`` (default): exact recursive BLR; ``sequential=(eta, sigma_w)``: the
+    paper's sequential mean update (see the module docstring).
     """
 
     def __init__(self, model: FeatureModel, observe, nx: int, nu: int, period: float,
-                 offset: float = 0.0, forgetting: float = 1.0):
+                 offset: float = 0.0, forgetting: float = 1.0, sequential=None):
         super().__init__()
         self.model, self.observe = model, observe
         self.forgetting = float(forgetting)
+        if not (0.0 < self.forgetting <= 1.0):
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
         E, D = model.num_features, model.output_dim
         self._E, self._D, self._nx = E, D, nx
-        self._prior_info = [blr.prior_info_vector(model.prior_mean[d], model.prior_cov[d]) for d in range(D)]
+        if sequential is None:
+            self.sequential = None
+            self._prior_info = [blr.prior_info_vector(model.prior_mean[d], model.prior_cov[d])
+                                for d in range(D)]
+            initial = np.concatenate(self._prior_info)
+        else:
+            eta, sigma_w = (float(v) for v in sequential)
+            if not (np.isfinite(eta) and eta > 0.0 and np.isfinite(sigma_w)):
+                raise ValueError(f"sequential=(eta, sigma_w) needs eta > 0 and finite sigma_w, "
+                                 f"got {sequential!r}")
+            if self.forgetting != 1.0:
+                raise ValueError("forgetting does not apply to the sequential mean update")
+            self.sequential = (eta, sigma_w)
+            self._prior_info = None
+            self._prior_cov_flat = np.concatenate([model.prior_cov[d].ravel() for d in range(D)])
+            initial = np.asarray(model.prior_mean, dtype=float).reshape(-1).copy()
         self.DeclareVectorInputPort("state", nx)
         self.DeclareVectorInputPort("control", nu)
-        self._info = self.DeclareDiscreteState(BasicVector(np.concatenate(self._prior_info)))
+        # exact: [b_d, vec(Λ_d)] per output; sequential: [μ_d] per output
+        self._info = self.DeclareDiscreteState(BasicVector(initial))
         # memory: [x_prev (nx), have_prev]
         self._memory = self.DeclareDiscreteState(nx + 1)
         self._stats = self.DeclareDiscreteState(len(STATS))
@@ -52,15 +94,28 @@ class BlrEstimator(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
 
     def moments(self, context):
-        """Per-output posterior ``[(mean (E,), cov (E, E)), ...]`` of this context."""
+        """Per-output posterior ``[(mean (E,), cov (E, E)), ...]`` of this context.
+
+        Sequential mode: ``(μ_d, prior covariance of output d)``.
+        """
         info = context.get_discrete_state(self._info).get_value()
-        n = blr.state_size(self._E)
-        return [blr.info_to_moments(info[d * n:(d + 1) * n], self._E) for d in range(self._D)]
+        E = self._E
+        if self.sequential is not None:
+            return [(info[d * E:(d + 1) * E].copy(), self.model.prior_cov[d].copy())
+                    for d in range(self._D)]
+        n = blr.state_size(E)
+        return [blr.info_to_moments(info[d * n:(d + 1) * n], E) for d in range(self._D)]
 
     def _calc_mean(self, context, output):
+        if self.sequential is not None:
+            output.SetFromVector(context.get_discrete_state(self._info).get_value())
+            return
         output.SetFromVector(np.concatenate([m for m, _ in self.moments(context)]))
 
     def _calc_cov(self, context, output):
+        if self.sequential is not None:
+            output.SetFromVector(self._prior_cov_flat)
+            return
         output.SetFromVector(np.concatenate([S.ravel() for _, S in self.moments(context)]))
 
     def _remember(self, context, discrete_state):
@@ -87,21 +142,48 @@ class BlrEstimator(LeafSystem):
         discrete_state.get_mutable_vector(self._stats).SetFromVector(stats)
         discrete_state.get_mutable_vector(self._memory).SetFromVector(np.r_[np.nan_to_num(x), float(x_ok)])
 
+    def _features(self, z):
+        """Per-output feature vectors ``[φ_0, ..., φ_{D-1}]`` of ``z``, or None (reject)."""
+        try:
+            z = np.asarray(z, dtype=float)
+        except (TypeError, ValueError):
+            return None
+        if not np.all(np.isfinite(z)):
+            return None
+        try:
+            if z.ndim == 2:  # per-output feature inputs, one row per output
+                if z.shape[0] != self._D:
+                    return None
+                phis = [self.model.features(z[d]) for d in range(self._D)]
+            else:  # one feature input shared by all outputs
+                phis = [self.model.features(z)] * self._D
+        except ValueError:  # wrong feature-input dimension
+            return None
+        if not all(np.all(np.isfinite(phi)) for phi in phis):
+            return None
+        return phis
+
     def _assimilate(self, info, measurement):
-        """The updated information states, or None when the measurement is rejected."""
+        """The updated estimator state, or None when the measurement is rejected."""
         if measurement is None:
             return None
         z, y = measurement
         y = np.atleast_1d(np.asarray(y, dtype=float))
-        if y.shape != (self._D,) or not np.all(np.isfinite(y)) or not np.all(np.isfinite(z)):
+        if y.shape != (self._D,) or not np.all(np.isfinite(y)):
             return None
-        phi = self.model.features(np.asarray(z, dtype=float))
-        if not np.all(np.isfinite(phi)):
+        phis = self._features(z)
+        if phis is None:
             return None
-        n = blr.state_size(self._E)
         try:
+            if self.sequential is not None:
+                E = self._E
+                eta, sigma_w = self.sequential
+                return np.concatenate([
+                    blr.sequential_mean_update(info[d * E:(d + 1) * E], phis[d], y[d], eta, sigma_w)
+                    for d in range(self._D)])
+            n = blr.state_size(self._E)
             return np.concatenate([
-                blr.info_update(info[d * n:(d + 1) * n], phi, y[d], self.model.noise_var[d],
+                blr.info_update(info[d * n:(d + 1) * n], phis[d], y[d], self.model.noise_var[d],
                                 self.forgetting, self._prior_info[d])
                 for d in range(self._D)])
         except ValueError:  # e.g. |φ|²/σ² overflows: reject, as for any meaningless measurement
