@@ -117,10 +117,11 @@ class RaceDiagram:
     plant: object
     controller: MpcController
     loggers: dict  #: name -> VectorLogSink; plant signals at 120 Hz, controller signals at 30 Hz
+    estimator: object = None  #: TireForceEstimator of a learning controller, else None
 
 
 def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noise: bool = True,
-                       noise_std=None) -> RaceDiagram:
+                       noise_std=None, tire_model=None, forgetting: float = 1.0) -> RaceDiagram:
     """Race-car plant (120 Hz) + MPCC controller (30 Hz) + process noise + loggers.
 
     ``mpcc`` is a problem object of the controller protocol (``control.mpcc.Mpcc``) whose tire
@@ -141,8 +142,18 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
                                                               offset=RACE_PLANT_DT * 2 / 3))
     builder.Connect(plant.GetOutputPort("state"), controller.GetInputPort("state"))
     builder.Connect(controller.GetOutputPort("control"), plant.GetInputPort("u"))
-    weights = builder.AddNamedSystem("alpha", ConstantVectorSource(np.asarray(alpha, dtype=float)))
-    builder.Connect(weights.get_output_port(), controller.GetInputPort("alpha"))
+    estimator = None
+    if tire_model is None:
+        weights = builder.AddNamedSystem("alpha", ConstantVectorSource(np.asarray(alpha, dtype=float)))
+        builder.Connect(weights.get_output_port(), controller.GetInputPort("alpha"))
+    else:  # Algorithm 1: the tire weights come from the online BLR, updated at 120 Hz
+        from .systems.tire_estimator import TireForceEstimator
+        estimator = builder.AddNamedSystem("estimator", TireForceEstimator(
+            tire_model, params or PAPER_PARAMS, period=RACE_PLANT_DT, offset=RACE_PLANT_DT / 3,
+            forgetting=forgetting))
+        builder.Connect(plant.GetOutputPort("state"), estimator.GetInputPort("state"))
+        builder.Connect(controller.GetOutputPort("control"), estimator.GetInputPort("control"))
+        builder.Connect(estimator.GetOutputPort("alpha_mean"), controller.GetInputPort("alpha"))
     if noise:
         source = builder.AddNamedSystem(
             "process_noise", RandomSource(RandomDistribution.kGaussian, 3, RACE_PLANT_DT))
@@ -154,8 +165,12 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
         "u": LogVectorOutput(controller.GetOutputPort("control"), builder, RACE_PLANT_DT),
         "solve_stats": LogVectorOutput(controller.GetOutputPort("solve_stats"), builder, RACE_CONTROL_DT),
     }
+    if estimator is not None:
+        loggers["alpha_mean"] = LogVectorOutput(estimator.GetOutputPort("alpha_mean"), builder, RACE_CONTROL_DT)
+        loggers["estimator_stats"] = LogVectorOutput(estimator.GetOutputPort("estimator_stats"), builder,
+                                                     RACE_CONTROL_DT)
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
     diagram = builder.Build()
     diagram.set_name("race_mpcc")
-    return RaceDiagram(diagram, plant, controller, loggers)
+    return RaceDiagram(diagram, plant, controller, loggers, estimator)

@@ -16,7 +16,8 @@ from importlib import resources
 from pathlib import Path
 
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
-SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"}}
+SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
+           "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
 SHIPPED_DATASET = "mountain_car_tasks.npz"
 
 
@@ -244,8 +245,17 @@ def cmd_race(args):
         rear = PacejkaTire(*args.tire)
         tires = TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
     grip = None if args.grip_change is None else GripSchedule(args.grip_change, 0.5, 1.0)
+    model = None
+    if args.controller in exp.LEARNED:
+        ckpt = args.checkpoint or data_path(SHIPPED["race-car"][args.controller])
+        model = _load_model(ckpt)
+        if model.output_dim != 2 or model.features.input_dim != 1:
+            raise UserError(f"{ckpt}: not a race-car tire checkpoint (input_dim {model.features.input_dim}, "
+                            f"output_dim {model.output_dim}; expected 1 and 2)")
+    elif args.checkpoint:
+        raise UserError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
     result, run = exp.race(args.controller, track, tires, laps=args.laps, seed=args.seed, solver=args.solver,
-                           grip=grip, horizon=args.horizon)
+                           grip=grip, horizon=args.horizon, model=model)
     laps = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
     ms = result["solve_ms"] or {}
     print(f"{args.controller} on {track.name} ({track.length:.2f} m): "
@@ -330,8 +340,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_mountain_car)
 
     p = sub.add_parser("race", help="race the miniature car with an MPCC on a track")
-    p.add_argument("--controller", choices=("ground-truth", "nominal"), default="ground-truth",
-                   help="ground-truth: perfect tire knowledge; nominal: the base tire, no learning")
+    p.add_argument("--controller", choices=("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca"),
+                   default="ground-truth",
+                   help="ground-truth: perfect tire knowledge; nominal: the base tire, no learning; "
+                        "mmpc, mmpc-gp, alpaca: meta-trained tire features adapted online by BLR")
+    p.add_argument("--checkpoint", metavar="CKPT", help="tire checkpoint of a learning controller "
+                                                        "(default: the shipped one of that method)")
     p.add_argument("--track", metavar="JSON", help="track in the ORCA format {X,Y,X_i,Y_i,X_o,Y_o} "
                                                    "(default: the paper's track)")
     p.add_argument("--tire", type=_tire_arg, metavar="B,C,D",

@@ -387,3 +387,31 @@ def test_cli_bad_tire_exits_2(tmp_path, value):
     assert r.stderr.lstrip().startswith("usage: metampc race")
     assert f"argument --tire: expected three positive numbers B,C,D, got {value!r}" in r.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_mmpc_completes_a_lap_on_an_unseen_tire():
+    """Algorithm 1 in the race diagram: the shipped MMPC tire features, adapted online by the
+    TireForceEstimator, drive a tire that is none of the 7 meta-training tasks around the track."""
+    from metampc_drake.cli import SHIPPED, data_path
+    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+    from metampc_drake.models.tires import PacejkaTire, TirePair, all_task_tire_pairs, front_from_rear
+
+    rear = PacejkaTire(3.9846, 1.2740, 0.2466)  # the base tire with B, C, D each × 1.2
+    assert all(abs(p.rear.D - rear.D) > 1e-3 or abs(p.rear.C - rear.C) > 1e-3 for p in all_task_tire_pairs())
+    tires = TirePair(front_from_rear(rear), rear)
+    model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
+    track = Track.paper()
+    result, run = exp.race("mmpc", track, tires, laps=1, seed=0, solver="rti", model=model)
+    assert result["completed"] and result["max_boundary_violation_m"] <= 0.01
+    # the estimator learned: its weights moved from the prior and it accepted most 120 Hz steps
+    alpha = run["alpha_mean"]
+    assert np.linalg.norm(alpha[-1] - model.prior_mean.ravel()) > 1e-3
+    stats = run["estimator_stats"][-1]
+    assert stats[0] > 0.8 * (stats[0] + stats[1])
+    # the learned rear force at the slips driven matches the true tire better than the prior does
+    s = np.linspace(-0.15, 0.15, 31)
+    Phi = model.features.batch(s)
+    E = model.num_features
+    err_learned = np.abs(Phi @ alpha[-1][E:] - rear(s)).max()
+    err_prior = np.abs(Phi @ model.prior_mean[1] - rear(s)).max()
+    assert err_learned < err_prior

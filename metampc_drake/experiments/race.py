@@ -22,32 +22,41 @@ from ..control.mpcc import Mpcc, PacejkaFeatures, pacejka_alpha
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
 
-CONTROLLERS = ("ground-truth", "nominal")
+CONTROLLERS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
+LEARNED = ("mmpc", "mmpc-gp", "alpaca")
 LAP_TIME_LIMIT_S = 30.0  #: a lap slower than this counts as not completed
 
 
 def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt", horizon: int | None = None,
-                    params=PAPER_PARAMS):
-    """The MPCC problem and its fixed tire weights α for a named controller.
+                    params=PAPER_PARAMS, model=None):
+    """The MPCC problem and its tire weights α (for a learned controller: the initial α).
 
     ``ground-truth`` knows the plant's tires exactly (Pacejka features of the true B, C and
-    α = [D_f, D_r]); ``nominal`` uses the base tire of the meta-training set, no learning.
+    α = [D_f, D_r]); ``nominal`` uses the base tire of the meta-training set, no learning;
+    ``mmpc``/``mmpc-gp``/``alpaca`` use the meta-trained features of ``model`` (a 2-output
+    FeatureModel: front, rear) with α = [μ_f, μ_r] from the online BLR, starting at the prior.
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
-    model_tires = tires if name == "ground-truth" else base_tire_pair(params)
     kwargs = {"solver": solver, "params": params}
     if horizon is not None:
         kwargs["horizon"] = horizon
+    if name in LEARNED:
+        if model is None or model.output_dim != 2 or model.features.input_dim != 1:
+            raise ValueError(f"controller {name!r} needs a 2-output tire model over the 1-D slip")
+        mpcc = Mpcc(track, model.features, model.features, **kwargs)
+        return mpcc, model.prior_mean.ravel().copy()
+    model_tires = tires if name == "ground-truth" else base_tire_pair(params)
     mpcc = Mpcc(track, PacejkaFeatures.of(model_tires.front), PacejkaFeatures.of(model_tires.rear), **kwargs)
     return mpcc, pacejka_alpha(model_tires)
 
 
 def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: int = 0,
                   grip: GripSchedule | None = None, params=PAPER_PARAMS, noise: bool = True,
-                  time_limit: float | None = None, chunk: float = 0.5) -> dict:
+                  time_limit: float | None = None, chunk: float = 0.5, tire_model=None) -> dict:
     """Simulate the race diagram until ``laps`` laps are done (or the time limit); logged arrays."""
-    bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise)
+    bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
+                                tire_model=tire_model)
     simulator, context = make_simulator(bundle.diagram, seed)
     plant_context = bundle.plant.GetMyContextFromRoot(context)
     limit = time_limit if time_limit is not None else LAP_TIME_LIMIT_S * laps
@@ -125,14 +134,18 @@ def figures(run: dict, track, laps: int, margin: float) -> dict:
 
 
 def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 0, solver: str = "snopt",
-         grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS) -> tuple[dict, dict]:
+         grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS,
+         model=None) -> tuple[dict, dict]:
     """One ``metampc race``: returns (figures, logged run)."""
-    mpcc, alpha = make_controller(controller, track, tires, solver=solver, horizon=horizon, params=params)
-    run = simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, grip=grip, params=params)
+    mpcc, alpha = make_controller(controller, track, tires, solver=solver, horizon=horizon, params=params,
+                                  model=model)
+    run = simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, grip=grip, params=params,
+                        tire_model=model if controller in LEARNED else None)
     result = figures(run, track, laps, mpcc.margin)
     result["rmse_vs_ground_truth"] = None
     if controller != "ground-truth":
-        gt, gt_alpha = make_controller("ground-truth", track, tires, solver=solver, horizon=horizon, params=params)
+        gt, gt_alpha = make_controller("ground-truth", track, tires, solver=solver, horizon=horizon,
+                                       params=params)
         reference = simulate_race(track, tires, gt, gt_alpha, laps=1, seed=seed, grip=grip, params=params)
         result["rmse_vs_ground_truth"] = first_lap_rmse(run, reference, track.length)
     result.update({"controller": controller, "seed": int(seed), "solver": solver, "horizon": int(mpcc.N),
