@@ -19,6 +19,8 @@ METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
            "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
 SHIPPED_DATASET = "mountain_car_tasks.npz"
+#: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
+UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
 
 
 class UserError(Exception):
@@ -237,13 +239,10 @@ def _load_track(path):
 def cmd_race(args):
     from .experiments import race as exp
     from .models.race_car import PAPER_PARAMS
-    from .models.tires import GripSchedule, PacejkaTire, TirePair, base_tire_pair, front_from_rear
+    from .models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
     track = _load_track(args.track)
-    if args.tire is None:
-        tires = base_tire_pair(PAPER_PARAMS)
-    else:
-        rear = PacejkaTire(*args.tire)
-        tires = TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
+    rear = PacejkaTire(*args.tire)
+    tires = TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
     grip = None if args.grip_change is None else GripSchedule(args.grip_change, 0.5, 1.0)
     model = None
     if args.controller in exp.LEARNED:
@@ -339,25 +338,28 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.set_defaults(func=cmd_mountain_car)
 
-    p = sub.add_parser("race", help="race the miniature car with an MPCC on a track")
+    p = sub.add_parser("race", help="race the miniature car with an MPCC on a track (the main job: "
+                                    "`metampc race` races an unseen tire with MMPC from the shipped checkpoint)")
     p.add_argument("--controller", choices=("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca"),
-                   default="ground-truth",
+                   default="mmpc",
                    help="ground-truth: perfect tire knowledge; nominal: the base tire, no learning; "
                         "mmpc, mmpc-gp, alpaca: meta-trained tire features adapted online by BLR")
     p.add_argument("--checkpoint", metavar="CKPT", help="tire checkpoint of a learning controller "
                                                         "(default: the shipped one of that method)")
     p.add_argument("--track", metavar="JSON", help="track in the ORCA format {X,Y,X_i,Y_i,X_o,Y_o} "
                                                    "(default: the paper's track)")
-    p.add_argument("--tire", type=_tire_arg, metavar="B,C,D",
-                   help="rear Pacejka tire of the plant (front: same B, C and D·l_r/l_f); default: base tire")
+    p.add_argument("--tire", type=_tire_arg, metavar="B,C,D", default=list(UNSEEN_TIRE),
+                   help="rear Pacejka tire of the plant (front: same B, C and D·l_r/l_f); default: "
+                        f"{','.join(map(str, UNSEEN_TIRE))}, the base tire with B, C, D × 1.2, none of the "
+                        "7 meta-training tasks")
     p.add_argument("--grip-change", type=_positive_float, metavar="F",
                    help="scale tire D by F over the second half of every lap (paper: 0.64)")
     p.add_argument("--laps", type=_positive_int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--horizon", type=_positive_int, metavar="N", help="MPCC horizon (default: the MPCC's)")
-    p.add_argument("--plot", metavar="PNG")
+    p.add_argument("--plot", metavar="PNG", default="out/race.png", help="default out/race.png")
     common(p, solvers=("snopt", "ipopt", "rti"))
-    p.set_defaults(func=cmd_race)
+    p.set_defaults(func=cmd_race, json="out/race.json")
     return parser
 
 

@@ -8,6 +8,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
+def _save(fig, path):
+    """Write the figure (creating its folder) and close it."""
+    from pathlib import Path
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot_elbo_landscape(payload: dict, path):
     """−ELBO vs the cosine frequency σ (paper Fig. 1c)."""
     fig, ax = plt.subplots(figsize=(5, 3.2))
@@ -15,9 +24,7 @@ def plot_elbo_landscape(payload: dict, path):
     ax.set_xlabel("σ (cosine frequency)")
     ax.set_ylabel("−ELBO")
     ax.set_title("known basis −Ts·cos(σp), 7 training slopes")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_mountain_car(result: dict, path):
@@ -40,9 +47,7 @@ def plot_mountain_car(result: dict, path):
     a2.set_xlabel("k")
     a2.set_ylabel("p")
     a2.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_race(track, run: dict, result: dict, path):
@@ -61,6 +66,4 @@ def plot_race(track, run: dict, result: dict, path):
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)

@@ -314,7 +314,8 @@ def run_cli(*args, cwd=None, timeout=120):
 
 
 def test_cli_race_json(tmp_path):
-    r = run_cli("race", "--laps", "1", "--solver", "rti", "--json", "out.json", cwd=tmp_path)
+    r = run_cli("race", "--controller", "ground-truth", "--laps", "1", "--solver", "rti", "--json", "out.json",
+                cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     out = json.loads((tmp_path / "out.json").read_text())
