@@ -93,8 +93,8 @@ def test_model_and_jacobians_match_race_car(track):
     np.testing.assert_allclose(S[0, :, 8], fd, rtol=1e-4, atol=1e-6)
 
 
-def test_generic_features_use_finite_difference_slip_derivative(track):
-    """A FeatureMap without batch_derivative (SoR) gives the Jacobian of its own AutoDiff."""
+def test_learned_features_give_the_jacobian_of_their_autodiff(track):
+    """With learned (SoR) features the model's analytic Jacobian equals AutoDiff through the model."""
     sor = SoRFeatures(np.linspace(-0.4, 0.4, 5)[:, None], lengthscale=0.15, outputscale=1.0)
     mpcc = Mpcc(track, sor, sor, horizon=3, solver="rti")
     alpha = np.r_[np.linspace(-0.2, 0.2, 5), np.linspace(-0.15, 0.15, 5)]

@@ -38,9 +38,8 @@ Evaluation: the dynamics constraint is ONE Python evaluator over all stages (sta
 and α), vectorized in numpy across the stages, with an analytic Jacobian (the continuous-time
 Jacobians propagated through the RK4 stages in forward mode) and a declared gradient sparsity
 pattern; ~0.7 ms per evaluation with Jacobian for N = 25 (+0.4 ms of AutoDiff conversion in
-pydrake).  The slip derivative of the features is ``features.batch_derivative`` if the map has
-one (:class:`PacejkaFeatures` does) and otherwise a central difference of ``features.batch``
-(relative error ~1e-9).  Symbolic ``Expression`` constraints were not used: the nested RK4
+pydrake).  The slip derivative of the features is the analytic ``features.batch_derivative`` that
+every feature map has.  Symbolic ``Expression`` constraints were not used: the nested RK4
 expression and its symbolic Jacobian are far too large to evaluate in the time budget, and
 per-stage Python constraints pay the Python call overhead N times per evaluation.
 
@@ -247,14 +246,9 @@ def feature_tire(features: FeatureMap, alpha_part):
     return tire
 
 
-def _features_with_derivative(features: FeatureMap, s: np.ndarray, fd_step: float = 2e-6):
-    """``Φ(s)`` (B, E) and ``dΦ/ds`` (B, E) for a batch of slips ``s`` (B,)."""
-    if hasattr(features, "batch_derivative"):
-        return features.batch(s), features.batch_derivative(s)
-    h = fd_step * np.maximum(1.0, np.abs(s))
-    P = features.batch(np.concatenate([s - h, s, s + h]))
-    B = len(s)
-    return P[B:2 * B], (P[2 * B:] - P[:B]) / (2.0 * h)[:, None]
+def _features_with_derivative(features: FeatureMap, s: np.ndarray):
+    """``Φ(s)`` (B, E) and ``dΦ/ds`` (B, E) for a batch of slips ``s`` (B,) (analytic, every map)."""
+    return features.batch(s), features.batch_derivative(s)
 
 
 # --------------------------------------------------------------------------- settings
