@@ -121,7 +121,8 @@ class RaceDiagram:
 
 
 def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noise: bool = True,
-                       noise_std=None, tire_model=None, forgetting: float = 1.0) -> RaceDiagram:
+                       noise_std=None, tire_model=None, forgetting: float = 1.0,
+                       grip_aware: bool = False) -> RaceDiagram:
     """Race-car plant (120 Hz) + MPCC controller (30 Hz) + process noise + loggers.
 
     ``mpcc`` is a problem object of the controller protocol (``control.mpcc.Mpcc``) whose tire
@@ -129,7 +130,9 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     the base tire).  Timeline: the plant steps at k/120 s; the controller solves at
     j/30 + 1/180 s from the state the plant has just produced, and its input is applied from the
     plant's next step on (no extra delay), so the loggers (sampling just before the updates at
-    their period) see aligned pairs (x_k, u_k).
+    their period) see aligned pairs (x_k, u_k).  ``grip_aware`` (fixed weights only): the
+    weights are scaled by the grip factor at the plant's progress (:class:`GripScaledWeights`),
+    the ground truth that knows the changing grip.
     """
     from .models.race_car import PAPER_PARAMS
     from .systems.race_car import RaceCarPlant
@@ -143,7 +146,12 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     builder.Connect(plant.GetOutputPort("state"), controller.GetInputPort("state"))
     builder.Connect(controller.GetOutputPort("control"), plant.GetInputPort("u"))
     estimator = None
-    if tire_model is None:
+    if tire_model is None and grip_aware and grip is not None:
+        from .systems.race_car import GripScaledWeights
+        weights = builder.AddNamedSystem("alpha", GripScaledWeights(alpha, grip, track.length))
+        builder.Connect(plant.GetOutputPort("progress"), weights.get_input_port())
+        builder.Connect(weights.get_output_port(), controller.GetInputPort("alpha"))
+    elif tire_model is None:
         weights = builder.AddNamedSystem("alpha", ConstantVectorSource(np.asarray(alpha, dtype=float)))
         builder.Connect(weights.get_output_port(), controller.GetInputPort("alpha"))
     else:  # Algorithm 1: the tire weights come from the online BLR, updated at 120 Hz

@@ -66,6 +66,13 @@ def _positive_float(text):
     return value
 
 
+def _forgetting_arg(text):
+    value = _finite_float(text)
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {value}")
+    return value
+
+
 def _write_json(path, payload):
     if path is None:
         return
@@ -254,7 +261,7 @@ def cmd_race(args):
     elif args.checkpoint:
         raise UserError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
     result, run = exp.race(args.controller, track, tires, laps=args.laps, seed=args.seed, solver=args.solver,
-                           grip=grip, horizon=args.horizon, model=model)
+                           grip=grip, horizon=args.horizon, model=model, forgetting=args.forgetting)
     laps = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
     ms = result["solve_ms"] or {}
     print(f"{args.controller} on {track.name} ({track.length:.2f} m): "
@@ -263,11 +270,61 @@ def cmd_race(args):
           f"{result['max_boundary_violation_m']:.4f} m, solve ms median {ms.get('median', float('nan')):.1f} "
           f"p95 {ms.get('p95', float('nan')):.1f} max {ms.get('max', float('nan')):.1f}, "
           f"{result['solver_failures']} solver failures")
+    if result["rmse_vs_ground_truth"] is not None:
+        print(f"first-lap RMSE vs ground truth: {result['rmse_vs_ground_truth']:.4f} m at equal progress, "
+              f"{result['rmse_vs_ground_truth_time']:.4f} m at equal time")
+    for ev in (result.get("grip") or {}).get("changes", []):
+        rec = "never" if ev["recovery_s"] is None else f"{ev['recovery_s']:.2f} s"
+        pre = "n/a" if ev["pre_error_N"] is None else f"{ev['pre_error_N']:.4f} N"
+        print(f"grip -> {ev['grip_to']:g} at t = {ev['t_s']:.2f} s: tire error before {pre}, back within 2x after {rec}")
     _write_json(args.json, result)
     if args.plot:
-        from .plotting import plot_race
-        plot_race(track, run, result, args.plot)
+        from .plotting import plot_grip_change, plot_race
+        (plot_grip_change if grip is not None else plot_race)(track, run, result, args.plot)
         print(f"wrote {args.plot}")
+
+
+def _methods_arg(text):
+    from .experiments.race import CONTROLLERS
+    methods = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in methods if m not in CONTROLLERS]
+    if bad or not methods:
+        raise argparse.ArgumentTypeError(f"unknown method(s) {', '.join(bad) or '(none)'}; "
+                                         f"choose from {', '.join(CONTROLLERS)}")
+    return methods
+
+
+def cmd_evaluate(args):
+    from .experiments import evaluate as ev
+    if args.track:
+        _load_track(args.track)  # a clear error before any worker starts
+    ckpts = {}
+    for item in args.checkpoint or []:
+        name, _, path = item.partition("=")
+        if not path:
+            raise UserError(f"--checkpoint takes METHOD=PATH, got {item!r}")
+        _load_model(path)
+        ckpts[name] = path
+    try:
+        config = ev.make_config(args.methods, tire=args.tire, grip_change=args.grip_change, solver=args.solver,
+                                horizon=args.horizon, track=args.track, checkpoints=ckpts,
+                                forgetting=args.forgetting, seed0=args.seed, time_limit=args.time_limit)
+        summary = ev.evaluate(config, args.realizations, args.out, workers=args.workers,
+                              scheduler=args.scheduler, progress=not args.quiet)
+    except ev.EvaluationError as e:
+        raise UserError(str(e)) from None
+    for name, entry in summary["methods"].items():
+        if name == "ground-truth":
+            print(f"{name:>12}: n {entry['n']}, lap 1 median {entry['lap_time_s']['median']:.3f} s")
+            continue
+        paper = entry["paper"]
+        print(f"{name:>12}: n {entry['n_rmse']}/{entry['n']}, RMSE median {entry['median'] or float('nan'):.4f} m "
+              f"IQR [{entry['q1'] or float('nan'):.4f}, {entry['q3'] or float('nan'):.4f}]"
+              + (f" (paper {paper['median']:.4f})" if paper else "")
+              + f", solver failures {entry['solver_failures']}")
+    print(f"wall time {summary['wall_time_s']:.0f} s for {summary['computed']} realizations ({summary['engine']}, "
+          f"{args.workers} workers); wrote {Path(args.out) / 'summary.json'}")
+    _write_json(args.json, summary)
 
 
 # ----------------------------------------------------------------------------- parser
@@ -358,15 +415,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--horizon", type=_positive_int, metavar="N", help="MPCC horizon (default: the MPCC's)")
     p.add_argument("--plot", metavar="PNG", default="out/race.png", help="default out/race.png")
+    p.add_argument("--forgetting", type=_forgetting_arg, default=1.0, metavar="LAMBDA",
+                   help="forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1: none)")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
+
+    p = sub.add_parser("evaluate", help="Monte Carlo over noise realizations: first-lap RMSE of each "
+                                        "controller w.r.t. the ground-truth MPCC (paper Fig. car_lap_rmse)")
+    p.add_argument("--realizations", type=_positive_int, default=20, metavar="N",
+                   help="noise seeds seed..seed+N-1 (default 20)")
+    p.add_argument("--methods", type=_methods_arg, default=["ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca"],
+                   metavar="A,B,...", help="default ground-truth,nominal,mmpc,mmpc-gp,alpaca")
+    p.add_argument("--workers", type=_positive_int, default=1, metavar="K", help="local processes (default 1)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (e.g. tcp://host:8786): run there")
+    p.add_argument("--tire", type=_tire_arg, metavar="B,C,D", default=list(UNSEEN_TIRE),
+                   help="rear tire of the plant (default: the unseen tire of `metampc race`)")
+    p.add_argument("--grip-change", type=_positive_float, metavar="F")
+    p.add_argument("--track", metavar="JSON")
+    p.add_argument("--checkpoint", action="append", metavar="METHOD=CKPT", help="override a shipped checkpoint")
+    p.add_argument("--forgetting", type=_forgetting_arg, default=1.0, metavar="LAMBDA")
+    p.add_argument("--seed", type=int, default=0, help="first noise seed (default 0)")
+    p.add_argument("--horizon", type=_positive_int, metavar="N")
+    p.add_argument("--time-limit", type=_positive_float, metavar="S",
+                   help="stop every race after S simulated seconds (quick checks: an unfinished lap has no RMSE)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    common(p, solvers=("snopt", "ipopt", "rti"))
+    p.set_defaults(func=cmd_evaluate)
     return parser
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command in ("collect", "mountain-car", "race"):
+    if args.command in ("collect", "mountain-car", "race", "evaluate"):
         _single_thread()  # before numpy/torch load their thread pools
     try:
         args.func(args)

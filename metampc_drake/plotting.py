@@ -67,3 +67,68 @@ def plot_race(track, run: dict, result: dict, path):
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
     _save(fig, path)
+
+
+def plot_rmse_box(summary: dict, path):
+    """Box plot of the first-lap RMSE per method (paper Fig. car_lap_rmse), paper medians as ×."""
+    import matplotlib.pyplot as plt
+    names = [m for m, e in summary["methods"].items() if e["values"]]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    if names:
+        ax.boxplot([summary["methods"][m]["values"] for m in names], whis=1.5)
+        ax.set_xticks(range(1, len(names) + 1), names)
+        for i, m in enumerate(names, start=1):
+            paper = summary["methods"][m].get("paper")
+            if paper:
+                ax.plot([i], [paper["median"]], "rx", label="paper median" if i == 1 or not ax.get_legend_handles_labels()[0] else None)
+        if any(summary["methods"][m].get("paper") for m in names):
+            ax.legend(loc="upper left")
+        ax.set_yscale("log")
+    ax.set_ylabel("first-lap RMSE vs ground truth (m)")
+    ax.set_title(f"{summary['realizations']} noise realizations")
+    ax.grid(True, which="both", alpha=0.3)
+    _save(fig, path)
+
+
+def plot_grip_change(track, run: dict, result: dict, path):
+    """Grip-change race (paper Fig. adaptation): the lap with the low-grip part of the track in
+    orange and the ground truth dashed; contouring error and tire-force prediction error over time."""
+    import numpy as np
+    grip = result["grip"]
+    fig = plt.figure(figsize=(11, 6))
+    ax = fig.add_subplot(1, 2, 1)
+    s = np.linspace(0.0, track.length, 600, endpoint=False)
+    low = (np.mod(s / track.length - grip["start"], 1.0) < np.mod(grip["end"] - grip["start"], 1.0)) \
+        if grip["start"] != grip["end"] else np.zeros_like(s, bool)
+    for edge in (track.inner, track.outer):
+        P = np.vstack([edge, edge[:1]])
+        ax.plot(P[:, 0], P[:, 1], "k-", lw=0.8)
+    c = track.position(s)
+    ax.scatter(c[low, 0], c[low, 1], s=4, color="tab:orange", label=f"grip × {grip['factor']:g}")
+    x = run["state"]
+    ax.plot(x[:, 0], x[:, 1], "-", color="tab:blue", lw=1.0, label=result["controller"])
+    if "reference" in run:
+        r = run["reference"]["state"]
+        ax.plot(r[:, 0], r[:, 1], "--", color="tab:red", lw=1.0, label="ground truth (lap 1)")
+    ax.set_aspect("equal")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("grip change: " + ", ".join(f"{t:.2f}" for t in result["lap_times"]) + " s")
+    from .experiments.race import contouring_error
+    ax = fig.add_subplot(2, 2, 2)
+    ax.plot(run["t"], 100 * contouring_error(track, run), color="tab:blue", lw=0.8, label=result["controller"])
+    if "reference" in run:
+        ref = run["reference"]
+        ax.plot(ref["t"], 100 * contouring_error(track, ref), "--", color="tab:red", lw=0.8, label="ground truth")
+    ax.set_ylabel("contouring error (cm)")
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(2, 2, 4, sharex=ax)
+    if "tire_error" in run:
+        ax.semilogy(run["t_alpha"], run["tire_error"], color="tab:blue", lw=0.8)
+        for ev in grip["changes"]:
+            ax.axvline(ev["t_s"], color="tab:orange", lw=0.8)
+            if ev["pre_error_N"]:
+                t_end = ev["t_s"] + (ev["recovery_s"] or 0.0)
+                ax.hlines(2 * ev["pre_error_N"], ev["t_s"], max(t_end, ev["t_s"] + 0.05), color="k", lw=1.5)
+    ax.set_ylabel("tire-force prediction error (N)")
+    ax.set_xlabel("t (s)")
+    _save(fig, path)

@@ -282,20 +282,20 @@ def test_boundary_violation_known_overshoot(track):
     np.testing.assert_array_equal(at(-(right - margin - d)), 0.0)
 
 
-def test_first_lap_rmse(paper_runs, track):
+def test_rmse_equal_time(paper_runs, track):
     _, run, _, _ = paper_runs
-    assert exp.first_lap_rmse(run, run, track.length) == 0.0
+    assert exp.rmse_equal_time(run, run, track.length) == 0.0
     shifted = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in run.items()}
     shifted["state"][:, 0] += 0.01
-    assert exp.first_lap_rmse(shifted, run, track.length) == pytest.approx(0.01, rel=1e-9)
-    assert exp.first_lap_rmse(run, shifted, track.length) == pytest.approx(0.01, rel=1e-9)
+    assert exp.rmse_equal_time(shifted, run, track.length) == pytest.approx(0.01, rel=1e-9)
+    assert exp.rmse_equal_time(run, shifted, track.length) == pytest.approx(0.01, rel=1e-9)
     # only the first lap counts: samples from the lap's end on are ignored
     end = int(np.flatnonzero(run["progress"][:, 1] >= track.length)[0])
     shifted["state"][end:, :2] += 100.0
-    assert exp.first_lap_rmse(shifted, run, track.length) == pytest.approx(0.01, rel=1e-9)
+    assert exp.rmse_equal_time(shifted, run, track.length) == pytest.approx(0.01, rel=1e-9)
     # a run that never completes a lap has no first-lap RMSE
     unfinished = dict(run, progress=run["progress"] * 0.5)
-    assert exp.first_lap_rmse(unfinished, run, track.length) is None
+    assert exp.rmse_equal_time(unfinished, run, track.length) is None
     # at equal time steps over the shorter first lap: independent RMSE of a 3-4-5 offset
     other = dict(run, state=run["state"].copy(), progress=run["progress"].copy())
     short = end - 40
@@ -303,7 +303,27 @@ def test_first_lap_rmse(paper_runs, track):
     other["state"][:, 0] += 0.03
     other["state"][:, 1] += 0.04
     other["state"][short:, :2] += 5.0  # outside the shorter first lap
-    assert exp.first_lap_rmse(other, run, track.length) == pytest.approx(0.05, rel=1e-9)
+    assert exp.rmse_equal_time(other, run, track.length) == pytest.approx(0.05, rel=1e-9)
+
+
+def test_rmse_equal_progress_measures_path_offsets_not_timing(paper_runs, track):
+    _, run, _, _ = paper_runs
+    assert exp.rmse_equal_progress(run, run, track) == 0.0
+    s = run["progress"][:, 0]
+    normal = track.normal(s)
+    # the same lap moved 1 cm to the left across the track: exactly 1 cm at equal progress
+    moved = dict(run, state=run["state"].copy())
+    moved["state"][:, :2] += 0.01 * normal
+    assert exp.rmse_equal_progress(moved, run, track) == pytest.approx(0.01, rel=1e-9)
+    # the same lap driven 5 samples (42 ms) later: at equal time metres apart, at equal
+    # progress nearly the same path (only the interpolation between 120 Hz samples differs)
+    lag = 5
+    late = {k: (np.concatenate([np.repeat(v[:1], lag, axis=0), v[:-lag]]) if k in ("state", "progress")
+                else v) for k, v in run.items()}
+    assert exp.rmse_equal_time(late, run, track.length) > 0.05
+    assert exp.rmse_equal_progress(late, run, track) < 1e-3
+    # a lap 1 that never ends has no figure
+    assert exp.rmse_equal_progress(dict(run, progress=run["progress"] * 0.5), run, track) is None
 
 
 # ----------------------------------------------------------------------------- 6. CLI

@@ -9,9 +9,24 @@ Figures of one race (``metampc race`` JSON):
   margin))`` over every 120 Hz sample; 0 if the centre never left the allowed band.
 * ``solve_ms``: median, p95, p99, max of the controller's per-step solve time (all tries of a
   step included); ``solver_failures``: steps whose solve failed (the fallback plan was applied).
-* ``rmse_vs_ground_truth``: first-lap RMSE of the position difference to the ground-truth MPCC
-  under the same noise realization, at equal 120 Hz time steps over the first lap of the
-  shorter of the two runs; null for the ground truth itself.
+* ``rmse_vs_ground_truth`` (m): first-lap cumulative RMSE with respect to the ground-truth MPCC
+  under the same noise realization, at EQUAL PROGRESS: over the run's 120 Hz samples of lap 1
+  (cumulative progress ``s_k < L``), the difference of the car's lateral (contouring) offset
+  ``e_c`` from the ground truth's offset at the same arc length (linear interpolation of the
+  ground-truth lap in ``s``)::
+
+      rmse = sqrt( mean_k ( e_c,k − e_c^GT(s_k) )² )
+
+  i.e. the RMS distance between the two paths measured across the track.  Null for the ground
+  truth itself and when either run does not finish lap 1.
+* ``rmse_vs_ground_truth_time`` (m): the same at EQUAL TIME: RMS of the position difference
+  ``‖p_k − p_k^GT‖`` at equal 120 Hz time steps over the first lap of the shorter run.  It
+  also charges being a few ms ahead or behind (at 3 m/s, 10 ms is 3 cm), so it is larger.
+* ``grip`` (grip-change races only): see :func:`grip_change_figures`.
+
+The ground truth of a grip-change race knows the changing grip: its Pacejka weights
+``[D_f, D_r]`` are scaled by the grip factor at the car's current progress
+(:class:`~metampc_drake.systems.race_car.GripScaledWeights`).
 """
 
 from __future__ import annotations
@@ -53,10 +68,11 @@ def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt",
 
 def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: int = 0,
                   grip: GripSchedule | None = None, params=PAPER_PARAMS, noise: bool = True,
-                  time_limit: float | None = None, chunk: float = 0.5, tire_model=None) -> dict:
+                  time_limit: float | None = None, chunk: float = 0.5, tire_model=None,
+                  forgetting: float = 1.0, grip_aware: bool = False) -> dict:
     """Simulate the race diagram until ``laps`` laps are done (or the time limit); logged arrays."""
     bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
-                                tire_model=tire_model)
+                                tire_model=tire_model, forgetting=forgetting, grip_aware=grip_aware)
     simulator, context = make_simulator(bundle.diagram, seed)
     plant_context = bundle.plant.GetMyContextFromRoot(context)
     limit = time_limit if time_limit is not None else LAP_TIME_LIMIT_S * laps
@@ -70,6 +86,9 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
     out = {name: log.data().T.copy() for name, log in logs.items()}
     out["t"] = logs["state"].sample_times().copy()
     out["t_control"] = logs["solve_stats"].sample_times().copy()
+    if "alpha_mean" in logs:
+        out["t_alpha"] = logs["alpha_mean"].sample_times().copy()
+    out["true_tires"] = tires
     controller_context = bundle.controller.GetMyContextFromRoot(context)
     out["final_solve_stats"] = bundle.controller.GetOutputPort("solve_stats").Eval(controller_context).copy()
     return out
@@ -98,17 +117,105 @@ def boundary_violation(track, x, s, margin: float) -> np.ndarray:
     return np.maximum(0.0, np.maximum(e_c - (left - margin), -e_c - (right - margin)))
 
 
-def first_lap_rmse(run: dict, reference: dict, length: float) -> float | None:
-    """RMSE of the position difference at equal time steps over the first lap of the shorter run."""
-    ends = []
-    for r in (run, reference):
-        idx = np.flatnonzero(r["progress"][:, 1] >= length)
-        if idx.size == 0:
-            return None
-        ends.append(idx[0])
-    n = min(ends)
+def _first_lap(run: dict, length: float):
+    """Index one past the last lap-1 sample (cumulative progress below ``length``), or None."""
+    idx = np.flatnonzero(run["progress"][:, 1] >= length)
+    return None if idx.size == 0 else int(idx[0])
+
+
+def contouring_error(track, run: dict) -> np.ndarray:
+    """``e_c`` (m, left positive) of every logged sample."""
+    e_c, _ = track.errors(run["state"][:, 0], run["state"][:, 1], run["progress"][:, 0])
+    return e_c
+
+
+def rmse_equal_progress(run: dict, reference: dict, track) -> float | None:
+    """First-lap RMSE of the contouring-offset difference at equal progress (module docstring)."""
+    n, m = _first_lap(run, track.length), _first_lap(reference, track.length)
+    if n is None or m is None:
+        return None
+    s, s_ref = run["progress"][:n, 1], reference["progress"][:m, 1]
+    e, e_ref = contouring_error(track, run)[:n], contouring_error(track, reference)[:m]
+    order = np.argsort(s_ref, kind="stable")  # the progress may dither backwards at standstill
+    d = e - np.interp(s, s_ref[order], e_ref[order])
+    return float(np.sqrt(np.mean(d**2)))
+
+
+def rmse_equal_time(run: dict, reference: dict, length: float) -> float | None:
+    """First-lap RMSE of the position difference at equal time steps (module docstring)."""
+    n, m = _first_lap(run, length), _first_lap(reference, length)
+    if n is None or m is None:
+        return None
+    n = min(n, m)
     d = run["state"][:n, :2] - reference["state"][:n, :2]
     return float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+
+
+def tire_prediction_error(run: dict, model, window: float = 0.25) -> np.ndarray:
+    """Tire-force prediction error at the operating point, per control step (``alpha_mean`` log).
+
+    At every 120 Hz plant sample k the learned model at the estimate in force,
+    ``Φ(s_k)ᵀμ_α``, is compared with the plant's true force at the same slip and grip (its
+    ``tire`` output); the error at control time t is the RMS of those differences over both
+    tires and the samples in ``(t − window, t]`` (N).
+    """
+    tire, t = run["tire"], run["t"]
+    t_alpha = run["t_alpha"]
+    mu = run["alpha_mean"].reshape(len(t_alpha), model.output_dim, -1)
+    # the estimate in force at each plant sample: the latest one logged at or before it
+    j = np.clip(np.searchsorted(t_alpha, t, side="right") - 1, 0, len(t_alpha) - 1)
+    sq = np.zeros(len(t))
+    for i, col in enumerate((0, 1)):
+        phi = model.features.batch(tire[:, col:col + 1])  # (K, E)
+        pred = np.einsum("ke,ke->k", phi, mu[j, i, :])
+        sq += (pred - tire[:, 2 + i]) ** 2
+    sq /= 2.0
+    csum = np.concatenate([[0.0], np.cumsum(sq)])
+    hi = np.searchsorted(t, t_alpha, side="right")
+    lo = np.searchsorted(t, t_alpha - window, side="right")
+    count = np.maximum(hi - lo, 1)
+    return np.sqrt((csum[hi] - csum[lo]) / count)
+
+
+def grip_change_figures(run: dict, track, grip, model=None, window: float = 1.0,
+                        hold: float = 0.2) -> dict:
+    """Figures of a grip-change race around each change of the grip factor.
+
+    For every time ``t_c`` the plant's grip factor changes: the pre-change level (median of the
+    tire prediction error over ``[t_c − window, t_c)``) and the recovery time, the time from
+    ``t_c`` until the error is back within 2× that level and stays there for ``hold`` s (null if
+    never).  Also the RMS contouring error before and after the first change.
+    """
+    tire = run["tire"]
+    change = np.flatnonzero(np.diff(tire[:, 4]) != 0.0) + 1
+    out = {"factor": grip.factor, "start": grip.start, "end": grip.end, "changes": []}
+    e_c = contouring_error(track, run)
+    if change.size:
+        k = change[0]
+        out["rms_contouring_before_m"] = float(np.sqrt(np.mean(e_c[:k] ** 2)))
+        out["rms_contouring_after_m"] = float(np.sqrt(np.mean(e_c[k:] ** 2)))
+    if model is None:
+        return out
+    err = tire_prediction_error(run, model)
+    t_a = run["t_alpha"]
+    for k in change:
+        t_c = float(run["t"][k])
+        pre = err[(t_a >= t_c - window) & (t_a < t_c)]
+        event = {"t_s": t_c, "grip_to": float(tire[k, 4]), "pre_error_N": None, "peak_error_N": None,
+                 "recovery_s": None}
+        if pre.size:
+            level = float(np.median(pre))
+            post = np.flatnonzero(t_a >= t_c)
+            event["pre_error_N"] = level
+            event["peak_error_N"] = float(np.max(err[post])) if post.size else None
+            ok = err[post] <= 2.0 * level
+            need = max(1, int(round(hold / np.median(np.diff(t_a)))))
+            for j in range(len(post) - need + 1):
+                if ok[j:j + need].all():
+                    event["recovery_s"] = float(t_a[post[j]] - t_c)
+                    break
+        out["changes"].append(event)
+    return out
 
 
 def figures(run: dict, track, laps: int, margin: float) -> dict:
@@ -135,23 +242,33 @@ def figures(run: dict, track, laps: int, margin: float) -> dict:
 
 def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 0, solver: str = "snopt",
          grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS,
-         model=None) -> tuple[dict, dict]:
+         model=None, forgetting: float = 1.0) -> tuple[dict, dict]:
     """One ``metampc race``: returns (figures, logged run)."""
     mpcc, alpha = make_controller(controller, track, tires, solver=solver, horizon=horizon, params=params,
                                   model=model)
+    learned = controller in LEARNED
     run = simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, grip=grip, params=params,
-                        tire_model=model if controller in LEARNED else None)
+                        tire_model=model if learned else None, forgetting=forgetting,
+                        grip_aware=controller == "ground-truth")
     result = figures(run, track, laps, mpcc.margin)
-    result["rmse_vs_ground_truth"] = None
+    result["rmse_vs_ground_truth"] = result["rmse_vs_ground_truth_time"] = None
     if controller != "ground-truth":
         gt, gt_alpha = make_controller("ground-truth", track, tires, solver=solver, horizon=horizon,
                                        params=params)
-        reference = simulate_race(track, tires, gt, gt_alpha, laps=1, seed=seed, grip=grip, params=params)
-        result["rmse_vs_ground_truth"] = first_lap_rmse(run, reference, track.length)
+        reference = simulate_race(track, tires, gt, gt_alpha, laps=1, seed=seed, grip=grip, params=params,
+                                  grip_aware=True)
+        result["rmse_vs_ground_truth"] = rmse_equal_progress(run, reference, track)
+        result["rmse_vs_ground_truth_time"] = rmse_equal_time(run, reference, track.length)
+        run["reference"] = reference
+    if grip is not None:
+        result["grip"] = grip_change_figures(run, track, grip, model if learned else None)
+        if learned:
+            run["tire_error"] = tire_prediction_error(run, model)
     result.update({"controller": controller, "seed": int(seed), "solver": solver, "horizon": int(mpcc.N),
                    "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
                    "margin_m": float(mpcc.margin), "track": {"name": track.name, "length_m": float(track.length)},
                    "tires": {"front": tires.front.as_dict(), "rear": tires.rear.as_dict()},
+                   "forgetting": float(forgetting) if learned else None,
                    "grip_change": None if grip is None else {"factor": grip.factor, "start": grip.start,
                                                              "end": grip.end}})
     return result, run

@@ -79,7 +79,7 @@ from ..models.race_car import PAPER_PARAMS, VX_MIN, CarParams
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, base_tire_pair
 from ..models.track import Track
 
-__all__ = ["RaceCarPlant", "TIME_STEP", "N_SUBSTEPS", "NOISE_STD_120HZ", "TIRE_OUTPUT_NAMES"]
+__all__ = ["RaceCarPlant", "GripScaledWeights", "TIME_STEP", "N_SUBSTEPS", "NOISE_STD_120HZ", "TIRE_OUTPUT_NAMES"]
 
 #: Default plant period (s): 120 Hz.
 TIME_STEP = 1.0 / 120.0
@@ -274,3 +274,23 @@ class RaceCarPlant(LeafSystem):
         discrete_state.get_mutable_vector(self.state_index).SetFromVector(x_next)
         discrete_state.get_mutable_vector(self.progress_index).SetFromVector(
             [s_next, s_cum + ds])
+
+
+class GripScaledWeights(LeafSystem):
+    """Tire weights of a controller that knows the grip schedule: ``α(s) = g(s) α₀``.
+
+    For Pacejka features (``α = [D_f, D_r]``) this is the exact tire model of the plant at its
+    current progress ``s`` (input ``progress`` = the plant's ``[s, s_cum]``), i.e. the paper's
+    "ground truth MPCC which has perfect knowledge of the changing grip".  Output ``alpha``.
+    """
+
+    def __init__(self, alpha0, grip: GripSchedule, lap_length: float):
+        super().__init__()
+        self.alpha0 = np.asarray(alpha0, dtype=float).ravel().copy()
+        self.grip, self.lap_length = grip, float(lap_length)
+        self.DeclareVectorInputPort("progress", 2)
+        self.DeclareVectorOutputPort("alpha", self.alpha0.size, self._calc_alpha)
+
+    def _calc_alpha(self, context, output):
+        s = self.get_input_port(0).Eval(context)[0]
+        output.SetFromVector(self.grip.factor_at(float(s), self.lap_length) * self.alpha0)

@@ -1,0 +1,287 @@
+"""Monte Carlo evaluation of the race-car controllers (paper Fig. "car_lap_rmse", issue 5).
+
+One *realization* is one noise seed: the ground-truth MPCC and every requested method race lap 1
+on the same track, tire and process-noise sequence, and each method's first-lap figures are
+computed against that ground truth (:func:`metampc_drake.experiments.race.rmse_equal_progress`).
+Realization ``i`` of a run uses seed ``seed0 + i``.
+
+Output directory
+----------------
+``DIR/config.json``
+    every argument that changes a result (methods, tire, grip change, solver, horizon, track,
+    checkpoints with their SHA-256, forgetting, seed0).  A later run in the same directory with
+    a different configuration is refused; ``--realizations``, ``--workers`` and
+    ``--scheduler`` may differ (they change how many and where, not what).
+``DIR/results/seed_SSSSSS.json``
+    one file per realization, written atomically (temporary file + ``os.replace``) as soon as
+    it finishes, so a killed run loses at most the realizations in flight.  A restart computes
+    only the seeds whose file is missing.  Contents: ``{"seed", "methods": {NAME: figures}}``
+    with the figures of :func:`race_figures` and the lap-1 path (every 4th 120 Hz sample).
+    Everything but ``timing`` (solve times) is reproducible bit for bit per seed.
+``DIR/summary.json``
+    ``{"methods": {NAME: {"median", "q1", "q3", "n", "n_incomplete", "mean", "whisker_low",
+    "whisker_high", "values", ...}}, "paper": ..., "wall_time_s", "workers", ...}`` over seeds
+    ``seed0 .. seed0+N−1``; ``DIR/rmse_box.png``, the box plot.
+
+Engines: in-process for one worker, a local process pool (``spawn``) for several, or a Dask
+``distributed.Client`` at a scheduler address.  Each worker builds its own diagrams (Drake
+systems do not pickle) and returns plain JSON-able values, so results are identical per seed
+whatever the engine.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_METHODS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
+RESULTS = "results"
+PATH_STRIDE = 4  #: keep every 4th 120 Hz sample of the lap-1 path (30 Hz)
+
+
+class EvaluationError(Exception):
+    """A problem with an evaluation directory or configuration (printed as one line)."""
+
+
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snopt", horizon=None,
+                track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None) -> dict:
+    """The JSON-able configuration of an evaluation (everything that changes a result).
+
+    ``track``: an ORCA JSON path or None (the paper's track); ``checkpoints``: method -> path for
+    the learned methods (default: the shipped ones).  ``time_limit`` (s) stops every race
+    early (quick checks; a lap not finished has no RMSE).
+    """
+    from ..cli import SHIPPED, data_path
+    from .race import CONTROLLERS, LEARNED
+    methods = list(dict.fromkeys(methods))
+    bad = [m for m in methods if m not in CONTROLLERS]
+    if bad or not methods:
+        raise EvaluationError(f"unknown method(s) {', '.join(bad) or '(none)'}; choose from {', '.join(CONTROLLERS)}")
+    ckpts = {}
+    for m in methods:
+        if m in LEARNED:
+            path = Path((checkpoints or {}).get(m) or data_path(SHIPPED["race-car"][m])).resolve()
+            if not path.is_file():
+                raise EvaluationError(f"checkpoint of {m} not found: {path}")
+            ckpts[m] = {"path": str(path), "sha256": _sha256(path)}
+    return {"methods": methods, "tire": [float(v) for v in tire],
+            "grip_change": None if grip_change is None else float(grip_change), "solver": solver,
+            "horizon": None if horizon is None else int(horizon),
+            "track": None if track is None else str(Path(track).resolve()),
+            "track_sha256": None if track is None else _sha256(track),
+            "checkpoints": ckpts, "forgetting": float(forgetting), "seed0": int(seed0), "laps": 1,
+            "time_limit": None if time_limit is None else float(time_limit)}
+
+
+def race_figures(exp, track, run: dict, reference: dict | None, margin: float) -> dict:
+    """Per-method figures of one realization (plain floats; the lap-1 path at 30 Hz)."""
+    fig = exp.figures(run, track, 1, margin)
+    n = exp._first_lap(run, track.length)
+    end = len(run["t"]) if n is None else n
+    e_c = exp.contouring_error(track, run)[:end:PATH_STRIDE]
+    out = {"completed": fig["completed"], "lap_time_s": fig["lap_times"][0] if fig["lap_times"] else None,
+           "max_boundary_violation_m": fig["max_boundary_violation_m"],
+           "solver_failures": fig["solver_failures"], "solves": fig["solves"],
+           "timing": {"solve_ms": fig["solve_ms"]},  # the only wall-clock figure (not reproducible)
+           "rmse_vs_ground_truth": None, "rmse_vs_ground_truth_time": None,
+           "path": {"X": run["state"][:end:PATH_STRIDE, 0].tolist(), "Y": run["state"][:end:PATH_STRIDE, 1].tolist(),
+                    "s": run["progress"][:end:PATH_STRIDE, 1].tolist(), "e_c": e_c.tolist()}}
+    if reference is not None:
+        out["rmse_vs_ground_truth"] = exp.rmse_equal_progress(run, reference, track)
+        out["rmse_vs_ground_truth_time"] = exp.rmse_equal_time(run, reference, track.length)
+    return out
+
+
+def realization(config: dict, seed: int) -> dict:
+    """Race the ground truth and every method of ``config`` on noise seed ``seed`` (lap 1).
+
+    Runs in any process (a pool or Dask worker): builds its own track, models and diagrams.
+    """
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    import torch
+    torch.set_num_threads(1)
+    from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+    from ..models.race_car import PAPER_PARAMS
+    from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
+    from ..models.track import Track
+    from . import race as exp
+
+    track = Track.paper() if config["track"] is None else Track.from_orca_json(config["track"])
+    rear = PacejkaTire(*config["tire"])
+    tires = TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
+    grip = None if config["grip_change"] is None else GripSchedule(config["grip_change"], 0.5, 1.0)
+    common = dict(solver=config["solver"], horizon=config["horizon"])
+    limit = dict(time_limit=config["time_limit"])
+    gt, gt_alpha = exp.make_controller("ground-truth", track, tires, **common)
+    reference = exp.simulate_race(track, tires, gt, gt_alpha, laps=1, seed=seed, grip=grip, grip_aware=True,
+                                  **limit)
+    results = {}
+    for method in config["methods"]:
+        if method == "ground-truth":
+            results[method] = race_figures(exp, track, reference, None, gt.margin)
+            continue
+        model = None
+        if method in exp.LEARNED:
+            model = feature_model_from_checkpoint(load_checkpoint(config["checkpoints"][method]["path"]))
+        mpcc, alpha = exp.make_controller(method, track, tires, model=model, **common)
+        run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=seed, grip=grip,
+                                tire_model=model, forgetting=config["forgetting"], **limit)
+        results[method] = race_figures(exp, track, run, reference, mpcc.margin)
+    return {"seed": int(seed), "methods": results}
+
+
+# ----------------------------------------------------------------------------- the directory
+
+def _result_path(out: Path, seed: int) -> Path:
+    return out / RESULTS / f"seed_{seed:06d}.json"
+
+
+def _write_atomic(path: Path, payload: dict):
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(payload) + "\n")
+    os.replace(tmp, path)
+
+
+def _read_result(path: Path, methods) -> dict | None:
+    """A finished realization's file, or None if it is missing or incomplete."""
+    try:
+        payload = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(payload, dict) or set(payload.get("methods", {})) != set(methods):
+        return None
+    return payload
+
+
+def prepare_directory(out, config: dict) -> Path:
+    """Create ``out`` or check that its earlier run used the same configuration."""
+    out = Path(out)
+    (out / RESULTS).mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.json"
+    if cfg_path.exists():
+        try:
+            earlier = json.loads(cfg_path.read_text())
+        except ValueError as e:
+            raise EvaluationError(f"{cfg_path}: not valid JSON ({e})") from None
+        if earlier != config:
+            diff = sorted(k for k in set(earlier) | set(config) if earlier.get(k) != config.get(k))
+            raise EvaluationError(f"{out} holds an evaluation with different arguments ({', '.join(diff)}); "
+                                  "use another --out or the same arguments")
+    else:
+        _write_atomic(cfg_path, config)
+    for stale in (out / RESULTS).glob(".*.tmp"):  # files of realizations killed in flight
+        stale.unlink()
+    return out
+
+
+def missing_seeds(out: Path, config: dict, realizations: int) -> list:
+    seeds = range(config["seed0"], config["seed0"] + realizations)
+    return [s for s in seeds if _read_result(_result_path(out, s), config["methods"]) is None]
+
+
+def _run_engine(config, seeds, workers, scheduler):
+    """Yield finished realizations in completion order."""
+    if scheduler is not None:
+        from distributed import Client, as_completed
+        with Client(scheduler) as client:
+            futures = client.map(realization, [config] * len(seeds), seeds, pure=False)
+            for future in as_completed(futures):
+                yield future.result()
+    elif workers <= 1:
+        for seed in seeds:
+            yield realization(config, seed)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(realization, config, seed) for seed in seeds]
+            for future in as_completed(futures):
+                yield future.result()
+
+
+def evaluate(config: dict, realizations: int, out, *, workers: int = 1, scheduler: str | None = None,
+             progress: bool = True, plot: bool = True) -> dict:
+    """Run (or resume) an evaluation into ``out``; returns the summary (also ``summary.json``)."""
+    from tqdm import tqdm
+    out = prepare_directory(out, config)
+    todo = missing_seeds(out, config, realizations)
+    start = time.perf_counter()
+    bar = tqdm(total=realizations, initial=realizations - len(todo), unit="realization",
+               disable=not progress, desc="evaluate")
+    for result in _run_engine(config, todo, workers, scheduler):
+        _write_atomic(_result_path(out, result["seed"]), result)
+        bar.update(1)
+    bar.close()
+    wall = time.perf_counter() - start
+    summary = summarize(out, config, realizations)
+    summary.update({"wall_time_s": wall, "computed": len(todo), "workers": workers, "scheduler": scheduler,
+                    "engine": "dask" if scheduler else ("process-pool" if workers > 1 else "in-process")})
+    _write_atomic(out / "summary.json", summary)
+    if plot:
+        from ..plotting import plot_rmse_box
+        plot_rmse_box(summary, out / "rmse_box.png")
+    return summary
+
+
+def box_stats(values) -> dict:
+    """Median, quartiles and Tukey whiskers (furthest data within 1.5 IQR) of ``values``."""
+    v = np.sort(np.asarray(values, dtype=float))
+    if v.size == 0:
+        return {"median": None, "q1": None, "q3": None, "whisker_low": None, "whisker_high": None,
+                "mean": None, "n_outliers": 0}
+    q1, med, q3 = np.percentile(v, [25, 50, 75])
+    lo, hi = q1 - 1.5 * (q3 - q1), q3 + 1.5 * (q3 - q1)
+    inside = v[(v >= lo) & (v <= hi)]
+    return {"median": float(med), "q1": float(q1), "q3": float(q3), "whisker_low": float(inside.min()),
+            "whisker_high": float(inside.max()), "mean": float(v.mean()),
+            "n_outliers": int(v.size - inside.size)}
+
+
+PAPER_NAMES = {"mmpc": "MMPC", "mmpc-gp": "MMPC-GP", "alpaca": "Alpaca"}
+
+
+def summarize(out, config: dict, realizations: int) -> dict:
+    """``summary.json`` contents from the result files of seeds ``seed0 .. seed0+N−1``."""
+    from ..cli import data_path
+    out = Path(out)
+    seeds = list(range(config["seed0"], config["seed0"] + realizations))
+    per = {m: [] for m in config["methods"]}
+    for seed in seeds:
+        payload = _read_result(_result_path(out, seed), config["methods"])
+        if payload is None:
+            continue
+        for m, fig in payload["methods"].items():
+            per[m].append(fig)
+    paper = json.loads(data_path("paper_figures.json").read_text())["race_car_first_lap_cumulative_rmse"]["boxes"]
+    methods = {}
+    for m, figs in per.items():
+        rmse = [f["rmse_vs_ground_truth"] for f in figs if f["rmse_vs_ground_truth"] is not None]
+        rmse_t = [f["rmse_vs_ground_truth_time"] for f in figs if f["rmse_vs_ground_truth_time"] is not None]
+        laps = [f["lap_time_s"] for f in figs if f["lap_time_s"] is not None]
+        entry = box_stats(rmse) if m != "ground-truth" else box_stats([])
+        entry.update({"n": len(figs), "n_rmse": len(rmse), "n_incomplete": sum(not f["completed"] for f in figs),
+                      "values": rmse, "rmse_time": box_stats(rmse_t),
+                      "lap_time_s": box_stats(laps),
+                      "solver_failures": int(sum(f["solver_failures"] for f in figs)),
+                      "solves": int(sum(f["solves"] for f in figs)),
+                      "max_boundary_violation_m": max((f["max_boundary_violation_m"] for f in figs), default=None),
+                      "paper": paper.get(PAPER_NAMES.get(m, ""), None)})
+        methods[m] = entry
+    return {"methods": methods, "realizations": realizations, "seeds": [seeds[0], seeds[-1]] if seeds else [],
+            "metric": "rmse_vs_ground_truth: first-lap RMS of the contouring-offset difference to the "
+                      "ground-truth MPCC at equal progress, same noise seed (m)",
+            "config": config}

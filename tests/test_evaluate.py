@@ -1,0 +1,112 @@
+"""Monte Carlo runner: resume without loss or duplicates, refused mismatches, identical results
+per seed in-process, in a local process pool and on a Dask LocalCluster, summary statistics."""
+
+import json
+
+import numpy as np
+import pytest
+
+from metampc_drake.cli import UNSEEN_TIRE, main
+from metampc_drake.experiments import evaluate as ev
+
+# a short configuration: RTI, a short horizon, 1.5 s races (lap 1 unfinished: no RMSE, but every
+# other figure and the path are computed from the simulated signals)
+QUICK = dict(tire=UNSEEN_TIRE, solver="rti", horizon=10, time_limit=1.5)
+METHODS = ["ground-truth", "nominal", "mmpc"]
+
+
+def _results(out):
+    """Per-seed result files without the wall-clock solve times (the only figure not reproducible)."""
+    files = {p.name: json.loads(p.read_text()) for p in sorted((out / ev.RESULTS).glob("seed_*.json"))}
+    for payload in files.values():
+        for fig in payload["methods"].values():
+            assert fig.pop("timing").keys() == {"solve_ms"}
+    return files
+
+
+@pytest.fixture(scope="module")
+def config():
+    return ev.make_config(METHODS, **QUICK)
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory, config):
+    """An uninterrupted 2-realization run, in-process."""
+    out = tmp_path_factory.mktemp("straight")
+    summary = ev.evaluate(config, 2, out, progress=False)
+    return out, summary
+
+
+def test_uninterrupted_run_writes_one_file_per_seed_and_a_summary(straight):
+    out, summary = straight
+    assert sorted(_results(out)) == ["seed_000000.json", "seed_000001.json"]
+    assert (out / "rmse_box.png").stat().st_size > 0
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["methods"].keys() == set(METHODS)
+    for m in METHODS:
+        assert on_disk["methods"][m]["n"] == 2
+    assert summary["computed"] == 2
+    # the two seeds are different noise realizations
+    a, b = _results(out).values()
+    assert a["methods"]["mmpc"]["path"]["X"] != b["methods"]["mmpc"]["path"]["X"]
+
+
+def test_resume_computes_only_what_is_missing_and_matches_the_uninterrupted_run(tmp_path, config, straight):
+    out = tmp_path / "resumed"
+    first = ev.evaluate(config, 1, out, progress=False, plot=False)
+    assert first["computed"] == 1
+    # a realization killed in flight leaves only a temporary file, and a damaged result file is redone
+    (out / ev.RESULTS / ".seed_000001.json.999.tmp").write_text("{")
+    second = ev.evaluate(config, 2, out, progress=False, plot=False)
+    assert second["computed"] == 1
+    assert not list((out / ev.RESULTS).glob(".*.tmp"))
+    assert _results(out) == _results(straight[0])  # bit for bit, per seed
+    again = ev.evaluate(config, 2, out, progress=False, plot=False)
+    assert again["computed"] == 0 and again["methods"]["mmpc"]["n"] == 2
+
+
+def test_a_different_configuration_is_refused_and_nothing_is_lost(tmp_path, config, straight):
+    out = tmp_path / "d"
+    ev.evaluate(config, 1, out, progress=False, plot=False)
+    before = _results(out)
+    other = ev.make_config(METHODS, **dict(QUICK, solver="snopt"))
+    with pytest.raises(ev.EvaluationError, match="solver"):
+        ev.evaluate(other, 1, out, progress=False, plot=False)
+    assert _results(out) == before
+    # through the CLI: exit 1 with the message
+    rc = main(["evaluate", "--out", str(out), "--realizations", "1", "--methods", ",".join(METHODS),
+               "--solver", "ipopt", "--horizon", "10", "--time-limit", "1.5", "--quiet"])
+    assert rc == 1
+
+
+def test_process_pool_and_dask_local_cluster_give_identical_results(tmp_path, config, straight):
+    distributed = pytest.importorskip("distributed")
+    pool_out = tmp_path / "pool"
+    ev.evaluate(config, 2, pool_out, workers=2, progress=False, plot=False)
+    assert _results(pool_out) == _results(straight[0])
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        dask_out = tmp_path / "dask"
+        summary = ev.evaluate(config, 2, dask_out, scheduler=cluster.scheduler_address, progress=False,
+                              plot=False)
+    assert summary["engine"] == "dask"
+    assert _results(dask_out) == _results(straight[0])
+
+
+def test_box_stats_against_numpy_and_tukey_whiskers():
+    rng = np.random.default_rng(3)
+    v = np.concatenate([rng.normal(1.0, 0.1, 200), [5.0, -3.0]])
+    s = ev.box_stats(v)
+    q1, med, q3 = np.quantile(v, [0.25, 0.5, 0.75])
+    assert (s["q1"], s["median"], s["q3"]) == pytest.approx((q1, med, q3), rel=1e-12)
+    iqr = q3 - q1
+    inside = v[(v >= q1 - 1.5 * iqr) & (v <= q3 + 1.5 * iqr)]
+    assert s["whisker_low"] == inside.min() and s["whisker_high"] == inside.max()
+    assert s["n_outliers"] >= 2 and s["whisker_high"] < 5.0
+
+
+def test_cli_rejects_unknown_methods(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["evaluate", "--out", "x", "--methods", "mmpc,foo"])
+    assert e.value.code == 2
+    assert "foo" in capsys.readouterr().err
