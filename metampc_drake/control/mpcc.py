@@ -192,7 +192,9 @@ SOLVERS = ("snopt", "ipopt", "rti")
 QP_SOLVERS = ("clarabel", "osqp")
 #: QP solver options of the RTI mode.
 DEFAULT_QP_OPTIONS = {
-    "clarabel": {},
+    # interior-point tolerances 1e-5 (Clarabel's defaults are 1e-8): 7 instead of 11-16
+    # iterations per QP; the closed-loop lap is unchanged (benchmarks/mpcc_lap.py, bench.py)
+    "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4},
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
 }
 
@@ -344,7 +346,7 @@ class Mpcc:
                  cold_iterations: int = 5, cold_speed: float = 1.0,
                  cold_restart_after: int = 3, reproject_lag: float = 0.05,
                  accept_feasible_iterate: bool = True, feasibility_tol: float = 1e-5,
-                 qp_solver: str = "clarabel", rti_iterations: int = 2,
+                 qp_solver: str = "clarabel", rti_iterations: int = 1,
                  rti_cold_iterations: int = 30, rti_step_tol: float = 1e-4,
                  rti_max_residual: float = 0.5, rti_step_u=(0.3, 0.05),
                  rti_step_x=(0.3, 0.1, 1.0)):
@@ -438,10 +440,12 @@ class Mpcc:
                 -np.inf * np.ones(2 * N), np.inf * np.ones(2 * N), self.u.ravel()).evaluator()
             self._rti_x_box = prog.AddBoundingBoxConstraint(
                 -np.inf * np.ones(3 * N), np.inf * np.ones(3 * N), self.x[1:, 3:].ravel()).evaluator()
-            A0 = np.zeros((6, 14 + E))
+            # rows over [x_k, u_k, x_{k+1}] only: α is pinned, so its column S_α(α − ᾱ) is 0
+            # (the learned model's E = 28 dense α columns would otherwise enter every KKT row)
+            A0 = np.zeros((6, 14))
             A0[:, 8:14] = np.eye(6)
             for k in range(N):
-                v = np.concatenate([self.x[k], self.u[k], self.x[k + 1], self.alpha])
+                v = np.concatenate([self.x[k], self.u[k], self.x[k + 1]])
                 self._dyn_lin.append(prog.AddLinearEqualityConstraint(A0, np.zeros(6), v).evaluator())
         else:
             dyn = prog.AddConstraint(self._dynamics_constraint, np.zeros(6 * N), np.zeros(6 * N),
@@ -720,22 +724,27 @@ class Mpcc:
         n = np.stack([-t[:, 1], t[:, 0]], axis=1)
         nc = np.sum(n * c, axis=1)
         tc = np.sum(t * c, axis=1)
-        for k in range(self.N):
-            qc, ql = w.q_c, w.q_l
-            if k == self.N - 1:
-                qc, ql = qc * w.terminal_factor, ql * w.terminal_factor
-            a_c = np.array([n[k, 0], n[k, 1], 0.0])
-            b_c = -nc[k]
-            a_l = np.array([-t[k, 0], -t[k, 1], 1.0])
-            b_l = tc[k] - tb[k]
-            Q = 2.0 * (qc * np.outer(a_c, a_c) + ql * np.outer(a_l, a_l))
-            bvec = 2.0 * (qc * b_c * a_c + ql * b_l * a_l)
-            self._err_costs[k].UpdateCoefficients(Q, bvec, qc * b_c ** 2 + ql * b_l ** 2,
-                                                  is_convex=True)
-            A = np.array([[n[k, 0], n[k, 1], -1.0], [n[k, 0], n[k, 1], 1.0]])
-            lb = np.array([-np.inf, nc[k] - (wr[k] - self.margin)])
-            ub = np.array([nc[k] + (wl[k] - self.margin), np.inf])
-            self._track_cons[k].UpdateCoefficients(A, lb, ub)
+        N = self.N
+        qc = np.full(N, w.q_c)
+        ql = np.full(N, w.q_l)
+        qc[-1] *= w.terminal_factor
+        ql[-1] *= w.terminal_factor
+        # e_c = a_cᵀ[X, Y, θ] + b_c,  e_l = a_lᵀ[X, Y, θ] + b_l  (all stages at once)
+        a_c = np.column_stack([n, np.zeros(N)])
+        a_l = np.column_stack([-t, np.ones(N)])
+        b_c, b_l = -nc, tc - tb
+        Q = 2.0 * (qc[:, None, None] * a_c[:, :, None] * a_c[:, None, :]
+                   + ql[:, None, None] * a_l[:, :, None] * a_l[:, None, :])
+        bvec = 2.0 * ((qc * b_c)[:, None] * a_c + (ql * b_l)[:, None] * a_l)
+        const = qc * b_c ** 2 + ql * b_l ** 2
+        A = np.empty((N, 2, 3))
+        A[:, :, :2] = n[:, None, :]
+        A[:, 0, 2], A[:, 1, 2] = -1.0, 1.0
+        lb = np.column_stack([np.full(N, -np.inf), nc - (wr - self.margin)])
+        ub = np.column_stack([nc + (wl - self.margin), np.full(N, np.inf)])
+        for k in range(N):
+            self._err_costs[k].UpdateCoefficients(Q[k], bvec[k], const[k], is_convex=True)
+            self._track_cons[k].UpdateCoefficients(A[k], lb[k], ub[k])
         self._th_box.UpdateLowerBound(tb - self.trust_region)
         self._th_box.UpdateUpperBound(tb + self.trust_region)
         self.theta_bar = np.asarray(theta_bar, dtype=float).copy()
@@ -874,13 +883,15 @@ class Mpcc:
         b = self.bounds
         U = z[self._iu].reshape(self.N, 2).copy()
         du = np.array([b.dT_max, b.ddelta_max]) * self.Ts
-        prev = np.asarray(u_prev, dtype=float)
-        for k in range(self.N):
-            U[k] = np.clip(U[k], prev - du, prev + du)
-            U[k, 0] = np.clip(U[k, 0], b.T_min, b.T_max)
-            U[k, 1] = np.clip(U[k, 1], -lim[k], lim[k])
-            prev = U[k]
-        z[self._iu] = U.ravel()
+        pT, pd = (float(v) for v in np.asarray(u_prev, dtype=float))
+        dT, dd = float(du[0]), float(du[1])
+        Ul = U.tolist()
+        for k, (T, d) in enumerate(Ul):  # sequential clipping, plain floats (N small numpy calls cost more)
+            lk = float(lim[k])
+            pT = min(max(min(max(T, pT - dT), pT + dT), b.T_min), b.T_max)
+            pd = min(max(min(max(d, pd - dd), pd + dd), -lk), lk)
+            Ul[k] = (pT, pd)
+        z[self._iu] = np.asarray(Ul).ravel()
         z[self._ivs] = np.clip(z[self._ivs], 0.0, b.v_max)
         self._linearize(z[self._ith])
 
@@ -927,14 +938,14 @@ class Mpcc:
         U = z[self._iu].reshape(N, 2)
         a = z[self._ia]
         F, S = self.discrete(X[:-1].T, U.T, a, jacobian=True)
-        zbar = np.concatenate([X[:-1], U, np.tile(a, (N, 1))], axis=1)  # (N, 8 + E)
+        S = S[:, :, :8]  # α is pinned at ᾱ: its term vanishes
+        zbar = np.concatenate([X[:-1], U], axis=1)  # (N, 8)
         b = F.T - np.einsum("kij,kj->ki", S, zbar)
-        A = np.zeros((6, 14 + self.num_features))
-        A[:, 8:14] = np.eye(6)
+        A = np.zeros((N, 6, 14))
+        A[:, :, :8] = -S
+        A[:, :, 8:14] = np.eye(6)
         for k in range(N):
-            A[:, :8] = -S[k, :, :8]
-            A[:, 14:] = -S[k, :, 8:]
-            self._dyn_lin[k].UpdateCoefficients(A, b[k])
+            self._dyn_lin[k].UpdateCoefficients(A[k], b[k])
         du = np.tile(self.rti_step_u, N)
         self._rti_u_box.UpdateLowerBound(U.ravel() - du)
         self._rti_u_box.UpdateUpperBound(U.ravel() + du)
@@ -989,7 +1000,11 @@ class Mpcc:
                 and result.get_solution_result() == SolutionResult.kIterationLimit
                 and self.is_feasible(z)):
             ok, status = True, status + "(feasible iterate)"
-        cost = self.cost(z) if ok else float("nan")
+        cost = float("nan")
+        if ok:  # the solver's objective is the program's cost at z (EvalBindings costs ~0.6 ms)
+            cost = float(result.get_optimal_cost())
+            if not np.isfinite(cost):
+                cost = self.cost(z)
         sol = MpccSolution(U[0].copy(), U, X, ok, 0.0, theta=z[self._ith], vs=z[self._ivs],
                            slack=z[self._isl], cost=cost, status=status, solves=solves, iterations=solves,
                            cold=cold, dynamics_residual=residual)
