@@ -270,6 +270,18 @@ def cmd_race(args):
         print(f"wrote {args.plot}")
 
 
+def cmd_bench(args):
+    _single_thread()  # BLAS/OpenMP/torch threads = 1 before numpy loads
+    from . import bench
+    solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    bad = [s for s in solvers if s not in bench.SOLVERS]
+    if bad:
+        raise UserError(f"unknown solver(s) {', '.join(bad)}; choose from {', '.join(bench.SOLVERS)}")
+    result = bench.run_bench(solvers=solvers, horizon=args.horizon, laps=args.laps, steps=args.steps,
+                             seed=args.seed, meta_train=not args.no_meta_train)
+    _write_json(args.json, result)
+
+
 # ----------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
@@ -360,6 +372,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", default="out/race.png", help="default out/race.png")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
+
+    p = sub.add_parser("bench", help="performance figures: MPCC solvers side by side on one closed-loop lap, "
+                                     "BLR update, meta-training")
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
+    p.add_argument("--solvers", default="snopt,ipopt,rti,casadi_ipopt",
+                   help="comma-separated subset of snopt,ipopt,rti,casadi_ipopt (default: all; casadi_ipopt "
+                        "is skipped when casadi is not installed)")
+    p.add_argument("--horizon", type=_positive_int, default=30, metavar="N", help="MPCC stages (default 30)")
+    p.add_argument("--laps", type=_positive_int, default=1)
+    p.add_argument("--steps", type=_positive_int, metavar="K",
+                   help="stop after K control steps (1/30 s each) instead of the laps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-meta-train", action="store_true", help="skip the meta-training timings")
+    p.set_defaults(func=cmd_bench)
     return parser
 
 

@@ -107,7 +107,8 @@ Solvers
 ``solver_options`` dict); ``"rti"`` is the real-time iteration of DESIGN §2: the same program
 with the dynamics replaced by their linearization about the guess (a 6-row linear equality per
 stage, updated in place) is a convex QP, solved by Clarabel (default) or OSQP
-(``qp_solver``), ``rti_iterations`` times per control step (2 by default; the track and the
+(``qp_solver``), ``rti_iterations`` times per control step (1 by default: the classic real-time iteration,
+median ≈ 4–5 ms at N = 30 on 2 cores, see ``metampc bench``; with more, the track and the
 dynamics are re-linearized about each QP solution), with step bounds on the inputs and the
 velocities (``rti_step_u``, ``rti_step_x``) moved with the iterate, because the linearized tire
 force has no saturation and the unbounded QP step would exploit it.

@@ -1,0 +1,181 @@
+"""``metampc bench``: the performance figures of issue 6, measured side by side in one process.
+
+Closed loop: the race diagram (:func:`~metampc_drake.builders.build_race_diagram`: plant 120 Hz,
+MPCC 30 Hz, process noise, loggers) on the paper track, the ground-truth MPCC (Pacejka features
+of the plant's base tire pair, α = [D_f, D_r]), horizon N (default 30) of Ts = 1/30 s, the same
+cost, constraints, noise seed and standing start for every solver; one lap (or ``steps`` control
+steps).  Solvers:
+
+* ``snopt``, ``ipopt``: the Drake NLP (:class:`~metampc_drake.control.mpcc.Mpcc`) with its
+  default options;
+* ``rti``: one linearization + one Clarabel QP per step;
+* ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
+  (:mod:`metampc_drake.control.mpcc_casadi`; skipped when casadi is not installed).  Its
+  IPOPT converges to ``tol`` = 1e-8, so its lap is the converged-NLP reference of
+  ``lap_time_vs_converged``.
+
+Per solver: ``median_ms``, ``p95_ms``, ``p99_ms``, ``max_ms`` of the per-step solve time (the
+controller's ``solve_ms``: the whole ``Mpcc.solve`` call, updates included) over the warm steps
+(the initialization's cold start is reported apart as ``cold_start_ms``), ``lap_time_s`` (lap 1,
+from standstill; null if not completed), ``failures`` (steps that fell back on the shifted plan),
+``max_boundary_violation_m``.  ``real_time_factor``: simulated seconds per wall second of the
+whole diagram simulation.  ``blr_update_us``: :func:`metampc_drake.blr.time_update_us` (E = 14).
+``meta_train_s``: wall seconds of :func:`~metampc_drake.experiments.tires.meta_train_tires`
+(E = 14, the shipped 7 × 200-point tire dataset, seed 0) per method.
+
+Call :func:`run_bench` after the thread limits are set (``cli.cmd_bench`` does:
+OMP/OpenBLAS/MKL = 1 before numpy loads, ``torch.set_num_threads(1)``).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+
+import numpy as np
+
+SOLVERS = ("snopt", "ipopt", "rti", "casadi_ipopt")
+META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
+
+
+class _Timed:
+    """A controller problem that records every ``solve`` (solve_ms, success); delegates the rest."""
+
+    def __init__(self, problem):
+        self._problem = problem
+        self.records = []
+
+    def __getattr__(self, name):
+        return getattr(self._problem, name)
+
+    def solve(self, x0, alpha, guess=None):
+        sol, z = self._problem.solve(x0, alpha, guess)
+        self.records.append((float(sol.solve_ms), bool(sol.success), guess is None))
+        return sol, z
+
+
+def make_mpcc(solver: str, track, tires, horizon: int):
+    """The ground-truth MPCC of ``tires`` with ``solver`` (one of :data:`SOLVERS`) and its α."""
+    from .control.mpcc import PacejkaFeatures, ground_truth_mpcc, pacejka_alpha
+    if solver == "casadi_ipopt":
+        from .control.mpcc_casadi import CasadiMpcc
+        mpcc = CasadiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
+                          horizon=horizon)
+        return mpcc, pacejka_alpha(tires)
+    return ground_truth_mpcc(track, tires, horizon=horizon, solver=solver)
+
+
+def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | None = None,
+                seed: int = 0) -> dict:
+    """One closed-loop run of the race diagram with ``solver``; the per-solver figures."""
+    from .experiments.race import figures, simulate_race
+    from .models.tires import base_tire_pair
+    from .models.track import Track
+    track, tires = Track.paper(), base_tire_pair()
+    mpcc, alpha = make_mpcc(solver, track, tires, horizon)
+    timed = _Timed(mpcc)
+    limit = None if steps is None else steps / 30.0
+    t0 = time.perf_counter()
+    run = simulate_race(track, tires, timed, alpha, laps=laps, seed=seed, time_limit=limit)
+    wall = time.perf_counter() - t0
+    fig = figures(run, track, laps, mpcc.margin)
+    rec = timed.records
+    warm = np.array([r[0] for r in rec[1:]]) if len(rec) > 1 else np.array([r[0] for r in rec])
+    out = {
+        "median_ms": float(np.median(warm)), "p95_ms": float(np.percentile(warm, 95)),
+        "p99_ms": float(np.percentile(warm, 99)), "max_ms": float(np.max(warm)),
+        "lap_time_s": float(fig["lap_times"][0]) if fig["lap_times"] else None,
+        "lap_times_s": [float(v) for v in fig["lap_times"]],
+        "completed": bool(fig["completed"]),
+        "failures": int(fig["solver_failures"]),
+        "max_boundary_violation_m": fig["max_boundary_violation_m"],
+        "cold_start_ms": float(rec[0][0]) if rec else None,
+        "control_steps": len(rec),
+        "simulated_s": fig["simulated_s"],
+        "wall_s": wall,
+    }
+    if solver == "casadi_ipopt":
+        from .control.mpcc_casadi import casadi_version
+        out["casadi"] = casadi_version()
+        out["solver_build_s"] = float(mpcc.build_s)  # excluded from the solve times
+    return out
+
+
+def meta_train_seconds(methods=META_METHODS, seed: int = 0) -> dict:
+    """Wall seconds of the race-car meta-training (E = 14, shipped tire dataset) per method."""
+    from .cli import data_path
+    from .experiments import tires
+    data = tires.load_tire_data(data_path("race_car_tire_tasks.npz"))
+    out = {}
+    for m in methods:
+        t0 = time.perf_counter()
+        tires.meta_train_tires(data, m, num_features=14, seed=seed, progress=False)
+        out[m] = time.perf_counter() - t0
+    return out
+
+
+def machine() -> dict:
+    import pydrake
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    info = {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(), "numpy": np.__version__,
+            "drake": getattr(pydrake, "__version__", "unknown"),
+            "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                                        "MKL_NUM_THREADS")}}
+    try:
+        import torch
+        info["torch"] = torch.__version__
+        info["torch_threads"] = torch.get_num_threads()
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        from .control.mpcc_casadi import casadi_version
+        info["casadi"] = casadi_version()
+    except ImportError:
+        info["casadi"] = None
+    return info
+
+
+def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int | None = None,
+              seed: int = 0, meta_train: bool = True, progress=print) -> dict:
+    """All figures of ``metampc bench`` (see the module docstring)."""
+    Ts = 1.0 / 30.0
+    out = {"config": {"track": "paper", "controller": "ground-truth (base tire pair)", "N": int(horizon),
+                      "Ts_s": Ts, "horizon_s": horizon * Ts, "laps": laps, "steps": steps,
+                      "seed": seed, "plant_hz": 120, "control_hz": 30},
+           "mpcc": {}, "real_time_factor": {}}
+    for s in solvers:
+        if s == "casadi_ipopt":
+            try:
+                import casadi  # noqa: F401
+            except ImportError:
+                out["mpcc"][s] = {"skipped": "casadi is not installed (pip install metampc_drake[bench])"}
+                out["real_time_factor"][s] = None
+                continue
+        r = closed_loop(s, horizon=horizon, laps=laps, steps=steps, seed=seed)
+        out["mpcc"][s] = r
+        out["real_time_factor"][s] = r["simulated_s"] / r["wall_s"]
+        if progress:
+            progress(f"{s}: median {r['median_ms']:.1f} ms, p95 {r['p95_ms']:.1f}, p99 {r['p99_ms']:.1f}, "
+                     f"max {r['max_ms']:.1f}; lap {r['lap_time_s']}; failures {r['failures']}; "
+                     f"real-time factor {out['real_time_factor'][s]:.2f}")
+    ref = out["mpcc"].get("casadi_ipopt", {}).get("lap_time_s")
+    out["lap_time_vs_converged"] = {s: (r["lap_time_s"] / ref - 1.0 if ref and r.get("lap_time_s") else None)
+                                    for s, r in out["mpcc"].items()}
+    snopt, cas = out["mpcc"].get("snopt", {}), out["mpcc"].get("casadi_ipopt", {})
+    out["snopt_speedup_vs_casadi_ipopt"] = (cas["median_ms"] / snopt["median_ms"]
+                                            if "median_ms" in snopt and "median_ms" in cas else None)
+    from .blr import time_update_us
+    out["blr_update_us"] = time_update_us(E=14)
+    out["meta_train_s"] = meta_train_seconds() if meta_train else {m: None for m in META_METHODS}
+    if meta_train and progress:
+        progress(f"meta-train s: {out['meta_train_s']}; BLR update {out['blr_update_us']:.2f} us")
+    out["machine"] = machine()
+    return out

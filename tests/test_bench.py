@@ -1,0 +1,119 @@
+"""Issue 6 (real-time MPCC): the RTI linearization, the CasADi twin of the NLP, and `metampc bench`.
+
+No timing is asserted here; the timings live only in the bench JSON.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from metampc_drake.control.mpcc import PacejkaFeatures, ground_truth_mpcc
+from metampc_drake.models import tires as tr
+from metampc_drake.models.track import Track
+
+TIRES = tr.base_tire_pair()
+
+
+@pytest.fixture(scope="module")
+def track():
+    return Track.paper()
+
+
+def _moving_state(track, s=0.3, vx=2.0):
+    """A state on the centre line at racing speed (one RK4 substep per stage)."""
+    return np.array([*track.position(s), float(track.heading(s)), vx, 0.02, 0.3])
+
+
+def test_rti_linearization_matches_finite_differences(track):
+    """Each stage's linear equality row is x_{k+1} = F(x̄, ū) + ∂F/∂[x, u]·([x, u] − [x̄, ū]),
+    with ∂F checked against central differences of the discretized dynamics."""
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=4, solver="rti")
+    x0 = _moving_state(track)
+    z = mpcc.cold_start(x0, alpha)
+    mpcc._prepare(z, x0, float(z[mpcc._ith[0]]), np.zeros(2), alpha)
+    mpcc._linearize_dynamics(z)
+    X, U = mpcc.states_of(z), mpcc.inputs_of(z)
+    h = 1e-6
+    for k in range(mpcc.N):
+        ev = mpcc._dyn_lin[k]
+        A, b = ev.GetDenseA(), ev.lower_bound()
+        np.testing.assert_array_equal(ev.lower_bound(), ev.upper_bound())
+        np.testing.assert_allclose(A[:, 8:14], np.eye(6))
+        zbar = np.r_[X[k], U[k]]
+        F = lambda v: mpcc.step(v[:6], v[6:], alpha)  # noqa: E731
+        J = np.column_stack([(F(zbar + h * e) - F(zbar - h * e)) / (2 * h) for e in np.eye(8)])
+        np.testing.assert_allclose(-A[:, :8], J, rtol=1e-5, atol=1e-6)
+        # the row holds at (x̄, ū, F(x̄, ū))
+        np.testing.assert_allclose(A @ np.r_[zbar, F(zbar)], b, atol=1e-9)
+
+
+def test_rti_step_from_converged_plan_stays_near_the_nlp(track):
+    """From the shifted converged NLP plan, one RTI QP lands near the NLP's next optimum."""
+    nlp, alpha = ground_truth_mpcc(track, TIRES, horizon=10, solver="snopt",
+                                   solver_options={"Major optimality tolerance": 1e-6})
+    rti, _ = ground_truth_mpcc(track, TIRES, horizon=10, solver="rti")
+    x0 = _moving_state(track)
+    sol, z = nlp.solve(x0, alpha, None)
+    assert sol.success
+    x1 = sol.X[1]
+    guess = nlp.shift(z)
+    s_nlp, _ = nlp.solve(x1, alpha, guess)
+    s_rti, _ = rti.solve(x1, alpha, guess)
+    assert s_nlp.success and s_rti.success
+    assert np.max(np.abs(s_rti.u - s_nlp.u)) < 0.02  # the applied input
+    assert np.max(np.abs(s_rti.U - s_nlp.U)) < 0.1  # the tail of the plan is only one QP step
+    assert np.max(np.abs(s_rti.X[:, :2] - s_nlp.X[:, :2])) < 0.02  # positions, m
+    # the RTI plan's true (nonlinear) cost is within 1 % of the NLP optimum
+    assert abs(s_rti.cost - s_nlp.cost) < 0.01 * abs(s_nlp.cost)
+
+
+def test_casadi_mpcc_has_the_drake_nlp_optimum(track):
+    """The CasADi + IPOPT (exact Hessian) twin converges to the optimum SNOPT finds on the
+    Drake program, from the same guess."""
+    pytest.importorskip("casadi")
+    from metampc_drake.control.mpcc_casadi import CasadiMpcc
+    snopt, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt",
+                                     solver_options={"Major optimality tolerance": 1e-7})
+    cas = CasadiMpcc(track, PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear), horizon=8)
+    x0 = _moving_state(track)
+    guess = snopt.cold_start(x0, alpha)
+    a, za = snopt.solve(x0, alpha, guess)
+    b, zb = cas.solve(x0, alpha, guess)
+    assert b.success, b.status
+    assert snopt.is_feasible(za, 1e-5) and cas.is_feasible(zb, 1e-5)
+    assert abs(b.cost - snopt.cost(zb)) < 1e-8  # CasADi's objective is the Drake program's cost
+    np.testing.assert_allclose(b.U, a.U, atol=1e-3)
+    np.testing.assert_allclose(b.X, a.X, atol=1e-3)
+    assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(b.cost))
+
+
+def test_bench_cli_smoke(tmp_path):
+    from metampc_drake.cli import main
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--steps", "3", "--horizon", "8", "--solvers", "rti,snopt,casadi_ipopt",
+                 "--no-meta-train", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    for key in ("mpcc", "real_time_factor", "blr_update_us", "meta_train_s", "machine", "config"):
+        assert key in d
+    assert d["config"]["N"] == 8 and abs(d["config"]["horizon_s"] - 8 / 30) < 1e-12
+    for s in ("rti", "snopt"):
+        r = d["mpcc"][s]
+        for key in ("median_ms", "p95_ms", "p99_ms", "max_ms", "lap_time_s", "failures"):
+            assert key in r
+        assert r["control_steps"] == 4 and r["lap_time_s"] is None  # 3 steps + initialization
+        assert d["real_time_factor"][s] > 0
+    try:
+        import casadi  # noqa: F401
+        assert d["mpcc"]["casadi_ipopt"]["median_ms"] > 0
+        assert d["machine"]["casadi"] == casadi.__version__
+    except ImportError:
+        assert "skipped" in d["mpcc"]["casadi_ipopt"]
+    assert set(d["meta_train_s"]) == {"mmpc", "mmpc-gp", "alpaca"}
+    assert d["blr_update_us"] > 0
+
+
+def test_bench_rejects_unknown_solver(tmp_path, capsys):
+    from metampc_drake.cli import main
+    assert main(["bench", "--solvers", "rti,nope", "--steps", "1", "--json", str(tmp_path / "b.json")]) == 1
+    assert "nope" in capsys.readouterr().err
