@@ -115,8 +115,15 @@ def meta_train_seconds(methods=META_METHODS, seed: int = 0) -> dict:
     return out
 
 
+def _dist_version(name: str):
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return None
+
+
 def machine() -> dict:
-    import pydrake
     cpu = platform.processor()
     try:
         with open("/proc/cpuinfo") as f:
@@ -126,7 +133,8 @@ def machine() -> dict:
         pass
     info = {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
             "python": platform.python_version(), "numpy": np.__version__,
-            "drake": getattr(pydrake, "__version__", "unknown"),
+            "drake": _dist_version("drake"),
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
             "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                         "MKL_NUM_THREADS")}}
     try:
