@@ -121,7 +121,7 @@ class RaceDiagram:
 
 
 def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noise: bool = True,
-                       noise_std=None, tire_model=None, forgetting: float = 1.0) -> RaceDiagram:
+                       noise_std=None, tire_model=None, forgetting: float = 1.0, meshcat=None) -> RaceDiagram:
     """Race-car plant (120 Hz) + MPCC controller (30 Hz) + process noise + loggers.
 
     ``mpcc`` is a problem object of the controller protocol (``control.mpcc.Mpcc``) whose tire
@@ -129,7 +129,8 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     the base tire).  Timeline: the plant steps at k/120 s; the controller solves at
     j/30 + 1/180 s from the state the plant has just produced, and its input is applied from the
     plant's next step on (no extra delay), so the loggers (sampling just before the updates at
-    their period) see aligned pairs (x_k, u_k).
+    their period) see aligned pairs (x_k, u_k).  With a ``pydrake.geometry.Meshcat``, a
+    ``RaceVisualizer`` named "visualizer" shows the plant state and the MPCC's predicted horizon.
     """
     from .models.race_car import PAPER_PARAMS
     from .systems.race_car import RaceCarPlant
@@ -158,6 +159,12 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
         source = builder.AddNamedSystem(
             "process_noise", RandomSource(RandomDistribution.kGaussian, 3, RACE_PLANT_DT))
         builder.Connect(source.get_output_port(), plant.GetInputPort("process_noise"))
+    if meshcat is not None:
+        from .systems.race_visualizer import RaceVisualizer
+        visualizer = builder.AddNamedSystem("visualizer", RaceVisualizer(
+            meshcat, track, mpcc.N, period=RACE_CONTROL_DT))
+        builder.Connect(plant.GetOutputPort("state"), visualizer.GetInputPort("state"))
+        builder.Connect(controller.GetOutputPort("predicted_states"), visualizer.GetInputPort("predicted_states"))
     loggers = {
         "state": LogVectorOutput(plant.GetOutputPort("state"), builder, RACE_PLANT_DT),
         "progress": LogVectorOutput(plant.GetOutputPort("progress"), builder, RACE_PLANT_DT),

@@ -236,6 +236,39 @@ def _load_track(path):
         raise UserError(str(e) if isinstance(e, TrackError) else f"track {path}: degenerate geometry: {e}") from None
 
 
+def _race_meshcat(args):
+    """A recording Meshcat for ``--meshcat`` / ``--meshcat-html``, else None."""
+    if not (args.meshcat or args.meshcat_html):
+        return None
+    if args.meshcat_html and Path(args.meshcat_html).is_dir():
+        raise UserError(f"--meshcat-html {args.meshcat_html}: is a directory")
+    from pydrake.geometry import Meshcat
+    from .systems.race_visualizer import start_recording
+    try:
+        meshcat = Meshcat()
+    except RuntimeError as e:
+        raise UserError(f"cannot start Meshcat: {e}") from None
+    if args.meshcat:
+        print(f"Meshcat: watch the race at {meshcat.web_url()}", flush=True)
+    start_recording(meshcat)
+    return meshcat
+
+
+def _finish_meshcat(meshcat, args):
+    """Publish the replay; write ``--meshcat-html``; with ``--meshcat`` on a terminal, wait for Enter."""
+    from .systems.race_visualizer import publish_recording, save_html
+    if args.meshcat_html:
+        try:
+            save_html(meshcat, args.meshcat_html)
+        except OSError as e:
+            raise UserError(f"cannot write --meshcat-html {args.meshcat_html}: {e.strerror or e}") from None
+        print(f"wrote {args.meshcat_html}")
+    else:
+        publish_recording(meshcat)
+    if args.meshcat and sys.stdin.isatty():
+        input(f"Meshcat replay at {meshcat.web_url()}; press Enter to quit ")
+
+
 def cmd_race(args):
     from .experiments import race as exp
     from .models.race_car import PAPER_PARAMS
@@ -253,8 +286,9 @@ def cmd_race(args):
                             f"output_dim {model.output_dim}; expected 1 and 2)")
     elif args.checkpoint:
         raise UserError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
+    meshcat = _race_meshcat(args)
     result, run = exp.race(args.controller, track, tires, laps=args.laps, seed=args.seed, solver=args.solver,
-                           grip=grip, horizon=args.horizon, model=model)
+                           grip=grip, horizon=args.horizon, model=model, meshcat=meshcat)
     laps = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
     ms = result["solve_ms"] or {}
     print(f"{args.controller} on {track.name} ({track.length:.2f} m): "
@@ -268,6 +302,8 @@ def cmd_race(args):
         from .plotting import plot_race
         plot_race(track, run, result, args.plot)
         print(f"wrote {args.plot}")
+    if meshcat is not None:
+        _finish_meshcat(meshcat, args)
 
 
 # ----------------------------------------------------------------------------- parser
@@ -358,6 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--horizon", type=_positive_int, metavar="N", help="MPCC horizon (default: the MPCC's)")
     p.add_argument("--plot", metavar="PNG", default="out/race.png", help="default out/race.png")
+    p.add_argument("--meshcat", action="store_true", help="show the race live in Drake's Meshcat (prints its URL)")
+    p.add_argument("--meshcat-html", metavar="FILE",
+                   help="save a recorded Meshcat replay of the race as a self-contained HTML file")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
     return parser

@@ -53,10 +53,10 @@ def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt",
 
 def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: int = 0,
                   grip: GripSchedule | None = None, params=PAPER_PARAMS, noise: bool = True,
-                  time_limit: float | None = None, chunk: float = 0.5, tire_model=None) -> dict:
+                  time_limit: float | None = None, chunk: float = 0.5, tire_model=None, meshcat=None) -> dict:
     """Simulate the race diagram until ``laps`` laps are done (or the time limit); logged arrays."""
     bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
-                                tire_model=tire_model)
+                                tire_model=tire_model, meshcat=meshcat)
     simulator, context = make_simulator(bundle.diagram, seed)
     plant_context = bundle.plant.GetMyContextFromRoot(context)
     limit = time_limit if time_limit is not None else LAP_TIME_LIMIT_S * laps
@@ -135,12 +135,12 @@ def figures(run: dict, track, laps: int, margin: float) -> dict:
 
 def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 0, solver: str = "snopt",
          grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS,
-         model=None) -> tuple[dict, dict]:
+         model=None, meshcat=None) -> tuple[dict, dict]:
     """One ``metampc race``: returns (figures, logged run)."""
     mpcc, alpha = make_controller(controller, track, tires, solver=solver, horizon=horizon, params=params,
                                   model=model)
     run = simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, grip=grip, params=params,
-                        tire_model=model if controller in LEARNED else None)
+                        tire_model=model if controller in LEARNED else None, meshcat=meshcat)
     result = figures(run, track, laps, mpcc.margin)
     result["rmse_vs_ground_truth"] = None
     if controller != "ground-truth":
