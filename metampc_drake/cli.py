@@ -306,6 +306,20 @@ def cmd_race(args):
         _finish_meshcat(meshcat, args)
 
 
+def cmd_diagrams(args):
+    from . import diagram_pictures as pics
+    try:
+        paths = pics.write_svgs(args.out, max_depth=args.max_depth)
+    except pics.DotNotFound as e:
+        raise UserError(str(e)) from None
+    except OSError as e:
+        raise UserError(f"cannot write to {args.out}: {e.strerror or e}") from None
+    for path in paths:
+        print(f"wrote {path}")
+    _write_json(args.json, {"diagrams": [{"name": p.stem, "svg": str(p)} for p in paths],
+                            "max_depth": args.max_depth})
+
+
 # ----------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
@@ -399,6 +413,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="save a recorded Meshcat replay of the race as a self-contained HTML file")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
+
+    p = sub.add_parser("diagrams", help="render the Drake diagrams to SVG with Graphviz's dot "
+                                        "(docs/diagrams/*.svg)")
+    p.add_argument("--out", metavar="DIR", default="docs/diagrams", help="default docs/diagrams")
+    p.add_argument("--max-depth", type=_positive_int, default=1, metavar="D",
+                   help="depth of nested diagrams to expand (default 1)")
+    p.add_argument("--json", metavar="PATH", help="write the list of pictures as JSON here")
+    p.set_defaults(func=cmd_diagrams)
     return parser
 
 
