@@ -62,8 +62,9 @@ def test_visualizer_ports_and_bad_arguments(track, meshcat):
     assert vis.num_input_ports() == 2 and vis.num_output_ports() == 0
     assert vis.GetInputPort("state").size() == 6
     assert vis.GetInputPort("predicted_states").size() == 13 * 6
-    with pytest.raises(ValueError, match="horizon"):
-        RaceVisualizer(meshcat, track, 0)
+    for bad in (0, 2.5, "5", None):
+        with pytest.raises(ValueError, match="horizon must be a positive integer"):
+            RaceVisualizer(meshcat, track, bad)
     with pytest.raises(ValueError, match="period"):
         RaceVisualizer(meshcat, track, 5, period=0.0)
     with pytest.raises(TypeError, match="Meshcat"):

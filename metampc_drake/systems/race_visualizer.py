@@ -67,7 +67,7 @@ class RaceVisualizer(LeafSystem):
         super().__init__()
         if not isinstance(meshcat, Meshcat):
             raise TypeError(f"meshcat must be a pydrake.geometry.Meshcat, got {type(meshcat).__name__}")
-        if int(horizon) != horizon or horizon < 1:
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
         if not (period > 0 and math.isfinite(period)):
             raise ValueError(f"period must be positive, got {period!r}")
