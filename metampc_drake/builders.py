@@ -122,7 +122,7 @@ class RaceDiagram:
 
 def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noise: bool = True,
                        noise_std=None, tire_model=None, forgetting: float = 1.0,
-                       grip_aware: bool = False) -> RaceDiagram:
+                       grip_aware: bool = False, meshcat=None) -> RaceDiagram:
     """Race-car plant (120 Hz) + MPCC controller (30 Hz) + process noise + loggers.
 
     ``mpcc`` is a problem object of the controller protocol (``control.mpcc.Mpcc``) whose tire
@@ -132,7 +132,8 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     plant's next step on (no extra delay), so the loggers (sampling just before the updates at
     their period) see aligned pairs (x_k, u_k).  ``grip_aware`` (fixed weights only): the
     weights are scaled by the grip factor at the plant's progress (:class:`GripScaledWeights`),
-    the ground truth that knows the changing grip.
+    the ground truth that knows the changing grip.  With a ``pydrake.geometry.Meshcat``, a
+    ``RaceVisualizer`` named "visualizer" shows the plant state and the MPCC's predicted horizon.
     """
     from .models.race_car import PAPER_PARAMS
     from .systems.race_car import RaceCarPlant
@@ -166,6 +167,12 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
         source = builder.AddNamedSystem(
             "process_noise", RandomSource(RandomDistribution.kGaussian, 3, RACE_PLANT_DT))
         builder.Connect(source.get_output_port(), plant.GetInputPort("process_noise"))
+    if meshcat is not None:
+        from .systems.race_visualizer import RaceVisualizer
+        visualizer = builder.AddNamedSystem("visualizer", RaceVisualizer(
+            meshcat, track, mpcc.N, period=RACE_CONTROL_DT))
+        builder.Connect(plant.GetOutputPort("state"), visualizer.GetInputPort("state"))
+        builder.Connect(controller.GetOutputPort("predicted_states"), visualizer.GetInputPort("predicted_states"))
     loggers = {
         "state": LogVectorOutput(plant.GetOutputPort("state"), builder, RACE_PLANT_DT),
         "progress": LogVectorOutput(plant.GetOutputPort("progress"), builder, RACE_PLANT_DT),

@@ -243,6 +243,39 @@ def _load_track(path):
         raise UserError(str(e) if isinstance(e, TrackError) else f"track {path}: degenerate geometry: {e}") from None
 
 
+def _race_meshcat(args):
+    """A recording Meshcat for ``--meshcat`` / ``--meshcat-html``, else None."""
+    if not (args.meshcat or args.meshcat_html):
+        return None
+    if args.meshcat_html and Path(args.meshcat_html).is_dir():
+        raise UserError(f"--meshcat-html {args.meshcat_html}: is a directory")
+    from pydrake.geometry import Meshcat
+    from .systems.race_visualizer import start_recording
+    try:
+        meshcat = Meshcat()
+    except RuntimeError as e:
+        raise UserError(f"cannot start Meshcat: {e}") from None
+    if args.meshcat:
+        print(f"Meshcat: watch the race at {meshcat.web_url()}", flush=True)
+    start_recording(meshcat)
+    return meshcat
+
+
+def _finish_meshcat(meshcat, args):
+    """Publish the replay; write ``--meshcat-html``; with ``--meshcat`` on a terminal, wait for Enter."""
+    from .systems.race_visualizer import publish_recording, save_html
+    if args.meshcat_html:
+        try:
+            save_html(meshcat, args.meshcat_html)
+        except OSError as e:
+            raise UserError(f"cannot write --meshcat-html {args.meshcat_html}: {e.strerror or e}") from None
+        print(f"wrote {args.meshcat_html}")
+    else:
+        publish_recording(meshcat)
+    if args.meshcat and sys.stdin.isatty():
+        input(f"Meshcat replay at {meshcat.web_url()}; press Enter to quit ")
+
+
 def cmd_race(args):
     from .experiments import race as exp
     from .models.race_car import PAPER_PARAMS
@@ -260,8 +293,10 @@ def cmd_race(args):
                             f"output_dim {model.output_dim}; expected 1 and 2)")
     elif args.checkpoint:
         raise UserError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
+    meshcat = _race_meshcat(args)
     result, run = exp.race(args.controller, track, tires, laps=args.laps, seed=args.seed, solver=args.solver,
-                           grip=grip, horizon=args.horizon, model=model, forgetting=args.forgetting)
+                           grip=grip, horizon=args.horizon, model=model, forgetting=args.forgetting,
+                           meshcat=meshcat)
     laps = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
     ms = result["solve_ms"] or {}
     print(f"{args.controller} on {track.name} ({track.length:.2f} m): "
@@ -282,6 +317,22 @@ def cmd_race(args):
         from .plotting import plot_grip_change, plot_race
         (plot_grip_change if grip is not None else plot_race)(track, run, result, args.plot)
         print(f"wrote {args.plot}")
+    if meshcat is not None:
+        _finish_meshcat(meshcat, args)
+
+
+def cmd_diagrams(args):
+    from . import diagram_pictures as pics
+    try:
+        paths = pics.write_svgs(args.out, max_depth=args.max_depth)
+    except pics.DotNotFound as e:
+        raise UserError(str(e)) from None
+    except OSError as e:
+        raise UserError(f"cannot write to {args.out}: {e.strerror or e}") from None
+    for path in paths:
+        print(f"wrote {path}")
+    _write_json(args.json, {"diagrams": [{"name": p.stem, "svg": str(p)} for p in paths],
+                            "max_depth": args.max_depth})
 
 
 def _methods_arg(text):
@@ -429,6 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", default="out/race.png", help="default out/race.png")
     p.add_argument("--forgetting", type=_forgetting_arg, default=1.0, metavar="LAMBDA",
                    help="forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1: none)")
+    p.add_argument("--meshcat", action="store_true", help="show the race live in Drake's Meshcat (prints its URL)")
+    p.add_argument("--meshcat-html", metavar="FILE",
+                   help="save a recorded Meshcat replay of the race as a self-contained HTML file")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
 
@@ -468,6 +522,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-meta-train", action="store_true", help="skip the meta-training timings")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("diagrams", help="render the Drake diagrams to SVG with Graphviz's dot "
+                                        "(docs/diagrams/*.svg)")
+    p.add_argument("--out", metavar="DIR", default="docs/diagrams", help="default docs/diagrams")
+    p.add_argument("--max-depth", type=_positive_int, default=1, metavar="D",
+                   help="depth of nested diagrams to expand (default 1)")
+    p.add_argument("--json", metavar="PATH", help="write the list of pictures as JSON here")
+    p.set_defaults(func=cmd_diagrams)
     return parser
 
 

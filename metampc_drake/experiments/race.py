@@ -69,10 +69,11 @@ def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt",
 def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: int = 0,
                   grip: GripSchedule | None = None, params=PAPER_PARAMS, noise: bool = True,
                   time_limit: float | None = None, chunk: float = 0.5, tire_model=None,
-                  forgetting: float = 1.0, grip_aware: bool = False) -> dict:
+                  forgetting: float = 1.0, grip_aware: bool = False, meshcat=None) -> dict:
     """Simulate the race diagram until ``laps`` laps are done (or the time limit); logged arrays."""
     bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
-                                tire_model=tire_model, forgetting=forgetting, grip_aware=grip_aware)
+                                tire_model=tire_model, forgetting=forgetting, grip_aware=grip_aware,
+                                meshcat=meshcat)
     simulator, context = make_simulator(bundle.diagram, seed)
     plant_context = bundle.plant.GetMyContextFromRoot(context)
     limit = time_limit if time_limit is not None else LAP_TIME_LIMIT_S * laps
@@ -242,14 +243,14 @@ def figures(run: dict, track, laps: int, margin: float) -> dict:
 
 def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 0, solver: str = "snopt",
          grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS,
-         model=None, forgetting: float = 1.0) -> tuple[dict, dict]:
+         model=None, forgetting: float = 1.0, meshcat=None) -> tuple[dict, dict]:
     """One ``metampc race``: returns (figures, logged run)."""
     mpcc, alpha = make_controller(controller, track, tires, solver=solver, horizon=horizon, params=params,
                                   model=model)
     learned = controller in LEARNED
     run = simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, grip=grip, params=params,
                         tire_model=model if learned else None, forgetting=forgetting,
-                        grip_aware=controller == "ground-truth")
+                        grip_aware=controller == "ground-truth", meshcat=meshcat)
     result = figures(run, track, laps, mpcc.margin)
     result["rmse_vs_ground_truth"] = result["rmse_vs_ground_truth_time"] = None
     if controller != "ground-truth":
