@@ -270,6 +270,21 @@ def cmd_race(args):
         print(f"wrote {args.plot}")
 
 
+def cmd_figures(args):
+    _single_thread()  # numpy/torch are not loaded yet at this point
+    from .figures import FigureConfig, FigureInputError, make_figures
+    overrides = {"seed": args.seed} if args.solver is None else {"seed": args.seed, "solver": args.solver}
+    config = FigureConfig.quick(**overrides) if args.quick else FigureConfig(**overrides)
+    try:
+        manifest = make_figures(args.out, quick=args.quick, evaluate_dir=args.evaluate_dir, config=config,
+                                only=None if args.only is None else [n.strip() for n in args.only.split(",")])
+    except FigureInputError as e:
+        raise UserError(str(e)) from None
+    print(f"{len(manifest['figures'])} figures in {args.out} ({manifest['seconds']:.0f} s)"
+          + "".join(f"; skipped {name}: {why}" for name, why in manifest["skipped"].items()))
+    _write_json(args.json, manifest)
+
+
 # ----------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
@@ -360,6 +375,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", default="out/race.png", help="default out/race.png")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
+
+    p = sub.add_parser("figures", help="regenerate the paper's figures (PNG) from this project's own runs")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the PNGs and figures.json")
+    p.add_argument("--quick", action="store_true",
+                   help="fewer points, the RTI solver and a 15-stage MPCC horizon: the whole set in about a minute")
+    p.add_argument("--evaluate-dir", metavar="DIR",
+                   help="output folder of `metampc evaluate` (its summary.json feeds the RMSE box plot; "
+                        "without it that figure is skipped)")
+    p.add_argument("--only", metavar="NAME[,NAME]",
+                   help="only these figures: mc_trajectories, mc_neg_elbo, mc_residuals, tire_fits, race_laps, "
+                        "rmse_boxplot, grip_change (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of the race runs")
+    p.add_argument("--solver", choices=("snopt", "ipopt", "rti"),
+                   help="MPCC solver of the race runs (default snopt, rti with --quick)")
+    p.add_argument("--json", metavar="PATH", help="also write the manifest (figures.json) here")
+    p.set_defaults(func=cmd_figures)
     return parser
 
 

@@ -67,3 +67,45 @@ def plot_race(track, run: dict, result: dict, path):
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
     _save(fig, path)
+
+
+# ----------------------------------------------------------------------------- shared helpers
+# (used by ``figures.py`` and the notebooks)
+
+def track_edges(track, s):
+    """Left and right track edges ``(len(s), 2)`` each at arc lengths ``s``: c(s) ± n(s)·w(s)."""
+    import numpy as np
+    s = np.asarray(s, dtype=float)
+    c, n = track.position(s), track.normal(s)
+    left, right = track.half_widths(s)
+    return c + n * np.asarray(left)[:, None], c - n * np.asarray(right)[:, None]
+
+
+def draw_track(ax, track, *, highlight=None, highlight_color="tab:orange", centre=True, lw=0.9,
+               points: int = 800):
+    """Track edges (black) on ``ax``, equal aspect; ``highlight=(start, end)`` lap fractions drawn
+    in ``highlight_color`` (the paper's reduced-grip half is ``(0.5, 1.0)``)."""
+    import numpy as np
+    s = np.linspace(0.0, track.length, points + 1)
+    left, right = track_edges(track, s)
+    frac = s / track.length
+    for edge in (left, right):
+        ax.plot(edge[:, 0], edge[:, 1], "k-", lw=lw)
+        if highlight is not None:
+            lo, hi = highlight
+            inside = (frac >= lo) & (frac <= hi)
+            ax.plot(np.where(inside, edge[:, 0], np.nan), np.where(inside, edge[:, 1], np.nan), "-",
+                    color=highlight_color, lw=2.2 * lw)
+    if centre:
+        c = track.position(s)
+        ax.plot(c[:, 0], c[:, 1], ":", color="0.6", lw=0.6)
+    ax.set_aspect("equal")
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("Y (m)")
+
+
+def first_lap(run: dict, length: float):
+    """Index one past the first-lap end of a race run (all samples if the lap is not complete)."""
+    import numpy as np
+    idx = np.flatnonzero(run["progress"][:, 1] >= length)
+    return int(idx[0]) + 1 if idx.size else len(run["progress"])
