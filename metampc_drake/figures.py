@@ -387,9 +387,9 @@ def fig_rmse_boxplot(summary: dict, paper: dict, path, source) -> dict:
                       "fliers": fliers, "label": f"{name}\n(n = {box['n']})"})
         positions.append(i)
         colors.append(METHOD_COLORS.get(name, "tab:blue"))
-        ticks.append(i)
-        labels.append(f"{name}\n(n = {box['n']})")
         ref = boxes.get(PAPER_BOX_NAMES.get(name, name))
+        ticks.append(i if ref is None else i + 0.175)
+        labels.append(f"{name}\n(n = {box['n']})" + ("" if ref is None else " | paper"))
         if ref is not None:
             stats.append({"med": ref["median"], "q1": ref["q1"], "q3": ref["q3"], "whislo": ref["whisker_low"],
                           "whishi": ref["whisker_high"], "fliers": [], "label": "paper"})
@@ -401,7 +401,8 @@ def fig_rmse_boxplot(summary: dict, paper: dict, path, source) -> dict:
         patch.set_alpha(0.6)
     ax.set_xticks(ticks, labels, fontsize=8)
     ax.set_ylabel("first-lap RMSE vs ground-truth MPCC (m)")
-    ax.set_yscale("log")
+    if min(st["whislo"] for st in stats) > 0:  # a log axis only for positive RMSEs
+        ax.set_yscale("log")
     ax.plot([], [], "s", color="0.75", label="paper (1000 realizations, digitized)")
     ax.legend(fontsize=8)
     ax.set_title(f"cumulative RMSE over noise realizations ({Path(source).name}/summary.json)", fontsize=9)
