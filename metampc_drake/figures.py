@@ -462,6 +462,8 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
     cfg = config or (FigureConfig.quick() if quick else FigureConfig())
     summary = None if evaluate_dir is None else load_evaluation_summary(evaluate_dir)  # fail before the runs
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FigureInputError(f"--out {out_dir}: exists and is not a directory")
     out_dir.mkdir(parents=True, exist_ok=True)
     paper = paper_reference()
     manifest = {"config": {**asdict(cfg), "quick": bool(quick)}, "figures": {}, "skipped": {}, "numbers": {}}

@@ -67,9 +67,9 @@ def test_quick_figures_all_pngs(tmp_path, capsys):
     assert all(steps is not None for steps in numbers["mc_trajectories"]["test_steps"].values())
     for theta1, r in numbers["mc_residuals"].items():
         assert 0 < r["residual_rmse"] < 0.005, (theta1, r)
-    # the learned rear tires match the true curves over each task's slip range to ~3 % of the peak force
+    # the learned rear tires match the true curves over each task's slip range to 0.01 N (peaks 0.21-0.35 N)
     for row in numbers["tire_fits"]["tasks"]:
-        assert row["fit_rmse_on_data_range"] < 0.01 * 1.0, row
+        assert row["fit_rmse_on_data_range"] < 0.01, row
     assert numbers["tire_fits"]["max_gap_to_paper_curves_N"] < 1e-3
     laps = numbers["race_laps"]
     assert set(laps) == {"ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca"}
@@ -132,6 +132,14 @@ def test_bad_evaluate_dir_exits_1(tmp_path, setup, needle):
     assert not out.exists()  # refused before anything was simulated or written
     with pytest.raises(FigureInputError, match="summary.json|directory|JSON|method"):
         load_evaluation_summary(ev)
+
+
+def test_out_is_a_file_exits_1(tmp_path):
+    target = tmp_path / "figs"
+    target.write_text("not a folder")
+    r = run_cli("figures", "--out", target, "--only", "tire_fits")
+    assert r.returncode == 1 and "exists and is not a directory" in r.stderr and "Traceback" not in r.stderr
+    assert target.read_text() == "not a folder"
 
 
 def test_unknown_figure_name_exits_1(tmp_path):
