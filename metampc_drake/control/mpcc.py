@@ -111,7 +111,13 @@ stage, updated in place) is a convex QP, solved by Clarabel (default) or OSQP
 median ≈ 4–5 ms at N = 30 on 2 cores, see ``metampc bench``; with more, the track and the
 dynamics are re-linearized about each QP solution), with step bounds on the inputs and the
 velocities (``rti_step_u``, ``rti_step_x``) moved with the iterate, because the linearized tire
-force has no saturation and the unbounded QP step would exploit it.
+force has no saturation and the unbounded QP step would exploit it.  The step bounds are soft
+(slack at the track slack's exact-penalty weights): as hard bounds they made the QP infeasible
+whenever the measured state left the plan by more than a step (20 failures in a 2-lap race on
+an unseen tire).  A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
+re-linearized and solved again, up to ``rti_extra_iterations`` more QPs (off by default: on the
+learned tire the extra iterates that passed the residual test were worse plans, and the car
+spun in one of the races tried).
 
 Why RTI: SNOPT and IPOPT only get first derivatives from Drake and build their Hessian by
 quasi-Newton updates from scratch at every solve; with the stiff lag term and the input→position
@@ -332,7 +338,9 @@ class Mpcc:
     * ``accept_feasible_iterate``, ``feasibility_tol``: see "Failures" in the module docstring.
     * RTI: ``rti_iterations`` QPs per step, ``rti_cold_iterations`` on a cold start,
       ``rti_step_tol`` (early stop), ``rti_max_residual`` (failure), ``rti_step_u`` = (|ΔT|,
-      |Δδ|) and ``rti_step_x`` = (|Δv_x|, |Δv_y|, |Δω|) step bounds per QP.
+      |Δδ|) and ``rti_step_x`` = (|Δv_x|, |Δv_y|, |Δω|) step bounds per QP (soft, at the track
+      slack's penalty weights); ``rti_extra_iterations``: QPs added (re-linearizing about the
+      last plan) while the plan's nonlinear dynamics residual exceeds ``rti_max_residual``.
     """
 
     nx = 6
@@ -349,7 +357,7 @@ class Mpcc:
                  accept_feasible_iterate: bool = True, feasibility_tol: float = 1e-5,
                  qp_solver: str = "clarabel", rti_iterations: int = 1,
                  rti_cold_iterations: int = 30, rti_step_tol: float = 1e-4,
-                 rti_max_residual: float = 0.5, rti_step_u=(0.3, 0.05),
+                 rti_max_residual: float = 0.5, rti_extra_iterations: int = 0, rti_step_u=(0.3, 0.05),
                  rti_step_x=(0.3, 0.1, 1.0)):
         if horizon < 2:
             raise ValueError(f"horizon must be ≥ 2, got {horizon}")
@@ -396,6 +404,7 @@ class Mpcc:
         self.rti_cold_iterations = int(rti_cold_iterations)
         self.rti_step_tol = float(rti_step_tol)
         self.rti_max_residual = float(rti_max_residual)
+        self.rti_extra_iterations = int(rti_extra_iterations)  #: SQP iterations added while the residual is too large
         self.rti_step_u = np.asarray(rti_step_u, dtype=float)  #: |ΔT|, |Δδ| per RTI step
         self.rti_step_x = np.asarray(rti_step_x, dtype=float)  #: |Δv_x|, |Δv_y|, |Δω|
         if self.rti:
@@ -435,12 +444,15 @@ class Mpcc:
         self._build_dynamics_pattern()
         self._dyn_binding = None
         self._dyn_lin = []
+        #: variables shared by the NLP and RTI programs (RTI adds its step slacks after them):
+        #: a plan of either mode is a warm start of the other
+        self.num_core_vars = prog.num_vars()
         if self.rti:
-            # step bounds (trust region) of the RTI iterations, moved with the iterate
-            self._rti_u_box = prog.AddBoundingBoxConstraint(
-                -np.inf * np.ones(2 * N), np.inf * np.ones(2 * N), self.u.ravel()).evaluator()
-            self._rti_x_box = prog.AddBoundingBoxConstraint(
-                -np.inf * np.ones(3 * N), np.inf * np.ones(3 * N), self.x[1:, 3:].ravel()).evaluator()
+            # step bounds (trust region) of the RTI iterations, moved with the iterate, SOFT:
+            # |v − v̄| ≤ Δ + ε, ε ≥ 0 at the track slack's exact-penalty weights, so that a
+            # measured state off the plan (noise, a changed tire) never makes the QP infeasible
+            self._rti_u_box = self._add_soft_box(prog, self.u.ravel(), "u_step_slack")
+            self._rti_x_box = self._add_soft_box(prog, self.x[1:, 3:].ravel(), "x_step_slack")
             # rows over [x_k, u_k, x_{k+1}] only: α is pinned, so its column S_α(α − ᾱ) is 0
             # (the learned model's E = 28 dense α columns would otherwise enter every KKT row)
             A0 = np.zeros((6, 14))
@@ -509,6 +521,25 @@ class Mpcc:
         self._ix, self._ith, self._iu = idx(self.x), idx(self.th), idx(self.u)
         self._ivs, self._isl, self._iup, self._ia = idx(self.vs), idx(self.sl), idx(self.u_prev), idx(self.alpha)
         self.theta_bar = np.zeros(N + 1)  #: linearization points of the last solve
+
+    def _add_soft_box(self, prog, v, name):
+        """Rows ``[v − ε ≤ ub; v + ε ≥ lb]`` with slack ``ε ≥ 0`` costing ρ_1 ε + ρ_2 ε²;
+        bounds set by :meth:`_set_soft_box`."""
+        n = len(v)
+        eps = prog.NewContinuousVariables(n, name)
+        eye = np.eye(n)
+        rows = prog.AddLinearConstraint(np.block([[eye, -eye], [eye, eye]]), -np.inf * np.ones(2 * n),
+                                        np.inf * np.ones(2 * n), np.concatenate([v, eps])).evaluator()
+        prog.AddBoundingBoxConstraint(0.0, np.inf, eps)
+        w = self.weights
+        prog.AddQuadraticCost(2.0 * w.slack_l2 * eye, w.slack_l1 * np.ones(n), eps, is_convex=True)
+        return rows
+
+    @staticmethod
+    def _set_soft_box(rows, centre, half_width):
+        inf = np.full(len(centre), np.inf)
+        rows.UpdateLowerBound(np.concatenate([-inf, centre - half_width]))
+        rows.UpdateUpperBound(np.concatenate([centre + half_width, inf]))
 
     # ------------------------------------------------------------------ options
     @property
@@ -842,7 +873,10 @@ class Mpcc:
             return self._failure(x0, t_start, "non-finite input"), z
         sol = z = None
         if guess is not None:
-            guess = np.asarray(guess, dtype=float)
+            guess = np.asarray(guess, dtype=float).ravel()
+            if guess.size in (self.num_core_vars, self.num_vars):  # an NLP plan in RTI, or back
+                guess = np.concatenate([guess[:self.num_core_vars],
+                                        np.zeros(self.num_vars - self.num_core_vars)])
             if guess.shape == (self.num_vars,) and np.all(np.isfinite(guess)):
                 sol, z = self._warm_solve(x0, alpha, guess)
                 restart = (self.cold_restart_after > 0
@@ -938,7 +972,10 @@ class Mpcc:
         X = z[self._ix].reshape(N + 1, 6)
         U = z[self._iu].reshape(N, 2)
         a = z[self._ia]
-        F, S = self.discrete(X[:-1].T, U.T, a, jacobian=True)
+        with np.errstate(all="ignore"):
+            F, S = self.discrete(X[:-1].T, U.T, a, jacobian=True)
+        if not (np.all(np.isfinite(F)) and np.all(np.isfinite(S))):
+            return False
         S = S[:, :, :8]  # α is pinned at ᾱ: its term vanishes
         zbar = np.concatenate([X[:-1], U], axis=1)  # (N, 8)
         b = F.T - np.einsum("kij,kj->ki", S, zbar)
@@ -947,13 +984,9 @@ class Mpcc:
         A[:, :, 8:14] = np.eye(6)
         for k in range(N):
             self._dyn_lin[k].UpdateCoefficients(A[k], b[k])
-        du = np.tile(self.rti_step_u, N)
-        self._rti_u_box.UpdateLowerBound(U.ravel() - du)
-        self._rti_u_box.UpdateUpperBound(U.ravel() + du)
-        dx = np.tile(self.rti_step_x, N)
-        xv = X[1:, 3:].ravel()
-        self._rti_x_box.UpdateLowerBound(xv - dx)
-        self._rti_x_box.UpdateUpperBound(xv + dx)
+        self._set_soft_box(self._rti_u_box, U.ravel(), np.tile(self.rti_step_u, N))
+        self._set_soft_box(self._rti_x_box, X[1:, 3:].ravel(), np.tile(self.rti_step_x, N))
+        return True
 
     def _run(self, guess, cold):
         if self.rti:
@@ -972,18 +1005,32 @@ class Mpcc:
         ``rti_step_tol``.  The track is re-linearized about each new iterate."""
         n_iter = max(1, self.rti_cold_iterations if cold else self.rti_iterations)
         result = None
-        for it in range(n_iter):
+        idx = np.concatenate([self._ix, self._iu])
+        residual, best = np.inf, None
+        for it in range(n_iter + self.rti_extra_iterations):
             if it > 0:
                 self._linearize(z[self._ith])
-            self._linearize_dynamics(z)
+            if not self._linearize_dynamics(z):
+                if result is None:
+                    return self._failure(z[self._ix[:6]], time.perf_counter(), "non-finite linearization"), z
+                break  # keep the last QP's plan (judged by _pack)
             result = self._solver.Solve(self.prog, z, self._options)
             z_new = result.GetSolution()
             if not (result.is_success() and np.all(np.isfinite(z_new))):
                 return self._pack(result, z_new, cold, it + 1)
-            idx = np.concatenate([self._ix, self._iu])
             step = float(np.max(np.abs(z_new[idx] - z[idx])))
             z = z_new
-            if step < self.rti_step_tol:
+            if it + 1 >= n_iter:
+                # done unless the plan breaks the nonlinear dynamics: then re-linearize about
+                # it (an extra SQP iteration), at most rti_extra_iterations times
+                previous, residual = residual, float(np.max(np.abs(self.dynamics_residual(z))))
+                if residual >= previous:  # the extra iteration did not help: keep the better plan
+                    result, z = best
+                    break
+                best = (result, z)
+                if residual <= self.rti_max_residual:
+                    break
+            elif step < self.rti_step_tol:
                 break
         return self._pack(result, z, cold, it + 1)
 

@@ -138,7 +138,7 @@ class CasadiMpcc(Mpcc):
             k3 = self._casadi_continuous(ca, xn + 0.5 * h * k2, us, a)
             k4 = self._casadi_continuous(ca, xn + h * k3, us, a)
             xn = xn + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        g, lbg, ubg = [], [], []
+        g = []
         for k in range(N):
             ix0 = self._ix[6 * k:6 * k + 6].tolist()
             ix1 = self._ix[6 * k + 6:6 * k + 12].tolist()
