@@ -19,6 +19,9 @@ METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
            "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
 SHIPPED_DATASET = "mountain_car_tasks.npz"
+#: default forgetting factor of the tire BLR under a grip change (per 120 Hz update; measured:
+#: 0.9 recovers in 0.3-0.6 s and keeps the car on the track, 0.95-1 do not, see the README)
+GRIP_FORGETTING = 0.9
 #: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
 UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
 
@@ -283,6 +286,8 @@ def cmd_race(args):
     rear = PacejkaTire(*args.tire)
     tires = TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
     grip = None if args.grip_change is None else GripSchedule(args.grip_change, 0.5, 1.0)
+    if args.forgetting is None:
+        args.forgetting = 1.0 if grip is None else GRIP_FORGETTING
     model = None
     if args.controller in exp.LEARNED:
         ckpt = args.checkpoint or data_path(SHIPPED["race-car"][args.controller])
@@ -355,6 +360,8 @@ def cmd_evaluate(args):
             raise UserError(f"--checkpoint takes METHOD=PATH, got {item!r}")
         _load_model(path)
         ckpts[name] = path
+    if args.forgetting is None:
+        args.forgetting = 1.0 if args.grip_change is None else GRIP_FORGETTING
     try:
         config = ev.make_config(args.methods, tire=args.tire, grip_change=args.grip_change, solver=args.solver,
                                 horizon=args.horizon, track=args.track, checkpoints=ckpts,
@@ -492,8 +499,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--horizon", type=_positive_int, metavar="N", help="MPCC horizon (default: the MPCC's)")
     p.add_argument("--plot", metavar="PNG", default="out/race.png", help="default out/race.png")
-    p.add_argument("--forgetting", type=_forgetting_arg, default=1.0, metavar="LAMBDA",
-                   help="forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1: none)")
+    p.add_argument("--forgetting", type=_forgetting_arg, metavar="LAMBDA",
+                   help=f"forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1, no "
+                        f"forgetting; with --grip-change {GRIP_FORGETTING}: a memory of about 10 samples)")
     p.add_argument("--meshcat", action="store_true", help="show the race live in Drake's Meshcat (prints its URL)")
     p.add_argument("--meshcat-html", metavar="FILE",
                    help="save a recorded Meshcat replay of the race as a self-contained HTML file")
@@ -513,7 +521,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grip-change", type=_positive_float, metavar="F")
     p.add_argument("--track", metavar="JSON")
     p.add_argument("--checkpoint", action="append", metavar="METHOD=CKPT", help="override a shipped checkpoint")
-    p.add_argument("--forgetting", type=_forgetting_arg, default=1.0, metavar="LAMBDA")
+    p.add_argument("--forgetting", type=_forgetting_arg, metavar="LAMBDA",
+                   help=f"tire BLR forgetting factor (default 1; with --grip-change {GRIP_FORGETTING})")
     p.add_argument("--seed", type=int, default=0, help="first noise seed (default 0)")
     p.add_argument("--horizon", type=_positive_int, metavar="N")
     p.add_argument("--time-limit", type=_positive_float, metavar="S",
