@@ -74,7 +74,8 @@ def test_casadi_mpcc_has_the_drake_nlp_optimum(track):
     pytest.importorskip("casadi")
     from metampc_drake.control.mpcc_casadi import CasadiMpcc
     snopt, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt",
-                                     solver_options={"Major optimality tolerance": 1e-7})
+                                     solver_options={"Major optimality tolerance": 1e-7},
+                                     warm_major_iterations=())  # converge: no capped passes
     cas = CasadiMpcc(track, PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear), horizon=8)
     x0 = _moving_state(track)
     guess = snopt.cold_start(x0, alpha)

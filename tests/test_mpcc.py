@@ -270,3 +270,66 @@ def test_mpcc_controller_periodic_update_equals_direct_solve(track):
     context.SetDiscreteState(controller.EvalUniquePeriodicDiscreteUpdate(context))
     np.testing.assert_allclose(controller.GetOutputPort("control").Eval(context), direct.u, atol=1e-9)
     assert direct.success and direct.u[0] > 0  # accelerating along the straight
+
+
+# ------------------------------------------------------------------ lean NLP path (issue 6)
+def _warm_problem(track, mpcc, alpha):
+    """A warm step: the measured state one period after a cold solve, the shifted plan."""
+    x0 = straight_state(track, vx=2.0)
+    sol, z = mpcc.solve(x0, alpha)
+    assert sol.success
+    return rc.rk4_step(x0, sol.u, mpcc.Ts, TIRES, n_substeps=4), mpcc.shift(z)
+
+
+def test_sqp_warm_start_reaches_the_old_paths_optimum(track):
+    """SNOPT from the SQP warm start (uncapped, tight tolerance) converges to the optimum that
+    SNOPT from the shifted plan finds: the warm start changes the start point, not the problem."""
+    opts = {"Major optimality tolerance": 1e-7}
+    old, alpha = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=0, solver_options=opts)
+    new, _ = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=2,
+                               warm_major_iterations=(), solver_options=opts)
+    assert old._qp is None and new._qp is not None and not new._qp.rti_relinearize_track
+    x1, guess = _warm_problem(track, old, alpha)
+    a, za = old.solve(x1, alpha, guess)
+    b, zb = new.solve(x1, alpha, guess)
+    assert a.success and b.success, (a.status, b.status)
+    np.testing.assert_allclose(new.theta_bar, old.theta_bar)  # same track linearization
+    np.testing.assert_allclose(b.U, a.U, atol=1e-3)
+    np.testing.assert_allclose(b.X, a.X, atol=1e-3)
+    assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(a.cost))
+    assert b.iterations < a.iterations  # the QP plan is the better start
+
+
+def test_lean_snopt_is_feasible_near_optimal_and_deterministic(track):
+    """Default path (2 QPs, then SNOPT passes capped at 3 major iterations): a feasible plan
+    whose cost is within 1 % of the converged optimum, identical run to run."""
+    conv, alpha = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=0,
+                                    solver_options={"Major optimality tolerance": 1e-7})
+    lean, _ = ground_truth_mpcc(track, TIRES, horizon=12)
+    assert lean.qp_warm_start == 2 and lean.warm_major_iterations == (3, 3, 3, 3)
+    x1, guess = _warm_problem(track, conv, alpha)
+    a, _ = conv.solve(x1, alpha, guess)
+    b, zb = lean.solve(x1, alpha, guess)
+    c, zc = lean.solve(x1, alpha, guess)
+    assert a.success and b.success, (a.status, b.status)
+    assert lean.is_feasible(zb)
+    assert b.cost >= a.cost - 1e-6  # no better than the optimum ...
+    assert b.cost - a.cost < 0.01 * abs(a.cost)  # ... and close to it
+    np.testing.assert_array_equal(zb, zc)
+    assert b.status == c.status and b.iterations == c.iterations
+
+
+def test_lean_snopt_with_learned_features(track):
+    """The warm start's QP program takes the same feature maps (numpy, batch_derivative)."""
+    feats = SoRFeatures(np.linspace(-0.6, 0.6, 9)[:, None], lengthscale=0.15, outputscale=1.0)
+    rng = np.random.default_rng(0)
+    mpcc = Mpcc(track, feats, feats, horizon=10)
+    # α: the least-squares fit of the true tires on the features
+    s = np.linspace(-0.5, 0.5, 101)
+    Phi = feats.batch(s[:, None])
+    alpha = np.concatenate([np.linalg.lstsq(Phi, TIRES.front(s), rcond=None)[0],
+                            np.linalg.lstsq(Phi, TIRES.rear(s), rcond=None)[0]])
+    x1, guess = _warm_problem(track, mpcc, alpha)
+    sol, z = mpcc.solve(x1 + 1e-4 * rng.standard_normal(6) * [1, 1, 0, 0, 0, 0], alpha, guess)
+    assert sol.success, sol.status
+    assert mpcc.is_feasible(z) and sol.dynamics_residual < 1e-5

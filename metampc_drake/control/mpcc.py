@@ -358,7 +358,8 @@ class Mpcc:
                  qp_solver: str = "clarabel", rti_iterations: int = 1,
                  rti_cold_iterations: int = 30, rti_step_tol: float = 1e-4,
                  rti_max_residual: float = 0.5, rti_extra_iterations: int = 0, rti_step_u=(0.3, 0.05),
-                 rti_step_x=(0.3, 0.1, 1.0)):
+                 rti_step_x=(0.3, 0.1, 1.0), rti_relinearize_track: bool = True,
+                 qp_warm_start: Optional[int] = None, warm_major_iterations=(3, 3, 3, 3)):
         if horizon < 2:
             raise ValueError(f"horizon must be ≥ 2, got {horizon}")
         if substeps < 1:
@@ -407,6 +408,16 @@ class Mpcc:
         self.rti_extra_iterations = int(rti_extra_iterations)  #: SQP iterations added while the residual is too large
         self.rti_step_u = np.asarray(rti_step_u, dtype=float)  #: |ΔT|, |Δδ| per RTI step
         self.rti_step_x = np.asarray(rti_step_x, dtype=float)  #: |Δv_x|, |Δv_y|, |Δω|
+        #: re-linearize the track about each RTI iterate (False: keep θ̄ of the guess, so the
+        #: QPs are the local models of the NLP's own problem, as in the SQP warm start)
+        self.rti_relinearize_track = bool(rti_relinearize_track)
+        #: QPs of the SQP warm start of a warm SNOPT solve (0: SNOPT from the shifted plan)
+        self.qp_warm_start = int((2 if solver == "snopt" else 0) if qp_warm_start is None
+                                 else qp_warm_start)
+        #: major-iteration caps of the SNOPT passes after the SQP warm start (each continues
+        #: from the previous pass's iterate; then one uncapped pass); () : no cap
+        caps = np.atleast_1d(warm_major_iterations if warm_major_iterations is not None else [])
+        self.warm_major_iterations = tuple(int(c) for c in caps if int(c) > 0)
         if self.rti:
             self._solver = ClarabelSolver() if qp_solver == "clarabel" else OsqpSolver()
             if not self._solver.available() or not self._solver.enabled():
@@ -421,6 +432,23 @@ class Mpcc:
         self._options = SolverOptions()
         for k, v in self._options_dict.items():
             self._options.SetOption(self._solver_id, k, v)
+        self._qp = None  #: the SQP warm start's RTI program (same problem, linearized dynamics)
+        if not self.rti and self.qp_warm_start > 0:
+            self._qp = Mpcc(track, front_features, rear_features, params=params, horizon=N,
+                            Ts=Ts, solver="rti", weights=weights, bounds=bounds, margin=margin,
+                            substeps=substeps, vx_min=vx_min, max_substeps=max_substeps,
+                            trust_region=trust_region, qp_solver=qp_solver,
+                            rti_iterations=self.qp_warm_start, rti_step_tol=rti_step_tol,
+                            rti_max_residual=rti_max_residual, rti_step_u=rti_step_u,
+                            rti_step_x=rti_step_x, rti_relinearize_track=False)
+        self._capped_options = []  #: SNOPT options of the capped passes
+        if self._qp is not None and solver == "snopt":
+            for cap in self.warm_major_iterations:
+                o = SolverOptions()
+                for k, v in self._options_dict.items():
+                    o.SetOption(self._solver_id, k, v)
+                o.SetOption(self._solver_id, "Major iterations limit", cap)
+                self._capped_options.append(o)
 
         w, b = self.weights, self.bounds
         prog = MathematicalProgram()
@@ -549,6 +577,9 @@ class Mpcc:
     def set_solver_option(self, name: str, value) -> None:
         self._options_dict[name] = value
         self._options.SetOption(self._solver_id, name, value)
+        if name != "Major iterations limit":
+            for o in self._capped_options:
+                o.SetOption(self._solver_id, name, value)
 
     # ------------------------------------------------------------------ model
     def _split_alpha(self, alpha):
@@ -945,7 +976,15 @@ class Mpcc:
             theta0 += shift
         z[self._ith[0]] = theta0
         self._prepare(z, x0, theta0, guess[self._iup], alpha)
-        return self._run(z, cold=False)
+        start = None
+        if self._qp is not None:  # SQP warm start: QPs of the same problem (same θ̄, bounds)
+            zq = np.zeros(self._qp.num_vars)
+            zq[:self.num_core_vars] = z[:self.num_core_vars]
+            self._qp._prepare(zq, x0, theta0, guess[self._iup], alpha)
+            qsol, zq = self._qp._run_rti(zq, cold=False)
+            if qsol.success and np.all(np.isfinite(zq)):
+                start = zq[:self.num_core_vars].copy()
+        return self._run(z, cold=False) if start is None else self._run(z, cold=False, start=start)
 
     def _cold_solve(self, x0, alpha):
         theta0 = float(self.track.project(x0[0], x0[1])[0])
@@ -988,13 +1027,23 @@ class Mpcc:
         self._set_soft_box(self._rti_x_box, X[1:, 3:].ravel(), np.tile(self.rti_step_x, N))
         return True
 
-    def _run(self, guess, cold):
+    def _run(self, guess, cold, start=None):
+        """The NLP from ``guess`` (prepared), or from ``start`` (the SQP warm start's plan):
+        then first a pass capped at ``warm_major_iterations`` major iterations, accepted if
+        converged or feasible, else continued from its iterate with the full options."""
         if self.rti:
             return self._run_rti(guess, cold)
         self._gradient_evaluations = 0
-        result = self._solver.Solve(self.prog, guess, self._options)
-        z = result.GetSolution()
-        sol, z = self._pack(result, z, cold, 1)
+        if start is not None and self._capped_options:
+            z = start
+            for i, options in enumerate(self._capped_options + [self._options]):
+                result = self._solver.Solve(self.prog, z, options)
+                sol, z = self._pack(result, result.GetSolution(), cold, i + 1)
+                if sol.success or not np.all(np.isfinite(z)):
+                    break
+        else:
+            result = self._solver.Solve(self.prog, guess if start is None else start, self._options)
+            sol, z = self._pack(result, result.GetSolution(), cold, 1)
         sol.iterations = self._gradient_evaluations
         return sol, z
 
@@ -1008,7 +1057,7 @@ class Mpcc:
         idx = np.concatenate([self._ix, self._iu])
         residual, best = np.inf, None
         for it in range(n_iter + self.rti_extra_iterations):
-            if it > 0:
+            if it > 0 and self.rti_relinearize_track:
                 self._linearize(z[self._ith])
             if not self._linearize_dynamics(z):
                 if result is None:

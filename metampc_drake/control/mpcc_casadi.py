@@ -67,6 +67,7 @@ class CasadiMpcc(Mpcc):
         for fm in (front_features, rear_features):
             if not isinstance(fm, PacejkaFeatures):
                 raise ValueError("CasadiMpcc supports Pacejka tire features only")
+        kwargs.setdefault("qp_warm_start", 0)  # no SQP warm start (CasADi solves the NLP itself)
         kwargs["solver"] = "snopt"  # the Drake NLP layout (no RTI rows); SNOPT itself is never called
         super().__init__(track, front_features, rear_features, **kwargs)
         self.solver_name = "casadi_ipopt"
