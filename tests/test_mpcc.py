@@ -301,12 +301,13 @@ def test_sqp_warm_start_reaches_the_old_paths_optimum(track):
 
 
 def test_lean_snopt_is_feasible_near_optimal_and_deterministic(track):
-    """Default path (2 QPs, then SNOPT passes capped at 3 major iterations): a feasible plan
+    """Lean path (2 QPs, then SNOPT passes capped at 3 major iterations): a feasible plan
     whose cost is within 1 % of the converged optimum, identical run to run."""
     conv, alpha = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=0,
                                     solver_options={"Major optimality tolerance": 1e-7})
-    lean, _ = ground_truth_mpcc(track, TIRES, horizon=12)
-    assert lean.qp_warm_start == 2 and lean.warm_major_iterations == (3, 3, 3, 3)
+    lean, _ = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=2)
+    assert lean.warm_major_iterations == (3, 3, 3, 3)
+    assert ground_truth_mpcc(track, TIRES, horizon=4)[0]._qp is None  # off by default
     x1, guess = _warm_problem(track, conv, alpha)
     a, _ = conv.solve(x1, alpha, guess)
     b, zb = lean.solve(x1, alpha, guess)
@@ -323,7 +324,7 @@ def test_lean_snopt_with_learned_features(track):
     """The warm start's QP program takes the same feature maps (numpy, batch_derivative)."""
     feats = SoRFeatures(np.linspace(-0.6, 0.6, 9)[:, None], lengthscale=0.15, outputscale=1.0)
     rng = np.random.default_rng(0)
-    mpcc = Mpcc(track, feats, feats, horizon=10)
+    mpcc = Mpcc(track, feats, feats, horizon=10, qp_warm_start=2)
     # α: the least-squares fit of the true tires on the features
     s = np.linspace(-0.5, 0.5, 101)
     Phi = feats.batch(s[:, None])

@@ -127,6 +127,27 @@ SNOPT needs 45 even on the linearized QP.  At ~2.5 ms per major iteration (1.1 m
 1.4 ms SNOPT) that is ~100–250 ms per solve, against ~10 ms for RTI with the exact (constant)
 cost Hessian.  See the report of ``benchmarks/mpcc_lap.py`` for closed-loop numbers.
 
+Lean NLP path (issue 6, opt-in, ``qp_warm_start`` > 0; off by default): a warm SNOPT solve
+first runs ``qp_warm_start`` RTI QPs (Clarabel) of the *same* problem (the track stays
+linearized about the guess's θ̄, ``rti_relinearize_track=False``; same bounds and trust region)
+and starts SNOPT from the last QP plan; with ``warm_major_iterations`` (default (3, 3, 3, 3))
+SNOPT runs passes capped at that many major iterations, each continued from the previous
+iterate, stopping at the first converged or feasible (``feasibility_tol``) iterate, then one
+uncapped pass.  No time limits: deterministic.  SNOPT options are unchanged (optimality 1e-2).
+Measured (``metampc bench``, N = 30, ground truth, one lap, loaded 2-core machine, side by
+side on this code): the default path 240 / 910 ms median / p95, lap 3.895 s (+0.2 % vs
+CasADi+IPOPT 3.887 s); 2 QPs + caps (3,3,3,3): 35 / 78 ms but lap 4.059 s (+4.4 %); caps
+(10, 5, 5): 59 / 115 ms, lap 3.959 s (+1.8 %); 2 QPs + uncapped SNOPT: 64 / 275 ms, lap
+3.936 s (+1.3 %).  On the learned-tire race (N = 25, 2 laps) the caps (3,3,3,3) gave laps
+3.81 / 3.69 s and 4 mm violation (default path: 3.65 / 3.22 s, 0.2 mm).  Why: from the shifted
+plan SNOPT needs ~40 major iterations, from the converged plan 3, but the QP plan is not that
+point (the full-step SQP with the cost Hessian only, no constraint curvature, does not
+converge in 20 QPs), and SNOPT's loose 1e-2 optimality test accepts less optimal plans from
+that start; with 1e-7 both starts reach the same optimum (tested).  So it is faster but misses
+the 1 % lap target, hence opt-in.  Profiling (cProfile, 22 warm solves): of ~4 ms per major
+iteration under load, the Python callback is ~1.5 ms and SNOPT + pydrake's AutoDiff
+conversion ~2.1 ms; the iteration count, not the per-iteration cost, dominates.
+
 Failures: a solve that the solver does not report as successful (or with non-finite values)
 returns ``success=False``; it never raises.  ``accept_feasible_iterate`` (default on): an NLP
 stopped by its iteration limit at a point that satisfies every constraint to
@@ -340,7 +361,10 @@ class Mpcc:
       ``rti_step_tol`` (early stop), ``rti_max_residual`` (failure), ``rti_step_u`` = (|ΔT|,
       |Δδ|) and ``rti_step_x`` = (|Δv_x|, |Δv_y|, |Δω|) step bounds per QP (soft, at the track
       slack's penalty weights); ``rti_extra_iterations``: QPs added (re-linearizing about the
-      last plan) while the plan's nonlinear dynamics residual exceeds ``rti_max_residual``.
+      last plan) while the plan's nonlinear dynamics residual exceeds ``rti_max_residual``;
+      ``rti_relinearize_track``: re-linearize the track about each RTI iterate.
+    * lean NLP path (opt-in): ``qp_warm_start`` QPs before a warm SNOPT solve,
+      ``warm_major_iterations`` caps of its first passes (module docstring).
     """
 
     nx = 6
@@ -412,8 +436,7 @@ class Mpcc:
         #: QPs are the local models of the NLP's own problem, as in the SQP warm start)
         self.rti_relinearize_track = bool(rti_relinearize_track)
         #: QPs of the SQP warm start of a warm SNOPT solve (0: SNOPT from the shifted plan)
-        self.qp_warm_start = int((2 if solver == "snopt" else 0) if qp_warm_start is None
-                                 else qp_warm_start)
+        self.qp_warm_start = int(qp_warm_start or 0)  # off by default: see "Lean NLP path"
         #: major-iteration caps of the SNOPT passes after the SQP warm start (each continues
         #: from the previous pass's iterate; then one uncapped pass); () : no cap
         caps = np.atleast_1d(warm_major_iterations if warm_major_iterations is not None else [])
