@@ -313,7 +313,8 @@ def cmd_race(args):
         print(f"first-lap RMSE vs ground truth: {result['rmse_vs_ground_truth']:.4f} m at equal progress, "
               f"{result['rmse_vs_ground_truth_time']:.4f} m at equal time")
     for ev in (result.get("grip") or {}).get("changes", []):
-        rec = "never" if ev["recovery_s"] is None else f"{ev['recovery_s']:.2f} s"
+        rec = (f"not within the {ev['observed_s']:.2f} s observed" if ev["recovery_s"] is None
+               else f"{ev['recovery_s']:.2f} s")
         pre = "n/a" if ev["pre_error_N"] is None else f"{ev['pre_error_N']:.4f} N"
         print(f"grip -> {ev['grip_to']:g} at t = {ev['t_s']:.2f} s: tire error before {pre}, back within 2x after {rec}")
     _write_json(args.json, result)

@@ -311,7 +311,7 @@ def unseen_tires():
 
 def race_run(method: str, track, tires, cfg: FigureConfig, *, grip=None) -> tuple[dict, dict]:
     """One race of ``method`` (the shipped checkpoint for a learning one); (logged run, figures)."""
-    from .cli import SHIPPED, data_path
+    from .cli import GRIP_FORGETTING, SHIPPED, data_path
     from .experiments import race as exp
     from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     model = None
@@ -319,7 +319,8 @@ def race_run(method: str, track, tires, cfg: FigureConfig, *, grip=None) -> tupl
         model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["race-car"][method])))
     mpcc, alpha = exp.make_controller(method, track, tires, solver=cfg.solver, horizon=cfg.horizon, model=model)
     run = exp.simulate_race(track, tires, mpcc, alpha, laps=cfg.laps, seed=cfg.seed, grip=grip,
-                            tire_model=model, grip_aware=method == "ground-truth")
+                            tire_model=model, grip_aware=method == "ground-truth",
+                            forgetting=1.0 if grip is None else GRIP_FORGETTING)
     result = exp.figures(run, track, cfg.laps, mpcc.margin)
     return run, result
 

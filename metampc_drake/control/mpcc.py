@@ -111,10 +111,11 @@ stage, updated in place) is a convex QP, solved by Clarabel (default) or OSQP
 median ≈ 4–5 ms at N = 30 on 2 cores, see ``metampc bench``; with more, the track and the
 dynamics are re-linearized about each QP solution), with step bounds on the inputs and the
 velocities (``rti_step_u``, ``rti_step_x``) moved with the iterate, because the linearized tire
-force has no saturation and the unbounded QP step would exploit it.  The step bounds are soft
-(slack at the track slack's exact-penalty weights): as hard bounds they made the QP infeasible
-whenever the measured state left the plan by more than a step (20 failures in a 2-lap race on
-an unseen tire).  A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
+force has no saturation and the unbounded QP step would exploit it.  The step bounds are hard,
+but a QP that comes back infeasible is solved once more with them soft (slack at the track
+slack's exact-penalty weights): hard bounds alone made the QP infeasible whenever the measured
+state left the plan by more than a step (20 failures in a 2-lap race on an unseen tire); soft
+bounds always gave slower laps (ground truth 4.02 / 4.17 s against 3.92 / 3.64 s hard).  A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
 re-linearized and solved again, up to ``rti_extra_iterations`` more QPs (off by default: on the
 learned tire the extra iterates that passed the residual test were worse plans, and the car
 spun in one of the races tried).
@@ -502,6 +503,7 @@ class Mpcc:
             # step bounds (trust region) of the RTI iterations, moved with the iterate, SOFT:
             # |v − v̄| ≤ Δ + ε, ε ≥ 0 at the track slack's exact-penalty weights, so that a
             # measured state off the plan (noise, a changed tire) never makes the QP infeasible
+            self._step_slack_boxes = []
             self._rti_u_box = self._add_soft_box(prog, self.u.ravel(), "u_step_slack")
             self._rti_x_box = self._add_soft_box(prog, self.x[1:, 3:].ravel(), "x_step_slack")
             # rows over [x_k, u_k, x_{k+1}] only: α is pinned, so its column S_α(α − ᾱ) is 0
@@ -581,10 +583,15 @@ class Mpcc:
         eye = np.eye(n)
         rows = prog.AddLinearConstraint(np.block([[eye, -eye], [eye, eye]]), -np.inf * np.ones(2 * n),
                                         np.inf * np.ones(2 * n), np.concatenate([v, eps])).evaluator()
-        prog.AddBoundingBoxConstraint(0.0, np.inf, eps)
+        # ε ∈ [0, 0] (a hard box) until a QP comes back infeasible: see _run_rti
+        self._step_slack_boxes.append(prog.AddBoundingBoxConstraint(0.0, 0.0, eps).evaluator())
         w = self.weights
         prog.AddQuadraticCost(2.0 * w.slack_l2 * eye, w.slack_l1 * np.ones(n), eps, is_convex=True)
         return rows
+
+    def _soften_step_boxes(self, soft: bool):
+        for box in self._step_slack_boxes:
+            box.UpdateUpperBound(np.full(box.num_vars(), np.inf if soft else 0.0))
 
     @staticmethod
     def _set_soft_box(rows, centre, half_width):
@@ -1087,6 +1094,12 @@ class Mpcc:
                     return self._failure(z[self._ix[:6]], time.perf_counter(), "non-finite linearization"), z
                 break  # keep the last QP's plan (judged by _pack)
             result = self._solver.Solve(self.prog, z, self._options)
+            if result.get_solution_result() == SolutionResult.kInfeasibleConstraints:
+                # the measured state is off the plan by more than a step: solve again with the
+                # step bounds soft (slack at the track slack's penalty weights)
+                self._soften_step_boxes(True)
+                result = self._solver.Solve(self.prog, z, self._options)
+                self._soften_step_boxes(False)
             z_new = result.GetSolution()
             if not (result.is_success() and np.all(np.isfinite(z_new))):
                 return self._pack(result, z_new, cold, it + 1)

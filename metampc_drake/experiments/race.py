@@ -185,7 +185,7 @@ def grip_change_figures(run: dict, track, grip, model=None, window: float = 1.0,
     For every time ``t_c`` the plant's grip factor changes: the pre-change level (median of the
     tire prediction error over ``[t_c − window, t_c)``) and the recovery time, the time from
     ``t_c`` until the error is back within 2× that level and stays there for ``hold`` s (null if
-    never).  Also the RMS contouring error before and after the first change.
+    not within the ``observed_s`` seconds the run lasted after the change).  Also the RMS contouring error before and after the first change.
     """
     tire = run["tire"]
     change = np.flatnonzero(np.diff(tire[:, 4]) != 0.0) + 1
@@ -203,7 +203,7 @@ def grip_change_figures(run: dict, track, grip, model=None, window: float = 1.0,
         t_c = float(run["t"][k])
         pre = err[(t_a >= t_c - window) & (t_a < t_c)]
         event = {"t_s": t_c, "grip_to": float(tire[k, 4]), "pre_error_N": None, "peak_error_N": None,
-                 "recovery_s": None}
+                 "recovery_s": None, "observed_s": float(t_a[-1] - t_c)}
         if pre.size:
             level = float(np.median(pre))
             post = np.flatnonzero(t_a >= t_c)
