@@ -111,11 +111,17 @@ stage, updated in place) is a convex QP, solved by Clarabel (default) or OSQP
 median ≈ 4–5 ms at N = 30 on 2 cores, see ``metampc bench``; with more, the track and the
 dynamics are re-linearized about each QP solution), with step bounds on the inputs and the
 velocities (``rti_step_u``, ``rti_step_x``) moved with the iterate, because the linearized tire
-force has no saturation and the unbounded QP step would exploit it.  The step bounds are hard,
-but a QP that comes back infeasible is solved once more with them soft (slack at the track
-slack's exact-penalty weights): hard bounds alone made the QP infeasible whenever the measured
-state left the plan by more than a step (20 failures in a 2-lap race on an unseen tire); soft
-bounds always gave slower laps (ground truth 4.02 / 4.17 s against 3.92 / 3.64 s hard).  A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
+force has no saturation and the unbounded QP step would exploit it.  The step bounds are soft by
+default (``rti_soft_steps``; slack at the track slack's exact-penalty weights).  Measured trade-off,
+2-lap races, seed 0:
+
+* hard bounds made the QP infeasible whenever the measured state left the plan by more than a
+  step: 20 failures on the unseen tire with MMPC;
+* hard bounds softened only to re-solve an infeasible QP (``rti_soft_steps=False``): ground truth
+  3.92 / 3.64 s, MMPC on the unseen tire 8 failures, but under the paper's grip change 55-65
+  failures and 2-12 cm off the track on 4 of 5 seeds;
+* soft bounds (default): ground truth 4.02 / 4.17 s (slower), MMPC on the grip change 18-37
+  failures and at most 4 mm off the track on 4 of 5 seeds.  A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
 re-linearized and solved again, up to ``rti_extra_iterations`` more QPs (off by default: on the
 learned tire the extra iterates that passed the residual test were worse plans, and the car
 spun in one of the races tried).
@@ -382,7 +388,8 @@ class Mpcc:
                  accept_feasible_iterate: bool = True, feasibility_tol: float = 1e-5,
                  qp_solver: str = "clarabel", rti_iterations: int = 1,
                  rti_cold_iterations: int = 30, rti_step_tol: float = 1e-4,
-                 rti_max_residual: float = 0.5, rti_extra_iterations: int = 0, rti_step_u=(0.3, 0.05),
+                 rti_max_residual: float = 0.5, rti_extra_iterations: int = 0,
+                 rti_soft_steps: bool = True, rti_step_u=(0.3, 0.05),
                  rti_step_x=(0.3, 0.1, 1.0), rti_relinearize_track: bool = True,
                  qp_warm_start: Optional[int] = None, warm_major_iterations=(3, 3, 3, 3)):
         if horizon < 2:
@@ -430,6 +437,7 @@ class Mpcc:
         self.rti_cold_iterations = int(rti_cold_iterations)
         self.rti_step_tol = float(rti_step_tol)
         self.rti_max_residual = float(rti_max_residual)
+        self.rti_soft_steps = bool(rti_soft_steps)  #: step bounds always soft (else only on infeasibility)
         self.rti_extra_iterations = int(rti_extra_iterations)  #: SQP iterations added while the residual is too large
         self.rti_step_u = np.asarray(rti_step_u, dtype=float)  #: |ΔT|, |Δδ| per RTI step
         self.rti_step_x = np.asarray(rti_step_x, dtype=float)  #: |Δv_x|, |Δv_y|, |Δω|
@@ -583,8 +591,9 @@ class Mpcc:
         eye = np.eye(n)
         rows = prog.AddLinearConstraint(np.block([[eye, -eye], [eye, eye]]), -np.inf * np.ones(2 * n),
                                         np.inf * np.ones(2 * n), np.concatenate([v, eps])).evaluator()
-        # ε ∈ [0, 0] (a hard box) until a QP comes back infeasible: see _run_rti
-        self._step_slack_boxes.append(prog.AddBoundingBoxConstraint(0.0, 0.0, eps).evaluator())
+        # soft: ε ≥ 0; hard: ε ∈ [0, 0] until a QP comes back infeasible (see _run_rti)
+        self._step_slack_boxes.append(prog.AddBoundingBoxConstraint(
+            0.0, np.inf if self.rti_soft_steps else 0.0, eps).evaluator())
         w = self.weights
         prog.AddQuadraticCost(2.0 * w.slack_l2 * eye, w.slack_l1 * np.ones(n), eps, is_convex=True)
         return rows
@@ -1094,7 +1103,8 @@ class Mpcc:
                     return self._failure(z[self._ix[:6]], time.perf_counter(), "non-finite linearization"), z
                 break  # keep the last QP's plan (judged by _pack)
             result = self._solver.Solve(self.prog, z, self._options)
-            if result.get_solution_result() == SolutionResult.kInfeasibleConstraints:
+            if (not self.rti_soft_steps
+                    and result.get_solution_result() == SolutionResult.kInfeasibleConstraints):
                 # the measured state is off the plan by more than a step: solve again with the
                 # step bounds soft (slack at the track slack's penalty weights)
                 self._soften_step_boxes(True)
