@@ -109,6 +109,11 @@ def load_evaluation_summary(directory) -> dict:
     if not isinstance(methods, dict) or not methods:
         raise FigureInputError(f"{path}: expected an object {{\"methods\": {{NAME: {{...}}}}}} with at least "
                                "one method")
+    for name in [n for n, b in methods.items() if isinstance(b, dict) and b.get("values") == []
+                 and b.get("median") is None]:
+        del methods[name]  # no RMSE (the ground truth itself, or no finished lap): not in the box plot
+    if not methods:
+        raise FigureInputError(f"{path}: no method has RMSE values")
     for name, box in methods.items():
         if not isinstance(box, dict):
             raise FigureInputError(f"{path}: method {name!r} is not an object")
