@@ -65,7 +65,7 @@ def _kernel_prefix(nb) -> str:
     raise AssertionError("the injected cell did not run")
 
 
-@pytest.mark.parametrize("name", ["mountain_car.ipynb", "race_car.ipynb"])
+@pytest.mark.parametrize("name", ["mountain_car.ipynb", "race_car.ipynb", "monte_carlo.ipynb"])
 def test_notebook_is_committed_clean(name):
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     nbformat.validate(nb)
@@ -132,3 +132,21 @@ def test_race_car_notebook(tmp_path):
         assert math.isfinite(summary["tire_rmse_N"][tire])
         assert summary["tire_rmse_N"][tire] < summary["tire_rmse_prior_N"][tire]
     assert 0 < summary["rmse_vs_ground_truth_common_time"] < 0.5
+
+
+def test_monte_carlo_notebook_reads_an_evaluation_and_agrees_with_its_summary(tmp_path):
+    from metampc_drake.cli import UNSEEN_TIRE
+    from metampc_drake.experiments import evaluate as ev
+    methods = ["ground-truth", "nominal", "mmpc"]
+    config = ev.make_config(methods, tire=UNSEEN_TIRE, solver="rti", horizon=12)
+    summary = ev.evaluate(config, 2, tmp_path / "eval", progress=False, plot=False)
+    nb = execute_notebook("monte_carlo.ipynb", {"EVAL_DIR": str(tmp_path / "eval"),
+                                                "OUT_DIR": str(tmp_path / "nb")}, tmp_path)
+    assert _kernel_prefix(nb) == sys.prefix
+    out = json.loads((tmp_path / "nb" / "summary.json").read_text())
+    assert out["realizations"] == 2
+    for m in ("nominal", "mmpc"):
+        assert out["methods"][m]["n_rmse"] == summary["methods"][m]["n_rmse"] == 2
+        assert out["methods"][m]["rmse_median"] == summary["methods"][m]["median"]
+        assert out["methods"][m]["solver_failures"] == summary["methods"][m]["solver_failures"]
+    assert out["methods"]["mmpc"]["rmse_median"] < out["methods"]["nominal"]["rmse_median"]
