@@ -59,12 +59,7 @@ def test_recovery_time_is_when_the_error_is_back_within_twice_its_pre_change_lev
     ta = run["t_alpha"]
     err = np.where(ta < 2.0, 1.0, np.maximum(10.0 * np.exp(-(ta - 2.0) / 0.2), 0.5))
     track = SimpleNamespace(errors=lambda X, Y, s: (np.zeros_like(X), np.zeros_like(X)))
-    original = exp.tire_prediction_error
-    try:
-        exp.tire_prediction_error = lambda run, model: err
-        out = exp.grip_change_figures(run, track, GripSchedule.paper(), model=object())
-    finally:
-        exp.tire_prediction_error = original
+    out = exp.grip_change_figures(run, track, GripSchedule.paper(), err)
     (event,) = out["changes"]
     assert event["t_s"] == pytest.approx(2.0) and event["grip_to"] == 0.64
     assert event["pre_error_N"] == 1.0 and event["peak_error_N"] == pytest.approx(10.0)

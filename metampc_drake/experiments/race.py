@@ -89,7 +89,6 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
     out["t_control"] = logs["solve_stats"].sample_times().copy()
     if "alpha_mean" in logs:
         out["t_alpha"] = logs["alpha_mean"].sample_times().copy()
-    out["true_tires"] = tires
     controller_context = bundle.controller.GetMyContextFromRoot(context)
     out["final_solve_stats"] = bundle.controller.GetOutputPort("solve_stats").Eval(controller_context).copy()
     return out
@@ -178,14 +177,16 @@ def tire_prediction_error(run: dict, model, window: float = 0.25) -> np.ndarray:
     return np.sqrt((csum[hi] - csum[lo]) / count)
 
 
-def grip_change_figures(run: dict, track, grip, model=None, window: float = 1.0,
+def grip_change_figures(run: dict, track, grip, error=None, window: float = 1.0,
                         hold: float = 0.2) -> dict:
     """Figures of a grip-change race around each change of the grip factor.
 
-    For every time ``t_c`` the plant's grip factor changes: the pre-change level (median of the
-    tire prediction error over ``[t_c − window, t_c)``) and the recovery time, the time from
-    ``t_c`` until the error is back within 2× that level and stays there for ``hold`` s (null if
-    not within the ``observed_s`` seconds the run lasted after the change).  Also the RMS contouring error before and after the first change.
+    ``error``: the tire prediction error at the ``t_alpha`` times (:func:`tire_prediction_error`)
+    of a learning controller, or None.  For every time ``t_c`` the plant's grip factor changes:
+    the pre-change level (median of the error over ``[t_c − window, t_c)``) and the recovery
+    time, the time from ``t_c`` until the error is back within 2× that level and stays there
+    for ``hold`` s (null if not within the ``observed_s`` seconds the run lasted after the
+    change).  Also the RMS contouring error before and after the first change.
     """
     tire = run["tire"]
     change = np.flatnonzero(np.diff(tire[:, 4]) != 0.0) + 1
@@ -195,9 +196,9 @@ def grip_change_figures(run: dict, track, grip, model=None, window: float = 1.0,
         k = change[0]
         out["rms_contouring_before_m"] = float(np.sqrt(np.mean(e_c[:k] ** 2)))
         out["rms_contouring_after_m"] = float(np.sqrt(np.mean(e_c[k:] ** 2)))
-    if model is None:
+    if error is None:
         return out
-    err = tire_prediction_error(run, model)
+    err = np.asarray(error, dtype=float)
     t_a = run["t_alpha"]
     for k in change:
         t_c = float(run["t"][k])
@@ -262,9 +263,9 @@ def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 
         result["rmse_vs_ground_truth_time"] = rmse_equal_time(run, reference, track.length)
         run["reference"] = reference
     if grip is not None:
-        result["grip"] = grip_change_figures(run, track, grip, model if learned else None)
         if learned:
             run["tire_error"] = tire_prediction_error(run, model)
+        result["grip"] = grip_change_figures(run, track, grip, run.get("tire_error"))
     result.update({"controller": controller, "seed": int(seed), "solver": solver, "horizon": int(mpcc.N),
                    "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
                    "margin_m": float(mpcc.margin), "track": {"name": track.name, "length_m": float(track.length)},
