@@ -153,9 +153,13 @@ def quiet_on_objects(func):
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        if any(_has_objects(a) for a in args):
-            with np.errstate(invalid="ignore"):
-                return func(*args, **kwargs)
+        for a in args:
+            kind = type(a)
+            if kind is float or (kind is np.ndarray and a.dtype != object):
+                continue  # the common numeric case, without the generic checks
+            if _has_objects(a):
+                with np.errstate(invalid="ignore"):
+                    return func(*args, **kwargs)
         return func(*args, **kwargs)
 
     return wrapper
