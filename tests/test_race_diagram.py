@@ -436,3 +436,20 @@ def test_mmpc_completes_a_lap_on_an_unseen_tire():
     err_learned = np.abs(Phi @ alpha[-1][E:] - rear(s)).max()
     err_prior = np.abs(Phi @ model.prior_mean[1] - rear(s)).max()
     assert err_learned < err_prior
+
+
+def test_a_car_that_leaves_the_track_stops_the_race_as_crashed():
+    """The nominal MPCC (base-tire grip) on a plant with 30 % of it slides off the track: the race
+    stops at the first check with the car beyond CRASH_DISTANCE_M, not after the 30 s lap limit."""
+    from metampc_drake.models.tires import PacejkaTire, TirePair, front_from_rear
+    track = Track.paper()
+    rear = PacejkaTire(3.3204, 1.0617, 0.06)
+    tires = TirePair(front_from_rear(rear), rear)
+    mpcc, alpha = exp.make_controller("nominal", track, tires, solver="rti", horizon=10)
+    run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=0)
+    fig = exp.figures(run, track, 1, mpcc.margin)
+    assert run["crashed"] and fig["crashed"] and not fig["completed"]
+    assert run["t"][-1] < exp.LAP_TIME_LIMIT_S
+    off = exp.boundary_violation(track, run["state"], run["progress"][:, 0], 0.0)
+    assert off[-1] > exp.CRASH_DISTANCE_M - 0.05 and off.max() > exp.CRASH_DISTANCE_M
+    assert np.all(off[:-60] <= exp.CRASH_DISTANCE_M)  # it stopped within the last 0.5 s chunk

@@ -92,7 +92,7 @@ def race_figures(exp, track, run: dict, reference: dict | None, margin: float) -
     n = exp._first_lap(run, track.length)
     end = len(run["t"]) if n is None else n
     e_c = exp.contouring_error(track, run)[:end:PATH_STRIDE]
-    out = {"completed": fig["completed"], "lap_time_s": fig["lap_times"][0] if fig["lap_times"] else None,
+    out = {"completed": fig["completed"], "crashed": fig["crashed"], "lap_time_s": fig["lap_times"][0] if fig["lap_times"] else None,
            "max_boundary_violation_m": fig["max_boundary_violation_m"],
            "solver_failures": fig["solver_failures"], "solves": fig["solves"],
            "timing": {"solve_ms": fig["solve_ms"]},  # the only wall-clock figure (not reproducible)
@@ -274,6 +274,7 @@ def summarize(out, config: dict, realizations: int) -> dict:
         laps = [f["lap_time_s"] for f in figs if f["lap_time_s"] is not None]
         entry = box_stats(rmse) if m != "ground-truth" else box_stats([])
         entry.update({"n": len(figs), "n_rmse": len(rmse), "n_incomplete": sum(not f["completed"] for f in figs),
+                      "n_crashed": sum(bool(f.get("crashed")) for f in figs),
                       "values": rmse, "rmse_time": box_stats(rmse_t),
                       "lap_time_s": box_stats(laps),
                       "solver_failures": int(sum(f["solver_failures"] for f in figs)),

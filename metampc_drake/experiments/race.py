@@ -4,6 +4,8 @@ Figures of one race (``metampc race`` JSON):
 
 * ``lap_times``: one per completed lap; lap 1 includes the standing start.  A lap is completed
   when the plant's cumulative progress passes a multiple of the centre-line length.
+* ``crashed``: the race stopped early because the car's centre was more than
+  ``CRASH_DISTANCE_M`` (0.5 m) beyond a track edge (not completed).
 * ``max_boundary_violation_m``: the largest distance of the car's centre beyond the track edge
   pulled in by the MPCC's car margin, ``max(0, e_c − (w_left − margin), −e_c − (w_right −
   margin))`` over every 120 Hz sample; 0 if the centre never left the allowed band.
@@ -40,6 +42,8 @@ from ..models.tires import GripSchedule, TirePair, base_tire_pair
 CONTROLLERS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 LEARNED = ("mmpc", "mmpc-gp", "alpaca")
 LAP_TIME_LIMIT_S = 30.0  #: a lap slower than this counts as not completed
+#: a car whose centre is this far (m) beyond a track edge has crashed: the race stops there
+CRASH_DISTANCE_M = 0.5
 
 
 def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt", horizon: int | None = None,
@@ -70,23 +74,30 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
                   grip: GripSchedule | None = None, params=PAPER_PARAMS, noise: bool = True,
                   time_limit: float | None = None, chunk: float = 0.5, tire_model=None,
                   forgetting: float = 1.0, grip_aware: bool = False, meshcat=None) -> dict:
-    """Simulate the race diagram until ``laps`` laps are done (or the time limit); logged arrays."""
+    """Simulate the race diagram until ``laps`` laps are done, the time limit, or a crash (the
+    car's centre more than :data:`CRASH_DISTANCE_M` beyond an edge, checked every ``chunk``
+    seconds; ``run["crashed"]``); logged arrays."""
     bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
                                 tire_model=tire_model, forgetting=forgetting, grip_aware=grip_aware,
                                 meshcat=meshcat)
     simulator, context = make_simulator(bundle.diagram, seed)
     plant_context = bundle.plant.GetMyContextFromRoot(context)
     limit = time_limit if time_limit is not None else LAP_TIME_LIMIT_S * laps
-    t = 0.0
+    t, crashed = 0.0, False
     while t < limit:
         t = min(t + chunk, limit)
         simulator.AdvanceTo(t)
         if bundle.plant.get_progress(plant_context)[1] >= laps * track.length:
             break
+        x, s = bundle.plant.get_state(plant_context), bundle.plant.get_progress(plant_context)[0]
+        if boundary_violation(track, x[None, :], np.array([s]), 0.0)[0] > CRASH_DISTANCE_M:
+            crashed = True
+            break
     logs = {name: logger.FindLog(context) for name, logger in bundle.loggers.items()}
     out = {name: log.data().T.copy() for name, log in logs.items()}
     out["t"] = logs["state"].sample_times().copy()
     out["t_control"] = logs["solve_stats"].sample_times().copy()
+    out["crashed"] = crashed
     if "alpha_mean" in logs:
         out["t_alpha"] = logs["alpha_mean"].sample_times().copy()
     controller_context = bundle.controller.GetMyContextFromRoot(context)
@@ -230,6 +241,7 @@ def figures(run: dict, track, laps: int, margin: float) -> dict:
     final = run["final_solve_stats"]
     return {
         "completed": len(times) >= laps and all(dt <= LAP_TIME_LIMIT_S for dt in times),
+        "crashed": bool(run.get("crashed", False)),
         "laps_completed": len(times),
         "lap_times": times,
         "max_boundary_violation_m": float(np.max(boundary_violation(track, x, progress[:, 0], margin))),
