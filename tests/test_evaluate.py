@@ -110,3 +110,19 @@ def test_cli_rejects_unknown_methods(capsys):
         main(["evaluate", "--out", "x", "--methods", "mmpc,foo"])
     assert e.value.code == 2
     assert "foo" in capsys.readouterr().err
+
+
+def test_shipped_checkpoints_are_named_and_a_changed_checkpoint_is_refused(tmp_path):
+    import shutil
+    from metampc_drake.cli import SHIPPED, data_path
+    config = ev.make_config(["mmpc", "alpaca"], **QUICK)
+    assert config["checkpoints"]["mmpc"] == {"shipped": SHIPPED["race-car"]["mmpc"],
+                                             "sha256": ev._sha256(data_path(SHIPPED["race-car"]["mmpc"]))}
+    mine = tmp_path / "mine.pt"
+    shutil.copy(data_path(SHIPPED["race-car"]["mmpc"]), mine)
+    config = ev.make_config(["mmpc"], checkpoints={"mmpc": str(mine)}, **QUICK)
+    assert config["checkpoints"]["mmpc"]["path"] == str(mine.resolve())
+    mine.write_bytes(mine.read_bytes() + b"\0")
+    with pytest.raises(ev.EvaluationError, match="differs"):
+        ev.evaluate(config, 1, tmp_path / "out", progress=False, plot=False)
+    assert not (tmp_path / "out").exists()

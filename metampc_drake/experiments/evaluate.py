@@ -9,7 +9,8 @@ Output directory
 ----------------
 ``DIR/config.json``
     every argument that changes a result (methods, tire, grip change, solver, horizon, track,
-    checkpoints with their SHA-256, forgetting, seed0).  A later run in the same directory with
+    checkpoints with their SHA-256 (a shipped one by name, so that every worker loads its own
+    installed copy; a given one by path, which the workers must reach), forgetting, seed0).  A later run in the same directory with
     a different configuration is refused; ``--realizations``, ``--workers`` and
     ``--scheduler`` may differ (they change how many and where, not what).
 ``DIR/results/seed_SSSSSS.json``
@@ -73,10 +74,13 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
     ckpts = {}
     for m in methods:
         if m in LEARNED:
-            path = Path((checkpoints or {}).get(m) or data_path(SHIPPED["race-car"][m])).resolve()
+            given = (checkpoints or {}).get(m)
+            path = Path(given).resolve() if given else data_path(SHIPPED["race-car"][m])
             if not path.is_file():
                 raise EvaluationError(f"checkpoint of {m} not found: {path}")
-            ckpts[m] = {"path": str(path), "sha256": _sha256(path)}
+            # a shipped checkpoint by name, so that workers on other machines find their own copy
+            ckpts[m] = {"path": str(path)} if given else {"shipped": SHIPPED["race-car"][m]}
+            ckpts[m]["sha256"] = _sha256(path)
     return {"methods": methods, "tire": [float(v) for v in tire],
             "grip_change": None if grip_change is None else float(grip_change), "solver": solver,
             "horizon": None if horizon is None else int(horizon),
@@ -103,6 +107,15 @@ def race_figures(exp, track, run: dict, reference: dict | None, margin: float) -
         out["rmse_vs_ground_truth"] = exp.rmse_equal_progress(run, reference, track)
         out["rmse_vs_ground_truth_time"] = exp.rmse_equal_time(run, reference, track.length)
     return out
+
+
+def _checkpoint_path(entry: dict) -> Path:
+    """The file of a configuration's checkpoint entry, checked against its SHA-256."""
+    from ..cli import data_path
+    path = data_path(entry["shipped"]) if "shipped" in entry else Path(entry["path"])
+    if _sha256(path) != entry["sha256"]:
+        raise EvaluationError(f"checkpoint {path} differs from the one this evaluation was started with")
+    return path
 
 
 def realization(config: dict, seed: int) -> dict:
@@ -136,7 +149,7 @@ def realization(config: dict, seed: int) -> dict:
             continue
         model = None
         if method in exp.LEARNED:
-            model = feature_model_from_checkpoint(load_checkpoint(config["checkpoints"][method]["path"]))
+            model = feature_model_from_checkpoint(load_checkpoint(_checkpoint_path(config["checkpoints"][method])))
         mpcc, alpha = exp.make_controller(method, track, tires, model=model, **common)
         run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=seed, grip=grip,
                                 tire_model=model, forgetting=config["forgetting"], **limit)
@@ -217,6 +230,8 @@ def evaluate(config: dict, realizations: int, out, *, workers: int = 1, schedule
              progress: bool = True, plot: bool = True) -> dict:
     """Run (or resume) an evaluation into ``out``; returns the summary (also ``summary.json``)."""
     from tqdm import tqdm
+    for entry in config["checkpoints"].values():  # before any worker starts
+        _checkpoint_path(entry)
     out = prepare_directory(out, config)
     todo = missing_seeds(out, config, realizations)
     start = time.perf_counter()
