@@ -97,9 +97,9 @@ def plot_grip_change(track, run: dict, result: dict, path):
     grip = result["grip"]
     fig = plt.figure(figsize=(11, 6))
     ax = fig.add_subplot(1, 2, 1)
+    from .models.tires import GripSchedule
     s = np.linspace(0.0, track.length, 600, endpoint=False)
-    low = (np.mod(s / track.length - grip["start"], 1.0) < np.mod(grip["end"] - grip["start"], 1.0)) \
-        if grip["start"] != grip["end"] else np.zeros_like(s, bool)
+    low = GripSchedule(grip["factor"], grip["start"], grip["end"]).active(s / track.length)
     for edge in (track.inner, track.outer):
         P = np.vstack([edge, edge[:1]])
         ax.plot(P[:, 0], P[:, 1], "k-", lw=0.8)
