@@ -155,6 +155,24 @@ def test_rk4_against_fine_reference_and_order():
     assert e < 5e-6
 
 
+def test_one_state_float_step_equals_the_array_code():
+    """rk4_step of one float state (the plant's call, a plain-float fast path) equals the same
+    step done by the generic array code on a (6, 1) batch, to round-off, also at low speed,
+    without the clamp, with a tuple of tire callables and with several substeps."""
+    rng = np.random.default_rng(8)
+    x, u = random_states(rng, 200)
+    x[:20, 3] = rng.uniform(-0.2, 0.05, 20)  # below the slip clamp
+    pair = (BASE.front, BASE.rear.scaled(0.7))
+    for k in range(200):
+        for tires, n, vx_min in ((BASE, 4, rc.VX_MIN), (pair, 1, rc.VX_MIN), (BASE, 3, None)):
+            if vx_min is None and x[k, 3] <= 0.0:
+                continue
+            fast = rc.rk4_step(x[k], u[k], 1.0 / 120.0, tires, PAPER, n, vx_min)
+            ref = rc.rk4_step(x[k][:, None], u[k][:, None], 1.0 / 120.0, tires, PAPER, n, vx_min)[:, 0]
+            assert fast.shape == (6,) and fast.dtype == np.float64
+            np.testing.assert_allclose(fast, ref, rtol=1e-13, atol=1e-15)
+
+
 # ------------------------------------------------------------------ lateral inversion
 def test_lateral_inversion_exact():
     rng = np.random.default_rng(4)

@@ -141,6 +141,33 @@ def test_project_against_brute_force(orca):
     assert np.max(np.abs(el)) < 1e-10
 
 
+def test_local_projection_converges_in_a_few_newton_steps(paper):
+    """The plant's local projection (s_guess, window): the returned s solves the first-order
+    condition t(s)·(p − c(s)) = 0 to round-off and Newton's quadratic convergence ends the
+    refinement after a handful of evaluations (a converged iterate is not bisected away)."""
+    rng = np.random.default_rng(5)
+    s_true = rng.uniform(0, paper.length, 300)
+    P = paper.position(s_true) + paper.normal(s_true) * rng.uniform(-0.2, 0.2, (300, 1))
+    calls = []
+    g = paper._g
+    paper._g = lambda P_, s_: (calls.append(1), g(P_, s_))[1]
+    try:
+        counts = []
+        for p, s in zip(P, s_true):
+            calls.clear()
+            s_hat, _, e_l = paper.project(p[0], p[1], s_guess=s + 0.02, window=0.5)
+            counts.append(len(calls))
+            assert abs(float(e_l)) < 1e-12
+            assert abs(_wrap(float(s_hat) - s, paper.length)) < 1e-9
+    finally:
+        paper._g = g
+    assert max(counts) <= 8, max(counts)  # 2 bracket ends + Newton (was up to 41 with bisection)
+
+
+def _wrap(d, length):
+    return (d + 0.5 * length) % length - 0.5 * length
+
+
 # ------------------------------------------------------------------ shipped tracks
 def test_orca_track(orca):
     assert orca.n_points == 489

@@ -51,6 +51,7 @@ clamp is inactive there.
 from __future__ import annotations
 
 import functools
+import math
 import numbers
 from dataclasses import dataclass, replace
 from typing import Callable, Tuple
@@ -295,6 +296,8 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
     """
     if n_substeps < 1:
         raise ValueError("n_substeps must be >= 1")
+    if _is_float_vector(x, 6) and _is_float_vector(u, 2):
+        return _rk4_step_floats(x, u, dt, tires, params, n_substeps, vx_min)
     h = dt / n_substeps
     x = _as_array(x)
 
@@ -308,6 +311,45 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
         k4 = f(x + h * k3)
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return x
+
+
+def _is_float_vector(a, n: int) -> bool:
+    return type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (n,)
+
+
+def _rk4_step_floats(x, u, dt, tires, params, n_substeps, vx_min):
+    """:func:`rk4_step` for one float state (6,) and input (2,) in plain Python floats (the
+    same operations in the same order as :func:`continuous_dynamics`; ~10× faster than the
+    generic array code for one state, which the 120 Hz plant steps 16 times per update)."""
+    front, rear = _split_tires(tires)
+    p = params
+    m, Iz, lf, lr = p.m, p.Iz, p.lf, p.lr
+    T, delta = float(u[0]), float(u[1])
+    cd, sd = math.cos(delta), math.sin(delta)
+    lo = None if vx_min is None else float(vx_min)
+
+    def f(z):
+        _, _, psi, vx, vy, om = z
+        vxs = vx if lo is None else max(vx, lo)
+        F_f = float(front(delta - math.atan2(vy + om * lf, vxs)))
+        F_r = float(rear(-math.atan2(vy - om * lr, vxs)))
+        F_x = (p.Cm1 - p.Cm2 * vx) * T - p.Cr0 - p.Cr2 * vx * vx
+        cpsi, spsi = math.cos(psi), math.sin(psi)
+        return (vx * cpsi - vy * spsi, vx * spsi + vy * cpsi, om,
+                (F_x - F_f * sd + m * vy * om) / m,
+                (F_r + F_f * cd - m * vx * om) / m,
+                (F_f * lf * cd - F_r * lr) / Iz)
+
+    h = dt / n_substeps
+    z = tuple(float(v) for v in x)
+    for _ in range(n_substeps):
+        k1 = f(z)
+        k2 = f(tuple(a + 0.5 * h * b for a, b in zip(z, k1)))
+        k3 = f(tuple(a + 0.5 * h * b for a, b in zip(z, k2)))
+        k4 = f(tuple(a + h * b for a, b in zip(z, k3)))
+        z = tuple(a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                  for a, b1, b2, b3, b4 in zip(z, k1, k2, k3, k4))
+    return np.array(z)
 
 
 @quiet_on_objects

@@ -528,7 +528,9 @@ class Track:
             hi = np.where(bracketed & (g > 0.0), s, hi)
             with np.errstate(divide="ignore", invalid="ignore"):
                 newton = s - g / dg
-            ok = np.isfinite(newton) & (dg > 0.0) & (newton > lo) & (newton < hi)
+            # closed bracket: at the root, Newton's zero step lands on the end it just moved
+            # (strict bounds would then bisect away from the converged point)
+            ok = np.isfinite(newton) & (dg > 0.0) & (newton >= lo) & (newton <= hi)
             new = np.where(ok, newton, np.where(bracketed, 0.5 * (lo + hi), s))
             done = np.abs(new - s) <= tol
             s = new
