@@ -58,8 +58,6 @@ RACE_METHODS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 SUMMARY_KEYS = ("median", "q1", "q3", "n")
 #: paper_figures.json box names by our method names
 PAPER_BOX_NAMES = {"mmpc": "MMPC", "mmpc-gp": "MMPC-GP", "alpaca": "Alpaca"}
-METHOD_COLORS = {"ground-truth": "tab:red", "nominal": "tab:gray", "mmpc": "tab:blue",
-                 "mmpc-gp": "tab:green", "alpaca": "tab:purple"}
 
 
 class FigureInputError(ValueError):
@@ -341,7 +339,7 @@ def _lap_summary(run, result, reference, track) -> dict:
 def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
     import matplotlib.pyplot as plt
 
-    from .plotting import _save, draw_track, first_lap
+    from .plotting import METHOD_COLORS, _save, draw_track, first_lap
     gt = runs["ground-truth"][0]
     n_gt = first_lap(gt, track.length)
     fig, axes = plt.subplots(1, len(RACE_METHODS), figsize=(4.0 * len(RACE_METHODS), 4.2))
@@ -373,46 +371,12 @@ def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
 
 
 def fig_rmse_boxplot(summary: dict, paper: dict, path, source) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .plotting import _save
+    from .plotting import plot_rmse_box
     boxes = paper["race_car_first_lap_cumulative_rmse"]["boxes"]
-    fig, ax = plt.subplots(figsize=(6.5, 4.0))
-    stats, positions, colors, labels, ticks = [], [], [], [], []
-    for i, (name, box) in enumerate(summary["methods"].items()):
-        values = np.asarray(box.get("values", []), dtype=float)
-        iqr = box["q3"] - box["q1"]
-        lo = box.get("whisker_low")
-        hi = box.get("whisker_high")
-        if lo is None:
-            lo = float(values[values >= box["q1"] - 1.5 * iqr].min()) if values.size else box["q1"]
-        if hi is None:
-            hi = float(values[values <= box["q3"] + 1.5 * iqr].max()) if values.size else box["q3"]
-        fliers = values[(values < lo) | (values > hi)] if values.size else []
-        stats.append({"med": box["median"], "q1": box["q1"], "q3": box["q3"], "whislo": lo, "whishi": hi,
-                      "fliers": fliers, "label": f"{name}\n(n = {box['n']})"})
-        positions.append(i)
-        colors.append(METHOD_COLORS.get(name, "tab:blue"))
-        ref = boxes.get(PAPER_BOX_NAMES.get(name, name))
-        ticks.append(i if ref is None else i + 0.175)
-        labels.append(f"{name}\n(n = {box['n']})" + ("" if ref is None else " | paper"))
-        if ref is not None:
-            stats.append({"med": ref["median"], "q1": ref["q1"], "q3": ref["q3"], "whislo": ref["whisker_low"],
-                          "whishi": ref["whisker_high"], "fliers": [], "label": "paper"})
-            positions.append(i + 0.35)
-            colors.append("0.75")
-    art = ax.bxp(stats, positions=positions, widths=0.28, patch_artist=True, showfliers=True)
-    for patch, color in zip(art["boxes"], colors):
-        patch.set_facecolor(color)
-        patch.set_alpha(0.6)
-    ax.set_xticks(ticks, labels, fontsize=8)
-    ax.set_ylabel("first-lap RMSE vs ground-truth MPCC (m)")
-    if min(st["whislo"] for st in stats) > 0:  # a log axis only for positive RMSEs
-        ax.set_yscale("log")
-    ax.plot([], [], "s", color="0.75", label="paper (1000 realizations, digitized)")
-    ax.legend(fontsize=8)
-    ax.set_title(f"cumulative RMSE over noise realizations ({Path(source).name}/summary.json)", fontsize=9)
-    _save(fig, path)
+    methods = {name: {**box, "paper": box.get("paper") or boxes.get(PAPER_BOX_NAMES.get(name, name))}
+               for name, box in summary["methods"].items()}
+    plot_rmse_box({**summary, "methods": methods}, path,
+                  title=f"cumulative RMSE over noise realizations ({Path(source).name}/summary.json)")
     return {name: {k: box[k] for k in SUMMARY_KEYS} for name, box in summary["methods"].items()}
 
 

@@ -69,23 +69,53 @@ def plot_race(track, run: dict, result: dict, path):
     _save(fig, path)
 
 
-def plot_rmse_box(summary: dict, path):
-    """Box plot of the first-lap RMSE per method (paper Fig. car_lap_rmse), paper medians as ×."""
-    import matplotlib.pyplot as plt
-    names = [m for m, e in summary["methods"].items() if e["values"]]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    if names:
-        ax.boxplot([summary["methods"][m]["values"] for m in names], whis=1.5)
-        ax.set_xticks(range(1, len(names) + 1), names)
-        for i, m in enumerate(names, start=1):
-            paper = summary["methods"][m].get("paper")
-            if paper:
-                ax.plot([i], [paper["median"]], "rx", label="paper median" if i == 1 or not ax.get_legend_handles_labels()[0] else None)
-        if any(summary["methods"][m].get("paper") for m in names):
-            ax.legend(loc="upper left")
-        ax.set_yscale("log")
-    ax.set_ylabel("first-lap RMSE vs ground truth (m)")
-    ax.set_title(f"{summary['realizations']} noise realizations")
+#: colour of each race-car method in every figure
+METHOD_COLORS = {"ground-truth": "tab:red", "nominal": "tab:gray", "mmpc": "tab:blue",
+                 "mmpc-gp": "tab:green", "alpaca": "tab:purple"}
+
+
+def plot_rmse_box(summary: dict, path, title: str | None = None):
+    """Box plot of the first-lap RMSE per method (paper Fig. car_lap_rmse): each method's box
+    (Tukey whiskers) next to the paper's digitized box (grey), from an ``evaluate`` summary
+    (its methods' ``paper`` entries)."""
+    import numpy as np
+    fig, ax = plt.subplots(figsize=(6.5, 4.0))
+    stats, positions, colors, labels, ticks = [], [], [], [], []
+    for i, (name, box) in enumerate(summary["methods"].items()):
+        values = np.asarray(box.get("values", []), dtype=float)
+        if box.get("median") is None:  # e.g. the ground truth: no RMSE against itself
+            continue
+        iqr = box["q3"] - box["q1"]
+        lo, hi = box.get("whisker_low"), box.get("whisker_high")
+        if lo is None:
+            lo = float(values[values >= box["q1"] - 1.5 * iqr].min()) if values.size else box["q1"]
+        if hi is None:
+            hi = float(values[values <= box["q3"] + 1.5 * iqr].max()) if values.size else box["q3"]
+        fliers = values[(values < lo) | (values > hi)] if values.size else []
+        stats.append({"med": box["median"], "q1": box["q1"], "q3": box["q3"], "whislo": lo, "whishi": hi,
+                      "fliers": fliers, "label": name})
+        positions.append(i)
+        colors.append(METHOD_COLORS.get(name, "tab:blue"))
+        ref = box.get("paper")
+        ticks.append(i if ref is None else i + 0.175)
+        labels.append(f"{name}\n(n = {box['n']})" + ("" if ref is None else " | paper"))
+        if ref is not None:
+            stats.append({"med": ref["median"], "q1": ref["q1"], "q3": ref["q3"], "whislo": ref["whisker_low"],
+                          "whishi": ref["whisker_high"], "fliers": [], "label": "paper"})
+            positions.append(i + 0.35)
+            colors.append("0.75")
+    if stats:
+        art = ax.bxp(stats, positions=positions, widths=0.28, patch_artist=True, showfliers=True)
+        for patch, color in zip(art["boxes"], colors):
+            patch.set_facecolor(color)
+            patch.set_alpha(0.6)
+        ax.set_xticks(ticks, labels, fontsize=8)
+        if min(st["whislo"] for st in stats) > 0:  # a log axis only for positive RMSEs
+            ax.set_yscale("log")
+        ax.plot([], [], "s", color="0.75", label="paper (1000 realizations, digitized)")
+        ax.legend(fontsize=8)
+    ax.set_ylabel("first-lap RMSE vs ground-truth MPCC (m)")
+    ax.set_title(title or f"{summary['realizations']} noise realizations", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     _save(fig, path)
 
