@@ -238,6 +238,32 @@ def test_rti_step(track):
     assert np.all(np.abs(sol1.U[:, 1]) <= mpcc.bounds.delta_max + 1e-6)
 
 
+def test_rti_qp_gap_tolerance_sets_how_close_the_applied_input_is_to_the_converged_qp(track):
+    """Along a closed-loop launch (N = 30, soft step bounds) the applied input of
+    RTI_TIGHT_QP_OPTIONS (duality gap 1e-6) is that of the QP solved to 1e-9 within 0.01 in the
+    median; the default gap 1e-5 stops short of it (median 0.022: the interior point's centring,
+    a 3.6 % slower ground-truth lap in ``metampc bench`` and a margin under model error)."""
+    from metampc_drake.control.mpcc import DEFAULT_QP_OPTIONS, RTI_TIGHT_QP_OPTIONS
+    assert DEFAULT_QP_OPTIONS["clarabel"]["tol_gap_abs"] == 1e-5
+    exact = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "tol_ktratio": 1e-7}
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti")
+    ref, _ = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", solver_options=exact)
+    tight, _ = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", solver_options=RTI_TIGHT_QP_OPTIONS)
+    x = straight_state(track, vx=0.0)
+    sol, z = tight.solve(x, alpha)
+    d_tight, d_default = [], []
+    for _ in range(60):
+        x = rc.rk4_step(x, sol.u, tight.Ts, TIRES, n_substeps=4)
+        guess = tight.shift(z)
+        a, _ = ref.solve(x, alpha, guess)
+        b, _ = mpcc.solve(x, alpha, guess)
+        sol, z = tight.solve(x, alpha, guess)
+        assert sol.success and a.success and b.success
+        d_tight.append(np.max(np.abs(sol.u - a.u)))
+        d_default.append(np.max(np.abs(b.u - a.u)))
+    assert np.median(d_tight) < 0.01 < np.median(d_default), (np.median(d_tight), np.median(d_default))
+
+
 def test_wrapped_by_mpc_controller(track):
     from pydrake.systems.analysis import Simulator
 

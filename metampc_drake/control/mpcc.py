@@ -39,9 +39,15 @@ and α), vectorized in numpy across the stages, with an analytic Jacobian (the c
 Jacobians propagated through the RK4 stages in forward mode) and a declared gradient sparsity
 pattern; ~0.7 ms per evaluation with Jacobian for N = 25 (+0.4 ms of AutoDiff conversion in
 pydrake).  The slip derivative of the features is the analytic ``features.batch_derivative`` that
-every feature map has.  Symbolic ``Expression`` constraints were not used: the nested RK4
-expression and its symbolic Jacobian are far too large to evaluate in the time budget, and
-per-stage Python constraints pay the Python call overhead N times per evaluation.
+every feature map has.  Symbolic ``Expression`` constraints (no Python in SNOPT's loop, as
+issue 6 proposed) were measured and are slower: Drake evaluates them and their symbolic
+Jacobians by walking the expression trees.  ``benchmarks/symbolic_dynamics.py`` (SNOPT, N = 30,
+the same 6 perturbed warm starts, quiet 2-core machine) gives median solve times of 263 ms for
+this evaluator, 593 ms for RK4 with its stage derivatives as variables (each expression one
+evaluation of the model) and 331 ms for the implicit midpoint rule (one model evaluation per
+stage, a different discretization); the RK4 step as one nested expression per stage took
+300-780 s per solve (``--nested``).  Per-stage Python constraints pay the Python call
+overhead N times per evaluation.
 
 Variables
 ---------
@@ -121,7 +127,12 @@ default (``rti_soft_steps``; slack at the track slack's exact-penalty weights). 
   3.92 / 3.64 s, MMPC on the unseen tire 8 failures, but under the paper's grip change 55-65
   failures and 2-12 cm off the track on 4 of 5 seeds;
 * soft bounds (default): ground truth 4.02 / 4.17 s (slower), MMPC on the grip change 18-37
-  failures and at most 4 mm off the track on 4 of 5 seeds.  A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
+  failures and at most 4 mm off the track on 4 of 5 seeds (at commit 86aca46; a change of the
+  plant's round-off alone moved seed 1 from 0 to 38 mm, and seeds 0..9 of the current code
+  leave the track by a median of 27 mm).  The slower ground-truth lap is not the softness but
+  the QP's duality-gap tolerance: see :data:`RTI_TIGHT_QP_OPTIONS`.
+
+A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
 re-linearized and solved again, up to ``rti_extra_iterations`` more QPs (off by default: on the
 learned tire the extra iterates that passed the residual test were worse plans, and the car
 spun in one of the races tried).
@@ -194,6 +205,7 @@ __all__ = [
     "DEFAULT_SNOPT_OPTIONS",
     "DEFAULT_IPOPT_OPTIONS",
     "DEFAULT_QP_OPTIONS",
+    "RTI_TIGHT_QP_OPTIONS",
 ]
 
 #: SNOPT options (names as in the SNOPT manual) set unless ``solver_options`` overrides them.
@@ -225,10 +237,21 @@ DEFAULT_IPOPT_OPTIONS = {
 SOLVERS = ("snopt", "ipopt", "rti")
 #: QP solvers of the RTI mode.
 QP_SOLVERS = ("clarabel", "osqp")
+#: Clarabel options (``solver_options``) of an RTI that solves each QP to a duality gap of 1e-6.
+#: At the default 1e-5 the interior point stops before the centring has vanished: the plan keeps
+#: clear of active bounds (the soft step slacks stay at ~1e-4 on 7 % of the steps).  Measured
+#: (``metampc bench``, N = 30, ground truth, one lap, seed 0): the lap is 4.028 s at 1e-5 and
+#: 3.894 s at 1e-6 (+3.6 % / +0.2 % on the converged CasADi + IPOPT lap 3.887 s; 3e-6: 3.936 s,
+#: 1e-7: 3.894 s, 1e-8: 3.895 s, median solve +10 % at 1e-6).  But the MMPC race under the
+#: paper's grip change (RTI, λ = 0.9, seeds 0..9, 2 laps) left the track by a median of 104 mm
+#: at 1e-6 (≤ 1 cm on 2 of 10 seeds) against 27 mm at 1e-5 (≤ 1 cm on 2, ≤ 1.1 cm on 3 of 10):
+#: the centring is a safety margin against model error.  So the default keeps 1e-5 and a
+#: known-model user may pass these.
+RTI_TIGHT_QP_OPTIONS = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6}
 #: QP solver options of the RTI mode.
 DEFAULT_QP_OPTIONS = {
-    # interior-point tolerances 1e-5 (Clarabel's defaults are 1e-8): 7 instead of 11-16
-    # iterations per QP; the closed-loop lap is unchanged (benchmarks/mpcc_lap.py, bench.py)
+    # interior-point tolerances looser than Clarabel's 1e-8 defaults (7 instead of 11-16
+    # iterations per QP).  The duality gap 1e-5 is a trade-off, see RTI_TIGHT_QP_OPTIONS
     "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4},
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
 }
@@ -422,6 +445,7 @@ class Mpcc:
         self.accept_feasible_iterate = bool(accept_feasible_iterate)
         self.feasibility_tol = float(feasibility_tol)
         self.safe_stop_speed = 0.2  #: m/s, see safe_input
+        self._memo_key, self._memo_value = None, None  #: last continuous(..., jacobian=True)
         self.E_f, self.E_r = front_features.num_features, rear_features.num_features
         self.num_features = E = self.E_f + self.E_r
 
@@ -630,10 +654,22 @@ class Mpcc:
     def continuous(self, x, u, alpha, jacobian: bool = True):
         """``f(x, u)`` (6, B) of the feature model for x (6, B), u (2, B); with ``jacobian``
         also ``∂f/∂x`` (B, 6, 6), ``∂f/∂u`` (B, 6, 2), ``∂f/∂α`` (B, 6, E)."""
-        p = self.params
-        a_f, a_r = self._split_alpha(alpha)
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
+        if jacobian:  # one-entry memo: stable_substeps and RK4's first stage share the points
+            key = (x.shape, x.tobytes(), u.tobytes(), np.asarray(alpha, dtype=float).tobytes())
+            if key == self._memo_key:
+                return self._memo_value
+            value = self._continuous(x, u, alpha, True)
+            for a in value:
+                a.flags.writeable = False
+            self._memo_key, self._memo_value = key, value
+            return value
+        return self._continuous(x, u, alpha, False)
+
+    def _continuous(self, x, u, alpha, jacobian):
+        p = self.params
+        a_f, a_r = self._split_alpha(alpha)
         psi, vx, vy, om = x[2], x[3], x[4], x[5]
         T, d = u[0], u[1]
         nb = x.shape[1]
@@ -980,7 +1016,6 @@ class Mpcc:
         self._alpha_box.UpdateLowerBound(alpha)
         self._alpha_box.UpdateUpperBound(alpha)
         X = z[self._ix].reshape(self.N + 1, 6)
-        self.substeps = self.stable_substeps(X[:-1], z[self._iu].reshape(self.N, 2), alpha)
         lim = self.steer_limit(X[:-1, 3])
         self._delta_box.UpdateLowerBound(-lim)
         self._delta_box.UpdateUpperBound(lim)
@@ -998,6 +1033,8 @@ class Mpcc:
             Ul[k] = (pT, pd)
         z[self._iu] = np.asarray(Ul).ravel()
         z[self._ivs] = np.clip(z[self._ivs], 0.0, b.v_max)
+        # substeps from the clipped guess: RTI then linearizes at the same points (memo hit)
+        self.substeps = self.stable_substeps(X[:-1], z[self._iu].reshape(self.N, 2), alpha)
         self._linearize(z[self._ith])
 
     def _warm_solve(self, x0, alpha, guess):
@@ -1120,23 +1157,26 @@ class Mpcc:
                 # it (an extra SQP iteration), at most rti_extra_iterations times
                 previous, residual = residual, float(np.max(np.abs(self.dynamics_residual(z))))
                 if residual >= previous:  # the extra iteration did not help: keep the better plan
-                    result, z = best
+                    result, z, residual = best
                     break
-                best = (result, z)
+                best = (result, z, residual)
                 if residual <= self.rti_max_residual:
                     break
             elif step < self.rti_step_tol:
+                residual = None
                 break
-        return self._pack(result, z, cold, it + 1)
+        return self._pack(result, z, cold, it + 1, residual)
 
-    def _pack(self, result, z, cold, solves):
+    def _pack(self, result, z, cold, solves, residual=None):
+        """The MpccSolution of the plan ``z``; ``residual``: its dynamics residual if known."""
         N = self.N
         X = z[self._ix].reshape(N + 1, 6)
         U = z[self._iu].reshape(N, 2)
-        ok = bool(result.is_success()) and bool(np.all(np.isfinite(z)))
+        finite = bool(np.all(np.isfinite(z)))
+        ok = bool(result.is_success()) and finite
         status = result.get_solution_result().name
-        residual = float(np.max(np.abs(self.dynamics_residual(z)))) if np.all(np.isfinite(z)) \
-            else float("inf")
+        if residual is None or not np.isfinite(residual):
+            residual = float(np.max(np.abs(self.dynamics_residual(z)))) if finite else float("inf")
         if self.rti and ok and residual > self.rti_max_residual:
             ok, status = False, status + f"(dynamics residual {residual:.2g})"
         if (not ok and self.accept_feasible_iterate and np.all(np.isfinite(z))

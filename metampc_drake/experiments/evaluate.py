@@ -83,11 +83,20 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
             ckpts[m]["sha256"] = _sha256(path)
     return {"methods": methods, "tire": [float(v) for v in tire],
             "grip_change": None if grip_change is None else float(grip_change), "solver": solver,
+            "solver_options": _solver_options(solver),
             "horizon": None if horizon is None else int(horizon),
             "track": None if track is None else str(Path(track).resolve()),
             "track_sha256": None if track is None else _sha256(track),
             "checkpoints": ckpts, "forgetting": float(forgetting), "seed0": int(seed0), "laps": 1,
             "time_limit": None if time_limit is None else float(time_limit)}
+
+
+def _solver_options(solver: str) -> dict:
+    """The MPCC's default options for ``solver`` (a changed default changes every result)."""
+    from ..control import mpcc
+    if solver == "rti":
+        return {"qp_solver": "clarabel", **mpcc.DEFAULT_QP_OPTIONS["clarabel"]}
+    return dict(mpcc.DEFAULT_SNOPT_OPTIONS if solver == "snopt" else mpcc.DEFAULT_IPOPT_OPTIONS)
 
 
 def race_figures(exp, track, run: dict, reference: dict | None, margin: float) -> dict:
