@@ -206,6 +206,7 @@ __all__ = [
     "DEFAULT_IPOPT_OPTIONS",
     "DEFAULT_QP_OPTIONS",
     "RTI_TIGHT_QP_OPTIONS",
+    "default_solver_options",
 ]
 
 #: SNOPT options (names as in the SNOPT manual) set unless ``solver_options`` overrides them.
@@ -255,6 +256,14 @@ DEFAULT_QP_OPTIONS = {
     "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4},
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
 }
+
+
+def default_solver_options(solver: str, qp_solver: str = "clarabel") -> dict:
+    """A copy of the options :class:`Mpcc` sets for ``solver`` (``qp_solver`` in RTI mode)
+    unless ``solver_options`` overrides them."""
+    if solver == "rti":
+        return dict(DEFAULT_QP_OPTIONS[qp_solver])
+    return dict(DEFAULT_SNOPT_OPTIONS if solver == "snopt" else DEFAULT_IPOPT_OPTIONS)
 
 
 # --------------------------------------------------------------------------- features
@@ -478,12 +487,10 @@ class Mpcc:
             self._solver = ClarabelSolver() if qp_solver == "clarabel" else OsqpSolver()
             if not self._solver.available() or not self._solver.enabled():
                 raise RuntimeError(f"QP solver {qp_solver!r} is not available in this Drake build")
-            defaults = DEFAULT_QP_OPTIONS[qp_solver]
         else:
             self._solver = make_solver(solver)
-            defaults = DEFAULT_SNOPT_OPTIONS if solver == "snopt" else DEFAULT_IPOPT_OPTIONS
         self._solver_id = self._solver.solver_id()
-        self._options_dict = dict(defaults)
+        self._options_dict = default_solver_options(solver, qp_solver)
         self._options_dict.update(solver_options or {})
         self._options = SolverOptions()
         for k, v in self._options_dict.items():

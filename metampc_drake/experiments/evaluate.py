@@ -93,10 +93,9 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
 
 def _solver_options(solver: str) -> dict:
     """The MPCC's default options for ``solver`` (a changed default changes every result)."""
-    from ..control import mpcc
-    if solver == "rti":
-        return {"qp_solver": "clarabel", **mpcc.DEFAULT_QP_OPTIONS["clarabel"]}
-    return dict(mpcc.DEFAULT_SNOPT_OPTIONS if solver == "snopt" else mpcc.DEFAULT_IPOPT_OPTIONS)
+    from ..control.mpcc import default_solver_options
+    options = default_solver_options(solver)
+    return {"qp_solver": "clarabel", **options} if solver == "rti" else options
 
 
 def race_figures(exp, track, run: dict, reference: dict | None, margin: float) -> dict:
