@@ -20,7 +20,10 @@ controller's ``solve_ms``: the whole ``Mpcc.solve`` call, updates included) over
 (the initialization's cold start is reported apart as ``cold_start_ms``), ``lap_time_s`` (lap 1,
 from standstill; null if not completed), ``failures`` (steps that fell back on the shifted plan),
 ``max_boundary_violation_m``.  ``real_time_factor``: simulated seconds per wall second of the
-whole diagram simulation.  ``blr_update_us``: :func:`metampc_drake.blr.time_update_us` (E = 14).
+whole diagram simulation, building and initializing it included (as Drake's
+``Simulator.get_actual_realtime_rate``, whose clock also runs through ``Initialize``: here the
+controller's cold start); ``real_time_factor_after_initialize``: the same over the
+``AdvanceTo`` calls only (the warm closed loop).  ``blr_update_us``: :func:`metampc_drake.blr.time_update_us` (E = 14).
 ``meta_train_s``: wall seconds of :func:`~metampc_drake.experiments.tires.meta_train_tires`
 (E = 14, the shipped 7 × 200-point tire dataset, seed 0) per method.
 
@@ -99,6 +102,8 @@ def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | N
         "control_steps": len(rec),
         "simulated_s": fig["simulated_s"],
         "wall_s": wall,
+        "initialize_wall_s": run["initialize_wall_s"],
+        "advance_wall_s": run["advance_wall_s"],
     }
     if solver == "casadi_ipopt":
         from .control.mpcc_casadi import casadi_version
@@ -163,22 +168,24 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int |
     out = {"config": {"track": "paper", "controller": "ground-truth (base tire pair)", "N": int(horizon),
                       "Ts_s": Ts, "horizon_s": horizon * Ts, "laps": laps, "steps": steps,
                       "seed": seed, "plant_hz": 120, "control_hz": 30},
-           "mpcc": {}, "real_time_factor": {}}
+           "mpcc": {}, "real_time_factor": {}, "real_time_factor_after_initialize": {}}
     for s in solvers:
         if s == "casadi_ipopt":
             try:
                 import casadi  # noqa: F401
             except ImportError:
                 out["mpcc"][s] = {"skipped": "casadi is not installed (pip install metampc_drake[bench])"}
-                out["real_time_factor"][s] = None
+                out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
                 continue
         r = closed_loop(s, horizon=horizon, laps=laps, steps=steps, seed=seed)
         out["mpcc"][s] = r
         out["real_time_factor"][s] = r["simulated_s"] / r["wall_s"]
+        out["real_time_factor_after_initialize"][s] = r["simulated_s"] / r["advance_wall_s"]
         if progress:
             progress(f"{s}: median {r['median_ms']:.1f} ms, p95 {r['p95_ms']:.1f}, p99 {r['p99_ms']:.1f}, "
                      f"max {r['max_ms']:.1f}; lap {r['lap_time_s']}; failures {r['failures']}; "
-                     f"real-time factor {out['real_time_factor'][s]:.2f}")
+                     f"real-time factor {out['real_time_factor'][s]:.2f} "
+                     f"({out['real_time_factor_after_initialize'][s]:.2f} after initialization)")
     ref = out["mpcc"].get("casadi_ipopt", {}).get("lap_time_s")
     out["lap_time_vs_converged"] = {s: (r["lap_time_s"] / ref - 1.0 if ref and r.get("lap_time_s") else None)
                                     for s, r in out["mpcc"].items()}

@@ -104,6 +104,9 @@ def test_bench_cli_smoke(tmp_path):
             assert key in r
         assert r["control_steps"] == 4 and r["lap_time_s"] is None  # 3 steps + initialization
         assert d["real_time_factor"][s] > 0
+        # the warm closed loop alone runs faster than the whole run with the cold start
+        assert d["real_time_factor_after_initialize"][s] > d["real_time_factor"][s]
+        assert r["initialize_wall_s"] + r["advance_wall_s"] <= r["wall_s"]
     try:
         import casadi  # noqa: F401
         assert d["mpcc"]["casadi_ipopt"]["median_ms"] > 0

@@ -245,7 +245,10 @@ def test_rti_qp_gap_tolerance_sets_how_close_the_applied_input_is_to_the_converg
     a 3.6 % slower ground-truth lap in ``metampc bench`` and a margin under model error)."""
     from metampc_drake.control.mpcc import DEFAULT_QP_OPTIONS, RTI_TIGHT_QP_OPTIONS
     assert DEFAULT_QP_OPTIONS["clarabel"]["tol_gap_abs"] == 1e-5
-    exact = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "tol_ktratio": 1e-7}
+    # the reference: Clarabel's own tolerances tightened, with iterative refinement (which the
+    # RTI defaults switch off)
+    exact = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "tol_ktratio": 1e-7,
+             "iterative_refinement_enable": True}
     mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti")
     ref, _ = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", solver_options=exact)
     tight, _ = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", solver_options=RTI_TIGHT_QP_OPTIONS)
@@ -360,3 +363,20 @@ def test_lean_snopt_with_learned_features(track):
     sol, z = mpcc.solve(x1 + 1e-4 * rng.standard_normal(6) * [1, 1, 0, 0, 0, 0], alpha, guess)
     assert sol.success, sol.status
     assert mpcc.is_feasible(z) and sol.dynamics_residual < 1e-5
+
+
+def test_diverged_guess_is_a_counted_failure_not_an_exception(track):
+    """A finite but absurd measurement (v_x = 1e150) makes the cold-start rollout overflow; the
+    solve reports a failure (the controller falls back) instead of raising from the substep
+    choice, which takes the stiffness of the finite stages only."""
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, solver="rti")
+    X = np.tile(straight_state(track, vx=1.0), (10, 1))
+    U = np.zeros((10, 2))
+    finite_only = mpcc.stable_substeps(np.delete(X, 4, axis=0), np.delete(U, 4, axis=0), alpha)
+    X[4] = np.nan
+    assert mpcc.stable_substeps(X, U, alpha) == finite_only
+    x0 = straight_state(track)
+    x0[3] = 1e150
+    with np.errstate(all="ignore"):
+        sol, _ = mpcc.solve(x0, alpha)
+    assert not sol.success and np.all(np.isfinite(sol.u))

@@ -239,21 +239,32 @@ SOLVERS = ("snopt", "ipopt", "rti")
 #: QP solvers of the RTI mode.
 QP_SOLVERS = ("clarabel", "osqp")
 #: Clarabel options (``solver_options``) of an RTI that solves each QP to a duality gap of 1e-6.
-#: At the default 1e-5 the interior point stops before the centring has vanished: the plan keeps
-#: clear of active bounds (the soft step slacks stay at ~1e-4 on 7 % of the steps).  Measured
-#: (``metampc bench``, N = 30, ground truth, one lap, seed 0): the lap is 4.028 s at 1e-5 and
-#: 3.894 s at 1e-6 (+3.6 % / +0.2 % on the converged CasADi + IPOPT lap 3.887 s; 3e-6: 3.936 s,
-#: 1e-7: 3.894 s, 1e-8: 3.895 s, median solve +10 % at 1e-6).  But the MMPC race under the
-#: paper's grip change (RTI, λ = 0.9, seeds 0..9, 2 laps) left the track by a median of 104 mm
-#: at 1e-6 (≤ 1 cm on 2 of 10 seeds) against 27 mm at 1e-5 (≤ 1 cm on 2, ≤ 1.1 cm on 3 of 10):
-#: the centring is a safety margin against model error.  So the default keeps 1e-5 and a
-#: known-model user may pass these.
+#: Why the gap matters so much: Clarabel stops when |pcost − dcost| ≤ tol_gap_abs +
+#: tol_gap_rel·|cost|, and its cost omits the constants of the linearized contouring/lag costs
+#: (Σ c ≈ +1.26e5 on the paper track: e_c, e_l are affine in absolute positions and progress),
+#: so the QP objective it sees is ≈ −1.26e5 + O(1) and a relative gap of 1e-5 lets it stop at
+#: an absolute gap of ≈ 1: after 7 of the 12-13 iterations a converged solve takes, at a centred
+#: interior point (one launch-state QP: cost 3.776 against the optimum 3.747, first input 0.16
+#: off).  Solving in deviation variables (z − z̄, an O(1) objective) was tried and needed 15-17
+#: iterations.  Measured (``metampc bench``, N = 30, ground truth, one lap, seed 0): the lap is
+#: 4.028 s at 1e-5 and 3.894 s at 1e-6 (+3.6 % / +0.2 % on the converged CasADi + IPOPT lap
+#: 3.887 s; 3e-6: 3.936 s, 1e-7: 3.894 s, 1e-8: 3.895 s).  But that centring is a margin under
+#: model error: the MMPC race under the paper's grip change (RTI, λ = 0.9, seeds 0..9, 2 laps)
+#: left the track by a median of 104 mm at 1e-6 (73 mm without iterative refinement) against
+#: 27 mm at 1e-5 (18 mm without).  So the default keeps 1e-5 and a known-model user may pass
+#: these.
 RTI_TIGHT_QP_OPTIONS = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6}
 #: QP solver options of the RTI mode.
 DEFAULT_QP_OPTIONS = {
     # interior-point tolerances looser than Clarabel's 1e-8 defaults (7 instead of 11-16
-    # iterations per QP).  The duality gap 1e-5 is a trade-off, see RTI_TIGHT_QP_OPTIONS
-    "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4},
+    # iterations per QP).  The duality gap 1e-5 is a trade-off, see RTI_TIGHT_QP_OPTIONS.
+    # No iterative refinement of the KKT solves: Clarabel's static regularization (1e-8) is
+    # the only perturbation and its own residual checks decide convergence; measured on the
+    # bench lap (N = 30, quiet machine) the median QP step drops 4.9 -> 3.8 ms at gap 1e-6 and
+    # 4.5 -> 3.4 ms at 1e-5 with the same lap, violation and failures, and the grip-change
+    # races of RTI_TIGHT_QP_OPTIONS' note are no worse (18 mm median against 27 mm)
+    "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4,
+                 "iterative_refinement_enable": False},
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
 }
 
@@ -788,8 +799,9 @@ class Mpcc:
         U = np.asarray(U, dtype=float)
         with np.errstate(all="ignore"):
             _, A, _, _ = self.continuous(X.T, U.T, alpha, True)
-            rho = np.abs(np.linalg.eigvals(A[:, 3:, 3:])).max(axis=1)
-        rho = float(np.nanmax(rho)) if np.any(np.isfinite(rho)) else np.inf
+        A = A[:, 3:, 3:]
+        finite = np.all(np.isfinite(A), axis=(1, 2))  # a diverged guess must not raise here
+        rho = float(np.abs(np.linalg.eigvals(A[finite])).max()) if finite.any() else np.inf
         M = int(np.ceil(rho * self.Ts / 2.5)) if np.isfinite(rho) else self.max_substeps
         return int(np.clip(M, self.min_substeps, self.max_substeps))
 

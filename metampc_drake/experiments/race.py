@@ -33,6 +33,8 @@ The ground truth of a grip-change race knows the changing grip: its Pacejka weig
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from ..builders import RACE_PLANT_DT, build_race_diagram, make_simulator
 from ..control.mpcc import Mpcc, PacejkaFeatures, pacejka_alpha
@@ -76,11 +78,15 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
                   forgetting: float = 1.0, grip_aware: bool = False, meshcat=None) -> dict:
     """Simulate the race diagram until ``laps`` laps are done, the time limit, or a crash (the
     car's centre more than :data:`CRASH_DISTANCE_M` beyond an edge, checked every ``chunk``
-    seconds; ``run["crashed"]``); logged arrays."""
+    seconds; ``run["crashed"]``); logged arrays, and the wall seconds of the simulator's
+    initialization (``run["initialize_wall_s"]``: the controller's cold start) and of the
+    ``AdvanceTo`` calls (``run["advance_wall_s"]``)."""
     bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
                                 tire_model=tire_model, forgetting=forgetting, grip_aware=grip_aware,
                                 meshcat=meshcat)
+    wall0 = time.perf_counter()
     simulator, context = make_simulator(bundle.diagram, seed)
+    wall1 = time.perf_counter()
     plant_context = bundle.plant.GetMyContextFromRoot(context)
     limit = time_limit if time_limit is not None else LAP_TIME_LIMIT_S * laps
     t, crashed = 0.0, False
@@ -93,11 +99,13 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
         if boundary_violation(track, x[None, :], np.array([s]), 0.0)[0] > CRASH_DISTANCE_M:
             crashed = True
             break
+    wall2 = time.perf_counter()
     logs = {name: logger.FindLog(context) for name, logger in bundle.loggers.items()}
     out = {name: log.data().T.copy() for name, log in logs.items()}
     out["t"] = logs["state"].sample_times().copy()
     out["t_control"] = logs["solve_stats"].sample_times().copy()
     out["crashed"] = crashed
+    out["initialize_wall_s"], out["advance_wall_s"] = wall1 - wall0, wall2 - wall1
     if "alpha_mean" in logs:
         out["t_alpha"] = logs["alpha_mean"].sample_times().copy()
     controller_context = bundle.controller.GetMyContextFromRoot(context)
