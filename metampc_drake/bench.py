@@ -8,8 +8,10 @@ steps).  Solvers:
 
 * ``snopt``, ``ipopt``: the Drake NLP (:class:`~metampc_drake.control.mpcc.Mpcc`) with its
   default options;
-* ``rti``: one linearization + one Clarabel QP per step; ``rti_tight``: the same with
-  :data:`~metampc_drake.control.mpcc.RTI_TIGHT_QP_OPTIONS` (duality gap 1e-6 instead of 1e-5);
+* ``rti``: one linearization + one Clarabel QP per step, the QP in deviation variables (the
+  default: solved to its tolerance); ``rti_absolute``: the same QP in the plan's variables
+  (``rti_deviation=False``, the formulation of the controllers with model error, whose
+  interior point stops early: see :mod:`metampc_drake.control.mpcc`, "RTI QP variables");
 * ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
   (:mod:`metampc_drake.control.mpcc_casadi`; skipped when casadi is not installed).  Its
   IPOPT converges to ``tol`` = 1e-8, so its lap is the converged-NLP reference of
@@ -39,7 +41,7 @@ import time
 
 import numpy as np
 
-SOLVERS = ("snopt", "ipopt", "rti", "rti_tight", "casadi_ipopt")
+SOLVERS = ("snopt", "ipopt", "rti", "rti_absolute", "casadi_ipopt")
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 
 
@@ -67,10 +69,8 @@ def make_mpcc(solver: str, track, tires, horizon: int):
         mpcc = CasadiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
                           horizon=horizon)
         return mpcc, pacejka_alpha(tires)
-    if solver == "rti_tight":  # RTI with each QP solved to a duality gap of 1e-6
-        from .control.mpcc import RTI_TIGHT_QP_OPTIONS
-        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti",
-                                 solver_options=RTI_TIGHT_QP_OPTIONS)
+    if solver == "rti_absolute":  # the RTI QP in the plan's variables
+        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_deviation=False)
     return ground_truth_mpcc(track, tires, horizon=horizon, solver=solver)
 
 

@@ -35,10 +35,9 @@ def test_rti_linearization_matches_finite_differences(track):
     mpcc._linearize_dynamics(z)
     X, U = mpcc.states_of(z), mpcc.inputs_of(z)
     h = 1e-6
+    A_all, b_all = mpcc._dyn_data  # the rows in the plan's variables (deviation form: shifted in the program)
     for k in range(mpcc.N):
-        ev = mpcc._dyn_lin[k]
-        A, b = ev.GetDenseA(), ev.lower_bound()
-        np.testing.assert_array_equal(ev.lower_bound(), ev.upper_bound())
+        A, b = A_all[k], b_all[k]
         np.testing.assert_allclose(A[:, 8:14], np.eye(6))
         zbar = np.r_[X[k], U[k]]
         F = lambda v: mpcc.step(v[:6], v[6:], alpha)  # noqa: E731

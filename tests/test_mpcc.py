@@ -238,33 +238,75 @@ def test_rti_step(track):
     assert np.all(np.abs(sol1.U[:, 1]) <= mpcc.bounds.delta_max + 1e-6)
 
 
-def test_rti_qp_gap_tolerance_sets_how_close_the_applied_input_is_to_the_converged_qp(track):
-    """Along a closed-loop launch (N = 30, soft step bounds) the applied input of
-    RTI_TIGHT_QP_OPTIONS (duality gap 1e-6) is that of the QP solved to 1e-9 within 0.01 in the
-    median; the default gap 1e-5 stops short of it (median 0.022: the interior point's centring,
-    a 3.6 % slower ground-truth lap in ``metampc bench`` and a margin under model error)."""
-    from metampc_drake.control.mpcc import DEFAULT_QP_OPTIONS, RTI_TIGHT_QP_OPTIONS
-    assert DEFAULT_QP_OPTIONS["clarabel"]["tol_gap_abs"] == 1e-5
-    # the reference: Clarabel's own tolerances tightened, with iterative refinement (which the
-    # RTI defaults switch off)
-    exact = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "tol_ktratio": 1e-7,
-             "iterative_refinement_enable": True}
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti")
-    ref, _ = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", solver_options=exact)
-    tight, _ = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", solver_options=RTI_TIGHT_QP_OPTIONS)
+EXACT_QP = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "tol_ktratio": 1e-7,
+            "iterative_refinement_enable": True}
+
+
+def _launch_inputs(track, problems, steps=45):
+    """Applied inputs of each problem along one closed-loop launch (N = 30, the plant driven by the
+    first problem's plan, every problem solving from the same state and guess)."""
+    lead = problems[0][0]
+    alpha = problems[0][1]
     x = straight_state(track, vx=0.0)
-    sol, z = tight.solve(x, alpha)
-    d_tight, d_default = [], []
-    for _ in range(60):
-        x = rc.rk4_step(x, sol.u, tight.Ts, TIRES, n_substeps=4)
-        guess = tight.shift(z)
-        a, _ = ref.solve(x, alpha, guess)
-        b, _ = mpcc.solve(x, alpha, guess)
-        sol, z = tight.solve(x, alpha, guess)
-        assert sol.success and a.success and b.success
-        d_tight.append(np.max(np.abs(sol.u - a.u)))
-        d_default.append(np.max(np.abs(b.u - a.u)))
-    assert np.median(d_tight) < 0.01 < np.median(d_default), (np.median(d_tight), np.median(d_default))
+    sol, z = lead.solve(x, alpha)
+    out = [[] for _ in problems]
+    for _ in range(steps):
+        x = rc.rk4_step(x, sol.u, lead.Ts, TIRES, n_substeps=4)
+        guess = lead.shift(z)
+        for i, (m, a) in enumerate(problems[1:], start=1):
+            si, _ = m.solve(x, a, guess)
+            assert si.success, si.status
+            out[i].append(si.u)
+        sol, z = lead.solve(x, alpha, guess)
+        assert sol.success, sol.status
+        out[0].append(sol.u)
+    return [np.array(o) for o in out]
+
+
+def test_rti_qp_in_deviation_variables_is_solved_to_its_tolerance(track):
+    """The RTI QP in the deviation variables Δ = z − z̄ (an O(1) objective) with the default
+    tolerances gives the input of the same QP solved to 1e-9 (either form; independent truth)
+    within 1e-3; the QP in the plan's variables stops early: Clarabel's relative duality gap is
+    relative to its objective without the constants of the linearized contouring costs, ≈ −1e5,
+    and RTI_TIGHT_QP_OPTIONS only narrows that (module note)."""
+    from metampc_drake.control.mpcc import RTI_TIGHT_QP_OPTIONS
+    ref = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=False,
+                            solver_options=EXACT_QP)
+    dev = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=True)
+    absolute = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=False)
+    tight = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=False,
+                              solver_options=RTI_TIGHT_QP_OPTIONS)
+    u_ref, u_dev, u_abs, u_tight = _launch_inputs(track, [ref, dev, absolute, tight])
+    e = lambda u: np.max(np.abs(u - u_ref), axis=1)  # noqa: E731
+    assert np.max(e(u_dev)) < 1e-3, np.max(e(u_dev))
+    assert np.median(e(u_tight)) < 0.01 < np.median(e(u_abs)), (np.median(e(u_tight)), np.median(e(u_abs)))
+
+
+def test_rti_deviation_form_does_not_depend_on_where_the_track_lies(track):
+    """The same race on the paper track moved by (100, 100) m: in deviation variables the RTI plans
+    (and so the applied inputs) are the same to round-off; the QP in the plan's variables is not
+    (its objective's constants, and with them Clarabel's stopping point, grow with the offset)."""
+    d = track.to_dict()
+    for k in ("X", "X_i", "X_o", "Y", "Y_i", "Y_o"):
+        d[k] = list(np.asarray(d[k]) + 100.0)
+    moved = Track.from_dict(d, name="paper+100")
+    shift = np.array([100.0, 100.0, 0, 0, 0, 0])
+    diffs = {}
+    for dev in (True, False):
+        a, alpha = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=dev)
+        b, _ = ground_truth_mpcc(moved, TIRES, horizon=30, solver="rti", rti_deviation=dev)
+        x = straight_state(track, vx=0.0)
+        sa, za = a.solve(x, alpha)
+        sb, zb = b.solve(x + shift, alpha)
+        worst = 0.0
+        for _ in range(20):
+            worst = max(worst, float(np.max(np.abs(sa.u - sb.u))))
+            x = rc.rk4_step(x, sa.u, a.Ts, TIRES, n_substeps=4)
+            sa, za = a.solve(x, alpha, a.shift(za))
+            sb, zb = b.solve(x + shift, alpha, b.shift(zb))
+            assert sa.success and sb.success
+        diffs[dev] = worst
+    assert diffs[True] < 1e-4 and diffs[False] > 1e-2, diffs
 
 
 def test_wrapped_by_mpc_controller(track):
@@ -380,3 +422,30 @@ def test_diverged_guess_is_a_counted_failure_not_an_exception(track):
     with np.errstate(all="ignore"):
         sol, _ = mpcc.solve(x0, alpha)
     assert not sol.success and np.all(np.isfinite(sol.u))
+
+
+def test_rti_deviation_program_has_the_cost_and_constraints_of_the_plan_program(track):
+    """Written about any z̄, the deviation-form program evaluated at Δ = z − z̄ has the cost and
+    the constraint values of the plan-variable program at z (the shift of every binding)."""
+    dev, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti_deviation=True)
+    ref, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti_deviation=False)
+    x0 = straight_state(track)
+    rng = np.random.default_rng(3)
+    for m in (dev, ref):
+        z = m.cold_start(x0, alpha)
+        m._prepare(z, x0, float(z[m._ith[0]]), np.array([0.2, 0.01]), alpha)
+        m._linearize_dynamics(z)
+    zbar = z + 0.01 * rng.standard_normal(z.size)
+    dev._write_deviation(zbar)
+    for _ in range(3):
+        zt = z + 0.05 * rng.standard_normal(z.size)
+        d = zt - zbar
+        assert dev.prog.EvalBindings(dev.prog.GetAllCosts(), d).sum() == pytest.approx(
+            ref.prog.EvalBindings(ref.prog.GetAllCosts(), zt).sum(), rel=1e-9, abs=1e-9)
+        for bd, br in zip(dev.prog.GetAllConstraints(), ref.prog.GetAllConstraints()):
+            vd = dev.prog.EvalBinding(bd, d) - bd.evaluator().lower_bound()
+            vr = ref.prog.EvalBinding(br, zt) - br.evaluator().lower_bound()
+            finite = np.isfinite(vr)
+            np.testing.assert_allclose(vd[finite], vr[finite], atol=1e-9)
+    assert dev.cost(zt) == pytest.approx(ref.cost(zt), rel=1e-9)
+    assert dev.is_feasible(z, 1e-6) == ref.is_feasible(z, 1e-6)

@@ -130,7 +130,30 @@ default (``rti_soft_steps``; slack at the track slack's exact-penalty weights). 
   failures and at most 4 mm off the track on 4 of 5 seeds (at commit 86aca46; a change of the
   plant's round-off alone moved seed 1 from 0 to 38 mm, and seeds 0..9 of the current code
   leave the track by a median of 27 mm).  The slower ground-truth lap is not the softness but
-  the QP's duality-gap tolerance: see :data:`RTI_TIGHT_QP_OPTIONS`.
+  the QP's early stop in the plan's variables: see "RTI QP variables".
+
+RTI QP variables
+----------------
+With ``rti_deviation=True`` (the default) the QP's variables are the deviations ``Δ = z − z̄``
+from the linearization point (the shifted plan, or the last iterate): before each QP every bound
+is shifted by ``A z̄`` and every cost re-expanded about ``z̄`` (:meth:`Mpcc._write_deviation`;
+``_Rows``, ``_Quadratic`` keep each binding's data in the plan's variables), and the plan is
+``z̄ + Δ``.  The QP then solves to its tolerance wherever the track lies.  In the plan's own
+variables (``rti_deviation=False``) it does not: Clarabel's objective leaves out the constants of
+the linearized contouring/lag costs (Σ c ≈ 3e4-2e5 along a lap of the paper track, more on a
+track far from the origin), so it is ≈ −1e5 + O(1) and the relative duality-gap test stops the
+interior point after ~7 of its ~11 iterations at a centred point (``benchmarks/rti_qp_tolerance.py``,
+150 QPs of a lap: cost above the optimum median 0.22, first input off by 0.053; in deviation
+variables 1e-5 and 1.5e-5, 10 iterations).  Measured (``metampc bench``, ground truth, N = 30):
+deviation form lap 3.896 s (+0.2 % on the converged CasADi + IPOPT lap), median 4.3 ms per step;
+plan variables 4.030 s (+3.7 %), 3.6 ms; the paper track moved by (10, 10) m: 4.31 s, by
+(100, 100) m: 4.71 s (plan variables), unchanged in deviation variables (tested).  But for the
+controllers with model error that early stop is a margin: the MMPC race under the paper's grip
+change (λ = 0.9, seeds 0..9, 2 laps) leaves the track by a median of 18 mm in plan variables and
+88 mm in deviation variables (no choice of λ, damping of Δ, track margin or looser gap in
+deviation variables recovered it), and over 100 unseen-tire realizations MMPC-GP crashed 11 times
+against 6.  So ``experiments.race.make_controller`` keeps the plan-variable QP for the nominal
+and learned controllers and the deviation form for the ground truth.
 
 A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
 re-linearized and solved again, up to ``rti_extra_iterations`` more QPs (off by default: on the
@@ -182,8 +205,8 @@ from typing import Optional
 
 import numpy as np
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
-from pydrake.solvers import (ClarabelSolver, MathematicalProgram, OsqpSolver, SolutionResult,
-                             SolverOptions)
+from pydrake.solvers import (BoundingBoxConstraint, ClarabelSolver, LinearEqualityConstraint,
+                             MathematicalProgram, OsqpSolver, SolutionResult, SolverOptions)
 
 from ..features.featuremap import FeatureMap
 from ..models.race_car import PAPER_PARAMS, VX_MIN, CarParams
@@ -238,31 +261,22 @@ DEFAULT_IPOPT_OPTIONS = {
 SOLVERS = ("snopt", "ipopt", "rti")
 #: QP solvers of the RTI mode.
 QP_SOLVERS = ("clarabel", "osqp")
-#: Clarabel options (``solver_options``) of an RTI that solves each QP to a duality gap of 1e-6.
-#: Why the gap matters so much: Clarabel stops when |pcost − dcost| ≤ tol_gap_abs +
-#: tol_gap_rel·|cost|, and its cost omits the constants of the linearized contouring/lag costs
-#: (Σ c ≈ +1.26e5 on the paper track: e_c, e_l are affine in absolute positions and progress),
-#: so the QP objective it sees is ≈ −1.26e5 + O(1) and a relative gap of 1e-5 lets it stop at
-#: an absolute gap of ≈ 1: after 7 of the 12-13 iterations a converged solve takes, at a centred
-#: interior point (one launch-state QP: cost 3.776 against the optimum 3.747, first input 0.16
-#: off).  Solving in deviation variables (z − z̄, an O(1) objective) was tried and needed 15-17
-#: iterations.  Measured (``metampc bench``, N = 30, ground truth, one lap, seed 0): the lap is
-#: 4.028 s at 1e-5 and 3.894 s at 1e-6 (+3.6 % / +0.2 % on the converged CasADi + IPOPT lap
-#: 3.887 s; 3e-6: 3.936 s, 1e-7: 3.894 s, 1e-8: 3.895 s).  But that centring is a margin under
-#: model error: the MMPC race under the paper's grip change (RTI, λ = 0.9, seeds 0..9, 2 laps)
-#: left the track by a median of 104 mm at 1e-6 (73 mm without iterative refinement) against
-#: 27 mm at 1e-5 (18 mm without).  So the default keeps 1e-5 and a known-model user may pass
-#: these.
+#: Clarabel options (``solver_options``) of an RTI whose QP in the plan's variables
+#: (``rti_deviation=False``) stops at a duality gap of 1e-6 instead of 1e-5: relative gaps, to an
+#: objective of ≈ −1e5 (module docstring, "RTI QP variables"), so this narrows the early stop but
+#: does not remove it (150 QPs of a lap: first input off by 0.011 in the median, against 0.053).
+#: Measured (``metampc bench``, ground truth, plan variables): lap 3.894 s against 4.028 s; but
+#: under the grip change MMPC left the track by a median of 73 mm against 18 mm.
 RTI_TIGHT_QP_OPTIONS = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6}
 #: QP solver options of the RTI mode.
 DEFAULT_QP_OPTIONS = {
-    # interior-point tolerances looser than Clarabel's 1e-8 defaults (7 instead of 11-16
-    # iterations per QP).  The duality gap 1e-5 is a trade-off, see RTI_TIGHT_QP_OPTIONS.
+    # interior-point tolerances looser than Clarabel's 1e-8 defaults (10 instead of 11-13
+    # iterations per QP in deviation variables; 7 in the plan's, see "RTI QP variables").
     # No iterative refinement of the KKT solves: Clarabel's static regularization (1e-8) is
     # the only perturbation and its own residual checks decide convergence; measured on the
-    # bench lap (N = 30, quiet machine) the median QP step drops 4.9 -> 3.8 ms at gap 1e-6 and
-    # 4.5 -> 3.4 ms at 1e-5 with the same lap, violation and failures, and the grip-change
-    # races of RTI_TIGHT_QP_OPTIONS' note are no worse (18 mm median against 27 mm)
+    # bench lap (N = 30, quiet machine, QP in the plan's variables) the median step drops
+    # 4.9 -> 3.8 ms at gap 1e-6 and 4.5 -> 3.6 ms at 1e-5 with the same lap, violation and
+    # failures, and the MMPC grip-change races are no worse (18 mm median against 27 mm)
     "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4,
                  "iterative_refinement_enable": False},
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
@@ -388,6 +402,57 @@ class MpccSolution(MpcSolution):
     dynamics_residual: float = float("nan")  #: max |x_{k+1} − RK4(x_k, u_k)| of the plan
 
 
+# --------------------------------------------------------------------------- program data
+class _Rows:
+    """A linear binding ``lb ≤ A v ≤ ub`` (bounding box, equality or inequality) with its
+    bounds kept in the plan's variables; :meth:`write` puts them into the program as they are,
+    or shifted to the deviation variables ``Δ = z − z̄`` (``lb − A z̄_v ≤ A Δ_v ≤ ub − A z̄_v``)."""
+
+    def __init__(self, binding):
+        self.binding = binding
+        self.ev = binding.evaluator()
+        self.A = np.asarray(self.ev.GetDenseA())
+        self.box = isinstance(self.ev, BoundingBoxConstraint)
+        self.equality = isinstance(self.ev, LinearEqualityConstraint)
+        self.lb, self.ub = np.array(self.ev.lower_bound()), np.array(self.ev.upper_bound())
+        self.idx = None  #: the binding's decision-variable indices (set by Mpcc)
+
+    def set(self, lb, ub):
+        self.lb = np.broadcast_to(np.asarray(lb, dtype=float), self.lb.shape).copy()
+        self.ub = np.broadcast_to(np.asarray(ub, dtype=float), self.ub.shape).copy()
+
+    def write(self, zbar=None):
+        lb, ub = self.lb, self.ub
+        if zbar is not None:
+            v = zbar[self.idx]
+            shift = v if self.box else self.A @ v
+            lb, ub = lb - shift, ub - shift
+        if self.equality:
+            self.ev.UpdateCoefficients(self.A, lb)
+        else:
+            self.ev.UpdateLowerBound(lb)
+            self.ev.UpdateUpperBound(ub)
+
+
+class _Quadratic:
+    """A constant quadratic cost ``½ vᵀQv + bᵀv + c``; :meth:`write` shifts it to ``Δ = z − z̄``:
+    ``½ ΔᵀQΔ + (b + Q z̄)ᵀΔ + (c + bᵀz̄ + ½ z̄ᵀQz̄)`` (the same value at ``z = z̄ + Δ``)."""
+
+    def __init__(self, binding):
+        self.binding = binding
+        self.ev = binding.evaluator()
+        self.Q, self.b, self.c = np.array(self.ev.Q()), np.array(self.ev.b()), float(self.ev.c())
+        self.idx = None
+
+    def write(self, zbar=None):
+        b, c = self.b, self.c
+        if zbar is not None:
+            v = zbar[self.idx]
+            Qv = self.Q @ v
+            b, c = b + Qv, c + float(v @ (self.b + 0.5 * Qv))
+        self.ev.UpdateCoefficients(self.Q, b, c, is_convex=True)
+
+
 # --------------------------------------------------------------------------- the MPCC
 class Mpcc:
     """MPCC with a feature-based tire model (see the module docstring).
@@ -412,7 +477,9 @@ class Mpcc:
       |Δδ|) and ``rti_step_x`` = (|Δv_x|, |Δv_y|, |Δω|) step bounds per QP (soft, at the track
       slack's penalty weights); ``rti_extra_iterations``: QPs added (re-linearizing about the
       last plan) while the plan's nonlinear dynamics residual exceeds ``rti_max_residual``;
-      ``rti_relinearize_track``: re-linearize the track about each RTI iterate.
+      ``rti_relinearize_track``: re-linearize the track about each RTI iterate;
+      ``rti_deviation``: the QP in deviation variables Δ = z − z̄ (default) or in the plan's
+      (module docstring, "RTI QP variables").
     * lean NLP path (opt-in): ``qp_warm_start`` QPs before a warm SNOPT solve,
       ``warm_major_iterations`` caps of its first passes (module docstring).
     """
@@ -434,7 +501,7 @@ class Mpcc:
                  rti_max_residual: float = 0.5, rti_extra_iterations: int = 0,
                  rti_soft_steps: bool = True, rti_step_u=(0.3, 0.05),
                  rti_step_x=(0.3, 0.1, 1.0), rti_relinearize_track: bool = True,
-                 qp_warm_start: Optional[int] = None, warm_major_iterations=(3, 3, 3, 3)):
+                 rti_deviation: bool = True, qp_warm_start: Optional[int] = None, warm_major_iterations=(3, 3, 3, 3)):
         if horizon < 2:
             raise ValueError(f"horizon must be ≥ 2, got {horizon}")
         if substeps < 1:
@@ -488,6 +555,10 @@ class Mpcc:
         #: re-linearize the track about each RTI iterate (False: keep θ̄ of the guess, so the
         #: QPs are the local models of the NLP's own problem, as in the SQP warm start)
         self.rti_relinearize_track = bool(rti_relinearize_track)
+        #: RTI QPs in the deviation variables Δ = z − z̄ from the linearization point (the
+        #: module docstring's "QP variables"); False: in the plan's own variables
+        self.rti_deviation = bool(rti_deviation)
+        self._deviation = self.rti and self.rti_deviation
         #: QPs of the SQP warm start of a warm SNOPT solve (0: SNOPT from the shifted plan)
         self.qp_warm_start = int(qp_warm_start or 0)  # off by default: see "Lean NLP path"
         #: major-iteration caps of the SNOPT passes after the SQP warm start (each continues
@@ -514,7 +585,8 @@ class Mpcc:
                             trust_region=trust_region, qp_solver=qp_solver,
                             rti_iterations=self.qp_warm_start, rti_step_tol=rti_step_tol,
                             rti_max_residual=rti_max_residual, rti_step_u=rti_step_u,
-                            rti_step_x=rti_step_x, rti_relinearize_track=False)
+                            rti_step_x=rti_step_x, rti_relinearize_track=False,
+                            rti_deviation=rti_deviation)
         self._capped_options = []  #: SNOPT options of the capped passes
         if self._qp is not None and solver == "snopt":
             for cap in self.warm_major_iterations:
@@ -535,10 +607,10 @@ class Mpcc:
         self.alpha = prog.NewContinuousVariables(E, "alpha")
 
         # pinned parameters (bounding boxes moved by solve)
-        self._x0_box = prog.AddBoundingBoxConstraint(np.zeros(6), np.zeros(6), self.x[0]).evaluator()
-        self._th0_box = prog.AddBoundingBoxConstraint(0.0, 0.0, self.th[0]).evaluator()
-        self._uprev_box = prog.AddBoundingBoxConstraint(np.zeros(2), np.zeros(2), self.u_prev).evaluator()
-        self._alpha_box = prog.AddBoundingBoxConstraint(np.zeros(E), np.zeros(E), self.alpha).evaluator()
+        self._x0_box = _Rows(prog.AddBoundingBoxConstraint(np.zeros(6), np.zeros(6), self.x[0]))
+        self._th0_box = _Rows(prog.AddBoundingBoxConstraint(0.0, 0.0, self.th[0]))
+        self._uprev_box = _Rows(prog.AddBoundingBoxConstraint(np.zeros(2), np.zeros(2), self.u_prev))
+        self._alpha_box = _Rows(prog.AddBoundingBoxConstraint(np.zeros(E), np.zeros(E), self.alpha))
 
         # dynamics: one vectorized evaluator with analytic Jacobian (NLP), or its
         # linearization, one 6-row linear equality per stage updated in place (RTI)
@@ -553,7 +625,7 @@ class Mpcc:
             # step bounds (trust region) of the RTI iterations, moved with the iterate, SOFT:
             # |v − v̄| ≤ Δ + ε, ε ≥ 0 at the track slack's exact-penalty weights, so that a
             # measured state off the plan (noise, a changed tire) never makes the QP infeasible
-            self._step_slack_boxes = []
+            self._step_slack_boxes, self._step_costs = [], []
             self._rti_u_box = self._add_soft_box(prog, self.u.ravel(), "u_step_slack")
             self._rti_x_box = self._add_soft_box(prog, self.x[1:, 3:].ravel(), "x_step_slack")
             # rows over [x_k, u_k, x_{k+1}] only: α is pinned, so its column S_α(α − ᾱ) is 0
@@ -573,19 +645,19 @@ class Mpcc:
         A = np.zeros((N, 2 * N + 1))
         for k in range(N):
             A[k, k], A[k, k + 1], A[k, N + 1 + k] = -1.0, 1.0, -self.Ts
-        prog.AddLinearEqualityConstraint(A, np.zeros(N), np.concatenate([self.th, self.vs]))
+        static = []  #: bindings whose data never change (written shifted in deviation form)
+        static.append(_Rows(prog.AddLinearEqualityConstraint(A, np.zeros(N), np.concatenate([self.th, self.vs]))))
 
         # bounds
-        prog.AddBoundingBoxConstraint(b.T_min, b.T_max, self.u[:, 0])
-        self._delta_box = prog.AddBoundingBoxConstraint(-b.delta_max * np.ones(N),
-                                                        b.delta_max * np.ones(N),
-                                                        self.u[:, 1]).evaluator()
-        prog.AddBoundingBoxConstraint(0.0, b.v_max, self.vs)
-        prog.AddBoundingBoxConstraint(b.vx_min, b.v_max, self.x[1:, 3])
-        prog.AddBoundingBoxConstraint(0.0, np.inf, self.sl)
+        static.append(_Rows(prog.AddBoundingBoxConstraint(b.T_min, b.T_max, self.u[:, 0])))
+        self._delta_box = _Rows(prog.AddBoundingBoxConstraint(-b.delta_max * np.ones(N),
+                                                              b.delta_max * np.ones(N), self.u[:, 1]))
+        static.append(_Rows(prog.AddBoundingBoxConstraint(0.0, b.v_max, self.vs)))
+        static.append(_Rows(prog.AddBoundingBoxConstraint(b.vx_min, b.v_max, self.x[1:, 3])))
+        static.append(_Rows(prog.AddBoundingBoxConstraint(0.0, np.inf, self.sl)))
         # trust region of the track linearization: |θ_k − θ̄_k| ≤ trust_region (k = 1..N)
-        self._th_box = prog.AddBoundingBoxConstraint(-np.inf * np.ones(N), np.inf * np.ones(N),
-                                                     self.th[1:]).evaluator()
+        self._th_box = _Rows(prog.AddBoundingBoxConstraint(-np.inf * np.ones(N), np.inf * np.ones(N),
+                                                           self.th[1:]))
         # rate bounds on [u_prev, u_0, ..., u_{N-1}]
         D = np.zeros((2 * N, 2 * (N + 1)))
         for k in range(N):
@@ -594,18 +666,19 @@ class Mpcc:
                 D[2 * k + j, 2 * k + j] = -1.0
         rate_max = np.tile([b.dT_max * self.Ts, b.ddelta_max * self.Ts], N)
         useq = np.concatenate([self.u_prev, self.u.ravel()])
-        prog.AddLinearConstraint(D, -rate_max, rate_max, useq)
+        static.append(_Rows(prog.AddLinearConstraint(D, -rate_max, rate_max, useq)))
 
         # constant costs: inputs, rates, progress, slack
         R = np.tile([w.r_T, w.r_delta], N)
         Rd = np.tile([w.r_dT, w.r_ddelta], N)
         Qu = 2.0 * (np.diag(np.r_[0.0, 0.0, R]) + D.T @ np.diag(Rd) @ D)
-        prog.AddQuadraticCost(Qu, np.zeros(len(useq)), useq, is_convex=True)
+        static.append(_Quadratic(prog.AddQuadraticCost(Qu, np.zeros(len(useq)), useq, is_convex=True)))
         Dv = np.diff(np.eye(N), axis=0)
         Qv = 2.0 * (w.r_vs * np.eye(N) + w.r_dvs * Dv.T @ Dv)
-        prog.AddQuadraticCost(Qv, -w.q_v * self.Ts * np.ones(N), self.vs, is_convex=True)
-        prog.AddQuadraticCost(2.0 * w.slack_l2 * np.eye(N), w.slack_l1 * np.ones(N), self.sl,
-                              is_convex=True)
+        static.append(_Quadratic(prog.AddQuadraticCost(Qv, -w.q_v * self.Ts * np.ones(N), self.vs,
+                                                       is_convex=True)))
+        static.append(_Quadratic(prog.AddQuadraticCost(2.0 * w.slack_l2 * np.eye(N), w.slack_l1 * np.ones(N),
+                                                       self.sl, is_convex=True)))
 
         # per-stage contouring/lag costs and track constraints, updated each step
         self._err_costs, self._track_cons = [], []
@@ -625,30 +698,50 @@ class Mpcc:
         self._ivs, self._isl, self._iup, self._ia = idx(self.vs), idx(self.sl), idx(self.u_prev), idx(self.alpha)
         self.theta_bar = np.zeros(N + 1)  #: linearization points of the last solve
 
+        # every binding's data in the plan's variables, for the deviation form of the RTI QP
+        self._rows = [self._x0_box, self._th0_box, self._uprev_box, self._alpha_box, self._delta_box,
+                      self._th_box] + [r for r in static if isinstance(r, _Rows)]
+        self._quadratics = [q for q in static if isinstance(q, _Quadratic)]
+        if self.rti:
+            self._rows += [self._rti_u_box, self._rti_x_box] + self._step_slack_boxes
+            self._quadratics += self._step_costs
+        for r in self._rows + self._quadratics:
+            r.idx = np.asarray(prog.FindDecisionVariableIndices(r.binding.variables()))
+        self._stage_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.th[k]]) for k in range(1, N + 1)])
+        self._track_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.sl[k - 1]]) for k in range(1, N + 1)])
+        self._dyn_idx = np.stack([idx(np.concatenate([self.x[k], self.u[k], self.x[k + 1]])) for k in range(N)])
+        self._stage_data = self._track_data = self._dyn_data = None  #: set by _linearize*
+
     def _add_soft_box(self, prog, v, name):
         """Rows ``[v − ε ≤ ub; v + ε ≥ lb]`` with slack ``ε ≥ 0`` costing ρ_1 ε + ρ_2 ε²;
         bounds set by :meth:`_set_soft_box`."""
         n = len(v)
         eps = prog.NewContinuousVariables(n, name)
         eye = np.eye(n)
-        rows = prog.AddLinearConstraint(np.block([[eye, -eye], [eye, eye]]), -np.inf * np.ones(2 * n),
-                                        np.inf * np.ones(2 * n), np.concatenate([v, eps])).evaluator()
+        rows = _Rows(prog.AddLinearConstraint(np.block([[eye, -eye], [eye, eye]]), -np.inf * np.ones(2 * n),
+                                              np.inf * np.ones(2 * n), np.concatenate([v, eps])))
         # soft: ε ≥ 0; hard: ε ∈ [0, 0] until a QP comes back infeasible (see _run_rti)
-        self._step_slack_boxes.append(prog.AddBoundingBoxConstraint(
-            0.0, np.inf if self.rti_soft_steps else 0.0, eps).evaluator())
+        self._step_slack_boxes.append(_Rows(prog.AddBoundingBoxConstraint(
+            0.0, np.inf if self.rti_soft_steps else 0.0, eps)))
         w = self.weights
-        prog.AddQuadraticCost(2.0 * w.slack_l2 * eye, w.slack_l1 * np.ones(n), eps, is_convex=True)
+        self._step_costs.append(_Quadratic(prog.AddQuadraticCost(2.0 * w.slack_l2 * eye, w.slack_l1 * np.ones(n),
+                                                                 eps, is_convex=True)))
         return rows
 
     def _soften_step_boxes(self, soft: bool):
         for box in self._step_slack_boxes:
-            box.UpdateUpperBound(np.full(box.num_vars(), np.inf if soft else 0.0))
+            self._set(box, 0.0, np.inf if soft else 0.0)
 
-    @staticmethod
-    def _set_soft_box(rows, centre, half_width):
+    def _set(self, rows: _Rows, lb, ub):
+        """New bounds (plan variables) of ``rows``; in deviation form they reach the program at
+        the next :meth:`_write_deviation`."""
+        rows.set(lb, ub)
+        if not self._deviation:
+            rows.write()
+
+    def _set_soft_box(self, rows, centre, half_width):
         inf = np.full(len(centre), np.inf)
-        rows.UpdateLowerBound(np.concatenate([-inf, centre - half_width]))
-        rows.UpdateUpperBound(np.concatenate([centre + half_width, inf]))
+        self._set(rows, np.concatenate([-inf, centre - half_width]), np.concatenate([centre + half_width, inf]))
 
     # ------------------------------------------------------------------ options
     @property
@@ -899,11 +992,12 @@ class Mpcc:
         A[:, 0, 2], A[:, 1, 2] = -1.0, 1.0
         lb = np.column_stack([np.full(N, -np.inf), nc - (wr - self.margin)])
         ub = np.column_stack([nc + (wl - self.margin), np.full(N, np.inf)])
-        for k in range(N):
-            self._err_costs[k].UpdateCoefficients(Q[k], bvec[k], const[k], is_convex=True)
-            self._track_cons[k].UpdateCoefficients(A[k], lb[k], ub[k])
-        self._th_box.UpdateLowerBound(tb - self.trust_region)
-        self._th_box.UpdateUpperBound(tb + self.trust_region)
+        self._stage_data, self._track_data = (Q, bvec, const), (A, lb, ub)
+        if not self._deviation:
+            for k in range(N):
+                self._err_costs[k].UpdateCoefficients(Q[k], bvec[k], const[k], is_convex=True)
+                self._track_cons[k].UpdateCoefficients(A[k], lb[k], ub[k])
+        self._set(self._th_box, tb - self.trust_region, tb + self.trust_region)
         self.theta_bar = np.asarray(theta_bar, dtype=float).copy()
 
     # ------------------------------------------------------------------ guesses
@@ -1026,18 +1120,13 @@ class Mpcc:
         z[self._ix[:6]] = x0
         z[self._ia] = alpha
         z[self._iup] = u_prev
-        self._x0_box.UpdateLowerBound(x0)
-        self._x0_box.UpdateUpperBound(x0)
-        self._th0_box.UpdateLowerBound([theta0])
-        self._th0_box.UpdateUpperBound([theta0])
-        self._uprev_box.UpdateLowerBound(u_prev)
-        self._uprev_box.UpdateUpperBound(u_prev)
-        self._alpha_box.UpdateLowerBound(alpha)
-        self._alpha_box.UpdateUpperBound(alpha)
+        self._set(self._x0_box, x0, x0)
+        self._set(self._th0_box, theta0, theta0)
+        self._set(self._uprev_box, u_prev, u_prev)
+        self._set(self._alpha_box, alpha, alpha)
         X = z[self._ix].reshape(self.N + 1, 6)
         lim = self.steer_limit(X[:-1, 3])
-        self._delta_box.UpdateLowerBound(-lim)
-        self._delta_box.UpdateUpperBound(lim)
+        self._set(self._delta_box, -lim, lim)
         # make the guess's inputs satisfy the bounds and the rate bounds (from u_prev)
         b = self.bounds
         U = z[self._iu].reshape(self.N, 2).copy()
@@ -1116,11 +1205,43 @@ class Mpcc:
         A = np.zeros((N, 6, 14))
         A[:, :, :8] = -S
         A[:, :, 8:14] = np.eye(6)
-        for k in range(N):
-            self._dyn_lin[k].UpdateCoefficients(A[k], b[k])
+        self._dyn_data = (A, b)
+        if not self._deviation:
+            for k in range(N):
+                self._dyn_lin[k].UpdateCoefficients(A[k], b[k])
         self._set_soft_box(self._rti_u_box, U.ravel(), np.tile(self.rti_step_u, N))
         self._set_soft_box(self._rti_x_box, X[1:, 3:].ravel(), np.tile(self.rti_step_x, N))
         return True
+
+    def _write_deviation(self, zbar):
+        """Write the RTI QP in the deviation variables ``Δ = z − z̄`` (module docstring, "RTI
+        QP variables"): every bound shifted by ``A z̄``, every cost re-expanded about ``z̄``."""
+        for r in self._rows:
+            r.write(zbar)
+        for q in self._quadratics:
+            q.write(zbar)
+        Q, bq, cq = self._stage_data
+        v = zbar[self._stage_idx]
+        Qv = np.einsum("kij,kj->ki", Q, v)
+        b2, c2 = bq + Qv, cq + np.einsum("ki,ki->k", v, bq + 0.5 * Qv)
+        A, lb, ub = self._track_data
+        sh = np.einsum("kij,kj->ki", A, zbar[self._track_idx])
+        lb2, ub2 = lb - sh, ub - sh
+        Ad, bd = self._dyn_data
+        bd2 = bd - np.einsum("kij,kj->ki", Ad, zbar[self._dyn_idx])
+        for k in range(self.N):
+            self._err_costs[k].UpdateCoefficients(Q[k], b2[k], c2[k], is_convex=True)
+            self._track_cons[k].UpdateCoefficients(A[k], lb2[k], ub2[k])
+            self._dyn_lin[k].UpdateCoefficients(Ad[k], bd2[k])
+
+    def _solve_qp(self, z):
+        """One QP about the iterate ``z``: its result and plan (plan variables)."""
+        if not self._deviation:
+            result = self._solver.Solve(self.prog, z, self._options)
+            return result, result.GetSolution()
+        self._write_deviation(z)
+        result = self._solver.Solve(self.prog, np.zeros(self.num_vars), self._options)
+        return result, z + result.GetSolution()
 
     def _run(self, guess, cold, start=None):
         """The NLP from ``guess`` (prepared), or from ``start`` (the SQP warm start's plan):
@@ -1158,15 +1279,14 @@ class Mpcc:
                 if result is None:
                     return self._failure(z[self._ix[:6]], time.perf_counter(), "non-finite linearization"), z
                 break  # keep the last QP's plan (judged by _pack)
-            result = self._solver.Solve(self.prog, z, self._options)
+            result, z_new = self._solve_qp(z)
             if (not self.rti_soft_steps
                     and result.get_solution_result() == SolutionResult.kInfeasibleConstraints):
                 # the measured state is off the plan by more than a step: solve again with the
                 # step bounds soft (slack at the track slack's penalty weights)
                 self._soften_step_boxes(True)
-                result = self._solver.Solve(self.prog, z, self._options)
+                result, z_new = self._solve_qp(z)
                 self._soften_step_boxes(False)
-            z_new = result.GetSolution()
             if not (result.is_success() and np.all(np.isfinite(z_new))):
                 return self._pack(result, z_new, cold, it + 1)
             step = float(np.max(np.abs(z_new[idx] - z[idx])))
@@ -1216,14 +1336,23 @@ class Mpcc:
         """All constraints of the program hold at ``z`` within ``tol`` (default
         ``feasibility_tol``); in RTI mode the nonlinear dynamics are checked too."""
         tol = self.feasibility_tol if tol is None else tol
-        ok = bool(self.prog.CheckSatisfied(self.prog.GetAllConstraints(), z, tol))
+        ok = bool(self.prog.CheckSatisfied(self.prog.GetAllConstraints(), self._program_point(z), tol))
         if self.rti:
             ok = ok and float(np.max(np.abs(self.dynamics_residual(z)))) <= tol
         return ok
 
     def cost(self, z) -> float:
         """Total cost of the decision vector ``z`` (the current linearization)."""
-        return float(np.sum(self.prog.EvalBindings(self.prog.GetAllCosts(), z)))
+        return float(np.sum(self.prog.EvalBindings(self.prog.GetAllCosts(), self._program_point(z))))
+
+    def _program_point(self, z):
+        """The program's variables at the plan ``z``: z itself, or in deviation form Δ = 0 with the
+        program written about z (the same constraint values and cost)."""
+        z = np.asarray(z, dtype=float)
+        if not self._deviation:
+            return z
+        self._write_deviation(z)
+        return np.zeros_like(z)
 
     def _failure(self, x0, t_start, status):
         N = self.N

@@ -66,7 +66,7 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
     early (quick checks; a lap not finished has no RMSE).
     """
     from ..cli import SHIPPED, data_path
-    from .race import CONTROLLERS, LEARNED
+    from .race import CONTROLLERS, LEARNED, rti_deviation_of
     methods = list(dict.fromkeys(methods))
     bad = [m for m in methods if m not in CONTROLLERS]
     if bad or not methods:
@@ -84,6 +84,8 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
     return {"methods": methods, "tire": [float(v) for v in tire],
             "grip_change": None if grip_change is None else float(grip_change), "solver": solver,
             "solver_options": _solver_options(solver),
+            "rti_deviation": ({m: rti_deviation_of(m) for m in dict.fromkeys(["ground-truth", *methods])}
+                              if solver == "rti" else None),
             "horizon": None if horizon is None else int(horizon),
             "track": None if track is None else str(Path(track).resolve()),
             "track_sha256": None if track is None else _sha256(track),

@@ -48,9 +48,21 @@ LAP_TIME_LIMIT_S = 30.0  #: a lap slower than this counts as not completed
 CRASH_DISTANCE_M = 0.5
 
 
+def rti_deviation_of(controller: str) -> bool:
+    """The RTI QP formulation of a controller (``Mpcc(rti_deviation=...)``): the ground truth, whose
+    model is exact, solves each QP in the deviation variables, to its tolerance; the controllers
+    with model error (nominal, learned) keep the QP in the plan's variables, whose early stop
+    leaves the plan at a centred interior point, a margin they need (control.mpcc, "RTI QP
+    variables": under the paper's grip change MMPC leaves the track by a median of 18 mm with it
+    and 88 mm without, seeds 0..9)."""
+    return controller == "ground-truth"
+
+
 def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt", horizon: int | None = None,
-                    params=PAPER_PARAMS, model=None):
+                    params=PAPER_PARAMS, model=None, rti_deviation: bool | None = None):
     """The MPCC problem and its tire weights α (for a learned controller: the initial α).
+
+    ``rti_deviation`` (RTI only): the QP formulation; None: :func:`rti_deviation_of` the controller.
 
     ``ground-truth`` knows the plant's tires exactly (Pacejka features of the true B, C and
     α = [D_f, D_r]); ``nominal`` uses the base tire of the meta-training set, no learning;
@@ -60,6 +72,8 @@ def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt",
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
     kwargs = {"solver": solver, "params": params}
+    if solver == "rti":
+        kwargs["rti_deviation"] = rti_deviation_of(name) if rti_deviation is None else bool(rti_deviation)
     if horizon is not None:
         kwargs["horizon"] = horizon
     if name in LEARNED:
