@@ -501,7 +501,8 @@ class Mpcc:
                  rti_max_residual: float = 0.5, rti_extra_iterations: int = 0,
                  rti_soft_steps: bool = True, rti_step_u=(0.3, 0.05),
                  rti_step_x=(0.3, 0.1, 1.0), rti_relinearize_track: bool = True,
-                 rti_deviation: bool = True, qp_warm_start: Optional[int] = None, warm_major_iterations=(3, 3, 3, 3)):
+                 rti_deviation: bool = True, qp_warm_start: Optional[int] = None,
+                 warm_major_iterations=(3, 3, 3, 3)):
         if horizon < 2:
             raise ValueError(f"horizon must be ≥ 2, got {horizon}")
         if substeps < 1:
@@ -555,8 +556,8 @@ class Mpcc:
         #: re-linearize the track about each RTI iterate (False: keep θ̄ of the guess, so the
         #: QPs are the local models of the NLP's own problem, as in the SQP warm start)
         self.rti_relinearize_track = bool(rti_relinearize_track)
-        #: RTI QPs in the deviation variables Δ = z − z̄ from the linearization point (the
-        #: module docstring's "QP variables"); False: in the plan's own variables
+        #: RTI QPs in the deviation variables Δ = z − z̄ from the linearization point (module
+        #: docstring, "RTI QP variables"); False: in the plan's own variables
         self.rti_deviation = bool(rti_deviation)
         self._deviation = self.rti and self.rti_deviation
         #: QPs of the SQP warm start of a warm SNOPT solve (0: SNOPT from the shifted plan)
@@ -1349,8 +1350,8 @@ class Mpcc:
         """The program's variables at the plan ``z``: z itself, or in deviation form Δ = 0 with the
         program written about z (the same constraint values and cost)."""
         z = np.asarray(z, dtype=float)
-        if not self._deviation:
-            return z
+        if not self._deviation or self._dyn_data is None or self._stage_data is None:
+            return z  # (before the first QP the program still holds its data in plan variables)
         self._write_deviation(z)
         return np.zeros_like(z)
 
