@@ -1,15 +1,17 @@
-"""How far the RTI's Clarabel QP is from its own optimum, per tolerance setting.
+"""How far the RTI's Clarabel QP is from its own optimum, per formulation and tolerance.
 
-The RTI QP's objective as Clarabel sees it leaves out the constants of the linearized
-contouring/lag costs (Σ c ≈ 1e5 on the paper track), so it is ≈ −1e5 + O(1) and Clarabel's
-relative duality-gap test (``tol_gap_rel``) is an absolute test of ≈ 1e5 · tol_gap_rel.  This
-script takes QPs along a closed-loop launch of the ground-truth MPCC (N = 30, paper track, the
-model as plant, seed-free) and reports per Clarabel setting: iterations, the QP cost above the
-exactly solved QP (``tol_gap`` 1e-9 with iterative refinement), the largest difference of the
-applied input from it, and the solve time; plus the same QPs written in deviation variables
-``Δ = z − z̄`` (an O(1) objective; every constraint and cost shifted by the linearization point).
+The RTI QP in the plan's variables (``Mpcc(rti_deviation=False)``) has an objective that, as
+Clarabel sees it, leaves out the constants of the linearized contouring/lag costs (Σ c ≈ 1e5 on
+the paper track), so it is ≈ −1e5 + O(1) and Clarabel's relative duality-gap test
+(``tol_gap_rel``) is an absolute test of ≈ 1e5 · tol_gap_rel.  This script takes QPs along a
+closed-loop lap of the ground-truth MPCC (N = 30, paper track, the model as plant, no noise)
+and reports per setting: iterations, the QP cost above the exactly solved QP (``tol_gap`` 1e-9
+with iterative refinement), the difference of the applied input from it, and the solve time.
+The same QPs in deviation variables ``Δ = z − z̄`` (an O(1) objective) twice: as
+``Mpcc(rti_deviation=True)`` writes them, and rebuilt here binding by binding (a second
+implementation of the shift).
 
-    python benchmarks/rti_qp_tolerance.py [--steps 40] [--json OUT]
+    python benchmarks/rti_qp_tolerance.py [--steps 150] [--json OUT]
 """
 
 from __future__ import annotations
@@ -32,10 +34,10 @@ from metampc_drake.models.track import Track  # noqa: E402
 EXACT = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "tol_ktratio": 1e-7,
          "iterative_refinement_enable": True}
 SETTINGS = {
-    "default (gap 1e-5)": {},
-    "default + iterative refinement": {"iterative_refinement_enable": True},
-    "rti_tight (gap 1e-6)": RTI_TIGHT_QP_OPTIONS,
-    "absolute gap 1e-5, relative 1e-8": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-8},
+    "plan variables, defaults (gap 1e-5)": {},
+    "plan variables, + iterative refinement": {"iterative_refinement_enable": True},
+    "plan variables, RTI_TIGHT (gap 1e-6)": RTI_TIGHT_QP_OPTIONS,
+    "plan variables, abs. gap 1e-5, rel. 1e-8": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-8},
 }
 
 
@@ -65,11 +67,12 @@ def deviation_program(prog, zbar):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=40, help="closed-loop steps whose QPs are measured")
+    ap.add_argument("--steps", type=int, default=150, help="closed-loop steps whose QPs are measured")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     track, tires = Track.paper(), base_tire_pair()
-    mpcc, alpha = ground_truth_mpcc(track, tires, horizon=30, solver="rti")
+    mpcc, alpha = ground_truth_mpcc(track, tires, horizon=30, solver="rti", rti_deviation=False)
+    dev_mpcc, _ = ground_truth_mpcc(track, tires, horizon=30, solver="rti", rti_deviation=True)
     sid = mpcc._solver_id
 
     def options(extra):
@@ -80,7 +83,7 @@ def main(argv=None) -> int:
 
     opts = {name: options(extra) for name, extra in SETTINGS.items()}
     exact = options(EXACT)
-    rows = {name: [] for name in [*SETTINGS, "deviation variables, default"]}
+    rows = {name: [] for name in [*SETTINGS, "deviation variables (Mpcc), defaults", "deviation variables, rebuilt"]}
     constants = []
     x = np.array([*track.position(0.0), float(track.heading(0.0)), 0.0, 0.0, 0.0])
     sol, z = mpcc.solve(x, alpha)
@@ -94,8 +97,14 @@ def main(argv=None) -> int:
         u_ref, cost_ref = ref.GetSolution()[mpcc._iu[:2]], ref.get_optimal_cost()
         constants.append(sum(b.evaluator().c() for b in mpcc.prog.GetAllCosts()))
         dev = deviation_program(mpcc.prog, zq)
+        zd = guess.copy()
+        dev_mpcc._prepare(zd, x, float(guess[dev_mpcc._ith[0]]), guess[dev_mpcc._iup], alpha)
+        dev_mpcc._linearize_dynamics(zd)
+        dev_mpcc._write_deviation(zd)
         cases = [(name, mpcc.prog, zq, o, 0.0) for name, o in opts.items()]
-        cases.append(("deviation variables, default", dev, np.zeros(len(zq)), opts["default (gap 1e-5)"], zq))
+        defaults = opts["plan variables, defaults (gap 1e-5)"]
+        cases.append(("deviation variables (Mpcc), defaults", dev_mpcc.prog, np.zeros(len(zq)), defaults, zd))
+        cases.append(("deviation variables, rebuilt", dev, np.zeros(len(zq)), defaults, zq))
         for name, prog, start, o, offset in cases:
             t0 = time.perf_counter()
             r = mpcc._solver.Solve(prog, start, o)
@@ -105,7 +114,7 @@ def main(argv=None) -> int:
                                float(np.max(np.abs(zs[mpcc._iu[:2]] - u_ref))), ms))
         sol, z = mpcc.solve(x, alpha, guess)
     out = {"steps": args.steps, "N": mpcc.N, "median_cost_constant": float(np.median(constants)), "settings": {}}
-    print(f"{args.steps} QPs of a launch, N = {mpcc.N}; median Σ cost constants {out['median_cost_constant']:.3g}")
+    print(f"{args.steps} QPs of a lap, N = {mpcc.N}; median Σ cost constants {out['median_cost_constant']:.3g}")
     for name, r in rows.items():
         a = np.array(r)
         out["settings"][name] = {"iterations_median": float(np.median(a[:, 0])),
@@ -113,7 +122,7 @@ def main(argv=None) -> int:
                                  "input_error_median": float(np.median(a[:, 2])),
                                  "input_error_max": float(np.max(a[:, 2])), "solve_ms_median": float(np.median(a[:, 3]))}
         s = out["settings"][name]
-        print(f"{name:36s} iterations {s['iterations_median']:4.1f}  cost above optimum {s['cost_above_optimum_median']:.2e}"
+        print(f"{name:42s} iterations {s['iterations_median']:4.1f}  cost above optimum {s['cost_above_optimum_median']:.2e}"
               f"  |Δu0| median {s['input_error_median']:.2e} max {s['input_error_max']:.2e}  {s['solve_ms_median']:.2f} ms")
     if args.json:
         with open(args.json, "w") as f:
