@@ -25,7 +25,8 @@ from standstill; null if not completed), ``failures`` (steps that fell back on t
 whole diagram simulation, building and initializing it included (as Drake's
 ``Simulator.get_actual_realtime_rate``, whose clock also runs through ``Initialize``: here the
 controller's cold start); ``real_time_factor_after_initialize``: the same over the
-``AdvanceTo`` calls only (the warm closed loop).  ``blr_update_us``: :func:`metampc_drake.blr.time_update_us` (E = 14).
+``AdvanceTo`` calls only (the warm closed loop).  ``blr_update_us``:
+:func:`metampc_drake.blr.time_update_us` (E = 14).
 ``meta_train_s``: wall seconds of :func:`~metampc_drake.experiments.tires.meta_train_tires`
 (E = 14, the shipped 7 × 200-point tire dataset, seed 0) per method.
 
