@@ -297,10 +297,11 @@ def cmd_race(args):
                             f"output_dim {model.output_dim}; expected 1 and 2)")
     elif args.checkpoint:
         raise UserError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
+    _check_rti_qp(args)
     meshcat = _race_meshcat(args)
     result, run = exp.race(args.controller, track, tires, laps=args.laps, seed=args.seed, solver=args.solver,
                            grip=grip, horizon=args.horizon, model=model, forgetting=args.forgetting,
-                           meshcat=meshcat)
+                           meshcat=meshcat, rti_qp=args.rti_qp)
     laps = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
     ms = result["solve_ms"] or {}
     print(f"{args.controller} on {track.name} ({track.length:.2f} m): "
@@ -350,8 +351,14 @@ def _methods_arg(text):
     return methods
 
 
+def _check_rti_qp(args):
+    if args.rti_qp != "auto" and args.solver != "rti":
+        raise UserError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
+
+
 def cmd_evaluate(args):
     from .experiments import evaluate as ev
+    _check_rti_qp(args)
     if args.track:
         _load_track(args.track)  # a clear error before any worker starts
     ckpts = {}
@@ -366,7 +373,8 @@ def cmd_evaluate(args):
     try:
         config = ev.make_config(args.methods, tire=args.tire, grip_change=args.grip_change, solver=args.solver,
                                 horizon=args.horizon, track=args.track, checkpoints=ckpts,
-                                forgetting=args.forgetting, seed0=args.seed, time_limit=args.time_limit)
+                                forgetting=args.forgetting, seed0=args.seed, time_limit=args.time_limit,
+                                rti_qp=args.rti_qp)
         summary = ev.evaluate(config, args.realizations, args.out, workers=args.workers,
                               scheduler=args.scheduler, progress=not args.quiet)
     except ev.EvaluationError as e:
@@ -423,6 +431,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--solver", choices=solvers, default="snopt",
                        help="snopt or ipopt: the full NLP" + (", rti: one QP per step (real-time iteration)"
                                                               if "rti" in solvers else "") + " (default snopt)")
+
+    def _rti_qp_arg(p, what="of the controller"):
+        p.add_argument("--rti-qp", choices=("auto", "deviation", "plan"), default="auto",
+                       help=f"with --solver rti, the QP form {what}: deviation (Δ = z − z̄, solved to "
+                            "its tolerance), plan (the plan's variables, whose interior point stops "
+                            "early), auto (deviation for the ground truth, plan for the others: "
+                            "README, \"Real-time figures\"; default)")
 
     p = sub.add_parser("collect", help="collect mountain-car meta-training data with the perfect-model MPC")
     p.add_argument("--out", required=True, metavar="NPZ")
@@ -506,6 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--meshcat", action="store_true", help="show the race live in Drake's Meshcat (prints its URL)")
     p.add_argument("--meshcat-html", metavar="FILE",
                    help="save a recorded Meshcat replay of the race as a self-contained HTML file")
+    _rti_qp_arg(p)
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
 
@@ -530,6 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop every race after S simulated seconds (quick checks: an unfinished lap has no RMSE)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _rti_qp_arg(p, "of the compared controllers (the ground-truth reference keeps deviation)")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_evaluate)
 

@@ -126,3 +126,38 @@ def test_shipped_checkpoints_are_named_and_a_changed_checkpoint_is_refused(tmp_p
     with pytest.raises(ev.EvaluationError, match="differs"):
         ev.evaluate(config, 1, tmp_path / "out", progress=False, plot=False)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("rti_qp, learned", [("auto", False), ("deviation", True), ("plan", False)])
+def test_rti_qp_form_reaches_the_controllers_and_the_reference_keeps_deviation(monkeypatch, rti_qp, learned):
+    """``--rti-qp``: the compared controllers' ``Mpcc.rti_deviation`` follows the choice (auto: plan
+    variables for a controller with model error), the ground-truth reference stays in deviation
+    variables; the configuration records both."""
+    from metampc_drake.experiments import race as exp
+    from metampc_drake.models.tires import base_tire_pair
+    from metampc_drake.models.track import Track
+    config = ev.make_config(["ground-truth", "nominal"], rti_qp=rti_qp, **QUICK)
+    assert config["rti_deviation"] == {"ground-truth": True, "nominal": learned}
+    built = {}
+
+    def stop(track, tires, mpcc, alpha, **kwargs):
+        built[len(built)] = mpcc.rti_deviation
+        raise _Stop
+
+    monkeypatch.setattr(exp, "simulate_race", stop)
+    with pytest.raises(_Stop):
+        ev.realization(config, 0)  # the reference race first
+    assert built == {0: True}
+    with pytest.raises(_Stop):
+        exp.race("nominal", Track.paper(), base_tire_pair(), solver="rti", rti_qp=rti_qp)
+    assert built == {0: True, 1: learned}
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_rti_qp_needs_the_rti_solver(capsys):
+    for command in (["race"], ["evaluate", "--out", "x"]):
+        assert main([*command, "--rti-qp", "plan", "--solver", "snopt"]) == 1
+        assert "--rti-qp plan is for --solver rti" in capsys.readouterr().err

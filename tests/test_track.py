@@ -141,27 +141,54 @@ def test_project_against_brute_force(orca):
     assert np.max(np.abs(el)) < 1e-10
 
 
-def test_local_projection_converges_in_a_few_newton_steps(paper):
+@pytest.mark.parametrize("path", ["vector", "scalar"])
+def test_local_projection_converges_in_a_few_newton_steps(paper, path):
     """The plant's local projection (s_guess, window): the returned s solves the first-order
     condition t(s)·(p − c(s)) = 0 to round-off and Newton's quadratic convergence ends the
-    refinement after a handful of evaluations (a converged iterate is not bisected away)."""
+    refinement after a handful of evaluations (a converged iterate is not bisected away).
+    ``vector``: one-point arrays (``_refine``, counting ``_g``); ``scalar``: float inputs
+    (``_project_point``, counting spline evaluations ``_piece``, 3 of them outside Newton)."""
     rng = np.random.default_rng(5)
     s_true = rng.uniform(0, paper.length, 300)
     P = paper.position(s_true) + paper.normal(s_true) * rng.uniform(-0.2, 0.2, (300, 1))
+    name, extra = ("_g", 0) if path == "vector" else ("_piece", 3)
     calls = []
-    g = paper._g
-    paper._g = lambda P_, s_: (calls.append(1), g(P_, s_))[1]
+    f = getattr(paper, name)
+    setattr(paper, name, lambda *a: (calls.append(1), f(*a))[1])
     try:
         counts = []
         for p, s in zip(P, s_true):
             calls.clear()
-            s_hat, _, e_l = paper.project(p[0], p[1], s_guess=s + 0.02, window=0.5)
-            counts.append(len(calls))
-            assert abs(float(e_l)) < 1e-12
-            assert abs(_wrap(float(s_hat) - s, paper.length)) < 1e-9
+            X, Y = (p[:1], p[1:]) if path == "vector" else (float(p[0]), float(p[1]))
+            s_hat, _, e_l = paper.project(X, Y, s_guess=s + 0.02, window=0.5)
+            counts.append(len(calls) - extra)
+            assert abs(np.ravel(e_l)[0]) < 1e-12
+            assert abs(_wrap(np.ravel(s_hat)[0] - s, paper.length)) < 1e-9
     finally:
-        paper._g = g
+        delattr(paper, name)
+    assert min(counts) >= 3  # the path under test did the work
     assert max(counts) <= 8, max(counts)  # 2 bracket ends + Newton (was up to 41 with bisection)
+
+
+@pytest.mark.parametrize("which", ["orca", "paper"])
+def test_scalar_projection_equals_the_vectorized_one(which, orca, paper):
+    """Float inputs take the scalar path (Horner on the spline pieces), arrays the vectorized
+    one (scipy): the same s and errors to round-off, with and without a guess, across the
+    start/finish line and off the centre line."""
+    tr = orca if which == "orca" else paper
+    L = tr.length
+    rng = np.random.default_rng(13)
+    s = np.concatenate([[0.0, 1e-9, L - 1e-9, L - 1e-3, 2e-3], rng.uniform(0, L, 300)])
+    off = rng.uniform(-0.2, 0.2, s.size)
+    P = tr.position(s) + off[:, None] * tr.normal(s)
+    guesses = s + rng.uniform(-0.05, 0.05, s.size)
+    for i in range(s.size):
+        for guess in (None, float(guesses[i])):
+            a = tr.project(float(P[i, 0]), float(P[i, 1]), s_guess=guess, window=0.5)
+            b = tr.project(P[i:i + 1, 0], P[i:i + 1, 1], s_guess=guess, window=0.5)
+            assert 0.0 <= float(a[0]) < L
+            assert abs(_wrap(float(a[0]) - b[0][0], L)) < 1e-12
+            assert abs(float(a[1]) - b[1][0]) < 1e-12 and abs(float(a[2]) - b[2][0]) < 1e-12
 
 
 def _wrap(d, length):

@@ -58,15 +58,17 @@ def _sha256(path) -> str:
 
 
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snopt", horizon=None,
-                track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None) -> dict:
+                track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
+                rti_qp="auto") -> dict:
     """The JSON-able configuration of an evaluation (everything that changes a result).
 
     ``track``: an ORCA JSON path or None (the paper's track); ``checkpoints``: method -> path for
     the learned methods (default: the shipped ones).  ``time_limit`` (s) stops every race
-    early (quick checks; a lap not finished has no RMSE).
+    early (quick checks; a lap not finished has no RMSE).  ``rti_qp`` (RTI only): the QP form of
+    the compared controllers (``race.RTI_QP_FORMS``); the ground-truth reference keeps its own.
     """
     from ..cli import SHIPPED, data_path
-    from .race import CONTROLLERS, LEARNED, rti_deviation_of
+    from .race import CONTROLLERS, LEARNED, rti_deviation_for
     methods = list(dict.fromkeys(methods))
     bad = [m for m in methods if m not in CONTROLLERS]
     if bad or not methods:
@@ -84,7 +86,8 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
     return {"methods": methods, "tire": [float(v) for v in tire],
             "grip_change": None if grip_change is None else float(grip_change), "solver": solver,
             "solver_options": _solver_options(solver),
-            "rti_deviation": ({m: rti_deviation_of(m) for m in dict.fromkeys(["ground-truth", *methods])}
+            "rti_deviation": ({m: rti_deviation_for(m, "auto" if m == "ground-truth" else rti_qp)
+                               for m in dict.fromkeys(["ground-truth", *methods])}
                               if solver == "rti" else None),
             "horizon": None if horizon is None else int(horizon),
             "track": None if track is None else str(Path(track).resolve()),
@@ -149,7 +152,9 @@ def realization(config: dict, seed: int) -> dict:
     grip = None if config["grip_change"] is None else GripSchedule(config["grip_change"], 0.5, 1.0)
     common = dict(solver=config["solver"], horizon=config["horizon"])
     limit = dict(time_limit=config["time_limit"])
-    gt, gt_alpha = exp.make_controller("ground-truth", track, tires, **common)
+    forms = config.get("rti_deviation") or {}
+    gt, gt_alpha = exp.make_controller("ground-truth", track, tires, rti_deviation=forms.get("ground-truth"),
+                                       **common)
     reference = exp.simulate_race(track, tires, gt, gt_alpha, laps=1, seed=seed, grip=grip, grip_aware=True,
                                   **limit)
     results = {}
@@ -160,7 +165,8 @@ def realization(config: dict, seed: int) -> dict:
         model = None
         if method in exp.LEARNED:
             model = feature_model_from_checkpoint(load_checkpoint(_checkpoint_path(config["checkpoints"][method])))
-        mpcc, alpha = exp.make_controller(method, track, tires, model=model, **common)
+        mpcc, alpha = exp.make_controller(method, track, tires, model=model, rti_deviation=forms.get(method),
+                                          **common)
         run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=seed, grip=grip,
                                 tire_model=model, forgetting=config["forgetting"], **limit)
         results[method] = race_figures(exp, track, run, reference, mpcc.margin)

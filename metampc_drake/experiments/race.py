@@ -58,6 +58,17 @@ def rti_deviation_of(controller: str) -> bool:
     return controller == "ground-truth"
 
 
+#: ``--rti-qp`` choices: ``auto`` (:func:`rti_deviation_of` the controller), ``deviation``, ``plan``.
+RTI_QP_FORMS = ("auto", "deviation", "plan")
+
+
+def rti_deviation_for(controller: str, rti_qp: str = "auto") -> bool:
+    """``Mpcc(rti_deviation=...)`` of ``controller`` under the ``--rti-qp`` choice ``rti_qp``."""
+    if rti_qp not in RTI_QP_FORMS:
+        raise ValueError(f"unknown RTI QP form {rti_qp!r}; choose one of {', '.join(RTI_QP_FORMS)}")
+    return rti_deviation_of(controller) if rti_qp == "auto" else rti_qp == "deviation"
+
+
 def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt", horizon: int | None = None,
                     params=PAPER_PARAMS, model=None, rti_deviation: bool | None = None):
     """The MPCC problem and its tire weights α (for a learned controller: the initial α).
@@ -278,10 +289,11 @@ def figures(run: dict, track, laps: int, margin: float) -> dict:
 
 def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 0, solver: str = "snopt",
          grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS,
-         model=None, forgetting: float = 1.0, meshcat=None) -> tuple[dict, dict]:
-    """One ``metampc race``: returns (figures, logged run)."""
+         model=None, forgetting: float = 1.0, meshcat=None, rti_qp: str = "auto") -> tuple[dict, dict]:
+    """One ``metampc race``: returns (figures, logged run).  ``rti_qp`` (RTI only): the QP form of
+    ``controller`` (:data:`RTI_QP_FORMS`); the ground-truth reference race keeps its own (exact)."""
     mpcc, alpha = make_controller(controller, track, tires, solver=solver, horizon=horizon, params=params,
-                                  model=model)
+                                  model=model, rti_deviation=rti_deviation_for(controller, rti_qp))
     learned = controller in LEARNED
     run = simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, grip=grip, params=params,
                         tire_model=model if learned else None, forgetting=forgetting,
@@ -301,6 +313,8 @@ def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 
             run["tire_error"] = tire_prediction_error(run, model)
         result["grip"] = grip_change_figures(run, track, grip, run.get("tire_error"))
     result.update({"controller": controller, "seed": int(seed), "solver": solver, "horizon": int(mpcc.N),
+                   "rti_qp": (None if solver != "rti"
+                              else "deviation" if rti_deviation_for(controller, rti_qp) else "plan"),
                    "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
                    "margin_m": float(mpcc.margin), "track": {"name": track.name, "length_m": float(track.length)},
                    "tires": {"front": tires.front.as_dict(), "rear": tires.rear.as_dict()},

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import math
+from bisect import bisect_right
 from importlib import resources
 from pathlib import Path
 from typing import Dict, Optional, Tuple
@@ -330,6 +331,10 @@ class Track:
         self._dense_h = self.length / n_dense
         self._dense_xy = self._cs(self._dense_s)
         self._tree = cKDTree(self._dense_xy)
+        # the spline's pieces as Python floats, for the scalar projection (_project_point)
+        self._breaks = [float(v) for v in self._cs.x]
+        self._pieces = [tuple(float(v) for v in self._cs.c[:, i, :].T.ravel())
+                        for i in range(self._cs.c.shape[1])]
 
     # ---------------------------------------------------------------- construction / I/O
     @classmethod
@@ -481,6 +486,8 @@ class Track:
         ``[0, length)``; robust across the start/finish line.  Vectorized over points
         (``s_guess`` broadcast to them).
         """
+        if np.ndim(X) == 0 and np.ndim(Y) == 0 and np.ndim(s_guess) == 0:
+            return self._project_point(float(X), float(Y), s_guess, window)
         X, Y = np.broadcast_arrays(np.asarray(X, float), np.asarray(Y, float))
         shape = X.shape
         P = np.column_stack([X.ravel(), Y.ravel()])
@@ -499,6 +506,69 @@ class Track:
         s = self._refine(P, s0)
         e_c, e_l = self.errors(P[:, 0], P[:, 1], s)
         return s.reshape(shape), e_c.reshape(shape), e_l.reshape(shape)
+
+    def _piece(self, s: float):
+        """``c(s)``, ``c'(s)``, ``c''(s)`` of the spline at a float ``s`` (periodic), each as
+        ``(x, y)`` floats: Horner on the spline's piece (the scalar twin of ``_cs``)."""
+        b = self._breaks
+        s = b[0] + (s - b[0]) % (b[-1] - b[0])
+        i = min(max(bisect_right(b, s) - 1, 0), len(self._pieces) - 1)
+        t = s - b[i]
+        ax, bx, cx, dx, ay, by, cy, dy = self._pieces[i]
+        return (((ax * t + bx) * t + cx) * t + dx, ((ay * t + by) * t + cy) * t + dy,
+                (3.0 * ax * t + 2.0 * bx) * t + cx, (3.0 * ay * t + 2.0 * by) * t + cy,
+                6.0 * ax * t + 2.0 * bx, 6.0 * ay * t + 2.0 * by)
+
+    def _project_point(self, X: float, Y: float, s_guess, window: float):
+        """:meth:`project` of one point in Python floats (the plant and the controller project
+        one point per step): the same coarse search and safeguarded Newton as
+        :meth:`_refine`, about 20× faster than the vectorized path for a single point."""
+        if s_guess is None:
+            _, idx = self._tree.query((X, Y))
+        else:
+            nd = len(self._dense_s)
+            half = min(int(math.ceil(window / self._dense_h)), nd // 2)
+            base = int(round(float(self.wrap(s_guess)) / self._dense_h))
+            cand = np.mod(np.arange(base - half, base + half + 1), nd)
+            d = self._dense_xy[cand]
+            idx = cand[int(np.argmin((d[:, 0] - X) ** 2 + (d[:, 1] - Y) ** 2))]
+        s0 = float(self._dense_s[idx])
+
+        def g(s):
+            cx, cy, d1x, d1y, d2x, d2y = self._piece(s)
+            rx, ry = cx - X, cy - Y
+            return d1x * rx + d1y * ry, d1x * d1x + d1y * d1y + d2x * rx + d2y * ry
+
+        h = self._dense_h
+        lo, hi = s0 - h, s0 + h
+        bracketed = g(lo)[0] <= 0.0 <= g(hi)[0]
+        s = s0
+        tol = 1e-14 * max(self.length, 1.0)
+        for _ in range(60):
+            gs, dg = g(s)
+            if bracketed and gs < 0.0:
+                lo = s
+            elif bracketed and gs > 0.0:
+                hi = s
+            newton = s - gs / dg if dg != 0.0 else math.nan
+            if math.isfinite(newton) and dg > 0.0 and lo <= newton <= hi:
+                new = newton
+            else:
+                new = 0.5 * (lo + hi) if bracketed else s
+            done = abs(new - s) <= tol
+            s = new
+            if done:
+                break
+        cx, cy, *_ = self._piece(s)
+        c0x, c0y, *_ = self._piece(s0)
+        if (cx - X) ** 2 + (cy - Y) ** 2 > (c0x - X) ** 2 + (c0y - Y) ** 2:
+            s = s0
+        s = float(self.wrap(s))
+        cx, cy, tx, ty, _, _ = self._piece(s)
+        norm = math.hypot(tx, ty)
+        tx, ty = tx / norm, ty / norm
+        dx, dy = X - cx, Y - cy
+        return np.float64(s), np.float64(-ty * dx + tx * dy), np.float64(-(tx * dx + ty * dy))
 
     def _g(self, P, s):
         """g = c'(s)·(c(s) − p) (derivative of ½|p − c|²) and its derivative."""
