@@ -189,6 +189,12 @@ def test_scalar_projection_equals_the_vectorized_one(which, orca, paper):
             assert 0.0 <= float(a[0]) < L
             assert abs(_wrap(float(a[0]) - b[0][0], L)) < 1e-12
             assert abs(float(a[1]) - b[1][0]) < 1e-12 and abs(float(a[2]) - b[2][0]) < 1e-12
+    # far off (a diverged rollout: squares overflow Python floats) or not a number: as numpy
+    with np.errstate(all="ignore"):
+        for X, Y in ((1e200, 1.0), (0.5, -1e160), (np.nan, 0.0)):
+            a = tr.project(X, Y, s_guess=1.0)
+            b = tr.project(np.array([X]), np.array([Y]), s_guess=1.0)
+            np.testing.assert_array_equal(np.array(a, dtype=float), np.ravel(b))
 
 
 def _wrap(d, length):

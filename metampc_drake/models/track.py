@@ -487,7 +487,10 @@ class Track:
         (``s_guess`` broadcast to them).
         """
         if np.ndim(X) == 0 and np.ndim(Y) == 0 and np.ndim(s_guess) == 0:
-            return self._project_point(float(X), float(Y), s_guess, window)
+            try:
+                return self._project_point(float(X), float(Y), s_guess, window)
+            except (OverflowError, ValueError, ZeroDivisionError):
+                pass  # a far-off or non-finite point (a diverged rollout): numpy's inf/nan below
         X, Y = np.broadcast_arrays(np.asarray(X, float), np.asarray(Y, float))
         shape = X.shape
         P = np.column_stack([X.ravel(), Y.ravel()])
