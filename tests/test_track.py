@@ -172,9 +172,9 @@ def test_local_projection_converges_in_a_few_newton_steps(paper, path):
 
 @pytest.mark.parametrize("which", ["orca", "paper"])
 def test_scalar_projection_equals_the_vectorized_one(which, orca, paper):
-    """Float inputs take the scalar path (Horner on the spline pieces), arrays the vectorized
-    one (scipy): the same s and errors to round-off, with and without a guess, across the
-    start/finish line and off the centre line."""
+    """Float inputs take the scalar path (Python floats on the spline pieces), arrays the
+    vectorized one (scipy): bit for bit the same s and errors (so closed loops do not change),
+    with and without a guess, across the start/finish line and off the centre line."""
     tr = orca if which == "orca" else paper
     L = tr.length
     rng = np.random.default_rng(13)
@@ -187,8 +187,10 @@ def test_scalar_projection_equals_the_vectorized_one(which, orca, paper):
             a = tr.project(float(P[i, 0]), float(P[i, 1]), s_guess=guess, window=0.5)
             b = tr.project(P[i:i + 1, 0], P[i:i + 1, 1], s_guess=guess, window=0.5)
             assert 0.0 <= float(a[0]) < L
-            assert abs(_wrap(float(a[0]) - b[0][0], L)) < 1e-12
-            assert abs(float(a[1]) - b[1][0]) < 1e-12 and abs(float(a[2]) - b[2][0]) < 1e-12
+            assert (float(a[0]), float(a[1]), float(a[2])) == (b[0][0], b[1][0], b[2][0])
+    # the spline and its derivatives at a float, against scipy's
+    for v in (0.0, 1e-9, float(s[7]), L - 1e-9):
+        assert tr._piece(v) == tuple(float(w) for f in (tr._cs, tr._d1, tr._d2) for w in f(v))
     # far off (a diverged rollout: squares overflow Python floats) or not a number: as numpy
     with np.errstate(all="ignore"):
         for X, Y in ((1e200, 1.0), (0.5, -1e160), (np.nan, 0.0)):

@@ -331,9 +331,9 @@ class Track:
         self._dense_h = self.length / n_dense
         self._dense_xy = self._cs(self._dense_s)
         self._tree = cKDTree(self._dense_xy)
-        # the spline's pieces as Python floats, for the scalar projection (_project_point)
+        # the pieces of c, c', c'' as Python floats, for the scalar projection (_project_point)
         self._breaks = [float(v) for v in self._cs.x]
-        self._pieces = [tuple(float(v) for v in self._cs.c[:, i, :].T.ravel())
+        self._pieces = [tuple(float(v) for p in (self._cs, self._d1, self._d2) for v in p.c[:, i, :].T.ravel())
                         for i in range(self._cs.c.shape[1])]
 
     # ---------------------------------------------------------------- construction / I/O
@@ -511,21 +511,24 @@ class Track:
         return s.reshape(shape), e_c.reshape(shape), e_l.reshape(shape)
 
     def _piece(self, s: float):
-        """``c(s)``, ``c'(s)``, ``c''(s)`` of the spline at a float ``s`` (periodic), each as
-        ``(x, y)`` floats: Horner on the spline's piece (the scalar twin of ``_cs``)."""
+        """``c(s)``, ``c'(s)``, ``c''(s)`` at a float ``s`` (periodic), as ``(x, y)`` floats: the
+        scalar twin of ``_cs``, ``_d1``, ``_d2``, with scipy's own coefficients and order of
+        operations (Σ_k c_k t^k, t^k by repeated products), so the values are bit-identical."""
         b = self._breaks
         s = b[0] + (s - b[0]) % (b[-1] - b[0])
         i = min(max(bisect_right(b, s) - 1, 0), len(self._pieces) - 1)
         t = s - b[i]
-        ax, bx, cx, dx, ay, by, cy, dy = self._pieces[i]
-        return (((ax * t + bx) * t + cx) * t + dx, ((ay * t + by) * t + cy) * t + dy,
-                (3.0 * ax * t + 2.0 * bx) * t + cx, (3.0 * ay * t + 2.0 * by) * t + cy,
-                6.0 * ax * t + 2.0 * bx, 6.0 * ay * t + 2.0 * by)
+        t2 = t * t
+        t3 = t2 * t
+        (ax, bx, cx, dx, ay, by, cy, dy, ex, fx, gx, ey, fy, gy, hx, kx, hy, ky) = self._pieces[i]
+        return (dx + cx * t + bx * t2 + ax * t3, dy + cy * t + by * t2 + ay * t3,
+                gx + fx * t + ex * t2, gy + fy * t + ey * t2, kx + hx * t, ky + hy * t)
 
     def _project_point(self, X: float, Y: float, s_guess, window: float):
         """:meth:`project` of one point in Python floats (the plant and the controller project
         one point per step): the same coarse search and safeguarded Newton as
-        :meth:`_refine`, about 20× faster than the vectorized path for a single point."""
+        :meth:`_refine`, in the same order of operations: the same floats (tested), about 9×
+        faster than the vectorized path for a single point."""
         if s_guess is None:
             _, idx = self._tree.query((X, Y))
         else:
@@ -540,7 +543,7 @@ class Track:
         def g(s):
             cx, cy, d1x, d1y, d2x, d2y = self._piece(s)
             rx, ry = cx - X, cy - Y
-            return d1x * rx + d1y * ry, d1x * d1x + d1y * d1y + d2x * rx + d2y * ry
+            return d1x * rx + d1y * ry, (d1x * d1x + d1y * d1y) + (d2x * rx + d2y * ry)
 
         h = self._dense_h
         lo, hi = s0 - h, s0 + h
@@ -564,11 +567,11 @@ class Track:
                 break
         cx, cy, *_ = self._piece(s)
         c0x, c0y, *_ = self._piece(s0)
-        if (cx - X) ** 2 + (cy - Y) ** 2 > (c0x - X) ** 2 + (c0y - Y) ** 2:
+        if (cx - X) * (cx - X) + (cy - Y) * (cy - Y) > (c0x - X) * (c0x - X) + (c0y - Y) * (c0y - Y):
             s = s0
         s = float(self.wrap(s))
         cx, cy, tx, ty, _, _ = self._piece(s)
-        norm = math.hypot(tx, ty)
+        norm = float(np.hypot(tx, ty))  # numpy's hypot, as the vectorized path (math.hypot may differ)
         tx, ty = tx / norm, ty / norm
         dx, dy = X - cx, Y - cy
         return np.float64(s), np.float64(-ty * dx + tx * dy), np.float64(-(tx * dx + ty * dy))
