@@ -115,7 +115,7 @@ def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | N
 
 def meta_train_seconds(methods=META_METHODS, seed: int = 0) -> dict:
     """Wall seconds of the race-car meta-training (E = 14, shipped tire dataset) per method."""
-    from .cli import data_path
+    from .defaults import data_path
     from .experiments import tires
     data = tires.load_tire_data(data_path("race_car_tire_tasks.npz"))
     out = {}

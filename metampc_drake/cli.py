@@ -12,18 +12,12 @@ import json
 import os
 import sys
 import time
-from importlib import resources
 from pathlib import Path
 
+from .defaults import GRIP_FORGETTING, SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
+
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
-SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
-           "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
-SHIPPED_DATASET = "mountain_car_tasks.npz"
-#: default forgetting factor of the tire BLR under a grip change (per 120 Hz update; measured:
-#: 0.9 recovers in 0.3-0.6 s and keeps the car on the track, 0.95-1 do not, see the README)
-GRIP_FORGETTING = 0.9
-#: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
-UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
+__all__ = ["GRIP_FORGETTING", "SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
 
 
 class UserError(Exception):
@@ -36,10 +30,6 @@ def _single_thread():
         os.environ.setdefault(var, "1")
     import torch
     torch.set_num_threads(1)
-
-
-def data_path(name: str) -> Path:
-    return Path(str(resources.files("metampc_drake") / "data" / name))
 
 
 def _positive_int(text):

@@ -31,7 +31,7 @@ def build(name: str):
     """The Drake diagram of picture ``name`` (one of :data:`DIAGRAMS`)."""
     if name not in DIAGRAMS:
         raise ValueError(f"unknown diagram {name!r}; choose one of {', '.join(DIAGRAMS)}")
-    from .cli import SHIPPED, data_path
+    from .defaults import SHIPPED, data_path
     from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     if name == "mountain_car_mmpc":
         from .builders import build_mountain_car_diagram

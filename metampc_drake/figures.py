@@ -86,7 +86,7 @@ class FigureConfig:
 # ----------------------------------------------------------------------------- inputs
 
 def paper_reference() -> dict:
-    from .cli import data_path
+    from .defaults import data_path
     return json.loads(data_path("paper_figures.json").read_text())
 
 
@@ -140,7 +140,7 @@ def _finite(v) -> bool:
 def mountain_car_runs(cfg: FigureConfig) -> dict:
     """Training trajectories (shipped dataset) and test trajectories (perfect-model MPC, simulated)."""
     from .builders import perfect_model
-    from .cli import SHIPPED_DATASET, data_path
+    from .defaults import SHIPPED_DATASET, data_path
     from .experiments import mountain_car as exp
     from .models import mountain_car as mc
     train = exp.load_dataset(data_path(SHIPPED_DATASET))
@@ -224,7 +224,7 @@ def fig_mc_neg_elbo(runs: dict, paper: dict, path, points: int) -> dict:
 def fig_mc_residuals(runs: dict, paper: dict, path) -> dict:
     import matplotlib.pyplot as plt
 
-    from .cli import SHIPPED, data_path
+    from .defaults import SHIPPED, data_path
     from .experiments import mountain_car as exp
     from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     from .plotting import _save
@@ -260,7 +260,7 @@ def fig_mc_residuals(runs: dict, paper: dict, path) -> dict:
 def fig_tire_fits(paper: dict, path, points: int) -> dict:
     import matplotlib.pyplot as plt
 
-    from .cli import SHIPPED, data_path
+    from .defaults import SHIPPED, data_path
     from .experiments import tires as tire_exp
     from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     from .models.tires import rear_task_tires
@@ -305,7 +305,7 @@ def fig_tire_fits(paper: dict, path, points: int) -> dict:
 # ----------------------------------------------------------------------------- race
 
 def unseen_tires():
-    from .cli import UNSEEN_TIRE
+    from .defaults import UNSEEN_TIRE
     from .models.race_car import PAPER_PARAMS
     from .models.tires import PacejkaTire, TirePair, front_from_rear
     rear = PacejkaTire(*UNSEEN_TIRE)
@@ -314,7 +314,7 @@ def unseen_tires():
 
 def race_run(method: str, track, tires, cfg: FigureConfig, *, grip=None) -> tuple[dict, dict]:
     """One race of ``method`` (the shipped checkpoint for a learning one); (logged run, figures)."""
-    from .cli import GRIP_FORGETTING, SHIPPED, data_path
+    from .defaults import GRIP_FORGETTING, SHIPPED, data_path
     from .experiments import race as exp
     from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     model = None

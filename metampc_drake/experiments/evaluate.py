@@ -67,7 +67,7 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
     early (quick checks; a lap not finished has no RMSE).  ``rti_qp`` (RTI only): the QP form of
     the compared controllers (``race.RTI_QP_FORMS``); the ground-truth reference keeps its own.
     """
-    from ..cli import SHIPPED, data_path
+    from ..defaults import SHIPPED, data_path
     from .race import CONTROLLERS, LEARNED, rti_deviation_for
     methods = list(dict.fromkeys(methods))
     bad = [m for m in methods if m not in CONTROLLERS]
@@ -124,7 +124,7 @@ def race_figures(exp, track, run: dict, reference: dict | None, margin: float) -
 
 def _checkpoint_path(entry: dict) -> Path:
     """The file of a configuration's checkpoint entry, checked against its SHA-256."""
-    from ..cli import data_path
+    from ..defaults import data_path
     path = data_path(entry["shipped"]) if "shipped" in entry else Path(entry["path"])
     if _sha256(path) != entry["sha256"]:
         raise EvaluationError(f"checkpoint {path} differs from the one this evaluation was started with")
@@ -287,7 +287,7 @@ PAPER_NAMES = {"mmpc": "MMPC", "mmpc-gp": "MMPC-GP", "alpaca": "Alpaca"}
 
 def summarize(out, config: dict, realizations: int) -> dict:
     """``summary.json`` contents from the result files of seeds ``seed0 .. seed0+N−1``."""
-    from ..cli import data_path
+    from ..defaults import data_path
     out = Path(out)
     seeds = list(range(config["seed0"], config["seed0"] + realizations))
     per = {m: [] for m in config["methods"]}

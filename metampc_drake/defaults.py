@@ -1,0 +1,23 @@
+"""The shipped data (checkpoints, datasets) and the defaults of the main job, shared by the
+library and the command line (:mod:`metampc_drake.cli` re-exports them)."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+#: shipped checkpoints, per system and method (files in ``metampc_drake/data``)
+SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
+           "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
+#: the shipped mountain-car meta-training dataset
+SHIPPED_DATASET = "mountain_car_tasks.npz"
+#: default forgetting factor of the tire BLR under a grip change (per 120 Hz update; measured:
+#: 0.9 recovers in 0.3-0.6 s and keeps the car on the track, 0.95-1 do not, see the README)
+GRIP_FORGETTING = 0.9
+#: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
+UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
+
+
+def data_path(name: str) -> Path:
+    """The path of the shipped data file ``name``."""
+    return Path(str(resources.files("metampc_drake") / "data" / name))
