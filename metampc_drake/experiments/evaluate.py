@@ -152,11 +152,8 @@ def realization(config: dict, seed: int) -> dict:
     grip = None if config["grip_change"] is None else GripSchedule(config["grip_change"], 0.5, 1.0)
     common = dict(solver=config["solver"], horizon=config["horizon"])
     limit = dict(time_limit=config["time_limit"])
-    forms = config.get("rti_deviation") or {}
-    gt, gt_alpha = exp.make_controller("ground-truth", track, tires, rti_deviation=forms.get("ground-truth"),
-                                       **common)
-    reference = exp.simulate_race(track, tires, gt, gt_alpha, laps=1, seed=seed, grip=grip, grip_aware=True,
-                                  **limit)
+    forms = config.get("rti_deviation") or {}  # the ground truth's is always its own (deviation)
+    reference, gt = exp.reference_race(track, tires, seed=seed, grip=grip, **common, **limit)
     results = {}
     for method in config["methods"]:
         if method == "ground-truth":

@@ -287,6 +287,16 @@ def figures(run: dict, track, laps: int, margin: float) -> dict:
     }
 
 
+def reference_race(track, tires: TirePair, *, seed: int = 0, solver: str = "snopt", grip: GripSchedule | None = None,
+                   horizon: int | None = None, params=PAPER_PARAMS, time_limit: float | None = None):
+    """The reference of the RMSE figures: one lap of the ground-truth MPCC (which knows the grip
+    schedule) under the same noise ``seed``.  Returns (logged run, its MPCC)."""
+    gt, gt_alpha = make_controller("ground-truth", track, tires, solver=solver, horizon=horizon, params=params)
+    run = simulate_race(track, tires, gt, gt_alpha, laps=1, seed=seed, grip=grip, params=params,
+                        grip_aware=True, time_limit=time_limit)
+    return run, gt
+
+
 def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 0, solver: str = "snopt",
          grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS,
          model=None, forgetting: float = 1.0, meshcat=None, rti_qp: str = "auto") -> tuple[dict, dict]:
@@ -301,10 +311,8 @@ def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 
     result = figures(run, track, laps, mpcc.margin)
     result["rmse_vs_ground_truth"] = result["rmse_vs_ground_truth_time"] = None
     if controller != "ground-truth":
-        gt, gt_alpha = make_controller("ground-truth", track, tires, solver=solver, horizon=horizon,
-                                       params=params)
-        reference = simulate_race(track, tires, gt, gt_alpha, laps=1, seed=seed, grip=grip, params=params,
-                                  grip_aware=True)
+        reference, _ = reference_race(track, tires, seed=seed, solver=solver, grip=grip, horizon=horizon,
+                                      params=params)
         result["rmse_vs_ground_truth"] = rmse_equal_progress(run, reference, track)
         result["rmse_vs_ground_truth_time"] = rmse_equal_time(run, reference, track.length)
         run["reference"] = reference
