@@ -7,7 +7,9 @@ cost, constraints, noise seed and standing start for every solver; one lap (or `
 steps).  Solvers:
 
 * ``snopt``, ``ipopt``: the Drake NLP (:class:`~metampc_drake.control.mpcc.Mpcc`) with its
-  default options;
+  default options (SNOPT: the lean path, each warm solve started from 2 RTI QPs and capped
+  at 3 major iterations per pass, see :mod:`metampc_drake.control.mpcc`, "Lean NLP path");
+  ``snopt_full``: SNOPT from the shifted plan (``qp_warm_start=0``), the baseline;
 * ``rti``: one linearization + one Clarabel QP per step, the QP in deviation variables (the
   default: solved to its tolerance); ``rti_absolute``: the same QP in the plan's variables
   (``rti_deviation=False``, the formulation of the controllers with model error, whose
@@ -42,7 +44,7 @@ import time
 
 import numpy as np
 
-SOLVERS = ("snopt", "ipopt", "rti", "rti_absolute", "casadi_ipopt")
+SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "casadi_ipopt")
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 
 
@@ -72,6 +74,8 @@ def make_mpcc(solver: str, track, tires, horizon: int):
         return mpcc, pacejka_alpha(tires)
     if solver == "rti_absolute":  # the RTI QP in the plan's variables
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_deviation=False)
+    if solver == "snopt_full":  # SNOPT from the shifted plan, no SQP warm start
+        return ground_truth_mpcc(track, tires, horizon=horizon, solver="snopt", qp_warm_start=0)
     return ground_truth_mpcc(track, tires, horizon=horizon, solver=solver)
 
 

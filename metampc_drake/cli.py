@@ -543,10 +543,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="performance figures: MPCC solvers side by side on one closed-loop lap, "
                                      "BLR update, meta-training")
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
-    p.add_argument("--solvers", default="snopt,ipopt,rti,rti_absolute,casadi_ipopt",
-                   help="comma-separated subset of snopt,ipopt,rti,rti_absolute,casadi_ipopt (default: all; "
-                        "rti_absolute: RTI with the QP in the plan's variables, as the learned controllers "
-                        "run it; casadi_ipopt is skipped when casadi is not installed)")
+    p.add_argument("--solvers", default="snopt,snopt_full,ipopt,rti,rti_absolute,casadi_ipopt",
+                   help="comma-separated subset of snopt,snopt_full,ipopt,rti,rti_absolute,casadi_ipopt "
+                        "(default: all; snopt_full: SNOPT from the shifted plan, without the 2 RTI QPs "
+                        "that warm-start the default; rti_absolute: RTI with the QP in the plan's "
+                        "variables, as the learned controllers run it; casadi_ipopt is skipped when "
+                        "casadi is not installed)")
     p.add_argument("--horizon", type=_positive_int, default=30, metavar="N", help="MPCC stages (default 30)")
     p.add_argument("--laps", type=_positive_int, default=1)
     p.add_argument("--steps", type=_positive_int, metavar="K",

@@ -168,26 +168,33 @@ SNOPT needs 45 even on the linearized QP.  At ~2.5 ms per major iteration (1.1 m
 1.4 ms SNOPT) that is ~100–250 ms per solve, against ~10 ms for RTI with the exact (constant)
 cost Hessian.  See the report of ``benchmarks/mpcc_lap.py`` for closed-loop numbers.
 
-Lean NLP path (issue 6, opt-in, ``qp_warm_start`` > 0; off by default): a warm SNOPT solve
-first runs ``qp_warm_start`` RTI QPs (Clarabel) of the *same* problem (the track stays
-linearized about the guess's θ̄, ``rti_relinearize_track=False``; same bounds and trust region)
-and starts SNOPT from the last QP plan; with ``warm_major_iterations`` (default (3, 3, 3, 3))
-SNOPT runs passes capped at that many major iterations, each continued from the previous
-iterate, stopping at the first converged or feasible (``feasibility_tol``) iterate, then one
-uncapped pass.  No time limits: deterministic.  SNOPT options are unchanged (optimality 1e-2).
-Measured (``metampc bench``, N = 30, ground truth, one lap, loaded 2-core machine, side by
-side on this code): the default path 240 / 910 ms median / p95, lap 3.895 s (+0.2 % vs
-CasADi+IPOPT 3.887 s); 2 QPs + caps (3,3,3,3): 35 / 78 ms but lap 4.059 s (+4.4 %); caps
-(10, 5, 5): 59 / 115 ms, lap 3.959 s (+1.8 %); 2 QPs + uncapped SNOPT: 64 / 275 ms, lap
-3.936 s (+1.3 %).  On the learned-tire race (N = 25, 2 laps) the caps (3,3,3,3) gave laps
-3.81 / 3.69 s and 4 mm violation (default path: 3.65 / 3.22 s, 0.2 mm).  Why: from the shifted
-plan SNOPT needs ~40 major iterations, from the converged plan 3, but the QP plan is not that
-point (the full-step SQP with the cost Hessian only, no constraint curvature, does not
-converge in 20 QPs), and SNOPT's loose 1e-2 optimality test accepts less optimal plans from
-that start; with 1e-7 both starts reach the same optimum (tested).  So it is faster but misses
-the 1 % lap target, hence opt-in.  Profiling (cProfile, 22 warm solves): of ~4 ms per major
-iteration under load, the Python callback is ~1.5 ms and SNOPT + pydrake's AutoDiff
-conversion ~2.1 ms; the iteration count, not the per-iteration cost, dominates.
+Lean NLP path (issue 6; SNOPT's default, ``qp_warm_start`` = :data:`DEFAULT_QP_WARM_START` = 2;
+0 turns it off, and it is off for IPOPT): a warm SNOPT solve first runs ``qp_warm_start`` RTI
+QPs (Clarabel, in deviation variables) of the *same* problem (the track stays linearized about
+the guess's θ̄, ``rti_relinearize_track=False``; same bounds and trust region) and starts SNOPT
+from the last QP plan; with ``warm_major_iterations`` (default (3, 3, 3, 3)) SNOPT runs passes
+capped at that many major iterations, each continued from the previous iterate, stopping at
+the first converged or feasible (``feasibility_tol``) iterate, then one uncapped pass.  No time
+limits: deterministic.  SNOPT options are unchanged (optimality 1e-2).  The cold start is the
+plain SNOPT one (starting it from the RTI's cold plan took 0.4 s instead of 6 s on the bench
+lap, but the learned controllers then left the track by up to 33 mm in the main job's race).
+
+Measured (``metampc bench --solvers snopt,snopt_full,casadi_ipopt,rti``, N = 30, ground truth,
+one lap, quiet 2-core machine): the lean path 28.4 / 33.9 / 42.6 ms median / p95 / p99, lap
+3.891 s (+0.1 % vs CasADi + IPOPT's converged 3.887 s), 0.5 mm beyond the band; SNOPT from the
+shifted plan (``snopt_full``) 131 / 527 / 667 ms, lap 3.895 s.  Per warm solve the two QPs take
+7.7 ms and SNOPT's one capped pass 19.7 ms, of which 3 major iterations are ≈ 7 ms and the rest
+is SNOPT's start (a new basis for ~700 constraints each solve: Drake passes no warm basis) and
+Drake's setup.  One QP instead of two: 25.5 / 28.1 ms, lap +0.2 %, but in the main job's race
+(MMPC, N = 25, seeds 0..2) 1-3 failures and a larger RMSE (17.8 / 16.6 / 17.1 mm against
+14.6 / 11.0 / 16.1 mm with two).  Before the QPs were solved in deviation variables this path
+missed the 1 % lap target (2 QPs + caps: 35 / 78 ms, lap +4.4 %): the plan-variable QP stops
+early (see "RTI QP variables"), and SNOPT's loose optimality test accepted plans near that
+start.  On the learned tire (MMPC, N = 25) the p95 is ≈ 260 ms: where the capped passes find no
+feasible iterate, the uncapped pass runs.  Profiling SNOPT from the shifted plan (cProfile, 22
+warm solves): ~40 major iterations of ~4 ms under load, the Python callback ~1.5 ms and SNOPT +
+pydrake's AutoDiff conversion ~2.1 ms each; the iteration count, not the per-iteration cost,
+dominates.
 
 Failures: a solve that the solver does not report as successful (or with non-finite values)
 returns ``success=False``; it never raises.  ``accept_feasible_iterate`` (default on): an NLP
@@ -228,6 +235,7 @@ __all__ = [
     "DEFAULT_SNOPT_OPTIONS",
     "DEFAULT_IPOPT_OPTIONS",
     "DEFAULT_QP_OPTIONS",
+    "DEFAULT_QP_WARM_START",
     "RTI_TIGHT_QP_OPTIONS",
     "default_solver_options",
 ]
@@ -257,6 +265,8 @@ DEFAULT_IPOPT_OPTIONS = {
     "bound_frac": 1e-8,
     "print_level": 0,
 }
+#: RTI QPs (in deviation variables) that warm-start each warm SNOPT solve ("Lean NLP path").
+DEFAULT_QP_WARM_START = 2
 #: ``solver`` choices: the full NLP with SNOPT or IPOPT, or the real-time iteration (QP).
 SOLVERS = ("snopt", "ipopt", "rti")
 #: QP solvers of the RTI mode.
@@ -480,8 +490,9 @@ class Mpcc:
       ``rti_relinearize_track``: re-linearize the track about each RTI iterate;
       ``rti_deviation``: the QP in deviation variables Δ = z − z̄ (default) or in the plan's
       (module docstring, "RTI QP variables").
-    * lean NLP path (opt-in): ``qp_warm_start`` QPs before a warm SNOPT solve,
-      ``warm_major_iterations`` caps of its first passes (module docstring).
+    * lean NLP path (SNOPT's default): ``qp_warm_start`` QPs before a warm NLP solve (None:
+      :data:`DEFAULT_QP_WARM_START` with SNOPT, 0 with IPOPT), ``warm_major_iterations`` caps
+      of SNOPT's first passes (module docstring).
     """
 
     nx = 6
@@ -560,8 +571,10 @@ class Mpcc:
         #: docstring, "RTI QP variables"); False: in the plan's own variables
         self.rti_deviation = bool(rti_deviation)
         self._deviation = self.rti and self.rti_deviation
-        #: QPs of the SQP warm start of a warm SNOPT solve (0: SNOPT from the shifted plan)
-        self.qp_warm_start = int(qp_warm_start or 0)  # off by default: see "Lean NLP path"
+        #: QPs of the SQP warm start of a warm NLP solve (0: the NLP from the shifted plan);
+        #: None: DEFAULT_QP_WARM_START for SNOPT, 0 for IPOPT (see "Lean NLP path")
+        self.qp_warm_start = int(DEFAULT_QP_WARM_START if qp_warm_start is None and solver == "snopt"
+                                 else qp_warm_start or 0)
         #: major-iteration caps of the SNOPT passes after the SQP warm start (each continues
         #: from the previous pass's iterate; then one uncapped pass); () : no cap
         caps = np.atleast_1d(warm_major_iterations if warm_major_iterations is not None else [])

@@ -98,8 +98,10 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
 
 def _solver_options(solver: str) -> dict:
     """The MPCC's default options for ``solver`` (a changed default changes every result)."""
-    from ..control.mpcc import default_solver_options
+    from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
     options = default_solver_options(solver)
+    if solver == "snopt":  # the lean path's SQP warm start (a change refuses older directories)
+        return {**options, "qp_warm_start": DEFAULT_QP_WARM_START}
     return {"qp_solver": "clarabel", **options} if solver == "rti" else options
 
 
