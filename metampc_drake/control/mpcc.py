@@ -180,7 +180,8 @@ plain SNOPT one (starting it from the RTI's cold plan took 0.4 s instead of 6 s 
 lap, but the learned controllers then left the track by up to 33 mm in the main job's race).
 
 Measured (``metampc bench --solvers snopt,snopt_full,casadi_ipopt,rti``, N = 30, ground truth,
-one lap, quiet 2-core machine): the lean path 28.4 / 33.9 / 42.6 ms median / p95 / p99, lap
+one lap, quiet 2-core machine; over 9 runs the median spread 28–32 ms and the p95 31–58 ms):
+the lean path 28.4 / 33.9 / 42.6 ms median / p95 / p99, lap
 3.891 s (+0.1 % vs CasADi + IPOPT's converged 3.887 s), 0.5 mm beyond the band; SNOPT from the
 shifted plan (``snopt_full``) 131 / 527 / 667 ms, lap 3.895 s.  Per warm solve the two QPs take
 7.7 ms and SNOPT's one capped pass 19.7 ms, of which 3 major iterations are ≈ 7 ms and the rest

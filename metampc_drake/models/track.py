@@ -484,7 +484,8 @@ class Track:
         with ``s_guess``, only within ``±window`` m of the guess (wrapping) — then a
         bracketed Newton refinement of ``t(s)·(p − c(s)) = 0``.  ``s`` is in
         ``[0, length)``; robust across the start/finish line.  Vectorized over points
-        (``s_guess`` broadcast to them).
+        (``s_guess`` broadcast to them); one point given as scalars takes a float path with
+        the same result (:meth:`_project_point`).
         """
         if np.ndim(X) == 0 and np.ndim(Y) == 0 and np.ndim(s_guess) == 0:
             try:
