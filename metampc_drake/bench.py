@@ -7,8 +7,8 @@ cost, constraints, noise seed and standing start for every solver; one lap (or `
 steps).  Solvers:
 
 * ``snopt``, ``ipopt``: the Drake NLP (:class:`~metampc_drake.control.mpcc.Mpcc`) with its
-  default options (SNOPT: the lean path, each warm solve started from 2 RTI QPs and capped
-  at 3 major iterations per pass, see :mod:`metampc_drake.control.mpcc`, "Lean NLP path");
+  default options: the lean path, each warm solve started from 2 RTI QPs (SNOPT: passes capped
+  at 3 major iterations), see :mod:`metampc_drake.control.mpcc`, "Lean NLP path";
   ``snopt_full``: SNOPT from the shifted plan (``qp_warm_start=0``), the baseline;
 * ``rti``: one linearization + one Clarabel QP per step, the QP in deviation variables (the
   default: solved to its tolerance); ``rti_absolute``: the same QP in the plan's variables

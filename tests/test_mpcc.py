@@ -372,8 +372,8 @@ def test_sqp_warm_start_reaches_the_old_paths_optimum(track):
 
 
 def test_lean_snopt_is_feasible_near_optimal_and_deterministic(track):
-    """Lean path (2 QPs, then SNOPT passes capped at 3 major iterations; SNOPT's default, off
-    for IPOPT and with qp_warm_start=0): a feasible plan whose cost is within 1 % of the
+    """Lean path (2 QPs, then SNOPT passes capped at 3 major iterations; the NLP's default, off
+    with qp_warm_start=0 and in RTI mode): a feasible plan whose cost is within 1 % of the
     converged optimum, identical run to run."""
     conv, alpha = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=0,
                                     solver_options={"Major optimality tolerance": 1e-7})
@@ -381,7 +381,9 @@ def test_lean_snopt_is_feasible_near_optimal_and_deterministic(track):
     assert lean.qp_warm_start == 2 and lean._qp is not None
     assert lean.warm_major_iterations == (3, 3, 3, 3)
     assert conv._qp is None
-    assert ground_truth_mpcc(track, TIRES, horizon=4, solver="ipopt")[0]._qp is None
+    ipopt = ground_truth_mpcc(track, TIRES, horizon=4, solver="ipopt")[0]
+    assert ipopt.qp_warm_start == 2 and ipopt._qp is not None and ipopt._capped_options == []
+    assert ground_truth_mpcc(track, TIRES, horizon=4, solver="rti")[0].qp_warm_start == 0
     x1, guess = _warm_problem(track, conv, alpha)
     a, _ = conv.solve(x1, alpha, guess)
     b, zb = lean.solve(x1, alpha, guess)

@@ -168,11 +168,12 @@ SNOPT needs 45 even on the linearized QP.  At ~2.5 ms per major iteration (1.1 m
 1.4 ms SNOPT) that is ~100–250 ms per solve, against ~10 ms for RTI with the exact (constant)
 cost Hessian.  See the report of ``benchmarks/mpcc_lap.py`` for closed-loop numbers.
 
-Lean NLP path (issue 6; SNOPT's default, ``qp_warm_start`` = :data:`DEFAULT_QP_WARM_START` = 2;
-0 turns it off, and it is off for IPOPT): a warm SNOPT solve first runs ``qp_warm_start`` RTI
+Lean NLP path (issue 6; the default, ``qp_warm_start`` = :data:`DEFAULT_QP_WARM_START` = 2; 0
+turns it off): a warm NLP solve first runs ``qp_warm_start`` RTI
 QPs (Clarabel, in deviation variables) of the *same* problem (the track stays linearized about
 the guess's θ̄, ``rti_relinearize_track=False``; same bounds and trust region) and starts SNOPT
-from the last QP plan; with ``warm_major_iterations`` (default (3, 3, 3, 3)) SNOPT runs passes
+from the last QP plan (IPOPT: one solve from there); with ``warm_major_iterations`` (default
+(3, 3, 3, 3)) SNOPT runs passes
 capped at that many major iterations, each continued from the previous iterate, stopping at
 the first converged or feasible (``feasibility_tol``) iterate, then one uncapped pass.  No time
 limits: deterministic.  SNOPT options are unchanged (optimality 1e-2).  The cold start is the
@@ -191,7 +192,10 @@ Drake's setup.  One QP instead of two: 25.5 / 28.1 ms, lap +0.2 %, but in the ma
 14.6 / 11.0 / 16.1 mm with two).  Before the QPs were solved in deviation variables this path
 missed the 1 % lap target (2 QPs + caps: 35 / 78 ms, lap +4.4 %): the plan-variable QP stops
 early (see "RTI QP variables"), and SNOPT's loose optimality test accepted plans near that
-start.  On the learned tire (MMPC, N = 25) the p95 is ≈ 260 ms: where the capped passes find no
+start.  IPOPT from the QP plan (one solve, its default options): ground truth, N = 25, one lap,
+386 / 1743 ms median / p95 and lap 3.64 s against 1191 / 3343 ms, 3.89 s and 2 failures from
+the shifted plan (``metampc race --controller ground-truth --laps 1 --solver ipopt``); its cold
+start (≈ 23 s) is unchanged.  On the learned tire (MMPC, N = 25) SNOPT's p95 is ≈ 260 ms: where the capped passes find no
 feasible iterate, the uncapped pass runs.  Profiling SNOPT from the shifted plan (cProfile, 22
 warm solves): ~40 major iterations of ~4 ms under load, the Python callback ~1.5 ms and SNOPT +
 pydrake's AutoDiff conversion ~2.1 ms each; the iteration count, not the per-iteration cost,
@@ -266,7 +270,7 @@ DEFAULT_IPOPT_OPTIONS = {
     "bound_frac": 1e-8,
     "print_level": 0,
 }
-#: RTI QPs (in deviation variables) that warm-start each warm SNOPT solve ("Lean NLP path").
+#: RTI QPs (in deviation variables) that warm-start each warm NLP solve ("Lean NLP path").
 DEFAULT_QP_WARM_START = 2
 #: ``solver`` choices: the full NLP with SNOPT or IPOPT, or the real-time iteration (QP).
 SOLVERS = ("snopt", "ipopt", "rti")
@@ -491,9 +495,9 @@ class Mpcc:
       ``rti_relinearize_track``: re-linearize the track about each RTI iterate;
       ``rti_deviation``: the QP in deviation variables Δ = z − z̄ (default) or in the plan's
       (module docstring, "RTI QP variables").
-    * lean NLP path (SNOPT's default): ``qp_warm_start`` QPs before a warm NLP solve (None:
-      :data:`DEFAULT_QP_WARM_START` with SNOPT, 0 with IPOPT), ``warm_major_iterations`` caps
-      of SNOPT's first passes (module docstring).
+    * lean NLP path (the NLP's default): ``qp_warm_start`` QPs before a warm NLP solve (None:
+      :data:`DEFAULT_QP_WARM_START`, 0: off), ``warm_major_iterations`` caps of SNOPT's first
+      passes (module docstring).
     """
 
     nx = 6
@@ -573,9 +577,9 @@ class Mpcc:
         self.rti_deviation = bool(rti_deviation)
         self._deviation = self.rti and self.rti_deviation
         #: QPs of the SQP warm start of a warm NLP solve (0: the NLP from the shifted plan);
-        #: None: DEFAULT_QP_WARM_START for SNOPT, 0 for IPOPT (see "Lean NLP path")
-        self.qp_warm_start = int(DEFAULT_QP_WARM_START if qp_warm_start is None and solver == "snopt"
-                                 else qp_warm_start or 0)
+        #: None: DEFAULT_QP_WARM_START (see "Lean NLP path"); always 0 in RTI mode
+        self.qp_warm_start = 0 if self.rti else int(DEFAULT_QP_WARM_START if qp_warm_start is None
+                                                    else qp_warm_start)
         #: major-iteration caps of the SNOPT passes after the SQP warm start (each continues
         #: from the previous pass's iterate; then one uncapped pass); () : no cap
         caps = np.atleast_1d(warm_major_iterations if warm_major_iterations is not None else [])

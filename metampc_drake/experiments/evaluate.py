@@ -100,7 +100,7 @@ def _solver_options(solver: str) -> dict:
     """The MPCC's default options for ``solver`` (a changed default changes every result)."""
     from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
     options = default_solver_options(solver)
-    if solver == "snopt":  # the lean path's SQP warm start (a change refuses older directories)
+    if solver in ("snopt", "ipopt"):  # the lean path's SQP warm start (a change refuses older directories)
         return {**options, "qp_warm_start": DEFAULT_QP_WARM_START}
     return {"qp_solver": "clarabel", **options} if solver == "rti" else options
 
