@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from .defaults import GRIP_FORGETTING, SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
+from .defaults import GRIP_FORGETTING, RTI_QP_FORMS, SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
 
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 __all__ = ["GRIP_FORGETTING", "SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
@@ -423,7 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                               if "rti" in solvers else "") + " (default snopt)")
 
     def _rti_qp_arg(p, what="of the controller"):
-        p.add_argument("--rti-qp", choices=("auto", "deviation", "plan"), default="auto",
+        p.add_argument("--rti-qp", choices=RTI_QP_FORMS, default="auto",
                        help=f"with --solver rti, the QP form {what}: deviation (Δ = z − z̄, solved to "
                             "its tolerance), plan (the plan's variables, whose interior point stops "
                             "early), auto (deviation for the ground truth, plan for the others: "

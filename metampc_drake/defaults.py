@@ -16,6 +16,9 @@ SHIPPED_DATASET = "mountain_car_tasks.npz"
 GRIP_FORGETTING = 0.9
 #: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
 UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
+#: ``--rti-qp`` choices (``experiments.race.rti_deviation_for``): ``auto`` (deviation variables for
+#: the ground truth, the plan's for the controllers with model error), ``deviation``, ``plan``
+RTI_QP_FORMS = ("auto", "deviation", "plan")
 
 
 def data_path(name: str) -> Path:

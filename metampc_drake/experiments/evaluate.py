@@ -65,7 +65,7 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
     ``track``: an ORCA JSON path or None (the paper's track); ``checkpoints``: method -> path for
     the learned methods (default: the shipped ones).  ``time_limit`` (s) stops every race
     early (quick checks; a lap not finished has no RMSE).  ``rti_qp`` (RTI only): the QP form of
-    the compared controllers (``race.RTI_QP_FORMS``); the ground-truth reference keeps its own.
+    the compared controllers (``defaults.RTI_QP_FORMS``); the ground-truth reference keeps its own.
     """
     from ..defaults import SHIPPED, data_path
     from .race import CONTROLLERS, LEARNED, rti_deviation_for

@@ -38,6 +38,7 @@ import time
 import numpy as np
 from ..builders import RACE_PLANT_DT, build_race_diagram, make_simulator
 from ..control.mpcc import Mpcc, PacejkaFeatures, pacejka_alpha
+from ..defaults import RTI_QP_FORMS
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
 
@@ -56,10 +57,6 @@ def rti_deviation_of(controller: str) -> bool:
     variables": under the paper's grip change MMPC leaves the track by a median of 18 mm with it
     and 88 mm without, seeds 0..9)."""
     return controller == "ground-truth"
-
-
-#: ``--rti-qp`` choices: ``auto`` (:func:`rti_deviation_of` the controller), ``deviation``, ``plan``.
-RTI_QP_FORMS = ("auto", "deviation", "plan")
 
 
 def rti_deviation_for(controller: str, rti_qp: str = "auto") -> bool:
@@ -301,7 +298,7 @@ def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 
          grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS,
          model=None, forgetting: float = 1.0, meshcat=None, rti_qp: str = "auto") -> tuple[dict, dict]:
     """One ``metampc race``: returns (figures, logged run).  ``rti_qp`` (RTI only): the QP form of
-    ``controller`` (:data:`RTI_QP_FORMS`); the ground-truth reference race keeps its own (exact)."""
+    ``controller`` (``defaults.RTI_QP_FORMS``); the ground-truth reference race keeps its own (exact)."""
     mpcc, alpha = make_controller(controller, track, tires, solver=solver, horizon=horizon, params=params,
                                   model=model, rti_deviation=rti_deviation_for(controller, rti_qp))
     learned = controller in LEARNED
