@@ -14,6 +14,9 @@ steps).  Solvers:
   default: solved to its tolerance); ``rti_absolute``: the same QP in the plan's variables
   (``rti_deviation=False``, the formulation of the controllers with model error, whose
   interior point stops early: see :mod:`metampc_drake.control.mpcc`, "RTI QP variables");
+  ``rti_tight``: ``rti`` with the band narrowed by :data:`RTI_TIGHTENING` on each side
+  (``Mpcc(rti_tightening=...)``; its boundary violation is still measured against the nominal
+  ``margin``: see :mod:`metampc_drake.control.mpcc`, "RTI constraint tightening");
 * ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
   (:mod:`metampc_drake.control.mpcc_casadi`; skipped when casadi is not installed).  Its
   IPOPT converges to ``tol`` = 1e-8, so its lap is the converged-NLP reference of
@@ -44,7 +47,10 @@ import time
 
 import numpy as np
 
-SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "casadi_ipopt")
+from .defaults import BENCH_SOLVERS as SOLVERS
+
+#: ``rti_tight``'s ``Mpcc(rti_tightening=...)`` (m)
+RTI_TIGHTENING = 0.0015
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 
 
@@ -74,6 +80,8 @@ def make_mpcc(solver: str, track, tires, horizon: int):
         return mpcc, pacejka_alpha(tires)
     if solver == "rti_absolute":  # the RTI QP in the plan's variables
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_deviation=False)
+    if solver == "rti_tight":  # RTI with the band narrowed by RTI_TIGHTENING on each side
+        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_tightening=RTI_TIGHTENING)
     if solver == "snopt_full":  # SNOPT from the shifted plan, no SQP warm start
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="snopt", qp_warm_start=0)
     return ground_truth_mpcc(track, tires, horizon=horizon, solver=solver)

@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from .defaults import GRIP_FORGETTING, RTI_QP_FORMS, SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
+from .defaults import BENCH_SOLVERS, GRIP_FORGETTING, RTI_QP_FORMS, SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
 
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 __all__ = ["GRIP_FORGETTING", "SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
@@ -56,6 +56,13 @@ def _positive_float(text):
     value = _finite_float(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    return value
+
+
+def _nonnegative_float(text):
+    value = _finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be ≥ 0, got {value}")
     return value
 
 
@@ -291,7 +298,7 @@ def cmd_race(args):
     meshcat = _race_meshcat(args)
     result, run = exp.race(args.controller, track, tires, laps=args.laps, seed=args.seed, solver=args.solver,
                            grip=grip, horizon=args.horizon, model=model, forgetting=args.forgetting,
-                           meshcat=meshcat, rti_qp=args.rti_qp)
+                           meshcat=meshcat, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening)
     laps = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
     ms = result["solve_ms"] or {}
     print(f"{args.controller} on {track.name} ({track.length:.2f} m): "
@@ -344,6 +351,8 @@ def _methods_arg(text):
 def _check_rti_qp(args):
     if args.rti_qp != "auto" and args.solver != "rti":
         raise UserError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
+    if getattr(args, "rti_tightening", 0.0) and args.solver != "rti":
+        raise UserError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")
 
 
 def cmd_evaluate(args):
@@ -512,6 +521,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--meshcat-html", metavar="FILE",
                    help="save a recorded Meshcat replay of the race as a self-contained HTML file")
     _rti_qp_arg(p)
+    p.add_argument("--rti-tightening", type=_nonnegative_float, default=0.0, metavar="M",
+                   help="with --solver rti, narrow the controller's track band by M metres on each side "
+                        "(the violation is still measured against the nominal margin; 0.0015 keeps the "
+                        "ground-truth RTI within the NLP's violation: README, \"Real-time figures\"; "
+                        "default 0)")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
 
@@ -543,12 +557,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="performance figures: MPCC solvers side by side on one closed-loop lap, "
                                      "BLR update, meta-training")
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
-    p.add_argument("--solvers", default="snopt,snopt_full,ipopt,rti,rti_absolute,casadi_ipopt",
-                   help="comma-separated subset of snopt,snopt_full,ipopt,rti,rti_absolute,casadi_ipopt "
+    p.add_argument("--solvers", default=",".join(BENCH_SOLVERS),
+                   help=f"comma-separated subset of {','.join(BENCH_SOLVERS)} "
                         "(default: all; snopt_full: SNOPT from the shifted plan, without the 2 RTI QPs "
                         "that warm-start the default; rti_absolute: RTI with the QP in the plan's "
-                        "variables, as the learned controllers run it; casadi_ipopt is skipped when "
-                        "casadi is not installed)")
+                        "variables, as the learned controllers run it; rti_tight: RTI with the track "
+                        "band narrowed by 1.5 mm; casadi_ipopt is skipped when casadi is not installed)")
     p.add_argument("--horizon", type=_positive_int, default=30, metavar="N", help="MPCC stages (default 30)")
     p.add_argument("--laps", type=_positive_int, default=1)
     p.add_argument("--steps", type=_positive_int, metavar="K",

@@ -19,6 +19,8 @@ UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
 #: ``--rti-qp`` choices (``experiments.race.rti_deviation_for``): ``auto`` (deviation variables for
 #: the ground truth, the plan's for the controllers with model error), ``deviation``, ``plan``
 RTI_QP_FORMS = ("auto", "deviation", "plan")
+#: the MPCC solver variants of ``metampc bench`` (:mod:`metampc_drake.bench`)
+BENCH_SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "rti_tight", "casadi_ipopt")
 
 
 def data_path(name: str) -> Path:

@@ -161,3 +161,24 @@ def test_rti_qp_needs_the_rti_solver(capsys):
     for command in (["race"], ["evaluate", "--out", "x"]):
         assert main([*command, "--rti-qp", "plan", "--solver", "snopt"]) == 1
         assert "--rti-qp plan is for --solver rti" in capsys.readouterr().err
+
+
+def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
+    """``metampc race --rti-tightening M`` gives the raced controller ``Mpcc.rti_tightening`` = M;
+    refused without ``--solver rti`` and for a negative M."""
+    from metampc_drake.experiments import race as exp
+    built = []
+
+    def stop(track, tires, mpcc, alpha, **kwargs):
+        built.append((mpcc.rti_tightening, mpcc.margin))
+        raise _Stop
+
+    monkeypatch.setattr(exp, "simulate_race", stop)
+    with pytest.raises(_Stop):
+        main(["race", "--controller", "ground-truth", "--solver", "rti", "--rti-tightening", "0.0015"])
+    assert built == [(0.0015, 0.03)]
+    assert main(["race", "--rti-tightening", "0.002", "--solver", "snopt"]) == 1
+    assert "--rti-tightening is for --solver rti" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["race", "--solver", "rti", "--rti-tightening", "-1"])
+    assert "must be ≥ 0" in capsys.readouterr().err

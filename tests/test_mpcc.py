@@ -129,6 +129,34 @@ def test_nlp_dynamics_constraint_gradient_matches_finite_differences(solved):
     assert np.all(J[~pattern] == 0.0)
 
 
+def test_dynamics_memo_returns_the_values_of_a_fresh_evaluation(solved):
+    """The one-point memo of the NLP's dynamics values: a repeated point gives the values of a
+    fresh evaluation exactly (and its residual to a value-only request), a different point or
+    substep count is evaluated anew."""
+    mpcc, alpha, x0, sol, z = solved
+    idx = np.asarray(mpcc.prog.FindDecisionVariableIndices(mpcc._dyn_binding.variables()))
+    v = z[idx].copy()
+    r1, J1 = mpcc._dynamics_values(v, True)
+    r2, J2 = mpcc._dynamics_values(v.copy(), True)
+    assert r2 is r1 and J2 is J1
+    assert mpcc._dynamics_values(v.copy(), False) is r1
+    mpcc._dyn_memo_key = None
+    r3, J3 = mpcc._dynamics_values(v, True)
+    np.testing.assert_array_equal(r3, r1)
+    np.testing.assert_array_equal(J3, J1)
+    w = v.copy()
+    w[3] += 1e-3
+    r4, _ = mpcc._dynamics_values(w, True)
+    assert np.max(np.abs(r4 - r1)) > 1e-6
+    substeps = mpcc.substeps
+    try:
+        mpcc.substeps = substeps + 1
+        r5, _ = mpcc._dynamics_values(w, True)
+        assert r5 is not r4 and np.max(np.abs(r5 - r4)) > 0
+    finally:
+        mpcc.substeps = substeps
+
+
 # ------------------------------------------------------------------ the program
 def test_protocol_attributes(solved):
     mpcc, alpha, *_ = solved
@@ -454,3 +482,32 @@ def test_rti_deviation_program_has_the_cost_and_constraints_of_the_plan_program(
             np.testing.assert_allclose(vd[finite], vr[finite], atol=1e-9)
     assert dev.cost(zt) == pytest.approx(ref.cost(zt), rel=1e-9)
     assert dev.is_feasible(z, 1e-6) == ref.is_feasible(z, 1e-6)
+
+
+def test_rti_tightening_narrows_the_band_by_exactly_its_width(track):
+    """``rti_tightening`` t moves both edges of every stage's linearized band inwards by t (the
+    bounds of the track constraint against those of the untightened program, about the same
+    θ̄), the plan keeps the narrower band, and the NLP solvers ignore it."""
+    t = 0.002
+    plain, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti")
+    tight, _ = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti_tightening=t)
+    theta_bar = np.linspace(S0, S0 + 1.5, 21)
+    for m in (plain, tight):
+        m._linearize(theta_bar)
+    (A0, lb0, ub0), (A1, lb1, ub1) = plain._track_data, tight._track_data
+    np.testing.assert_array_equal(A0, A1)
+    np.testing.assert_allclose(ub1[:, 0], ub0[:, 0] - t, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(lb1[:, 1], lb0[:, 1] + t, rtol=0, atol=1e-15)
+    assert tight.margin == plain.margin  # the nominal margin, by which violation is measured
+    # a car 1 cm left of the centre line: every stage of the plan keeps w - margin - t
+    x0 = straight_state(track, offset=0.01)
+    sol, z = tight.solve(x0, alpha)
+    assert sol.success, sol.status
+    e_c, _ = track.errors(sol.X[1:, 0], sol.X[1:, 1], sol.theta[1:])
+    wl, wr = track.half_widths(sol.theta[1:])
+    assert np.all(e_c <= wl - tight.margin - t + 1e-4) and np.all(-e_c <= wr - tight.margin - t + 1e-4)
+    snopt, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt", rti_tightening=t)
+    assert snopt.rti_tightening == 0.0
+    for bad in (-0.001, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="rti_tightening"):
+            ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti_tightening=bad)

@@ -155,6 +155,32 @@ deviation variables recovered it), and over 100 unseen-tire realizations MMPC-GP
 against 6.  So ``experiments.race.make_controller`` keeps the plan-variable QP for the nominal
 and learned controllers and the deviation form for the ground truth.
 
+RTI constraint tightening
+-------------------------
+The one-QP plan is not the NLP's optimum: at a corner it rides the band's edge where the
+converged plan keeps 1-2 mm inside, and the car, driven by its first input, ends up beyond
+the band more often than under the NLP.  ``rti_tightening`` t (m, RTI mode only, default 0)
+narrows the band the program keeps by t on each side; ``margin`` stays the nominal distance
+that the boundary violation is measured against.  Measured (ground truth, N = 30, paper track,
+one lap from standstill, seeds 0..6; ``metampc bench`` reports ``rti_tight`` with t = 1.5 mm):
+
+=====================  ===============================  =====================  ==============
+controller             max violation per seed (mm)      mean / max (mm)        lap (mean, s)
+=====================  ===============================  =====================  ==============
+SNOPT (lean NLP)       0.47 2.54 0.36 1.14 0 1.69 2.41  1.23 / 2.54            3.904
+RTI                    2.17 3.76 0.01 1.04 0 1.21 3.32  1.64 / 3.76            3.906
+RTI, t = 1 mm          0 2.99 0 0 0 0.46 2.42           0.84 / 2.99            3.910
+RTI, t = 1.5 mm        0 2.44 0 0 0 0 1.98              0.63 / 2.44            3.905
+RTI, 2 QPs per step    0.55 0.92 0 (seeds 0..2)         (8.6 ms median step)
+=====================  ===============================  =====================  ==============
+
+With t = 1.5 mm every seed's violation is at most the NLP's, the median step time is unchanged
+(4.5-5.1 ms) and the laps are within 0.3 % of the untightened RTI's.  Tried and rejected: a
+second QP only when the plan comes within the accumulated dynamics defect (+ 0-4 mm) of the
+band's edge at its own θ_k (all stages: median 7-8 ms; the first 3 or 8 stages: the violation
+stayed at 2-4 mm: the line into the corner is set by the far stages).  Off by default, so the
+learned controllers' RTI figures (README) stay as measured; ``metampc race --rti-tightening``.
+
 A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
 re-linearized and solved again, up to ``rti_extra_iterations`` more QPs (off by default: on the
 learned tire the extra iterates that passed the residual test were worse plans, and the car
@@ -254,6 +280,9 @@ DEFAULT_SNOPT_OPTIONS = {
     "Minor feasibility tolerance": 1e-6,
     "Major iterations limit": 300,
     "Iterations limit": 20000,
+    # no finite-difference check of the gradients at the start (SNOPT's default, level 0, costs
+    # one more evaluation per solve, 0.6 ms; the derivatives are tested in tests/test_mpcc.py)
+    "Verify level": -1,
 }
 #: IPOPT options set unless ``solver_options`` overrides them: a warm-start-friendly
 #: monotone barrier started at a small μ with small bound pushes (the default μ_init = 0.1
@@ -494,7 +523,9 @@ class Mpcc:
       last plan) while the plan's nonlinear dynamics residual exceeds ``rti_max_residual``;
       ``rti_relinearize_track``: re-linearize the track about each RTI iterate;
       ``rti_deviation``: the QP in deviation variables Δ = z − z̄ (default) or in the plan's
-      (module docstring, "RTI QP variables").
+      (module docstring, "RTI QP variables"); ``rti_tightening`` (m): the band narrowed by
+      this much more on each side in RTI mode (``margin`` stays the nominal one; module
+      docstring, "RTI constraint tightening").
     * lean NLP path (the NLP's default): ``qp_warm_start`` QPs before a warm NLP solve (None:
       :data:`DEFAULT_QP_WARM_START`, 0: off), ``warm_major_iterations`` caps of SNOPT's first
       passes (module docstring).
@@ -517,8 +548,8 @@ class Mpcc:
                  rti_max_residual: float = 0.5, rti_extra_iterations: int = 0,
                  rti_soft_steps: bool = True, rti_step_u=(0.3, 0.05),
                  rti_step_x=(0.3, 0.1, 1.0), rti_relinearize_track: bool = True,
-                 rti_deviation: bool = True, qp_warm_start: Optional[int] = None,
-                 warm_major_iterations=(3, 3, 3, 3)):
+                 rti_deviation: bool = True, rti_tightening: float = 0.0,
+                 qp_warm_start: Optional[int] = None, warm_major_iterations=(3, 3, 3, 3)):
         if horizon < 2:
             raise ValueError(f"horizon must be ≥ 2, got {horizon}")
         if substeps < 1:
@@ -537,7 +568,10 @@ class Mpcc:
         self.vx_min = vx_min
         self.weights = weights or MpccWeights()
         self.bounds = bounds or MpccBounds()
-        self.margin = float(margin)
+        self.margin = float(margin)  #: nominal distance of the car's centre from each edge (m)
+        if not (np.isfinite(rti_tightening) and rti_tightening >= 0.0):
+            raise ValueError(f"rti_tightening must be a finite distance ≥ 0 m, got {rti_tightening!r}")
+        self.rti_tightening = float(rti_tightening) if solver == "rti" else 0.0
         self.cold_iterations = int(cold_iterations)
         self.cold_theta_tol = 0.01  #: m; stop re-linearizing a cold start once θ moves less
         self.cold_speed = float(cold_speed)
@@ -550,6 +584,9 @@ class Mpcc:
         self.feasibility_tol = float(feasibility_tol)
         self.safe_stop_speed = 0.2  #: m/s, see safe_input
         self._memo_key, self._memo_value = None, None  #: last continuous(..., jacobian=True)
+        #: last _dynamics_values(v, jacobian=True): SNOPT evaluates some points twice (≈ 1 of
+        #: its ~6 evaluations per warm solve, e.g. where one capped pass continues the last)
+        self._dyn_memo_key, self._dyn_memo_value = None, None
         self.E_f, self.E_r = front_features.num_features, rear_features.num_features
         self.num_features = E = self.E_f + self.E_r
 
@@ -958,6 +995,10 @@ class Mpcc:
         X = v[:6 * (N + 1)].reshape(N + 1, 6)
         U = v[6 * (N + 1):6 * (N + 1) + 2 * N].reshape(N, 2)
         a = v[6 * (N + 1) + 2 * N:]
+        key = (v.tobytes(), self.substeps)
+        if key == self._dyn_memo_key:
+            r, J = self._dyn_memo_value
+            return (r, J) if jacobian else r
         if not jacobian:
             return (X[1:] - self.discrete(X[:-1].T, U.T, a).T).ravel()
         xn, S = self.discrete(X[:-1].T, U.T, a, jacobian=True)
@@ -965,6 +1006,8 @@ class Mpcc:
         vals = np.concatenate([np.ones((N, 6, 1)), -S], axis=2).ravel()
         J = np.zeros((6 * N, self._nv_dyn))
         J[self._jrows, self._jcols] = vals
+        r.flags.writeable = J.flags.writeable = False
+        self._dyn_memo_key, self._dyn_memo_value = key, (r, J)
         return r, J
 
     def _dynamics_constraint(self, z):
@@ -1009,8 +1052,9 @@ class Mpcc:
         A = np.empty((N, 2, 3))
         A[:, :, :2] = n[:, None, :]
         A[:, 0, 2], A[:, 1, 2] = -1.0, 1.0
-        lb = np.column_stack([np.full(N, -np.inf), nc - (wr - self.margin)])
-        ub = np.column_stack([nc + (wl - self.margin), np.full(N, np.inf)])
+        m = self.margin + self.rti_tightening  # the band the program keeps
+        lb = np.column_stack([np.full(N, -np.inf), nc - (wr - m)])
+        ub = np.column_stack([nc + (wl - m), np.full(N, np.inf)])
         self._stage_data, self._track_data = (Q, bvec, const), (A, lb, ub)
         if not self._deviation:
             for k in range(N):

@@ -67,10 +67,12 @@ def rti_deviation_for(controller: str, rti_qp: str = "auto") -> bool:
 
 
 def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt", horizon: int | None = None,
-                    params=PAPER_PARAMS, model=None, rti_deviation: bool | None = None):
+                    params=PAPER_PARAMS, model=None, rti_deviation: bool | None = None,
+                    rti_tightening: float = 0.0):
     """The MPCC problem and its tire weights α (for a learned controller: the initial α).
 
     ``rti_deviation`` (RTI only): the QP formulation; None: :func:`rti_deviation_of` the controller.
+    ``rti_tightening`` (RTI only, m): ``Mpcc(rti_tightening=...)``, the band narrowed on each side.
 
     ``ground-truth`` knows the plant's tires exactly (Pacejka features of the true B, C and
     α = [D_f, D_r]); ``nominal`` uses the base tire of the meta-training set, no learning;
@@ -82,6 +84,7 @@ def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt",
     kwargs = {"solver": solver, "params": params}
     if solver == "rti":
         kwargs["rti_deviation"] = rti_deviation_of(name) if rti_deviation is None else bool(rti_deviation)
+        kwargs["rti_tightening"] = float(rti_tightening)
     if horizon is not None:
         kwargs["horizon"] = horizon
     if name in LEARNED:
@@ -296,11 +299,14 @@ def reference_race(track, tires: TirePair, *, seed: int = 0, solver: str = "snop
 
 def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 0, solver: str = "snopt",
          grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS,
-         model=None, forgetting: float = 1.0, meshcat=None, rti_qp: str = "auto") -> tuple[dict, dict]:
+         model=None, forgetting: float = 1.0, meshcat=None, rti_qp: str = "auto",
+         rti_tightening: float = 0.0) -> tuple[dict, dict]:
     """One ``metampc race``: returns (figures, logged run).  ``rti_qp`` (RTI only): the QP form of
-    ``controller`` (``defaults.RTI_QP_FORMS``); the ground-truth reference race keeps its own (exact)."""
+    ``controller`` (``defaults.RTI_QP_FORMS``), ``rti_tightening`` its band's tightening (m); the
+    ground-truth reference race keeps its own QP form and no tightening."""
     mpcc, alpha = make_controller(controller, track, tires, solver=solver, horizon=horizon, params=params,
-                                  model=model, rti_deviation=rti_deviation_for(controller, rti_qp))
+                                  model=model, rti_deviation=rti_deviation_for(controller, rti_qp),
+                                  rti_tightening=rti_tightening)
     learned = controller in LEARNED
     run = simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, grip=grip, params=params,
                         tire_model=model if learned else None, forgetting=forgetting,
@@ -320,6 +326,7 @@ def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 
     result.update({"controller": controller, "seed": int(seed), "solver": solver, "horizon": int(mpcc.N),
                    "rti_qp": (None if solver != "rti"
                               else "deviation" if rti_deviation_for(controller, rti_qp) else "plan"),
+                   "rti_tightening_m": float(mpcc.rti_tightening) if solver == "rti" else None,
                    "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
                    "margin_m": float(mpcc.margin), "track": {"name": track.name, "length_m": float(track.length)},
                    "tires": {"front": tires.front.as_dict(), "rear": tires.rear.as_dict()},
