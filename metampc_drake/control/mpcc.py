@@ -206,14 +206,16 @@ limits: deterministic.  SNOPT options are unchanged (optimality 1e-2).  The cold
 plain SNOPT one (starting it from the RTI's cold plan took 0.4 s instead of 6 s on the bench
 lap, but the learned controllers then left the track by up to 33 mm in the main job's race).
 
-Measured (``metampc bench --solvers snopt,snopt_full,casadi_ipopt,rti``, N = 30, ground truth,
-one lap, quiet 2-core machine; over 9 runs the median spread 28–32 ms and the p95 31–58 ms):
-the lean path 28.4 / 33.9 / 42.6 ms median / p95 / p99, lap
-3.891 s (+0.1 % vs CasADi + IPOPT's converged 3.887 s), 0.5 mm beyond the band; SNOPT from the
-shifted plan (``snopt_full``) 131 / 527 / 667 ms, lap 3.895 s.  Per warm solve the two QPs take
-7.7 ms and SNOPT's one capped pass 19.7 ms, of which 3 major iterations are ≈ 7 ms and the rest
-is SNOPT's start (a new basis for ~700 constraints each solve: Drake passes no warm basis) and
-Drake's setup.  One QP instead of two: 25.5 / 28.1 ms, lap +0.2 %, but in the main job's race
+Measured (``metampc bench``, N = 30, ground truth, one lap, quiet 2-core machine; five more
+runs of ``--solvers snopt`` alone: median 27.6–29.0 ms, p95 30.4–36.2 ms): the lean path
+28.5 / 31.5 / 40.5 ms median / p95 / p99, lap 3.891 s (+0.1 % vs CasADi + IPOPT's converged
+3.887 s), 0.5 mm beyond the band; SNOPT from the shifted plan (``snopt_full``) 150 / 593 / 809
+ms, lap 3.895 s.  Per warm solve (median): the two QPs 7.7 ms, the dynamics callback 3.7 ms (5
+evaluations of 0.7 ms), the rest inside Drake's SNOPT, of which ≈ 7.5 ms is paid by every
+``Solve`` even from the converged plan (Drake's set-up and SNOPT's start on a new basis for
+~700 constraints: Drake passes no warm basis).  ``Verify level`` -1 (in
+:data:`DEFAULT_SNOPT_OPTIONS`) and the one-point memo of the dynamics values took the median
+from 31 to 28.5 ms with the same plans bit for bit.  One QP instead of two: 25.5 / 28.1 ms, lap +0.2 %, but in the main job's race
 (MMPC, N = 25, seeds 0..2) 1-3 failures and a larger RMSE (17.8 / 16.6 / 17.1 mm against
 14.6 / 11.0 / 16.1 mm with two).  Before the QPs were solved in deviation variables this path
 missed the 1 % lap target (2 QPs + caps: 35 / 78 ms, lap +4.4 %): the plan-variable QP stops
