@@ -14,7 +14,7 @@ steps).  Solvers:
   default: solved to its tolerance); ``rti_absolute``: the same QP in the plan's variables
   (``rti_deviation=False``, the formulation of the controllers with model error, whose
   interior point stops early: see :mod:`metampc_drake.control.mpcc`, "RTI QP variables");
-  ``rti_tight``: ``rti`` with the band narrowed by :data:`RTI_TIGHTENING` on each side
+  ``rti_tight``: ``rti`` with the band narrowed by ``defaults.RTI_TIGHTENING`` on each side
   (``Mpcc(rti_tightening=...)``; its boundary violation is still measured against the nominal
   ``margin``: see :mod:`metampc_drake.control.mpcc`, "RTI constraint tightening");
 * ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
@@ -48,9 +48,7 @@ import time
 import numpy as np
 
 from .defaults import BENCH_SOLVERS as SOLVERS
-
-#: ``rti_tight``'s ``Mpcc(rti_tightening=...)`` (m)
-RTI_TIGHTENING = 0.0015
+from .defaults import RTI_TIGHTENING
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 
 

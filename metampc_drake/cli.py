@@ -14,7 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-from .defaults import BENCH_SOLVERS, GRIP_FORGETTING, RTI_QP_FORMS, SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
+from .defaults import (BENCH_SOLVERS, GRIP_FORGETTING, RTI_QP_FORMS, RTI_TIGHTENING, SHIPPED, SHIPPED_DATASET,
+                       UNSEEN_TIRE, data_path)
 
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 __all__ = ["GRIP_FORGETTING", "SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
@@ -294,7 +295,7 @@ def cmd_race(args):
                             f"output_dim {model.output_dim}; expected 1 and 2)")
     elif args.checkpoint:
         raise UserError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
-    _check_rti_qp(args)
+    _check_rti_options(args)
     meshcat = _race_meshcat(args)
     result, run = exp.race(args.controller, track, tires, laps=args.laps, seed=args.seed, solver=args.solver,
                            grip=grip, horizon=args.horizon, model=model, forgetting=args.forgetting,
@@ -348,7 +349,7 @@ def _methods_arg(text):
     return methods
 
 
-def _check_rti_qp(args):
+def _check_rti_options(args):
     if args.rti_qp != "auto" and args.solver != "rti":
         raise UserError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
     if getattr(args, "rti_tightening", 0.0) and args.solver != "rti":
@@ -357,7 +358,7 @@ def _check_rti_qp(args):
 
 def cmd_evaluate(args):
     from .experiments import evaluate as ev
-    _check_rti_qp(args)
+    _check_rti_options(args)
     if args.track:
         _load_track(args.track)  # a clear error before any worker starts
     ckpts = {}
@@ -523,8 +524,8 @@ def build_parser() -> argparse.ArgumentParser:
     _rti_qp_arg(p)
     p.add_argument("--rti-tightening", type=_nonnegative_float, default=0.0, metavar="M",
                    help="with --solver rti, narrow the controller's track band by M metres on each side "
-                        "(the violation is still measured against the nominal margin; 0.0015 keeps the "
-                        "ground-truth RTI within the NLP's violation: README, \"Real-time figures\"; "
+                        f"(the violation is still measured against the nominal margin; {RTI_TIGHTENING} kept "
+                        "the ground-truth RTI within the NLP's violation: README, \"Real-time figures\"; "
                         "default 0)")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
@@ -562,7 +563,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: all; snopt_full: SNOPT from the shifted plan, without the 2 RTI QPs "
                         "that warm-start the default; rti_absolute: RTI with the QP in the plan's "
                         "variables, as the learned controllers run it; rti_tight: RTI with the track "
-                        "band narrowed by 1.5 mm; casadi_ipopt is skipped when casadi is not installed)")
+                        f"band narrowed by {1e3 * RTI_TIGHTENING:g} mm; casadi_ipopt is skipped when casadi "
+                        "is not installed)")
     p.add_argument("--horizon", type=_positive_int, default=30, metavar="N", help="MPCC stages (default 30)")
     p.add_argument("--laps", type=_positive_int, default=1)
     p.add_argument("--steps", type=_positive_int, metavar="K",

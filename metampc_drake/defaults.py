@@ -21,6 +21,10 @@ UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
 RTI_QP_FORMS = ("auto", "deviation", "plan")
 #: the MPCC solver variants of ``metampc bench`` (:mod:`metampc_drake.bench`)
 BENCH_SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "rti_tight", "casadi_ipopt")
+#: ``Mpcc(rti_tightening=...)`` (m) of the bench's ``rti_tight``: the smallest of those measured
+#: (1, 1.5, 2 mm) that kept the ground-truth RTI within the lean SNOPT's boundary violation on
+#: every seed 0..6 (README, "Real-time figures")
+RTI_TIGHTENING = 0.0015
 
 
 def data_path(name: str) -> Path:

@@ -586,8 +586,8 @@ class Mpcc:
         self.feasibility_tol = float(feasibility_tol)
         self.safe_stop_speed = 0.2  #: m/s, see safe_input
         self._memo_key, self._memo_value = None, None  #: last continuous(..., jacobian=True)
-        #: last _dynamics_values(v, jacobian=True): SNOPT evaluates some points twice (≈ 1 of
-        #: its ~6 evaluations per warm solve, e.g. where one capped pass continues the last)
+        #: last _dynamics_values(v, jacobian=True): SNOPT evaluates some points twice (69 of 855
+        #: evaluations over 61 steps of the bench lap, about one per warm solve)
         self._dyn_memo_key, self._dyn_memo_value = None, None
         self.E_f, self.E_r = front_features.num_features, rear_features.num_features
         self.num_features = E = self.E_f + self.E_r
