@@ -374,7 +374,7 @@ def cmd_evaluate(args):
         config = ev.make_config(args.methods, tire=args.tire, grip_change=args.grip_change, solver=args.solver,
                                 horizon=args.horizon, track=args.track, checkpoints=ckpts,
                                 forgetting=args.forgetting, seed0=args.seed, time_limit=args.time_limit,
-                                rti_qp=args.rti_qp)
+                                rti_qp=args.rti_qp, rti_tightening=args.rti_tightening)
         summary = ev.evaluate(config, args.realizations, args.out, workers=args.workers,
                               scheduler=args.scheduler, progress=not args.quiet)
     except ev.EvaluationError as e:
@@ -431,6 +431,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--solver", choices=solvers, default="snopt",
                        help="snopt or ipopt: the full NLP" + (", rti: one QP per step (real-time iteration)"
                                                               if "rti" in solvers else "") + " (default snopt)")
+
+    def _rti_tightening_arg(p, what="the controller's track band"):
+        p.add_argument("--rti-tightening", type=_nonnegative_float, default=0.0, metavar="M",
+                       help=f"with --solver rti, narrow {what} by M metres on each side (the "
+                            f"violation is still measured against the nominal margin; {RTI_TIGHTENING} kept "
+                            "the ground-truth RTI within the NLP's violation: README, \"Real-time "
+                            "figures\"; default 0)")
 
     def _rti_qp_arg(p, what="of the controller"):
         p.add_argument("--rti-qp", choices=RTI_QP_FORMS, default="auto",
@@ -522,11 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--meshcat-html", metavar="FILE",
                    help="save a recorded Meshcat replay of the race as a self-contained HTML file")
     _rti_qp_arg(p)
-    p.add_argument("--rti-tightening", type=_nonnegative_float, default=0.0, metavar="M",
-                   help="with --solver rti, narrow the controller's track band by M metres on each side "
-                        f"(the violation is still measured against the nominal margin; {RTI_TIGHTENING} kept "
-                        "the ground-truth RTI within the NLP's violation: README, \"Real-time figures\"; "
-                        "default 0)")
+    _rti_tightening_arg(p)
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race, json="out/race.json")
 
@@ -552,6 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _rti_qp_arg(p, "of the compared controllers (the ground-truth reference keeps deviation)")
+    _rti_tightening_arg(p, "the compared controllers' track band (not the ground-truth reference's)")
     common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_evaluate)
 

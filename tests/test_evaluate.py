@@ -163,6 +163,31 @@ def test_rti_qp_needs_the_rti_solver(capsys):
         assert "--rti-qp plan is for --solver rti" in capsys.readouterr().err
 
 
+def test_rti_tightening_reaches_the_evaluated_controllers_not_the_reference(monkeypatch):
+    """``metampc evaluate --rti-tightening M``: the configuration records M (only when nonzero, so
+    that earlier directories keep their configuration), the compared controller gets it, the
+    ground-truth reference keeps none; refused for an NLP solver."""
+    from metampc_drake.experiments import race as exp
+    assert "rti_tightening" not in ev.make_config(["ground-truth", "nominal"], **QUICK)
+    config = ev.make_config(["ground-truth", "nominal"], rti_tightening=0.0015, **QUICK)
+    assert config["rti_tightening"] == 0.0015
+    built = []
+
+    def record(track, tires, mpcc, alpha, **kwargs):
+        built.append(mpcc.rti_tightening)
+        if len(built) == 2:
+            raise _Stop
+        return real(track, tires, mpcc, alpha, **kwargs)
+
+    real = exp.simulate_race
+    monkeypatch.setattr(exp, "simulate_race", record)
+    with pytest.raises(_Stop):
+        ev.realization(config, 0)  # the reference race, then the nominal controller's
+    assert built == [0.0, 0.0015]
+    with pytest.raises(ev.EvaluationError, match="rti solver"):
+        ev.make_config(["nominal"], **{**QUICK, "solver": "snopt"}, rti_tightening=0.001)
+
+
 def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
     """``metampc race --rti-tightening M`` gives the raced controller ``Mpcc.rti_tightening`` = M;
     refused without ``--solver rti`` and for a negative M."""

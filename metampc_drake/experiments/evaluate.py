@@ -59,13 +59,15 @@ def _sha256(path) -> str:
 
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snopt", horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
-                rti_qp="auto") -> dict:
+                rti_qp="auto", rti_tightening=0.0) -> dict:
     """The JSON-able configuration of an evaluation (everything that changes a result).
 
     ``track``: an ORCA JSON path or None (the paper's track); ``checkpoints``: method -> path for
     the learned methods (default: the shipped ones).  ``time_limit`` (s) stops every race
     early (quick checks; a lap not finished has no RMSE).  ``rti_qp`` (RTI only): the QP form of
     the compared controllers (``defaults.RTI_QP_FORMS``); the ground-truth reference keeps its own.
+    ``rti_tightening`` (RTI only, m): the compared controllers' ``Mpcc(rti_tightening=...)`` (the
+    reference keeps none); recorded only when nonzero, so that earlier directories stay valid.
     """
     from ..defaults import SHIPPED, data_path
     from .race import CONTROLLERS, LEARNED, rti_deviation_for
@@ -73,6 +75,8 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
     bad = [m for m in methods if m not in CONTROLLERS]
     if bad or not methods:
         raise EvaluationError(f"unknown method(s) {', '.join(bad) or '(none)'}; choose from {', '.join(CONTROLLERS)}")
+    if rti_tightening and solver != "rti":
+        raise EvaluationError(f"an RTI tightening is for the rti solver (got {solver})")
     ckpts = {}
     for m in methods:
         if m in LEARNED:
@@ -83,7 +87,7 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
             # a shipped checkpoint by name, so that workers on other machines find their own copy
             ckpts[m] = {"path": str(path)} if given else {"shipped": SHIPPED["race-car"][m]}
             ckpts[m]["sha256"] = _sha256(path)
-    return {"methods": methods, "tire": [float(v) for v in tire],
+    config = {"methods": methods, "tire": [float(v) for v in tire],
             "grip_change": None if grip_change is None else float(grip_change), "solver": solver,
             "solver_options": _solver_options(solver),
             "rti_deviation": ({m: rti_deviation_for(m, "auto" if m == "ground-truth" else rti_qp)
@@ -94,6 +98,9 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
             "track_sha256": None if track is None else _sha256(track),
             "checkpoints": ckpts, "forgetting": float(forgetting), "seed0": int(seed0), "laps": 1,
             "time_limit": None if time_limit is None else float(time_limit)}
+    if rti_tightening:
+        config["rti_tightening"] = float(rti_tightening)
+    return config
 
 
 def _solver_options(solver: str) -> dict:
@@ -165,7 +172,7 @@ def realization(config: dict, seed: int) -> dict:
         if method in exp.LEARNED:
             model = feature_model_from_checkpoint(load_checkpoint(_checkpoint_path(config["checkpoints"][method])))
         mpcc, alpha = exp.make_controller(method, track, tires, model=model, rti_deviation=forms.get(method),
-                                          **common)
+                                          rti_tightening=config.get("rti_tightening", 0.0), **common)
         run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=seed, grip=grip,
                                 tire_model=model, forgetting=config["forgetting"], **limit)
         results[method] = race_figures(exp, track, run, reference, mpcc.margin)
