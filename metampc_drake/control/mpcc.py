@@ -179,7 +179,8 @@ With t = 1.5 mm every seed's violation is at most the NLP's, the median step tim
 second QP only when the plan comes within the accumulated dynamics defect (+ 0-4 mm) of the
 band's edge at its own θ_k (all stages: median 7-8 ms; the first 3 or 8 stages: the violation
 stayed at 2-4 mm: the line into the corner is set by the far stages).  Off by default, so the
-learned controllers' RTI figures (README) stay as measured; ``metampc race --rti-tightening``.
+learned controllers' RTI figures (README) stay as measured; ``--rti-tightening`` on ``metampc race``
+and ``metampc evaluate``.
 
 A plan whose nonlinear dynamics residual exceeds ``rti_max_residual`` is
 re-linearized and solved again, up to ``rti_extra_iterations`` more QPs (off by default: on the
