@@ -487,7 +487,7 @@ def test_rti_deviation_program_has_the_cost_and_constraints_of_the_plan_program(
 def test_rti_tightening_narrows_the_band_by_exactly_its_width(track):
     """``rti_tightening`` t moves both edges of every stage's linearized band inwards by t (the
     bounds of the track constraint against those of the untightened program, about the same
-    θ̄), the plan keeps the narrower band, and the NLP solvers ignore it."""
+    θ̄), the plan keeps the narrower band; refused for the NLP solvers and for bad widths."""
     t = 0.002
     plain, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti")
     tight, _ = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti_tightening=t)
@@ -506,8 +506,8 @@ def test_rti_tightening_narrows_the_band_by_exactly_its_width(track):
     e_c, _ = track.errors(sol.X[1:, 0], sol.X[1:, 1], sol.theta[1:])
     wl, wr = track.half_widths(sol.theta[1:])
     assert np.all(e_c <= wl - tight.margin - t + 1e-4) and np.all(-e_c <= wr - tight.margin - t + 1e-4)
-    snopt, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt", rti_tightening=t)
-    assert snopt.rti_tightening == 0.0
+    with pytest.raises(ValueError, match="rti_tightening is for solver='rti'"):
+        ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt", rti_tightening=t)
     for bad in (-0.001, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="rti_tightening"):
             ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti_tightening=bad)

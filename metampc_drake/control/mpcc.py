@@ -526,8 +526,8 @@ class Mpcc:
       last plan) while the plan's nonlinear dynamics residual exceeds ``rti_max_residual``;
       ``rti_relinearize_track``: re-linearize the track about each RTI iterate;
       ``rti_deviation``: the QP in deviation variables Δ = z − z̄ (default) or in the plan's
-      (module docstring, "RTI QP variables"); ``rti_tightening`` (m): the band narrowed by
-      this much more on each side in RTI mode (``margin`` stays the nominal one; module
+      (module docstring, "RTI QP variables"); ``rti_tightening`` (m, RTI only): the band
+      narrowed by this much more on each side (``margin`` stays the nominal one; module
       docstring, "RTI constraint tightening").
     * lean NLP path (the NLP's default): ``qp_warm_start`` QPs before a warm NLP solve (None:
       :data:`DEFAULT_QP_WARM_START`, 0: off), ``warm_major_iterations`` caps of SNOPT's first
@@ -574,7 +574,9 @@ class Mpcc:
         self.margin = float(margin)  #: nominal distance of the car's centre from each edge (m)
         if not (np.isfinite(rti_tightening) and rti_tightening >= 0.0):
             raise ValueError(f"rti_tightening must be a finite distance ≥ 0 m, got {rti_tightening!r}")
-        self.rti_tightening = float(rti_tightening) if solver == "rti" else 0.0
+        if rti_tightening and solver != "rti":
+            raise ValueError(f"rti_tightening is for solver='rti' (got solver={solver!r})")
+        self.rti_tightening = float(rti_tightening)
         self.cold_iterations = int(cold_iterations)
         self.cold_theta_tol = 0.01  #: m; stop re-linearizing a cold start once θ moves less
         self.cold_speed = float(cold_speed)
