@@ -88,16 +88,16 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
             ckpts[m] = {"path": str(path)} if given else {"shipped": SHIPPED["race-car"][m]}
             ckpts[m]["sha256"] = _sha256(path)
     config = {"methods": methods, "tire": [float(v) for v in tire],
-            "grip_change": None if grip_change is None else float(grip_change), "solver": solver,
-            "solver_options": _solver_options(solver),
-            "rti_deviation": ({m: rti_deviation_for(m, "auto" if m == "ground-truth" else rti_qp)
-                               for m in dict.fromkeys(["ground-truth", *methods])}
-                              if solver == "rti" else None),
-            "horizon": None if horizon is None else int(horizon),
-            "track": None if track is None else str(Path(track).resolve()),
-            "track_sha256": None if track is None else _sha256(track),
-            "checkpoints": ckpts, "forgetting": float(forgetting), "seed0": int(seed0), "laps": 1,
-            "time_limit": None if time_limit is None else float(time_limit)}
+              "grip_change": None if grip_change is None else float(grip_change), "solver": solver,
+              "solver_options": _solver_options(solver),
+              "rti_deviation": ({m: rti_deviation_for(m, "auto" if m == "ground-truth" else rti_qp)
+                                 for m in dict.fromkeys(["ground-truth", *methods])}
+                                if solver == "rti" else None),
+              "horizon": None if horizon is None else int(horizon),
+              "track": None if track is None else str(Path(track).resolve()),
+              "track_sha256": None if track is None else _sha256(track),
+              "checkpoints": ckpts, "forgetting": float(forgetting), "seed0": int(seed0), "laps": 1,
+              "time_limit": None if time_limit is None else float(time_limit)}
     if rti_tightening:
         config["rti_tightening"] = float(rti_tightening)
     return config
