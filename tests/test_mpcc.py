@@ -424,6 +424,34 @@ def test_lean_snopt_is_feasible_near_optimal_and_deterministic(track):
     assert b.status == c.status and b.iterations == c.iterations
 
 
+def test_lean_path_qp_taking_over_the_nlps_preparation_equals_its_own(track):
+    """The lean path's QP program prepared ``like`` the NLP (its clipped guess, steering limits,
+    substeps, model memo and track linearization taken over) is the program it prepares by
+    itself: the same data and the same QP plan, to the bit."""
+    lean, alpha = ground_truth_mpcc(track, TIRES, horizon=12)
+    x1, guess = _warm_problem(track, lean, alpha)
+    theta0, u_prev = float(guess[lean._ith[0]]), guess[lean._iup]
+    z = guess.copy()
+    z[lean._ith[0]] = theta0
+    lean._prepare(z, x1, theta0, u_prev, alpha)
+    plans = []
+    for like in (lean, None):
+        qp = lean._qp
+        zq = np.zeros(qp.num_vars)
+        zq[:lean.num_core_vars] = z[:lean.num_core_vars]
+        qp._memo_key = None
+        qp._prepare(zq, x1, theta0, u_prev, alpha, like=like)
+        data = (qp.substeps, qp._steer_lim.copy(), *qp._stage_data, *qp._track_data)
+        sol, zq = qp._run_rti(zq, cold=False)
+        assert sol.success, sol.status
+        plans.append((data, zq))
+    (d1, z1), (d2, z2) = plans
+    assert d1[0] == d2[0]
+    for a1, a2 in zip(d1[1:], d2[1:]):
+        np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(z1, z2)
+
+
 def test_lean_snopt_with_learned_features(track):
     """The warm start's QP program takes the same feature maps (numpy, batch_derivative)."""
     feats = SoRFeatures(np.linspace(-0.6, 0.6, 9)[:, None], lengthscale=0.15, outputscale=1.0)

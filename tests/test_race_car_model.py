@@ -270,6 +270,23 @@ def test_tire_on_drake_types():
     assert e.Evaluate({v: 0.07}) == pytest.approx(tire(0.07), rel=1e-15)
 
 
+def test_quiet_on_objects_learns_plain_types_but_never_drake_scalars():
+    """The decorator's per-type shortcut: the parameter and tire objects it has seen are
+    remembered as plain, Drake scalars and containers are not, and a Drake-scalar call after
+    float calls still runs quietly (no FP warning raised as an error)."""
+    from pydrake.autodiffutils import AutoDiffXd
+    tire = BASE.rear
+    tire(0.1)
+    rc.continuous_dynamics(np.zeros(6) + [0, 0, 0, 1.0, 0, 0], np.zeros(2), BASE)
+    assert PacejkaTire in rc._PLAIN_TYPES and TirePair in rc._PLAIN_TYPES
+    x = np.array([AutoDiffXd(v, np.eye(6)[i]) for i, v in enumerate([0, 0, 0, 1.0, 0, 0])], dtype=object)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        f = rc.continuous_dynamics(x, np.zeros(2), BASE)
+    assert f[0].value() == pytest.approx(1.0)
+    assert not rc._PLAIN_TYPES & {AutoDiffXd, np.ndarray, list, tuple, float}
+
+
 # ------------------------------------------------------------------ tires
 def test_pacejka_formula_and_peak():
     t = PacejkaTire(3.3204, 1.0617, 0.2055)

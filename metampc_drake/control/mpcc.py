@@ -1031,8 +1031,23 @@ class Mpcc:
         return InitializeAutoDiff(r, J)[:, 0]
 
     # ------------------------------------------------------------------ track linearization
-    def _linearize(self, theta_bar):
-        """Update the contouring/lag costs and track constraints about θ̄_1..θ̄_N."""
+    def _linearize(self, theta_bar, data=None):
+        """Update the contouring/lag costs and track constraints about θ̄_1..θ̄_N (``data``: their
+        coefficients as another program of the same track, weights and band computed them)."""
+        if data is None:
+            data = self._linearization(theta_bar)
+        self._stage_data, self._track_data = data
+        (Q, bvec, const), (A, lb, ub) = data
+        if not self._deviation:
+            for k in range(self.N):
+                self._err_costs[k].UpdateCoefficients(Q[k], bvec[k], const[k], is_convex=True)
+                self._track_cons[k].UpdateCoefficients(A[k], lb[k], ub[k])
+        tb = np.asarray(theta_bar, dtype=float)[1:]
+        self._set(self._th_box, tb - self.trust_region, tb + self.trust_region)
+        self.theta_bar = np.asarray(theta_bar, dtype=float).copy()
+
+    def _linearization(self, theta_bar):
+        """The stage costs ``(Q, b, c)`` and track rows ``(A, lb, ub)`` about θ̄_1..θ̄_N."""
         w = self.weights
         tb = np.asarray(theta_bar, dtype=float)[1:]
         c = self.track.position(tb)
@@ -1060,13 +1075,7 @@ class Mpcc:
         m = self.margin + self.rti_tightening  # the band the program keeps
         lb = np.column_stack([np.full(N, -np.inf), nc - (wr - m)])
         ub = np.column_stack([nc + (wl - m), np.full(N, np.inf)])
-        self._stage_data, self._track_data = (Q, bvec, const), (A, lb, ub)
-        if not self._deviation:
-            for k in range(N):
-                self._err_costs[k].UpdateCoefficients(Q[k], bvec[k], const[k], is_convex=True)
-                self._track_cons[k].UpdateCoefficients(A[k], lb[k], ub[k])
-        self._set(self._th_box, tb - self.trust_region, tb + self.trust_region)
-        self.theta_bar = np.asarray(theta_bar, dtype=float).copy()
+        return (Q, bvec, const), (A, lb, ub)
 
     # ------------------------------------------------------------------ guesses
     def steer_limit(self, vx) -> np.ndarray:
@@ -1183,8 +1192,13 @@ class Mpcc:
         sol.solve_ms = 1e3 * (time.perf_counter() - t_start)
         return sol, z
 
-    def _prepare(self, z, x0, theta0, u_prev, alpha):
-        """Pin the parameters, linearize about z's θ, steering limits from z's speeds."""
+    def _prepare(self, z, x0, theta0, u_prev, alpha, like=None):
+        """Pin the parameters, linearize about z's θ, steering limits from z's speeds.
+
+        ``like``: an Mpcc of the same model, track, weights and band that has just prepared
+        this plan (the lean path's NLP for its QPs): ``z`` is already its clipped guess, and
+        its steering limits, substeps, model memo and track linearization are taken over (the
+        same values, computed once)."""
         z[self._ix[:6]] = x0
         z[self._ia] = alpha
         z[self._iup] = u_prev
@@ -1192,8 +1206,15 @@ class Mpcc:
         self._set(self._th0_box, theta0, theta0)
         self._set(self._uprev_box, u_prev, u_prev)
         self._set(self._alpha_box, alpha, alpha)
+        if like is not None:
+            self._steer_lim = like._steer_lim
+            self._set(self._delta_box, -self._steer_lim, self._steer_lim)
+            self.substeps = like.substeps
+            self._memo_key, self._memo_value = like._memo_key, like._memo_value
+            self._linearize(z[self._ith], (like._stage_data, like._track_data))
+            return
         X = z[self._ix].reshape(self.N + 1, 6)
-        lim = self.steer_limit(X[:-1, 3])
+        lim = self._steer_lim = self.steer_limit(X[:-1, 3])
         self._set(self._delta_box, -lim, lim)
         # make the guess's inputs satisfy the bounds and the rate bounds (from u_prev)
         b = self.bounds
@@ -1232,7 +1253,7 @@ class Mpcc:
         if self._qp is not None:  # SQP warm start: QPs of the same problem (same θ̄, bounds)
             zq = np.zeros(self._qp.num_vars)
             zq[:self.num_core_vars] = z[:self.num_core_vars]
-            self._qp._prepare(zq, x0, theta0, guess[self._iup], alpha)
+            self._qp._prepare(zq, x0, theta0, guess[self._iup], alpha, like=self)
             qsol, zq = self._qp._run_rti(zq, cold=False)
             if qsol.success and np.all(np.isfinite(zq)):
                 start = zq[:self.num_core_vars].copy()

@@ -148,6 +148,11 @@ def _has_objects(a) -> bool:
     return hasattr(a, "sin") and hasattr(a, "arctan2")
 
 
+#: argument types that never hold Drake scalars (parameter dataclasses, tires, numpy scalars),
+#: learned by :func:`quiet_on_objects` on first sight so that the generic check runs once per type
+_PLAIN_TYPES: set = set()
+
+
 def quiet_on_objects(func):
     """Decorator: evaluate under ``np.errstate(invalid="ignore")`` when any positional
     argument holds Drake scalar objects (spurious numpy FP warnings, see module doc)."""
@@ -156,11 +161,13 @@ def quiet_on_objects(func):
     def wrapper(*args, **kwargs):
         for a in args:
             kind = type(a)
-            if kind is float or (kind is np.ndarray and a.dtype != object):
+            if kind is float or kind in _PLAIN_TYPES or (kind is np.ndarray and a.dtype != object):
                 continue  # the common numeric case, without the generic checks
             if _has_objects(a):
                 with np.errstate(invalid="ignore"):
                     return func(*args, **kwargs)
+            if kind not in (list, tuple, np.ndarray) and not hasattr(kind, "sin"):
+                _PLAIN_TYPES.add(kind)  # e.g. the method's self, CarParams, TirePair
         return func(*args, **kwargs)
 
     return wrapper
