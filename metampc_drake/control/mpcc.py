@@ -208,15 +208,17 @@ plain SNOPT one (starting it from the RTI's cold plan took 0.4 s instead of 6 s 
 lap, but the learned controllers then left the track by up to 33 mm in the main job's race).
 
 Measured (``metampc bench``, N = 30, ground truth, one lap, quiet 2-core machine; five more
-runs of ``--solvers snopt`` alone: median 27.6–29.0 ms, p95 30.4–36.2 ms): the lean path
-28.5 / 31.5 / 40.5 ms median / p95 / p99, lap 3.891 s (+0.1 % vs CasADi + IPOPT's converged
-3.887 s), 0.5 mm beyond the band; SNOPT from the shifted plan (``snopt_full``) 150 / 593 / 809
-ms, lap 3.895 s.  Per warm solve (median): the two QPs 7.7 ms, the dynamics callback 3.7 ms (5
-evaluations of 0.7 ms), the rest inside Drake's SNOPT, of which ≈ 7.5 ms is paid by every
-``Solve`` even from the converged plan (Drake's set-up and SNOPT's start on a new basis for
-~700 constraints: Drake passes no warm basis).  ``Verify level`` -1 (in
-:data:`DEFAULT_SNOPT_OPTIONS`) and the one-point memo of the dynamics values took the median
-from 31 to 28.5 ms with the same plans bit for bit.  One QP instead of two: 25.5 / 28.1 ms, lap +0.2 %, but in the main job's race
+runs of ``--solvers snopt`` alone: median 26.0–27.2 ms, p95 28.6–35.1 ms): the lean path
+27.1 / 31.3 / 44.3 ms median / p95 / p99, lap 3.891 s (+0.1 % vs CasADi + IPOPT's converged
+3.887 s), 0.5 mm beyond the band; SNOPT from the shifted plan (``snopt_full``) 131 / 534 / 681
+ms, lap 3.895 s.  Per warm step (``benchmarks/step_profile.py --solver snopt``): the two QPs
+4.9 ms, the Python around all solves 4.4 ms, the NLP's ``Solve`` 16.8 ms, of it the dynamics
+callback 3.1 ms (5.2 evaluations) and ≈ 6.6 ms that every ``Solve`` pays even from the
+converged plan (Drake's set-up and SNOPT's start on a new basis for ~700 constraints: Drake
+passes no warm basis).  ``Verify level`` -1 (in :data:`DEFAULT_SNOPT_OPTIONS`), the one-point
+memo of the dynamics values, the QP program taking over the NLP's preparation
+(``_prepare(like=...)``) and the type memo of ``quiet_on_objects`` took the median from 31 to
+27 ms with the same plans bit for bit.  One QP instead of two: 25.5 / 28.1 ms, lap +0.2 %, but in the main job's race
 (MMPC, N = 25, seeds 0..2) 1-3 failures and a larger RMSE (17.8 / 16.6 / 17.1 mm against
 14.6 / 11.0 / 16.1 mm with two).  Before the QPs were solved in deviation variables this path
 missed the 1 % lap target (2 QPs + caps: 35 / 78 ms, lap +4.4 %): the plan-variable QP stops
