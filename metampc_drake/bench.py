@@ -47,8 +47,7 @@ import time
 
 import numpy as np
 
-from .defaults import BENCH_SOLVERS as SOLVERS
-from .defaults import RTI_TIGHTENING
+from .defaults import BENCH_SOLVERS as SOLVERS, RTI_TIGHTENING
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 
 

@@ -352,7 +352,7 @@ def _methods_arg(text):
 def _check_rti_options(args):
     if args.rti_qp != "auto" and args.solver != "rti":
         raise UserError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
-    if getattr(args, "rti_tightening", 0.0) and args.solver != "rti":
+    if args.rti_tightening and args.solver != "rti":
         raise UserError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")
 
 

@@ -998,14 +998,14 @@ class Mpcc:
         self._nv_dyn = nxv + 2 * N + E
 
     def _dynamics_values(self, v, jacobian):
-        N = self.N
-        X = v[:6 * (N + 1)].reshape(N + 1, 6)
-        U = v[6 * (N + 1):6 * (N + 1) + 2 * N].reshape(N, 2)
-        a = v[6 * (N + 1) + 2 * N:]
         key = (v.tobytes(), self.substeps)
         if key == self._dyn_memo_key:
             r, J = self._dyn_memo_value
             return (r, J) if jacobian else r
+        N = self.N
+        X = v[:6 * (N + 1)].reshape(N + 1, 6)
+        U = v[6 * (N + 1):6 * (N + 1) + 2 * N].reshape(N, 2)
+        a = v[6 * (N + 1) + 2 * N:]
         if not jacobian:
             return (X[1:] - self.discrete(X[:-1].T, U.T, a).T).ravel()
         xn, S = self.discrete(X[:-1].T, U.T, a, jacobian=True)

@@ -324,8 +324,7 @@ def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 
             run["tire_error"] = tire_prediction_error(run, model)
         result["grip"] = grip_change_figures(run, track, grip, run.get("tire_error"))
     result.update({"controller": controller, "seed": int(seed), "solver": solver, "horizon": int(mpcc.N),
-                   "rti_qp": (None if solver != "rti"
-                              else "deviation" if rti_deviation_for(controller, rti_qp) else "plan"),
+                   "rti_qp": None if solver != "rti" else "deviation" if mpcc.rti_deviation else "plan",
                    "rti_tightening_m": float(mpcc.rti_tightening) if solver == "rti" else None,
                    "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
                    "margin_m": float(mpcc.margin), "track": {"name": track.name, "length_m": float(track.length)},
