@@ -13,6 +13,15 @@ with the first (within 1e-9 of the track's size) is accepted and dropped; a gap 
 :data:`CLOSURE_FACTOR` (3) times the mean point spacing is refused as "not closed".
 :meth:`Track.to_orca_json` writes the ORCA convention (no repeated point).
 
+Limits
+------
+A file is read only up to :data:`MAX_FILE_BYTES` (64 MB); a track has at most
+:data:`MAX_POINTS` (200 000) centre points, a centre line at most :data:`MAX_LENGTH_M`
+(20 km) long and a size (bounding-box diagonal) within [:data:`MIN_EXTENT_M`,
+:data:`MAX_EXTENT_M`].  The checks (self-intersections, crossings, the half widths along the
+normals) take O(n log n) in the number of points.  Each refusal is a :class:`TrackError`
+(a ``ValueError``) whose message names the problem.
+
 Conventions
 -----------
 * Arc length ``s`` of the centre line, from the first point, in the direction of the point
@@ -52,6 +61,9 @@ __all__ = [
     "ORCA_KEYS",
     "CLOSURE_FACTOR",
     "MIN_POINTS",
+    "MAX_POINTS",
+    "MAX_FILE_BYTES",
+    "MAX_LENGTH_M",
     "build_paper_track",
     "write_paper_track_json",
 ]
@@ -70,6 +82,13 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 
 #: plausible size of a track's centre line (diagonal of its bounding box), in metres
 MIN_EXTENT_M, MAX_EXTENT_M = 0.1, 1e4
+#: Largest track file read (bytes): a 200 000-point track in full double precision takes
+#: about 25 MB of JSON.  Only this many bytes (plus one) are ever read.
+MAX_FILE_BYTES = 64 * 2 ** 20
+#: Most centre points a track may have.
+MAX_POINTS = 200_000
+#: Longest centre line (m): the projection search samples it every 5 mm.
+MAX_LENGTH_M = 2e4
 
 
 class TrackError(ValueError):
@@ -91,56 +110,166 @@ def _closed_segments(P: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     return P, np.roll(P, -1, axis=0)
 
 
-def _crossing_pairs(A0, A1, B0, B1, same: bool, chunk: int = 2_000_000):
-    """Index pairs (i, j) where segment A_i properly crosses segment B_j.
+def _split_segments(P0: np.ndarray, P1: np.ndarray, h: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Split segments ``P0[k] → P1[k]`` into pieces no longer than ``h``.
+
+    Returns the pieces' midpoints (K, 2) and the index of the segment each belongs to (K,),
+    in segment order.  A point of a segment is within ``h / 2`` of its piece's midpoint, so
+    segments that meet have pieces whose midpoints are at most ``h`` apart.
+    """
+    e = P1 - P0
+    k = np.maximum(1, np.ceil(np.hypot(e[:, 0], e[:, 1]) / h)).astype(np.intp)
+    seg = np.repeat(np.arange(len(P0)), k)
+    first = np.repeat(np.cumsum(k) - k, k)
+    f = ((np.arange(len(seg)) - first) + 0.5) / k[seg]
+    return P0[seg] + f[:, None] * e[seg], seg
+
+
+def _piece_length(*polylines: np.ndarray) -> Tuple[float, float]:
+    """Piece length ``h`` (the mean segment length of the closed polylines) and a round-off
+    pad for neighbour searches (far below any point spacing a track may have)."""
+    n = sum(len(P) for P in polylines)
+    total = sum(float(np.sum(np.hypot(*(np.roll(P, -1, axis=0) - P).T))) for P in polylines)
+    size = max(float(np.max(np.abs(P))) for P in polylines)
+    pad = 1e-9 * size + 1e-300
+    return max(total / n, pad), pad
+
+
+def _crossing_pairs(A0, A1, B0, B1, same: bool):
+    """First index pair (i, j) (smallest i, then smallest j) where segment A_i properly
+    crosses segment B_j, or None.
 
     A proper crossing has the endpoints of each segment strictly on opposite sides of the
     other; segments that only touch (shared endpoints of neighbours) do not count.
     With ``same`` the pairs with j <= i are ignored (self-intersection of one polyline).
+    Only segments that come within the piece length of each other are tested (pairs of
+    pieces of :func:`_split_segments` from a KD-tree): O(n log n) for polylines whose points
+    are spread along them, and the pair that testing every pair finds, as crossing segments
+    meet.
     """
-    n, m = len(A0), len(B0)
-    rows = max(1, chunk // max(m, 1))
-    dB = B1 - B0
-    for i0 in range(0, n, rows):
-        a0 = A0[i0:i0 + rows, None, :]
-        a1 = A1[i0:i0 + rows, None, :]
-        dA = a1 - a0
-        o1 = _cross(dA, B0[None] - a0)
-        o2 = _cross(dA, B1[None] - a0)
-        o3 = _cross(dB[None], a0 - B0[None])
-        o4 = _cross(dB[None], a1 - B0[None])
-        hit = (o1 * o2 < 0) & (o3 * o4 < 0)
-        if same:
-            ii = np.arange(i0, i0 + hit.shape[0])[:, None]
-            hit &= np.arange(m)[None, :] > ii
-        idx = np.argwhere(hit)
-        if len(idx):
-            return int(idx[0, 0] + i0), int(idx[0, 1])
-    return None
+    h, pad = _piece_length(A0, B0)
+    mid_a, seg_a = _split_segments(A0, A1, h)
+    if same:
+        pairs = cKDTree(mid_a).query_pairs(h + pad, output_type="ndarray")
+        i, j = seg_a[pairs[:, 0]], seg_a[pairs[:, 1]]
+        i, j = np.minimum(i, j), np.maximum(i, j)
+        keep = j > i
+    else:
+        mid_b, seg_b = _split_segments(B0, B1, h)
+        pairs = cKDTree(np.vstack([mid_a, mid_b])).query_pairs(h + pad, output_type="ndarray")
+        p, q = pairs.min(axis=1), pairs.max(axis=1)  # an A piece comes first
+        keep = (p < len(mid_a)) & (q >= len(mid_a))
+        i, j = seg_a[p[keep]], seg_b[q[keep] - len(mid_a)]
+        keep = slice(None)
+    m = len(B0)
+    key = np.unique(i[keep].astype(np.int64) * m + j[keep])  # sorted: smallest i, then j
+    i, j = key // m, key % m
+    a0, a1 = A0[i], A1[i]
+    dA = a1 - a0
+    dB = B1[j] - B0[j]
+    o1 = _cross(dA, B0[j] - a0)
+    o2 = _cross(dA, B1[j] - a0)
+    o3 = _cross(dB, a0 - B0[j])
+    o4 = _cross(dB, a1 - B0[j])
+    hit = np.flatnonzero((o1 * o2 < 0) & (o3 * o4 < 0))
+    return (int(i[hit[0]]), int(j[hit[0]])) if len(hit) else None
+
+
+def _line_segment_hits(o, d, a, b):
+    """Parameter ``t`` where the line ``o + t d`` meets the line of segment ``a → b``, and
+    whether it meets the segment itself.
+
+    The test uses the sides of the segment's end points (signs of ``d × (a − o)`` and
+    ``d × (b − o)``): a vertex shared by two segments has the same side in both, so a line
+    through a vertex meets at least one of them (a test on the interpolated parameter along
+    the segment can miss both by round-off).
+    """
+    e = b - a
+    den = _cross(d, e)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = _cross(a - o, e) / den
+    side_a = _cross(d, a - o)
+    side_b = _cross(d, b - o)
+    ok = (np.abs(den) > 1e-15) & (((side_a <= 0.0) & (side_b >= 0.0))
+                                  | ((side_a >= 0.0) & (side_b <= 0.0)))
+    return t, ok
+
+
+def _point_segment_distance(p, a, b):
+    """Distance from points ``p`` to segments ``a → b`` (broadcast; a point segment allowed)."""
+    e = b - a
+    ee = np.sum(e * e, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(ee > 0.0, np.sum((p - a) * e, axis=-1) / ee, 0.0)
+    q = a + np.clip(u, 0.0, 1.0)[..., None] * e
+    return np.hypot(*np.moveaxis(p - q, -1, 0))
+
+
+def _capsule_levels(poly: np.ndarray):
+    """Capsules of runs of consecutive segments of the closed polyline ``poly``.
+
+    Level ``l`` covers segments ``[g 2^l, (g + 1) 2^l)`` by the chord from the run's first
+    to its last vertex and the largest distance of the run's vertices from that chord: every
+    point of the run is within that radius of the chord (the distance to a segment is convex
+    along a segment, so its maximum over the run is at a vertex).  Level 0 is the segments.
+    Returns a list of ``(chord_start, chord_end, radius)`` arrays, level 0 first.
+    """
+    m = len(poly)
+    closed = np.vstack([poly, poly[:1]])
+    levels = [(closed[:-1], closed[1:], np.zeros(m))]
+    size = 1
+    while size < m:
+        size *= 2
+        first = np.arange(0, m, size)
+        last = np.minimum(first + size, m)
+        A, B = closed[first], closed[last]
+        # vertices first..last of each run, against its chord
+        count = last - first + 1
+        g = np.repeat(np.arange(len(first)), count)
+        v = np.repeat(first, count) + np.arange(len(g)) - np.repeat(np.cumsum(count) - count, count)
+        r = np.maximum.reduceat(_point_segment_distance(closed[v], A[g], B[g]), np.cumsum(count) - count)
+        levels.append((A, B, r))
+    return levels
 
 
 def _ray_hits(origins: np.ndarray, dirs: np.ndarray, poly: np.ndarray,
-              chunk: int = 2_000_000) -> np.ndarray:
+              chunk: int = 20_000) -> np.ndarray:
     """Signed distance t (along ``dirs``) to the closed polyline ``poly``, smallest |t|.
 
-    ``nan`` where the line through the origin misses the polyline.
+    ``nan`` where the line through the origin misses the polyline.  Every segment the line
+    meets is found by descending :func:`_capsule_levels` (a run of segments is skipped when
+    the line passes farther from its chord than its radius), so the result is that of testing
+    every segment (ties: the segment listed first), in O(log n) per line for a polyline that
+    the line crosses a few times.
     """
-    a, b = _closed_segments(poly)
-    e = b - a
+    origins = np.asarray(origins, float)
+    dirs = np.asarray(dirs, float)
+    levels = _capsule_levels(poly)
+    a, b = levels[0][0], levels[0][1]
+    pad = 1e-9 * float(np.max(np.abs(poly))) + 1e-300
+    dn = np.hypot(dirs[:, 0], dirs[:, 1])
     out = np.full(len(origins), np.nan)
-    rows = max(1, chunk // len(a))
-    for i0 in range(0, len(origins), rows):
-        o = origins[i0:i0 + rows, None, :]
-        d = dirs[i0:i0 + rows, None, :]
-        den = _cross(d, e[None])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = _cross(a[None] - o, e[None]) / den
-            u = _cross(a[None] - o, d) / den
-        ok = (np.abs(den) > 1e-15) & (u >= 0.0) & (u <= 1.0)
-        t = np.where(ok, t, np.inf)
-        k = np.argmin(np.abs(t), axis=1)
-        best = t[np.arange(len(k)), k]
-        out[i0:i0 + rows] = np.where(np.isfinite(best), best, np.nan)
+    for i0 in range(0, len(origins), chunk):
+        row = np.arange(i0, min(i0 + chunk, len(origins)))
+        grp = np.zeros(len(row), np.intp)
+        for lev in range(len(levels) - 1, 0, -1):
+            A, B, r = levels[lev]
+            o, d = origins[row], dirs[row]
+            sa, sb = _cross(d, A[grp] - o), _cross(d, B[grp] - o)
+            near = (sa * sb <= 0.0) | (np.minimum(np.abs(sa), np.abs(sb)) <= (r[grp] + pad) * dn[row])
+            row, grp = np.repeat(row[near], 2), 2 * np.repeat(grp[near], 2) + np.tile([0, 1], int(near.sum()))
+            keep = grp < len(levels[lev - 1][0])  # the last run of a level may have one child
+            row, grp = row[keep], grp[keep]
+        if not len(row):
+            continue
+        t, ok = _line_segment_hits(origins[row], dirs[row], a[grp], b[grp])
+        at = np.where(ok, np.abs(t), np.inf)
+        order = np.lexsort((grp, at, row))  # per row: smallest |t|, then the lowest segment
+        row, t, at = row[order], t[order], at[order]
+        first = np.ones(len(row), bool)
+        first[1:] = row[1:] != row[:-1]
+        pick = first & np.isfinite(at)
+        out[row[pick]] = t[pick]
     return out
 
 
@@ -208,6 +337,29 @@ def _first_loop(P: np.ndarray) -> np.ndarray:
     return P
 
 
+def _check_turns_once(C: np.ndarray) -> None:
+    """Refuse a centre line whose direction does not turn exactly once round (±2π).
+
+    Run after the self-intersection test: a closed polyline without proper crossings that is
+    still not simple (drawn twice over itself, or touching itself at a vertex) turns a
+    different number of times; so does one that doubles back on itself.
+    """
+    e = np.roll(C, -1, axis=0) - C
+    e_next = np.roll(e, -1, axis=0)
+    turn = np.arctan2(_cross(e, e_next), np.sum(e * e_next, axis=1))
+    back = np.abs(turn) > math.pi * (1.0 - 1e-9)
+    if back.any():
+        raise TrackError(f"centre line doubles back on itself at point {(int(np.argmax(back)) + 1) % len(C)}")
+    turns = float(np.sum(turn)) / (2.0 * math.pi)
+    if round(abs(turns)) >= 2:
+        lap = int(np.argmax(np.abs(np.cumsum(turn)) > 2.0 * math.pi + 0.5 * math.pi)) + 1
+        raise TrackError(f"centre line goes round more than once (its direction turns {abs(turns):.0f} "
+                         f"times; it begins a second round near point {lap})")
+    if round(abs(turns)) != 1:
+        raise TrackError(f"centre line is not a simple loop: its direction turns {abs(turns):.2g} times "
+                         "(it touches or crosses itself, as a figure eight does)")
+
+
 # --------------------------------------------------------------------------- validation
 def _as_coordinate_array(name: str, value) -> np.ndarray:
     try:
@@ -224,6 +376,9 @@ def _validate_arrays(data: Dict[str, object]) -> Dict[str, np.ndarray]:
     if missing:
         raise TrackError(f"track is missing key(s) {missing}; the ORCA format needs "
                          f"{list(ORCA_KEYS)}")
+    for k in ORCA_KEYS:
+        if hasattr(data[k], "__len__") and len(data[k]) > MAX_POINTS:
+            raise TrackError(f"track has too many points: {len(data[k])} in {k!r} > {MAX_POINTS}")
     arr = {k: _as_coordinate_array(k, data[k]) for k in ORCA_KEYS}
     lengths = {k: len(v) for k, v in arr.items()}
     if len(set(lengths.values())) != 1:
@@ -236,7 +391,29 @@ def _validate_arrays(data: Dict[str, object]) -> Dict[str, np.ndarray]:
     n = lengths["X"]
     if n < MIN_POINTS:
         raise TrackError(f"track has too few points: {n} < {MIN_POINTS}")
+    if n > MAX_POINTS:
+        raise TrackError(f"track has too many points: {n} > {MAX_POINTS}")
     return arr
+
+
+def _read_track_text(path: Path) -> str:
+    """The file's text, refused unread beyond :data:`MAX_FILE_BYTES` (a device such as
+    ``/dev/zero`` included: at most the cap plus one byte is read)."""
+    try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise TrackError(f"track file {path} is larger than {MAX_FILE_BYTES // 2 ** 20} MB "
+                             f"({size} bytes)")
+        with open(path, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise TrackError(f"cannot read track file {path}: {exc}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise TrackError(f"track file {path} is larger than {MAX_FILE_BYTES // 2 ** 20} MB")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TrackError(f"cannot read track file {path}: not UTF-8 text ({exc})") from None
 
 
 # --------------------------------------------------------------------------- Track
@@ -279,9 +456,7 @@ class Track:
             hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(P), same=True)
             if hit is not None:
                 raise TrackError(f"{label} self-intersects (segments {hit[0]} and {hit[1]})")
-        if len(_first_loop(C)) < len(C) - 1:
-            raise TrackError("centre line goes round more than once (it passes its start point again "
-                             f"at index {len(_first_loop(C))})")
+        _check_turns_once(C)
         for label, P in (("inner boundary", inner), ("outer boundary", outer)):
             hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(C), same=False)
             if hit is not None:
@@ -291,6 +466,10 @@ class Track:
         if hit is not None:
             raise TrackError(f"inner and outer boundaries cross (segments {hit[0]} and "
                              f"{hit[1]})")
+
+        polyline_length = float(np.sum(seg)) + gap
+        if polyline_length > MAX_LENGTH_M:
+            raise TrackError(f"centre line is {polyline_length:.4g} m long, more than {MAX_LENGTH_M:g} m")
 
         self._C, self._inner, self._outer = C, inner, outer
         self._cs, knots = _chord_spline(C)
@@ -333,8 +512,9 @@ class Track:
         self._tree = cKDTree(self._dense_xy)
         # the pieces of c, c', c'' as Python floats, for the scalar projection (_project_point)
         self._breaks = [float(v) for v in self._cs.x]
-        self._pieces = [tuple(float(v) for p in (self._cs, self._d1, self._d2) for v in p.c[:, i, :].T.ravel())
-                        for i in range(self._cs.c.shape[1])]
+        coef = [p.c for p in (self._cs, self._d1, self._d2)]  # (order, pieces, 2) each
+        self._pieces = list(map(tuple, np.concatenate(
+            [c.transpose(1, 2, 0).reshape(c.shape[1], -1) for c in coef], axis=1).tolist()))
 
     # ---------------------------------------------------------------- construction / I/O
     @classmethod
@@ -349,14 +529,19 @@ class Track:
     def from_orca_json(cls, path, name: Optional[str] = None) -> "Track":
         """Load a track in the ORCA JSON format {X, Y, X_i, Y_i, X_o, Y_o}."""
         path = Path(path)
-        try:
-            text = path.read_text()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise TrackError(f"cannot read track file {path}: {exc}") from None
+        text = _read_track_text(path)
+        start = text.lstrip()[:1]
+        if start != "{":
+            what = "it is empty" if not start else f"it starts with {text.lstrip()[:20]!r}"
+            raise TrackError(f"track file {path} is not a JSON object with keys {list(ORCA_KEYS)} ({what})")
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise TrackError(f"track file {path} is not valid JSON: {exc}") from None
+        except ValueError as exc:  # e.g. an integer literal of more than 4300 digits
+            raise TrackError(f"track file {path} holds an unreadable number: {exc}") from None
+        except RecursionError:
+            raise TrackError(f"track file {path} is not valid track JSON: nested too deeply") from None
         try:
             return cls.from_dict(data, name=name or path.stem)
         except TrackError as exc:
