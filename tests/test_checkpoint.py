@@ -4,6 +4,7 @@ import builtins
 import copy
 import os
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -267,3 +268,100 @@ def test_unreadable_permissions(tmp_path):
             load_checkpoint(path)
     finally:
         path.chmod(0o600)
+
+
+# ----------------------------------------------------------------------------- not a torch file
+
+def test_non_torch_files_diagnosed(tmp_path):
+    """A JSON or text file given as a checkpoint is named as such (not "pickle carries code")."""
+    cases = {"track.json": (b'{"X": [0.0, 1.0], "Y": [2.0, 3.0]}', "looks like JSON"),
+             "list.json": (b"  [1, 2, 3]", "looks like JSON"),
+             "notes.txt": ("weights: see the README — ünïcode".encode(), "looks like text: 'weights"),
+             "blob.bin": (bytes(range(256)) * 4, "unknown binary content")}
+    for name, (data, kind) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(CheckpointError) as ei:
+            load_checkpoint(tmp_path / name)
+        msg = str(ei.value)
+        assert f"is not a torch checkpoint ({kind}" in msg and "carries code" not in msg, msg
+    # both torch formats still get through the sniffing: zip, and the legacy pickle
+    ck = _ckpt()
+    legacy = tmp_path / "legacy.pt"
+    torch.save(ck, legacy, _use_new_zipfile_serialization=False)
+    _assert_same(load_checkpoint(legacy), ck)
+
+
+# ----------------------------------------------------------------------------- plausibility
+
+SHIPPED = sorted((Path(__file__).parent.parent / "metampc_drake" / "data").glob("*.pt"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_shipped_checkpoints_are_plausible(path):
+    ck = load_checkpoint(path)
+    assert "output_scale" in ck["training"]["normalization"]
+    bare = copy.deepcopy(ck)
+    del bare["training"]["normalization"]  # the physical bound (race car) or no reference
+    validate_checkpoint(bare)
+
+
+def _race_car():
+    return load_checkpoint(Path(__file__).parent.parent / "metampc_drake" / "data" / "race_car_mmpc.pt")
+
+
+def _set(ck, key, fn):
+    a, b = key.split(".") if "." in key else (key, None)
+    if b is None:
+        ck[a] = fn(ck[a])
+    else:
+        ck[a][b] = fn(ck[a][b])
+    return ck
+
+
+@pytest.mark.parametrize("key, fn, message", [
+    ("prior.mean", lambda m: m * 1e30, r"'prior.mean' is implausible: the prior mean .* reaches [0-9.]+e\+29"),
+    ("prior.cov", lambda c: c * 1e12, r"'prior.cov' is implausible: the prior standard deviation"),
+    ("noise_var", lambda v: v * 1e12, r"'noise_var' is implausible: the noise standard deviation"),
+    ("prior.mean", lambda m: m.index_fill(1, torch.tensor([3]), float("nan")), r"'prior.mean' contains NaN/inf"),
+    ("noise_var", lambda v: -v, r"'noise_var' must be positive"),
+    ("noise_var", lambda v: v * 0.0, r"'noise_var' must be positive"),
+    ("prior.cov", lambda c: torch.stack([c[0], c[1] - 2 * torch.diag(torch.diagonal(c[1]))]),
+     r"'prior.cov\[1\]' is not positive definite"),
+], ids=["mean_x1e30", "cov_x1e12", "noise_x1e12", "mean_nan", "noise_negative", "noise_zero", "cov_negative"])
+def test_implausible_race_car_checkpoint_refused(tmp_path, key, fn, message):
+    path = _save_raw(_set(_race_car(), key, fn), tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match=message) as ei:
+        load_checkpoint(path)
+    assert str(path) in str(ei.value)
+
+
+def test_physical_bound_without_stored_scale(tmp_path):
+    ck = _set(_race_car(), "prior.mean", lambda m: m * 1e30)
+    del ck["training"]["normalization"]
+    with pytest.raises(CheckpointError, match=r"'prior.mean' is implausible.*more than 100 x 1, the race-car's physical bound"):
+        validate_checkpoint(ck)
+
+
+def test_malformed_stored_scale_named():
+    ck = _race_car()
+    ck["training"]["normalization"]["output_scale"] = -ck["training"]["normalization"]["output_scale"]
+    with pytest.raises(CheckpointError, match=r"'training.normalization.output_scale' must be positive"):
+        validate_checkpoint(ck)
+
+
+@pytest.mark.parametrize("amplitude, ok", [(99.0, True), (101.0, False)])
+def test_plausibility_threshold_on_a_known_prior(amplitude, ok):
+    """One SoR feature s²·exp(−x²/2ℓ²) at z = 0 with prior mean a: Φ(x)ᵀμ peaks at s²·a (x = 0), the
+    prior std at s²·√Σ; against a stored output RMS of 1 and the factor 100."""
+    s2, a = 2.0, amplitude / 2.0
+    basis = {"kind": "sor", "Z": torch.zeros(1, 1, dtype=D64), "lengthscale": 0.5, "outputscale": s2, "jitter": 0.0}
+    norm = {"input_shift": torch.zeros(1, dtype=D64), "input_scale_neural": torch.ones(1, dtype=D64),
+            "output_scale": torch.ones(1, dtype=D64)}
+    for mean, var in ((a, 1.0), (0.0, a ** 2)):
+        kwargs = dict(method="mmpc", system="test", basis=basis, prior_mean=[[mean]], prior_cov=[[[var]]],
+                      noise_var=[0.01], prior_rule="r", training={"normalization": norm})
+        if ok:
+            make_checkpoint(**kwargs)
+        else:
+            with pytest.raises(CheckpointError, match=f"reaches {amplitude:.3g} over inputs"):
+                make_checkpoint(**kwargs)

@@ -1,4 +1,4 @@
-"""Feature checkpoints: one ``torch.save`` of a plain dict (DESIGN §4 "Checkpoint").
+"""Feature checkpoints: one ``torch.save`` of a plain dict (see docs/method.md).
 
 Layout (format ``metampc_drake.features``, version 1)::
 
@@ -15,6 +15,15 @@ Everything is in original (unnormalized) units: ``basis`` evaluated by the numpy
 inputs gives Φ, and Φᵀα with α from ``prior`` is the residual in raw output units.  Only tensors,
 numbers, strings, None and lists/dicts of those are allowed, so ``torch.load(weights_only=True)``
 reads it without executing anything.
+
+Plausibility (:func:`check_plausible`, part of validation): over the input range the prior
+predictive mean |Φ(x)ᵀμ| and standard deviation √(Φ(x)ᵀΣΦ(x)), and the noise standard deviation
+σ, must stay within :data:`PLAUSIBLE_FACTOR` (100) times a reference output scale: the RMS of the
+training outputs (``training.normalization.output_scale``) when stored, else the physical bound of
+the system (:data:`PHYSICAL_OUTPUT_BOUND`: the 1:43 race car's tire forces stay below ~1 N).  The
+input range is the training inputs' mean ± 4 standard deviations (``training.normalization``), else
+the inducing points ± 3 lengthscales (SoR), else the unit box.  A checkpoint with neither reference
+is checked for finiteness and positivity only.
 """
 
 from __future__ import annotations
@@ -42,6 +51,12 @@ TOP_KEYS = ("format", "version", "method", "system", "basis", "input_dim", "outp
 TRAINING_KEYS = ("objective", "tasks", "steps", "seed", "final_loss", "seconds", "param_count")
 BASIS_KEYS = {"cosine": ("omega", "Ts"), "sor": ("Z", "lengthscale", "outputscale", "jitter"),
               "neural": ("weights", "biases")}
+
+
+#: prior mean / std and noise std may reach this many times the reference output scale
+PLAUSIBLE_FACTOR = 100.0
+#: reference output scale by system when a checkpoint stores none (raw output units)
+PHYSICAL_OUTPUT_BOUND = {"race-car": 1.0}  # tire force of the 1:43 car, N
 
 
 class CheckpointError(ValueError):
@@ -259,7 +274,86 @@ def validate_checkpoint(ckpt) -> dict:
     _num(training["final_loss"], "training.final_loss")
     _num(training["seconds"], "training.seconds", nonneg=True)
     _int(training["param_count"], "training.param_count", 0)
+    check_plausible(ckpt)
     return ckpt
+
+
+def _reference_scale(ckpt):
+    """(scale per output (D,), where it comes from) or None: see the module docstring."""
+    norm = ckpt["training"].get("normalization")
+    D = ckpt["output_dim"]
+    if isinstance(norm, dict) and "output_scale" in norm:
+        key = "training.normalization.output_scale"
+        c = norm["output_scale"]
+        c = c.detach().to(torch.float64).reshape(-1).numpy() if torch.is_tensor(c) else np.atleast_1d(
+            np.asarray(_num(c, key), dtype=float))
+        if c.size not in (1, D):
+            raise CheckpointError(f"wrong shape for '{key}': expected 1 or {D} entries, got {c.size}")
+        if not (np.isfinite(c).all() and (c > 0).all()):
+            raise CheckpointError(f"'{key}' must be positive and finite, got {c.tolist()}")
+        return np.broadcast_to(c, (D,)), f"the training outputs' RMS ({key})"
+    bound = PHYSICAL_OUTPUT_BOUND.get(ckpt["system"])
+    if bound is not None:
+        return np.full(D, bound), f"the {ckpt['system']}'s physical bound"
+    return None
+
+
+def _input_points(ckpt) -> np.ndarray:
+    """Points covering the input range (see the module docstring), (N, d)."""
+    d, basis = ckpt["input_dim"], ckpt["basis"]
+    norm = ckpt["training"].get("normalization")
+    lo = hi = None
+    if isinstance(norm, dict) and "input_shift" in norm and "input_scale_neural" in norm:
+        key = "training.normalization"
+        shift = _np(norm["input_shift"]).reshape(-1)
+        scale = _np(norm["input_scale_neural"]).reshape(-1)
+        if shift.shape != (d,) or scale.shape != (d,):
+            raise CheckpointError(f"wrong shape for '{key}.input_shift' / '{key}.input_scale_neural': "
+                                  f"expected ({d},), got {shift.shape} / {scale.shape}")
+        if not (np.isfinite(shift).all() and np.isfinite(scale).all() and (scale > 0).all()):
+            raise CheckpointError(f"'{key}.input_shift' / '{key}.input_scale_neural' must be finite "
+                                  "(and the scale positive)")
+        lo, hi = shift - 4.0 * scale, shift + 4.0 * scale
+    elif basis["kind"] == "sor":
+        Z, ell = _np(basis["Z"]).reshape(-1, d), float(basis["lengthscale"])
+        lo, hi = Z.min(axis=0) - 3.0 * ell, Z.max(axis=0) + 3.0 * ell
+    else:
+        lo, hi = -np.ones(d), np.ones(d)
+    if d == 1:
+        return np.linspace(lo, hi, 401).reshape(-1, 1)
+    u = np.random.default_rng(0).uniform(size=(400, d))
+    corners = np.array(np.meshgrid(*[[0.0, 0.5, 1.0]] * min(d, 6))).reshape(min(d, 6), -1).T
+    if d > 6:
+        corners = np.hstack([corners, np.full((len(corners), d - 6), 0.5)])
+    return lo + (hi - lo) * np.vstack([u, corners])
+
+
+def check_plausible(ckpt) -> None:
+    """Refuse a prior or noise out of all proportion to the data (see the module docstring); the
+    message names the field.  Called by :func:`validate_checkpoint` on a structurally valid dict."""
+    ref = _reference_scale(ckpt)
+    if ref is None:
+        return
+    ref, source = ref
+    limit = PLAUSIBLE_FACTOR * ref
+    X = _input_points(ckpt)
+    mean, cov = _np(ckpt["prior"]["mean"]), _np(ckpt["prior"]["cov"])
+    with np.errstate(all="ignore"):
+        Phi = features_from_spec(ckpt["basis"]).batch(X)
+        m = np.abs(Phi @ mean.T)  # (N, D)
+        sd = np.sqrt(np.abs(np.einsum("ne,def,nf->nd", Phi, cov, Phi)))
+    noise_sd = np.sqrt(_np(ckpt["noise_var"]))
+    where = f"over inputs [{', '.join(f'{v:.3g}' for v in X.min(0))}] .. [{', '.join(f'{v:.3g}' for v in X.max(0))}]"
+    for key, what, value in (("prior.mean", "prior mean |Φ(x)ᵀμ|", np.max(m, axis=0)),
+                             ("prior.cov", "prior standard deviation √(Φ(x)ᵀΣΦ(x))", np.max(sd, axis=0)),
+                             ("noise_var", "noise standard deviation", noise_sd)):
+        bad = ~(value <= limit)  # NaN counts as implausible
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise CheckpointError(
+                f"'{key}' is implausible: the {what} of output {k} reaches {value[k]:.3g}"
+                f"{' ' + where if key != 'noise_var' else ''}, more than {PLAUSIBLE_FACTOR:g} x "
+                f"{ref[k]:.3g}, {source}")
 
 
 # ----------------------------------------------------------------------------- file I/O
@@ -283,6 +377,22 @@ def save_checkpoint(ckpt: dict, path) -> Path:
     return path
 
 
+def _not_torch(head: bytes):
+    """What the first bytes of a file look like if not a ``torch.save`` file (zip archive, or a
+    legacy pickle: protocol byte 0x80 then 2..5), else None."""
+    if head.startswith(b"PK") or (len(head) >= 2 and head[0] == 0x80 and 2 <= head[1] <= 5):
+        return None
+    text = head.lstrip()
+    if text[:1] in (b"{", b"["):
+        return "looks like JSON"
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as e:
+        if e.start < len(head) - 3:  # not merely a character cut at the end of the sample
+            return f"unknown binary content starting with {head[:8]!r}"
+    return f"looks like text: {head[:40].decode('utf-8', 'replace')!r}"
+
+
 def load_checkpoint(path) -> dict:
     """``torch.load(path, weights_only=True)`` plus :func:`validate_checkpoint`; errors are :class:`CheckpointError`."""
     path = Path(path)
@@ -290,16 +400,22 @@ def load_checkpoint(path) -> dict:
         raise CheckpointError(f"checkpoint file not found: {path}")
     if path.is_dir():
         raise CheckpointError(f"checkpoint path is a directory, not a file: {path}")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint path is not a regular file: {path}")
     try:
         size = path.stat().st_size
         with open(path, "rb") as f:
-            head = f.read(4)
+            head = f.read(512)
     except OSError as e:
         raise CheckpointError(f"cannot read checkpoint file {path}: {e}") from e
     if size == 0:
         raise CheckpointError(f"checkpoint file {path} is empty (truncated?)")
     if head.startswith(b"PK") and not zipfile.is_zipfile(path):
         raise CheckpointError(f"checkpoint file {path} is truncated: its zip archive has no central directory")
+    kind = _not_torch(head)
+    if kind:
+        raise CheckpointError(f"checkpoint file {path} is not a torch checkpoint ({kind}): corrupted or the "
+                              "wrong file")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
