@@ -218,3 +218,32 @@ def test_shipped_track_widths_equal_brute_force(which):
     np.testing.assert_array_equal(tr._w_right, right)
     for P in (C, tr.inner, tr.outer):
         assert _crossing_pairs_brute(P, P, True) is None
+
+
+def test_bunched_points_refused_before_the_pairs_are_formed():
+    """A boundary whose points are bunched (here 150 000 of them in a 0.1 mm patch) would give
+    ~10^10 segment pairs within the mean spacing: refused by name instead of filling memory."""
+    rng = np.random.default_rng(3)
+    n = 150_000
+    d = circles(n)
+    blob = rng.uniform(-5e-5, 5e-5, (n - 2000, 2)) + [R - W, 0.0]
+    ring_pts = np.column_stack([d["X_i"], d["Y_i"]])[:: n // 2000][:2000]
+    inner = np.vstack([ring_pts[:1000], blob, ring_pts[1000:]])
+    d["X_i"], d["Y_i"] = inner[:, 0], inner[:, 1]
+    with pytest.raises(TrackError, match="inner boundary: points too unevenly spaced to check"):
+        Track(**d)
+
+
+def test_ray_hits_lines_along_many_segments_equal_brute_force():
+    """Lines that run along a polyline pass near all its segments (the worst case of the
+    capsule descent): processed a few lines at a time, the same values as brute force."""
+    x = np.linspace(0.0, 10.0, 500)
+    poly = np.vstack([np.column_stack([x, 1e-3 * np.sin(7 * x)]),
+                      np.column_stack([x[::-1], 0.1 + 1e-3 * np.cos(5 * x)])])
+    rng = np.random.default_rng(4)
+    origins = np.column_stack([rng.uniform(0, 10, 1500), rng.uniform(-0.01, 0.11, 1500)])
+    dirs = np.column_stack([np.ones(1500), rng.normal(0, 1e-4, 1500)])
+    expected = _ray_hits_brute(origins, dirs, poly)
+    assert np.isfinite(expected).sum() > 500  # most lines meet the polyline
+    for chunk in (20_000, 50):  # 50 lines x 1000 segments exceed the budget: halved
+        np.testing.assert_array_equal(T._ray_hits(origins, dirs, poly, chunk=chunk), expected)

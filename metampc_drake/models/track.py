@@ -135,7 +135,7 @@ def _piece_length(*polylines: np.ndarray) -> Tuple[float, float]:
     return max(total / n, pad), pad
 
 
-def _crossing_pairs(A0, A1, B0, B1, same: bool):
+def _crossing_pairs(A0, A1, B0, B1, same: bool, what: str = "track"):
     """First index pair (i, j) (smallest i, then smallest j) where segment A_i properly
     crosses segment B_j, or None.
 
@@ -149,14 +149,23 @@ def _crossing_pairs(A0, A1, B0, B1, same: bool):
     """
     h, pad = _piece_length(A0, B0)
     mid_a, seg_a = _split_segments(A0, A1, h)
+    mid_b, seg_b = (mid_a, seg_a) if same else _split_segments(B0, B1, h)
+    mid = mid_a if same else np.vstack([mid_a, mid_b])
+    tree = cKDTree(mid)
+    # points bunched far more densely than their mean spacing would make the pairs
+    # quadratic in number: estimated from a sample, refused before they are formed
+    sample = np.random.default_rng(0).choice(len(mid), min(len(mid), 2000), replace=False)
+    est = float(np.mean(tree.query_ball_point(mid[sample], h + pad, return_length=True))) * len(mid) / 2
+    if est > max(1e6, 50.0 * len(mid)):
+        raise TrackError(f"{what}: points too unevenly spaced to check (about {est:.2g} pairs of "
+                         f"pieces lie within the mean point spacing {h:.3g} m)")
     if same:
-        pairs = cKDTree(mid_a).query_pairs(h + pad, output_type="ndarray")
+        pairs = tree.query_pairs(h + pad, output_type="ndarray")
         i, j = seg_a[pairs[:, 0]], seg_a[pairs[:, 1]]
         i, j = np.minimum(i, j), np.maximum(i, j)
         keep = j > i
     else:
-        mid_b, seg_b = _split_segments(B0, B1, h)
-        pairs = cKDTree(np.vstack([mid_a, mid_b])).query_pairs(h + pad, output_type="ndarray")
+        pairs = tree.query_pairs(h + pad, output_type="ndarray")
         p, q = pairs.min(axis=1), pairs.max(axis=1)  # an A piece comes first
         keep = (p < len(mid_a)) & (q >= len(mid_a))
         i, j = seg_a[p[keep]], seg_b[q[keep] - len(mid_a)]
@@ -249,17 +258,32 @@ def _ray_hits(origins: np.ndarray, dirs: np.ndarray, poly: np.ndarray,
     pad = 1e-9 * float(np.max(np.abs(poly))) + 1e-300
     dn = np.hypot(dirs[:, 0], dirs[:, 1])
     out = np.full(len(origins), np.nan)
-    for i0 in range(0, len(origins), chunk):
-        row = np.arange(i0, min(i0 + chunk, len(origins)))
-        grp = np.zeros(len(row), np.intp)
+
+    def descend(rows):
+        """(line, segment) pairs left at level 0, or None when more than ``budget`` pairs
+        would be held at once (then the caller halves the lines)."""
+        row, grp = rows, np.zeros(len(rows), np.intp)
         for lev in range(len(levels) - 1, 0, -1):
             A, B, r = levels[lev]
             o, d = origins[row], dirs[row]
             sa, sb = _cross(d, A[grp] - o), _cross(d, B[grp] - o)
             near = (sa * sb <= 0.0) | (np.minimum(np.abs(sa), np.abs(sb)) <= (r[grp] + pad) * dn[row])
+            if 2 * int(near.sum()) > budget and len(rows) > 1:
+                return None
             row, grp = np.repeat(row[near], 2), 2 * np.repeat(grp[near], 2) + np.tile([0, 1], int(near.sum()))
             keep = grp < len(levels[lev - 1][0])  # the last run of a level may have one child
             row, grp = row[keep], grp[keep]
+        return row, grp
+
+    budget = 8 * chunk * 16
+    todo = [np.arange(i0, min(i0 + chunk, len(origins))) for i0 in range(0, len(origins), chunk)][::-1]
+    while todo:
+        rows = todo.pop()
+        pairs = descend(rows)
+        if pairs is None:  # lines that pass near many segments: fewer at a time
+            todo += [rows[len(rows) // 2:], rows[:len(rows) // 2]]
+            continue
+        row, grp = pairs
         if not len(row):
             continue
         t, ok = _line_segment_hits(origins[row], dirs[row], a[grp], b[grp])
@@ -453,16 +477,18 @@ class Track:
                 f"more than {CLOSURE_FACTOR:g} x the mean spacing {mean_spacing:.4g} m")
         for label, P in (("centre line", C), ("inner boundary", inner),
                          ("outer boundary", outer)):
-            hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(P), same=True)
+            hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(P), same=True, what=label)
             if hit is not None:
                 raise TrackError(f"{label} self-intersects (segments {hit[0]} and {hit[1]})")
         _check_turns_once(C)
         for label, P in (("inner boundary", inner), ("outer boundary", outer)):
-            hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(C), same=False)
+            hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(C), same=False,
+                                  what=f"{label} and centre line")
             if hit is not None:
                 raise TrackError(f"{label} crosses the centre line (boundary segment "
                                  f"{hit[0]}, centre segment {hit[1]})")
-        hit = _crossing_pairs(*_closed_segments(inner), *_closed_segments(outer), same=False)
+        hit = _crossing_pairs(*_closed_segments(inner), *_closed_segments(outer), same=False,
+                              what="inner and outer boundaries")
         if hit is not None:
             raise TrackError(f"inner and outer boundaries cross (segments {hit[0]} and "
                              f"{hit[1]})")
