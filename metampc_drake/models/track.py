@@ -565,7 +565,7 @@ class Track:
         except json.JSONDecodeError as exc:
             raise TrackError(f"track file {path} is not valid JSON: {exc}") from None
         except ValueError as exc:  # e.g. an integer literal of more than 4300 digits
-            raise TrackError(f"track file {path} holds an unreadable number: {exc}") from None
+            raise TrackError(f"track file {path} holds an unreadable number: {str(exc).split(';')[0]}") from None
         except RecursionError:
             raise TrackError(f"track file {path} is not valid track JSON: nested too deeply") from None
         try:
