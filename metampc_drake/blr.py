@@ -1,4 +1,4 @@
-"""Numpy online Bayesian linear regression for meta-test adaptation (DESIGN §1).
+"""Numpy online Bayesian linear regression for meta-test adaptation (paper Algorithm 1; docs/method.md).
 
 Model: ``y = φᵀα + w``, ``w ~ N(0, σ²)``, prior ``α ~ N(μ_p, Σ_p)``, ``φ ∈ R^E``.
 
@@ -128,7 +128,7 @@ def _inv_from_chol(L: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 def batch_posterior(prior_mean, prior_cov, noise_var, Phi, y):
-    """Task posterior of DESIGN §1 from N samples at once.
+    """Task posterior (paper eq. model_qm) from N samples at once.
 
     ``Σ_m = (Σ_p⁻¹ + ΦᵀΦ/σ²)⁻¹``, ``μ_m = Σ_m(Σ_p⁻¹μ_p + Φᵀy/σ²)``.
 
@@ -299,7 +299,7 @@ class RecursiveBLR:
     """Exact recursive BLR in information form, with optional exponential forgetting.
 
     State: precision ``Λ = Λ_p + Σ φφᵀ/σ²`` and information vector ``b = Λ_pμ_p + Σ φy/σ²``;
-    the posterior (DESIGN §1) is ``Σ_m = Λ⁻¹``, ``μ_m = Λ⁻¹ b``.
+    the posterior (paper eq. model_qm) is ``Σ_m = Λ⁻¹``, ``μ_m = Λ⁻¹ b``.
 
     With forgetting λ ∈ (0, 1] only the DATA part decays:
     ``Λ ← λ(Λ − Λ_p) + Λ_p + φφᵀ/σ²`` (same for b), so ``Λ ⪰ Λ_p`` and ``Σ_m ⪯ Σ_p`` always;
@@ -473,7 +473,7 @@ def sequential_mean_update(mean, phi, y, eta=0.0005, sigma_w=0.02):
 
 
 class SequentialMeanBLR:
-    """The paper's sequential mean update (SGD on a ridge objective), DESIGN §1.
+    """The paper's sequential mean update (SGD on a ridge objective), paper eq. sequential_update.
 
     The paper prints ``μ ← μ + η((y − μᵀφ)φ + σ²μ)``.  As a gradient step on the per-sample
     ridge objective ``½(y − μᵀφ)² + ½σ_w²|μ|²`` (its footnote) the regularizer enters with a

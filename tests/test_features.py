@@ -1,4 +1,4 @@
-"""Torch bases and BLR posterior against independent computations (DESIGN §1)."""
+"""Torch bases and BLR posterior against independent computations (docs/method.md)."""
 
 import numpy as np
 import pytest

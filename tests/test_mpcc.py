@@ -371,7 +371,7 @@ def test_mpcc_controller_periodic_update_equals_direct_solve(track):
     assert direct.success and direct.u[0] > 0  # accelerating along the straight
 
 
-# ------------------------------------------------------------------ lean NLP path (issue 6)
+# ------------------------------------------------------------------ lean NLP path (docs/mpcc.md)
 def _warm_problem(track, mpcc, alpha):
     """A warm step: the measured state one period after a cold solve, the shifted plan."""
     x0 = straight_state(track, vx=2.0)

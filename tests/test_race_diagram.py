@@ -3,7 +3,8 @@
 tracks, determinism, failure injection, the figure helpers against independent computations, and
 the command line (exit codes, JSON, messages).
 
-Closed-loop laps use ``solver="rti"`` (one Clarabel QP iteration pair per 1/30 s step, ~10 ms).
+Closed-loop laps use ``solver="rti"`` (one linearization and one Clarabel QP per 1/30 s step, the fast
+solver).
 """
 
 import dataclasses

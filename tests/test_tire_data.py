@@ -1,4 +1,4 @@
-"""Race-car tire data and meta-trained tire checkpoints (experiments/tires.py; issue "Learn the tires online").
+"""Race-car tire data and meta-trained tire checkpoints (experiments/tires.py; docs/race_car.md).
 
 Finite-difference accuracy: ``lateral_forces_from_states`` differences the logged 120 Hz states and
 evaluates the inverted lateral dynamics at the step midpoint; the slips are taken at the same

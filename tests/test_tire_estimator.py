@@ -299,7 +299,7 @@ def test_sequential_mode_is_the_paper_update_per_output():
     np.testing.assert_allclose(mean, np.concatenate([r.mean for r in refs]), rtol=1e-12, atol=1e-15)
     np.testing.assert_array_equal(cov, np.concatenate([model.prior_cov[d].ravel() for d in range(2)]))
     assert np.max(np.abs(mean)) > 1e-3
-    # the hand-written rule, minus sign on the regularizer (DESIGN §1)
+    # the hand-written rule, minus sign on the regularizer (docs/method.md)
     mu, phi, y = np.array([0.2, -0.1]), np.array([0.5, 1.0]), 0.3
     np.testing.assert_allclose(blr.sequential_mean_update(mu, phi, y, eta, sw),
                                mu + eta * ((y - mu @ phi) * phi - sw**2 * mu), rtol=1e-14)

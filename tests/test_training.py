@@ -14,7 +14,7 @@ THETAS = (0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
 
 
 def mountain_car_tasks(n=25, seed=0):
-    """Residual tasks y = −Ts·cos(3p)·θ1 + w, w ~ N(0, 0.001²), p ∈ [−1.2, 0.6] (DESIGN §2)."""
+    """Residual tasks y = −Ts·cos(3p)·θ1 + w, w ~ N(0, 0.001²), p ∈ [−1.2, 0.6] (paper §4.1)."""
     rs = np.random.default_rng(seed)
     tasks = []
     for th in THETAS:

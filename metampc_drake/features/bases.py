@@ -1,4 +1,4 @@
-"""Torch bases Φ(x) ∈ R^E for meta-training (DESIGN §1 "Bases", paper eq. E-dim KL).
+"""Torch bases Φ(x) ∈ R^E for meta-training (paper eq. E-dim KL; docs/method.md, "Bases").
 
 Every basis is an ``nn.Module`` with
 
@@ -74,7 +74,7 @@ class Basis(nn.Module):
 
     def trace_gap(self, X: Tensor, Phi: Tensor | None = None, prior: Gaussian | None = None,
                   mask: Tensor | None = None) -> Tensor:
-        """tr(K_XX − Φ Σ_p Φᵀ) (DESIGN §1 ELBO trace term) per task; exactly 0 for degenerate bases.
+        """tr(K_XX − Φ Σ_p Φᵀ) (the ELBO's trace term, docs/method.md) per task; exactly 0 for degenerate bases.
 
         X (*B, N, d); ``mask`` (*B, N) marks real (1) vs padded (0) points, whose Phi rows are 0.
         """

@@ -1,4 +1,4 @@
-"""Feature checkpoints: one ``torch.save`` of a plain dict (DESIGN §4 "Checkpoint").
+"""Feature checkpoints: one ``torch.save`` of a plain dict (docs/method.md, "Checkpoint format").
 
 Layout (format ``metampc_drake.features``, version 1)::
 

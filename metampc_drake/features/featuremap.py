@@ -5,7 +5,7 @@ Each map evaluates one input ``x`` (shape ``(d,)``) whose entries may be floats,
 element type are used (``np.exp``, ``np.cos``, ``np.tanh`` on object arrays), so this module
 imports nothing from Drake.  ``batch`` is the vectorized float version for (N, d) inputs.
 
-Notation (DESIGN §1): f(x) = Φ(x)ᵀα, E = number of features.
+Notation (docs/method.md): f(x) = Φ(x)ᵀα, E = number of features.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ class CosineFeatures(FeatureMap):
 
 
 class SoRFeatures(FeatureMap):
-    """Subset of regressors φ_i(x) = s²·exp(−|x − z_i|²/(2ℓ²)), i = 1..E (DESIGN §1)."""
+    """Subset of regressors φ_i(x) = s²·exp(−|x − z_i|²/(2ℓ²)), i = 1..E (paper §4; docs/method.md)."""
 
     kind = "sor"
 

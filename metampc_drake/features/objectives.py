@@ -1,4 +1,4 @@
-"""Meta-training objectives (DESIGN §1; paper §3.2, eq. ELBO / loss_meta_training).
+"""Meta-training objectives (paper §3.2, eqs. ELBO, loss_meta_training; docs/method.md).
 
 ``tasks`` everywhere is a list of (X (N_m, d), Y (N_m,) or (N_m, D)) pairs; m indexes tasks, i data
 points, d output dimensions.  Objectives are summed over tasks and output dimensions unless noted.
@@ -74,7 +74,7 @@ def expected_loglik(Phi: Tensor, Y: Tensor, q: Gaussian, noise_var: Tensor, expe
                     counts: Tensor | None = None) -> Tensor:
     """Σ_i E_q[log N(y_i | φ_iᵀα, σ²)] per task and output dim, (*B, D).
 
-    analytic: −½log(2πσ²) − ((y_i − φ_iᵀμ)² + φ_iᵀΣφ_i)/(2σ²) (DESIGN §1);
+    analytic: −½log(2πσ²) − ((y_i − φ_iᵀμ)² + φ_iᵀΣφ_i)/(2σ²) (docs/method.md);
     mc: the paper's Monte Carlo estimate with S reparameterized draws α ~ q (seeded ``generator``).
     Phi (*B, N, E), Y (*B, N, D), q with mean (*B, D, E); ``counts`` (*B,) = number of real points
     (padded rows must be zero in Phi and Y).
@@ -111,7 +111,7 @@ def _elbo(*args):
 def elbo_from_features(Phi: Tensor, Y: Tensor, prior: Gaussian, noise_var: Tensor, trace_gap: Tensor | None = None,
                        expectation: str = "analytic", num_samples: int = 16,
                        generator: torch.Generator | None = None) -> Tensor:
-    """ELBO_m of one task (DESIGN §1), summed over output dims:
+    """ELBO_m of one task (paper eq. loss_meta_training, docs/method.md), summed over output dims:
 
     Σ_i E_q[log N(y_i | φ_iᵀα, σ²)] − KL(q_m(α) ‖ p(α)) − tr(K_XX − ΦΣ_pΦᵀ)/(2σ²),
 
@@ -161,7 +161,7 @@ def gp_lml(K: Tensor, Y: Tensor, noise_var: Tensor, mask: Tensor | None = None) 
 
 
 def exact_gp_lml(kernel, noise_var: Tensor, tasks) -> Tensor:
-    """MMPC-GP objective Σ_m log N(y_m | 0, K_XX + σ²I), shared hyperparameters (DESIGN §1).
+    """MMPC-GP objective Σ_m log N(y_m | 0, K_XX + σ²I), shared hyperparameters (docs/method.md).
 
     ``kernel`` is a callable (X1, X2) -> K, batched over leading axes, e.g. ``SoRBasis.kernel``.
     """
@@ -171,7 +171,7 @@ def exact_gp_lml(kernel, noise_var: Tensor, tasks) -> Tensor:
 
 def alpaca_loss(basis: NeuralBasis, noise_var: Tensor, tasks, *, generator: torch.Generator | None = None,
                 context_max: int | None = None, shuffle: bool = False) -> Tensor:
-    """ALPaCA loss (Harrison, Sharma, Pavone 2018; DESIGN §1), to be minimized.
+    """ALPaCA loss (Harrison, Sharma, Pavone 2018; docs/method.md), to be minimized.
 
     Per task: draw n ∈ {0..H}, H = min(context_max, N_m − 1), condition on the first n points
     (after a seeded permutation if ``shuffle``): Λ_n = Λ₀ + ΦᵀΦ, ᾱ_n = Λ_n⁻¹(Λ₀ᾱ₀ + Φᵀy); score the

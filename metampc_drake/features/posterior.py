@@ -1,7 +1,7 @@
-"""Bayesian linear regression (BLR) over the weights α of f(x) = Φ(x)ᵀα, in torch (DESIGN §1).
+"""Bayesian linear regression (BLR) over the weights α of f(x) = Φ(x)ᵀα, in torch (paper eq. model_qm).
 
 Notation: Φ (N, E) stacks the feature rows φ_iᵀ = Φ(x_i)ᵀ; the prior is α ~ N(μ_p, Σ_p); σ² is the
-noise variance.  The task posterior (paper eq. model_qm, DESIGN "Task posterior") is
+noise variance.  The task posterior (paper eq. model_qm; docs/method.md) is
 
     Σ_m = (Σ_p⁻¹ + ΦᵀΦ/σ²)⁻¹,   μ_m = Σ_m(Σ_p⁻¹μ_p + Φᵀy/σ²).
 
@@ -84,7 +84,7 @@ class Gaussian:
 
 
 def blr_posterior(Phi: Tensor, Y: Tensor, prior: Gaussian, noise_var: Tensor) -> Gaussian:
-    """Task posterior q_m(α) = N(μ_m, Σ_m) (DESIGN §1 "Task posterior"), one per output dim.
+    """Task posterior q_m(α) = N(μ_m, Σ_m) (paper eq. model_qm), one per output dim.
 
     Phi (*B, N, E), Y (*B, N) or (*B, N, D), prior mean (E,) or (D, E) with factor (E, E) or
     (D, E, E), noise_var (D,); *B are optional task axes (rows of zeros in Phi and Y are inert,

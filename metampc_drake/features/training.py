@@ -1,4 +1,4 @@
-"""Meta-training (paper Algorithm 1, "Meta-training (offline)"; DESIGN §1) -> checkpoint dict.
+"""Meta-training (paper Algorithm 1, "Meta-training (offline)"; docs/method.md) -> checkpoint dict.
 
 Methods:
 

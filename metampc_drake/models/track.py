@@ -19,7 +19,7 @@ Conventions
   order (the driving direction); every query wraps ``s`` modulo the lap length.  The
   periodic cubic spline is re-parametrized three times so that its knots sit at their
   true arc length (Gauss-Legendre); inside a segment the speed ``|dc/ds|`` is 1 only to
-  within the cubic's variation (4e-5 on the paper track, 3e-3 on ORCA's sharper one).
+  within the cubic's variation.
 * Left / right are seen in the driving direction.  For a counter-clockwise track the inner
   boundary is on the left.
 * Contouring error ``e_c = n(s)·(p − c(s))`` with ``n`` the LEFT unit normal: positive =
@@ -528,8 +528,8 @@ class Track:
     def _project_point(self, X: float, Y: float, s_guess, window: float):
         """:meth:`project` of one point in Python floats (the plant and the controller project
         one point per step): the same coarse search and safeguarded Newton as
-        :meth:`_refine`, in the same order of operations: the same floats (tested), about 9×
-        faster than the vectorized path for a single point."""
+        :meth:`_refine`, in the same order of operations: the same floats (tested), faster than
+        the vectorized path for a single point (docs/results.md)."""
         if s_guess is None:
             _, idx = self._tree.query((X, Y))
         else:

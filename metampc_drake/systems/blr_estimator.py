@@ -19,7 +19,7 @@ Update rules
   λ = ``forgetting``): the discrete state holds one information state ``[b, vec(Λ)]`` per
   output; ``alpha_mean``/``alpha_cov`` are the exact posterior moments (``blr.info_to_moments``).
 * ``sequential=(eta, sigma_w)``: the paper's sequential mean update
-  ``μ ← μ + η((y − μᵀφ)φ − σ_w²μ)`` (``blr.sequential_mean_update``; MINUS sign, DESIGN §1);
+  ``μ ← μ + η((y − μᵀφ)φ − σ_w²μ)`` (``blr.sequential_mean_update``; MINUS sign, docs/method.md);
   the discrete state holds the D means, starting at the prior means; ``alpha_cov`` is the prior
   covariance, NOT updated (as ``blr.SequentialMeanBLR.cov``).  Forgetting does not apply
   (``forgetting`` must be 1).

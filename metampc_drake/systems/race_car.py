@@ -48,17 +48,11 @@ Process noise level
 -------------------
 The paper does not state the process noise of its (ROS) race-car simulation.  The default
 here is, per step of 1/120 s, ``σ = [0.005 m/s, 0.005 m/s, 0.05 rad/s]``
-(:data:`NOISE_STD_120HZ`).  Reasoning: what the learner sees are lateral forces inferred from
-one-step differences (``models.race_car.lateral_forces_from_states``); there ``σ_vy`` maps
-to a force noise of about ``m σ_vy / Ts · l_r/(l_f + l_r) ≈ 0.013 N`` on ``F_f`` and
-``0.012 N`` on ``F_r`` (about 6% of the base tire's peak ``D_r = 0.2055 N``), and ``σ_ω``
-adds ``I_z σ_ω / (Ts (l_f + l_r)) ≈ 0.003 N``: clearly visible but small against the
-differences between the tasks.  On the states, the fast lateral and yaw modes (time
-constants of a few hundredths of a second at 2 m/s) keep the steady-state spread of
-``v_y``/``ω`` around 0.01 m/s / 0.08 rad/s, tiny against racing values (``ω`` up to several
-rad/s); ``σ_vx`` is a random walk of 0.055 m/s per √s which the controller corrects.  For
-another ``time_step`` the default is scaled by ``sqrt(time_step · 120)`` (same diffusion);
-an explicit ``noise_std`` is used per step as given.
+(:data:`NOISE_STD_120HZ`): in the lateral forces the learner infers from one-step differences
+it is about 6 % of the base tire's peak force, visible but small against the differences
+between the tasks (the reasoning is in docs/race_car.md, "Process noise").  For another
+``time_step`` the default is scaled by ``sqrt(time_step · 120)`` (same diffusion); an
+explicit ``noise_std`` is used per step as given.
 
 Low speed
 ---------

@@ -1,4 +1,4 @@
-"""Online learning of the race car's lateral tire forces (issue "Learn the tires online").
+"""Online learning of the race car's lateral tire forces (paper §4.2, Algorithm 1; docs/race_car.md).
 
 Front and rear tire are two outputs of one :class:`~metampc_drake.features.featuremap.FeatureModel`
 (shared basis Φ over the slip angle, input dimension 1, one BLR per tire), fed by
