@@ -1,4 +1,4 @@
-"""Feature checkpoints: one ``torch.save`` of a plain dict (see docs/method.md).
+"""Feature checkpoints: one ``torch.save`` of a plain dict (docs/method.md, "Checkpoint format").
 
 Layout (format ``metampc_drake.features``, version 1)::
 
