@@ -88,6 +88,7 @@ def test_casadi_mpcc_has_the_drake_nlp_optimum(track):
     assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(b.cost))
 
 
+@pytest.mark.slow
 def test_bench_cli_smoke(tmp_path):
     from metampc_drake.cli import main
     out = tmp_path / "bench.json"

@@ -31,6 +31,7 @@ def run_cli(*args, cwd=None, timeout=120):
 
 # ----------------------------------------------------------------------------- help and arguments
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", [None, *SUBCOMMANDS])
 def test_help(command):
     args = ["--help"] if command is None else [command, "--help"]
@@ -43,6 +44,7 @@ def test_help(command):
             assert sub in r.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, message", [
     (["meta-train", "--method", "maml", "--out", "x.pt"], "argument --method: invalid choice: 'maml'"),
     (["meta-train", "--features", "0", "--out", "x.pt"], "argument --features: must be a positive integer, got 0"),
@@ -103,6 +105,7 @@ def make_bad(kind, path, marker):
     torch.save(ck, path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind, needle", [
     ("truncated", "truncated"),
     ("format", "wrong format name 'someone_else.features'"),
@@ -133,6 +136,7 @@ def test_bad_checkpoint_exits_1(tmp_path, kind, needle):
     assert not marker.exists()
 
 
+@pytest.mark.slow
 def test_truncated_legacy_format_checkpoint_exits_1(tmp_path):
     legacy = tmp_path / "legacy.pt"
     torch.save(shipped(), legacy, _use_new_zipfile_serialization=False)
@@ -187,6 +191,7 @@ def test_elbo_landscape(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------- meta-train
 
+@pytest.mark.slow
 def test_meta_train_cosine_recovers_frequency(tmp_path):
     ckpt, summary = tmp_path / "x.pt", tmp_path / "y.json"
     assert main(["meta-train", "--method", "cosine", "--quiet", "--out", str(ckpt), "--json", str(summary)]) == 0
@@ -219,6 +224,7 @@ def assert_same(a, b, where=""):
         assert type(a) is type(b) and a == b, f"{where}: {a!r} != {b!r}"
 
 
+@pytest.mark.slow
 def test_meta_train_mmpc_reproduces_shipped_checkpoint(tmp_path):
     out = tmp_path / "X.pt"
     r = run_cli("meta-train", "--method", "mmpc", "--features", "4", "--seed", "0", "--out", out, "--quiet",

@@ -102,6 +102,7 @@ def test_unknown_diagram_is_refused():
         pics.build("race")
 
 
+@pytest.mark.slow
 @needs_dot
 def test_render_svg(tmp_path, built):
     path = pics.render_svg(built["race_mpcc_learned"].GetGraphvizString(max_depth=1), tmp_path / "d" / "x.svg")
@@ -132,6 +133,7 @@ def test_cli_without_dot_exits_1(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_cli_help():
     r = subprocess.run([sys.executable, "-m", "metampc_drake", "diagrams", "--help"], capture_output=True,
                        text=True, timeout=120)

@@ -37,6 +37,7 @@ def straight(tmp_path_factory, config):
     return out, summary
 
 
+@pytest.mark.slow
 def test_uninterrupted_run_writes_one_file_per_seed_and_a_summary(straight):
     out, summary = straight
     assert sorted(_results(out)) == ["seed_000000.json", "seed_000001.json"]
@@ -51,6 +52,7 @@ def test_uninterrupted_run_writes_one_file_per_seed_and_a_summary(straight):
     assert a["methods"]["mmpc"]["path"]["X"] != b["methods"]["mmpc"]["path"]["X"]
 
 
+@pytest.mark.slow
 def test_resume_computes_only_what_is_missing_and_matches_the_uninterrupted_run(tmp_path, config, straight):
     out = tmp_path / "resumed"
     first = ev.evaluate(config, 1, out, progress=False, plot=False)
@@ -65,6 +67,7 @@ def test_resume_computes_only_what_is_missing_and_matches_the_uninterrupted_run(
     assert again["computed"] == 0 and again["methods"]["mmpc"]["n"] == 2
 
 
+@pytest.mark.slow
 def test_a_different_configuration_is_refused_and_nothing_is_lost(tmp_path, config, straight):
     out = tmp_path / "d"
     ev.evaluate(config, 1, out, progress=False, plot=False)
@@ -79,6 +82,7 @@ def test_a_different_configuration_is_refused_and_nothing_is_lost(tmp_path, conf
     assert rc == 1
 
 
+@pytest.mark.slow
 def test_process_pool_and_dask_local_cluster_give_identical_results(tmp_path, config, straight):
     distributed = pytest.importorskip("distributed")
     pool_out = tmp_path / "pool"

@@ -45,6 +45,7 @@ def assert_real_image(path):
     assert counts.max() / len(rgb) < 0.97, f"{path.name}: {counts.max() / len(rgb):.1%} of the pixels are one colour"
 
 
+@pytest.mark.slow
 def test_quick_figures_all_pngs(tmp_path, capsys):
     evaluate = tmp_path / "evaluate"
     evaluate.mkdir()
@@ -101,6 +102,7 @@ def test_boxplot_alone_from_summary(tmp_path):
     assert_real_image(tmp_path / FIGURES["rmse_boxplot"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("setup, needle", [
     ("missing", "no such directory"),
     ("empty", "no summary.json in it"),
@@ -134,6 +136,7 @@ def test_bad_evaluate_dir_exits_1(tmp_path, setup, needle):
         load_evaluation_summary(ev)
 
 
+@pytest.mark.slow
 def test_out_is_a_file_exits_1(tmp_path):
     target = tmp_path / "figs"
     target.write_text("not a folder")
@@ -142,11 +145,13 @@ def test_out_is_a_file_exits_1(tmp_path):
     assert target.read_text() == "not a folder"
 
 
+@pytest.mark.slow
 def test_unknown_figure_name_exits_1(tmp_path):
     r = run_cli("figures", "--out", tmp_path / "figs", "--only", "fig9")
     assert r.returncode == 1 and "unknown figure 'fig9'" in r.stderr and not (tmp_path / "figs").exists()
 
 
+@pytest.mark.slow
 def test_help_lists_figures():
     r = run_cli("figures", "--help")
     assert r.returncode == 0 and r.stdout.startswith("usage: metampc figures")

@@ -56,6 +56,7 @@ def test_evidence_noise_maximizes_the_blr_evidence():
     assert 0.5 * 0.004**2 < best < 4 * 0.004**2
 
 
+@pytest.mark.slow
 def test_pooled_coverage_counts_every_realization():
     model = perfect_model(0.9)
     model = FeatureModel(model.features, [[0.5]], [[[1.0]]], [1e-6])

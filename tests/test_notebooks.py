@@ -75,6 +75,7 @@ def test_notebook_is_committed_clean(name):
         assert cell.get("outputs") == [] and cell.get("execution_count") is None, "commit notebooks without outputs"
 
 
+@pytest.mark.slow
 def test_mountain_car_notebook(tmp_path):
     nb = execute_notebook("mountain_car.ipynb", {"THETA1": 1.3, "SEED": 3, "MAX_STEPS": 40,
                                                  "OUT_DIR": str(tmp_path)}, tmp_path)
@@ -102,6 +103,7 @@ def test_mountain_car_notebook(tmp_path):
     assert summary["solver_failures"] == int(run["solve_stats"][-1, 2])
 
 
+@pytest.mark.slow
 def test_race_car_notebook(tmp_path):
     nb = execute_notebook("race_car.ipynb", {"LAPS": 1, "TIME_LIMIT": 1.5, "SOLVER": "rti", "SEED": 0,
                                              "OUT_DIR": str(tmp_path)}, tmp_path)
@@ -134,6 +136,7 @@ def test_race_car_notebook(tmp_path):
     assert 0 < summary["rmse_vs_ground_truth_common_time"] < 0.5
 
 
+@pytest.mark.slow
 def test_monte_carlo_notebook_reads_an_evaluation_and_agrees_with_its_summary(tmp_path):
     from metampc_drake.cli import UNSEEN_TIRE
     from metampc_drake.experiments import evaluate as ev

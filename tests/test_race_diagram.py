@@ -162,6 +162,7 @@ def check_clean_lap(run, track, mpcc, t_range):
     return fig
 
 
+@pytest.mark.slow
 def test_ground_truth_lap_on_paper_track(paper_runs, track):
     mpcc, run0, _, _ = paper_runs
     check_clean_lap(run0, track, mpcc, (2.5, 6.0))
@@ -171,6 +172,7 @@ def test_ground_truth_lap_on_paper_track(paper_runs, track):
     assert run0["state"].shape == (len(run0["t"]), 6)
 
 
+@pytest.mark.slow
 def test_same_seed_is_bit_identical_other_seed_differs(paper_runs):
     _, run0, run0b, run1 = paper_runs
     for key in ("state", "progress", "u", "tire"):
@@ -184,6 +186,7 @@ def test_same_seed_is_bit_identical_other_seed_differs(paper_runs):
     assert np.max(np.abs(run0["state"][1:n, 3:] - run1["state"][1:n, 3:])) > 1e-3
 
 
+@pytest.mark.slow
 def test_ground_truth_lap_on_orca_track(tires):
     orca = Track.from_orca_json(ORCA_JSON)
     assert orca.length == pytest.approx(17.85, abs=0.05)
@@ -193,6 +196,7 @@ def test_ground_truth_lap_on_orca_track(tires):
 
 # ----------------------------------------------------------------------------- 4. failures
 
+@pytest.mark.slow
 def test_injected_failures_are_counted_and_fall_back_on_the_plan(track, tires):
     mpcc, alpha = exp.make_controller("ground-truth", track, tires, solver="rti")
     original = mpcc.solve
@@ -282,6 +286,7 @@ def test_boundary_violation_known_overshoot(track):
     np.testing.assert_array_equal(at(-(right - margin - d)), 0.0)
 
 
+@pytest.mark.slow
 def test_rmse_equal_time(paper_runs, track):
     _, run, _, _ = paper_runs
     assert exp.rmse_equal_time(run, run, track.length) == 0.0
@@ -306,6 +311,7 @@ def test_rmse_equal_time(paper_runs, track):
     assert exp.rmse_equal_time(other, run, track.length) == pytest.approx(0.05, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_rmse_equal_progress_measures_path_offsets_not_timing(paper_runs, track):
     _, run, _, _ = paper_runs
     assert exp.rmse_equal_progress(run, run, track) == 0.0
@@ -333,6 +339,7 @@ def run_cli(*args, cwd=None, timeout=120):
                           capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_cli_race_json(tmp_path):
     r = run_cli("race", "--controller", "ground-truth", "--laps", "1", "--solver", "rti", "--json", "out.json",
                 cwd=tmp_path)
@@ -372,6 +379,7 @@ def _too_few():
     return json.dumps({k: v[:5] for k, v in _orca().items()})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, content, message", [
     ("nan.json", _with_nan, "track array 'Y_o' contains NaN/inf (first at index 17)"),
     ("few.json", _too_few, "track has too few points: 5 < 10"),
@@ -399,6 +407,7 @@ def test_cli_bad_track_exits_1(tmp_path, name, content, message):
     assert not (tmp_path / "out.json").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("value", ["1,2", "a,b,c", "1,2,-3", "1,2,3,4", "1,nan,3", "0,1,1"])
 def test_cli_bad_tire_exits_2(tmp_path, value):
     r = run_cli("race", "--tire", value, "--laps", "1", "--solver", "rti", "--json", "out.json",
@@ -410,6 +419,7 @@ def test_cli_bad_tire_exits_2(tmp_path, value):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_mmpc_completes_a_lap_on_an_unseen_tire():
     """Algorithm 1 in the race diagram: the shipped MMPC tire features, adapted online by the
     TireForceEstimator, drive a tire that is none of the 7 meta-training tasks around the track."""

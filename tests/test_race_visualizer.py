@@ -140,6 +140,7 @@ def assert_self_contained(html):
     assert not re.search(r"<link[^>]*\shref=", html), "external stylesheet"
 
 
+@pytest.mark.slow
 @needs_chromium
 def test_html_replay_renders_in_headless_chromium(track, tmp_path):
     meshcat = Meshcat()
@@ -163,6 +164,7 @@ def test_html_replay_renders_in_headless_chromium(track, tmp_path):
         {"car": 0, "horizon": 0, "centre": 0}
 
 
+@pytest.mark.slow
 def test_cli_meshcat_html(tmp_path, capsys):
     out = tmp_path / "race.html"
     code = main(["race", "--controller", "ground-truth", "--solver", "rti", "--laps", "1", "--horizon", "12",

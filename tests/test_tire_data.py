@@ -112,6 +112,7 @@ def test_mmpc_posteriors_fit_each_task(data):
         assert max(fit_true) < 0.25 * spread_rms, (j, fit_true, spread_rms)
 
 
+@pytest.mark.slow
 def test_cli_meta_train_race_car(tmp_path):
     import subprocess
     import sys

@@ -112,6 +112,7 @@ def test_alpaca_param_count_and_reproducibility():
     assert [w.shape[0] for w in d["basis"]["weights"]] == [6, 4]
 
 
+@pytest.mark.slow
 def test_cosine_recovers_frequency():
     tasks = mountain_car_tasks(n=20)
     ck = meta_train(tasks, "cosine", seed=0, Ts=TS, max_steps=2500, lr=0.02, progress=False, omega_init=2.0)
