@@ -1,4 +1,4 @@
-"""Compare two runs bit for bit, wall-clock timing aside (issue 14, "Behaviour unchanged").
+"""Compare two runs bit for bit, wall-clock timing aside.
 
 A refactoring must leave every simulated figure unchanged to the bit; only solve and wall times
 may differ.  This script checks that for two ``metampc evaluate --out DIR`` directories (the set
@@ -6,7 +6,8 @@ of seeds, ``config.json``, every ``results/seed_*.json`` and ``summary.json``, w
 and the run's wall time / workers / engine) or two ``metampc bench --json`` files (every solver's
 laps, violation, failures, steps, without the ``*_ms`` / wall / rate / BLR / meta-training
 times).  Floats are equal when their bits are (NaN equals NaN; 0.0 differs from -0.0); values of
-different JSON types (1 and 1.0) differ.  Exit status 0: identical; 1: differences.
+different JSON types (1 and 1.0) differ.  Exit status 0: identical; 1: differences; 2: an input
+that is not such a directory or file.
 
     python benchmarks/compare_runs.py evaluate DIR_A DIR_B
     python benchmarks/compare_runs.py bench A.json B.json [--show 10]
@@ -130,15 +131,24 @@ def _verdict(what: str, n: int) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("kind", choices=("evaluate", "bench"))
-    p.add_argument("a", type=Path)
-    p.add_argument("b", type=Path)
+    p = argparse.ArgumentParser(prog="compare_runs.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("kind", choices=("evaluate", "bench"), help="what A and B are")
+    p.add_argument("a", type=Path, help="metampc evaluate --out directory, or metampc bench --json file")
+    p.add_argument("b", type=Path, help="the same kind as A")
     p.add_argument("--show", type=int, default=10, help="how many differences to print (default 10)")
     args = p.parse_args(argv)
+    for path in (args.a, args.b):
+        if args.kind == "evaluate" and not ((path / "config.json").is_file() and (path / "results").is_dir()):
+            p.error(f"{path} is not a metampc evaluate --out directory (no config.json and results/)")
+        if args.kind == "bench" and not path.is_file():
+            p.error(f"{path} is not a file")
     diffs = Differences(keep=args.show)
     run = compare_evaluate if args.kind == "evaluate" else compare_bench
-    for line in run(args.a, args.b, diffs):
+    try:
+        lines = run(args.a, args.b, diffs)
+    except (OSError, ValueError) as e:  # unreadable file or invalid JSON
+        p.error(str(e))
+    for line in lines:
         print(line)
     for path, va, vb in diffs.first:
         print(f"  {path}: A {_short(va)}  B {_short(vb)}")

@@ -88,6 +88,18 @@ def test_a_changed_config_value_is_a_difference(tmp_path, capsys):
     assert code == 1 and "config.json:seed0" in out
 
 
+def test_an_input_that_is_not_a_run_exits_2(tmp_path, capsys):
+    a = _write_eval(tmp_path / "a")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit) as e:
+        compare_runs.main(["evaluate", str(a), str(tmp_path / "empty")])
+    assert e.value.code == 2 and "not a metampc evaluate --out directory" in capsys.readouterr().err
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(SystemExit) as e:
+        compare_runs.main(["bench", str(tmp_path / "bad.json"), str(tmp_path / "bad.json")])
+    assert e.value.code == 2 and "compare_runs.py: error:" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("u, v, same", [
     (float("nan"), float("nan"), True), (None, None, True), (0.1, 0.1, True),
     (0.0, -0.0, False), (1, 1.0, False), (True, 1, False), (None, 0.0, False),
