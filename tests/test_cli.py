@@ -208,31 +208,48 @@ def test_meta_train_cosine_recovers_frequency(tmp_path):
     assert s["final_loss"] == pytest.approx(float(ck["training"]["final_loss"]))
 
 
-def assert_same(a, b, where=""):
+def assert_same(a, b, where="", rtol=0.0):
+    """``a`` and ``b`` hold the same keys, types and values: tensors equal to the bit
+    (``rtol=0``) or within ``rtol`` relative to their largest entry."""
     if torch.is_tensor(a):
         assert torch.is_tensor(b) and a.dtype == b.dtype and a.shape == b.shape, where
-        assert torch.equal(a, b), f"{where} differs"
+        if rtol == 0.0 or not torch.is_floating_point(a):
+            assert torch.equal(a, b), f"{where} differs"
+        else:
+            scale = float(torch.max(torch.abs(b))) or 1.0
+            err = float(torch.max(torch.abs(a - b))) / scale
+            assert err <= rtol, f"{where} differs by {err:.2g} relative"
     elif isinstance(a, dict):
         assert isinstance(b, dict) and set(a) == set(b), f"{where}: keys {set(a) ^ set(b)}"
         for k in a:
-            assert_same(a[k], b[k], f"{where}.{k}")
+            assert_same(a[k], b[k], f"{where}.{k}", rtol)
     elif isinstance(a, (list, tuple)):
         assert type(a) is type(b) and len(a) == len(b), where
         for i, (x, y) in enumerate(zip(a, b)):
-            assert_same(x, y, f"{where}[{i}]")
+            assert_same(x, y, f"{where}[{i}]", rtol)
+    elif isinstance(a, float) and rtol:
+        assert type(b) is float and abs(a - b) <= rtol * max(abs(b), 1e-300), f"{where}: {a!r} != {b!r}"
     else:
         assert type(a) is type(b) and a == b, f"{where}: {a!r} != {b!r}"
 
 
 @pytest.mark.slow
 def test_meta_train_mmpc_reproduces_shipped_checkpoint(tmp_path):
-    out = tmp_path / "X.pt"
-    r = run_cli("meta-train", "--method", "mmpc", "--features", "4", "--seed", "0", "--out", out, "--quiet",
-                cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    assert "Traceback" not in r.stderr
-    new, ref = torch.load(out, weights_only=True), shipped()
-    assert isinstance(new["training"]["seconds"], float) and isinstance(ref["training"]["seconds"], float)
-    del new["training"]["seconds"], ref["training"]["seconds"]
-    assert_same(new, ref)
+    """The documented command gives the shipped weights: bit for bit run to run on one machine,
+    and to round-off against the shipped file (made on another CPU, whose floating-point kernels
+    may differ in the last bits; see docs/results.md)."""
+    runs = []
+    for name in ("X.pt", "Y.pt"):
+        out = tmp_path / name
+        r = run_cli("meta-train", "--method", "mmpc", "--features", "4", "--seed", "0", "--out", out,
+                    "--quiet", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        assert "Traceback" not in r.stderr
+        runs.append(torch.load(out, weights_only=True))
+    new, again, ref = runs[0], runs[1], shipped()
+    for ck in (new, again, ref):
+        assert isinstance(ck["training"]["seconds"], float)
+        del ck["training"]["seconds"]
+    assert_same(new, again)
+    assert_same(new, ref, rtol=1e-8)
     assert float(ref["training"]["final_loss"]) < float(ref["training"]["initial_loss"])
