@@ -26,36 +26,18 @@ never rebuilt.  With the known cosine basis and α = θ1 this *is* the perfect-m
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
-from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
+from pydrake.solvers import MathematicalProgram, SnoptSolver, SolverOptions
 
 from ..features.featuremap import FeatureMap
 from ..models import mountain_car as mc
+from .solution import NLP_SOLVERS, MpcSolution, make_solver
 
-SOLVERS = ("snopt", "ipopt")
+__all__ = ["MountainCarMpc", "MpcSolution", "SOLVERS"]
 
-
-def make_solver(name: str):
-    """The Drake solver object for ``name`` ∈ SOLVERS; a clear error if unknown or unavailable."""
-    if name not in SOLVERS:
-        raise ValueError(f"unknown solver {name!r}; choose one of {', '.join(SOLVERS)}")
-    solver = SnoptSolver() if name == "snopt" else IpoptSolver()
-    if not solver.available() or not solver.enabled():
-        raise RuntimeError(f"solver {name!r} is not available in this Drake build")
-    return solver
-
-
-@dataclass
-class MpcSolution:
-    u: np.ndarray  #: input to apply now (nu,)
-    U: np.ndarray  #: planned inputs (N,)
-    X: np.ndarray  #: predicted states (N+1, 2)
-    success: bool  #: the solver reported success
-    solve_ms: float  #: wall time of the Solve call
-    iterations: int = 0  #: solver iterations: gradient evaluations of the nonlinear dynamics (NLP), QPs (RTI)
+SOLVERS = NLP_SOLVERS
 
 
 class MountainCarMpc:

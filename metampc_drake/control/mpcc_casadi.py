@@ -27,7 +27,8 @@ import time
 import numpy as np
 from pydrake.solvers import SolutionResult
 
-from .mpcc import Mpcc, PacejkaFeatures
+from .mpcc import Mpcc
+from ..features.pacejka import PacejkaFeatures
 
 __all__ = ["CasadiMpcc", "casadi_version"]
 

@@ -243,7 +243,7 @@ QP fails or the plan's nonlinear dynamics residual exceeds ``rti_max_residual``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from typing import Optional
 
 import numpy as np
@@ -251,11 +251,15 @@ from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoD
 from pydrake.solvers import (BoundingBoxConstraint, ClarabelSolver, LinearEqualityConstraint,
                              MathematicalProgram, OsqpSolver, SolutionResult, SolverOptions)
 
-from ..features.featuremap import FeatureMap
-from ..models.race_car import PAPER_PARAMS, VX_MIN, CarParams
-from ..models.tires import PacejkaTire, TirePair
-from ..models.track import Track
-from .mountain_car_mpc import MpcSolution, make_solver
+from ...features.featuremap import FeatureMap
+from ...features.pacejka import PacejkaFeatures, feature_tire, pacejka_alpha
+from ...models.race_car import PAPER_PARAMS, VX_MIN, CarParams
+from ...models.tires import TirePair
+from ...models.track import Track
+from ..solution import MpccSolution, make_solver
+from .settings import (DEFAULT_IPOPT_OPTIONS, DEFAULT_QP_OPTIONS, DEFAULT_QP_WARM_START,
+                       DEFAULT_SNOPT_OPTIONS, QP_SOLVERS, RTI_TIGHT_QP_OPTIONS, SOLVERS, MpccBounds,
+                       MpccWeights, default_solver_options)
 
 __all__ = [
     "PacejkaFeatures",
@@ -276,179 +280,9 @@ __all__ = [
     "default_solver_options",
 ]
 
-#: SNOPT options (names as in the SNOPT manual) set unless ``solver_options`` overrides them.
-#: The optimality tolerance is loose on purpose: the cost is O(1) and SNOPT's quasi-Newton
-#: Hessian needs 2-3x more major iterations for 1e-3 (the plans differ by < 0.1 %).
-DEFAULT_SNOPT_OPTIONS = {
-    "Major optimality tolerance": 1e-2,
-    "Major feasibility tolerance": 1e-6,
-    "Minor feasibility tolerance": 1e-6,
-    "Major iterations limit": 300,
-    "Iterations limit": 20000,
-    # no finite-difference check of the gradients at the start (SNOPT's default, level 0, costs
-    # one more evaluation per solve, 0.6 ms; the derivatives are tested in tests/test_mpcc.py)
-    "Verify level": -1,
-}
-#: IPOPT options set unless ``solver_options`` overrides them: a warm-start-friendly
-#: monotone barrier started at a small μ with small bound pushes (the default μ_init = 0.1
-#: throws the warm start away), and "acceptable" termination after 2 iterations at 1e-2.
-DEFAULT_IPOPT_OPTIONS = {
-    "tol": 1e-4,
-    "acceptable_tol": 1e-2,
-    "acceptable_iter": 2,
-    "acceptable_constr_viol_tol": 1e-5,
-    "max_iter": 500,
-    "mu_strategy": "monotone",
-    "mu_init": 1e-5,
-    "bound_push": 1e-8,
-    "bound_frac": 1e-8,
-    "print_level": 0,
-}
-#: RTI QPs (in deviation variables) that warm-start each warm NLP solve ("Lean NLP path").
-DEFAULT_QP_WARM_START = 2
-#: ``solver`` choices: the full NLP with SNOPT or IPOPT, or the real-time iteration (QP).
-SOLVERS = ("snopt", "ipopt", "rti")
-#: QP solvers of the RTI mode.
-QP_SOLVERS = ("clarabel", "osqp")
-#: Clarabel options (``solver_options``) of an RTI whose QP in the plan's variables
-#: (``rti_deviation=False``) stops at a duality gap of 1e-6 instead of 1e-5: relative gaps, to an
-#: objective of ≈ −1e5 (module docstring, "RTI QP variables"), so this narrows the early stop but
-#: does not remove it (150 QPs of a lap: first input off by 0.011 in the median, against 0.053).
-#: Measured (``metampc bench``, ground truth, plan variables): lap 3.894 s against 4.028 s; but
-#: under the grip change MMPC left the track by a median of 73 mm against 18 mm.
-RTI_TIGHT_QP_OPTIONS = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6}
-#: QP solver options of the RTI mode.
-DEFAULT_QP_OPTIONS = {
-    # interior-point tolerances looser than Clarabel's 1e-8 defaults (10 instead of 11-13
-    # iterations per QP in deviation variables; 7 in the plan's, see "RTI QP variables").
-    # No iterative refinement of the KKT solves: Clarabel's static regularization (1e-8) is
-    # the only perturbation and its own residual checks decide convergence; measured on the
-    # bench lap (N = 30, quiet machine, QP in the plan's variables) the median step drops
-    # 4.9 -> 3.8 ms at gap 1e-6 and 4.5 -> 3.6 ms at 1e-5 with the same lap, violation and
-    # failures, and the MMPC grip-change races are no worse (18 mm median against 27 mm)
-    "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4,
-                 "iterative_refinement_enable": False},
-    "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
-}
-
-
-def default_solver_options(solver: str, qp_solver: str = "clarabel") -> dict:
-    """A copy of the options :class:`Mpcc` sets for ``solver`` (``qp_solver`` in RTI mode)
-    unless ``solver_options`` overrides them."""
-    if solver == "rti":
-        return dict(DEFAULT_QP_OPTIONS[qp_solver])
-    return dict(DEFAULT_SNOPT_OPTIONS if solver == "snopt" else DEFAULT_IPOPT_OPTIONS)
-
-
-# --------------------------------------------------------------------------- features
-class PacejkaFeatures(FeatureMap):
-    """Known Pacejka basis ``φ(s) = [sin(C atan(B s))]`` (E = 1): ``φ(s)·D`` is
-    :class:`~metampc_drake.models.tires.PacejkaTire` ``(B, C, D)``.
-
-    Works on float, AutoDiffXd and Expression inputs like the other feature maps; also has
-    the vectorized slip derivative :meth:`batch_derivative` that :class:`Mpcc` uses.
-    """
-
-    kind = "pacejka"
-
-    def __init__(self, B: float, C: float):
-        self.B = float(B)
-        self.C = float(C)
-        self.input_dim = 1
-        self.num_features = 1
-        self._unit = PacejkaTire(self.B, self.C, 1.0)  # the curve itself lives in models.tires
-
-    def _eval(self, x):
-        return np.array([self._unit(x[0])])
-
-    def _batch(self, X):
-        return self._unit(X)
-
-    def batch_derivative(self, X) -> np.ndarray:
-        """``dφ/ds`` at the slips ``X`` (N,) or (N, 1) -> (N, 1)."""
-        return self._unit.derivative(np.asarray(X, dtype=float).reshape(-1, 1))
-
-    @classmethod
-    def of(cls, tire: PacejkaTire) -> "PacejkaFeatures":
-        return cls(tire.B, tire.C)
-
-
-def pacejka_alpha(tires: TirePair) -> np.ndarray:
-    """α = [D_f, D_r] of the ground-truth MPCC for ``tires``."""
-    return np.array([tires.front.D, tires.rear.D], dtype=float)
-
-
-def feature_tire(features: FeatureMap, alpha_part):
-    """The callable ``s ↦ Φ(s)ᵀα`` (float arrays), e.g. to feed ``race_car.rk4_step``."""
-    a = np.asarray(alpha_part, dtype=float)
-
-    def tire(s):
-        s = np.asarray(s, dtype=float)
-        return (features.batch(s.reshape(-1)) @ a).reshape(s.shape)
-
-    return tire
-
-
 def _features_with_derivative(features: FeatureMap, s: np.ndarray):
     """``Φ(s)`` (B, E) and ``dΦ/ds`` (B, E) for a batch of slips ``s`` (B,) (analytic, every map)."""
     return features.batch(s), features.batch_derivative(s)
-
-
-# --------------------------------------------------------------------------- settings
-@dataclass(frozen=True)
-class MpccWeights:
-    """Cost weights (see the module docstring); errors in m, θ in m, v_θ in m/s, T unitless,
-    δ in rad, rates per control step."""
-
-    q_c: float = 0.3  #: contouring error² (1/m²)
-    q_l: float = 100.0  #: lag error²
-    q_v: float = 1.0  #: progress reward per metre
-    terminal_factor: float = 1.0  #: multiplies q_c, q_l at stage N
-    r_T: float = 1e-3
-    r_delta: float = 1e-2
-    r_vs: float = 1e-4
-    r_dT: float = 1e-2
-    r_ddelta: float = 1.0
-    r_dvs: float = 1e-3
-    slack_l1: float = 100.0  #: ρ_1, exact-penalty weight of the track slack
-    slack_l2: float = 1e4  #: ρ_2
-
-    def replace(self, **changes) -> "MpccWeights":
-        return replace(self, **changes)
-
-
-@dataclass(frozen=True)
-class MpccBounds:
-    """Input, rate and speed bounds (Liniger's ORCA ``bounds.json`` for T, δ and the rates)."""
-
-    T_min: float = -0.1
-    T_max: float = 1.0
-    delta_max: float = 0.35  #: rad
-    dT_max: float = 15.0  #: 1/s  (× Ts per step)
-    ddelta_max: float = 15.0  #: rad/s
-    vx_min: float = 0.05  #: m/s, k = 1..N
-    #: low-speed steering limit: |δ_k| ≤ delta_max · clip((v̄_k − lo)/(hi − lo), 0, 1) with v̄_k
-    #: the guess's speed at stage k (the dynamic model is stiff and meaningless near v_x = 0)
-    steer_speed_lo: float = 0.0
-    steer_speed_hi: float = 0.0
-    v_max: float = 5.0  #: m/s, bounds v_x (k = 1..N) and v_θ
-
-    def replace(self, **changes) -> "MpccBounds":
-        return replace(self, **changes)
-
-
-@dataclass
-class MpccSolution(MpcSolution):
-    """:class:`MpcSolution` plus the MPCC's own plan."""
-
-    theta: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: progress (N+1,)
-    vs: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: virtual speed (N,)
-    slack: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: track slack (N,)
-    cost: float = float("nan")
-    status: str = ""  #: solver result ("SolutionFound", ...) of the last Solve
-    solves: int = 0  #: number of Solve calls made
-    cold: bool = False  #: the answer came from a cold start
-    dynamics_residual: float = float("nan")  #: max |x_{k+1} − RK4(x_k, u_k)| of the plan
 
 
 # --------------------------------------------------------------------------- program data
