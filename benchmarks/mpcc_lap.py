@@ -149,7 +149,7 @@ def main(argv=None):
     ap.add_argument("--plant-substeps", type=int, default=1)
     ap.add_argument("--max-time", type=float, default=None)
     ap.add_argument("--weights", default="{}", help="JSON dict of MpccWeights overrides")
-    ap.add_argument("--mpcc", default="{}", help="JSON dict of extra Mpcc keyword arguments")
+    ap.add_argument("--mpcc", default="{}", help="JSON dict of extra MpccSettings.make arguments")
     ap.add_argument("--json", default=None, help="write the summary here")
     ap.add_argument("--save-trajectory", default=None, help="write the plant trajectory (npy)")
     ap.add_argument("-v", "--verbose", action="count", default=0,

@@ -1,6 +1,6 @@
 """How far the RTI's Clarabel QP is from its own optimum, per formulation and tolerance.
 
-The RTI QP in the plan's variables (``Mpcc(rti_deviation=False)``) has an objective that, as
+The RTI QP in the plan's variables (``RtiOptions(deviation=False)``) has an objective that, as
 Clarabel sees it, leaves out the constants of the linearized contouring/lag costs (Σ c ≈ 1e5 on
 the paper track), so it is ≈ −1e5 + O(1) and Clarabel's relative duality-gap test
 (``tol_gap_rel``) is an absolute test of ≈ 1e5 · tol_gap_rel.  This script takes QPs along a
@@ -8,7 +8,7 @@ closed-loop lap of the ground-truth MPCC (N = 30, paper track, the model as plan
 and reports per setting: iterations, the QP cost above the exactly solved QP (``tol_gap`` 1e-9
 with iterative refinement), the difference of the applied input from it, and the solve time.
 The same QPs in deviation variables ``Δ = z − z̄`` (an O(1) objective) twice: as
-``Mpcc(rti_deviation=True)`` writes them, and rebuilt here binding by binding (a second
+``RtiOptions(deviation=True)`` writes them, and rebuilt here binding by binding (a second
 implementation of the shift).
 
     python benchmarks/rti_qp_tolerance.py [--steps 150] [--json OUT]
@@ -73,11 +73,12 @@ def main(argv=None) -> int:
     track, tires = Track.paper(), base_tire_pair()
     mpcc, alpha = ground_truth_mpcc(track, tires, horizon=30, solver="rti", rti_deviation=False)
     dev_mpcc, _ = ground_truth_mpcc(track, tires, horizon=30, solver="rti", rti_deviation=True)
-    sid = mpcc._solver_id
+    qp = mpcc.strategy  # the RTI strategy: its QP solver and options
+    sid = qp.solver_id
 
     def options(extra):
         o = SolverOptions()
-        for k, v in {**mpcc.solver_options, **extra}.items():
+        for k, v in {**qp.solver_options, **extra}.items():
             o.SetOption(sid, k, v)
         return o
 
@@ -91,27 +92,29 @@ def main(argv=None) -> int:
         x = mpcc.step(x, sol.u, alpha)
         guess = mpcc.shift(z)
         zq = guess.copy()
-        mpcc._prepare(zq, x, float(guess[mpcc._ith[0]]), guess[mpcc._iup], alpha)
-        mpcc._linearize_dynamics(zq)
-        ref = mpcc._solver.Solve(mpcc.prog, zq, exact)
-        u_ref, cost_ref = ref.GetSolution()[mpcc._iu[:2]], ref.get_optimal_cost()
+        p = mpcc.program
+        mpcc.prepare(zq, x, float(guess[p.ith[0]]), guess[p.iup], alpha)
+        p.linearize_dynamics(zq)
+        ref = qp.solver.Solve(mpcc.prog, zq, exact)
+        u_ref, cost_ref = ref.GetSolution()[p.iu[:2]], ref.get_optimal_cost()
         constants.append(sum(b.evaluator().c() for b in mpcc.prog.GetAllCosts()))
         dev = deviation_program(mpcc.prog, zq)
         zd = guess.copy()
-        dev_mpcc._prepare(zd, x, float(guess[dev_mpcc._ith[0]]), guess[dev_mpcc._iup], alpha)
-        dev_mpcc._linearize_dynamics(zd)
-        dev_mpcc._write_deviation(zd)
+        dp = dev_mpcc.program
+        dev_mpcc.prepare(zd, x, float(guess[dp.ith[0]]), guess[dp.iup], alpha)
+        dp.linearize_dynamics(zd)
+        dp.write_deviation(zd)
         cases = [(name, mpcc.prog, zq, o, 0.0) for name, o in opts.items()]
         defaults = opts["plan variables, defaults (gap 1e-5)"]
         cases.append(("deviation variables (Mpcc), defaults", dev_mpcc.prog, np.zeros(len(zq)), defaults, zd))
         cases.append(("deviation variables, rebuilt", dev, np.zeros(len(zq)), defaults, zq))
         for name, prog, start, o, offset in cases:
             t0 = time.perf_counter()
-            r = mpcc._solver.Solve(prog, start, o)
+            r = qp.solver.Solve(prog, start, o)
             ms = 1e3 * (time.perf_counter() - t0)
             zs = r.GetSolution() + offset
             rows[name].append((r.get_solver_details().iterations, r.get_optimal_cost() - cost_ref,
-                               float(np.max(np.abs(zs[mpcc._iu[:2]] - u_ref))), ms))
+                               float(np.max(np.abs(zs[p.iu[:2]] - u_ref))), ms))
         sol, z = mpcc.solve(x, alpha, guess)
     out = {"steps": args.steps, "N": mpcc.N, "median_cost_constant": float(np.median(constants)), "settings": {}}
     print(f"{args.steps} QPs of a lap, N = {mpcc.N}; median Σ cost constants {out['median_cost_constant']:.3g}")

@@ -4,7 +4,7 @@ The bench lap (race diagram, paper track, ground-truth MPCC, N = 30, Ts = 1/30 s
 lap) with timers around the parts of the diagram: the controller's update (``MpcController``),
 inside it Drake's ``Solve`` of each QP and Clarabel's own solve time (its solver details), for
 the NLP (``snopt``, ``snopt_full``) also Drake's ``Solve`` of the NLP and, inside it, the
-Python dynamics callback (``Mpcc._dynamics_values``), and the plant's four 120 Hz updates
+Python dynamics callback (``MpccProgram.dynamics_values``), and the plant's four 120 Hz updates
 (inside them the RK4 step and the track projection).  Reported per warm control step (the
 initialization's cold start left out): the means in ms, the ``Mpcc.solve`` median, and the
 real-time factor after initialization.  What a real-time factor of 10 allows per step is
@@ -72,7 +72,8 @@ class TimedSolver:
 def fixed_solve_cost(mpcc, nlp: TimedSolver, repeats: int = 20) -> dict:
     """One capped SNOPT ``Solve`` of the last problem, started at its own answer (median ms),
     and the dynamics callback's share of it."""
-    options = mpcc._capped_options[0] if mpcc._capped_options else mpcc._options
+    strategy = mpcc.strategy
+    options = strategy.capped_options[0] if strategy.capped_options else strategy.options
     z = nlp.last
     walls, callbacks = [], []
     for _ in range(repeats):
@@ -103,13 +104,14 @@ def profile(solver: str) -> dict:
 
     def make_timed(*args):
         mpcc, alpha = make(*args)
-        if mpcc.rti:
-            mpcc._solver = TimedSolver(mpcc._solver, "drake_qp_solve")
+        strategy = mpcc.strategy
+        if mpcc.settings.is_rti:
+            strategy.solver = TimedSolver(strategy.solver, "drake_qp_solve")
         else:
-            mpcc._solver = built["nlp"] = TimedSolver(mpcc._solver, "drake_nlp_solve")
-            mpcc._dynamics_values = timed("nlp_dynamics", mpcc._dynamics_values)
-            if mpcc._qp is not None:
-                mpcc._qp._solver = TimedSolver(mpcc._qp._solver, "drake_qp_solve")
+            strategy.solver = built["nlp"] = TimedSolver(strategy.solver, "drake_nlp_solve")
+            mpcc.program.dynamics_values = timed("nlp_dynamics", mpcc.program.dynamics_values)
+            if strategy.qp is not None:
+                strategy.qp.solver = TimedSolver(strategy.qp.solver, "drake_qp_solve")
         built["mpcc"] = mpcc
         return mpcc, alpha
 
@@ -125,7 +127,7 @@ def profile(solver: str) -> dict:
                 "mpcc_solve_median": out["median_ms"],
                 "drake_qp_solve": ms("drake_qp_solve"),
                 "clarabel_solve_time": ms("clarabel_solve_time")}
-    if not built["mpcc"].rti:
+    if not built["mpcc"].settings.is_rti:
         per_step["drake_nlp_solve"] = ms("drake_nlp_solve")
         per_step["nlp_dynamics_callback"] = ms("nlp_dynamics")
     per_step["mpcc_python"] = (per_step["controller_update"] - per_step["drake_qp_solve"]
@@ -140,7 +142,7 @@ def profile(solver: str) -> dict:
               "plant_updates_per_step": len(TIMES["plant_update"]) / out["control_steps"],
               "real_time_factor_after_initialize": out["simulated_s"] / out["advance_wall_s"],
               "budget_ms_for_factor_10": 1e3 / 30 / 10, "lap_time_s": out["lap_time_s"]}
-    if not built["mpcc"].rti:
+    if not built["mpcc"].settings.is_rti:
         report["nlp_solves_per_warm_step"] = (len(TIMES["drake_nlp_solve"])
                                               - COLD.get("drake_nlp_solve", 0)) / steps
         report["nlp_dynamics_evaluations_per_warm_step"] = (len(TIMES["nlp_dynamics"])

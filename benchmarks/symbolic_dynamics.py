@@ -5,7 +5,7 @@ script measures that choice on the ground-truth MPCC (N = 30, paper track): the 
 warm-started from the same shifted plans, with its dynamics written three ways:
 
 * ``callback``: the shipped one, one numpy evaluator over all stages with an analytic Jacobian
-  (:meth:`metampc_drake.control.mpcc.Mpcc._dynamics_constraint`);
+  (:meth:`metampc_drake.control.mpcc.program.MpccProgram.dynamics_values`);
 * ``lifted``: Drake ``Expression`` constraints, RK4 with its four stage derivatives as decision
   variables (``K_j = f(x_k + c_j h K_{j-1}, u_k)``, 24 more variables per stage, then
   ``x_{k+1} = x_k + h/6 (K_1 + 2K_2 + 2K_3 + K_4)`` linear), so every expression is one
@@ -36,22 +36,25 @@ from metampc_drake.models.track import Track
 
 def symbolic_f(mpcc, x, u):
     """f(x, u) of the MPCC's prediction model on Expressions (α: the program's variables)."""
-    a_f, a_r = mpcc.alpha[:mpcc.E_f], mpcc.alpha[mpcc.E_f:]
-    tires = (lambda s: mpcc.features_front(np.array([s])) @ a_f,
-             lambda s: mpcc.features_rear(np.array([s])) @ a_r)
-    return rc.continuous_dynamics(np.asarray(x), np.asarray(u), tires, mpcc.params, mpcc.vx_min)
+    model, alpha = mpcc.model, mpcc.program.alpha
+    a_f, a_r = alpha[:model.E_f], alpha[model.E_f:]
+    tires = (lambda s: model.features_front(np.array([s])) @ a_f,
+             lambda s: model.features_rear(np.array([s])) @ a_r)
+    return rc.continuous_dynamics(np.asarray(x), np.asarray(u), tires, model.params, model.vx_min)
 
 
 def replace_dynamics(mpcc, variant: str):
-    """Swap the Python dynamics evaluator of ``mpcc`` for Expression constraints."""
+    """Swap the Python dynamics evaluator of ``mpcc`` for Expression constraints; returns the
+    stage-derivative variables of ``lifted`` (else empty)."""
+    program = mpcc.program
     prog, h, N = mpcc.prog, mpcc.Ts, mpcc.N
-    prog.RemoveConstraint(mpcc._dyn_binding)
-    mpcc._K = []
+    prog.RemoveConstraint(program.dynamics_binding)
+    Ks = []
     for k in range(N):
-        x, u, xn = mpcc.x[k], mpcc.u[k], mpcc.x[k + 1]
+        x, u, xn = program.x[k], program.u[k], program.x[k + 1]
         if variant == "lifted":
             K = prog.NewContinuousVariables(4, 6, f"K{k}")
-            mpcc._K.append(K)
+            Ks.append(K)
             points = (x, x + 0.5 * h * K[0], x + 0.5 * h * K[1], x + h * K[2])
             rows = [K[j] - symbolic_f(mpcc, points[j], u) for j in range(4)]
             prog.AddLinearEqualityConstraint(xn - x - (h / 6.0) * (K[0] + 2 * K[1] + 2 * K[2] + K[3]),
@@ -68,19 +71,20 @@ def replace_dynamics(mpcc, variant: str):
             raise ValueError(f"unknown variant {variant!r}")
         for e in np.concatenate(rows):
             prog.AddConstraint(e, 0.0, 0.0)
-    mpcc.num_vars = mpcc.num_core_vars = prog.num_vars()
+    program.num_vars = prog.num_vars()  # the variables shared with the warm-start QPs stay the same
+    return Ks
 
 
-def lifted_guess(mpcc, ref, guess, alpha):
+def lifted_guess(mpcc, Ks, ref, guess, alpha):
     """A shifted plan of ``ref`` (the callback MPCC) extended with its RK4 stage derivatives."""
     z = np.zeros(mpcc.num_vars)
     z[:ref.num_vars] = guess
     X, U, h = ref.states_of(guess), ref.inputs_of(guess), ref.Ts
-    for k, K in enumerate(mpcc._K):
+    for k, K in enumerate(Ks):
         ks = []
         for c in (0.0, 0.5, 0.5, 1.0):
             point = X[k] if not ks else X[k] + c * h * ks[-1]
-            ks.append(ref.continuous(point[:, None], U[k][:, None], alpha, False)[:, 0])
+            ks.append(ref.model.continuous(point[:, None], U[k][:, None], alpha, False)[:, 0])
         z[mpcc.prog.FindDecisionVariableIndices(K.ravel())] = np.concatenate(ks)
     return z
 
@@ -108,12 +112,11 @@ def main(argv=None):
     for variant in ["callback", "lifted", "midpoint"] + (["nested"] if args.nested else []):
         mpcc, _ = ground_truth_mpcc(track, tires, horizon=30, solver="snopt")
         t0 = time.perf_counter()
-        if variant != "callback":
-            replace_dynamics(mpcc, variant)
+        Ks = replace_dynamics(mpcc, variant) if variant != "callback" else []
         build = time.perf_counter() - t0
         ms, costs, ok = [], [], []
         for x, guess in problems:
-            g = lifted_guess(mpcc, ref, guess, alpha) if variant == "lifted" else guess
+            g = lifted_guess(mpcc, Ks, ref, guess, alpha) if variant == "lifted" else guess
             t0 = time.perf_counter()
             sol, _ = mpcc.solve(x, alpha, g)
             ms.append(1e3 * (time.perf_counter() - t0))

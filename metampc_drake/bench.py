@@ -18,7 +18,7 @@ steps).  Solvers:
   (``Mpcc(rti_tightening=...)``; its boundary violation is still measured against the nominal
   ``margin``: see :mod:`metampc_drake.control.mpcc`, "RTI constraint tightening");
 * ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
-  (:mod:`metampc_drake.control.mpcc_casadi`; skipped when casadi is not installed).  Its
+  (:mod:`metampc_drake.control.mpcc.casadi`; skipped when casadi is not installed).  Its
   IPOPT converges to ``tol`` = 1e-8, so its lap is the converged-NLP reference of
   ``lap_time_vs_converged``.
 
@@ -69,11 +69,12 @@ class _Timed:
 
 def make_mpcc(solver: str, track, tires, horizon: int):
     """The ground-truth MPCC of ``tires`` with ``solver`` (one of :data:`SOLVERS`) and its α."""
-    from .control.mpcc import PacejkaFeatures, ground_truth_mpcc, pacejka_alpha
+    from .control.mpcc import MpccSettings, ground_truth_mpcc
+    from .features.pacejka import PacejkaFeatures, pacejka_alpha
     if solver == "casadi_ipopt":
-        from .control.mpcc_casadi import CasadiMpcc
+        from .control.mpcc.casadi import CasadiMpcc
         mpcc = CasadiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
-                          horizon=horizon)
+                          settings=MpccSettings.make(horizon=horizon, qp_warm_start=0))
         return mpcc, pacejka_alpha(tires)
     if solver == "rti_absolute":  # the RTI QP in the plan's variables
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_deviation=False)
@@ -116,9 +117,9 @@ def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | N
         "advance_wall_s": run["advance_wall_s"],
     }
     if solver == "casadi_ipopt":
-        from .control.mpcc_casadi import casadi_version
+        from .control.mpcc.casadi import casadi_version
         out["casadi"] = casadi_version()
-        out["solver_build_s"] = float(mpcc.build_s)  # excluded from the solve times
+        out["solver_build_s"] = float(mpcc.strategy.build_s)  # excluded from the solve times
     return out
 
 
@@ -164,7 +165,7 @@ def machine() -> dict:
     except ImportError:  # pragma: no cover
         pass
     try:
-        from .control.mpcc_casadi import casadi_version
+        from .control.mpcc.casadi import casadi_version
         info["casadi"] = casadi_version()
     except ImportError:
         info["casadi"] = None

@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from metampc_drake.control.mpcc import PacejkaFeatures, ground_truth_mpcc
+from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc
+from metampc_drake.features.pacejka import PacejkaFeatures, pacejka_alpha
 from metampc_drake.models import tires as tr
 from metampc_drake.models.track import Track
 
@@ -31,11 +32,11 @@ def test_rti_linearization_matches_finite_differences(track):
     mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=4, solver="rti")
     x0 = _moving_state(track)
     z = mpcc.cold_start(x0, alpha)
-    mpcc._prepare(z, x0, float(z[mpcc._ith[0]]), np.zeros(2), alpha)
-    mpcc._linearize_dynamics(z)
+    mpcc.prepare(z, x0, float(z[mpcc.program.ith[0]]), np.zeros(2), alpha)
+    mpcc.program.linearize_dynamics(z)
     X, U = mpcc.states_of(z), mpcc.inputs_of(z)
     h = 1e-6
-    A_all, b_all = mpcc._dyn_data  # the rows in the plan's variables (deviation form: shifted in the program)
+    A_all, b_all = mpcc.program.dynamics_rows  # the rows in the plan's variables (deviation form: shifted in the program)
     for k in range(mpcc.N):
         A, b = A_all[k], b_all[k]
         np.testing.assert_allclose(A[:, 8:14], np.eye(6))
@@ -71,11 +72,12 @@ def test_casadi_mpcc_has_the_drake_nlp_optimum(track):
     """The CasADi + IPOPT (exact Hessian) twin converges to the optimum SNOPT finds on the
     Drake program, from the same guess."""
     pytest.importorskip("casadi")
-    from metampc_drake.control.mpcc_casadi import CasadiMpcc
+    from metampc_drake.control.mpcc.casadi import CasadiMpcc
     snopt, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt",
                                      solver_options={"Major optimality tolerance": 1e-7},
                                      warm_major_iterations=())  # converge: no capped passes
-    cas = CasadiMpcc(track, PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear), horizon=8)
+    cas = CasadiMpcc(track, PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear),
+                     settings=MpccSettings.make(horizon=8, qp_warm_start=0))
     x0 = _moving_state(track)
     guess = snopt.cold_start(x0, alpha)
     a, za = snopt.solve(x0, alpha, guess)
@@ -86,6 +88,30 @@ def test_casadi_mpcc_has_the_drake_nlp_optimum(track):
     np.testing.assert_allclose(b.U, a.U, atol=1e-3)
     np.testing.assert_allclose(b.X, a.X, atol=1e-3)
     assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(b.cost))
+
+
+def test_casadi_backend_takes_the_lean_paths_qp_warm_start(track):
+    """The CasADi backend is a solve strategy of the same interface as the Drake NLP: with the
+    lean path's warm-start QPs (qp_warm_start=2) a warm solve starts IPOPT from the QP plan and
+    reaches the optimum that it finds from the shifted plan."""
+    pytest.importorskip("casadi")
+    from metampc_drake.control.mpcc.casadi import CasadiMpcc
+    ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
+    plain = CasadiMpcc(track, ff, fr, settings=MpccSettings.make(horizon=8, qp_warm_start=0))
+    lean = CasadiMpcc(track, ff, fr, settings=MpccSettings.make(horizon=8, qp_warm_start=2))
+    assert plain.strategy.qp is None and lean.strategy.qp is not None
+    alpha = pacejka_alpha(TIRES)
+    x0 = _moving_state(track)
+    sol, z = plain.solve(x0, alpha)
+    assert sol.success, sol.status
+    guess = plain.shift(z)
+    a, _ = plain.solve(sol.X[1], alpha, guess)
+    b, zb = lean.solve(sol.X[1], alpha, guess)
+    assert a.success and b.success, (a.status, b.status)
+    assert lean.is_feasible(zb, 1e-5)
+    np.testing.assert_allclose(b.U, a.U, atol=1e-3)
+    np.testing.assert_allclose(b.X, a.X, atol=1e-3)
+    assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(a.cost))
 
 
 def test_bench_cli_smoke(tmp_path):

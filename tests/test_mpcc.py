@@ -1,4 +1,4 @@
-"""MPCC as a Drake MathematicalProgram (control/mpcc.py)."""
+"""MPCC as a Drake MathematicalProgram (control/mpcc/)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,10 @@ import pytest
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.symbolic import Variable
 
-from metampc_drake.control.mpcc import (Mpcc, MpccSolution, PacejkaFeatures, feature_tire,
-                                        ground_truth_mpcc, pacejka_alpha)
+from metampc_drake.control.mpcc import (Mpcc, MpccSettings, MpccSolution, ground_truth_mpcc,
+                                        linearize_track)
+from metampc_drake.control.mpcc.guesses import prepare_guess
+from metampc_drake.features.pacejka import PacejkaFeatures, feature_tire, pacejka_alpha
 from metampc_drake.features.featuremap import SoRFeatures
 from metampc_drake.models import race_car as rc
 from metampc_drake.models import tires as tr
@@ -70,7 +72,7 @@ def test_model_and_jacobians_match_race_car(track):
     X = np.column_stack([rng.normal(size=(5, 3)), rng.uniform(0.3, 3.0, 5),
                          rng.normal(0, 0.2, 5), rng.normal(0, 2.0, 5)])
     U = np.column_stack([rng.uniform(-0.1, 1.0, 5), rng.uniform(-0.35, 0.35, 5)])
-    f, A, B, _ = mpcc.continuous(X.T, U.T, alpha)
+    f, A, B, _ = mpcc.model.continuous(X.T, U.T, alpha)
     for k in range(5):
         fv, J = _race_car_jacobian(X[k], U[k], TIRES)
         np.testing.assert_allclose(f[:, k], fv, rtol=1e-12, atol=1e-12)
@@ -78,8 +80,8 @@ def test_model_and_jacobians_match_race_car(track):
         np.testing.assert_allclose(B[k], J[:, 6:], rtol=1e-10, atol=1e-9)
     # one stage of the discretization is race_car.rk4_step; its Jacobian that of rk4_step
     for M in (1, 3):
-        mpcc.substeps = M
-        xn, S = mpcc.discrete(X.T, U.T, alpha, jacobian=True)
+        mpcc.model.substeps = M
+        xn, S = mpcc.model.discrete(X.T, U.T, alpha, jacobian=True)
         np.testing.assert_allclose(xn.T, rc.rk4_step(X.T, U.T, mpcc.Ts, TIRES, n_substeps=M).T,
                                    rtol=1e-12, atol=1e-12)
         z = InitializeAutoDiff(np.r_[X[0], U[0]])
@@ -96,11 +98,11 @@ def test_model_and_jacobians_match_race_car(track):
 def test_learned_features_give_the_jacobian_of_their_autodiff(track):
     """With learned (SoR) features the model's analytic Jacobian equals AutoDiff through the model."""
     sor = SoRFeatures(np.linspace(-0.4, 0.4, 5)[:, None], lengthscale=0.15, outputscale=1.0)
-    mpcc = Mpcc(track, sor, sor, horizon=3, solver="rti")
+    mpcc = Mpcc(track, sor, sor, settings=MpccSettings.make(horizon=3, solver="rti"))
     alpha = np.r_[np.linspace(-0.2, 0.2, 5), np.linspace(-0.15, 0.15, 5)]
     x, u = np.array([0.1, -0.2, 0.3, 1.2, 0.1, 1.5]), np.array([0.4, 0.12])
     tires = (feature_tire(sor, alpha[:5]), feature_tire(sor, alpha[5:]))
-    f, A, B, G = mpcc.continuous(x[:, None], u[:, None], alpha)
+    f, A, B, G = mpcc.model.continuous(x[:, None], u[:, None], alpha)
     np.testing.assert_allclose(f[:, 0], rc.continuous_dynamics(x, u, tires), rtol=1e-12)
     ad_tires = tuple(lambda s, a=a: sor(np.array([s])) @ a for a in (alpha[:5], alpha[5:]))
     _, J = _race_car_jacobian(x, u, ad_tires)
@@ -111,8 +113,8 @@ def test_learned_features_give_the_jacobian_of_their_autodiff(track):
 
 def test_nlp_dynamics_constraint_gradient_matches_finite_differences(solved):
     mpcc, alpha, x0, sol, z = solved
-    evaluator = mpcc._dyn_binding.evaluator()
-    idx = np.asarray(mpcc.prog.FindDecisionVariableIndices(mpcc._dyn_binding.variables()))
+    evaluator = mpcc.program.dynamics_binding.evaluator()
+    idx = np.asarray(mpcc.prog.FindDecisionVariableIndices(mpcc.program.dynamics_binding.variables()))
     rng = np.random.default_rng(0)
     v = z[idx] + 1e-3 * rng.normal(size=len(idx))
     J = ExtractGradient(evaluator.Eval(InitializeAutoDiff(v)))
@@ -134,27 +136,28 @@ def test_dynamics_memo_returns_the_values_of_a_fresh_evaluation(solved):
     fresh evaluation exactly (and its residual to a value-only request), a different point or
     substep count is evaluated anew."""
     mpcc, alpha, x0, sol, z = solved
-    idx = np.asarray(mpcc.prog.FindDecisionVariableIndices(mpcc._dyn_binding.variables()))
+    program = mpcc.program
+    idx = np.asarray(mpcc.prog.FindDecisionVariableIndices(program.dynamics_binding.variables()))
     v = z[idx].copy()
-    r1, J1 = mpcc._dynamics_values(v, True)
-    r2, J2 = mpcc._dynamics_values(v.copy(), True)
+    r1, J1 = program.dynamics_values(v, True)
+    r2, J2 = program.dynamics_values(v.copy(), True)
     assert r2 is r1 and J2 is J1
-    assert mpcc._dynamics_values(v.copy(), False) is r1
-    mpcc._dyn_memo_key = None
-    r3, J3 = mpcc._dynamics_values(v, True)
+    assert program.dynamics_values(v.copy(), False) is r1
+    program.clear_memo()
+    r3, J3 = program.dynamics_values(v, True)
     np.testing.assert_array_equal(r3, r1)
     np.testing.assert_array_equal(J3, J1)
     w = v.copy()
     w[3] += 1e-3
-    r4, _ = mpcc._dynamics_values(w, True)
+    r4, _ = program.dynamics_values(w, True)
     assert np.max(np.abs(r4 - r1)) > 1e-6
-    substeps = mpcc.substeps
+    substeps = mpcc.model.substeps
     try:
-        mpcc.substeps = substeps + 1
-        r5, _ = mpcc._dynamics_values(w, True)
+        mpcc.model.substeps = substeps + 1
+        r5, _ = program.dynamics_values(w, True)
         assert r5 is not r4 and np.max(np.abs(r5 - r4)) > 0
     finally:
-        mpcc.substeps = substeps
+        mpcc.model.substeps = substeps
 
 
 # ------------------------------------------------------------------ the program
@@ -191,7 +194,7 @@ def test_plan_satisfies_the_discretized_dynamics(solved):
     mpcc, alpha, x0, sol, z = solved
     assert np.max(np.abs(mpcc.dynamics_residual(z))) < 1e-5
     # and that discretization is race_car.rk4_step with the true tires
-    X = rc.rk4_step(sol.X[:-1].T, sol.U.T, mpcc.Ts, TIRES, n_substeps=mpcc.substeps).T
+    X = rc.rk4_step(sol.X[:-1].T, sol.U.T, mpcc.Ts, TIRES, n_substeps=mpcc.model.substeps).T
     np.testing.assert_allclose(sol.X[1:], X, atol=1e-5)
 
 
@@ -207,7 +210,7 @@ def test_program_is_built_once_and_reused(solved, track):
     assert mpcc.prog is prog and mpcc.num_vars == prog.num_vars()
     assert (len(prog.GetAllCosts()), len(prog.GetAllConstraints())) == (n_cost, n_con)
     assert sol_a.success and sol_b.success and sol_c.success
-    np.testing.assert_allclose(z_b[mpcc._ia], 0.7 * alpha)
+    np.testing.assert_allclose(z_b[mpcc.program.ia], 0.7 * alpha)
     assert np.max(np.abs(z_b - z_a)) > 1e-3 and np.max(np.abs(z_c - z_a)) > 1e-3
     np.testing.assert_allclose(sol_c.X[0], x1 + np.array([0, 0, 0, 0.3, 0, 0]))
 
@@ -219,7 +222,7 @@ def test_shift_is_a_valid_warm_start(solved, track):
     np.testing.assert_allclose(Xg[:-1], X[1:])
     np.testing.assert_allclose(Xg[-1], mpcc.step(X[-1], sol.U[-1], alpha))
     np.testing.assert_allclose(mpcc.inputs_of(g)[:-1], sol.U[1:])
-    np.testing.assert_allclose(g[mpcc._iup], sol.U[0])  # the applied input → rate penalty
+    np.testing.assert_allclose(g[mpcc.program.iup], sol.U[0])  # the applied input → rate penalty
     th = mpcc.theta_of(g)
     np.testing.assert_allclose(th[:-1], sol.theta[1:])
     assert th[-1] == pytest.approx(sol.theta[-1] + mpcc.Ts * sol.vs[-1])
@@ -231,7 +234,7 @@ def test_shift_is_a_valid_warm_start(solved, track):
     sol1, z1 = mpcc.solve(x1, alpha, g)
     assert sol1.success and not sol1.cold and sol1.solves == 1
     assert sol1.theta[0] == pytest.approx(sol.theta[1])
-    np.testing.assert_allclose(z1[mpcc._iup], sol.U[0])
+    np.testing.assert_allclose(z1[mpcc.program.iup], sol.U[0])
     assert sol1.theta[-1] > sol.theta[-1]
 
 
@@ -387,12 +390,13 @@ def test_sqp_warm_start_reaches_the_old_paths_optimum(track):
     old, alpha = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=0, solver_options=opts)
     new, _ = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=2,
                                warm_major_iterations=(), solver_options=opts)
-    assert old._qp is None and new._qp is not None and not new._qp.rti_relinearize_track
+    assert old.strategy.qp is None and new.strategy.qp is not None
+    assert not new.strategy.qp.settings.rti.relinearize_track
     x1, guess = _warm_problem(track, old, alpha)
     a, za = old.solve(x1, alpha, guess)
     b, zb = new.solve(x1, alpha, guess)
     assert a.success and b.success, (a.status, b.status)
-    np.testing.assert_allclose(new.theta_bar, old.theta_bar)  # same track linearization
+    np.testing.assert_allclose(new.program.linearization.theta_bar, old.program.linearization.theta_bar)  # same track linearization
     np.testing.assert_allclose(b.U, a.U, atol=1e-3)
     np.testing.assert_allclose(b.X, a.X, atol=1e-3)
     assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(a.cost))
@@ -406,12 +410,13 @@ def test_lean_snopt_is_feasible_near_optimal_and_deterministic(track):
     conv, alpha = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=0,
                                     solver_options={"Major optimality tolerance": 1e-7})
     lean, _ = ground_truth_mpcc(track, TIRES, horizon=12)
-    assert lean.qp_warm_start == 2 and lean._qp is not None
-    assert lean.warm_major_iterations == (3, 3, 3, 3)
-    assert conv._qp is None
+    assert lean.settings.qp_warm_start == 2 and lean.strategy.qp is not None
+    assert lean.settings.nlp.warm_major_iterations == (3, 3, 3, 3)
+    assert conv.strategy.qp is None
     ipopt = ground_truth_mpcc(track, TIRES, horizon=4, solver="ipopt")[0]
-    assert ipopt.qp_warm_start == 2 and ipopt._qp is not None and ipopt._capped_options == []
-    assert ground_truth_mpcc(track, TIRES, horizon=4, solver="rti")[0].qp_warm_start == 0
+    assert ipopt.settings.qp_warm_start == 2 and ipopt.strategy.qp is not None
+    assert ipopt.strategy.capped_options == []
+    assert ground_truth_mpcc(track, TIRES, horizon=4, solver="rti")[0].settings.qp_warm_start == 0
     x1, guess = _warm_problem(track, conv, alpha)
     a, _ = conv.solve(x1, alpha, guess)
     b, zb = lean.solve(x1, alpha, guess)
@@ -425,24 +430,26 @@ def test_lean_snopt_is_feasible_near_optimal_and_deterministic(track):
 
 
 def test_lean_path_qp_taking_over_the_nlps_preparation_equals_its_own(track):
-    """The lean path's QP program prepared ``like`` the NLP (its clipped guess, steering limits,
-    substeps, model memo and track linearization taken over) is the program it prepares by
-    itself: the same data and the same QP plan, to the bit."""
+    """The lean path's QP program prepared with the NLP's Preparation (clipped guess, steering
+    limits, substeps and track linearization computed once) is the program it prepares by itself:
+    the same data and the same QP plan, to the bit."""
     lean, alpha = ground_truth_mpcc(track, TIRES, horizon=12)
     x1, guess = _warm_problem(track, lean, alpha)
-    theta0, u_prev = float(guess[lean._ith[0]]), guess[lean._iup]
+    p, qp = lean.program, lean.strategy.qp
+    theta0, u_prev = float(guess[p.ith[0]]), guess[p.iup]
     z = guess.copy()
-    z[lean._ith[0]] = theta0
-    lean._prepare(z, x1, theta0, u_prev, alpha)
+    z[p.ith[0]] = theta0
+    shared = lean.prepare(z, x1, theta0, u_prev, alpha)
     plans = []
-    for like in (lean, None):
-        qp = lean._qp
-        zq = np.zeros(qp.num_vars)
-        zq[:lean.num_core_vars] = z[:lean.num_core_vars]
-        qp._memo_key = None
-        qp._prepare(zq, x1, theta0, u_prev, alpha, like=like)
-        data = (qp.substeps, qp._steer_lim.copy(), *qp._stage_data, *qp._track_data)
-        sol, zq = qp._run_rti(zq, cold=False)
+    for own in (False, True):
+        zq = np.zeros(qp.program.num_vars)
+        zq[:p.num_core_vars] = z[:p.num_core_vars]
+        lean.model.clear_memo()
+        prep = prepare_guess(qp.program, track, zq, x1, theta0, u_prev, alpha) if own else shared
+        qp.program.prepare(zq, prep)
+        lin = qp.program.linearization
+        data = (lean.model.substeps, qp.program.steer_limit.copy(), lin.Q, lin.b, lin.c, lin.A, lin.lb, lin.ub)
+        sol, zq = qp.run(zq, cold=False)
         assert sol.success, sol.status
         plans.append((data, zq))
     (d1, z1), (d2, z2) = plans
@@ -456,7 +463,7 @@ def test_lean_snopt_with_learned_features(track):
     """The warm start's QP program takes the same feature maps (numpy, batch_derivative)."""
     feats = SoRFeatures(np.linspace(-0.6, 0.6, 9)[:, None], lengthscale=0.15, outputscale=1.0)
     rng = np.random.default_rng(0)
-    mpcc = Mpcc(track, feats, feats, horizon=10, qp_warm_start=2)
+    mpcc = Mpcc(track, feats, feats, settings=MpccSettings.make(horizon=10, qp_warm_start=2))
     # α: the least-squares fit of the true tires on the features
     s = np.linspace(-0.5, 0.5, 101)
     Phi = feats.batch(s[:, None])
@@ -475,9 +482,9 @@ def test_diverged_guess_is_a_counted_failure_not_an_exception(track):
     mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, solver="rti")
     X = np.tile(straight_state(track, vx=1.0), (10, 1))
     U = np.zeros((10, 2))
-    finite_only = mpcc.stable_substeps(np.delete(X, 4, axis=0), np.delete(U, 4, axis=0), alpha)
+    finite_only = mpcc.model.stable_substeps(np.delete(X, 4, axis=0), np.delete(U, 4, axis=0), alpha)
     X[4] = np.nan
-    assert mpcc.stable_substeps(X, U, alpha) == finite_only
+    assert mpcc.model.stable_substeps(X, U, alpha) == finite_only
     x0 = straight_state(track)
     x0[3] = 1e150
     with np.errstate(all="ignore"):
@@ -494,10 +501,10 @@ def test_rti_deviation_program_has_the_cost_and_constraints_of_the_plan_program(
     rng = np.random.default_rng(3)
     for m in (dev, ref):
         z = m.cold_start(x0, alpha)
-        m._prepare(z, x0, float(z[m._ith[0]]), np.array([0.2, 0.01]), alpha)
-        m._linearize_dynamics(z)
+        m.prepare(z, x0, float(z[m.program.ith[0]]), np.array([0.2, 0.01]), alpha)
+        m.program.linearize_dynamics(z)
     zbar = z + 0.01 * rng.standard_normal(z.size)
-    dev._write_deviation(zbar)
+    dev.program.write_deviation(zbar)
     for _ in range(3):
         zt = z + 0.05 * rng.standard_normal(z.size)
         d = zt - zbar
@@ -521,8 +528,9 @@ def test_rti_tightening_narrows_the_band_by_exactly_its_width(track):
     tight, _ = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti_tightening=t)
     theta_bar = np.linspace(S0, S0 + 1.5, 21)
     for m in (plain, tight):
-        m._linearize(theta_bar)
-    (A0, lb0, ub0), (A1, lb1, ub1) = plain._track_data, tight._track_data
+        m.program.set_linearization(linearize_track(track, m.weights, m.settings.band_margin, theta_bar))
+    (A0, lb0, ub0), (A1, lb1, ub1) = ((m.program.linearization.A, m.program.linearization.lb,
+                                       m.program.linearization.ub) for m in (plain, tight))
     np.testing.assert_array_equal(A0, A1)
     np.testing.assert_allclose(ub1[:, 0], ub0[:, 0] - t, rtol=0, atol=1e-15)
     np.testing.assert_allclose(lb1[:, 1], lb0[:, 1] + t, rtol=0, atol=1e-15)

@@ -37,8 +37,9 @@ import time
 
 import numpy as np
 from ..builders import RACE_PLANT_DT, build_race_diagram, make_simulator
-from ..control.mpcc import Mpcc, PacejkaFeatures, pacejka_alpha
+from ..control.mpcc import Mpcc, MpccSettings
 from ..defaults import RTI_QP_FORMS
+from ..features.pacejka import PacejkaFeatures, pacejka_alpha
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
 
@@ -81,12 +82,13 @@ def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt",
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
-    kwargs = {"solver": solver, "params": params}
+    changes = {"solver": solver}
     if solver == "rti":
-        kwargs["rti_deviation"] = rti_deviation_of(name) if rti_deviation is None else bool(rti_deviation)
-        kwargs["rti_tightening"] = float(rti_tightening)
+        changes["rti_deviation"] = rti_deviation_of(name) if rti_deviation is None else bool(rti_deviation)
+        changes["rti_tightening"] = float(rti_tightening)
     if horizon is not None:
-        kwargs["horizon"] = horizon
+        changes["horizon"] = horizon
+    kwargs = {"params": params, "settings": MpccSettings.make(**changes)}
     if name in LEARNED:
         if model is None or model.output_dim != 2 or model.features.input_dim != 1:
             raise ValueError(f"controller {name!r} needs a 2-output tire model over the 1-D slip")
@@ -324,8 +326,8 @@ def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 
             run["tire_error"] = tire_prediction_error(run, model)
         result["grip"] = grip_change_figures(run, track, grip, run.get("tire_error"))
     result.update({"controller": controller, "seed": int(seed), "solver": solver, "horizon": int(mpcc.N),
-                   "rti_qp": None if solver != "rti" else "deviation" if mpcc.rti_deviation else "plan",
-                   "rti_tightening_m": float(mpcc.rti_tightening) if solver == "rti" else None,
+                   "rti_qp": None if solver != "rti" else "deviation" if mpcc.settings.rti.deviation else "plan",
+                   "rti_tightening_m": float(mpcc.settings.rti.tightening) if solver == "rti" else None,
                    "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
                    "margin_m": float(mpcc.margin), "track": {"name": track.name, "length_m": float(track.length)},
                    "tires": {"front": tires.front.as_dict(), "rear": tires.rear.as_dict()},

@@ -1,4 +1,4 @@
-"""Dynamic bicycle model of the 1:43 miniature race car (paper §4.2, DESIGN.md §2).
+"""Dynamic bicycle model of the 1:43 miniature race car (paper §4.2; see docs/race_car.md).
 
 Plain numpy; no Drake systems.  Every function here evaluates on
 

@@ -1,0 +1,438 @@
+"""The MPCC as one Drake MathematicalProgram, built once and updated in place (paper §4.2;
+Liniger et al. 2015; docs/mpcc.md, "Variables" and "Constraints").
+
+Per stage the state, progress, input, virtual speed and track slack are variables; the measured
+state, θ_0, the previous input and the tire weights α are variables pinned by bounding boxes that
+each solve moves.  The dynamics are one vectorized evaluator with an analytic Jacobian (the NLP) or
+their linearization, one linear equality per stage (the RTI QP, ``linearized=True``), which may be
+written in the deviation variables Δ = z − z̄ (:meth:`MpccProgram.write_deviation`).  The index maps
+``ix, ith, iu, ivs, isl, iup, ia`` locate each variable group in a plan z.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.solvers import BoundingBoxConstraint, LinearEqualityConstraint, MathematicalProgram
+
+from .contouring import TrackLinearization
+from .model import FeatureBicycle
+from .settings import MpccSettings
+
+__all__ = ["LinearRows", "QuadraticTerm", "MpccProgram"]
+
+
+class LinearRows:
+    """A linear binding ``lb ≤ A v ≤ ub`` (bounding box, equality or inequality) with its bounds
+    kept in the plan's variables; :meth:`write` puts them into the program as they are, or shifted
+    to the deviation variables ``Δ = z − z̄`` (``lb − A z̄_v ≤ A Δ_v ≤ ub − A z̄_v``)."""
+
+    def __init__(self, binding, prog):
+        self.binding = binding
+        self.ev = binding.evaluator()
+        self.A = np.asarray(self.ev.GetDenseA())
+        self.box = isinstance(self.ev, BoundingBoxConstraint)
+        self.equality = isinstance(self.ev, LinearEqualityConstraint)
+        self.lb, self.ub = np.array(self.ev.lower_bound()), np.array(self.ev.upper_bound())
+        self.idx = np.asarray(prog.FindDecisionVariableIndices(binding.variables()))
+
+    def set(self, lb, ub):
+        self.lb = np.broadcast_to(np.asarray(lb, dtype=float), self.lb.shape).copy()
+        self.ub = np.broadcast_to(np.asarray(ub, dtype=float), self.ub.shape).copy()
+
+    def write(self, zbar=None):
+        lb, ub = self.lb, self.ub
+        if zbar is not None:
+            v = zbar[self.idx]
+            shift = v if self.box else self.A @ v
+            lb, ub = lb - shift, ub - shift
+        if self.equality:
+            self.ev.UpdateCoefficients(self.A, lb)
+        else:
+            self.ev.UpdateLowerBound(lb)
+            self.ev.UpdateUpperBound(ub)
+
+
+class QuadraticTerm:
+    """A constant quadratic cost ``½ vᵀQv + bᵀv + c``; :meth:`write` shifts it to ``Δ = z − z̄``:
+    ``½ ΔᵀQΔ + (b + Q z̄)ᵀΔ + (c + bᵀz̄ + ½ z̄ᵀQz̄)`` (the same value at ``z = z̄ + Δ``)."""
+
+    def __init__(self, binding, prog):
+        self.binding = binding
+        self.ev = binding.evaluator()
+        self.Q, self.b, self.c = np.array(self.ev.Q()), np.array(self.ev.b()), float(self.ev.c())
+        self.idx = np.asarray(prog.FindDecisionVariableIndices(binding.variables()))
+
+    def write(self, zbar=None):
+        b, c = self.b, self.c
+        if zbar is not None:
+            v = zbar[self.idx]
+            Qv = self.Q @ v
+            b, c = b + Qv, c + float(v @ (self.b + 0.5 * Qv))
+        self.ev.UpdateCoefficients(self.Q, b, c, is_convex=True)
+
+
+class MpccProgram:
+    """The program of ``settings`` over ``model``: the NLP (``linearized=False``) or the RTI QP.
+
+    Public data: ``prog``; the variables ``x`` (N+1, 6), ``th``, ``u`` (N, 2), ``vs``, ``sl``,
+    ``u_prev``, ``alpha``; their index maps; ``num_vars`` and ``num_core_vars`` (the variables both
+    forms share: a plan of either is a warm start of the other); ``stage_costs`` and ``band_rows``
+    (per-stage evaluators); ``dynamics_binding`` (NLP); ``linearization`` (the current track
+    data), ``dynamics_rows`` ((A, b) of the linearized dynamics in the plan's variables, RTI)."""
+
+    def __init__(self, settings: MpccSettings, model: FeatureBicycle, linearized: bool):
+        self.settings = s = settings
+        self.model = model
+        self.linearized = bool(linearized)
+        #: the QP written in the deviation variables Δ = z − z̄ (docs/mpcc.md, "RTI QP variables")
+        self.deviation = self.linearized and s.rti.deviation
+        self.N = N = s.horizon
+        self.Ts = s.Ts
+        E = model.num_features
+        self.gradient_evaluations = 0  #: of the dynamics constraint since the last reset
+        #: last dynamics_values(v, jacobian=True): SNOPT evaluates some points twice
+        self._dyn_memo_key, self._dyn_memo_value = None, None
+        self.step_u = np.asarray(s.rti.step_u, dtype=float)  #: |ΔT|, |Δδ| per RTI step
+        self.step_x = np.asarray(s.rti.step_x, dtype=float)  #: |Δv_x|, |Δv_y|, |Δω|
+
+        w, b = s.weights, s.bounds
+        prog = MathematicalProgram()
+        self.x = prog.NewContinuousVariables(N + 1, 6, "x")
+        self.th = prog.NewContinuousVariables(N + 1, "theta")
+        self.u = prog.NewContinuousVariables(N, 2, "u")
+        self.vs = prog.NewContinuousVariables(N, "vs")
+        self.sl = prog.NewContinuousVariables(N, "slack")
+        self.u_prev = prog.NewContinuousVariables(2, "u_prev")
+        self.alpha = prog.NewContinuousVariables(E, "alpha")
+        rows = lambda binding: LinearRows(binding, prog)  # noqa: E731
+        quadratic = lambda binding: QuadraticTerm(binding, prog)  # noqa: E731
+
+        # pinned parameters (bounding boxes moved by each solve)
+        self.x0_box = rows(prog.AddBoundingBoxConstraint(np.zeros(6), np.zeros(6), self.x[0]))
+        self.th0_box = rows(prog.AddBoundingBoxConstraint(0.0, 0.0, self.th[0]))
+        self.uprev_box = rows(prog.AddBoundingBoxConstraint(np.zeros(2), np.zeros(2), self.u_prev))
+        self.alpha_box = rows(prog.AddBoundingBoxConstraint(np.zeros(E), np.zeros(E), self.alpha))
+
+        # dynamics: one vectorized evaluator with analytic Jacobian (NLP), or its
+        # linearization, one 6-row linear equality per stage updated in place (RTI)
+        self._build_dynamics_pattern()
+        self.dynamics_binding = None
+        self.dynamics_rows = None  #: (A, b) of the linearized dynamics (plan variables), RTI
+        self._dyn_lin = []
+        self.num_core_vars = prog.num_vars()
+        self._step_slack_boxes, self._step_costs = [], []
+        if self.linearized:
+            # step bounds of the RTI iterations, moved with the iterate, soft: |v − v̄| ≤ Δ + ε,
+            # ε ≥ 0 at the track slack's exact-penalty weights
+            self.u_step_box = self._add_soft_box(prog, self.u.ravel(), "u_step_slack")
+            self.x_step_box = self._add_soft_box(prog, self.x[1:, 3:].ravel(), "x_step_slack")
+            # rows over [x_k, u_k, x_{k+1}] only: α is pinned, so its column S_α(α − ᾱ) is 0
+            A0 = np.zeros((6, 14))
+            A0[:, 8:14] = np.eye(6)
+            for k in range(N):
+                v = np.concatenate([self.x[k], self.u[k], self.x[k + 1]])
+                self._dyn_lin.append(prog.AddLinearEqualityConstraint(A0, np.zeros(6), v).evaluator())
+        else:
+            dyn_vars = np.concatenate([self.x.ravel(), self.u.ravel(), self.alpha])
+            dyn = prog.AddConstraint(self._dynamics_constraint, np.zeros(6 * N), np.zeros(6 * N),
+                                     dyn_vars, "rk4_dynamics")
+            dyn.evaluator().SetGradientSparsityPattern(self._pattern)
+            self.dynamics_binding = dyn
+
+        # progress integrator θ_{k+1} = θ_k + Ts v_θ,k
+        A = np.zeros((N, 2 * N + 1))
+        for k in range(N):
+            A[k, k], A[k, k + 1], A[k, N + 1 + k] = -1.0, 1.0, -self.Ts
+        static = []  #: bindings whose data never change (written shifted in deviation form)
+        static.append(rows(prog.AddLinearEqualityConstraint(A, np.zeros(N), np.concatenate([self.th, self.vs]))))
+
+        # bounds
+        static.append(rows(prog.AddBoundingBoxConstraint(b.T_min, b.T_max, self.u[:, 0])))
+        self.delta_box = rows(prog.AddBoundingBoxConstraint(-b.delta_max * np.ones(N),
+                                                            b.delta_max * np.ones(N), self.u[:, 1]))
+        static.append(rows(prog.AddBoundingBoxConstraint(0.0, b.v_max, self.vs)))
+        static.append(rows(prog.AddBoundingBoxConstraint(b.vx_min, b.v_max, self.x[1:, 3])))
+        static.append(rows(prog.AddBoundingBoxConstraint(0.0, np.inf, self.sl)))
+        # trust region of the track linearization: |θ_k − θ̄_k| ≤ trust_region (k = 1..N)
+        self.th_box = rows(prog.AddBoundingBoxConstraint(-np.inf * np.ones(N), np.inf * np.ones(N),
+                                                         self.th[1:]))
+        # rate bounds on [u_prev, u_0, ..., u_{N-1}]
+        D = np.zeros((2 * N, 2 * (N + 1)))
+        for k in range(N):
+            for j in range(2):
+                D[2 * k + j, 2 * (k + 1) + j] = 1.0
+                D[2 * k + j, 2 * k + j] = -1.0
+        rate_max = np.tile([b.dT_max * self.Ts, b.ddelta_max * self.Ts], N)
+        useq = np.concatenate([self.u_prev, self.u.ravel()])
+        static.append(rows(prog.AddLinearConstraint(D, -rate_max, rate_max, useq)))
+
+        # constant costs: inputs, rates, progress, slack
+        R = np.tile([w.r_T, w.r_delta], N)
+        Rd = np.tile([w.r_dT, w.r_ddelta], N)
+        Qu = 2.0 * (np.diag(np.r_[0.0, 0.0, R]) + D.T @ np.diag(Rd) @ D)
+        static.append(quadratic(prog.AddQuadraticCost(Qu, np.zeros(len(useq)), useq, is_convex=True)))
+        Dv = np.diff(np.eye(N), axis=0)
+        Qv = 2.0 * (w.r_vs * np.eye(N) + w.r_dvs * Dv.T @ Dv)
+        static.append(quadratic(prog.AddQuadraticCost(Qv, -w.q_v * self.Ts * np.ones(N), self.vs,
+                                                      is_convex=True)))
+        static.append(quadratic(prog.AddQuadraticCost(2.0 * w.slack_l2 * np.eye(N), w.slack_l1 * np.ones(N),
+                                                      self.sl, is_convex=True)))
+
+        # per-stage contouring/lag costs and track constraints, updated each step
+        self.stage_costs, self.band_rows = [], []
+        for k in range(1, N + 1):
+            v = np.array([self.x[k, 0], self.x[k, 1], self.th[k]])
+            self.stage_costs.append(prog.AddQuadraticCost(np.eye(3), np.zeros(3), v,
+                                                          is_convex=True).evaluator())
+            vc = np.array([self.x[k, 0], self.x[k, 1], self.sl[k - 1]])
+            self.band_rows.append(prog.AddLinearConstraint(
+                np.array([[1.0, 0.0, -1.0], [1.0, 0.0, 1.0]]), [-np.inf, -1.0], [1.0, np.inf],
+                vc).evaluator())
+
+        self.prog = prog
+        self.num_vars = prog.num_vars()
+        idx = lambda v: np.asarray(prog.FindDecisionVariableIndices(np.ravel(v)))  # noqa: E731
+        self.ix, self.ith, self.iu = idx(self.x), idx(self.th), idx(self.u)
+        self.ivs, self.isl, self.iup, self.ia = idx(self.vs), idx(self.sl), idx(self.u_prev), idx(self.alpha)
+
+        # every binding's data in the plan's variables, for the deviation form of the RTI QP
+        self._rows = [self.x0_box, self.th0_box, self.uprev_box, self.alpha_box, self.delta_box,
+                      self.th_box] + [r for r in static if isinstance(r, LinearRows)]
+        self._quadratics = [q for q in static if isinstance(q, QuadraticTerm)]
+        if self.linearized:
+            self._rows += [self.u_step_box, self.x_step_box] + self._step_slack_boxes
+            self._quadratics += self._step_costs
+        self._stage_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.th[k]]) for k in range(1, N + 1)])
+        self._track_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.sl[k - 1]]) for k in range(1, N + 1)])
+        self._dyn_idx = np.stack([idx(np.concatenate([self.x[k], self.u[k], self.x[k + 1]])) for k in range(N)])
+        self.linearization = None  #: the TrackLinearization the program holds
+        self.steer_limit = None  #: the |δ_k| bounds the program holds
+
+    # ------------------------------------------------------------------ building blocks
+    def _add_soft_box(self, prog, v, name):
+        """Rows ``[v − ε ≤ ub; v + ε ≥ lb]`` with slack ``ε ≥ 0`` costing ρ_1 ε + ρ_2 ε²; bounds
+        set by :meth:`set_soft_box`."""
+        n = len(v)
+        eps = prog.NewContinuousVariables(n, name)
+        eye = np.eye(n)
+        rows = LinearRows(prog.AddLinearConstraint(np.block([[eye, -eye], [eye, eye]]), -np.inf * np.ones(2 * n),
+                                                   np.inf * np.ones(2 * n), np.concatenate([v, eps])), prog)
+        # soft: ε ≥ 0; hard: ε ∈ [0, 0] until a QP comes back infeasible
+        self._step_slack_boxes.append(LinearRows(prog.AddBoundingBoxConstraint(
+            0.0, np.inf if self.settings.rti.soft_steps else 0.0, eps), prog))
+        w = self.settings.weights
+        self._step_costs.append(QuadraticTerm(prog.AddQuadraticCost(2.0 * w.slack_l2 * eye, w.slack_l1 * np.ones(n),
+                                                                    eps, is_convex=True), prog))
+        return rows
+
+    def _build_dynamics_pattern(self):
+        N, E = self.N, self.model.num_features
+        nxv = 6 * (N + 1)
+        rows, cols = [], []
+        for k in range(N):
+            for i in range(6):
+                r = 6 * k + i
+                rows.append(r)  # +I on x_{k+1}
+                cols.append(6 * (k + 1) + i)
+                for j in range(6):  # x_k block
+                    rows.append(r)
+                    cols.append(6 * k + j)
+                for j in range(2):  # u_k block
+                    rows.append(r)
+                    cols.append(nxv + 2 * k + j)
+                for j in range(E):  # α block
+                    rows.append(r)
+                    cols.append(nxv + 2 * N + j)
+        self._jrows = np.array(rows)
+        self._jcols = np.array(cols)
+        self._pattern = list(zip(rows, cols))
+        self._nv_dyn = nxv + 2 * N + E
+
+    # ------------------------------------------------------------------ in-place updates
+    def set(self, rows: LinearRows, lb, ub):
+        """New bounds (plan variables) of ``rows``; in deviation form they reach the program at
+        the next :meth:`write_deviation`."""
+        rows.set(lb, ub)
+        if not self.deviation:
+            rows.write()
+
+    def set_soft_box(self, rows: LinearRows, centre, half_width):
+        inf = np.full(len(centre), np.inf)
+        self.set(rows, np.concatenate([-inf, centre - half_width]), np.concatenate([centre + half_width, inf]))
+
+    def soften_step_boxes(self, soft: bool):
+        """The RTI step bounds soft (slack ε ≥ 0) or hard (ε = 0)."""
+        for box in self._step_slack_boxes:
+            self.set(box, 0.0, np.inf if soft else 0.0)
+
+    def pin(self, z, x0, theta0, u_prev, alpha):
+        """Pin x_0, θ_0, u_prev and α, in the program and in the plan ``z`` (in place)."""
+        z[self.ix[:6]] = x0
+        z[self.ia] = alpha
+        z[self.iup] = u_prev
+        self.set(self.x0_box, x0, x0)
+        self.set(self.th0_box, theta0, theta0)
+        self.set(self.uprev_box, u_prev, u_prev)
+        self.set(self.alpha_box, alpha, alpha)
+
+    def set_steer_limit(self, lim):
+        self.steer_limit = lim
+        self.set(self.delta_box, -lim, lim)
+
+    def set_linearization(self, lin: TrackLinearization):
+        """The contouring/lag costs and band rows of ``lin``, and the trust region about its θ̄."""
+        self.linearization = lin
+        if not self.deviation:
+            for k in range(self.N):
+                self.stage_costs[k].UpdateCoefficients(lin.Q[k], lin.b[k], lin.c[k], is_convex=True)
+                self.band_rows[k].UpdateCoefficients(lin.A[k], lin.lb[k], lin.ub[k])
+        tb = lin.theta_bar[1:]
+        tr = self.settings.trust_region
+        self.set(self.th_box, tb - tr, tb + tr)
+
+    def prepare(self, z, prep) -> None:
+        """Prepare the program for a solve from the plan ``z`` with ``prep`` (a
+        :class:`~metampc_drake.control.mpcc.guesses.Preparation`): the pinned parameters (also
+        written into ``z``), the steering limits, the model's substeps, the track linearization."""
+        self.pin(z, prep.x0, prep.theta0, prep.u_prev, prep.alpha)
+        self.set_steer_limit(prep.steer_limit)
+        self.model.substeps = prep.substeps
+        self.set_linearization(prep.linearization)
+
+    def linearize_dynamics(self, z) -> bool:
+        """RTI: replace each stage's dynamics by its linearization about ``z``:
+        ``x_{k+1} = F(x̄_k, ū_k, ᾱ) + S_k ([x_k, u_k, α] − [x̄_k, ū_k, ᾱ])``, and centre the step
+        bounds on ``z``.  False (nothing changed) if the linearization is not finite."""
+        N = self.N
+        X = z[self.ix].reshape(N + 1, 6)
+        U = z[self.iu].reshape(N, 2)
+        a = z[self.ia]
+        with np.errstate(all="ignore"):
+            F, S = self.model.discrete(X[:-1].T, U.T, a, jacobian=True)
+        if not (np.all(np.isfinite(F)) and np.all(np.isfinite(S))):
+            return False
+        S = S[:, :, :8]  # α is pinned at ᾱ: its term vanishes
+        zbar = np.concatenate([X[:-1], U], axis=1)  # (N, 8)
+        b = F.T - np.einsum("kij,kj->ki", S, zbar)
+        A = np.zeros((N, 6, 14))
+        A[:, :, :8] = -S
+        A[:, :, 8:14] = np.eye(6)
+        self.dynamics_rows = (A, b)
+        if not self.deviation:
+            for k in range(N):
+                self._dyn_lin[k].UpdateCoefficients(A[k], b[k])
+        self.set_soft_box(self.u_step_box, U.ravel(), np.tile(self.step_u, N))
+        self.set_soft_box(self.x_step_box, X[1:, 3:].ravel(), np.tile(self.step_x, N))
+        return True
+
+    def write_deviation(self, zbar):
+        """Write the RTI QP in the deviation variables ``Δ = z − z̄`` (docs/mpcc.md, "RTI QP
+        variables"): every bound shifted by ``A z̄``, every cost re-expanded about ``z̄``."""
+        for r in self._rows:
+            r.write(zbar)
+        for q in self._quadratics:
+            q.write(zbar)
+        lin = self.linearization
+        Q, bq, cq = lin.Q, lin.b, lin.c
+        v = zbar[self._stage_idx]
+        Qv = np.einsum("kij,kj->ki", Q, v)
+        b2, c2 = bq + Qv, cq + np.einsum("ki,ki->k", v, bq + 0.5 * Qv)
+        A, lb, ub = lin.A, lin.lb, lin.ub
+        sh = np.einsum("kij,kj->ki", A, zbar[self._track_idx])
+        lb2, ub2 = lb - sh, ub - sh
+        Ad, bd = self.dynamics_rows
+        bd2 = bd - np.einsum("kij,kj->ki", Ad, zbar[self._dyn_idx])
+        for k in range(self.N):
+            self.stage_costs[k].UpdateCoefficients(Q[k], b2[k], c2[k], is_convex=True)
+            self.band_rows[k].UpdateCoefficients(A[k], lb2[k], ub2[k])
+            self._dyn_lin[k].UpdateCoefficients(Ad[k], bd2[k])
+
+    # ------------------------------------------------------------------ dynamics evaluator
+    def dynamics_values(self, v, jacobian):
+        """The NLP's dynamics residual at its variables ``v`` = [x, u, α] and, with ``jacobian``,
+        the dense Jacobian (a one-point memo)."""
+        key = (v.tobytes(), self.model.substeps)
+        if key == self._dyn_memo_key:
+            r, J = self._dyn_memo_value
+            return (r, J) if jacobian else r
+        N = self.N
+        X = v[:6 * (N + 1)].reshape(N + 1, 6)
+        U = v[6 * (N + 1):6 * (N + 1) + 2 * N].reshape(N, 2)
+        a = v[6 * (N + 1) + 2 * N:]
+        if not jacobian:
+            return (X[1:] - self.model.discrete(X[:-1].T, U.T, a).T).ravel()
+        xn, S = self.model.discrete(X[:-1].T, U.T, a, jacobian=True)
+        r = (X[1:] - xn.T).ravel()
+        vals = np.concatenate([np.ones((N, 6, 1)), -S], axis=2).ravel()
+        J = np.zeros((6 * N, self._nv_dyn))
+        J[self._jrows, self._jcols] = vals
+        r.flags.writeable = J.flags.writeable = False
+        self._dyn_memo_key, self._dyn_memo_value = key, (r, J)
+        return r, J
+
+    def clear_memo(self):
+        """Drop the memo of :meth:`dynamics_values`."""
+        self._dyn_memo_key, self._dyn_memo_value = None, None
+
+    def _dynamics_constraint(self, z):
+        if z.dtype != object:
+            return self.dynamics_values(np.asarray(z, dtype=float), False)
+        self.gradient_evaluations += 1
+        v = ExtractValue(z).ravel()
+        r, J = self.dynamics_values(v, True)
+        n = len(v)
+        d0, d1 = z[0].derivatives(), z[-1].derivatives()
+        identity = (d0.size == n and d0[0] == 1.0 and np.count_nonzero(d0) == 1
+                    and d1[-1] == 1.0 and np.count_nonzero(d1) == 1)
+        if not identity:  # general chain rule (solvers always pass the identity)
+            grad = ExtractGradient(z)
+            J = J @ grad if grad.size else np.zeros((len(r), 0))
+        return InitializeAutoDiff(r, J)[:, 0]
+
+    # ------------------------------------------------------------------ plans
+    def embed(self, z) -> np.ndarray:
+        """A plan of either form (``num_core_vars`` or ``num_vars`` entries) as this program's; the
+        RTI's step slacks start at zero (they belong to one QP, not to the plan)."""
+        z = np.asarray(z, dtype=float).ravel()
+        if z.size == self.num_core_vars or (self.linearized and z.size == self.num_vars):
+            z = np.concatenate([z[:self.num_core_vars], np.zeros(self.num_vars - self.num_core_vars)])
+        return z
+
+    def states_of(self, z) -> np.ndarray:
+        return np.asarray(z)[self.ix].reshape(self.N + 1, 6)
+
+    def inputs_of(self, z) -> np.ndarray:
+        return np.asarray(z)[self.iu].reshape(self.N, 2)
+
+    def theta_of(self, z) -> np.ndarray:
+        return np.asarray(z)[self.ith]
+
+    def dynamics_residual(self, z) -> np.ndarray:
+        """``x_{k+1} − RK4(x_k, u_k, α)`` (N, 6) of a decision vector ``z``."""
+        z = np.asarray(z, dtype=float)
+        X = z[self.ix].reshape(self.N + 1, 6)
+        U = z[self.iu].reshape(self.N, 2)
+        return X[1:] - self.model.discrete(X[:-1].T, U.T, z[self.ia]).T
+
+    def program_point(self, z):
+        """The program's variables at the plan ``z``: z itself, or in deviation form Δ = 0 with the
+        program written about z (the same constraint values and cost)."""
+        z = np.asarray(z, dtype=float)
+        if not self.deviation or self.dynamics_rows is None or self.linearization is None:
+            return z  # (before the first QP the program still holds its data in plan variables)
+        self.write_deviation(z)
+        return np.zeros_like(z)
+
+    def is_feasible(self, z, tol=None) -> bool:
+        """All constraints of the program hold at ``z`` within ``tol`` (default
+        ``feasibility_tol``); for the linearized program the nonlinear dynamics are checked too."""
+        tol = self.settings.feasibility_tol if tol is None else tol
+        ok = bool(self.prog.CheckSatisfied(self.prog.GetAllConstraints(), self.program_point(z), tol))
+        if self.linearized:
+            ok = ok and float(np.max(np.abs(self.dynamics_residual(z)))) <= tol
+        return ok
+
+    def cost(self, z) -> float:
+        """Total cost of the decision vector ``z`` (the current linearization)."""
+        return float(np.sum(self.prog.EvalBindings(self.prog.GetAllCosts(), self.program_point(z))))
