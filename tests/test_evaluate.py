@@ -130,7 +130,7 @@ def test_shipped_checkpoints_are_named_and_a_changed_checkpoint_is_refused(tmp_p
 
 @pytest.mark.parametrize("rti_qp, learned", [("auto", False), ("deviation", True), ("plan", False)])
 def test_rti_qp_form_reaches_the_controllers_and_the_reference_keeps_deviation(monkeypatch, rti_qp, learned):
-    """``--rti-qp``: the compared controllers' ``Mpcc.rti_deviation`` follows the choice (auto: plan
+    """``--rti-qp``: the compared controllers' ``Mpcc.settings.rti.deviation`` follows the choice (auto: plan
     variables for a controller with model error), the ground-truth reference stays in deviation
     variables; the configuration records both."""
     from metampc_drake.experiments import race as exp
@@ -141,7 +141,7 @@ def test_rti_qp_form_reaches_the_controllers_and_the_reference_keeps_deviation(m
     built = {}
 
     def stop(track, tires, mpcc, alpha, **kwargs):
-        built[len(built)] = mpcc.rti_deviation
+        built[len(built)] = mpcc.settings.rti.deviation
         raise _Stop
 
     monkeypatch.setattr(exp, "simulate_race", stop)
@@ -174,7 +174,7 @@ def test_rti_tightening_reaches_the_evaluated_controllers_not_the_reference(monk
     built = []
 
     def record(track, tires, mpcc, alpha, **kwargs):
-        built.append(mpcc.rti_tightening)
+        built.append(mpcc.settings.rti.tightening)
         if len(built) == 2:
             raise _Stop
         return real(track, tires, mpcc, alpha, **kwargs)
@@ -189,13 +189,13 @@ def test_rti_tightening_reaches_the_evaluated_controllers_not_the_reference(monk
 
 
 def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
-    """``metampc race --rti-tightening M`` gives the raced controller ``Mpcc.rti_tightening`` = M;
+    """``metampc race --rti-tightening M`` gives the raced controller ``Mpcc.settings.rti.tightening`` = M;
     refused without ``--solver rti`` and for a negative M."""
     from metampc_drake.experiments import race as exp
     built = []
 
     def stop(track, tires, mpcc, alpha, **kwargs):
-        built.append((mpcc.rti_tightening, mpcc.margin))
+        built.append((mpcc.settings.rti.tightening, mpcc.margin))
         raise _Stop
 
     monkeypatch.setattr(exp, "simulate_race", stop)

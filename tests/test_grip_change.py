@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from metampc_drake.control.mpcc import PacejkaFeatures
+from metampc_drake.features.pacejka import PacejkaFeatures
 from metampc_drake.experiments import race as exp
 from metampc_drake.models.tires import GripSchedule, PacejkaTire
 from metampc_drake.systems.race_car import GripScaledWeights

@@ -96,7 +96,6 @@ class MpccProgram:
         self.step_u = np.asarray(s.rti.step_u, dtype=float)  #: |ΔT|, |Δδ| per RTI step
         self.step_x = np.asarray(s.rti.step_x, dtype=float)  #: |Δv_x|, |Δv_y|, |Δω|
 
-        w, b = s.weights, s.bounds
         prog = MathematicalProgram()
         self.x = prog.NewContinuousVariables(N + 1, 6, "x")
         self.th = prog.NewContinuousVariables(N + 1, "theta")
@@ -106,7 +105,6 @@ class MpccProgram:
         self.u_prev = prog.NewContinuousVariables(2, "u_prev")
         self.alpha = prog.NewContinuousVariables(E, "alpha")
         rows = lambda binding: LinearRows(binding, prog)  # noqa: E731
-        quadratic = lambda binding: QuadraticTerm(binding, prog)  # noqa: E731
 
         # pinned parameters (bounding boxes moved by each solve)
         self.x0_box = rows(prog.AddBoundingBoxConstraint(np.zeros(6), np.zeros(6), self.x[0]))
@@ -114,13 +112,40 @@ class MpccProgram:
         self.uprev_box = rows(prog.AddBoundingBoxConstraint(np.zeros(2), np.zeros(2), self.u_prev))
         self.alpha_box = rows(prog.AddBoundingBoxConstraint(np.zeros(E), np.zeros(E), self.alpha))
 
-        # dynamics: one vectorized evaluator with analytic Jacobian (NLP), or its
-        # linearization, one 6-row linear equality per stage updated in place (RTI)
+        self._add_dynamics(prog)
+        static = self._add_constant_rows_and_costs(prog)  #: bindings whose data never change
+        self._add_stage_rows(prog)
+
+        self.prog = prog
+        self.num_vars = prog.num_vars()
+        idx = lambda v: np.asarray(prog.FindDecisionVariableIndices(np.ravel(v)))  # noqa: E731
+        self.ix, self.ith, self.iu = idx(self.x), idx(self.th), idx(self.u)
+        self.ivs, self.isl, self.iup, self.ia = idx(self.vs), idx(self.sl), idx(self.u_prev), idx(self.alpha)
+
+        # every binding's data in the plan's variables, for the deviation form of the RTI QP
+        self._rows = [self.x0_box, self.th0_box, self.uprev_box, self.alpha_box, self.delta_box,
+                      self.th_box] + [r for r in static if isinstance(r, LinearRows)]
+        self._quadratics = [q for q in static if isinstance(q, QuadraticTerm)]
+        if self.linearized:
+            self._rows += [self.u_step_box, self.x_step_box] + self._step_slack_boxes
+            self._quadratics += self._step_costs
+        self._stage_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.th[k]]) for k in range(1, N + 1)])
+        self._track_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.sl[k - 1]]) for k in range(1, N + 1)])
+        self._dyn_idx = np.stack([idx(np.concatenate([self.x[k], self.u[k], self.x[k + 1]])) for k in range(N)])
+        self.linearization = None  #: the TrackLinearization the program holds
+        self.steer_limit = None  #: the |δ_k| bounds the program holds
+
+    # ------------------------------------------------------------------ building blocks
+    def _add_dynamics(self, prog):
+        """The dynamics: one vectorized evaluator with analytic Jacobian (NLP), or its
+        linearization, one 6-row linear equality per stage updated in place (RTI), with the
+        RTI's soft step bounds."""
+        N = self.N
+        self.num_core_vars = prog.num_vars()  #: the variables the NLP and RTI programs share
         self._build_dynamics_pattern()
         self.dynamics_binding = None
         self.dynamics_rows = None  #: (A, b) of the linearized dynamics (plan variables), RTI
         self._dyn_lin = []
-        self.num_core_vars = prog.num_vars()
         self._step_slack_boxes, self._step_costs = [], []
         if self.linearized:
             # step bounds of the RTI iterations, moved with the iterate, soft: |v − v̄| ≤ Δ + ε,
@@ -140,11 +165,17 @@ class MpccProgram:
             dyn.evaluator().SetGradientSparsityPattern(self._pattern)
             self.dynamics_binding = dyn
 
+    def _add_constant_rows_and_costs(self, prog):
+        """The progress integrator, input/speed/slack bounds, trust region, rate bounds and the
+        constant costs (written shifted in deviation form); also the steering and trust boxes."""
+        N, w, b = self.N, self.settings.weights, self.settings.bounds
+        rows = lambda binding: LinearRows(binding, prog)  # noqa: E731
+        quadratic = lambda binding: QuadraticTerm(binding, prog)  # noqa: E731
         # progress integrator θ_{k+1} = θ_k + Ts v_θ,k
         A = np.zeros((N, 2 * N + 1))
         for k in range(N):
             A[k, k], A[k, k + 1], A[k, N + 1 + k] = -1.0, 1.0, -self.Ts
-        static = []  #: bindings whose data never change (written shifted in deviation form)
+        static = []
         static.append(rows(prog.AddLinearEqualityConstraint(A, np.zeros(N), np.concatenate([self.th, self.vs]))))
 
         # bounds
@@ -178,8 +209,11 @@ class MpccProgram:
                                                       is_convex=True)))
         static.append(quadratic(prog.AddQuadraticCost(2.0 * w.slack_l2 * np.eye(N), w.slack_l1 * np.ones(N),
                                                       self.sl, is_convex=True)))
+        return static
 
-        # per-stage contouring/lag costs and track constraints, updated each step
+    def _add_stage_rows(self, prog):
+        """The per-stage contouring/lag costs and band rows, their data replaced each solve."""
+        N = self.N
         self.stage_costs, self.band_rows = [], []
         for k in range(1, N + 1):
             v = np.array([self.x[k, 0], self.x[k, 1], self.th[k]])
@@ -190,26 +224,6 @@ class MpccProgram:
                 np.array([[1.0, 0.0, -1.0], [1.0, 0.0, 1.0]]), [-np.inf, -1.0], [1.0, np.inf],
                 vc).evaluator())
 
-        self.prog = prog
-        self.num_vars = prog.num_vars()
-        idx = lambda v: np.asarray(prog.FindDecisionVariableIndices(np.ravel(v)))  # noqa: E731
-        self.ix, self.ith, self.iu = idx(self.x), idx(self.th), idx(self.u)
-        self.ivs, self.isl, self.iup, self.ia = idx(self.vs), idx(self.sl), idx(self.u_prev), idx(self.alpha)
-
-        # every binding's data in the plan's variables, for the deviation form of the RTI QP
-        self._rows = [self.x0_box, self.th0_box, self.uprev_box, self.alpha_box, self.delta_box,
-                      self.th_box] + [r for r in static if isinstance(r, LinearRows)]
-        self._quadratics = [q for q in static if isinstance(q, QuadraticTerm)]
-        if self.linearized:
-            self._rows += [self.u_step_box, self.x_step_box] + self._step_slack_boxes
-            self._quadratics += self._step_costs
-        self._stage_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.th[k]]) for k in range(1, N + 1)])
-        self._track_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.sl[k - 1]]) for k in range(1, N + 1)])
-        self._dyn_idx = np.stack([idx(np.concatenate([self.x[k], self.u[k], self.x[k + 1]])) for k in range(N)])
-        self.linearization = None  #: the TrackLinearization the program holds
-        self.steer_limit = None  #: the |δ_k| bounds the program holds
-
-    # ------------------------------------------------------------------ building blocks
     def _add_soft_box(self, prog, v, name):
         """Rows ``[v − ε ≤ ub; v + ε ≥ lb]`` with slack ``ε ≥ 0`` costing ρ_1 ε + ρ_2 ε²; bounds
         set by :meth:`set_soft_box`."""
