@@ -1,0 +1,191 @@
+"""The MPCC controller (paper §4.2; Liniger et al. 2015): the prediction model, the program and a
+solve strategy composed, behind the problem protocol of
+:class:`~metampc_drake.systems.mpc_controller.MpcController` (``num_vars``, ``nx``, ``nu``,
+``num_features``, ``N``, ``shift``, ``solve``, ``inputs_of``, ``states_of``, ``safe_input``).
+Each solve warm-starts from the shifted plan and falls back to a cold start after repeated
+failures; the formulation is in docs/mpcc.md.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Callable, Optional
+
+import numpy as np
+
+from ...features.featuremap import FeatureMap
+from ...features.pacejka import PacejkaFeatures, pacejka_alpha
+from ...models.race_car import PAPER_PARAMS, CarParams
+from ...models.tires import TirePair
+from ...models.track import Track
+from ..solution import MpccSolution
+from . import guesses
+from .model import FeatureBicycle
+from .program import MpccProgram
+from .settings import MpccSettings
+from .strategies import NlpStrategy, RtiStrategy, SolveStrategy
+
+__all__ = ["Mpcc", "ground_truth_mpcc"]
+
+#: a solve strategy's constructor: ``(program, track, safe_input) -> SolveStrategy``
+Backend = Callable[[MpccProgram, Track, Callable], SolveStrategy]
+
+
+class Mpcc:
+    """MPCC of ``track`` with the tire features ``front_features``, ``rear_features`` (1-D slip;
+    α = [α_f, α_r] arrives in :meth:`solve`), the car ``params`` and ``settings``
+    (:class:`MpccSettings`, e.g. ``MpccSettings.make(solver="rti", horizon=30)``).
+
+    ``model`` (:class:`FeatureBicycle`), ``program`` (:class:`MpccProgram`) and ``strategy``
+    (:class:`SolveStrategy`: RTI or NLP by ``settings.solver``, or ``backend(program, track,
+    safe_input)``) are public."""
+
+    nx = 6
+    nu = 2
+
+    def __init__(self, track: Track, front_features: FeatureMap, rear_features: FeatureMap,
+                 params: CarParams = PAPER_PARAMS, settings: Optional[MpccSettings] = None,
+                 backend: Optional[Backend] = None):
+        self.settings = s = settings if settings is not None else MpccSettings()
+        self.track = track
+        self.params = params
+        self.model = FeatureBicycle(params, front_features, rear_features, s.Ts, s.vx_min,
+                                    s.substeps, s.max_substeps)
+        self.program = MpccProgram(s, self.model, linearized=s.is_rti)
+        if backend is None:
+            backend = RtiStrategy if s.is_rti else NlpStrategy
+        self.strategy = backend(self.program, track, self.safe_input)
+        self.consecutive_failures = 0  #: failed solves since the last success
+        self.safe_stop_speed = 0.2  #: m/s, see safe_input
+
+    # ------------------------------------------------------------------ shortcuts
+    N = property(lambda self: self.settings.horizon)
+    Ts = property(lambda self: self.settings.Ts)
+    margin = property(lambda self: self.settings.margin)  #: nominal distance from each edge (m)
+    bounds = property(lambda self: self.settings.bounds)
+    weights = property(lambda self: self.settings.weights)
+    num_features = property(lambda self: self.model.num_features)
+    num_vars = property(lambda self: self.program.num_vars)
+    prog = property(lambda self: self.program.prog)
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, x0, alpha, guess=None):
+        """Solve from the measured state ``x0`` (6,) with tire weights ``alpha`` (E,).
+
+        ``guess``: a shifted previous plan (supplies θ_0, u_prev and the linearization
+        points), or None for a cold start.  Returns ``(MpccSolution, z)``; ``solve_ms`` is
+        the wall time of this call (all Solve calls and the in-place updates, without a
+        strategy's one-off set-up).
+        """
+        t_start = time.perf_counter()
+        self.strategy.setup_s = 0.0
+        x0 = np.asarray(x0, dtype=float).ravel()
+        alpha = np.asarray(alpha, dtype=float).ravel()
+        self.model.split_alpha(alpha)
+        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(alpha))):
+            z = np.asarray(guess, float) if guess is not None else np.zeros(self.num_vars)
+            return self._failure(x0, t_start, "non-finite input"), z
+        sol = z = None
+        if guess is not None:
+            guess = self.program.embed(guess)  # an NLP plan in RTI, or back
+            if guess.shape == (self.num_vars,) and np.all(np.isfinite(guess)):
+                z, theta0 = guesses.reproject(self.program, self.track, guess, x0,
+                                              self.settings.cold.reproject_lag)
+                prep = self.prepare(z, x0, theta0, guess[self.program.iup], alpha)
+                sol, z = self.strategy.run(z, cold=False, prep=prep)
+                restart_after = self.settings.cold.restart_after
+                restart = restart_after > 0 and self.consecutive_failures + 1 >= restart_after
+                if sol.success or not restart:
+                    return self._done(sol, z, t_start)
+        sol2, z2 = self._cold_solve(x0, alpha)
+        if sol is not None:
+            sol2.solves += sol.solves
+            sol2.iterations += sol.iterations
+            if not sol2.success:  # keep the warm attempt's answer
+                sol2, z2 = replace(sol, solves=sol2.solves, iterations=sol2.iterations), z
+        return self._done(sol2, z2, t_start)
+
+    def _cold_solve(self, x0, alpha):
+        theta0 = float(self.track.project(x0[0], x0[1])[0])
+        z = self.cold_start(x0, alpha, theta0)
+        solves = iterations = 0
+        sol = z_new = None
+        for _ in range(self.strategy.cold_solves):
+            self.prepare(z, x0, theta0, np.zeros(2), alpha)
+            sol, z_new = self.strategy.run(z, cold=True)
+            solves += sol.solves
+            iterations += sol.iterations
+            if sol.success:
+                moved = float(np.max(np.abs(z_new[self.program.ith] - z[self.program.ith])))
+                z = z_new
+                if moved < self.settings.cold.theta_tol:  # the track linearization is consistent
+                    break
+        sol.solves, sol.iterations = solves, iterations
+        return sol, (z if sol.success else z_new)
+
+    def _done(self, sol, z, t_start):
+        self.consecutive_failures = 0 if sol.success else self.consecutive_failures + 1
+        sol.solve_ms = 1e3 * (time.perf_counter() - t_start - self.strategy.setup_s)
+        return sol, z
+
+    def _failure(self, x0, t_start, status):
+        return MpccSolution.failure(self.safe_input(x0), self.N, 1e3 * (time.perf_counter() - t_start), status)
+
+    def prepare(self, z, x0, theta0, u_prev, alpha) -> guesses.Preparation:
+        """Prepare the program for a solve from the guess ``z`` (pinned and clipped in place): the
+        parameters, steering limits, substeps and track linearization; returns the preparation
+        (which the lean NLP path's QP program takes over)."""
+        prep = guesses.prepare_guess(self.program, self.track, z, x0, theta0, u_prev, alpha)
+        self.program.prepare(z, prep)
+        return prep
+
+    # ------------------------------------------------------------------ protocol helpers
+    def cold_start(self, x0, alpha, theta0: Optional[float] = None) -> np.ndarray:
+        """A guess from scratch (:func:`guesses.cold_start`)."""
+        return guesses.cold_start(self.program, self.track, x0, alpha, theta0)
+
+    def shift(self, z) -> np.ndarray:
+        """The plan ``z`` shifted by one stage: the next warm start (:func:`guesses.shift`)."""
+        return guesses.shift(self.program, z)
+
+    def inputs_of(self, z) -> np.ndarray:
+        """The planned inputs (N, 2) inside a decision vector."""
+        return self.program.inputs_of(z)
+
+    def states_of(self, z) -> np.ndarray:
+        return self.program.states_of(z)
+
+    def theta_of(self, z) -> np.ndarray:
+        return self.program.theta_of(z)
+
+    def step(self, x, u, alpha) -> np.ndarray:
+        """The discretized prediction model for one state (6,) and input (2,)."""
+        return self.model.step(x, u, alpha)
+
+    def dynamics_residual(self, z) -> np.ndarray:
+        """``x_{k+1} − RK4(x_k, u_k, α)`` (N, 6) of a decision vector ``z``."""
+        return self.program.dynamics_residual(z)
+
+    def is_feasible(self, z, tol: Optional[float] = None) -> bool:
+        """All constraints hold at ``z`` within ``tol`` (default ``feasibility_tol``)."""
+        return self.program.is_feasible(z, tol)
+
+    def cost(self, z) -> float:
+        """Total cost of the decision vector ``z`` (the current linearization)."""
+        return self.program.cost(z)
+
+    def safe_input(self, x0) -> np.ndarray:
+        """Brake and steer straight; hold the car near standstill (:func:`guesses.safe_input`)."""
+        return guesses.safe_input(self.params, self.bounds, x0, self.safe_stop_speed)
+
+
+def ground_truth_mpcc(track: Track, tires: TirePair, params: CarParams = PAPER_PARAMS,
+                      settings: Optional[MpccSettings] = None, **changes):
+    """The perfect-model MPCC for ``tires``: Pacejka features of the true (B, C) and
+    α = [D_f, D_r].  Returns ``(mpcc, alpha)``; ``changes`` (the names of
+    :meth:`MpccSettings.make`) modify ``settings`` (default: :class:`MpccSettings`)."""
+    settings = (settings if settings is not None else MpccSettings()).replace(**changes)
+    mpcc = Mpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
+                params=params, settings=settings)
+    return mpcc, pacejka_alpha(tires)
