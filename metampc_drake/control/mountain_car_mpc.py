@@ -7,16 +7,10 @@ Cost  q·Σ_{k=1..N} max(0, p_goal − p_k) + r·Σ u_k²,  |u_0| ≤ u_max,  |u
 k ≥ 1,  p_k ≥ p_min.
 
 The input bound is tightened along the horizon (ε = ``tighten``, 0.1): the plan keeps 10 % of the
-actuator in reserve for model error while the applied input u_0 may use all of it — the standard
-constraint tightening of robust MPC.  Without it a time-optimal plan is knife-edge: a learned
-slope 8 % too gentle in a region not yet visited made the MMPC turn back one step early on
-θ1 = 0.65 and need 33 steps instead of 25; with it the MMPC is within 17 % of the perfect model on
-all three test slopes and 30 noise seeds (see the issue's closing note).
-
-The hinge cost is the distance still to climb, summed over the horizon: a smooth LP-style surrogate
-of the time to reach the goal.  The classic tracking cost Σ(p_k − p_ref)² was tried first and
-rejected: its swing-up strategies have near-equal costs, so 0.001 of process noise flipped the
-closed loop between 29 and 68 steps on θ1 = 1.3; with the hinge the same seeds give 25–27 steps.
+actuator in reserve for model error while the applied input u_0 may use all of it (constraint
+tightening of robust MPC).  The hinge cost is the distance still to climb, summed over the horizon:
+a smooth surrogate of the time to reach the goal.  Why both, and what was measured: docs/method.md
+and docs/results.md.
 
 α is a vector of decision variables pinned by a bounding box (lower = upper = current estimate), so a
 new estimate only moves two bound vectors (``UpdateLowerBound/UpdateUpperBound``) and the program is
