@@ -87,7 +87,8 @@ def make_mpcc(solver: str, track, tires, horizon: int):
 def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | None = None,
                 seed: int = 0) -> dict:
     """One closed-loop run of the race diagram with ``solver``; the per-solver figures."""
-    from .experiments.race import figures, simulate_race
+    from .experiments.race import simulate_race
+    from .race_metrics import figures
     from .models.tires import base_tire_pair
     from .models.track import Track
     track, tires = Track.paper(), base_tire_pair()

@@ -45,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import race_metrics as metrics
+
 FIGURES = {
     "mc_trajectories": "fig1_mc_trajectories.png",
     "mc_neg_elbo": "fig2_mc_neg_elbo.png",
@@ -324,24 +326,23 @@ def race_run(method: str, track, tires, cfg: FigureConfig, *, grip=None) -> tupl
     run = exp.simulate_race(track, tires, mpcc, alpha, laps=cfg.laps, seed=cfg.seed, grip=grip,
                             tire_model=model, grip_aware=method == "ground-truth",
                             forgetting=1.0 if grip is None else GRIP_FORGETTING)
-    result = exp.figures(run, track, cfg.laps, mpcc.margin)
+    result = metrics.figures(run, track, cfg.laps, mpcc.margin)
     return run, result
 
 
 def _lap_summary(run, result, reference, track) -> dict:
-    from .experiments import race as exp
     return {"lap_times": result["lap_times"], "completed": result["completed"],
             "max_boundary_violation_m": result["max_boundary_violation_m"],
             "solver_failures": result["solver_failures"], "solve_ms": result["solve_ms"],
-            "rmse_vs_ground_truth": None if reference is None else exp.rmse_equal_progress(run, reference, track)}
+            "rmse_vs_ground_truth": None if reference is None else metrics.rmse_equal_progress(run, reference, track)}
 
 
 def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
     import matplotlib.pyplot as plt
 
-    from .plotting import METHOD_COLORS, _save, draw_track, first_lap
+    from .plotting import METHOD_COLORS, _save, draw_track
     gt = runs["ground-truth"][0]
-    n_gt = first_lap(gt, track.length)
+    n_gt = metrics.first_lap_span(gt, track.length)
     fig, axes = plt.subplots(1, len(RACE_METHODS), figsize=(4.0 * len(RACE_METHODS), 4.2))
     ref = paper["race_track"]
     out = {}
@@ -350,7 +351,7 @@ def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
         draw_track(ax, track, centre=False, lw=0.7)
         summary = _lap_summary(run, result, None if method == "ground-truth" else gt, track)
         out[method] = summary
-        n = first_lap(run, track.length)
+        n = metrics.first_lap_span(run, track.length)
         if method == "ground-truth":
             lap = np.asarray(ref["ground_truth_lap"])
             ax.plot(lap[:, 0], lap[:, 1], "-", color="0.6", lw=0.9, label="paper's ground truth")
@@ -383,11 +384,11 @@ def fig_rmse_boxplot(summary: dict, paper: dict, path, source) -> dict:
 def fig_grip_change(mmpc, gt, track, grip, path) -> dict:
     import matplotlib.pyplot as plt
 
-    from .plotting import _save, draw_track, first_lap
+    from .plotting import _save, draw_track
     (run, result), (gt_run, gt_result) = mmpc, gt
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.4), gridspec_kw={"width_ratios": [1.1, 1]})
     draw_track(a1, track, highlight=(grip.start, grip.end), centre=False, lw=0.8)
-    n, n_gt = first_lap(run, track.length), first_lap(gt_run, track.length)
+    n, n_gt = metrics.first_lap_span(run, track.length), metrics.first_lap_span(gt_run, track.length)
     a1.plot(gt_run["state"][:n_gt, 0], gt_run["state"][:n_gt, 1], "--", color="tab:red", lw=1.2,
             label="ground-truth MPCC")
     a1.plot(run["state"][:n, 0], run["state"][:n, 1], "-", color="tab:blue", lw=1.4, label="MMPC")

@@ -7,6 +7,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from .race_metrics import contouring_error  # noqa: E402
+
 
 def _save(fig, path):
     """Write the figure (creating its folder) and close it."""
@@ -143,7 +145,6 @@ def plot_grip_change(track, run: dict, result: dict, path):
     ax.set_aspect("equal")
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title("grip change: " + ", ".join(f"{t:.2f}" for t in result["lap_times"]) + " s")
-    from .experiments.race import contouring_error
     ax = fig.add_subplot(2, 2, 2)
     ax.plot(run["t"], 100 * contouring_error(track, run), color="tab:blue", lw=0.8, label=result["controller"])
     if "reference" in run:
@@ -197,10 +198,3 @@ def draw_track(ax, track, *, highlight=None, highlight_color="tab:orange", centr
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
-
-
-def first_lap(run: dict, length: float):
-    """Index one past the first-lap end of a race run (all samples if the lap is not complete)."""
-    import numpy as np
-    idx = np.flatnonzero(run["progress"][:, 1] >= length)
-    return int(idx[0]) + 1 if idx.size else len(run["progress"])

@@ -6,6 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from metampc_drake import race_metrics as metrics
 from metampc_drake.control.mpcc import PacejkaFeatures
 from metampc_drake.experiments import race as exp
 from metampc_drake.models.tires import GripSchedule, PacejkaTire
@@ -39,11 +40,11 @@ def test_tire_prediction_error_is_the_rms_of_the_force_errors_at_the_operating_p
     # the true curve scaled by the grip in force: the exact weights are D·g
     g_alpha = np.where(t[::4] < 2.0, 1.0, 0.64)[:, None]
     run = _run(front, rear, exact * g_alpha, t, grip)
-    np.testing.assert_allclose(exp.tire_prediction_error(run, model), 0.0, atol=1e-15)
+    np.testing.assert_allclose(metrics.tire_prediction_error(run, model), 0.0, atol=1e-15)
     # weights that ignore the change: after it (and a full window later) the error is
     # sqrt(((1−g)F_f)² + ((1−g)F_r)²)/2) with F the un-scaled forces at the slips
     run = _run(front, rear, exact, t, grip)
-    err = exp.tire_prediction_error(run, model, window=0.25)
+    err = metrics.tire_prediction_error(run, model, window=0.25)
     expected = np.sqrt(((0.36 * front(0.05)) ** 2 + (0.36 * rear(-0.03)) ** 2) / 2.0)
     late = run["t_alpha"] >= 2.25
     np.testing.assert_allclose(err[late], expected, rtol=1e-12)
@@ -59,7 +60,7 @@ def test_recovery_time_is_when_the_error_is_back_within_twice_its_pre_change_lev
     ta = run["t_alpha"]
     err = np.where(ta < 2.0, 1.0, np.maximum(10.0 * np.exp(-(ta - 2.0) / 0.2), 0.5))
     track = SimpleNamespace(errors=lambda X, Y, s: (np.zeros_like(X), np.zeros_like(X)))
-    out = exp.grip_change_figures(run, track, GripSchedule.paper(), err)
+    out = metrics.grip_change_figures(run, track, GripSchedule.paper(), err)
     (event,) = out["changes"]
     assert event["t_s"] == pytest.approx(2.0) and event["grip_to"] == 0.64
     assert event["pre_error_N"] == 1.0 and event["peak_error_N"] == pytest.approx(10.0)

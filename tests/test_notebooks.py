@@ -111,6 +111,7 @@ def test_race_car_notebook(tmp_path):
     assert summary["laps_completed"] == 0 and summary["rmse_vs_ground_truth_first_lap"] is None
     # independent path: experiments.race simulates the same diagram (same seed, same time limit)
     from metampc_drake.cli import UNSEEN_TIRE, data_path
+    from metampc_drake import race_metrics as metrics
     from metampc_drake.experiments import race as exp
     from metampc_drake.features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     from metampc_drake.models.race_car import PAPER_PARAMS
@@ -121,7 +122,7 @@ def test_race_car_notebook(tmp_path):
     model = feature_model_from_checkpoint(load_checkpoint(data_path("race_car_mmpc.pt")))
     mpcc, alpha = exp.make_controller("mmpc", track, tires, solver="rti", model=model)
     run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=0, time_limit=1.5, tire_model=model)
-    fig = exp.figures(run, track, 1, mpcc.margin)
+    fig = metrics.figures(run, track, 1, mpcc.margin)
     assert summary["solves"] == fig["solves"] > 0
     assert summary["solver_failures"] == fig["solver_failures"]
     assert summary["max_boundary_violation_m"] == pytest.approx(fig["max_boundary_violation_m"], rel=1e-9, abs=1e-12)

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
+from metampc_drake import race_metrics as metrics
 from metampc_drake.builders import RACE_CONTROL_DT, RACE_PLANT_DT, build_race_diagram
 from metampc_drake.control.mpcc import ground_truth_mpcc
 from metampc_drake.experiments import race as exp
@@ -144,7 +145,7 @@ def test_builder_wiring_rates_and_log_alignment(track):
 # ----------------------------------------------------------------------------- 2./3. laps
 
 def check_clean_lap(run, track, mpcc, t_range):
-    fig = exp.figures(run, track, 1, mpcc.margin)
+    fig = metrics.figures(run, track, 1, mpcc.margin)
     assert fig["completed"] and fig["laps_completed"] == 1
     assert run["progress"][-1, 1] >= track.length
     (lap,) = fig["lap_times"]
@@ -166,7 +167,7 @@ def test_ground_truth_lap_on_paper_track(paper_runs, track):
     mpcc, run0, _, _ = paper_runs
     check_clean_lap(run0, track, mpcc, (2.5, 6.0))
     # the stop rule: the simulation ends in the 0.5 s chunk in which the lap is completed
-    fig = exp.figures(run0, track, 1, mpcc.margin)
+    fig = metrics.figures(run0, track, 1, mpcc.margin)
     assert fig["simulated_s"] - fig["lap_times"][0] <= 0.5 + 1e-9
     assert run0["state"].shape == (len(run0["t"]), 6)
 
@@ -208,7 +209,7 @@ def test_injected_failures_are_counted_and_fall_back_on_the_plan(track, tires):
 
     mpcc.solve = flaky_solve
     run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=0)
-    fig = exp.figures(run, track, 1, mpcc.margin)
+    fig = metrics.figures(run, track, 1, mpcc.margin)
     injected = [c[0] for c in calls]
     assert all(c[3] for c in calls), "a genuine failure would make the count ambiguous"
     assert sum(injected) == len(calls) // 4 >= 20
@@ -242,14 +243,14 @@ def test_lap_times_linear_interpolation():
     # hand case: L = 1, crossings of 1 at t = 1.5 and of 2 at t = 3
     t = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
     s = np.array([0.0, 0.5, 1.5, 2.0, 2.5])
-    assert exp.lap_times(t, s, 1.0, 2) == pytest.approx([1.5, 1.5], abs=1e-12)
-    assert exp.lap_times(t, s, 1.0, 3) == pytest.approx([1.5, 1.5], abs=1e-12)  # 3rd not reached
-    assert exp.lap_times(t, s, 1.0, 1) == pytest.approx([1.5], abs=1e-12)
-    assert exp.lap_times(t, s, 3.0, 1) == []
+    assert metrics.lap_times(t, s, 1.0, 2) == pytest.approx([1.5, 1.5], abs=1e-12)
+    assert metrics.lap_times(t, s, 1.0, 3) == pytest.approx([1.5, 1.5], abs=1e-12)  # 3rd not reached
+    assert metrics.lap_times(t, s, 1.0, 1) == pytest.approx([1.5], abs=1e-12)
+    assert metrics.lap_times(t, s, 3.0, 1) == []
     # a backwards dip before the line: the first crossing counts
     t = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
     s = np.array([0.0, 0.9, 1.2, 0.8, 1.6, 2.4])
-    assert exp.lap_times(t, s, 1.0, 2) == pytest.approx([1.0 + 0.1 / 0.3, 4.5 - (1.0 + 0.1 / 0.3)])
+    assert metrics.lap_times(t, s, 1.0, 2) == pytest.approx([1.0 + 0.1 / 0.3, 4.5 - (1.0 + 0.1 / 0.3)])
     # random monotone progress: crossings from numpy's interpolation of the inverse
     rng = np.random.default_rng(7)
     t = np.cumsum(rng.uniform(0.005, 0.02, 2000))
@@ -258,7 +259,7 @@ def test_lap_times_linear_interpolation():
     laps = int(s[-1] // L)
     assert laps >= 3
     cross = np.r_[0.0, np.interp(L * np.arange(1, laps + 1), s, t)]
-    np.testing.assert_allclose(exp.lap_times(t, s, L, laps), np.diff(cross), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(metrics.lap_times(t, s, L, laps), np.diff(cross), rtol=0, atol=1e-9)
 
 
 def test_boundary_violation_known_overshoot(track):
@@ -271,7 +272,7 @@ def test_boundary_violation_known_overshoot(track):
 
     def at(offset):  # offset m to the left of the centre line at s
         x[:, :2] = p + offset[:, None] * n
-        return exp.boundary_violation(track, x, s, margin)
+        return metrics.boundary_violation(track, x, s, margin)
 
     np.testing.assert_array_equal(at(np.zeros_like(s)), 0.0)
     d = np.array([0.001, 0.01, 0.02, 0.05, 0.1, 0.004])
@@ -284,18 +285,18 @@ def test_boundary_violation_known_overshoot(track):
 
 def test_rmse_equal_time(paper_runs, track):
     _, run, _, _ = paper_runs
-    assert exp.rmse_equal_time(run, run, track.length) == 0.0
+    assert metrics.rmse_equal_time(run, run, track.length) == 0.0
     shifted = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in run.items()}
     shifted["state"][:, 0] += 0.01
-    assert exp.rmse_equal_time(shifted, run, track.length) == pytest.approx(0.01, rel=1e-9)
-    assert exp.rmse_equal_time(run, shifted, track.length) == pytest.approx(0.01, rel=1e-9)
+    assert metrics.rmse_equal_time(shifted, run, track.length) == pytest.approx(0.01, rel=1e-9)
+    assert metrics.rmse_equal_time(run, shifted, track.length) == pytest.approx(0.01, rel=1e-9)
     # only the first lap counts: samples from the lap's end on are ignored
     end = int(np.flatnonzero(run["progress"][:, 1] >= track.length)[0])
     shifted["state"][end:, :2] += 100.0
-    assert exp.rmse_equal_time(shifted, run, track.length) == pytest.approx(0.01, rel=1e-9)
+    assert metrics.rmse_equal_time(shifted, run, track.length) == pytest.approx(0.01, rel=1e-9)
     # a run that never completes a lap has no first-lap RMSE
     unfinished = dict(run, progress=run["progress"] * 0.5)
-    assert exp.rmse_equal_time(unfinished, run, track.length) is None
+    assert metrics.rmse_equal_time(unfinished, run, track.length) is None
     # at equal time steps over the shorter first lap: independent RMSE of a 3-4-5 offset
     other = dict(run, state=run["state"].copy(), progress=run["progress"].copy())
     short = end - 40
@@ -303,27 +304,27 @@ def test_rmse_equal_time(paper_runs, track):
     other["state"][:, 0] += 0.03
     other["state"][:, 1] += 0.04
     other["state"][short:, :2] += 5.0  # outside the shorter first lap
-    assert exp.rmse_equal_time(other, run, track.length) == pytest.approx(0.05, rel=1e-9)
+    assert metrics.rmse_equal_time(other, run, track.length) == pytest.approx(0.05, rel=1e-9)
 
 
 def test_rmse_equal_progress_measures_path_offsets_not_timing(paper_runs, track):
     _, run, _, _ = paper_runs
-    assert exp.rmse_equal_progress(run, run, track) == 0.0
+    assert metrics.rmse_equal_progress(run, run, track) == 0.0
     s = run["progress"][:, 0]
     normal = track.normal(s)
     # the same lap moved 1 cm to the left across the track: exactly 1 cm at equal progress
     moved = dict(run, state=run["state"].copy())
     moved["state"][:, :2] += 0.01 * normal
-    assert exp.rmse_equal_progress(moved, run, track) == pytest.approx(0.01, rel=1e-9)
+    assert metrics.rmse_equal_progress(moved, run, track) == pytest.approx(0.01, rel=1e-9)
     # the same lap driven 5 samples (42 ms) later: at equal time metres apart, at equal
     # progress nearly the same path (only the interpolation between 120 Hz samples differs)
     lag = 5
     late = {k: (np.concatenate([np.repeat(v[:1], lag, axis=0), v[:-lag]]) if k in ("state", "progress")
                 else v) for k, v in run.items()}
-    assert exp.rmse_equal_time(late, run, track.length) > 0.05
-    assert exp.rmse_equal_progress(late, run, track) < 1e-3
+    assert metrics.rmse_equal_time(late, run, track.length) > 0.05
+    assert metrics.rmse_equal_progress(late, run, track) < 1e-3
     # a lap 1 that never ends has no figure
-    assert exp.rmse_equal_progress(dict(run, progress=run["progress"] * 0.5), run, track) is None
+    assert metrics.rmse_equal_progress(dict(run, progress=run["progress"] * 0.5), run, track) is None
 
 
 # ----------------------------------------------------------------------------- 6. CLI
@@ -447,9 +448,9 @@ def test_a_car_that_leaves_the_track_stops_the_race_as_crashed():
     tires = TirePair(front_from_rear(rear), rear)
     mpcc, alpha = exp.make_controller("nominal", track, tires, solver="rti", horizon=10)
     run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=0)
-    fig = exp.figures(run, track, 1, mpcc.margin)
+    fig = metrics.figures(run, track, 1, mpcc.margin)
     assert run["crashed"] and fig["crashed"] and not fig["completed"]
     assert run["t"][-1] < exp.LAP_TIME_LIMIT_S
-    off = exp.boundary_violation(track, run["state"], run["progress"][:, 0], 0.0)
+    off = metrics.boundary_violation(track, run["state"], run["progress"][:, 0], 0.0)
     assert off[-1] > exp.CRASH_DISTANCE_M - 0.05 and off.max() > exp.CRASH_DISTANCE_M
     assert np.all(off[:-60] <= exp.CRASH_DISTANCE_M)  # it stopped within the last 0.5 s chunk

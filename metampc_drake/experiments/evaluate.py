@@ -2,7 +2,7 @@
 
 One *realization* is one noise seed: the ground-truth MPCC and every requested method race lap 1
 on the same track, tire and process-noise sequence, and each method's first-lap figures are
-computed against that ground truth (:func:`metampc_drake.experiments.race.rmse_equal_progress`).
+computed against that ground truth (:func:`metampc_drake.race_metrics.rmse_equal_progress`).
 Realization ``i`` of a run uses seed ``seed0 + i``.
 
 Output directory
@@ -39,6 +39,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from .. import race_metrics as metrics
 
 DEFAULT_METHODS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 RESULTS = "results"
@@ -112,12 +114,12 @@ def _solver_options(solver: str) -> dict:
     return {"qp_solver": "clarabel", **options} if solver == "rti" else options
 
 
-def race_figures(exp, track, run: dict, reference: dict | None, margin: float) -> dict:
+def race_figures(track, run: dict, reference: dict | None, margin: float) -> dict:
     """Per-method figures of one realization (plain floats; the lap-1 path at 30 Hz)."""
-    fig = exp.figures(run, track, 1, margin)
-    n = exp._first_lap(run, track.length)
+    fig = metrics.figures(run, track, 1, margin)
+    n = metrics.first_lap_end(run, track.length)
     end = len(run["t"]) if n is None else n
-    e_c = exp.contouring_error(track, run)[:end:PATH_STRIDE]
+    e_c = metrics.contouring_error(track, run)[:end:PATH_STRIDE]
     out = {"completed": fig["completed"], "crashed": fig["crashed"], "lap_time_s": fig["lap_times"][0] if fig["lap_times"] else None,
            "max_boundary_violation_m": fig["max_boundary_violation_m"],
            "solver_failures": fig["solver_failures"], "solves": fig["solves"],
@@ -126,8 +128,8 @@ def race_figures(exp, track, run: dict, reference: dict | None, margin: float) -
            "path": {"X": run["state"][:end:PATH_STRIDE, 0].tolist(), "Y": run["state"][:end:PATH_STRIDE, 1].tolist(),
                     "s": run["progress"][:end:PATH_STRIDE, 1].tolist(), "e_c": e_c.tolist()}}
     if reference is not None:
-        out["rmse_vs_ground_truth"] = exp.rmse_equal_progress(run, reference, track)
-        out["rmse_vs_ground_truth_time"] = exp.rmse_equal_time(run, reference, track.length)
+        out["rmse_vs_ground_truth"] = metrics.rmse_equal_progress(run, reference, track)
+        out["rmse_vs_ground_truth_time"] = metrics.rmse_equal_time(run, reference, track.length)
     return out
 
 
@@ -166,7 +168,7 @@ def realization(config: dict, seed: int) -> dict:
     results = {}
     for method in config["methods"]:
         if method == "ground-truth":
-            results[method] = race_figures(exp, track, reference, None, gt.margin)
+            results[method] = race_figures(track, reference, None, gt.margin)
             continue
         model = None
         if method in exp.LEARNED:
@@ -175,7 +177,7 @@ def realization(config: dict, seed: int) -> dict:
                                           rti_tightening=config.get("rti_tightening", 0.0), **common)
         run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=seed, grip=grip,
                                 tire_model=model, forgetting=config["forgetting"], **limit)
-        results[method] = race_figures(exp, track, run, reference, mpcc.margin)
+        results[method] = race_figures(track, run, reference, mpcc.margin)
     return {"seed": int(seed), "methods": results}
 
 
