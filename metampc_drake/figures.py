@@ -159,7 +159,7 @@ def fig_mc_trajectories(runs: dict, paper: dict, path) -> dict:
     import matplotlib.pyplot as plt
 
     from .models import mountain_car as mc
-    from .plotting import _save
+    from .plotting import save_figure
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
     cmap = plt.get_cmap("viridis")
     ref_train = paper["mountain_car_train_trajectories"]["data"]
@@ -185,7 +185,7 @@ def fig_mc_trajectories(runs: dict, paper: dict, path) -> dict:
         ax.set_title(title, fontsize=10)
         ax.legend(fontsize=7, ncol=2)
     axes[0].set_ylabel("position p")
-    _save(fig, path)
+    save_figure(fig, path)
     return {"train_steps": [t["steps"] for t in runs["train"]],
             "test_steps": {f"{t['theta1']:g}": t["steps"] for t in runs["test"]},
             "paper_test_steps": {f"{th:g}": int(np.asarray(c)[-1, 0]) for th, c in
@@ -197,7 +197,7 @@ def fig_mc_neg_elbo(runs: dict, paper: dict, path, points: int) -> dict:
 
     from .features.objectives import neg_elbo_cosine_landscape
     from .models import mountain_car as mc
-    from .plotting import _save
+    from .plotting import save_figure
     tasks = [(t["X"], t["y"]) for t in runs["train"]]
     sigma = np.linspace(-5.0, 5.0, points)
     # the defaults of `metampc elbo-landscape`: prior variance 1, noise std 0.001
@@ -217,7 +217,7 @@ def fig_mc_neg_elbo(runs: dict, paper: dict, path, points: int) -> dict:
     lines = ax.get_lines()[:1] + ax2.get_lines()
     ax.legend(lines, [ln.get_label() for ln in lines], fontsize=8, loc="upper center")
     ax.set_title(f"known basis −Ts·cos(σp): minima at σ = {neg_min:.2f}, {pos_min:.2f}", fontsize=10)
-    _save(fig, path)
+    save_figure(fig, path)
     paper_min = ref[np.argsort(ref[:, 1])[:2], 0]
     return {"argmin_negative": neg_min, "argmin_positive": pos_min, "points": points,
             "paper_argmins": sorted(float(v) for v in paper_min)}
@@ -229,7 +229,7 @@ def fig_mc_residuals(runs: dict, paper: dict, path) -> dict:
     from .defaults import SHIPPED, data_path
     from .experiments import mountain_car as exp
     from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
-    from .plotting import _save
+    from .plotting import save_figure
     model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["mountain-car"]["mmpc"])))
     ref = paper["mountain_car_meta_test_residual"]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
@@ -253,7 +253,7 @@ def fig_mc_residuals(runs: dict, paper: dict, path) -> dict:
     axes[0].legend(fontsize=7)
     fig.suptitle(f"meta-test residuals, shipped MMPC features (SoR, E = {model.num_features}), batch BLR",
                  fontsize=10)
-    _save(fig, path)
+    save_figure(fig, path)
     return out
 
 
@@ -266,7 +266,7 @@ def fig_tire_fits(paper: dict, path, points: int) -> dict:
     from .experiments import tires as tire_exp
     from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     from .models.tires import rear_task_tires
-    from .plotting import _save
+    from .plotting import save_figure
     model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["race-car"]["mmpc"])))
     data = tire_exp.load_tire_data(data_path("race_car_tire_tasks.npz"))
     means, covs = tire_exp.task_posteriors(model, data, output=1)
@@ -300,7 +300,7 @@ def fig_tire_fits(paper: dict, path, points: int) -> dict:
                  f"200 points each", fontsize=9)
     ax.set_ylim(-0.45, 0.45)
     ax.legend(fontsize=7, loc="lower right")
-    _save(fig, path)
+    save_figure(fig, path)
     return {"tasks": rows, "max_gap_to_paper_curves_N": ref_gap}
 
 
@@ -340,7 +340,7 @@ def _lap_summary(run, result, reference, track) -> dict:
 def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
     import matplotlib.pyplot as plt
 
-    from .plotting import METHOD_COLORS, _save, draw_track
+    from .plotting import METHOD_COLORS, save_figure, draw_track
     gt = runs["ground-truth"][0]
     n_gt = metrics.first_lap_span(gt, track.length)
     fig, axes = plt.subplots(1, len(RACE_METHODS), figsize=(4.0 * len(RACE_METHODS), 4.2))
@@ -367,7 +367,7 @@ def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
         ax.set_title(f"{method}: {lap_time}" + ("" if rmse is None else f", RMSE {1000 * rmse:.1f} mm"),
                      fontsize=9)
         ax.legend(fontsize=6, loc="center")
-    _save(fig, path)
+    save_figure(fig, path)
     return out
 
 
@@ -384,7 +384,7 @@ def fig_rmse_boxplot(summary: dict, paper: dict, path, source) -> dict:
 def fig_grip_change(mmpc, gt, track, grip, path) -> dict:
     import matplotlib.pyplot as plt
 
-    from .plotting import _save, draw_track
+    from .plotting import save_figure, draw_track
     (run, result), (gt_run, gt_result) = mmpc, gt
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.4), gridspec_kw={"width_ratios": [1.1, 1]})
     draw_track(a1, track, highlight=(grip.start, grip.end), centre=False, lw=0.8)
@@ -407,7 +407,7 @@ def fig_grip_change(mmpc, gt, track, grip, path) -> dict:
     a2.set_xlabel("lap fraction")
     a2.set_ylabel("contouring error e_c (cm)")
     a2.legend(fontsize=8)
-    _save(fig, path)
+    save_figure(fig, path)
     summary = _lap_summary(run, result, gt_run, track)
     summary["ground_truth_lap_times"] = gt_result["lap_times"]
     summary["grip"] = {"factor": grip.factor, "start": grip.start, "end": grip.end}

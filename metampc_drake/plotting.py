@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from .race_metrics import contouring_error  # noqa: E402
 
 
-def _save(fig, path):
+def save_figure(fig, path):
     """Write the figure (creating its folder) and close it."""
     from pathlib import Path
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -26,7 +26,7 @@ def plot_elbo_landscape(payload: dict, path):
     ax.set_xlabel("σ (cosine frequency)")
     ax.set_ylabel("−ELBO")
     ax.set_title("known basis −Ts·cos(σp), 7 training slopes")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_mountain_car(result: dict, path):
@@ -49,7 +49,7 @@ def plot_mountain_car(result: dict, path):
     a2.set_xlabel("k")
     a2.set_ylabel("p")
     a2.legend(fontsize=8)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_race(track, run: dict, result: dict, path):
@@ -68,7 +68,7 @@ def plot_race(track, run: dict, result: dict, path):
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 #: colour of each race-car method in every figure
@@ -119,7 +119,7 @@ def plot_rmse_box(summary: dict, path, title: str | None = None):
     ax.set_ylabel("first-lap RMSE vs ground-truth MPCC (m)")
     ax.set_title(title or f"{summary['realizations']} noise realizations", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_grip_change(track, run: dict, result: dict, path):
@@ -162,7 +162,7 @@ def plot_grip_change(track, run: dict, result: dict, path):
                 ax.hlines(2 * ev["pre_error_N"], ev["t_s"], max(t_end, ev["t_s"] + 0.05), color="k", lw=1.5)
     ax.set_ylabel("tire-force prediction error (N)")
     ax.set_xlabel("t (s)")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------- shared helpers

@@ -41,7 +41,7 @@ assembled here:
 * MMPC / MMPC-GP prior, per output: recompute each task's BLR posterior in original units
   (:func:`metampc_drake.blr.batch_posterior` with the meta-trained basis prior and σ² — identical to
   the posteriors inside ``meta_train``, BLR being scale-equivariant), then the task-moments rule of
-  ``training.py`` (``_task_moments``, spread = ``prior_spread``, default 4) over the 7 FRONT posteriors
+  ``training.py`` (``task_moments``, spread = ``prior_spread``, default 4) over the 7 FRONT posteriors
   for output 0 and over the 7 REAR posteriors for output 1;
 * ALPaCA prior: the learned ALPaCA prior ``N(ᾱ₀, σ²Λ₀⁻¹)`` (shared by all 14 tasks) for both outputs.
 
@@ -196,7 +196,7 @@ def meta_train_tires(data: dict, method: str, num_features: int = 14, seed: int 
     """Meta-train on the 14 single-output tasks and assemble the 2-output checkpoint (module doc)."""
     import torch
     from ..features.checkpoint import make_checkpoint
-    from ..features.training import TASK_MOMENTS_RULE, _task_moments, meta_train
+    from ..features.training import TASK_MOMENTS_RULE, meta_train, task_moments
     if method not in METHODS:
         raise ValueError(f"race-car meta-training supports {', '.join(METHODS)}, not {method!r}")
     ck1 = meta_train(training_tasks(data), method, num_features=num_features, seed=seed, system="race-car",
@@ -214,7 +214,7 @@ def meta_train_tires(data: dict, method: str, num_features: int = 14, seed: int 
     else:
         means, covs = [], []
         for m, c in posts:
-            mj, cj = _task_moments(torch.as_tensor(m)[:, None, :], torch.as_tensor(c)[:, None, :, :], prior_spread)
+            mj, cj = task_moments(torch.as_tensor(m)[:, None, :], torch.as_tensor(c)[:, None, :, :], prior_spread)
             means.append(mj[0])
             covs.append(cj[0])
         mean, cov = torch.stack(means), torch.stack(covs)

@@ -70,7 +70,7 @@ def alpaca_hidden(input_dim: int, num_features: int, output_dim: int, target: in
     return [best] * layers
 
 
-def _task_moments(means: torch.Tensor, covs: torch.Tensor, spread: float = 1.0):
+def task_moments(means: torch.Tensor, covs: torch.Tensor, spread: float = 1.0):
     """Task-moments online prior from task posteriors means (M, D, E), covs (M, D, E, E).
 
     The between-task covariance is widened by ``spread²``: seven task means underestimate the
@@ -272,7 +272,7 @@ def _meta_train(data, labels, method, E, d, D, seed, system, Ts, max_steps, lr, 
         if method == "alpaca":
             prior_mean, prior_cov, rule = bp_mean.clone(), 0.5 * (bp_cov + bp_cov.transpose(-1, -2)), ALPACA_RULE
         else:
-            prior_mean, prior_cov = _task_moments(means, covs, prior_spread)
+            prior_mean, prior_cov = task_moments(means, covs, prior_spread)
             rule = TASK_MOMENTS_RULE.format(spread=prior_spread)
         noise_orig = nv * c2
         spec = basis.spec()
