@@ -14,7 +14,7 @@ steps).  Solvers:
   default: solved to its tolerance); ``rti_absolute``: the same QP in the plan's variables
   (``rti_deviation=False``, the formulation of the controllers with model error, whose
   interior point stops early: see :mod:`metampc_drake.control.mpcc`, "RTI QP variables");
-  ``rti_tight``: ``rti`` with the band narrowed by ``defaults.RTI_TIGHTENING`` on each side
+  ``rti_tight``: ``rti`` with the band narrowed by ``bench_variants.RTI_TIGHTENING`` on each side
   (``Mpcc(rti_tightening=...)``; its boundary violation is still measured against the nominal
   ``margin``: see :mod:`metampc_drake.control.mpcc`, "RTI constraint tightening");
 * ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
@@ -31,7 +31,7 @@ whole diagram simulation, building and initializing it included (as Drake's
 ``Simulator.get_actual_realtime_rate``, whose clock also runs through ``Initialize``: here the
 controller's cold start); ``real_time_factor_after_initialize``: the same over the
 ``AdvanceTo`` calls only (the warm closed loop).  ``blr_update_us``:
-:func:`metampc_drake.blr.time_update_us` (E = 14).
+:func:`time_update_us` (E = 14).
 ``meta_train_s``: wall seconds of :func:`~metampc_drake.experiments.tires.meta_train_tires`
 (E = 14, the shipped 7 × 200-point tire dataset, seed 0) per method.
 
@@ -47,7 +47,9 @@ import time
 
 import numpy as np
 
-from .defaults import BENCH_SOLVERS as SOLVERS, RTI_TIGHTENING
+from .bench_variants import RTI_TIGHTENING, SOLVERS
+from .blr import RecursiveBLR
+
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 
 
@@ -172,6 +174,26 @@ def machine() -> dict:
     return info
 
 
+def time_update_us(E: int = 14, n: int = 20000, forgetting: float = 1.0, seed: int = 0,
+                   batches: int = 20) -> float:
+    """Median over ``batches`` batches of the microseconds per ``RecursiveBLR.update``."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((E, E))
+    blr = RecursiveBLR(np.zeros(E), A @ A.T + E * np.eye(E), 0.01, forgetting)
+    Phi = rng.standard_normal((n, E))
+    Y = rng.standard_normal(n).tolist()
+    rows = [Phi[i] for i in range(n)]                 # plain (E,) float arrays, as a caller has
+    per = max(1, n // batches)
+    times = []
+    for k in range(0, n - per + 1, per):
+        upd = blr.update
+        t0 = time.perf_counter()
+        for i in range(k, k + per):
+            upd(rows[i], Y[i])
+        times.append((time.perf_counter() - t0) / per)
+    return float(np.median(times) * 1e6)
+
+
 def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int | None = None,
               seed: int = 0, meta_train: bool = True, progress=print) -> dict:
     """All figures of ``metampc bench`` (see the module docstring)."""
@@ -203,7 +225,6 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int |
     snopt, cas = out["mpcc"].get("snopt", {}), out["mpcc"].get("casadi_ipopt", {})
     out["snopt_speedup_vs_casadi_ipopt"] = (cas["median_ms"] / snopt["median_ms"]
                                             if "median_ms" in snopt and "median_ms" in cas else None)
-    from .blr import time_update_us
     out["blr_update_us"] = time_update_us(E=14)
     out["meta_train_s"] = meta_train_seconds() if meta_train else {m: None for m in META_METHODS}
     if meta_train and progress:

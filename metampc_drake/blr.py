@@ -19,7 +19,6 @@ decides whether to count and skip them (a rejected sample leaves the state untou
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
@@ -544,27 +543,3 @@ class SequentialMeanBLR:
     def predict_y(self, phi):
         m, v = self.predict(phi)
         return m, v + self.noise_var
-
-
-# --------------------------------------------------------------------------------------------
-# timing
-# --------------------------------------------------------------------------------------------
-
-def time_update_us(E: int = 14, n: int = 20000, forgetting: float = 1.0, seed: int = 0,
-                   batches: int = 20) -> float:
-    """Median over ``batches`` batches of the microseconds per ``RecursiveBLR.update``."""
-    rng = np.random.default_rng(seed)
-    A = rng.standard_normal((E, E))
-    blr = RecursiveBLR(np.zeros(E), A @ A.T + E * np.eye(E), 0.01, forgetting)
-    Phi = rng.standard_normal((n, E))
-    Y = rng.standard_normal(n).tolist()
-    rows = [Phi[i] for i in range(n)]                 # plain (E,) float arrays, as a caller has
-    per = max(1, n // batches)
-    times = []
-    for k in range(0, n - per + 1, per):
-        upd = blr.update
-        t0 = time.perf_counter()
-        for i in range(k, k + per):
-            upd(rows[i], Y[i])
-        times.append((time.perf_counter() - t0) / per)
-    return float(np.median(times) * 1e6)

@@ -14,8 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-from .defaults import (BENCH_SOLVERS, GRIP_FORGETTING, RTI_QP_FORMS, RTI_TIGHTENING, SHIPPED, SHIPPED_DATASET,
-                       UNSEEN_TIRE, data_path)
+from .bench_variants import RTI_TIGHTENING, SOLVERS as BENCH_SOLVERS
+from .defaults import GRIP_FORGETTING, RTI_QP_FORMS, SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
 
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 __all__ = ["GRIP_FORGETTING", "SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]

@@ -12,19 +12,13 @@ SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
 #: the shipped mountain-car meta-training dataset
 SHIPPED_DATASET = "mountain_car_tasks.npz"
 #: default forgetting factor of the tire BLR under a grip change (per 120 Hz update; measured:
-#: 0.9 recovers in 0.3-0.6 s and keeps the car on the track, 0.95-1 do not, see the README)
+#: see docs/results.md)
 GRIP_FORGETTING = 0.9
 #: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
 UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
 #: ``--rti-qp`` choices (``experiments.race.rti_deviation_for``): ``auto`` (deviation variables for
 #: the ground truth, the plan's for the controllers with model error), ``deviation``, ``plan``
 RTI_QP_FORMS = ("auto", "deviation", "plan")
-#: the MPCC solver variants of ``metampc bench`` (:mod:`metampc_drake.bench`)
-BENCH_SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "rti_tight", "casadi_ipopt")
-#: ``Mpcc(rti_tightening=...)`` (m) of the bench's ``rti_tight``: the smallest of those measured
-#: (1, 1.5, 2 mm) that kept the ground-truth RTI within the lean SNOPT's boundary violation on
-#: every seed 0..6 (README, "Real-time figures")
-RTI_TIGHTENING = 0.0015
 
 
 def data_path(name: str) -> Path:

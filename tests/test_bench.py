@@ -4,6 +4,7 @@ No timing is asserted here; the timings live only in the bench JSON.
 """
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -120,3 +121,9 @@ def test_bench_rejects_unknown_solver(tmp_path, capsys):
     from metampc_drake.cli import main
     assert main(["bench", "--solvers", "rti,nope", "--steps", "1", "--json", str(tmp_path / "b.json")]) == 1
     assert "nope" in capsys.readouterr().err
+
+
+def test_blr_update_timing_helper_runs():
+    from metampc_drake.bench import time_update_us
+    t = time_update_us(E=4, n=200, batches=4)
+    assert t > 0 and math.isfinite(t)

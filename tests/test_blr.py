@@ -13,7 +13,6 @@ from metampc_drake.blr import (
     info_update,
     prior_info_vector,
     state_size,
-    time_update_us,
 )
 
 
@@ -381,11 +380,6 @@ def test_scalar_like_inputs_accepted():
     blr.update((2.0,), 1)
     m, C = batch_posterior([0.0], [[1.0]], 0.1, np.full((3, 1), 2.0), np.ones(3))
     assert_close(blr.mean, m)
-
-
-def test_time_helper_runs():
-    t = time_update_us(E=4, n=200, batches=4)
-    assert t > 0 and math.isfinite(t)
 
 
 def test_sor_like_ill_conditioned_prior_predictions_match_batch():
