@@ -276,16 +276,18 @@ def _finish_meshcat(meshcat, args):
         input(f"Meshcat replay at {meshcat.web_url()}; press Enter to quit ")
 
 
+def race_config(args, **fields):
+    """The :class:`RaceConfig` of ``race``/``evaluate`` arguments (``fields``: the rest)."""
+    from .experiments.race_config import RaceConfig
+    return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
+                      solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
+                      **fields)
+
+
 def cmd_race(args):
     from .experiments import race as exp
-    from .models.race_car import PAPER_PARAMS
-    from .models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
     track = _load_track(args.track)
-    rear = PacejkaTire(*args.tire)
-    tires = TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
-    grip = None if args.grip_change is None else GripSchedule(args.grip_change, 0.5, 1.0)
-    if args.forgetting is None:
-        args.forgetting = 1.0 if grip is None else GRIP_FORGETTING
+    config = race_config(args, laps=args.laps, seed=args.seed)
     model = None
     if args.controller in exp.LEARNED:
         ckpt = args.checkpoint or data_path(SHIPPED["race-car"][args.controller])
@@ -297,9 +299,7 @@ def cmd_race(args):
         raise UserError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
     _check_rti_options(args)
     meshcat = _race_meshcat(args)
-    result, run = exp.race(args.controller, track, tires, laps=args.laps, seed=args.seed, solver=args.solver,
-                           grip=grip, horizon=args.horizon, model=model, forgetting=args.forgetting,
-                           meshcat=meshcat, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening)
+    result, run = exp.race(args.controller, config, model=model, track=track, meshcat=meshcat)
     laps = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
     ms = result["solve_ms"] or {}
     print(f"{args.controller} on {track.name} ({track.length:.2f} m): "
@@ -319,7 +319,7 @@ def cmd_race(args):
     _write_json(args.json, result)
     if args.plot:
         from .plotting import plot_grip_change, plot_race
-        (plot_grip_change if grip is not None else plot_race)(track, run, result, args.plot)
+        (plot_grip_change if config.grip_change is not None else plot_race)(track, run, result, args.plot)
         print(f"wrote {args.plot}")
     if meshcat is not None:
         _finish_meshcat(meshcat, args)
@@ -368,13 +368,9 @@ def cmd_evaluate(args):
             raise UserError(f"--checkpoint takes METHOD=PATH, got {item!r}")
         _load_model(path)
         ckpts[name] = path
-    if args.forgetting is None:
-        args.forgetting = 1.0 if args.grip_change is None else GRIP_FORGETTING
     try:
-        config = ev.make_config(args.methods, tire=args.tire, grip_change=args.grip_change, solver=args.solver,
-                                horizon=args.horizon, track=args.track, checkpoints=ckpts,
-                                forgetting=args.forgetting, seed0=args.seed, time_limit=args.time_limit,
-                                rti_qp=args.rti_qp, rti_tightening=args.rti_tightening)
+        config = ev.evaluation_config(args.methods, race_config(args, laps=1, seed=args.seed, time_limit=args.time_limit),
+                                      ckpts)
         summary = ev.evaluate(config, args.realizations, args.out, workers=args.workers,
                               scheduler=args.scheduler, progress=not args.quiet)
     except ev.EvaluationError as e:

@@ -43,9 +43,21 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 
 from . import race_metrics as metrics
+from .builders import perfect_model
+from .defaults import SHIPPED, SHIPPED_DATASET, data_path
+from .experiments import mountain_car as mc_exp
+from .experiments import race as race_exp
+from .experiments import tires as tire_exp
+from .experiments.race_config import RaceConfig
+from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from .features.objectives import neg_elbo_cosine_landscape
+from .models import mountain_car as mc
+from .models.tires import GripSchedule, rear_task_tires
+from .plotting import METHOD_COLORS, draw_track, plot_rmse_box, save_figure
 
 FIGURES = {
     "mc_trajectories": "fig1_mc_trajectories.png",
@@ -69,7 +81,6 @@ class FigureInputError(ValueError):
 @dataclass(frozen=True)
 class FigureConfig:
     """How the runs behind the figures are made."""
-
     solver: str = "snopt"  #: MPCC solver of the race runs (the mountain-car MPC always uses SNOPT)
     laps: int = 1  #: laps per race run (the figures show the first)
     seed: int = 0  #: noise seed of the race runs (every method sees the same realization)
@@ -84,11 +95,15 @@ class FigureConfig:
         of computing for the whole set."""
         return cls(**{"solver": "rti", "elbo_points": 101, "curve_points": 101, "horizon": 15, **overrides})
 
+    def race_config(self, grip_change: float | None = None) -> RaceConfig:
+        """The race runs' set-up: the paper track, the unseen tire of ``metampc race``."""
+        return RaceConfig(solver=self.solver, horizon=self.horizon, laps=self.laps, seed=self.seed,
+                          grip_change=grip_change)
+
 
 # ----------------------------------------------------------------------------- inputs
 
 def paper_reference() -> dict:
-    from .defaults import data_path
     return json.loads(data_path("paper_figures.json").read_text())
 
 
@@ -141,25 +156,17 @@ def _finite(v) -> bool:
 
 def mountain_car_runs(cfg: FigureConfig) -> dict:
     """Training trajectories (shipped dataset) and test trajectories (perfect-model MPC, simulated)."""
-    from .builders import perfect_model
-    from .defaults import SHIPPED_DATASET, data_path
-    from .experiments import mountain_car as exp
-    from .models import mountain_car as mc
-    train = exp.load_dataset(data_path(SHIPPED_DATASET))
+    train = mc_exp.load_dataset(data_path(SHIPPED_DATASET))
     test = []
     for i, theta1 in enumerate(mc.TEST_THETA1):
-        run = exp.simulate(theta1, perfect_model(theta1), learn=False, seed=cfg.mc_seed + i, solver="snopt")
-        X, y = exp.transitions(run)
+        run = mc_exp.simulate(theta1, perfect_model(theta1), learn=False, seed=cfg.mc_seed + i, solver="snopt")
+        X, y = mc_exp.transitions(run)
         test.append({"theta1": float(theta1), "seed": cfg.mc_seed + i, "x": run["x"], "X": X, "y": y,
                      "steps": run["steps"]})
     return {"train": train["tasks"], "test": test}
 
 
 def fig_mc_trajectories(runs: dict, paper: dict, path) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .models import mountain_car as mc
-    from .plotting import save_figure
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
     cmap = plt.get_cmap("viridis")
     ref_train = paper["mountain_car_train_trajectories"]["data"]
@@ -193,11 +200,6 @@ def fig_mc_trajectories(runs: dict, paper: dict, path) -> dict:
 
 
 def fig_mc_neg_elbo(runs: dict, paper: dict, path, points: int) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .features.objectives import neg_elbo_cosine_landscape
-    from .models import mountain_car as mc
-    from .plotting import save_figure
     tasks = [(t["X"], t["y"]) for t in runs["train"]]
     sigma = np.linspace(-5.0, 5.0, points)
     # the defaults of `metampc elbo-landscape`: prior variance 1, noise std 0.001
@@ -224,18 +226,12 @@ def fig_mc_neg_elbo(runs: dict, paper: dict, path, points: int) -> dict:
 
 
 def fig_mc_residuals(runs: dict, paper: dict, path) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .defaults import SHIPPED, data_path
-    from .experiments import mountain_car as exp
-    from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
-    from .plotting import save_figure
     model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["mountain-car"]["mmpc"])))
     ref = paper["mountain_car_meta_test_residual"]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     out = {}
     for ax, task, ref_curves in zip(axes, runs["test"], ref["data"]):
-        pred = exp.residual_prediction(model, task, noise="evidence")
+        pred = mc_exp.residual_prediction(model, task, noise="evidence")
         k, y, m, s = (np.asarray(pred[key]) for key in ("k", "y", "mean", "std"))
         ax.fill_between(k, m - 2 * s, m + 2 * s, color="tab:blue", alpha=0.3, label="±2σ")
         ax.plot(k, m, color="tab:blue", lw=2.6, label="predicted mean")
@@ -260,13 +256,6 @@ def fig_mc_residuals(runs: dict, paper: dict, path) -> dict:
 # ----------------------------------------------------------------------------- tires
 
 def fig_tire_fits(paper: dict, path, points: int) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .defaults import SHIPPED, data_path
-    from .experiments import tires as tire_exp
-    from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
-    from .models.tires import rear_task_tires
-    from .plotting import save_figure
     model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["race-car"]["mmpc"])))
     data = tire_exp.load_tire_data(data_path("race_car_tire_tasks.npz"))
     means, covs = tire_exp.task_posteriors(model, data, output=1)
@@ -306,27 +295,13 @@ def fig_tire_fits(paper: dict, path, points: int) -> dict:
 
 # ----------------------------------------------------------------------------- race
 
-def unseen_tires():
-    from .defaults import UNSEEN_TIRE
-    from .models.race_car import PAPER_PARAMS
-    from .models.tires import PacejkaTire, TirePair, front_from_rear
-    rear = PacejkaTire(*UNSEEN_TIRE)
-    return TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
-
-
-def race_run(method: str, track, tires, cfg: FigureConfig, *, grip=None) -> tuple[dict, dict]:
+def race_run(method: str, config: RaceConfig, track, tires) -> tuple[dict, dict]:
     """One race of ``method`` (the shipped checkpoint for a learning one); (logged run, figures)."""
-    from .defaults import GRIP_FORGETTING, SHIPPED, data_path
-    from .experiments import race as exp
-    from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     model = None
-    if method in exp.LEARNED:
+    if method in race_exp.LEARNED:
         model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["race-car"][method])))
-    mpcc, alpha = exp.make_controller(method, track, tires, solver=cfg.solver, horizon=cfg.horizon, model=model)
-    run = exp.simulate_race(track, tires, mpcc, alpha, laps=cfg.laps, seed=cfg.seed, grip=grip,
-                            tire_model=model, grip_aware=method == "ground-truth",
-                            forgetting=1.0 if grip is None else GRIP_FORGETTING)
-    result = metrics.figures(run, track, cfg.laps, mpcc.margin)
+    run, mpcc = race_exp.run_controller(method, config, track, tires, model=model)
+    result = metrics.figures(run, track, config.laps, mpcc.margin)
     return run, result
 
 
@@ -338,9 +313,6 @@ def _lap_summary(run, result, reference, track) -> dict:
 
 
 def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .plotting import METHOD_COLORS, save_figure, draw_track
     gt = runs["ground-truth"][0]
     n_gt = metrics.first_lap_span(gt, track.length)
     fig, axes = plt.subplots(1, len(RACE_METHODS), figsize=(4.0 * len(RACE_METHODS), 4.2))
@@ -372,7 +344,6 @@ def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
 
 
 def fig_rmse_boxplot(summary: dict, paper: dict, path, source) -> dict:
-    from .plotting import plot_rmse_box
     boxes = paper["race_car_first_lap_cumulative_rmse"]["boxes"]
     methods = {name: {**box, "paper": box.get("paper") or boxes.get(PAPER_BOX_NAMES.get(name, name))}
                for name, box in summary["methods"].items()}
@@ -382,9 +353,6 @@ def fig_rmse_boxplot(summary: dict, paper: dict, path, source) -> dict:
 
 
 def fig_grip_change(mmpc, gt, track, grip, path) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .plotting import save_figure, draw_track
     (run, result), (gt_run, gt_result) = mmpc, gt
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.4), gridspec_kw={"width_ratios": [1.1, 1]})
     draw_track(a1, track, highlight=(grip.start, grip.end), centre=False, lw=0.8)
@@ -423,8 +391,6 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
     Returns the manifest, also written as ``out_dir/figures.json``.  A bad ``evaluate_dir`` or an
     unknown name in ``only`` raises FigureInputError before anything is simulated.
     """
-    from .models.tires import GripSchedule
-    from .models.track import Track
     wanted = list(FIGURES) if only is None else list(only)
     unknown = [name for name in wanted if name not in FIGURES]
     if unknown or not wanted:
@@ -456,11 +422,12 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
     if "tire_fits" in wanted:
         done("tire_fits", fig_tire_fits(paper, out_dir / FIGURES["tire_fits"], cfg.curve_points))
 
-    track, tires = Track.paper(), unseen_tires()
+    race = cfg.race_config()
+    track, tires = race.load_track(), race.plant_tires()
     if "race_laps" in wanted:
         runs = {}
         for method in RACE_METHODS:
-            runs[method] = race_run(method, track, tires, cfg)
+            runs[method] = race_run(method, race, track, tires)
             log(f"[{time.perf_counter() - t0:6.1f} s] raced {method}: lap times {runs[method][1]['lap_times']}")
         done("race_laps", fig_race_laps(runs, track, paper, out_dir / FIGURES["race_laps"]))
 
@@ -473,10 +440,10 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
             done("rmse_boxplot", fig_rmse_boxplot(summary, paper, out_dir / FIGURES["rmse_boxplot"], evaluate_dir))
 
     if "grip_change" in wanted:
-        grip = GripSchedule.paper()
-        mmpc = race_run("mmpc", track, tires, cfg, grip=grip)
-        gt = race_run("ground-truth", track, tires, cfg, grip=grip)
-        done("grip_change", fig_grip_change(mmpc, gt, track, grip, out_dir / FIGURES["grip_change"]))
+        gripped = cfg.race_config(grip_change=GripSchedule.paper().factor)
+        mmpc = race_run("mmpc", gripped, track, tires)
+        gt = race_run("ground-truth", gripped, track, tires)
+        done("grip_change", fig_grip_change(mmpc, gt, track, gripped.grip_schedule(), out_dir / FIGURES["grip_change"]))
 
     manifest["seconds"] = time.perf_counter() - t0
     (out_dir / "figures.json").write_text(json.dumps(manifest, indent=2, default=_json_default) + "\n")

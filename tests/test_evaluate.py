@@ -134,6 +134,7 @@ def test_rti_qp_form_reaches_the_controllers_and_the_reference_keeps_deviation(m
     variables for a controller with model error), the ground-truth reference stays in deviation
     variables; the configuration records both."""
     from metampc_drake.experiments import race as exp
+    from metampc_drake.experiments.race_config import RaceConfig
     from metampc_drake.models.tires import base_tire_pair
     from metampc_drake.models.track import Track
     config = ev.make_config(["ground-truth", "nominal"], rti_qp=rti_qp, **QUICK)
@@ -149,7 +150,7 @@ def test_rti_qp_form_reaches_the_controllers_and_the_reference_keeps_deviation(m
         ev.realization(config, 0)  # the reference race first
     assert built == {0: True}
     with pytest.raises(_Stop):
-        exp.race("nominal", Track.paper(), base_tire_pair(), solver="rti", rti_qp=rti_qp)
+        exp.race("nominal", RaceConfig(solver="rti", rti_qp=rti_qp), track=Track.paper(), tires=base_tire_pair())
     assert built == {0: True, 1: learned}
 
 

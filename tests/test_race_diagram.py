@@ -20,6 +20,7 @@ from metampc_drake import race_metrics as metrics
 from metampc_drake.builders import RACE_CONTROL_DT, RACE_PLANT_DT, build_race_diagram
 from metampc_drake.control.mpcc import ground_truth_mpcc
 from metampc_drake.experiments import race as exp
+from metampc_drake.experiments.race_config import RaceConfig
 from metampc_drake.models import race_car as rc
 from metampc_drake.models.race_car import PAPER_PARAMS
 from metampc_drake.models.tires import PacejkaTire, TirePair, base_tire_pair, front_from_rear
@@ -423,7 +424,7 @@ def test_mmpc_completes_a_lap_on_an_unseen_tire():
     tires = TirePair(front_from_rear(rear), rear)
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
     track = Track.paper()
-    result, run = exp.race("mmpc", track, tires, laps=1, seed=0, solver="rti", model=model)
+    result, run = exp.race("mmpc", RaceConfig(laps=1, seed=0, solver="rti"), model=model, track=track, tires=tires)
     assert result["completed"] and result["max_boundary_violation_m"] <= 0.01
     # the estimator learned: its weights moved from the prior and it accepted most 120 Hz steps
     alpha = run["alpha_mean"]

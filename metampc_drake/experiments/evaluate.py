@@ -34,13 +34,22 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import os
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from .. import race_metrics as metrics
+from ..defaults import SHIPPED, data_path
+from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from . import race as exp
+from .race import CONTROLLERS, LEARNED
+from .race_config import RaceConfig, rti_deviation_for
 
 DEFAULT_METHODS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 RESULTS = "results"
@@ -62,22 +71,31 @@ def _sha256(path) -> str:
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snopt", horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
                 rti_qp="auto", rti_tightening=0.0) -> dict:
+    """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
+    is taken as given, 1 by default)."""
+    race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
+                      horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, laps=1, seed=seed0,
+                      time_limit=time_limit)
+    return evaluation_config(methods, race, checkpoints)
+
+
+def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
     """The JSON-able configuration of an evaluation (everything that changes a result).
 
-    ``track``: an ORCA JSON path or None (the paper's track); ``checkpoints``: method -> path for
-    the learned methods (default: the shipped ones).  ``time_limit`` (s) stops every race
-    early (quick checks; a lap not finished has no RMSE).  ``rti_qp`` (RTI only): the QP form of
-    the compared controllers (``defaults.RTI_QP_FORMS``); the ground-truth reference keeps its own.
-    ``rti_tightening`` (RTI only, m): the compared controllers' ``Mpcc(rti_tightening=...)`` (the
-    reference keeps none); recorded only when nonzero, so that earlier directories stay valid.
+    ``race``: the races' set-up, its ``seed`` the first noise seed and ``laps`` 1 (the RMSE is of
+    lap 1); its ``track`` an ORCA JSON path or None (the paper's track).  ``checkpoints``:
+    method -> path for the learned methods (default: the shipped ones).  A ``time_limit`` (s)
+    stops every race early (quick checks; a lap not finished has no RMSE).  ``rti_qp`` (RTI
+    only): the QP form of the compared controllers; the ground-truth reference keeps its own.
+    ``rti_tightening`` (RTI only, m): the compared controllers' (the reference keeps none);
+    recorded only when nonzero, so that earlier directories stay valid.
     """
-    from ..defaults import SHIPPED, data_path
-    from .race import CONTROLLERS, LEARNED, rti_deviation_for
     methods = list(dict.fromkeys(methods))
     bad = [m for m in methods if m not in CONTROLLERS]
     if bad or not methods:
         raise EvaluationError(f"unknown method(s) {', '.join(bad) or '(none)'}; choose from {', '.join(CONTROLLERS)}")
-    if rti_tightening and solver != "rti":
+    solver, track = race.solver, race.track
+    if race.rti_tightening and solver != "rti":
         raise EvaluationError(f"an RTI tightening is for the rti solver (got {solver})")
     ckpts = {}
     for m in methods:
@@ -89,20 +107,30 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snop
             # a shipped checkpoint by name, so that workers on other machines find their own copy
             ckpts[m] = {"path": str(path)} if given else {"shipped": SHIPPED["race-car"][m]}
             ckpts[m]["sha256"] = _sha256(path)
-    config = {"methods": methods, "tire": [float(v) for v in tire],
-              "grip_change": None if grip_change is None else float(grip_change), "solver": solver,
+    config = {"methods": methods, "tire": [float(v) for v in race.tire],
+              "grip_change": None if race.grip_change is None else float(race.grip_change), "solver": solver,
               "solver_options": _solver_options(solver),
-              "rti_deviation": ({m: rti_deviation_for(m, "auto" if m == "ground-truth" else rti_qp)
+              "rti_deviation": ({m: rti_deviation_for(m, "auto" if m == "ground-truth" else race.rti_qp)
                                  for m in dict.fromkeys(["ground-truth", *methods])}
                                 if solver == "rti" else None),
-              "horizon": None if horizon is None else int(horizon),
+              "horizon": None if race.horizon is None else int(race.horizon),
               "track": None if track is None else str(Path(track).resolve()),
               "track_sha256": None if track is None else _sha256(track),
-              "checkpoints": ckpts, "forgetting": float(forgetting), "seed0": int(seed0), "laps": 1,
-              "time_limit": None if time_limit is None else float(time_limit)}
-    if rti_tightening:
-        config["rti_tightening"] = float(rti_tightening)
+              "checkpoints": ckpts, "forgetting": float(race.blr_forgetting()), "seed0": int(race.seed),
+              "laps": int(race.laps),
+              "time_limit": None if race.time_limit is None else float(race.time_limit)}
+    if race.rti_tightening:
+        config["rti_tightening"] = float(race.rti_tightening)
     return config
+
+
+def race_config_of(config: dict, seed: int) -> RaceConfig:
+    """The :class:`RaceConfig` of an evaluation ``config``'s races on noise seed ``seed`` (its
+    QP forms are per method: ``config["rti_deviation"]``)."""
+    return RaceConfig(track=config["track"], tire=tuple(config["tire"]), grip_change=config["grip_change"],
+                      forgetting=config["forgetting"], solver=config["solver"], horizon=config["horizon"],
+                      rti_tightening=config.get("rti_tightening", 0.0), laps=config["laps"], seed=seed,
+                      time_limit=config["time_limit"])
 
 
 def _solver_options(solver: str) -> dict:
@@ -135,7 +163,6 @@ def race_figures(track, run: dict, reference: dict | None, margin: float) -> dic
 
 def _checkpoint_path(entry: dict) -> Path:
     """The file of a configuration's checkpoint entry, checked against its SHA-256."""
-    from ..defaults import data_path
     path = data_path(entry["shipped"]) if "shipped" in entry else Path(entry["path"])
     if _sha256(path) != entry["sha256"]:
         raise EvaluationError(f"checkpoint {path} differs from the one this evaluation was started with")
@@ -149,22 +176,11 @@ def realization(config: dict, seed: int) -> dict:
     """
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    import torch
     torch.set_num_threads(1)
-    from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
-    from ..models.race_car import PAPER_PARAMS
-    from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
-    from ..models.track import Track
-    from . import race as exp
-
-    track = Track.paper() if config["track"] is None else Track.from_orca_json(config["track"])
-    rear = PacejkaTire(*config["tire"])
-    tires = TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
-    grip = None if config["grip_change"] is None else GripSchedule(config["grip_change"], 0.5, 1.0)
-    common = dict(solver=config["solver"], horizon=config["horizon"])
-    limit = dict(time_limit=config["time_limit"])
+    race = race_config_of(config, seed)
+    track, tires = race.load_track(), race.plant_tires()
     forms = config.get("rti_deviation") or {}  # the ground truth's is always its own (deviation)
-    reference, gt = exp.reference_race(track, tires, seed=seed, grip=grip, **common, **limit)
+    reference, gt = exp.reference_race(race, track, tires)
     results = {}
     for method in config["methods"]:
         if method == "ground-truth":
@@ -173,10 +189,7 @@ def realization(config: dict, seed: int) -> dict:
         model = None
         if method in exp.LEARNED:
             model = feature_model_from_checkpoint(load_checkpoint(_checkpoint_path(config["checkpoints"][method])))
-        mpcc, alpha = exp.make_controller(method, track, tires, model=model, rti_deviation=forms.get(method),
-                                          rti_tightening=config.get("rti_tightening", 0.0), **common)
-        run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=seed, grip=grip,
-                                tire_model=model, forgetting=config["forgetting"], **limit)
+        run, mpcc = exp.run_controller(method, race, track, tires, model=model, rti_deviation=forms.get(method))
         results[method] = race_figures(track, run, reference, mpcc.margin)
     return {"seed": int(seed), "methods": results}
 
@@ -233,17 +246,15 @@ def missing_seeds(out: Path, config: dict, realizations: int) -> list:
 def _run_engine(config, seeds, workers, scheduler):
     """Yield finished realizations in completion order."""
     if scheduler is not None:
-        from distributed import Client, as_completed
+        from distributed import Client, as_completed as dask_completed  # optional: the [dask] extra
         with Client(scheduler) as client:
             futures = client.map(realization, [config] * len(seeds), seeds, pure=False)
-            for future in as_completed(futures):
+            for future in dask_completed(futures):
                 yield future.result()
     elif workers <= 1:
         for seed in seeds:
             yield realization(config, seed)
     else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(realization, config, seed) for seed in seeds]
             for future in as_completed(futures):
@@ -253,7 +264,6 @@ def _run_engine(config, seeds, workers, scheduler):
 def evaluate(config: dict, realizations: int, out, *, workers: int = 1, scheduler: str | None = None,
              progress: bool = True, plot: bool = True) -> dict:
     """Run (or resume) an evaluation into ``out``; returns the summary (also ``summary.json``)."""
-    from tqdm import tqdm
     for entry in config["checkpoints"].values():  # before any worker starts
         _checkpoint_path(entry)
     out = prepare_directory(out, config)
@@ -271,7 +281,7 @@ def evaluate(config: dict, realizations: int, out, *, workers: int = 1, schedule
                     "engine": "dask" if scheduler else ("process-pool" if workers > 1 else "in-process")})
     _write_atomic(out / "summary.json", summary)
     if plot:
-        from ..plotting import plot_rmse_box
+        from ..plotting import plot_rmse_box  # here: plotting selects matplotlib's Agg backend
         plot_rmse_box(summary, out / "rmse_box.png")
     return summary
 
@@ -295,7 +305,6 @@ PAPER_NAMES = {"mmpc": "MMPC", "mmpc-gp": "MMPC-GP", "alpaca": "Alpaca"}
 
 def summarize(out, config: dict, realizations: int) -> dict:
     """``summary.json`` contents from the result files of seeds ``seed0 .. seed0+N−1``."""
-    from ..defaults import data_path
     out = Path(out)
     seeds = list(range(config["seed0"], config["seed0"] + realizations))
     per = {m: [] for m in config["methods"]}

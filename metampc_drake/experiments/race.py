@@ -11,37 +11,22 @@ The ground truth of a grip-change race knows the changing grip: its Pacejka weig
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
+
 from ..builders import RACE_PLANT_DT, build_race_diagram, make_simulator
 from ..control.mpcc import Mpcc, PacejkaFeatures, pacejka_alpha
-from ..defaults import RTI_QP_FORMS
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
 from ..race_metrics import (LAP_TIME_LIMIT_S, boundary_violation, figures, grip_change_figures, rmse_equal_progress,
                             rmse_equal_time, tire_prediction_error)
+from .race_config import RaceConfig, rti_deviation_of
 
 CONTROLLERS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 LEARNED = ("mmpc", "mmpc-gp", "alpaca")
 #: a car whose centre is this far (m) beyond a track edge has crashed: the race stops there
 CRASH_DISTANCE_M = 0.5
-
-
-def rti_deviation_of(controller: str) -> bool:
-    """The RTI QP formulation of a controller (``Mpcc(rti_deviation=...)``): the ground truth, whose
-    model is exact, solves each QP in the deviation variables, to its tolerance; the controllers
-    with model error (nominal, learned) keep the QP in the plan's variables, whose early stop
-    leaves the plan at a centred interior point, a margin they need (control.mpcc, "RTI QP
-    variables": under the paper's grip change MMPC leaves the track by a median of 18 mm with it
-    and 88 mm without, seeds 0..9)."""
-    return controller == "ground-truth"
-
-
-def rti_deviation_for(controller: str, rti_qp: str = "auto") -> bool:
-    """``Mpcc(rti_deviation=...)`` of ``controller`` under the ``--rti-qp`` choice ``rti_qp``."""
-    if rti_qp not in RTI_QP_FORMS:
-        raise ValueError(f"unknown RTI QP form {rti_qp!r}; choose one of {', '.join(RTI_QP_FORMS)}")
-    return rti_deviation_of(controller) if rti_qp == "auto" else rti_qp == "deviation"
 
 
 def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt", horizon: int | None = None,
@@ -116,35 +101,48 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
     return out
 
 
-def reference_race(track, tires: TirePair, *, seed: int = 0, solver: str = "snopt", grip: GripSchedule | None = None,
-                   horizon: int | None = None, params=PAPER_PARAMS, time_limit: float | None = None):
-    """The reference of the RMSE figures: one lap of the ground-truth MPCC (which knows the grip
-    schedule) under the same noise ``seed``.  Returns (logged run, its MPCC)."""
-    gt, gt_alpha = make_controller("ground-truth", track, tires, solver=solver, horizon=horizon, params=params)
-    run = simulate_race(track, tires, gt, gt_alpha, laps=1, seed=seed, grip=grip, params=params,
-                        grip_aware=True, time_limit=time_limit)
-    return run, gt
+def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, *, model=None,
+                   rti_deviation: bool | None = None, params=PAPER_PARAMS, meshcat=None):
+    """Build ``controller``'s MPCC (:func:`make_controller`) and race it under ``config``.
 
-
-def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 0, solver: str = "snopt",
-         grip: GripSchedule | None = None, horizon: int | None = None, params=PAPER_PARAMS,
-         model=None, forgetting: float = 1.0, meshcat=None, rti_qp: str = "auto",
-         rti_tightening: float = 0.0) -> tuple[dict, dict]:
-    """One ``metampc race``: returns (figures (:func:`~metampc_drake.race_metrics.figures`), logged run).  ``rti_qp`` (RTI only): the QP form of
-    ``controller`` (``defaults.RTI_QP_FORMS``), ``rti_tightening`` its band's tightening (m); the
-    ground-truth reference race keeps its own QP form and no tightening."""
-    mpcc, alpha = make_controller(controller, track, tires, solver=solver, horizon=horizon, params=params,
-                                  model=model, rti_deviation=rti_deviation_for(controller, rti_qp),
-                                  rti_tightening=rti_tightening)
+    ``model``: the tire FeatureModel of a learning controller; ``rti_deviation``: the RTI QP form
+    (None: ``config.rti_deviation(controller)``).  Returns (logged run, the MPCC).
+    """
     learned = controller in LEARNED
-    run = simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, grip=grip, params=params,
-                        tire_model=model if learned else None, forgetting=forgetting,
-                        grip_aware=controller == "ground-truth", meshcat=meshcat)
-    result = figures(run, track, laps, mpcc.margin)
+    form = config.rti_deviation(controller) if rti_deviation is None else rti_deviation
+    mpcc, alpha = make_controller(controller, track, tires, solver=config.solver, horizon=config.horizon, params=params,
+                                  model=model, rti_deviation=form, rti_tightening=config.rti_tightening)
+    run = simulate_race(track, tires, mpcc, alpha, laps=config.laps, seed=config.seed, grip=config.grip_schedule(),
+                        params=params, tire_model=model if learned else None, forgetting=config.blr_forgetting(),
+                        grip_aware=controller == "ground-truth", time_limit=config.time_limit, meshcat=meshcat)
+    return run, mpcc
+
+
+def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_PARAMS):
+    """The reference of the RMSE figures: one lap of the ground-truth MPCC (which knows the grip
+    schedule) under the same noise seed, in its own QP form and without tightening.  Returns
+    (logged run, its MPCC)."""
+    return run_controller("ground-truth", replace(config, laps=1, rti_qp="auto", rti_tightening=0.0), track, tires,
+                          params=params)
+
+
+def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: TirePair | None = None,
+         meshcat=None) -> tuple[dict, dict]:
+    """One ``metampc race``: returns (figures (:func:`~metampc_drake.race_metrics.figures`), logged run).
+
+    ``track``, ``tires``: already built (default: ``config.load_track()``, ``config.plant_tires()``).
+    A learning controller's run is compared with the ground-truth reference race
+    (:func:`reference_race`); ``run["reference"]`` holds it.
+    """
+    track = config.load_track() if track is None else track
+    tires = config.plant_tires() if tires is None else tires
+    grip = config.grip_schedule()
+    learned = controller in LEARNED
+    run, mpcc = run_controller(controller, config, track, tires, model=model, meshcat=meshcat)
+    result = figures(run, track, config.laps, mpcc.margin)
     result["rmse_vs_ground_truth"] = result["rmse_vs_ground_truth_time"] = None
     if controller != "ground-truth":
-        reference, _ = reference_race(track, tires, seed=seed, solver=solver, grip=grip, horizon=horizon,
-                                      params=params)
+        reference, _ = reference_race(config, track, tires)
         result["rmse_vs_ground_truth"] = rmse_equal_progress(run, reference, track)
         result["rmse_vs_ground_truth_time"] = rmse_equal_time(run, reference, track.length)
         run["reference"] = reference
@@ -152,13 +150,14 @@ def race(controller: str, track, tires: TirePair, *, laps: int = 2, seed: int = 
         if learned:
             run["tire_error"] = tire_prediction_error(run, model)
         result["grip"] = grip_change_figures(run, track, grip, run.get("tire_error"))
-    result.update({"controller": controller, "seed": int(seed), "solver": solver, "horizon": int(mpcc.N),
+    solver = config.solver
+    result.update({"controller": controller, "seed": int(config.seed), "solver": solver, "horizon": int(mpcc.N),
                    "rti_qp": None if solver != "rti" else "deviation" if mpcc.rti_deviation else "plan",
                    "rti_tightening_m": float(mpcc.rti_tightening) if solver == "rti" else None,
                    "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
                    "margin_m": float(mpcc.margin), "track": {"name": track.name, "length_m": float(track.length)},
                    "tires": {"front": tires.front.as_dict(), "rear": tires.rear.as_dict()},
-                   "forgetting": float(forgetting) if learned else None,
+                   "forgetting": float(config.blr_forgetting()) if learned else None,
                    "grip_change": None if grip is None else {"factor": grip.factor, "start": grip.start,
                                                              "end": grip.end}})
     return result, run
