@@ -1,4 +1,4 @@
-"""Meta-training (paper Algorithm 1, "Meta-training (offline)"; DESIGN §1) -> checkpoint dict.
+"""Meta-training (paper Algorithm 1, "Meta-training (offline)"; see docs/method.md) -> checkpoint dict.
 
 Methods:
 
@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from .bases import DTYPE, CosineBasis, MetaModel, NeuralBasis, SoRBasis, neural_param_count
 from .checkpoint import make_checkpoint
@@ -87,25 +89,74 @@ def task_moments(means: torch.Tensor, covs: torch.Tensor, spread: float = 1.0):
     return mean, cov
 
 
-def meta_train(tasks, method: str, num_features: int = 4, seed: int = 0, system: str = "mountain-car", Ts=None,
-               max_steps: int = 2000, lr: float = 0.02, patience: int = 100, progress: bool = True, hidden=None, *,
-               tol: float = 1e-6, task_labels=None, jitter: float = 1e-8, noise_var_init: float = 0.1,
-               lengthscale_init: float = 1.0, outputscale_init: float = 1.0, omega_init: float = 2.0,
-               prior_var_init: float = 1.0, expectation: str = "analytic", num_samples: int = 16,
-               trace_term: bool = True, context_max: int | None = None, shuffle_context: bool = False,
-               alpaca_layers: int = 2, alpaca_param_ratio: float = 100.0, standardize: bool = True,
-               prior_spread: float = 4.0) -> dict:
+@dataclass(frozen=True)
+class TrainingSettings:
+    """How a basis is meta-trained; the defaults are those of the shipped checkpoints.
+
+    Initial values ``noise_var_init``, ``lengthscale_init``, ``outputscale_init``,
+    ``prior_var_init`` are in the normalized units (data scaled to unit RMS output, unit-scale
+    inputs); ``omega_init`` in original units.  Adam with step ``lr``; stops when the best loss
+    has not improved by a relative ``tol`` for ``patience`` steps, or after ``max_steps``.
+    ``prior_spread`` widens the between-task part of the online task-moments prior (std factor).
+    """
+
+    num_features: int = 4  #: E (the cosine basis has 1)
+    seed: int = 0
+    system: str = "mountain-car"  #: recorded in the checkpoint
+    Ts: float | None = None  #: sampling time of the cosine basis (None: 0.2 s for the mountain car)
+    max_steps: int = 2000
+    lr: float = 0.02
+    patience: int = 100
+    tol: float = 1e-6
+    hidden: list | None = None  #: ALPaCA hidden widths (None: about alpaca_param_ratio x the MMPC count)
+    jitter: float = 1e-8
+    noise_var_init: float = 0.1
+    lengthscale_init: float = 1.0
+    outputscale_init: float = 1.0
+    omega_init: float = 2.0
+    prior_var_init: float = 1.0
+    expectation: str = "analytic"  #: ELBO expectation: analytic or sampled (num_samples)
+    num_samples: int = 16
+    trace_term: bool = True  #: the SoR ELBO's trace term
+    context_max: int | None = None  #: ALPaCA context size (None: all)
+    shuffle_context: bool = False
+    alpaca_layers: int = 2
+    alpaca_param_ratio: float = 100.0
+    standardize: bool = True  #: normalize inputs and outputs (module docstring)
+    prior_spread: float = 4.0
+
+
+@dataclass
+class _Scaling:
+    """Input shift and scales (in the basis) and the output RMS ``c`` (module docstring)."""
+
+    shift: torch.Tensor
+    dim_std: torch.Tensor
+    scalar_scale: float
+    c: torch.Tensor
+
+
+@dataclass
+class _Objective:
+    basis: object
+    model: MetaModel
+    loss_fn: object  #: generator -> loss (normalized units)
+    name: str
+    orig_shift: float  #: add to a normalized loss for the loss in original units
+    info: dict
+
+
+def meta_train(tasks, method: str, settings: TrainingSettings | None = None, *, progress: bool = True,
+               task_labels=None, **overrides) -> dict:
     """Meta-train a basis on ``tasks`` and return a checkpoint dict (see ``checkpoint.py``).
 
     ``tasks``: list of (X (N_m, d), Y (N_m,) or (N_m, D)) or (X, Y, label), numpy or torch.
-    Initial values ``noise_var_init``, ``lengthscale_init``, ``outputscale_init``, ``prior_var_init``
-    are in the normalized units (data scaled to unit RMS output, unit-scale inputs); ``omega_init`` in
-    original units.  Adam with step ``lr``; stops when the best loss has not improved by a relative
-    ``tol`` for ``patience`` steps, or after ``max_steps``.  Bit-for-bit reproducible for a seed.
-    ``prior_spread`` widens the between-task part of the online task-moments prior (std factor).
+    ``settings`` (default :class:`TrainingSettings`), with ``overrides`` of its fields by keyword.
+    Bit-for-bit reproducible for a seed.
     """
-    if not prior_spread > 0:
-        raise ValueError(f"prior_spread must be positive, got {prior_spread}")
+    s = replace(settings or TrainingSettings(), **overrides)
+    if not s.prior_spread > 0:
+        raise ValueError(f"prior_spread must be positive, got {s.prior_spread}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     data, labels = _split_tasks(tasks, task_labels)
@@ -115,117 +166,150 @@ def meta_train(tasks, method: str, num_features: int = 4, seed: int = 0, system:
     for X, Y in data:
         if X.shape[1] != d or Y.shape[1] != D:
             raise ValueError("all tasks need the same input and output dimensions")
-    E = int(num_features)
+    E = int(s.num_features)
     if method == "cosine":
         if d != 1:
             raise ValueError(f"the cosine basis takes a 1-D input, got d={d}")
         E = 1
-        if Ts is None:
-            if system != "mountain-car":
+        if s.Ts is None:
+            if s.system != "mountain-car":
                 raise ValueError("the cosine basis needs Ts")
-            Ts = 0.2
+            s = replace(s, Ts=0.2)
 
     old_threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _meta_train(data, labels, method, E, d, D, seed, system, Ts, max_steps, lr, patience, progress,
-                           hidden, tol, jitter, noise_var_init, lengthscale_init, outputscale_init, omega_init,
-                           prior_var_init, expectation, num_samples, trace_term, context_max, shuffle_context,
-                           alpaca_layers, alpaca_param_ratio, standardize, prior_spread)
+        return _meta_train(data, labels, method, E, s, progress)
     finally:
         torch.set_num_threads(old_threads)
 
 
-def _meta_train(data, labels, method, E, d, D, seed, system, Ts, max_steps, lr, patience, progress, hidden, tol,
-                jitter, noise_var_init, lengthscale_init, outputscale_init, omega_init, prior_var_init,
-                expectation, num_samples, trace_term, context_max, shuffle_context, alpaca_layers,
-                alpaca_param_ratio, standardize, prior_spread):
-    from tqdm.auto import tqdm
-
+def _meta_train(data, labels, method: str, E: int, s: TrainingSettings, progress: bool) -> dict:
     t0 = time.perf_counter()
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-
-    # ---- normalization (inputs inside the basis, outputs here)
-    Xall = torch.cat([X for X, _ in data])
-    Yall = torch.cat([Y for _, Y in data])
-    if standardize:
-        shift = Xall.mean(0)
-        dim_std = Xall.std(0, correction=0)
-        dim_std = torch.where(dim_std > 0, dim_std, torch.ones_like(dim_std))
-        scalar_scale = float(dim_std.pow(2).mean().sqrt())
-        c = Yall.pow(2).mean(0).sqrt()
-        c = torch.where(c > 0, c, torch.ones_like(c))
-    else:
-        shift, dim_std, scalar_scale, c = torch.zeros(d, dtype=DTYPE), torch.ones(d, dtype=DTYPE), 1.0, torch.ones(D, dtype=DTYPE)
-    norm_data = [(X, Y / c) for X, Y in data]
-    batch = TaskBatch.from_tasks(norm_data)
-    n_total = sum(X.shape[0] for X, _ in data)
-    log_c = float(torch.log(c).sum())
+    torch.manual_seed(s.seed)
+    gen = torch.Generator().manual_seed(s.seed)
+    d, D = data[0][0].shape[1], data[0][1].shape[1]
+    scaling = _scaling(data, d, D, s.standardize)
+    norm_data = [(X, Y / scaling.c) for X, Y in data]
     mmpc_count = E * d + 2 + D  # Z, ℓ, s², σ² of the MMPC model for the same E, d, D
-
-    # ---- model and objective
-    info: dict = {}
-    if method in ("mmpc", "mmpc-gp"):
-        U = (Xall - shift) / scalar_scale
-        Z0 = inducing_quantiles(U, E, seed)
-        basis = SoRBasis(Z0, lengthscale=lengthscale_init, outputscale=outputscale_init, jitter=jitter,
-                         learn_inducing=(method == "mmpc"), input_shift=shift, input_scale=scalar_scale)
-        model = MetaModel(basis, D, noise_var_init)
-        if method == "mmpc":
-            objective_name = f"-ELBO (MMPC, SoR, {expectation} expectation, trace term {'on' if trace_term else 'off'})"
-
-            def loss_fn(g):
-                return -mmpc_elbo(basis, model.noise_var, batch, expectation=expectation,
-                                  num_samples=num_samples, generator=g, trace_term=trace_term)
-        else:
-            objective_name = "-sum_m exact GP log marginal likelihood (MMPC-GP)"
-
-            def loss_fn(g):
-                return -exact_gp_lml(basis.kernel, model.noise_var, batch)
-        orig_shift = n_total * log_c
-    elif method == "cosine":
-        basis = CosineBasis(omega=omega_init, prior_var=prior_var_init, Ts=Ts)
-        model = MetaModel(basis, D, noise_var_init)
-        objective_name = f"-ELBO (known cosine basis, {expectation} expectation)"
-
-        def loss_fn(g):
-            return -mmpc_elbo(basis, model.noise_var, batch, expectation=expectation,
-                              num_samples=num_samples, generator=g, trace_term=False)
-        orig_shift = n_total * log_c
-    else:  # alpaca
-        if hidden is None:
-            hidden = alpaca_hidden(d, E, D, int(round(alpaca_param_ratio * mmpc_count)), alpaca_layers)
-        basis = NeuralBasis(d, E, D, hidden=hidden, input_shift=shift, input_scale=dim_std)
-        model = MetaModel(basis, D, noise_var_init)
-        objective_name = "ALPaCA negative mean posterior-predictive log-likelihood"
-        info["hidden"] = [int(h) for h in hidden]
-        info["context_max"] = -1 if context_max is None else int(context_max)
-
-        def loss_fn(g):
-            return alpaca_loss(basis, model.noise_var, batch, generator=g, context_max=context_max,
-                               shuffle=shuffle_context)
-        orig_shift = log_c
-
-    params = [p for p in model.parameters() if p.requires_grad]
+    obj = _objective(method, data, norm_data, scaling, E, d, D, mmpc_count, s)
+    params = [p for p in obj.model.parameters() if p.requires_grad]
     param_count = sum(p.numel() for p in params)
-    eval_seed = seed + 1_000_003
+    eval_seed = s.seed + 1_000_003
 
     def evaluate():
         with torch.no_grad():
-            return float(loss_fn(torch.Generator().manual_seed(eval_seed)))
+            return float(obj.loss_fn(torch.Generator().manual_seed(eval_seed)))
 
     initial_loss = evaluate()
+    history, steps, stopped = _adam(obj, params, gen, s, progress, method)
+    final_norm = evaluate()
+    prior = _online_prior(obj, norm_data, scaling.c, E, D, method, s.prior_spread)
+    training = {
+        "objective": obj.name,
+        "tasks": {"count": len(data), "labels": labels, "sizes": [int(X.shape[0]) for X, _ in data]},
+        "steps": int(steps),
+        "seed": int(s.seed),
+        "final_loss": final_norm + obj.orig_shift,
+        "initial_loss": initial_loss + obj.orig_shift,
+        "final_loss_normalized": final_norm,
+        "initial_loss_normalized": initial_loss,
+        "loss_history_normalized": history,
+        "seconds": time.perf_counter() - t0,
+        "param_count": int(param_count),
+        "mmpc_param_count": int(mmpc_count),
+        "stopped": stopped,
+        "optimizer": {"name": "Adam", "lr": float(s.lr), "max_steps": int(s.max_steps), "patience": int(s.patience),
+                      "tol": float(s.tol)},
+        "expectation": s.expectation,
+        "num_samples": int(s.num_samples),
+        "trace_term": bool(s.trace_term) and method == "mmpc",
+        "normalization": {"input_shift": scaling.shift.clone(), "input_scale_sor": float(scaling.scalar_scale),
+                          "input_scale_neural": scaling.dim_std.clone(), "output_scale": scaling.c.clone()},
+        "basis_prior": {"mean": prior["bp_mean"].clone(), "cov": prior["bp_cov"].clone()},
+        "task_posterior_means": prior["means"].clone(),
+        **obj.info,
+    }
+    return make_checkpoint(method=method, system=s.system, basis=prior["spec"], prior_mean=prior["mean"],
+                           prior_cov=prior["cov"], noise_var=prior["noise_var"], prior_rule=prior["rule"],
+                           training=training)
 
-    # ---- Adam with plateau stopping
-    opt = torch.optim.Adam(params, lr=lr)
+
+def _scaling(data, d: int, D: int, standardize: bool) -> _Scaling:
+    """Normalization of the pooled data (inputs inside the basis, outputs here)."""
+    Xall = torch.cat([X for X, _ in data])
+    Yall = torch.cat([Y for _, Y in data])
+    if not standardize:
+        return _Scaling(torch.zeros(d, dtype=DTYPE), torch.ones(d, dtype=DTYPE), 1.0, torch.ones(D, dtype=DTYPE))
+    shift = Xall.mean(0)
+    dim_std = Xall.std(0, correction=0)
+    dim_std = torch.where(dim_std > 0, dim_std, torch.ones_like(dim_std))
+    scalar_scale = float(dim_std.pow(2).mean().sqrt())
+    c = Yall.pow(2).mean(0).sqrt()
+    c = torch.where(c > 0, c, torch.ones_like(c))
+    return _Scaling(shift, dim_std, scalar_scale, c)
+
+
+def _objective(method, data, norm_data, scaling: _Scaling, E, d, D, mmpc_count, s: TrainingSettings) -> _Objective:
+    """The basis, its model and the loss of ``method`` (module docstring)."""
+    batch = TaskBatch.from_tasks(norm_data)
+    n_total = sum(X.shape[0] for X, _ in data)
+    log_c = float(torch.log(scaling.c).sum())
+    info: dict = {}
+    if method in ("mmpc", "mmpc-gp"):
+        Xall = torch.cat([X for X, _ in data])
+        U = (Xall - scaling.shift) / scaling.scalar_scale
+        Z0 = inducing_quantiles(U, E, s.seed)
+        basis = SoRBasis(Z0, lengthscale=s.lengthscale_init, outputscale=s.outputscale_init, jitter=s.jitter,
+                         learn_inducing=(method == "mmpc"), input_shift=scaling.shift, input_scale=scaling.scalar_scale)
+        model = MetaModel(basis, D, s.noise_var_init)
+        if method == "mmpc":
+            name = f"-ELBO (MMPC, SoR, {s.expectation} expectation, trace term {'on' if s.trace_term else 'off'})"
+
+            def loss_fn(g):
+                return -mmpc_elbo(basis, model.noise_var, batch, expectation=s.expectation,
+                                  num_samples=s.num_samples, generator=g, trace_term=s.trace_term)
+        else:
+            name = "-sum_m exact GP log marginal likelihood (MMPC-GP)"
+
+            def loss_fn(g):
+                return -exact_gp_lml(basis.kernel, model.noise_var, batch)
+        return _Objective(basis, model, loss_fn, name, n_total * log_c, info)
+    if method == "cosine":
+        basis = CosineBasis(omega=s.omega_init, prior_var=s.prior_var_init, Ts=s.Ts)
+        model = MetaModel(basis, D, s.noise_var_init)
+
+        def loss_fn(g):
+            return -mmpc_elbo(basis, model.noise_var, batch, expectation=s.expectation,
+                              num_samples=s.num_samples, generator=g, trace_term=False)
+        return _Objective(basis, model, loss_fn, f"-ELBO (known cosine basis, {s.expectation} expectation)",
+                          n_total * log_c, info)
+    hidden = s.hidden  # alpaca
+    if hidden is None:
+        hidden = alpaca_hidden(d, E, D, int(round(s.alpaca_param_ratio * mmpc_count)), s.alpaca_layers)
+    basis = NeuralBasis(d, E, D, hidden=hidden, input_shift=scaling.shift, input_scale=scaling.dim_std)
+    model = MetaModel(basis, D, s.noise_var_init)
+    info["hidden"] = [int(h) for h in hidden]
+    info["context_max"] = -1 if s.context_max is None else int(s.context_max)
+
+    def loss_fn(g):
+        return alpaca_loss(basis, model.noise_var, batch, generator=g, context_max=s.context_max,
+                           shuffle=s.shuffle_context)
+    return _Objective(basis, model, loss_fn, "ALPaCA negative mean posterior-predictive log-likelihood", log_c, info)
+
+
+def _adam(obj: _Objective, params, gen, s: TrainingSettings, progress: bool, method: str):
+    """Adam with plateau stopping; (loss history, steps, why it stopped).  A step whose loss or
+    gradient is not finite reverts the model to the previous step and stops."""
+    model, loss_fn = obj.model, obj.loss_fn
+    opt = torch.optim.Adam(params, lr=s.lr)
     history: list[float] = []
     best_ref, last_improve = math.inf, 0
     stopped, steps = "max_steps", 0
     prev_state = {k: v.clone() for k, v in model.state_dict().items()}
-    bar = tqdm(total=max_steps, disable=not progress, desc=f"meta-train {method}", leave=False)
+    bar = tqdm(total=s.max_steps, disable=not progress, desc=f"meta-train {method}", leave=False)
     try:
-        for step in range(max_steps):
+        for step in range(s.max_steps):
             opt.zero_grad(set_to_none=True)
             try:
                 loss = loss_fn(gen)
@@ -241,7 +325,7 @@ def _meta_train(data, labels, method, E, d, D, seed, system, Ts, max_steps, lr, 
                 break
             lv = float(loss.detach())
             history.append(lv)
-            if lv < best_ref - tol * abs(best_ref) or not math.isfinite(best_ref):
+            if lv < best_ref - s.tol * abs(best_ref) or not math.isfinite(best_ref):
                 best_ref, last_improve = lv, step
             prev_state = {k: v.clone() for k, v in model.state_dict().items()}
             opt.step()
@@ -249,14 +333,17 @@ def _meta_train(data, labels, method, E, d, D, seed, system, Ts, max_steps, lr, 
             bar.update(1)
             if step % 10 == 0:
                 bar.set_postfix(loss=f"{lv:.5g}")
-            if step - last_improve >= patience:
+            if step - last_improve >= s.patience:
                 stopped = "plateau"
                 break
     finally:
         bar.close()
-    final_norm = evaluate()
+    return history, steps, stopped
 
-    # ---- task posteriors, online prior (original units)
+
+def _online_prior(obj: _Objective, norm_data, c, E: int, D: int, method: str, prior_spread: float) -> dict:
+    """Task posteriors and the online prior in original units; the basis spec and σ²."""
+    basis, model, info = obj.basis, obj.model, obj.info
     with torch.no_grad():
         nv = model.noise_var.detach()
         prior = basis.prior_gaussian(nv)
@@ -282,31 +369,5 @@ def _meta_train(data, labels, method, E, d, D, seed, system, Ts, max_steps, lr, 
         if method == "cosine":
             info["hyperparameters_normalized"] = {"prior_var": float(basis.prior_var)}
             info["prior_var"] = (basis.prior_var.detach() * c2).clone()  # λ in original units, per output
-
-    training = {
-        "objective": objective_name,
-        "tasks": {"count": len(data), "labels": labels, "sizes": [int(X.shape[0]) for X, _ in data]},
-        "steps": int(steps),
-        "seed": int(seed),
-        "final_loss": final_norm + orig_shift,
-        "initial_loss": initial_loss + orig_shift,
-        "final_loss_normalized": final_norm,
-        "initial_loss_normalized": initial_loss,
-        "loss_history_normalized": history,
-        "seconds": time.perf_counter() - t0,
-        "param_count": int(param_count),
-        "mmpc_param_count": int(mmpc_count),
-        "stopped": stopped,
-        "optimizer": {"name": "Adam", "lr": float(lr), "max_steps": int(max_steps), "patience": int(patience),
-                      "tol": float(tol)},
-        "expectation": expectation,
-        "num_samples": int(num_samples),
-        "trace_term": bool(trace_term) and method == "mmpc",
-        "normalization": {"input_shift": shift.clone(), "input_scale_sor": float(scalar_scale),
-                          "input_scale_neural": dim_std.clone(), "output_scale": c.clone()},
-        "basis_prior": {"mean": bp_mean.clone(), "cov": bp_cov.clone()},
-        "task_posterior_means": means.clone(),
-        **info,
-    }
-    return make_checkpoint(method=method, system=system, basis=spec, prior_mean=prior_mean, prior_cov=prior_cov,
-                           noise_var=noise_orig, prior_rule=rule, training=training)
+    return {"mean": prior_mean, "cov": prior_cov, "rule": rule, "noise_var": noise_orig, "spec": spec,
+            "bp_mean": bp_mean, "bp_cov": bp_cov, "means": means}
