@@ -9,9 +9,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import minimize_scalar
+from scipy.stats import multivariate_normal
+
 from .. import blr
 from ..builders import build_mountain_car_diagram, make_simulator, perfect_model
 from ..features.featuremap import FeatureModel
+from ..features.objectives import neg_elbo_cosine_landscape
 from ..models import mountain_car as mc
 
 MAX_STEPS = 100  #: 20 s; every slope here is climbed in < 40 steps
@@ -94,10 +98,25 @@ def training_tasks(data: dict):
     return [(t["X"], t["y"], f"theta1={t['theta1']:g}") for t in data["tasks"]]
 
 
+def elbo_landscape(data: dict, sigma_min: float, sigma_max: float, num: int, *, prior_var: float,
+                   noise_std: float) -> tuple[dict, list]:
+    """−ELBO of the known basis −Ts·cos(σp) on the dataset's tasks over ``num`` frequencies σ in
+    [sigma_min, sigma_max] (paper Fig. 1c), prior variance and noise fixed; (the ``metampc
+    elbo-landscape`` JSON, the two lowest σ)."""
+    tasks = [(t["X"], t["y"]) for t in data["tasks"]]
+    sigma = np.linspace(sigma_min, sigma_max, num)
+    neg = neg_elbo_cosine_landscape(tasks, sigma, mc.TS, prior_var=prior_var, noise_var=noise_std**2)
+    order = np.argsort(neg)
+    minima = sorted(float(sigma[i]) for i in order[:2])
+    payload = {"sigma": sigma.tolist(), "neg_elbo": neg.tolist(),
+               "argmin_negative": float(sigma[sigma < 0][np.argmin(neg[sigma < 0])]) if np.any(sigma < 0) else None,
+               "argmin_positive": float(sigma[sigma > 0][np.argmin(neg[sigma > 0])]) if np.any(sigma > 0) else None,
+               "prior_var": prior_var, "noise_std": noise_std, "tasks": len(tasks)}
+    return payload, minima
+
+
 def evidence_noise_var(model: FeatureModel, Phi, y) -> float:
-    """Type-II ML σ² of one task: argmax_σ² log N(y | Φμ_p, ΦΣ_pΦᵀ + σ²I), prior fixed (DESIGN §1)."""
-    from scipy.optimize import minimize_scalar
-    from scipy.stats import multivariate_normal
+    """Type-II ML σ² of one task: argmax_σ² log N(y | Φμ_p, ΦΣ_pΦᵀ + σ²I), prior fixed (docs/method.md)."""
     mu = Phi @ model.prior_mean[0]
     S = Phi @ model.prior_cov[0] @ Phi.T
     eye = np.eye(len(y))

@@ -1,0 +1,254 @@
+"""Race-car commands (paper §4.2): ``collect-tires``, ``race``, ``evaluate``, ``figures``.
+Library modules are imported inside the commands (see :mod:`.common`)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..defaults import GRIP_FORGETTING, SHIPPED, UNSEEN_TIRE, data_path
+from .common import (UserError, add_common, add_rti_qp, add_rti_tightening, check_rti_options, forgetting_arg,
+                     load_model, load_track, methods_arg, positive_float, positive_int, single_thread, tire_arg,
+                     write_json)
+
+
+def race_config(args, **fields):
+    """The :class:`~metampc_drake.experiments.race_config.RaceConfig` of ``race``/``evaluate``
+    arguments (``fields``: the rest)."""
+    from ..experiments.race_config import RaceConfig
+    return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
+                      solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
+                      **fields)
+
+
+def cmd_collect_tires(args):
+    single_thread()  # numpy/torch are not loaded yet at this point
+    from ..experiments import tires
+    data = tires.collect_tire_data(seed0=args.seed, points_per_task=args.points, solver=args.solver,
+                                   progress=not args.quiet)
+    tires.save_tire_data(data, args.out)
+    summary = {"tasks": [{"tires": t["tires"].tolist(), "seed": t["seed"], "points": int(len(t["s"])),
+                          "steps": int(len(t["t"])), "valid_steps": t["valid"], "progress_m": t["lap_progress_m"]}
+                         for t in data["tasks"]], "info": data["info"], "out": str(args.out)}
+    print(f"collected {len(data['tasks'])} tire tasks x {args.points} points -> {args.out}")
+    write_json(args.json, summary)
+
+
+def race_meshcat(args):
+    """A recording Meshcat for ``--meshcat`` / ``--meshcat-html``, else None."""
+    if not (args.meshcat or args.meshcat_html):
+        return None
+    if args.meshcat_html and Path(args.meshcat_html).is_dir():
+        raise UserError(f"--meshcat-html {args.meshcat_html}: is a directory")
+    from pydrake.geometry import Meshcat
+
+    from ..systems.race_visualizer import start_recording
+    try:
+        meshcat = Meshcat()
+    except RuntimeError as e:
+        raise UserError(f"cannot start Meshcat: {e}") from None
+    if args.meshcat:
+        print(f"Meshcat: watch the race at {meshcat.web_url()}", flush=True)
+    start_recording(meshcat)
+    return meshcat
+
+
+def finish_meshcat(meshcat, args):
+    """Publish the replay; write ``--meshcat-html``; with ``--meshcat`` on a terminal, wait for Enter."""
+    from ..systems.race_visualizer import publish_recording, save_html
+    if args.meshcat_html:
+        try:
+            save_html(meshcat, args.meshcat_html)
+        except OSError as e:
+            raise UserError(f"cannot write --meshcat-html {args.meshcat_html}: {e.strerror or e}") from None
+        print(f"wrote {args.meshcat_html}")
+    else:
+        publish_recording(meshcat)
+    if args.meshcat and sys.stdin.isatty():
+        input(f"Meshcat replay at {meshcat.web_url()}; press Enter to quit ")
+
+
+def cmd_race(args):
+    from ..experiments import race as exp
+    track = load_track(args.track)
+    config = race_config(args, laps=args.laps, seed=args.seed)
+    model = None
+    if args.controller in exp.LEARNED:
+        ckpt = args.checkpoint or data_path(SHIPPED["race-car"][args.controller])
+        model = load_model(ckpt)
+        if model.output_dim != 2 or model.features.input_dim != 1:
+            raise UserError(f"{ckpt}: not a race-car tire checkpoint (input_dim {model.features.input_dim}, "
+                            f"output_dim {model.output_dim}; expected 1 and 2)")
+    elif args.checkpoint:
+        raise UserError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
+    check_rti_options(args)
+    meshcat = race_meshcat(args)
+    result, run = exp.race(args.controller, config, model=model, track=track, meshcat=meshcat)
+    print_race(result, track, args.laps)
+    write_json(args.json, result)
+    if args.plot:
+        from ..plotting import plot_grip_change, plot_race
+        (plot_grip_change if config.grip_change is not None else plot_race)(track, run, result, args.plot)
+        print(f"wrote {args.plot}")
+    if meshcat is not None:
+        finish_meshcat(meshcat, args)
+
+
+def print_race(result, track, laps):
+    names = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
+    ms = result["solve_ms"] or {}
+    print(f"{result['controller']} on {track.name} ({track.length:.2f} m): "
+          f"{'completed' if result['completed'] else 'did NOT complete'} {result['laps_completed']}/{laps} laps "
+          f"[{names}], peak speed {result['peak_speed']:.2f} m/s, max boundary violation "
+          f"{result['max_boundary_violation_m']:.4f} m, solve ms median {ms.get('median', float('nan')):.1f} "
+          f"p95 {ms.get('p95', float('nan')):.1f} max {ms.get('max', float('nan')):.1f}, "
+          f"{result['solver_failures']} solver failures")
+    if result["rmse_vs_ground_truth"] is not None:
+        print(f"first-lap RMSE vs ground truth: {result['rmse_vs_ground_truth']:.4f} m at equal progress, "
+              f"{result['rmse_vs_ground_truth_time']:.4f} m at equal time")
+    for ev in (result.get("grip") or {}).get("changes", []):
+        rec = (f"not within the {ev['observed_s']:.2f} s observed" if ev["recovery_s"] is None
+               else f"{ev['recovery_s']:.2f} s")
+        pre = "n/a" if ev["pre_error_N"] is None else f"{ev['pre_error_N']:.4f} N"
+        print(f"grip -> {ev['grip_to']:g} at t = {ev['t_s']:.2f} s: tire error before {pre}, back within 2x after {rec}")
+
+
+def cmd_evaluate(args):
+    from ..experiments import evaluate as ev
+    check_rti_options(args)
+    if args.track:
+        load_track(args.track)  # a clear error before any worker starts
+    ckpts = {}
+    for item in args.checkpoint or []:
+        name, _, path = item.partition("=")
+        if not path:
+            raise UserError(f"--checkpoint takes METHOD=PATH, got {item!r}")
+        load_model(path)
+        ckpts[name] = path
+    try:
+        config = ev.evaluation_config(args.methods, race_config(args, laps=1, seed=args.seed, time_limit=args.time_limit),
+                                      ckpts)
+        summary = ev.evaluate(config, args.realizations, args.out, workers=args.workers,
+                              scheduler=args.scheduler, progress=not args.quiet)
+    except ev.EvaluationError as e:
+        raise UserError(str(e)) from None
+    for name, entry in summary["methods"].items():
+        if name == "ground-truth":
+            print(f"{name:>12}: n {entry['n']}, lap 1 median {entry['lap_time_s']['median']:.3f} s")
+            continue
+        paper = entry["paper"]
+        print(f"{name:>12}: n {entry['n_rmse']}/{entry['n']}, RMSE median {entry['median'] or float('nan'):.4f} m "
+              f"IQR [{entry['q1'] or float('nan'):.4f}, {entry['q3'] or float('nan'):.4f}]"
+              + (f" (paper {paper['median']:.4f})" if paper else "")
+              + f", solver failures {entry['solver_failures']}")
+    print(f"wall time {summary['wall_time_s']:.0f} s for {summary['computed']} realizations ({summary['engine']}, "
+          f"{args.workers} workers); wrote {Path(args.out) / 'summary.json'}")
+    write_json(args.json, summary)
+
+
+def cmd_figures(args):
+    single_thread()  # numpy/torch are not loaded yet at this point
+    from ..figures import FigureConfig, FigureInputError, make_figures
+    overrides = {"seed": args.seed} if args.solver is None else {"seed": args.seed, "solver": args.solver}
+    config = FigureConfig.quick(**overrides) if args.quick else FigureConfig(**overrides)
+    try:
+        manifest = make_figures(args.out, quick=args.quick, evaluate_dir=args.evaluate_dir, config=config,
+                                only=None if args.only is None else [n.strip() for n in args.only.split(",")])
+    except FigureInputError as e:
+        raise UserError(str(e)) from None
+    print(f"{len(manifest['figures'])} figures in {args.out} ({manifest['seconds']:.0f} s)"
+          + "".join(f"; skipped {name}: {why}" for name, why in manifest["skipped"].items()))
+    write_json(args.json, manifest)
+
+
+# ----------------------------------------------------------------------------- parsers
+
+def add_collect_tires(sub):
+    p = sub.add_parser("collect-tires", help="collect race-car tire (slip, force) data: nominal MPCC, 7 tasks, 1 lap")
+    p.add_argument("--out", required=True, metavar="NPZ")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of the first task (task i uses seed+i)")
+    p.add_argument("--points", type=positive_int, default=200, help="samples per task (default 200)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
+    p.add_argument("--solver", choices=("snopt", "ipopt", "rti"), default="rti",
+                   help="MPCC solver (default rti, as for the shipped dataset)")
+    p.set_defaults(func=cmd_collect_tires)
+
+
+def add_race(sub):
+    p = sub.add_parser("race", help="race the miniature car with an MPCC on a track (the main job: "
+                                    "`metampc race` races an unseen tire with MMPC from the shipped checkpoint)")
+    p.add_argument("--controller", choices=("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca"),
+                   default="mmpc",
+                   help="ground-truth: perfect tire knowledge; nominal: the base tire, no learning; "
+                        "mmpc, mmpc-gp, alpaca: meta-trained tire features adapted online by BLR")
+    p.add_argument("--checkpoint", metavar="CKPT", help="tire checkpoint of a learning controller "
+                                                        "(default: the shipped one of that method)")
+    p.add_argument("--track", metavar="JSON", help="track in the ORCA format {X,Y,X_i,Y_i,X_o,Y_o} "
+                                                   "(default: the paper's track)")
+    p.add_argument("--tire", type=tire_arg, metavar="B,C,D", default=list(UNSEEN_TIRE),
+                   help="rear Pacejka tire of the plant (front: same B, C and D·l_r/l_f); default: "
+                        f"{','.join(map(str, UNSEEN_TIRE))}, the base tire with B, C, D × 1.2, none of the "
+                        "7 meta-training tasks")
+    p.add_argument("--grip-change", type=positive_float, metavar="F",
+                   help="scale tire D by F over the second half of every lap (paper: 0.64)")
+    p.add_argument("--laps", type=positive_int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=positive_int, metavar="N", help="MPCC horizon (default: the MPCC's)")
+    p.add_argument("--plot", metavar="PNG", default="out/race.png", help="default out/race.png")
+    p.add_argument("--forgetting", type=forgetting_arg, metavar="LAMBDA",
+                   help=f"forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1, no "
+                        f"forgetting; with --grip-change {GRIP_FORGETTING}: a memory of about 10 samples)")
+    p.add_argument("--meshcat", action="store_true", help="show the race live in Drake's Meshcat (prints its URL)")
+    p.add_argument("--meshcat-html", metavar="FILE",
+                   help="save a recorded Meshcat replay of the race as a self-contained HTML file")
+    add_rti_qp(p)
+    add_rti_tightening(p)
+    add_common(p, solvers=("snopt", "ipopt", "rti"))
+    p.set_defaults(func=cmd_race, json="out/race.json")
+
+
+def add_evaluate(sub):
+    p = sub.add_parser("evaluate", help="Monte Carlo over noise realizations: first-lap RMSE of each "
+                                        "controller w.r.t. the ground-truth MPCC (paper Fig. car_lap_rmse)")
+    p.add_argument("--realizations", type=positive_int, default=20, metavar="N",
+                   help="noise seeds seed..seed+N-1 (default 20)")
+    p.add_argument("--methods", type=methods_arg, default=["ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca"],
+                   metavar="A,B,...", help="default ground-truth,nominal,mmpc,mmpc-gp,alpaca")
+    p.add_argument("--workers", type=positive_int, default=1, metavar="K", help="local processes (default 1)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (e.g. tcp://host:8786): run there")
+    p.add_argument("--tire", type=tire_arg, metavar="B,C,D", default=list(UNSEEN_TIRE),
+                   help="rear tire of the plant (default: the unseen tire of `metampc race`)")
+    p.add_argument("--grip-change", type=positive_float, metavar="F")
+    p.add_argument("--track", metavar="JSON")
+    p.add_argument("--checkpoint", action="append", metavar="METHOD=CKPT", help="override a shipped checkpoint")
+    p.add_argument("--forgetting", type=forgetting_arg, metavar="LAMBDA",
+                   help=f"tire BLR forgetting factor (default 1; with --grip-change {GRIP_FORGETTING})")
+    p.add_argument("--seed", type=int, default=0, help="first noise seed (default 0)")
+    p.add_argument("--horizon", type=positive_int, metavar="N")
+    p.add_argument("--time-limit", type=positive_float, metavar="S",
+                   help="stop every race after S simulated seconds (quick checks: an unfinished lap has no RMSE)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_rti_qp(p, "of the compared controllers (the ground-truth reference keeps deviation)")
+    add_rti_tightening(p, "the compared controllers' track band (not the ground-truth reference's)")
+    add_common(p, solvers=("snopt", "ipopt", "rti"))
+    p.set_defaults(func=cmd_evaluate)
+
+
+def add_figures(sub):
+    p = sub.add_parser("figures", help="regenerate the paper's figures (PNG) from this project's own runs")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the PNGs and figures.json")
+    p.add_argument("--quick", action="store_true",
+                   help="fewer points, the RTI solver and a 15-stage MPCC horizon: the whole set in about a minute")
+    p.add_argument("--evaluate-dir", metavar="DIR",
+                   help="output folder of `metampc evaluate` (its summary.json feeds the RMSE box plot; "
+                        "without it that figure is skipped)")
+    p.add_argument("--only", metavar="NAME[,NAME]",
+                   help="only these figures: mc_trajectories, mc_neg_elbo, mc_residuals, tire_fits, race_laps, "
+                        "rmse_boxplot, grip_change (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of the race runs")
+    p.add_argument("--solver", choices=("snopt", "ipopt", "rti"),
+                   help="MPCC solver of the race runs (default snopt, rti with --quick)")
+    p.add_argument("--json", metavar="PATH", help="also write the manifest (figures.json) here")
+    p.set_defaults(func=cmd_figures)

@@ -1,0 +1,63 @@
+"""Tool commands: ``bench`` (performance figures) and ``diagrams`` (SVG pictures of the Drake
+diagrams).  Library modules are imported inside the commands (see :mod:`.common`)."""
+
+from __future__ import annotations
+
+from ..bench_variants import RTI_TIGHTENING, SOLVERS
+from .common import UserError, positive_int, single_thread, write_json
+
+
+def cmd_bench(args):
+    single_thread()  # BLAS/OpenMP/torch threads = 1 before numpy loads
+    from .. import bench
+    solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    bad = [s for s in solvers if s not in bench.SOLVERS]
+    if bad:
+        raise UserError(f"unknown solver(s) {', '.join(bad)}; choose from {', '.join(bench.SOLVERS)}")
+    result = bench.run_bench(solvers=solvers, horizon=args.horizon, laps=args.laps, steps=args.steps,
+                             seed=args.seed, meta_train=not args.no_meta_train)
+    write_json(args.json, result)
+
+
+def cmd_diagrams(args):
+    from .. import diagram_pictures as pics
+    try:
+        paths = pics.write_svgs(args.out, max_depth=args.max_depth)
+    except pics.DotNotFound as e:
+        raise UserError(str(e)) from None
+    except OSError as e:
+        raise UserError(f"cannot write to {args.out}: {e.strerror or e}") from None
+    for path in paths:
+        print(f"wrote {path}")
+    write_json(args.json, {"diagrams": [{"name": p.stem, "svg": str(p)} for p in paths],
+                           "max_depth": args.max_depth})
+
+
+def add_bench(sub):
+    p = sub.add_parser("bench", help="performance figures: MPCC solvers side by side on one closed-loop lap, "
+                                     "BLR update, meta-training")
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
+    p.add_argument("--solvers", default=",".join(SOLVERS),
+                   help=f"comma-separated subset of {','.join(SOLVERS)} "
+                        "(default: all; snopt_full: SNOPT from the shifted plan, without the 2 RTI QPs "
+                        "that warm-start the default; rti_absolute: RTI with the QP in the plan's "
+                        "variables, as the learned controllers run it; rti_tight: RTI with the track "
+                        f"band narrowed by {1e3 * RTI_TIGHTENING:g} mm; casadi_ipopt is skipped when casadi "
+                        "is not installed)")
+    p.add_argument("--horizon", type=positive_int, default=30, metavar="N", help="MPCC stages (default 30)")
+    p.add_argument("--laps", type=positive_int, default=1)
+    p.add_argument("--steps", type=positive_int, metavar="K",
+                   help="stop after K control steps (1/30 s each) instead of the laps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-meta-train", action="store_true", help="skip the meta-training timings")
+    p.set_defaults(func=cmd_bench)
+
+
+def add_diagrams(sub):
+    p = sub.add_parser("diagrams", help="render the Drake diagrams to SVG with Graphviz's dot "
+                                        "(docs/diagrams/*.svg)")
+    p.add_argument("--out", metavar="DIR", default="docs/diagrams", help="default docs/diagrams")
+    p.add_argument("--max-depth", type=positive_int, default=1, metavar="D",
+                   help="depth of nested diagrams to expand (default 1)")
+    p.add_argument("--json", metavar="PATH", help="write the list of pictures as JSON here")
+    p.set_defaults(func=cmd_diagrams)

@@ -1,0 +1,67 @@
+"""``meta-train``: meta-train features (mountain car or race-car tires) and write a checkpoint.
+Library modules are imported inside the command (see :mod:`.common`)."""
+
+from __future__ import annotations
+
+import time
+
+from ..defaults import data_path
+from .common import UserError, add_common, positive_float, positive_int, write_json
+from .mountain_car import collected_or_shipped
+
+METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
+
+
+def _tire_data(args):
+    from ..experiments import tires
+    if args.data:
+        try:
+            return tires.load_tire_data(args.data)
+        except (OSError, ValueError, KeyError) as e:
+            raise UserError(f"cannot load dataset {args.data}: {e}") from None
+    if args.collect:
+        return tires.collect_tire_data(seed0=args.seed, solver=args.solver, progress=not args.quiet)
+    return tires.load_tire_data(data_path("race_car_tire_tasks.npz"))
+
+
+def cmd_meta_train(args):
+    from ..experiments import mountain_car as exp
+    from ..features.checkpoint import save_checkpoint
+    from ..features.training import meta_train
+    t0 = time.perf_counter()
+    if args.system == "race-car":
+        # 14 single-output tasks (7 front + 7 rear) over one basis -> 2-output checkpoint (experiments/tires.py)
+        from ..experiments import tires  # only here: it loads the race diagram's Drake modules
+        if args.method not in tires.METHODS:
+            raise UserError(f"--system race-car supports --method {', '.join(tires.METHODS)}, not {args.method}")
+        ckpt = tires.meta_train_tires(_tire_data(args), args.method, num_features=args.features, seed=args.seed,
+                                      prior_spread=args.prior_spread, progress=not args.quiet)
+    else:
+        data = collected_or_shipped(args)
+        ckpt = meta_train(exp.training_tasks(data), args.method, num_features=args.features, seed=args.seed,
+                          system=args.system, progress=not args.quiet, prior_spread=args.prior_spread)
+    save_checkpoint(ckpt, args.out)
+    info = ckpt["training"]
+    summary = {"method": args.method, "system": args.system, "features": int(ckpt["num_features"]),
+               "seed": args.seed, "steps": int(info["steps"]), "final_loss": float(info["final_loss"]),
+               "seconds": float(info["seconds"]), "param_count": int(info["param_count"]),
+               "wall_seconds": time.perf_counter() - t0, "out": str(args.out)}
+    print(f"{args.method}: {summary['steps']} steps, final loss {summary['final_loss']:.4f}, "
+          f"{summary['param_count']} parameters, {summary['seconds']:.1f} s -> {args.out}")
+    write_json(args.json, summary)
+
+
+def add_meta_train(sub):
+    p = sub.add_parser("meta-train", help="meta-train features and write a checkpoint")
+    p.add_argument("--system", choices=("mountain-car", "race-car"), default="mountain-car")
+    p.add_argument("--method", choices=METHODS, default="mmpc")
+    p.add_argument("--features", type=positive_int, default=4, metavar="E", help="number of basis functions E")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="CKPT")
+    p.add_argument("--data", metavar="NPZ", help="dataset from `metampc collect` (default: the shipped one)")
+    p.add_argument("--collect", action="store_true", help="collect the data afresh by simulation instead")
+    p.add_argument("--prior-spread", type=positive_float, default=4.0, metavar="K",
+                   help="widen the between-task spread of the online prior by K (std factor; default 4)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_common(p)
+    p.set_defaults(func=cmd_meta_train)
