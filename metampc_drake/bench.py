@@ -44,11 +44,19 @@ from __future__ import annotations
 import os
 import platform
 import time
+from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
+import torch
 
 from .bench_variants import RTI_TIGHTENING, SOLVERS
 from .blr import RecursiveBLR
+from .defaults import data_path
+from .experiments import tires
+from .experiments.race import simulate_race
+from .models.tires import base_tire_pair
+from .models.track import Track
+from .race_metrics import figures
 
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 
@@ -89,10 +97,6 @@ def make_mpcc(solver: str, track, tires, horizon: int):
 def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | None = None,
                 seed: int = 0) -> dict:
     """One closed-loop run of the race diagram with ``solver``; the per-solver figures."""
-    from .experiments.race import simulate_race
-    from .race_metrics import figures
-    from .models.tires import base_tire_pair
-    from .models.track import Track
     track, tires = Track.paper(), base_tire_pair()
     mpcc, alpha = make_mpcc(solver, track, tires, horizon)
     timed = _Timed(mpcc)
@@ -127,8 +131,6 @@ def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | N
 
 def meta_train_seconds(methods=META_METHODS, seed: int = 0) -> dict:
     """Wall seconds of the race-car meta-training (E = 14, shipped tire dataset) per method."""
-    from .defaults import data_path
-    from .experiments import tires
     data = tires.load_tire_data(data_path("race_car_tire_tasks.npz"))
     out = {}
     for m in methods:
@@ -139,7 +141,6 @@ def meta_train_seconds(methods=META_METHODS, seed: int = 0) -> dict:
 
 
 def _dist_version(name: str):
-    from importlib.metadata import PackageNotFoundError, version
     try:
         return version(name)
     except PackageNotFoundError:
@@ -160,14 +161,10 @@ def machine() -> dict:
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
             "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                         "MKL_NUM_THREADS")}}
+    info["torch"] = torch.__version__
+    info["torch_threads"] = torch.get_num_threads()
     try:
-        import torch
-        info["torch"] = torch.__version__
-        info["torch_threads"] = torch.get_num_threads()
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        from .control.mpcc_casadi import casadi_version
+        from .control.mpcc_casadi import casadi_version  # optional: casadi
         info["casadi"] = casadi_version()
     except ImportError:
         info["casadi"] = None
@@ -205,7 +202,7 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int |
     for s in solvers:
         if s == "casadi_ipopt":
             try:
-                import casadi  # noqa: F401
+                import casadi  # noqa: F401  (optional: the [bench] extra)
             except ImportError:
                 out["mpcc"][s] = {"skipped": "casadi is not installed (pip install metampc_drake[bench])"}
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None

@@ -34,7 +34,6 @@ __all__ = [
     "RecursiveBLR",
     "SequentialMeanBLR",
     "sequential_mean_update",
-    "time_update_us",
 ]
 
 

@@ -24,9 +24,13 @@ from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput, Ra
 from .control.mountain_car_mpc import MountainCarMpc
 from .features.featuremap import CosineFeatures, FeatureModel
 from .models import mountain_car as mc
+from .models.race_car import PAPER_PARAMS
 from .systems.blr_estimator import BlrEstimator
 from .systems.mountain_car import MountainCarPlant
 from .systems.mpc_controller import MpcController
+from .systems.race_car import GripScaledWeights, RaceCarPlant
+from .systems.race_visualizer import RaceVisualizer
+from .systems.tire_estimator import TireForceEstimator
 
 
 def make_simulator(diagram, seed: int):
@@ -135,9 +139,6 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     the ground truth that knows the changing grip.  With a ``pydrake.geometry.Meshcat``, a
     ``RaceVisualizer`` named "visualizer" shows the plant state and the MPCC's predicted horizon.
     """
-    from .models.race_car import PAPER_PARAMS
-    from .systems.race_car import RaceCarPlant
-
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", RaceCarPlant(
         track, params or PAPER_PARAMS, tires=tires, grip=grip, time_step=RACE_PLANT_DT, offset=0.0,
@@ -148,7 +149,6 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     builder.Connect(controller.GetOutputPort("control"), plant.GetInputPort("u"))
     estimator = None
     if tire_model is None and grip_aware and grip is not None:
-        from .systems.race_car import GripScaledWeights
         weights = builder.AddNamedSystem("alpha", GripScaledWeights(alpha, grip, track.length))
         builder.Connect(plant.GetOutputPort("progress"), weights.get_input_port())
         builder.Connect(weights.get_output_port(), controller.GetInputPort("alpha"))
@@ -156,7 +156,6 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
         weights = builder.AddNamedSystem("alpha", ConstantVectorSource(np.asarray(alpha, dtype=float)))
         builder.Connect(weights.get_output_port(), controller.GetInputPort("alpha"))
     else:  # Algorithm 1: the tire weights come from the online BLR, updated at 120 Hz
-        from .systems.tire_estimator import TireForceEstimator
         estimator = builder.AddNamedSystem("estimator", TireForceEstimator(
             tire_model, params or PAPER_PARAMS, period=RACE_PLANT_DT, offset=RACE_PLANT_DT / 3,
             forgetting=forgetting))
@@ -168,7 +167,6 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
             "process_noise", RandomSource(RandomDistribution.kGaussian, 3, RACE_PLANT_DT))
         builder.Connect(source.get_output_port(), plant.GetInputPort("process_noise"))
     if meshcat is not None:
-        from .systems.race_visualizer import RaceVisualizer
         visualizer = builder.AddNamedSystem("visualizer", RaceVisualizer(
             meshcat, track, mpcc.N, period=RACE_CONTROL_DT))
         builder.Connect(plant.GetOutputPort("state"), visualizer.GetInputPort("state"))

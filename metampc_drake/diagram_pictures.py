@@ -13,6 +13,13 @@ import shutil
 import subprocess
 from pathlib import Path
 
+from .builders import build_mountain_car_diagram, build_race_diagram
+from .defaults import SHIPPED, data_path
+from .experiments.race import make_controller
+from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from .models.tires import base_tire_pair
+from .models.track import Track
+
 __all__ = ["DIAGRAMS", "DotNotFound", "build", "graphviz_string", "find_dot", "render_svg", "write_svgs"]
 
 #: picture name -> what it shows
@@ -31,16 +38,9 @@ def build(name: str):
     """The Drake diagram of picture ``name`` (one of :data:`DIAGRAMS`)."""
     if name not in DIAGRAMS:
         raise ValueError(f"unknown diagram {name!r}; choose one of {', '.join(DIAGRAMS)}")
-    from .defaults import SHIPPED, data_path
-    from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     if name == "mountain_car_mmpc":
-        from .builders import build_mountain_car_diagram
         model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["mountain-car"]["mmpc"])))
         return build_mountain_car_diagram(1.3, model, learn=True).diagram
-    from .builders import build_race_diagram
-    from .experiments.race import make_controller
-    from .models.tires import base_tire_pair
-    from .models.track import Track
     track, tires = Track.paper(), base_tire_pair()
     if name == "race_mpcc_ground_truth":
         mpcc, alpha = make_controller("ground-truth", track, tires, solver="rti")

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 
+from .models.tires import GripSchedule  # noqa: E402
 from .race_metrics import contouring_error  # noqa: E402
 
 
 def save_figure(fig, path):
     """Write the figure (creating its folder) and close it."""
-    from pathlib import Path
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -31,7 +34,6 @@ def plot_elbo_landscape(payload: dict, path):
 
 def plot_mountain_car(result: dict, path):
     """Residual prediction with ±2σ (paper MC7–9) and the closed-loop positions."""
-    import numpy as np
     pred = result["prediction"]
     k, y, m, s = (np.asarray(pred[key]) for key in ("k", "y", "mean", "std"))
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.4))
@@ -54,7 +56,6 @@ def plot_mountain_car(result: dict, path):
 
 def plot_race(track, run: dict, result: dict, path):
     """The car's path over the track (boundaries, centre line), coloured by speed."""
-    import numpy as np
     fig, ax = plt.subplots(figsize=(7, 6))
     for poly, style in ((track.inner, "k-"), (track.outer, "k-"), (track.centre, "k:")):
         P = np.vstack([poly, poly[:1]])
@@ -80,7 +81,6 @@ def plot_rmse_box(summary: dict, path, title: str | None = None):
     """Box plot of the first-lap RMSE per method (paper Fig. car_lap_rmse): each method's box
     (Tukey whiskers) next to the paper's digitized box (grey), from an ``evaluate`` summary
     (its methods' ``paper`` entries)."""
-    import numpy as np
     fig, ax = plt.subplots(figsize=(6.5, 4.0))
     stats, positions, colors, labels, ticks = [], [], [], [], []
     for i, (name, box) in enumerate(summary["methods"].items()):
@@ -125,11 +125,9 @@ def plot_rmse_box(summary: dict, path, title: str | None = None):
 def plot_grip_change(track, run: dict, result: dict, path):
     """Grip-change race (paper Fig. adaptation): the lap with the low-grip part of the track in
     orange and the ground truth dashed; contouring error and tire-force prediction error over time."""
-    import numpy as np
     grip = result["grip"]
     fig = plt.figure(figsize=(11, 6))
     ax = fig.add_subplot(1, 2, 1)
-    from .models.tires import GripSchedule
     s = np.linspace(0.0, track.length, 600, endpoint=False)
     low = GripSchedule(grip["factor"], grip["start"], grip["end"]).active(s / track.length)
     for edge in (track.inner, track.outer):
@@ -170,7 +168,6 @@ def plot_grip_change(track, run: dict, result: dict, path):
 
 def track_edges(track, s):
     """Left and right track edges ``(len(s), 2)`` each at arc lengths ``s``: c(s) ± n(s)·w(s)."""
-    import numpy as np
     s = np.asarray(s, dtype=float)
     c, n = track.position(s), track.normal(s)
     left, right = track.half_widths(s)
@@ -181,7 +178,6 @@ def draw_track(ax, track, *, highlight=None, highlight_color="tab:orange", centr
                points: int = 800):
     """Track edges (black) on ``ax``, equal aspect; ``highlight=(start, end)`` lap fractions drawn
     in ``highlight_color`` (the paper's reduced-grip half is ``(0.5, 1.0)``)."""
-    import numpy as np
     s = np.linspace(0.0, track.length, points + 1)
     left, right = track_edges(track, s)
     frac = s / track.length

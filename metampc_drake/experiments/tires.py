@@ -56,6 +56,16 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from .. import blr
+from ..builders import RACE_PLANT_DT
+from ..features.checkpoint import features_from_spec, make_checkpoint
+from ..features.training import TASK_MOMENTS_RULE, meta_train, task_moments
+from ..models.race_car import PAPER_PARAMS, lateral_forces_from_states, slip_angles
+from ..models.tires import all_task_tire_pairs
+from ..models.track import Track
+from . import race
 
 DATASET_FORMAT = "metampc_drake.tire_tasks"
 DATASET_VERSION = 1
@@ -74,7 +84,6 @@ def tire_samples(state, u, dt, params=None, vx_min: float = VX_REJECT):
 
     Slips at the step midpoint (the point ``lateral_forces_from_states`` evaluates), see module doc.
     """
-    from ..models.race_car import PAPER_PARAMS, lateral_forces_from_states, slip_angles
     params = PAPER_PARAMS if params is None else params
     x = np.asarray(state, dtype=float)
     uu = np.asarray(u, dtype=float)
@@ -99,12 +108,6 @@ def pick_evenly(valid_idx: np.ndarray, points: int, seed: int) -> np.ndarray:
 def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = "rti", *, laps: int = 1,
                       noise: bool = True, progress: bool = False) -> dict:
     """Race the nominal MPCC on each of the 7 tasks and form (slip, force) samples (module doc)."""
-    from ..builders import RACE_PLANT_DT
-    from ..models.race_car import PAPER_PARAMS
-    from ..models.tires import all_task_tire_pairs
-    from ..models.track import Track
-    from . import race
-
     track = Track.paper()
     tasks = []
     for i, tires in enumerate(all_task_tire_pairs(PAPER_PARAMS)):
@@ -171,8 +174,6 @@ def task_posteriors(model_or_ckpt, data: dict, output: int | None = None):
     ``model_or_ckpt``: a 1-output meta_train checkpoint (its basis prior is used) or a 2-output
     FeatureModel (its online prior for ``output`` is used).
     """
-    from .. import blr
-    from ..features.checkpoint import features_from_spec
     if isinstance(model_or_ckpt, dict):
         feats = features_from_spec(model_or_ckpt["basis"])
         bp = model_or_ckpt["training"]["basis_prior"]
@@ -194,9 +195,6 @@ def task_posteriors(model_or_ckpt, data: dict, output: int | None = None):
 def meta_train_tires(data: dict, method: str, num_features: int = 14, seed: int = 0, *, prior_spread: float = 4.0,
                      progress: bool = False, **kwargs) -> dict:
     """Meta-train on the 14 single-output tasks and assemble the 2-output checkpoint (module doc)."""
-    import torch
-    from ..features.checkpoint import make_checkpoint
-    from ..features.training import TASK_MOMENTS_RULE, meta_train, task_moments
     if method not in METHODS:
         raise ValueError(f"race-car meta-training supports {', '.join(METHODS)}, not {method!r}")
     ck1 = meta_train(training_tasks(data), method, num_features=num_features, seed=seed, system="race-car",
