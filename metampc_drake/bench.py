@@ -1,4 +1,4 @@
-"""``metampc bench``: the performance figures of issue 6, measured side by side in one process.
+"""``metampc bench``: the performance figures of the MPCC variants, measured side by side in one process.
 
 Closed loop: the race diagram (:func:`~metampc_drake.builders.build_race_diagram`: plant 120 Hz,
 MPCC 30 Hz, process noise, loggers) on the paper track, the ground-truth MPCC (Pacejka features
@@ -35,7 +35,7 @@ controller's cold start); ``real_time_factor_after_initialize``: the same over t
 ``meta_train_s``: wall seconds of :func:`~metampc_drake.experiments.tires.meta_train_tires`
 (E = 14, the shipped 7 × 200-point tire dataset, seed 0) per method.
 
-Call :func:`run_bench` after the thread limits are set (``cli.cmd_bench`` does:
+Call :func:`run_bench` after the thread limits are set (``metampc bench`` does:
 OMP/OpenBLAS/MKL = 1 before numpy loads, ``torch.set_num_threads(1)``).
 """
 

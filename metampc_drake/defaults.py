@@ -1,5 +1,6 @@
 """The shipped data (checkpoints, datasets) and the defaults of the main job, shared by the
-library and the command line (:mod:`metampc_drake.cli` re-exports them)."""
+library and the command line (:mod:`metampc_drake.cli` re-exports them).  No imports beyond
+the standard library: the command line reads them before numpy loads."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
            "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
 #: the shipped mountain-car meta-training dataset
 SHIPPED_DATASET = "mountain_car_tasks.npz"
-#: default forgetting factor of the tire BLR under a grip change (per 120 Hz update; measured:
-#: see docs/results.md)
+#: default forgetting factor of the tire BLR under a grip change (per 120 Hz update; how it was
+#: chosen: docs/results.md)
 GRIP_FORGETTING = 0.9
 #: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
 UNSEEN_TIRE = (3.9846, 1.274, 0.2466)

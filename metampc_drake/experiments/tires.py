@@ -15,9 +15,7 @@ function) each step ``k → k+1`` gives one sample per tire:
 * slip ``(s_f, s_r) = slip_angles(x̄, u_k)`` at the SAME midpoint, so slip and force refer to the same
   instant (the convention ``lateral_forces_from_states`` documents).  Noise-free, the observed force
   then equals the true Pacejka force at the midpoint slip up to the O(dt²) finite-difference error
-  (measured: max < 0.007 N front / < 0.004 N rear, ≈ 2 % of the peak force, median < 0.002 N, over
-  the first 2 s of a nominal race; see ``tests/test_tire_data.py``).  With the plant's default
-  process noise the observed forces carry ≈ 0.013 N of noise on top;
+  (bounded in ``tests/test_tire_data.py``); the plant's process noise adds to it;
 * samples with ``min(v_x,k, v_x,k+1) < 0.3 m/s`` are rejected (standing start);
 * ``points_per_task`` samples are picked evenly spaced over the remaining steps of the lap, with a
   seeded random phase (``numpy.random.default_rng(seed)``, stride = n_valid / points).
@@ -40,9 +38,9 @@ assembled here:
 * basis: the meta-trained one, unchanged;  noise_var: ``[σ², σ²]`` (one σ² was learned for all 14 tasks);
 * MMPC / MMPC-GP prior, per output: recompute each task's BLR posterior in original units
   (:func:`metampc_drake.blr.batch_posterior` with the meta-trained basis prior and σ² — identical to
-  the posteriors inside ``meta_train``, BLR being scale-equivariant), then the task-moments rule of
-  ``training.py`` (``task_moments``, spread = ``prior_spread``, default 4) over the 7 FRONT posteriors
-  for output 0 and over the 7 REAR posteriors for output 1;
+  the posteriors inside ``meta_train``, BLR being scale-equivariant), then the task-moments rule
+  (:func:`~metampc_drake.features.training.task_moments`, spread = ``prior_spread``, default 4)
+  over the 7 FRONT posteriors for output 0 and over the 7 REAR posteriors for output 1;
 * ALPaCA prior: the learned ALPaCA prior ``N(ᾱ₀, σ²Λ₀⁻¹)`` (shared by all 14 tasks) for both outputs.
 
 ``checkpoint['prior']['rule']`` states which rule was applied; ``checkpoint['training']`` keeps
