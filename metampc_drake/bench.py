@@ -164,7 +164,7 @@ def machine() -> dict:
     info["torch"] = torch.__version__
     info["torch_threads"] = torch.get_num_threads()
     try:
-        from .control.mpcc_casadi import casadi_version  # optional: casadi
+        from .control.mpcc_casadi import casadi_version
         info["casadi"] = casadi_version()
     except ImportError:
         info["casadi"] = None
