@@ -1,4 +1,4 @@
-"""``metampc bench``: the performance figures of issue 6, measured side by side in one process.
+"""``metampc bench``: the performance figures of the MPCC variants, measured side by side in one process.
 
 Closed loop: the race diagram (:func:`~metampc_drake.builders.build_race_diagram`: plant 120 Hz,
 MPCC 30 Hz, process noise, loggers) on the paper track, the ground-truth MPCC (Pacejka features
@@ -14,7 +14,7 @@ steps).  Solvers:
   default: solved to its tolerance); ``rti_absolute``: the same QP in the plan's variables
   (``rti_deviation=False``, the formulation of the controllers with model error, whose
   interior point stops early: see :mod:`metampc_drake.control.mpcc`, "RTI QP variables");
-  ``rti_tight``: ``rti`` with the band narrowed by ``defaults.RTI_TIGHTENING`` on each side
+  ``rti_tight``: ``rti`` with the band narrowed by ``bench_variants.RTI_TIGHTENING`` on each side
   (``Mpcc(rti_tightening=...)``; its boundary violation is still measured against the nominal
   ``margin``: see :mod:`metampc_drake.control.mpcc`, "RTI constraint tightening");
 * ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
@@ -31,11 +31,11 @@ whole diagram simulation, building and initializing it included (as Drake's
 ``Simulator.get_actual_realtime_rate``, whose clock also runs through ``Initialize``: here the
 controller's cold start); ``real_time_factor_after_initialize``: the same over the
 ``AdvanceTo`` calls only (the warm closed loop).  ``blr_update_us``:
-:func:`metampc_drake.blr.time_update_us` (E = 14).
+:func:`time_update_us` (E = 14).
 ``meta_train_s``: wall seconds of :func:`~metampc_drake.experiments.tires.meta_train_tires`
 (E = 14, the shipped 7 × 200-point tire dataset, seed 0) per method.
 
-Call :func:`run_bench` after the thread limits are set (``cli.cmd_bench`` does:
+Call :func:`run_bench` after the thread limits are set (``metampc bench`` does:
 OMP/OpenBLAS/MKL = 1 before numpy loads, ``torch.set_num_threads(1)``).
 """
 
@@ -44,10 +44,20 @@ from __future__ import annotations
 import os
 import platform
 import time
+from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
+import torch
 
-from .defaults import BENCH_SOLVERS as SOLVERS, RTI_TIGHTENING
+from .bench_variants import RTI_TIGHTENING, SOLVERS
+from .blr import RecursiveBLR
+from .defaults import data_path
+from .experiments import tires
+from .experiments.race import simulate_race
+from .models.tires import base_tire_pair
+from .models.track import Track
+from .race_metrics import figures
+
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 
 
@@ -88,9 +98,6 @@ def make_mpcc(solver: str, track, tires, horizon: int):
 def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | None = None,
                 seed: int = 0) -> dict:
     """One closed-loop run of the race diagram with ``solver``; the per-solver figures."""
-    from .experiments.race import figures, simulate_race
-    from .models.tires import base_tire_pair
-    from .models.track import Track
     track, tires = Track.paper(), base_tire_pair()
     mpcc, alpha = make_mpcc(solver, track, tires, horizon)
     timed = _Timed(mpcc)
@@ -125,8 +132,6 @@ def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | N
 
 def meta_train_seconds(methods=META_METHODS, seed: int = 0) -> dict:
     """Wall seconds of the race-car meta-training (E = 14, shipped tire dataset) per method."""
-    from .defaults import data_path
-    from .experiments import tires
     data = tires.load_tire_data(data_path("race_car_tire_tasks.npz"))
     out = {}
     for m in methods:
@@ -137,7 +142,6 @@ def meta_train_seconds(methods=META_METHODS, seed: int = 0) -> dict:
 
 
 def _dist_version(name: str):
-    from importlib.metadata import PackageNotFoundError, version
     try:
         return version(name)
     except PackageNotFoundError:
@@ -158,18 +162,34 @@ def machine() -> dict:
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
             "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                         "MKL_NUM_THREADS")}}
-    try:
-        import torch
-        info["torch"] = torch.__version__
-        info["torch_threads"] = torch.get_num_threads()
-    except ImportError:  # pragma: no cover
-        pass
+    info["torch"] = torch.__version__
+    info["torch_threads"] = torch.get_num_threads()
     try:
         from .control.mpcc.casadi import casadi_version
         info["casadi"] = casadi_version()
     except ImportError:
         info["casadi"] = None
     return info
+
+
+def time_update_us(E: int = 14, n: int = 20000, forgetting: float = 1.0, seed: int = 0,
+                   batches: int = 20) -> float:
+    """Median over ``batches`` batches of the microseconds per ``RecursiveBLR.update``."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((E, E))
+    blr = RecursiveBLR(np.zeros(E), A @ A.T + E * np.eye(E), 0.01, forgetting)
+    Phi = rng.standard_normal((n, E))
+    Y = rng.standard_normal(n).tolist()
+    rows = [Phi[i] for i in range(n)]                 # plain (E,) float arrays, as a caller has
+    per = max(1, n // batches)
+    times = []
+    for k in range(0, n - per + 1, per):
+        upd = blr.update
+        t0 = time.perf_counter()
+        for i in range(k, k + per):
+            upd(rows[i], Y[i])
+        times.append((time.perf_counter() - t0) / per)
+    return float(np.median(times) * 1e6)
 
 
 def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int | None = None,
@@ -183,7 +203,7 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int |
     for s in solvers:
         if s == "casadi_ipopt":
             try:
-                import casadi  # noqa: F401
+                import casadi  # noqa: F401  (optional: the [bench] extra)
             except ImportError:
                 out["mpcc"][s] = {"skipped": "casadi is not installed (pip install metampc_drake[bench])"}
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
@@ -203,7 +223,6 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int |
     snopt, cas = out["mpcc"].get("snopt", {}), out["mpcc"].get("casadi_ipopt", {})
     out["snopt_speedup_vs_casadi_ipopt"] = (cas["median_ms"] / snopt["median_ms"]
                                             if "median_ms" in snopt and "median_ms" in cas else None)
-    from .blr import time_update_us
     out["blr_update_us"] = time_update_us(E=14)
     out["meta_train_s"] = meta_train_seconds() if meta_train else {m: None for m in META_METHODS}
     if meta_train and progress:

@@ -43,7 +43,21 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
+
+from . import race_metrics as metrics
+from .builders import perfect_model
+from .defaults import SHIPPED, SHIPPED_DATASET, data_path
+from .experiments import mountain_car as mc_exp
+from .experiments import race as race_exp
+from .experiments import tires as tire_exp
+from .experiments.race_config import RaceConfig
+from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from .features.objectives import neg_elbo_cosine_landscape
+from .models import mountain_car as mc
+from .models.tires import GripSchedule, rear_task_tires
+from .plotting import METHOD_COLORS, draw_track, plot_rmse_box, save_figure
 
 FIGURES = {
     "mc_trajectories": "fig1_mc_trajectories.png",
@@ -67,7 +81,6 @@ class FigureInputError(ValueError):
 @dataclass(frozen=True)
 class FigureConfig:
     """How the runs behind the figures are made."""
-
     solver: str = "snopt"  #: MPCC solver of the race runs (the mountain-car MPC always uses SNOPT)
     laps: int = 1  #: laps per race run (the figures show the first)
     seed: int = 0  #: noise seed of the race runs (every method sees the same realization)
@@ -82,11 +95,15 @@ class FigureConfig:
         of computing for the whole set."""
         return cls(**{"solver": "rti", "elbo_points": 101, "curve_points": 101, "horizon": 15, **overrides})
 
+    def race_config(self, grip_change: float | None = None) -> RaceConfig:
+        """The race runs' set-up: the paper track, the unseen tire of ``metampc race``."""
+        return RaceConfig(solver=self.solver, horizon=self.horizon, laps=self.laps, seed=self.seed,
+                          grip_change=grip_change)
+
 
 # ----------------------------------------------------------------------------- inputs
 
 def paper_reference() -> dict:
-    from .defaults import data_path
     return json.loads(data_path("paper_figures.json").read_text())
 
 
@@ -139,25 +156,17 @@ def _finite(v) -> bool:
 
 def mountain_car_runs(cfg: FigureConfig) -> dict:
     """Training trajectories (shipped dataset) and test trajectories (perfect-model MPC, simulated)."""
-    from .builders import perfect_model
-    from .defaults import SHIPPED_DATASET, data_path
-    from .experiments import mountain_car as exp
-    from .models import mountain_car as mc
-    train = exp.load_dataset(data_path(SHIPPED_DATASET))
+    train = mc_exp.load_dataset(data_path(SHIPPED_DATASET))
     test = []
     for i, theta1 in enumerate(mc.TEST_THETA1):
-        run = exp.simulate(theta1, perfect_model(theta1), learn=False, seed=cfg.mc_seed + i, solver="snopt")
-        X, y = exp.transitions(run)
+        run = mc_exp.simulate(theta1, perfect_model(theta1), learn=False, seed=cfg.mc_seed + i, solver="snopt")
+        X, y = mc_exp.transitions(run)
         test.append({"theta1": float(theta1), "seed": cfg.mc_seed + i, "x": run["x"], "X": X, "y": y,
                      "steps": run["steps"]})
     return {"train": train["tasks"], "test": test}
 
 
 def fig_mc_trajectories(runs: dict, paper: dict, path) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .models import mountain_car as mc
-    from .plotting import _save
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
     cmap = plt.get_cmap("viridis")
     ref_train = paper["mountain_car_train_trajectories"]["data"]
@@ -183,7 +192,7 @@ def fig_mc_trajectories(runs: dict, paper: dict, path) -> dict:
         ax.set_title(title, fontsize=10)
         ax.legend(fontsize=7, ncol=2)
     axes[0].set_ylabel("position p")
-    _save(fig, path)
+    save_figure(fig, path)
     return {"train_steps": [t["steps"] for t in runs["train"]],
             "test_steps": {f"{t['theta1']:g}": t["steps"] for t in runs["test"]},
             "paper_test_steps": {f"{th:g}": int(np.asarray(c)[-1, 0]) for th, c in
@@ -191,11 +200,6 @@ def fig_mc_trajectories(runs: dict, paper: dict, path) -> dict:
 
 
 def fig_mc_neg_elbo(runs: dict, paper: dict, path, points: int) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .features.objectives import neg_elbo_cosine_landscape
-    from .models import mountain_car as mc
-    from .plotting import _save
     tasks = [(t["X"], t["y"]) for t in runs["train"]]
     sigma = np.linspace(-5.0, 5.0, points)
     # the defaults of `metampc elbo-landscape`: prior variance 1, noise std 0.001
@@ -215,25 +219,19 @@ def fig_mc_neg_elbo(runs: dict, paper: dict, path, points: int) -> dict:
     lines = ax.get_lines()[:1] + ax2.get_lines()
     ax.legend(lines, [ln.get_label() for ln in lines], fontsize=8, loc="upper center")
     ax.set_title(f"known basis −Ts·cos(σp): minima at σ = {neg_min:.2f}, {pos_min:.2f}", fontsize=10)
-    _save(fig, path)
+    save_figure(fig, path)
     paper_min = ref[np.argsort(ref[:, 1])[:2], 0]
     return {"argmin_negative": neg_min, "argmin_positive": pos_min, "points": points,
             "paper_argmins": sorted(float(v) for v in paper_min)}
 
 
 def fig_mc_residuals(runs: dict, paper: dict, path) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .defaults import SHIPPED, data_path
-    from .experiments import mountain_car as exp
-    from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
-    from .plotting import _save
     model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["mountain-car"]["mmpc"])))
     ref = paper["mountain_car_meta_test_residual"]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     out = {}
     for ax, task, ref_curves in zip(axes, runs["test"], ref["data"]):
-        pred = exp.residual_prediction(model, task, noise="evidence")
+        pred = mc_exp.residual_prediction(model, task, noise="evidence")
         k, y, m, s = (np.asarray(pred[key]) for key in ("k", "y", "mean", "std"))
         ax.fill_between(k, m - 2 * s, m + 2 * s, color="tab:blue", alpha=0.3, label="±2σ")
         ax.plot(k, m, color="tab:blue", lw=2.6, label="predicted mean")
@@ -251,20 +249,13 @@ def fig_mc_residuals(runs: dict, paper: dict, path) -> dict:
     axes[0].legend(fontsize=7)
     fig.suptitle(f"meta-test residuals, shipped MMPC features (SoR, E = {model.num_features}), batch BLR",
                  fontsize=10)
-    _save(fig, path)
+    save_figure(fig, path)
     return out
 
 
 # ----------------------------------------------------------------------------- tires
 
 def fig_tire_fits(paper: dict, path, points: int) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .defaults import SHIPPED, data_path
-    from .experiments import tires as tire_exp
-    from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
-    from .models.tires import rear_task_tires
-    from .plotting import _save
     model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["race-car"]["mmpc"])))
     data = tire_exp.load_tire_data(data_path("race_car_tire_tasks.npz"))
     means, covs = tire_exp.task_posteriors(model, data, output=1)
@@ -298,50 +289,32 @@ def fig_tire_fits(paper: dict, path, points: int) -> dict:
                  f"200 points each", fontsize=9)
     ax.set_ylim(-0.45, 0.45)
     ax.legend(fontsize=7, loc="lower right")
-    _save(fig, path)
+    save_figure(fig, path)
     return {"tasks": rows, "max_gap_to_paper_curves_N": ref_gap}
 
 
 # ----------------------------------------------------------------------------- race
 
-def unseen_tires():
-    from .defaults import UNSEEN_TIRE
-    from .models.race_car import PAPER_PARAMS
-    from .models.tires import PacejkaTire, TirePair, front_from_rear
-    rear = PacejkaTire(*UNSEEN_TIRE)
-    return TirePair(front_from_rear(rear, PAPER_PARAMS), rear)
-
-
-def race_run(method: str, track, tires, cfg: FigureConfig, *, grip=None) -> tuple[dict, dict]:
+def race_run(method: str, config: RaceConfig, track, tires) -> tuple[dict, dict]:
     """One race of ``method`` (the shipped checkpoint for a learning one); (logged run, figures)."""
-    from .defaults import GRIP_FORGETTING, SHIPPED, data_path
-    from .experiments import race as exp
-    from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
     model = None
-    if method in exp.LEARNED:
+    if method in race_exp.LEARNED:
         model = feature_model_from_checkpoint(load_checkpoint(data_path(SHIPPED["race-car"][method])))
-    mpcc, alpha = exp.make_controller(method, track, tires, solver=cfg.solver, horizon=cfg.horizon, model=model)
-    run = exp.simulate_race(track, tires, mpcc, alpha, laps=cfg.laps, seed=cfg.seed, grip=grip,
-                            tire_model=model, grip_aware=method == "ground-truth",
-                            forgetting=1.0 if grip is None else GRIP_FORGETTING)
-    result = exp.figures(run, track, cfg.laps, mpcc.margin)
+    run, mpcc = race_exp.run_controller(method, config, track, tires, model=model)
+    result = metrics.figures(run, track, config.laps, mpcc.margin)
     return run, result
 
 
 def _lap_summary(run, result, reference, track) -> dict:
-    from .experiments import race as exp
     return {"lap_times": result["lap_times"], "completed": result["completed"],
             "max_boundary_violation_m": result["max_boundary_violation_m"],
             "solver_failures": result["solver_failures"], "solve_ms": result["solve_ms"],
-            "rmse_vs_ground_truth": None if reference is None else exp.rmse_equal_progress(run, reference, track)}
+            "rmse_vs_ground_truth": None if reference is None else metrics.rmse_equal_progress(run, reference, track)}
 
 
 def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .plotting import METHOD_COLORS, _save, draw_track, first_lap
     gt = runs["ground-truth"][0]
-    n_gt = first_lap(gt, track.length)
+    n_gt = metrics.first_lap_span(gt, track.length)
     fig, axes = plt.subplots(1, len(RACE_METHODS), figsize=(4.0 * len(RACE_METHODS), 4.2))
     ref = paper["race_track"]
     out = {}
@@ -350,7 +323,7 @@ def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
         draw_track(ax, track, centre=False, lw=0.7)
         summary = _lap_summary(run, result, None if method == "ground-truth" else gt, track)
         out[method] = summary
-        n = first_lap(run, track.length)
+        n = metrics.first_lap_span(run, track.length)
         if method == "ground-truth":
             lap = np.asarray(ref["ground_truth_lap"])
             ax.plot(lap[:, 0], lap[:, 1], "-", color="0.6", lw=0.9, label="paper's ground truth")
@@ -366,12 +339,11 @@ def fig_race_laps(runs: dict, track, paper: dict, path) -> dict:
         ax.set_title(f"{method}: {lap_time}" + ("" if rmse is None else f", RMSE {1000 * rmse:.1f} mm"),
                      fontsize=9)
         ax.legend(fontsize=6, loc="center")
-    _save(fig, path)
+    save_figure(fig, path)
     return out
 
 
 def fig_rmse_boxplot(summary: dict, paper: dict, path, source) -> dict:
-    from .plotting import plot_rmse_box
     boxes = paper["race_car_first_lap_cumulative_rmse"]["boxes"]
     methods = {name: {**box, "paper": box.get("paper") or boxes.get(PAPER_BOX_NAMES.get(name, name))}
                for name, box in summary["methods"].items()}
@@ -381,13 +353,10 @@ def fig_rmse_boxplot(summary: dict, paper: dict, path, source) -> dict:
 
 
 def fig_grip_change(mmpc, gt, track, grip, path) -> dict:
-    import matplotlib.pyplot as plt
-
-    from .plotting import _save, draw_track, first_lap
     (run, result), (gt_run, gt_result) = mmpc, gt
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.4), gridspec_kw={"width_ratios": [1.1, 1]})
     draw_track(a1, track, highlight=(grip.start, grip.end), centre=False, lw=0.8)
-    n, n_gt = first_lap(run, track.length), first_lap(gt_run, track.length)
+    n, n_gt = metrics.first_lap_span(run, track.length), metrics.first_lap_span(gt_run, track.length)
     a1.plot(gt_run["state"][:n_gt, 0], gt_run["state"][:n_gt, 1], "--", color="tab:red", lw=1.2,
             label="ground-truth MPCC")
     a1.plot(run["state"][:n, 0], run["state"][:n, 1], "-", color="tab:blue", lw=1.4, label="MMPC")
@@ -406,7 +375,7 @@ def fig_grip_change(mmpc, gt, track, grip, path) -> dict:
     a2.set_xlabel("lap fraction")
     a2.set_ylabel("contouring error e_c (cm)")
     a2.legend(fontsize=8)
-    _save(fig, path)
+    save_figure(fig, path)
     summary = _lap_summary(run, result, gt_run, track)
     summary["ground_truth_lap_times"] = gt_result["lap_times"]
     summary["grip"] = {"factor": grip.factor, "start": grip.start, "end": grip.end}
@@ -422,8 +391,6 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
     Returns the manifest, also written as ``out_dir/figures.json``.  A bad ``evaluate_dir`` or an
     unknown name in ``only`` raises FigureInputError before anything is simulated.
     """
-    from .models.tires import GripSchedule
-    from .models.track import Track
     wanted = list(FIGURES) if only is None else list(only)
     unknown = [name for name in wanted if name not in FIGURES]
     if unknown or not wanted:
@@ -455,11 +422,12 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
     if "tire_fits" in wanted:
         done("tire_fits", fig_tire_fits(paper, out_dir / FIGURES["tire_fits"], cfg.curve_points))
 
-    track, tires = Track.paper(), unseen_tires()
+    race = cfg.race_config()
+    track, tires = race.load_track(), race.plant_tires()
     if "race_laps" in wanted:
         runs = {}
         for method in RACE_METHODS:
-            runs[method] = race_run(method, track, tires, cfg)
+            runs[method] = race_run(method, race, track, tires)
             log(f"[{time.perf_counter() - t0:6.1f} s] raced {method}: lap times {runs[method][1]['lap_times']}")
         done("race_laps", fig_race_laps(runs, track, paper, out_dir / FIGURES["race_laps"]))
 
@@ -472,10 +440,10 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
             done("rmse_boxplot", fig_rmse_boxplot(summary, paper, out_dir / FIGURES["rmse_boxplot"], evaluate_dir))
 
     if "grip_change" in wanted:
-        grip = GripSchedule.paper()
-        mmpc = race_run("mmpc", track, tires, cfg, grip=grip)
-        gt = race_run("ground-truth", track, tires, cfg, grip=grip)
-        done("grip_change", fig_grip_change(mmpc, gt, track, grip, out_dir / FIGURES["grip_change"]))
+        gripped = cfg.race_config(grip_change=GripSchedule.paper().factor)
+        mmpc = race_run("mmpc", gripped, track, tires)
+        gt = race_run("ground-truth", gripped, track, tires)
+        done("grip_change", fig_grip_change(mmpc, gt, track, gripped.grip_schedule(), out_dir / FIGURES["grip_change"]))
 
     manifest["seconds"] = time.perf_counter() - t0
     (out_dir / "figures.json").write_text(json.dumps(manifest, indent=2, default=_json_default) + "\n")

@@ -15,9 +15,7 @@ function) each step ``k → k+1`` gives one sample per tire:
 * slip ``(s_f, s_r) = slip_angles(x̄, u_k)`` at the SAME midpoint, so slip and force refer to the same
   instant (the convention ``lateral_forces_from_states`` documents).  Noise-free, the observed force
   then equals the true Pacejka force at the midpoint slip up to the O(dt²) finite-difference error
-  (measured: max < 0.007 N front / < 0.004 N rear, ≈ 2 % of the peak force, median < 0.002 N, over
-  the first 2 s of a nominal race; see ``tests/test_tire_data.py``).  With the plant's default
-  process noise the observed forces carry ≈ 0.013 N of noise on top;
+  (bounded in ``tests/test_tire_data.py``); the plant's process noise adds to it;
 * samples with ``min(v_x,k, v_x,k+1) < 0.3 m/s`` are rejected (standing start);
 * ``points_per_task`` samples are picked evenly spaced over the remaining steps of the lap, with a
   seeded random phase (``numpy.random.default_rng(seed)``, stride = n_valid / points).
@@ -40,9 +38,9 @@ assembled here:
 * basis: the meta-trained one, unchanged;  noise_var: ``[σ², σ²]`` (one σ² was learned for all 14 tasks);
 * MMPC / MMPC-GP prior, per output: recompute each task's BLR posterior in original units
   (:func:`metampc_drake.blr.batch_posterior` with the meta-trained basis prior and σ² — identical to
-  the posteriors inside ``meta_train``, BLR being scale-equivariant), then the task-moments rule of
-  ``training.py`` (``_task_moments``, spread = ``prior_spread``, default 4) over the 7 FRONT posteriors
-  for output 0 and over the 7 REAR posteriors for output 1;
+  the posteriors inside ``meta_train``, BLR being scale-equivariant), then the task-moments rule
+  (:func:`~metampc_drake.features.training.task_moments`, spread = ``prior_spread``, default 4)
+  over the 7 FRONT posteriors for output 0 and over the 7 REAR posteriors for output 1;
 * ALPaCA prior: the learned ALPaCA prior ``N(ᾱ₀, σ²Λ₀⁻¹)`` (shared by all 14 tasks) for both outputs.
 
 ``checkpoint['prior']['rule']`` states which rule was applied; ``checkpoint['training']`` keeps
@@ -56,6 +54,16 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from .. import blr
+from ..builders import RACE_PLANT_DT
+from ..features.checkpoint import features_from_spec, make_checkpoint
+from ..features.training import TASK_MOMENTS_RULE, meta_train, task_moments
+from ..models.race_car import PAPER_PARAMS, lateral_forces_from_states, slip_angles
+from ..models.tires import all_task_tire_pairs
+from ..models.track import Track
+from . import race
 
 DATASET_FORMAT = "metampc_drake.tire_tasks"
 DATASET_VERSION = 1
@@ -74,7 +82,6 @@ def tire_samples(state, u, dt, params=None, vx_min: float = VX_REJECT):
 
     Slips at the step midpoint (the point ``lateral_forces_from_states`` evaluates), see module doc.
     """
-    from ..models.race_car import PAPER_PARAMS, lateral_forces_from_states, slip_angles
     params = PAPER_PARAMS if params is None else params
     x = np.asarray(state, dtype=float)
     uu = np.asarray(u, dtype=float)
@@ -99,12 +106,6 @@ def pick_evenly(valid_idx: np.ndarray, points: int, seed: int) -> np.ndarray:
 def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = "rti", *, laps: int = 1,
                       noise: bool = True, progress: bool = False) -> dict:
     """Race the nominal MPCC on each of the 7 tasks and form (slip, force) samples (module doc)."""
-    from ..builders import RACE_PLANT_DT
-    from ..models.race_car import PAPER_PARAMS
-    from ..models.tires import all_task_tire_pairs
-    from ..models.track import Track
-    from . import race
-
     track = Track.paper()
     tasks = []
     for i, tires in enumerate(all_task_tire_pairs(PAPER_PARAMS)):
@@ -171,8 +172,6 @@ def task_posteriors(model_or_ckpt, data: dict, output: int | None = None):
     ``model_or_ckpt``: a 1-output meta_train checkpoint (its basis prior is used) or a 2-output
     FeatureModel (its online prior for ``output`` is used).
     """
-    from .. import blr
-    from ..features.checkpoint import features_from_spec
     if isinstance(model_or_ckpt, dict):
         feats = features_from_spec(model_or_ckpt["basis"])
         bp = model_or_ckpt["training"]["basis_prior"]
@@ -194,9 +193,6 @@ def task_posteriors(model_or_ckpt, data: dict, output: int | None = None):
 def meta_train_tires(data: dict, method: str, num_features: int = 14, seed: int = 0, *, prior_spread: float = 4.0,
                      progress: bool = False, **kwargs) -> dict:
     """Meta-train on the 14 single-output tasks and assemble the 2-output checkpoint (module doc)."""
-    import torch
-    from ..features.checkpoint import make_checkpoint
-    from ..features.training import TASK_MOMENTS_RULE, _task_moments, meta_train
     if method not in METHODS:
         raise ValueError(f"race-car meta-training supports {', '.join(METHODS)}, not {method!r}")
     ck1 = meta_train(training_tasks(data), method, num_features=num_features, seed=seed, system="race-car",
@@ -214,7 +210,7 @@ def meta_train_tires(data: dict, method: str, num_features: int = 14, seed: int 
     else:
         means, covs = [], []
         for m, c in posts:
-            mj, cj = _task_moments(torch.as_tensor(m)[:, None, :], torch.as_tensor(c)[:, None, :, :], prior_spread)
+            mj, cj = task_moments(torch.as_tensor(m)[:, None, :], torch.as_tensor(c)[:, None, :, :], prior_spread)
             means.append(mj[0])
             covs.append(cj[0])
         mean, cov = torch.stack(means), torch.stack(covs)
