@@ -115,6 +115,23 @@ def test_casadi_backend_takes_the_lean_paths_qp_warm_start(track):
     assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(a.cost))
 
 
+def test_casadi_transcription_is_the_prediction_model(track):
+    """The CasADi twin's symbolic dynamics evaluate to the MPCC's prediction model (models.race_car.
+    bicycle_dynamics) to round-off, also below the slip clamp."""
+    ca = pytest.importorskip("casadi")
+    from metampc_drake.control.mpcc.casadi import casadi_continuous
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=4, solver="rti")
+    xs, us, a = ca.SX.sym("x", 6), ca.SX.sym("u", 2), ca.SX.sym("a", 2)
+    fun = ca.Function("f", [xs, us, a], [casadi_continuous(ca, mpcc.model, xs, us, a)])
+    rng = np.random.default_rng(5)
+    X = np.column_stack([rng.normal(size=(20, 3)), rng.uniform(-0.1, 3.0, 20),
+                         rng.normal(0, 0.2, 20), rng.normal(0, 2.0, 20)])
+    U = np.column_stack([rng.uniform(-0.1, 1.0, 20), rng.uniform(-0.35, 0.35, 20)])
+    f = mpcc.model.continuous(X.T, U.T, alpha, jacobian=False)
+    for k in range(len(X)):
+        np.testing.assert_allclose(np.asarray(fun(X[k], U[k], alpha)).ravel(), f[:, k], rtol=1e-13, atol=1e-12)
+
+
 @pytest.mark.slow
 def test_bench_cli_smoke(tmp_path):
     from metampc_drake.cli import main

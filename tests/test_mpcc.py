@@ -73,6 +73,9 @@ def test_model_and_jacobians_match_race_car(track):
                          rng.normal(0, 0.2, 5), rng.normal(0, 2.0, 5)])
     U = np.column_stack([rng.uniform(-0.1, 1.0, 5), rng.uniform(-0.35, 0.35, 5)])
     f, A, B, _ = mpcc.model.continuous(X.T, U.T, alpha)
+    # the one prediction model: the plant's equations, the same values to the bit
+    np.testing.assert_array_equal(f, rc.continuous_dynamics(X.T, U.T, TIRES))
+    np.testing.assert_array_equal(mpcc.model.continuous(X.T, U.T, alpha, jacobian=False), f)
     for k in range(5):
         fv, J = _race_car_jacobian(X[k], U[k], TIRES)
         np.testing.assert_allclose(f[:, k], fv, rtol=1e-12, atol=1e-12)

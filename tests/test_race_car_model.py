@@ -173,6 +173,38 @@ def test_one_state_float_step_equals_the_array_code():
             np.testing.assert_allclose(fast, ref, rtol=1e-13, atol=1e-15)
 
 
+def test_bicycle_jacobian_matches_autodiff_and_force_sensitivities():
+    """bicycle_dynamics is continuous_dynamics (the same values, to the bit); its Jacobian equals
+    AutoDiffXd through continuous_dynamics (also below the slip clamp, where the clamp's
+    derivative is 0), and ∂f/∂(F_f, F_r) the finite differences of the forces it is given."""
+    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+    rng = np.random.default_rng(11)
+    x, u = random_states(rng, 30)
+    x[:5, 3] = rng.uniform(-0.2, 0.04, 5)  # below the clamp
+    pair = TirePair(BASE.front, BASE.rear.scaled(0.8))
+
+    def lateral(s_f, s_r):
+        return pair.front(s_f), pair.rear(s_r), pair.front.derivative(s_f), pair.rear.derivative(s_r)
+
+    f, A, B, D = rc.bicycle_dynamics(x.T, u.T, lateral, ORCA, rc.VX_MIN, jacobian=True)
+    np.testing.assert_array_equal(f, rc.continuous_dynamics(x.T, u.T, pair, ORCA))
+    for k in range(len(x)):
+        z = InitializeAutoDiff(np.r_[x[k], u[k]])
+        ad = rc.continuous_dynamics(z[:6, 0], z[6:, 0], pair, ORCA)
+        np.testing.assert_allclose(f[:, k], ExtractValue(ad).ravel(), rtol=1e-14, atol=1e-14)
+        J = ExtractGradient(ad)
+        np.testing.assert_allclose(A[k], J[:, :6], rtol=1e-11, atol=1e-10)
+        np.testing.assert_allclose(B[k], J[:, 6:], rtol=1e-11, atol=1e-10)
+    h = 1e-6
+    for j in range(2):
+        def shifted(s_f, s_r, j=j):
+            F = [pair.front(s_f), pair.rear(s_r)]
+            F[j] = F[j] + h
+            return F[0], F[1]
+        fd = (rc.bicycle_dynamics(x.T, u.T, shifted, ORCA) - f) / h
+        np.testing.assert_allclose(D[:, :, j], fd.T, rtol=1e-6, atol=1e-6)
+
+
 # ------------------------------------------------------------------ lateral inversion
 def test_lateral_inversion_exact():
     rng = np.random.default_rng(4)

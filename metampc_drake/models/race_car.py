@@ -68,6 +68,7 @@ __all__ = [
     "drivetrain_force",
     "slip_angles",
     "tire_forces",
+    "bicycle_dynamics",
     "continuous_dynamics",
     "rk4_step",
     "lateral_forces_from_derivatives",
@@ -263,34 +264,97 @@ def tire_forces(x, u, tires, params: CarParams = PAPER_PARAMS, vx_min: float | N
 
 
 @quiet_on_objects
-def continuous_dynamics(x, u, tires, params: CarParams = PAPER_PARAMS,
-                        vx_min: float | None = VX_MIN):
-    """``ẋ = f(x, u)`` of the dynamic bicycle (Liniger, Domahidi, Morari 2015)::
+def bicycle_dynamics(x, u, lateral, params: CarParams = PAPER_PARAMS, vx_min: float | None = VX_MIN,
+                     jacobian: bool = False):
+    """``ẋ = f(x, u)`` of the dynamic bicycle (Liniger, Domahidi, Morari 2015) with the lateral
+    tire forces of ``lateral(s_f, s_r) -> (F_f, F_r)``: the one place these equations are written::
 
-        Ẋ = v_x cosψ − v_y sinψ          v̇_x = (F_x − F_f sinδ + m v_y ω) / m
-        Ẏ = v_x sinψ + v_y cosψ          v̇_y = (F_r + F_f cosδ − m v_x ω) / m
+        Ẋ = v_x cosψ − v_y sinψ          v̇_x = (F_x − F_f sinδ) / m + v_y ω
+        Ẏ = v_x sinψ + v_y cosψ          v̇_y = (F_r + F_f cosδ) / m − v_x ω
         ψ̇ = ω                            ω̇  = (F_f l_f cosδ − F_r l_r) / I_z
 
-    ``x`` has shape ``(6,)`` or ``(6, N)``, ``u`` ``(2,)`` or ``(2, N)``; returns the same
-    leading shape ``(6, ...)``.  Float, AutoDiffXd or Expression elements.
+    ``x`` has shape ``(6,)`` or ``(6, B)``, ``u`` ``(2,)`` or ``(2, B)``; float, AutoDiffXd or
+    Expression elements.  With ``jacobian`` (float ``(6, B)``, ``(2, B)`` only) ``lateral`` returns
+    ``(F_f, F_r, dF_f/ds_f, dF_r/ds_r)`` and the result is ``(f, ∂f/∂x (B, 6, 6), ∂f/∂u (B, 6, 2),
+    ∂f/∂(F_f, F_r) (B, 6, 2))``; the last is the caller's chain rule to its tire parameters.  The
+    slip clamp's derivative is 0 below ``vx_min``.
     """
     x = _as_array(x)
     u = _as_array(u)
     psi, vx, vy, omega = x[2], x[3], x[4], x[5]
     T, delta = u[0], u[1]
-    F_f, F_r = tire_forces(x, u, tires, params, vx_min)
-    F_x = drivetrain_force(vx, T, params)
+    # (the undecorated functions: this function's own decorator has set the error state)
+    s_f, s_r = slip_angles.__wrapped__(x, u, params, vx_min)
+    forces = lateral(s_f, s_r)
+    F_f, F_r = forces[0], forces[1]
+    F_x = drivetrain_force.__wrapped__(vx, T, params)
     m, Iz, lf, lr = params.m, params.Iz, params.lf, params.lr
     cpsi, spsi = np.cos(psi), np.sin(psi)
     cd, sd = np.cos(delta), np.sin(delta)
-    return _stack([
+    f = _stack([
         vx * cpsi - vy * spsi,
         vx * spsi + vy * cpsi,
         omega,
-        (F_x - F_f * sd + m * vy * omega) / m,
-        (F_r + F_f * cd - m * vx * omega) / m,
+        (F_x - F_f * sd) / m + vy * omega,
+        (F_r + F_f * cd) / m - vx * omega,
         (F_f * lf * cd - F_r * lr) / Iz,
     ])
+    if not jacobian:
+        return f
+    p = params
+    nb = x.shape[1]
+    dF_f, dF_r = forces[2], forces[3]
+    if vx_min is None:
+        vxs, dvxs = vx, np.ones(nb)
+    else:
+        vxs, dvxs = np.maximum(vx, vx_min), (vx > vx_min).astype(float)
+    yf, yr = vy + omega * lf, vy - omega * lr
+    rf, rr = 1.0 / (yf * yf + vxs * vxs), 1.0 / (yr * yr + vxs * vxs)
+    sf_vx, sf_vy = yf * rf * dvxs, -vxs * rf  # ∂s_f/∂v_x, ∂s_f/∂v_y (∂s_f/∂δ = 1)
+    sf_om = lf * sf_vy
+    sr_vx, sr_vy = yr * rr * dvxs, -vxs * rr
+    sr_om = -lr * sr_vy
+    A = np.zeros((nb, 6, 6))
+    A[:, 0, 2] = -vx * spsi - vy * cpsi
+    A[:, 0, 3] = cpsi
+    A[:, 0, 4] = -spsi
+    A[:, 1, 2] = vx * cpsi - vy * spsi
+    A[:, 1, 3] = spsi
+    A[:, 1, 4] = cpsi
+    A[:, 2, 5] = 1.0
+    g = dF_f * sd / m
+    A[:, 3, 3] = (-p.Cm2 * T - 2.0 * p.Cr2 * vx) / m - g * sf_vx
+    A[:, 3, 4] = -g * sf_vy + omega
+    A[:, 3, 5] = -g * sf_om + vy
+    h = dF_f * cd
+    A[:, 4, 3] = (dF_r * sr_vx + h * sf_vx) / m - omega
+    A[:, 4, 4] = (dF_r * sr_vy + h * sf_vy) / m
+    A[:, 4, 5] = (dF_r * sr_om + h * sf_om) / m - vx
+    A[:, 5, 3] = (lf * h * sf_vx - lr * dF_r * sr_vx) / Iz
+    A[:, 5, 4] = (lf * h * sf_vy - lr * dF_r * sr_vy) / Iz
+    A[:, 5, 5] = (lf * h * sf_om - lr * dF_r * sr_om) / Iz
+    B = np.zeros((nb, 6, 2))
+    B[:, 3, 0] = (p.Cm1 - p.Cm2 * vx) / m
+    B[:, 3, 1] = -(dF_f * sd + F_f * cd) / m
+    dd = dF_f * cd - F_f * sd
+    B[:, 4, 1] = dd / m
+    B[:, 5, 1] = lf * dd / Iz
+    D = np.zeros((nb, 6, 2))
+    D[:, 3, 0] = -sd / m
+    D[:, 4, 0] = cd / m
+    D[:, 5, 0] = lf * cd / Iz
+    D[:, 4, 1] = 1.0 / m
+    D[:, 5, 1] = -lr / Iz
+    return f, A, B, D
+
+
+@quiet_on_objects
+def continuous_dynamics(x, u, tires, params: CarParams = PAPER_PARAMS,
+                        vx_min: float | None = VX_MIN):
+    """:func:`bicycle_dynamics` with the lateral forces ``(tire_front(s_f), tire_rear(s_r))``
+    (``tires``: a :class:`~metampc_drake.models.tires.TirePair` or a ``(front, rear)`` pair)."""
+    front, rear = _split_tires(tires)
+    return bicycle_dynamics(x, u, lambda s_f, s_r: (front(s_f), rear(s_r)), params, vx_min)
 
 
 @quiet_on_objects
@@ -325,9 +389,11 @@ def _is_float_vector(a, n: int) -> bool:
 
 
 def _rk4_step_floats(x, u, dt, tires, params, n_substeps, vx_min):
-    """:func:`rk4_step` for one float state (6,) and input (2,) in plain Python floats (the
-    same operations in the same order as :func:`continuous_dynamics`; ~10× faster than the
-    generic array code for one state, which the 120 Hz plant steps 16 times per update)."""
+    """:func:`rk4_step` for one float state (6,) and input (2,) in plain Python floats: a fast
+    path of :func:`bicycle_dynamics` for the 120 Hz plant, which steps one state at a time (~10×
+    faster than the array code).  It keeps the plant's own order of operations in v̇_x, v̇_y
+    (``(F_x − F_f sinδ + m v_y ω)/m``), so it equals the array code to round-off, not to the bit
+    (pinned by tests/test_race_car_model.py)."""
     front, rear = _split_tires(tires)
     p = params
     m, Iz, lf, lr = p.m, p.Iz, p.lf, p.lr

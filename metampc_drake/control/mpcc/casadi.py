@@ -52,8 +52,9 @@ class CasadiResult:
 
 
 def casadi_continuous(ca, model, x, u, a):
-    """The feature model's ``f(x, u)`` (:class:`~metampc_drake.control.mpcc.model.FeatureBicycle`)
-    in CasADi symbols, for Pacejka features."""
+    """:func:`metampc_drake.models.race_car.bicycle_dynamics` of the feature model ``model`` (a
+    :class:`~metampc_drake.control.mpcc.model.FeatureBicycle` of Pacejka features) in CasADi
+    symbols, the same operations (pinned by tests/test_bench.py)."""
     p = model.params
     psi, vx, vy, om = x[2], x[3], x[4], x[5]
     T, d = u[0], u[1]

@@ -1,7 +1,8 @@
-"""The MPCC's prediction model (paper §4.2; Liniger et al. 2015): the dynamic bicycle of
-:mod:`metampc_drake.models.race_car` with the lateral tire forces ``F = Φ(s)ᵀα`` of learned (or
-Pacejka) features, vectorized over the stages with its analytic Jacobians, discretized by RK4 with
-the sensitivities propagated through its stages (docs/mpcc.md, "Discretization").
+"""The MPCC's prediction model (paper §4.2; Liniger et al. 2015): the plant's dynamic bicycle
+(:func:`metampc_drake.models.race_car.bicycle_dynamics`, the same equations and Jacobian) with the
+lateral tire forces ``F = Φ(s)ᵀα`` of learned (or Pacejka) features, vectorized over the stages,
+discretized by RK4 with the sensitivities propagated through its stages (docs/mpcc.md,
+"Discretization").
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...features.featuremap import FeatureMap
-from ...models.race_car import CarParams
+from ...models.race_car import CarParams, bicycle_dynamics
 
 __all__ = ["FeatureBicycle"]
 
@@ -68,71 +69,26 @@ class FeatureBicycle:
         return self._continuous(x, u, alpha, False)
 
     def _continuous(self, x, u, alpha, jacobian):
-        p = self.params
         a_f, a_r = self.split_alpha(alpha)
-        psi, vx, vy, om = x[2], x[3], x[4], x[5]
-        T, d = u[0], u[1]
-        nb = x.shape[1]
-        lf, lr, m, Iz = p.lf, p.lr, p.m, p.Iz
-        if self.vx_min is None:
-            vxs, dvxs = vx, np.ones(nb)
-        else:
-            vxs, dvxs = np.maximum(vx, self.vx_min), (vx > self.vx_min).astype(float)
-        yf, yr = vy + om * lf, vy - om * lr
-        s_f = d - np.arctan2(yf, vxs)
-        s_r = -np.arctan2(yr, vxs)
-        if jacobian:
-            Pf, dPf = _features_with_derivative(self.features_front, s_f)
-            Pr, dPr = _features_with_derivative(self.features_rear, s_r)
-        else:
-            Pf, Pr = self.features_front.batch(s_f), self.features_rear.batch(s_r)
-        Ff, Fr = Pf @ a_f, Pr @ a_r
-        Fx = (p.Cm1 - p.Cm2 * vx) * T - p.Cr0 - p.Cr2 * vx * vx
-        c, s = np.cos(psi), np.sin(psi)
-        cd, sd = np.cos(d), np.sin(d)
-        f = np.stack([vx * c - vy * s, vx * s + vy * c, om,
-                      (Fx - Ff * sd) / m + vy * om,
-                      (Fr + Ff * cd) / m - vx * om,
-                      (Ff * lf * cd - Fr * lr) / Iz])
+        front, rear = self.features_front, self.features_rear
         if not jacobian:
-            return f
-        Ffp, Frp = dPf @ a_f, dPr @ a_r
-        rf, rr = 1.0 / (yf * yf + vxs * vxs), 1.0 / (yr * yr + vxs * vxs)
-        sf_vx, sf_vy = yf * rf * dvxs, -vxs * rf
-        sf_om = lf * sf_vy
-        sr_vx, sr_vy = yr * rr * dvxs, -vxs * rr
-        sr_om = -lr * sr_vy
-        A = np.zeros((nb, 6, 6))
-        A[:, 0, 2] = -vx * s - vy * c
-        A[:, 0, 3] = c
-        A[:, 0, 4] = -s
-        A[:, 1, 2] = vx * c - vy * s
-        A[:, 1, 3] = s
-        A[:, 1, 4] = c
-        A[:, 2, 5] = 1.0
-        g = Ffp * sd / m
-        A[:, 3, 3] = (-p.Cm2 * T - 2.0 * p.Cr2 * vx) / m - g * sf_vx
-        A[:, 3, 4] = -g * sf_vy + om
-        A[:, 3, 5] = -g * sf_om + vy
-        h = Ffp * cd
-        A[:, 4, 3] = (Frp * sr_vx + h * sf_vx) / m - om
-        A[:, 4, 4] = (Frp * sr_vy + h * sf_vy) / m
-        A[:, 4, 5] = (Frp * sr_om + h * sf_om) / m - vx
-        A[:, 5, 3] = (lf * h * sf_vx - lr * Frp * sr_vx) / Iz
-        A[:, 5, 4] = (lf * h * sf_vy - lr * Frp * sr_vy) / Iz
-        A[:, 5, 5] = (lf * h * sf_om - lr * Frp * sr_om) / Iz
-        Bu = np.zeros((nb, 6, 2))
-        Bu[:, 3, 0] = (p.Cm1 - p.Cm2 * vx) / m
-        Bu[:, 3, 1] = -(Ffp * sd + Ff * cd) / m
-        dd = Ffp * cd - Ff * sd
-        Bu[:, 4, 1] = dd / m
-        Bu[:, 5, 1] = lf * dd / Iz
-        G = np.zeros((nb, 6, self.num_features))
-        G[:, 3, :self.E_f] = -(sd / m)[:, None] * Pf
-        G[:, 4, :self.E_f] = (cd / m)[:, None] * Pf
-        G[:, 4, self.E_f:] = Pr / m
-        G[:, 5, :self.E_f] = (lf * cd / Iz)[:, None] * Pf
-        G[:, 5, self.E_f:] = -(lr / Iz) * Pr
+            return bicycle_dynamics(x, u, lambda s_f, s_r: (front.batch(s_f) @ a_f, rear.batch(s_r) @ a_r),
+                                    self.params, self.vx_min)
+        Phi = []
+
+        def lateral(s_f, s_r):  # F = Φ(s)ᵀα and dF/ds = Φ'(s)ᵀα; Φ kept for ∂f/∂α
+            Pf, dPf = _features_with_derivative(front, s_f)
+            Pr, dPr = _features_with_derivative(rear, s_r)
+            Phi.extend((Pf, Pr))
+            return Pf @ a_f, Pr @ a_r, dPf @ a_f, dPr @ a_r
+
+        f, A, Bu, D = bicycle_dynamics(x, u, lateral, self.params, self.vx_min, jacobian=True)
+        Pf, Pr = Phi
+        # ∂f/∂α = ∂f/∂(F_f, F_r) ⊗ Φ; ∂v̇_y/∂F_r = 1/m is applied as a division, like f itself
+        G = np.zeros((x.shape[1], 6, self.num_features))
+        G[:, 3:, :self.E_f] = D[:, 3:, 0, None] * Pf[:, None, :]
+        G[:, 4, self.E_f:] = Pr / self.params.m
+        G[:, 5, self.E_f:] = D[:, 5, 1, None] * Pr
         return f, A, Bu, G
 
     def discrete(self, x, u, alpha, jacobian: bool = False):
