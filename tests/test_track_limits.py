@@ -1,4 +1,4 @@
-"""Track loading at scale and on hostile input (metampc_drake.models.track): dense valid
+"""Track loading at scale and on hostile input (metampc_drake.models.track, track_file, polyline): dense valid
 tracks accepted, caps on file size, points and length, each refusal naming the problem, and
 the fast geometry checks against brute force."""
 
@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from metampc_drake.models import polyline
 from metampc_drake.models import track as T
 from metampc_drake.models.track import (MAX_FILE_BYTES, MAX_LENGTH_M, MAX_POINTS, Track,
                                         TrackError)
@@ -150,10 +151,10 @@ def _crossing_pairs_brute(P, Q, same):
     A0, A1, B0, B1 = P, np.roll(P, -1, axis=0), Q, np.roll(Q, -1, axis=0)
     a0, a1 = A0[:, None, :], A1[:, None, :]
     dA, dB = a1 - a0, (B1 - B0)[None]
-    o1 = T._cross(dA, B0[None] - a0)
-    o2 = T._cross(dA, B1[None] - a0)
-    o3 = T._cross(dB, a0 - B0[None])
-    o4 = T._cross(dB, a1 - B0[None])
+    o1 = polyline.cross(dA, B0[None] - a0)
+    o2 = polyline.cross(dA, B1[None] - a0)
+    o3 = polyline.cross(dB, a0 - B0[None])
+    o4 = polyline.cross(dB, a1 - B0[None])
     hit = (o1 * o2 < 0) & (o3 * o4 < 0)
     if same:
         hit &= np.arange(len(Q))[None, :] > np.arange(len(P))[:, None]
@@ -164,7 +165,7 @@ def _crossing_pairs_brute(P, Q, same):
 def _ray_hits_brute(origins, dirs, poly):
     """Every segment tested: smallest |t| (first segment on ties), nan if none."""
     a, b = poly, np.roll(poly, -1, axis=0)
-    t, ok = T._line_segment_hits(origins[:, None], dirs[:, None], a[None], b[None])
+    t, ok = polyline.line_segment_hits(origins[:, None], dirs[:, None], a[None], b[None])
     t = np.where(ok, t, np.inf)
     best = t[np.arange(len(t)), np.argmin(np.abs(t), axis=1)]
     return np.where(np.isfinite(best), best, np.nan)
@@ -189,9 +190,9 @@ def test_fast_checks_equal_brute_force():
         for same, B in ((True, P), (False, Q)):
             expected = _crossing_pairs_brute(P, B, same)
             crossings += expected is not None
-            assert T._crossing_pairs(P, np.roll(P, -1, axis=0), B, np.roll(B, -1, axis=0), same) == expected
+            assert polyline.crossing_pairs(P, np.roll(P, -1, axis=0), B, np.roll(B, -1, axis=0), same) == expected
         d = rng.normal(size=(n, 2))
-        np.testing.assert_array_equal(T._ray_hits(P, d, Q), _ray_hits_brute(P, d, Q))
+        np.testing.assert_array_equal(polyline.ray_hits(P, d, Q), _ray_hits_brute(P, d, Q))
     assert 5 < crossings < 75  # both outcomes exercised
 
 
@@ -201,8 +202,8 @@ def test_ray_through_a_vertex_is_not_missed():
     C = np.column_stack([tr_pts["X"], tr_pts["Y"]])
     O = np.column_stack([tr_pts["X_o"], tr_pts["Y_o"]])
     out = C / R  # radial, through the outer boundary's vertices
-    np.testing.assert_allclose(T._ray_hits(C, out, O), W, atol=1e-12)
-    np.testing.assert_array_equal(T._ray_hits(C, out, O), _ray_hits_brute(C, out, O))
+    np.testing.assert_allclose(polyline.ray_hits(C, out, O), W, atol=1e-12)
+    np.testing.assert_array_equal(polyline.ray_hits(C, out, O), _ray_hits_brute(C, out, O))
 
 
 @pytest.mark.parametrize("which", ["orca", "paper"])
@@ -246,4 +247,4 @@ def test_ray_hits_lines_along_many_segments_equal_brute_force():
     expected = _ray_hits_brute(origins, dirs, poly)
     assert np.isfinite(expected).sum() > 500  # most lines meet the polyline
     for chunk in (20_000, 50):  # 50 lines x 1000 segments exceed the budget: halved
-        np.testing.assert_array_equal(T._ray_hits(origins, dirs, poly, chunk=chunk), expected)
+        np.testing.assert_array_equal(polyline.ray_hits(origins, dirs, poly, chunk=chunk), expected)

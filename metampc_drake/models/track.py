@@ -1,26 +1,10 @@
 """Race-track geometry: arc-length splines of the centre line, widths, projection.
 
-Plain numpy/scipy; no Drake.
-
-File format (ORCA, Liniger's ``track.json``)
---------------------------------------------
-A JSON object with six equally long number arrays ``X, Y`` (centre line), ``X_i, Y_i``
-(inner boundary) and ``X_o, Y_o`` (outer boundary); entry ``k`` of the boundaries belongs to
-centre point ``k``.  The loop is closed implicitly: the first point is NOT repeated at the
-end (that is how ORCA's own file is written: its first and last centre points are 0.042 m
-apart, 1.15 times its mean spacing of 0.036 m).  On reading, a last point that coincides
-with the first (within 1e-9 of the track's size) is accepted and dropped; a gap larger than
-:data:`CLOSURE_FACTOR` (3) times the mean point spacing is refused as "not closed".
-:meth:`Track.to_orca_json` writes the ORCA convention (no repeated point).
-
-Limits
-------
-A file is read only up to :data:`MAX_FILE_BYTES` (64 MB); a track has at most
-:data:`MAX_POINTS` (200 000) centre points, a centre line at most :data:`MAX_LENGTH_M`
-(20 km) long and a size (bounding-box diagonal) within [:data:`MIN_EXTENT_M`,
-:data:`MAX_EXTENT_M`].  The checks (self-intersections, crossings, the half widths along the
-normals) take O(n log n) in the number of points.  Each refusal is a :class:`TrackError`
-(a ``ValueError``) whose message names the problem.
+:class:`Track` is the centre-line spline ``c(s)`` with its two boundaries and half widths,
+checked on construction (closure, crossings, one turn round, widths: a :class:`TrackError`
+names the first problem); :func:`build_paper_track` derives the paper's track from its figure.
+The file format and the input caps are :mod:`metampc_drake.models.track_file`'s, the polyline
+geometry :mod:`metampc_drake.models.polyline`'s.  Plain numpy/scipy; no Drake.
 
 Conventions
 -----------
@@ -39,6 +23,7 @@ Conventions
 * Curvature positive for a left turn; heading ``atan2`` of the tangent in ``(−π, π]``.
 * Half widths: distance from the centre line to each boundary along the normal, left and
   right, linearly interpolated in ``s`` between the centre points.
+:meth:`Track.to_orca_json` writes the ORCA convention (first point not repeated).
 """
 
 from __future__ import annotations
@@ -55,6 +40,12 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
+from .polyline import (PolylineError, closed_segments, cross, crossing_pairs, drop_repeats,
+                       first_loop, ray_hits, resample_closed_polyline, signed_area, turn_angles)
+from .track_file import (CLOSURE_FACTOR, MAX_EXTENT_M, MAX_FILE_BYTES, MAX_LENGTH_M, MAX_POINTS,
+                         MIN_EXTENT_M, MIN_POINTS, ORCA_KEYS, TrackError, read_track_json,
+                         validate_arrays)
+
 __all__ = [
     "Track",
     "TrackError",
@@ -64,237 +55,16 @@ __all__ = [
     "MAX_POINTS",
     "MAX_FILE_BYTES",
     "MAX_LENGTH_M",
+    "MIN_EXTENT_M",
+    "MAX_EXTENT_M",
     "build_paper_track",
     "write_paper_track_json",
 ]
 
-ORCA_KEYS = ("X", "Y", "X_i", "Y_i", "X_o", "Y_o")
-#: A track is "closed" if its first and last centre points are at most this many mean
-#: point spacings apart.
-CLOSURE_FACTOR = 3.0
-#: Minimum number of centre points.
-MIN_POINTS = 10
 #: Spacing of the dense sampling used for the coarse projection search (m, upper bound).
 _DENSE_SPACING = 0.005
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
-
-
-#: plausible size of a track's centre line (diagonal of its bounding box), in metres
-MIN_EXTENT_M, MAX_EXTENT_M = 0.1, 1e4
-#: Largest track file read (bytes): a 200 000-point track in full double precision takes
-#: about 25 MB of JSON.  Only this many bytes (plus one) are ever read.
-MAX_FILE_BYTES = 64 * 2 ** 20
-#: Most centre points a track may have.
-MAX_POINTS = 200_000
-#: Longest centre line (m): the projection search samples it every 5 mm.
-MAX_LENGTH_M = 2e4
-
-
-class TrackError(ValueError):
-    """A track file or track data is unusable; the message names the problem."""
-
-
-# --------------------------------------------------------------------------- geometry helpers
-def _cross(a, b):
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def _signed_area(P: np.ndarray) -> float:
-    """Shoelace area of the closed polygon P (N, 2); > 0 for counter-clockwise."""
-    x, y = P[:, 0], P[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-
-
-def _closed_segments(P: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    return P, np.roll(P, -1, axis=0)
-
-
-def _split_segments(P0: np.ndarray, P1: np.ndarray, h: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Split segments ``P0[k] → P1[k]`` into pieces no longer than ``h``.
-
-    Returns the pieces' midpoints (K, 2) and the index of the segment each belongs to (K,),
-    in segment order.  A point of a segment is within ``h / 2`` of its piece's midpoint, so
-    segments that meet have pieces whose midpoints are at most ``h`` apart.
-    """
-    e = P1 - P0
-    k = np.maximum(1, np.ceil(np.hypot(e[:, 0], e[:, 1]) / h)).astype(np.intp)
-    seg = np.repeat(np.arange(len(P0)), k)
-    first = np.repeat(np.cumsum(k) - k, k)
-    f = ((np.arange(len(seg)) - first) + 0.5) / k[seg]
-    return P0[seg] + f[:, None] * e[seg], seg
-
-
-def _piece_length(*polylines: np.ndarray) -> Tuple[float, float]:
-    """Piece length ``h`` (the mean segment length of the closed polylines) and a round-off
-    pad for neighbour searches (far below any point spacing a track may have)."""
-    n = sum(len(P) for P in polylines)
-    total = sum(float(np.sum(np.hypot(*(np.roll(P, -1, axis=0) - P).T))) for P in polylines)
-    size = max(float(np.max(np.abs(P))) for P in polylines)
-    pad = 1e-9 * size + 1e-300
-    return max(total / n, pad), pad
-
-
-def _crossing_pairs(A0, A1, B0, B1, same: bool, what: str = "track"):
-    """First index pair (i, j) (smallest i, then smallest j) where segment A_i properly
-    crosses segment B_j, or None.
-
-    A proper crossing has the endpoints of each segment strictly on opposite sides of the
-    other; segments that only touch (shared endpoints of neighbours) do not count.
-    With ``same`` the pairs with j <= i are ignored (self-intersection of one polyline).
-    Only segments that come within the piece length of each other are tested (pairs of
-    pieces of :func:`_split_segments` from a KD-tree): O(n log n) for polylines whose points
-    are spread along them, and the pair that testing every pair finds, as crossing segments
-    meet.
-    """
-    h, pad = _piece_length(A0, B0)
-    mid_a, seg_a = _split_segments(A0, A1, h)
-    mid_b, seg_b = (mid_a, seg_a) if same else _split_segments(B0, B1, h)
-    mid = mid_a if same else np.vstack([mid_a, mid_b])
-    tree = cKDTree(mid)
-    # points bunched far more densely than their mean spacing would make the pairs
-    # quadratic in number: estimated from a sample, refused before they are formed
-    sample = np.random.default_rng(0).choice(len(mid), min(len(mid), 2000), replace=False)
-    est = float(np.mean(tree.query_ball_point(mid[sample], h + pad, return_length=True))) * len(mid) / 2
-    if est > max(1e6, 50.0 * len(mid)):
-        raise TrackError(f"{what}: points too unevenly spaced to check (about {est:.2g} pairs of "
-                         f"pieces lie within the mean point spacing {h:.3g} m)")
-    if same:
-        pairs = tree.query_pairs(h + pad, output_type="ndarray")
-        i, j = seg_a[pairs[:, 0]], seg_a[pairs[:, 1]]
-        i, j = np.minimum(i, j), np.maximum(i, j)
-        keep = j > i
-    else:
-        pairs = tree.query_pairs(h + pad, output_type="ndarray")
-        p, q = pairs.min(axis=1), pairs.max(axis=1)  # an A piece comes first
-        keep = (p < len(mid_a)) & (q >= len(mid_a))
-        i, j = seg_a[p[keep]], seg_b[q[keep] - len(mid_a)]
-        keep = slice(None)
-    m = len(B0)
-    key = np.unique(i[keep].astype(np.int64) * m + j[keep])  # sorted: smallest i, then j
-    i, j = key // m, key % m
-    a0, a1 = A0[i], A1[i]
-    dA = a1 - a0
-    dB = B1[j] - B0[j]
-    o1 = _cross(dA, B0[j] - a0)
-    o2 = _cross(dA, B1[j] - a0)
-    o3 = _cross(dB, a0 - B0[j])
-    o4 = _cross(dB, a1 - B0[j])
-    hit = np.flatnonzero((o1 * o2 < 0) & (o3 * o4 < 0))
-    return (int(i[hit[0]]), int(j[hit[0]])) if len(hit) else None
-
-
-def _line_segment_hits(o, d, a, b):
-    """Parameter ``t`` where the line ``o + t d`` meets the line of segment ``a → b``, and
-    whether it meets the segment itself.
-
-    The test uses the sides of the segment's end points (signs of ``d × (a − o)`` and
-    ``d × (b − o)``): a vertex shared by two segments has the same side in both, so a line
-    through a vertex meets at least one of them (a test on the interpolated parameter along
-    the segment can miss both by round-off).
-    """
-    e = b - a
-    den = _cross(d, e)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = _cross(a - o, e) / den
-    side_a = _cross(d, a - o)
-    side_b = _cross(d, b - o)
-    ok = (np.abs(den) > 1e-15) & (((side_a <= 0.0) & (side_b >= 0.0))
-                                  | ((side_a >= 0.0) & (side_b <= 0.0)))
-    return t, ok
-
-
-def _point_segment_distance(p, a, b):
-    """Distance from points ``p`` to segments ``a → b`` (broadcast; a point segment allowed)."""
-    e = b - a
-    ee = np.sum(e * e, axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(ee > 0.0, np.sum((p - a) * e, axis=-1) / ee, 0.0)
-    q = a + np.clip(u, 0.0, 1.0)[..., None] * e
-    return np.hypot(*np.moveaxis(p - q, -1, 0))
-
-
-def _capsule_levels(poly: np.ndarray):
-    """Capsules of runs of consecutive segments of the closed polyline ``poly``.
-
-    Level ``l`` covers segments ``[g 2^l, (g + 1) 2^l)`` by the chord from the run's first
-    to its last vertex and the largest distance of the run's vertices from that chord: every
-    point of the run is within that radius of the chord (the distance to a segment is convex
-    along a segment, so its maximum over the run is at a vertex).  Level 0 is the segments.
-    Returns a list of ``(chord_start, chord_end, radius)`` arrays, level 0 first.
-    """
-    m = len(poly)
-    closed = np.vstack([poly, poly[:1]])
-    levels = [(closed[:-1], closed[1:], np.zeros(m))]
-    size = 1
-    while size < m:
-        size *= 2
-        first = np.arange(0, m, size)
-        last = np.minimum(first + size, m)
-        A, B = closed[first], closed[last]
-        # vertices first..last of each run, against its chord
-        count = last - first + 1
-        g = np.repeat(np.arange(len(first)), count)
-        v = np.repeat(first, count) + np.arange(len(g)) - np.repeat(np.cumsum(count) - count, count)
-        r = np.maximum.reduceat(_point_segment_distance(closed[v], A[g], B[g]), np.cumsum(count) - count)
-        levels.append((A, B, r))
-    return levels
-
-
-def _ray_hits(origins: np.ndarray, dirs: np.ndarray, poly: np.ndarray,
-              chunk: int = 20_000) -> np.ndarray:
-    """Signed distance t (along ``dirs``) to the closed polyline ``poly``, smallest |t|.
-
-    ``nan`` where the line through the origin misses the polyline.  Every segment the line
-    meets is found by descending :func:`_capsule_levels` (a run of segments is skipped when
-    the line passes farther from its chord than its radius), so the result is that of testing
-    every segment (ties: the segment listed first), in O(log n) per line for a polyline that
-    the line crosses a few times.
-    """
-    origins = np.asarray(origins, float)
-    dirs = np.asarray(dirs, float)
-    levels = _capsule_levels(poly)
-    a, b = levels[0][0], levels[0][1]
-    pad = 1e-9 * float(np.max(np.abs(poly))) + 1e-300
-    dn = np.hypot(dirs[:, 0], dirs[:, 1])
-    out = np.full(len(origins), np.nan)
-
-    def descend(rows):
-        """(line, segment) pairs left at level 0, or None when more than ``budget`` pairs
-        would be held at once (then the caller halves the lines)."""
-        row, grp = rows, np.zeros(len(rows), np.intp)
-        for lev in range(len(levels) - 1, 0, -1):
-            A, B, r = levels[lev]
-            o, d = origins[row], dirs[row]
-            sa, sb = _cross(d, A[grp] - o), _cross(d, B[grp] - o)
-            near = (sa * sb <= 0.0) | (np.minimum(np.abs(sa), np.abs(sb)) <= (r[grp] + pad) * dn[row])
-            if 2 * int(near.sum()) > budget and len(rows) > 1:
-                return None
-            row, grp = np.repeat(row[near], 2), 2 * np.repeat(grp[near], 2) + np.tile([0, 1], int(near.sum()))
-            keep = grp < len(levels[lev - 1][0])  # the last run of a level may have one child
-            row, grp = row[keep], grp[keep]
-        return row, grp
-
-    budget = 8 * chunk * 16
-    todo = [np.arange(i0, min(i0 + chunk, len(origins))) for i0 in range(0, len(origins), chunk)][::-1]
-    while todo:
-        rows = todo.pop()
-        pairs = descend(rows)
-        if pairs is None:  # lines that pass near many segments: fewer at a time
-            todo += [rows[len(rows) // 2:], rows[:len(rows) // 2]]
-            continue
-        row, grp = pairs
-        if not len(row):
-            continue
-        t, ok = _line_segment_hits(origins[row], dirs[row], a[grp], b[grp])
-        at = np.where(ok, np.abs(t), np.inf)
-        order = np.lexsort((grp, at, row))  # per row: smallest |t|, then the lowest segment
-        row, t, at = row[order], t[order], at[order]
-        first = np.ones(len(row), bool)
-        first[1:] = row[1:] != row[:-1]
-        pick = first & np.isfinite(at)
-        out[row[pick]] = t[pick]
-    return out
 
 
 def _chord_spline(P: np.ndarray, n_reparam: int = 3) -> Tuple[CubicSpline, np.ndarray]:
@@ -320,47 +90,6 @@ def _interval_lengths(cs: CubicSpline, t: np.ndarray) -> np.ndarray:
     return half * (speed @ _GL_W)
 
 
-def _resample_closed_polyline(P: np.ndarray, spacing: float) -> np.ndarray:
-    """Uniform resampling (by arc length, linear interpolation) of a closed polyline."""
-    Pc = np.vstack([P, P[:1]])
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(Pc, axis=0).T))])
-    n = max(int(round(s[-1] / spacing)), 3)
-    q = np.linspace(0.0, s[-1], n, endpoint=False)
-    return np.column_stack([np.interp(q, s, Pc[:, 0]), np.interp(q, s, Pc[:, 1])])
-
-
-def _drop_repeats(P: np.ndarray, tol: float) -> np.ndarray:
-    keep = np.concatenate([[True], np.hypot(*np.diff(P, axis=0).T) > tol])
-    P = P[keep]
-    if len(P) > 1 and np.hypot(*(P[0] - P[-1])) <= tol:
-        P = P[:-1]
-    return P
-
-
-def _first_loop(P: np.ndarray) -> np.ndarray:
-    """One traversal of a closed polyline that may be drawn more than once.
-
-    Figures sometimes trace a closed curve twice; the loop ends at the first segment that,
-    after the path has left the start's neighbourhood, passes within 0.2% of the curve's
-    size of the start point (the paper's polylines pass 0.3 mm from it).
-    """
-    P = np.asarray(P, dtype=float)
-    scale = float(np.hypot(*np.ptp(P, axis=0)))
-    P = _drop_repeats(P, 1e-9 * scale)
-    tol = 2e-3 * scale
-    far = np.hypot(*(P - P[0]).T) > 0.1 * scale
-    if not far.any():
-        return P
-    k_far = int(np.argmax(far))
-    for k in range(k_far, len(P) - 1):
-        a, b = P[k], P[k + 1]
-        e = b - a
-        u = np.clip(np.dot(P[0] - a, e) / np.dot(e, e), 0.0, 1.0)
-        if np.hypot(*(a + u * e - P[0])) <= tol:
-            return _drop_repeats(P[: k + 1], 1e-9 * scale)
-    return P
-
-
 def _check_turns_once(C: np.ndarray) -> None:
     """Refuse a centre line whose direction does not turn exactly once round (±2π).
 
@@ -368,9 +97,7 @@ def _check_turns_once(C: np.ndarray) -> None:
     still not simple (drawn twice over itself, or touching itself at a vertex) turns a
     different number of times; so does one that doubles back on itself.
     """
-    e = np.roll(C, -1, axis=0) - C
-    e_next = np.roll(e, -1, axis=0)
-    turn = np.arctan2(_cross(e, e_next), np.sum(e * e_next, axis=1))
+    turn = turn_angles(C)
     back = np.abs(turn) > math.pi * (1.0 - 1e-9)
     if back.any():
         raise TrackError(f"centre line doubles back on itself at point {(int(np.argmax(back)) + 1) % len(C)}")
@@ -384,73 +111,26 @@ def _check_turns_once(C: np.ndarray) -> None:
                          "(it touches or crosses itself, as a figure eight does)")
 
 
-# --------------------------------------------------------------------------- validation
-def _as_coordinate_array(name: str, value) -> np.ndarray:
+def _crossing(A: np.ndarray, B: np.ndarray, same: bool, what: str):
+    """:func:`~metampc_drake.models.polyline.crossing_pairs` of the closed polylines A and B;
+    its refusal of points too unevenly spaced to check is a :class:`TrackError`."""
     try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TrackError(f"track array {name!r} is not a list of numbers ({exc})") from None
-    if a.ndim != 1:
-        raise TrackError(f"track array {name!r} must be one-dimensional, got shape {a.shape}")
-    return a
-
-
-def _validate_arrays(data: Dict[str, object]) -> Dict[str, np.ndarray]:
-    missing = [k for k in ORCA_KEYS if k not in data]
-    if missing:
-        raise TrackError(f"track is missing key(s) {missing}; the ORCA format needs "
-                         f"{list(ORCA_KEYS)}")
-    for k in ORCA_KEYS:
-        if hasattr(data[k], "__len__") and len(data[k]) > MAX_POINTS:
-            raise TrackError(f"track has too many points: {len(data[k])} in {k!r} > {MAX_POINTS}")
-    arr = {k: _as_coordinate_array(k, data[k]) for k in ORCA_KEYS}
-    lengths = {k: len(v) for k, v in arr.items()}
-    if len(set(lengths.values())) != 1:
-        raise TrackError(f"track arrays have different lengths: {lengths}")
-    for k, v in arr.items():
-        bad = ~np.isfinite(v)
-        if bad.any():
-            raise TrackError(f"track array {k!r} contains NaN/inf (first at index "
-                             f"{int(np.argmax(bad))})")
-    n = lengths["X"]
-    if n < MIN_POINTS:
-        raise TrackError(f"track has too few points: {n} < {MIN_POINTS}")
-    if n > MAX_POINTS:
-        raise TrackError(f"track has too many points: {n} > {MAX_POINTS}")
-    return arr
-
-
-def _read_track_text(path: Path) -> str:
-    """The file's text, refused unread beyond :data:`MAX_FILE_BYTES` (a device such as
-    ``/dev/zero`` included: at most the cap plus one byte is read)."""
-    try:
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise TrackError(f"track file {path} is larger than {MAX_FILE_BYTES // 2 ** 20} MB "
-                             f"({size} bytes)")
-        with open(path, "rb") as f:
-            raw = f.read(MAX_FILE_BYTES + 1)
-    except OSError as exc:
-        raise TrackError(f"cannot read track file {path}: {exc}") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise TrackError(f"track file {path} is larger than {MAX_FILE_BYTES // 2 ** 20} MB")
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise TrackError(f"cannot read track file {path}: not UTF-8 text ({exc})") from None
+        return crossing_pairs(*closed_segments(A), *closed_segments(B), same=same, what=what)
+    except PolylineError as exc:
+        raise TrackError(str(exc)) from None
 
 
 # --------------------------------------------------------------------------- Track
 class Track:
     """A closed race track: centre-line spline ``c(s)`` in arc length and two boundaries.
 
-    Construct from the ORCA arrays (see the module docstring); the data are validated and a
+    Construct from the ORCA arrays (format: :mod:`metampc_drake.models.track_file`); the data are validated and a
     :class:`TrackError` names the first problem found.
     """
 
     def __init__(self, X, Y, X_i, Y_i, X_o, Y_o, name: str = "track"):
         self.name = str(name)
-        arr = _validate_arrays(dict(X=X, Y=Y, X_i=X_i, Y_i=Y_i, X_o=X_o, Y_o=Y_o))
+        arr = validate_arrays(dict(X=X, Y=Y, X_i=X_i, Y_i=Y_i, X_o=X_o, Y_o=Y_o))
         C = np.column_stack([arr["X"], arr["Y"]])
         inner = np.column_stack([arr["X_i"], arr["Y_i"]])
         outer = np.column_stack([arr["X_o"], arr["Y_o"]])
@@ -477,18 +157,16 @@ class Track:
                 f"more than {CLOSURE_FACTOR:g} x the mean spacing {mean_spacing:.4g} m")
         for label, P in (("centre line", C), ("inner boundary", inner),
                          ("outer boundary", outer)):
-            hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(P), same=True, what=label)
+            hit = _crossing(P, P, True, label)
             if hit is not None:
                 raise TrackError(f"{label} self-intersects (segments {hit[0]} and {hit[1]})")
         _check_turns_once(C)
         for label, P in (("inner boundary", inner), ("outer boundary", outer)):
-            hit = _crossing_pairs(*_closed_segments(P), *_closed_segments(C), same=False,
-                                  what=f"{label} and centre line")
+            hit = _crossing(P, C, False, f"{label} and centre line")
             if hit is not None:
                 raise TrackError(f"{label} crosses the centre line (boundary segment "
                                  f"{hit[0]}, centre segment {hit[1]})")
-        hit = _crossing_pairs(*_closed_segments(inner), *_closed_segments(outer), same=False,
-                              what="inner and outer boundaries")
+        hit = _crossing(inner, outer, False, "inner and outer boundaries")
         if hit is not None:
             raise TrackError(f"inner and outer boundaries cross (segments {hit[0]} and "
                              f"{hit[1]})")
@@ -506,8 +184,8 @@ class Track:
 
         # half widths along the normals at the centre points
         n_left = self.normal(self._knots)
-        t_in = _ray_hits(C, n_left, inner)
-        t_out = _ray_hits(C, n_left, outer)
+        t_in = ray_hits(C, n_left, inner)
+        t_out = ray_hits(C, n_left, outer)
         for label, t in (("inner", t_in), ("outer", t_out)):
             if np.isnan(t).any():
                 raise TrackError(f"{label} boundary is not reached along the normal of centre "
@@ -548,26 +226,14 @@ class Track:
         if not isinstance(data, dict):
             raise TrackError(f"track data must be a JSON object with keys {list(ORCA_KEYS)}, "
                              f"got {type(data).__name__}")
-        arr = _validate_arrays(data)
+        arr = validate_arrays(data)
         return cls(**arr, name=name)
 
     @classmethod
     def from_orca_json(cls, path, name: Optional[str] = None) -> "Track":
         """Load a track in the ORCA JSON format {X, Y, X_i, Y_i, X_o, Y_o}."""
         path = Path(path)
-        text = _read_track_text(path)
-        start = text.lstrip()[:1]
-        if start != "{":
-            what = "it is empty" if not start else f"it starts with {text.lstrip()[:20]!r}"
-            raise TrackError(f"track file {path} is not a JSON object with keys {list(ORCA_KEYS)} ({what})")
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise TrackError(f"track file {path} is not valid JSON: {exc}") from None
-        except ValueError as exc:  # e.g. an integer literal of more than 4300 digits
-            raise TrackError(f"track file {path} holds an unreadable number: {str(exc).split(';')[0]}") from None
-        except RecursionError:
-            raise TrackError(f"track file {path} is not valid track JSON: nested too deeply") from None
+        data = read_track_json(path)
         try:
             return cls.from_dict(data, name=name or path.stem)
         except TrackError as exc:
@@ -616,7 +282,7 @@ class Track:
     @property
     def is_ccw(self) -> bool:
         """True if the driving direction is counter-clockwise."""
-        return _signed_area(self._C) > 0.0
+        return signed_area(self._C) > 0.0
 
     @property
     def widths(self) -> np.ndarray:
@@ -664,7 +330,7 @@ class Track:
         ss = self.wrap(s)
         d1, d2 = self._d1(ss), self._d2(ss)
         sp = np.hypot(d1[..., 0], d1[..., 1])
-        return _cross(d1, d2) / sp ** 3
+        return cross(d1, d2) / sp ** 3
 
     def half_width_left(self, s):
         return np.interp(self.wrap(s), self._s_ext, np.append(self._w_left, self._w_left[0]))
@@ -854,30 +520,30 @@ def build_paper_track(race_track: Optional[dict] = None, spacing: float = 0.025,
     if race_track is None:
         text = resources.files("metampc_drake").joinpath("data/paper_figures.json").read_text()
         race_track = json.loads(text)["race_track"]
-    outer = _first_loop(np.asarray(race_track["outer"], float))
-    inner = _first_loop(np.asarray(race_track["inner"], float))
-    if _signed_area(outer) < 0:  # keep both loops in the same (driving) orientation
+    outer = first_loop(np.asarray(race_track["outer"], float))
+    inner = first_loop(np.asarray(race_track["inner"], float))
+    if signed_area(outer) < 0:  # keep both loops in the same (driving) orientation
         outer = outer[::-1]
-    if _signed_area(inner) * _signed_area(outer) < 0:
+    if signed_area(inner) * signed_area(outer) < 0:
         inner = inner[::-1]
-    O = _resample_closed_polyline(outer, 0.005)
-    I = _resample_closed_polyline(inner, 0.005)
+    O = resample_closed_polyline(outer, 0.005)
+    I = resample_closed_polyline(inner, 0.005)
     _, nn = cKDTree(I).query(O)
     C = 0.5 * (O + I[nn])
     fine = 0.01
     for _ in range(n_refine):
-        C = _resample_closed_polyline(_drop_repeats(C, 1e-9), fine)
+        C = resample_closed_polyline(drop_repeats(C, 1e-9), fine)
         C = gaussian_filter1d(C, smooth_sigma / fine, axis=0, mode="wrap")
         cs, t = _chord_spline(C, n_reparam=1)
         d = cs(t[:-1], 1)
         n = np.column_stack([-d[:, 1], d[:, 0]]) / np.hypot(d[:, 0], d[:, 1])[:, None]
-        ta, tb = _ray_hits(C, n, inner), _ray_hits(C, n, outer)
+        ta, tb = ray_hits(C, n, inner), ray_hits(C, n, outer)
         C = C + n * (0.5 * (ta + tb))[:, None]
     # the chord midpoints inherit the facets of the digitized polylines: smooth once more
     # without re-centring (moves the centre by well under a millimetre)
-    C = _resample_closed_polyline(C, fine)
+    C = resample_closed_polyline(C, fine)
     C = gaussian_filter1d(C, final_sigma / fine, axis=0, mode="wrap")
-    C = _resample_closed_polyline(C, fine)
+    C = resample_closed_polyline(C, fine)
     cs, t = _chord_spline(C)
     L = t[-1]
     start = 0.5 * (np.asarray(race_track["outer"][0], float)
@@ -889,7 +555,7 @@ def build_paper_track(race_track: Optional[dict] = None, spacing: float = 0.025,
     Cn = cs(s)
     d = cs(s, 1)
     n = np.column_stack([-d[:, 1], d[:, 0]]) / np.hypot(d[:, 0], d[:, 1])[:, None]
-    ti, to = _ray_hits(Cn, n, inner), _ray_hits(Cn, n, outer)
+    ti, to = ray_hits(Cn, n, inner), ray_hits(Cn, n, outer)
     Bi, Bo = Cn + n * ti[:, None], Cn + n * to[:, None]
     r6 = lambda a: np.round(a, 6)  # noqa: E731  (micrometre precision in the shipped file)
     return Track(r6(Cn[:, 0]), r6(Cn[:, 1]), r6(Bi[:, 0]), r6(Bi[:, 1]), r6(Bo[:, 0]),
@@ -901,3 +567,4 @@ def write_paper_track_json(path=None) -> Path:
     if path is None:
         path = Path(__file__).resolve().parent.parent / "data" / "paper_track.json"
     return build_paper_track().to_orca_json(path)
+
