@@ -3,8 +3,9 @@
 :class:`Track` is the centre-line spline ``c(s)`` with its two boundaries and half widths,
 checked on construction (closure, crossings, one turn round, widths: a :class:`TrackError`
 names the first problem); :func:`build_paper_track` derives the paper's track from its figure.
-The file format and the input caps are :mod:`metampc_drake.models.track_file`'s, the polyline
-geometry :mod:`metampc_drake.models.polyline`'s.  Plain numpy/scipy; no Drake.
+The file format, the input caps and ``TrackError`` are in :mod:`metampc_drake.models.track_file`
+(re-exported here), the polyline geometry in :mod:`metampc_drake.models.polyline`.  Plain
+numpy/scipy; no Drake.
 
 Conventions
 -----------
@@ -23,7 +24,6 @@ Conventions
 * Curvature positive for a left turn; heading ``atan2`` of the tangent in ``(−π, π]``.
 * Half widths: distance from the centre line to each boundary along the normal, left and
   right, linearly interpolated in ``s`` between the centre points.
-:meth:`Track.to_orca_json` writes the ORCA convention (first point not repeated).
 """
 
 from __future__ import annotations

@@ -1,27 +1,16 @@
-"""Track data on input: the ORCA file format, its caps, and :class:`TrackError`.
+"""Track data on input: the ORCA file format, its caps, reading, and :class:`TrackError`.
 
-A track arrives as a file or a dict from a user, so it is read and checked as hostile input:
-size caps before anything is parsed, then the arrays' keys, lengths, types and values; each
-refusal is a :class:`TrackError` naming the problem.  The geometric checks (closure,
-crossings, widths) are the :class:`~metampc_drake.models.track.Track` constructor's.
+A track file or dict comes from a user, so it is checked as hostile input: the caps (below,
+each with its reason) before anything is parsed or converted, then keys, lengths and finite
+values; each refusal is a :class:`TrackError` (a ``ValueError``) naming the problem.  The
+geometric checks are the :class:`~metampc_drake.models.track.Track` constructor's.
 
-File format (ORCA, Liniger's ``track.json``)
---------------------------------------------
-A JSON object with six equally long number arrays ``X, Y`` (centre line), ``X_i, Y_i``
-(inner boundary) and ``X_o, Y_o`` (outer boundary); entry ``k`` of the boundaries belongs to
-centre point ``k``.  The loop is closed implicitly: the first point is NOT repeated at the
-end (that is how ORCA's own file is written: its first and last centre points are 0.042 m
-apart, 1.15 times its mean spacing of 0.036 m).  On reading, a last point that coincides
-with the first (within 1e-9 of the track's size) is accepted and dropped; a gap larger than
-:data:`CLOSURE_FACTOR` (3) times the mean point spacing is refused as "not closed".
-
-Limits
-------
-A file is read only up to :data:`MAX_FILE_BYTES` (64 MB); a track has at most
-:data:`MAX_POINTS` (200 000) centre points, a centre line at most :data:`MAX_LENGTH_M`
-(20 km) long and a size (bounding-box diagonal) within [:data:`MIN_EXTENT_M`,
-:data:`MAX_EXTENT_M`].  The checks (self-intersections, crossings, the half widths along the
-normals) take O(n log n) in the number of points.
+The ORCA format (Liniger's ``track.json``): a JSON object with six equally long number arrays
+``X, Y`` (centre line), ``X_i, Y_i`` (inner) and ``X_o, Y_o`` (outer boundary), entry ``k`` of
+the boundaries belonging to centre point ``k``.  The loop is closed implicitly: the first
+point is not repeated at the end, as in ORCA's own file; a last point on the first (within
+1e-9 of the track's size) is accepted and dropped, a gap of more than :data:`CLOSURE_FACTOR`
+mean point spacings refused as "not closed".
 """
 
 from __future__ import annotations
@@ -40,7 +29,7 @@ __all__ = [
 #: The ORCA format's keys: centre line, inner and outer boundary.
 ORCA_KEYS = ("X", "Y", "X_i", "Y_i", "X_o", "Y_o")
 #: A track is "closed" if its first and last centre points are at most this many mean
-#: point spacings apart.
+#: point spacings apart (ORCA's own file: 0.042 m, 1.15 times its mean spacing of 0.036 m).
 CLOSURE_FACTOR = 3.0
 #: Minimum number of centre points.
 MIN_POINTS = 10
