@@ -15,6 +15,9 @@ Figures of one race (``metampc race`` JSON, :func:`figures`):
   margin))`` over every 120 Hz sample; 0 if the centre never left the allowed band.
 * ``solve_ms``: median, p95, p99, max of the controller's per-step solve time (all tries of a
   step included); ``solver_failures``: steps whose solve failed (the fallback plan was applied).
+* ``over_budget_share`` (``metampc race`` only, :func:`over_budget`): the share of control
+  steps whose solve took longer than the control period (a 30 Hz controller that misses its
+  period applies its input late); ``over_budget_steps``: how many.
 * ``rmse_vs_ground_truth`` (m): first-lap cumulative RMSE with respect to the ground-truth MPCC
   under the same noise realization, at EQUAL PROGRESS: over the run's 120 Hz samples of lap 1
   (cumulative progress ``s_k < L``), the difference of the car's lateral (contouring) offset
@@ -170,6 +173,19 @@ def grip_change_figures(run: dict, track, grip, error=None, window: float = 1.0,
                     break
         out["changes"].append(event)
     return out
+
+
+def over_budget(solve_stats, period_s: float) -> dict:
+    """Whether a controller kept its period: of the control steps in the ``solve_stats`` log
+    (one row per sample: solve ms, success, failures, solves, ...), the number and share whose
+    solve took longer than ``period_s``.  Each solve is counted once (the first sample after the
+    solve counter ``solves`` moves); no solve: share None."""
+    stats = np.asarray(solve_stats, dtype=float)
+    count = stats[:, 3]
+    new = (count > 0) & (count != np.r_[0.0, count[:-1]])
+    ms = stats[new, 0]
+    over = int(np.count_nonzero(ms > 1e3 * period_s))
+    return {"over_budget_steps": over, "over_budget_share": over / ms.size if ms.size else None}
 
 
 def figures(run: dict, track, laps: int, margin: float) -> dict:

@@ -103,6 +103,9 @@ def print_race(result, track, laps):
           f"{result['max_boundary_violation_m']:.4f} m, solve ms median {ms.get('median', float('nan')):.1f} "
           f"p95 {ms.get('p95', float('nan')):.1f} max {ms.get('max', float('nan')):.1f}, "
           f"{result['solver_failures']} solver failures")
+    if result.get("over_budget_share") is not None:
+        print(f"control period {1e3 * result['control_period_s']:.1f} ms exceeded by {result['over_budget_steps']} "
+              f"solves ({100 * result['over_budget_share']:.1f} % of steps), solve p99 {ms.get('p99', float('nan')):.1f} ms")
     if result["rmse_vs_ground_truth"] is not None:
         print(f"first-lap RMSE vs ground truth: {result['rmse_vs_ground_truth']:.4f} m at equal progress, "
               f"{result['rmse_vs_ground_truth_time']:.4f} m at equal time")

@@ -20,8 +20,8 @@ from ..control.mpcc import Mpcc, MpccSettings
 from ..features.pacejka import PacejkaFeatures, pacejka_alpha
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
-from ..race_metrics import (LAP_TIME_LIMIT_S, boundary_violation, figures, grip_change_figures, rmse_equal_progress,
-                            rmse_equal_time, tire_prediction_error)
+from ..race_metrics import (LAP_TIME_LIMIT_S, boundary_violation, figures, grip_change_figures, over_budget,
+                            rmse_equal_progress, rmse_equal_time, tire_prediction_error)
 from .race_config import RaceConfig, rti_deviation_of
 
 CONTROLLERS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
@@ -130,7 +130,8 @@ def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_P
 
 def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: TirePair | None = None,
          meshcat=None) -> tuple[dict, dict]:
-    """One ``metampc race``: returns (figures (:func:`~metampc_drake.race_metrics.figures`), logged run).
+    """One ``metampc race``: returns (figures (:func:`~metampc_drake.race_metrics.figures` and
+    :func:`~metampc_drake.race_metrics.over_budget`), logged run).
 
     ``track``, ``tires``: already built (default: ``config.load_track()``, ``config.plant_tires()``).
     A learning controller's run is compared with the ground-truth reference race
@@ -142,6 +143,7 @@ def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: 
     learned = controller in LEARNED
     run, mpcc = run_controller(controller, config, track, tires, model=model, meshcat=meshcat)
     result = figures(run, track, config.laps, mpcc.margin)
+    result.update(over_budget(run["solve_stats"], mpcc.Ts))  # whether the controller kept its period
     result["rmse_vs_ground_truth"] = result["rmse_vs_ground_truth_time"] = None
     if controller != "ground-truth":
         reference, _ = reference_race(config, track, tires)
