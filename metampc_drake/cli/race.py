@@ -105,7 +105,8 @@ def print_race(result, track, laps):
           f"{result['solver_failures']} solver failures")
     if result.get("over_budget_share") is not None:
         print(f"control period {1e3 * result['control_period_s']:.1f} ms exceeded by {result['over_budget_steps']} "
-              f"solves ({100 * result['over_budget_share']:.1f} % of steps), solve p99 {ms.get('p99', float('nan')):.1f} ms")
+              f"solves ({100 * result['over_budget_share']:.1f} % of steps), "
+              f"solve p99 {ms.get('p99', float('nan')):.1f} ms")
     if result["rmse_vs_ground_truth"] is not None:
         print(f"first-lap RMSE vs ground truth: {result['rmse_vs_ground_truth']:.4f} m at equal progress, "
               f"{result['rmse_vs_ground_truth_time']:.4f} m at equal time")
