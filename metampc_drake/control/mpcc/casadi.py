@@ -6,8 +6,10 @@ the contouring/lag costs and band rows updated in place) and hands them to CasAD
 ``nlpsol("ipopt")`` as bounds and parameters, with the dynamics ``x_{k+1} − RK4_M(x_k, u_k, α)``
 written symbolically (Pacejka features; one CasADi solver per substep count M, built lazily).
 Everything else (plan layout, guesses, preparation, the lean path's warm-start QPs, failure rules)
-is the Drake MPCC's.  IPOPT runs with CasADi's defaults, printing off.  ``casadi`` is an optional
-dependency (``pip install metampc_drake[bench]``), imported when a strategy is built.
+is the Drake MPCC's.  IPOPT runs with CasADi's defaults, printing off; with IPOPT's warm start
+(:data:`WARM_START_IPOPT_OPTIONS`) each warm solve also starts from the previous solve's bound and
+constraint multipliers, shifted one stage like the plan.  ``casadi`` is an optional dependency
+(``pip install metampc_drake[bench]``), imported when a strategy is built.
 """
 
 from __future__ import annotations
@@ -24,10 +26,17 @@ from .controller import Mpcc
 from .settings import MpccSettings
 from .strategies import NlpStrategy
 
-__all__ = ["CasadiStrategy", "CasadiMpcc", "casadi_version", "DEFAULT_CASADI_IPOPT_OPTIONS"]
+__all__ = ["CasadiStrategy", "CasadiMpcc", "casadi_version", "DEFAULT_CASADI_IPOPT_OPTIONS",
+           "WARM_START_IPOPT_OPTIONS"]
 
 #: IPOPT options on top of CasADi's defaults (printing off only)
 DEFAULT_CASADI_IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
+#: IPOPT's warm start (``casadi_options`` of ``metampc bench``'s ``casadi_ipopt_warm``): start from
+#: the given primal and dual point with a small barrier parameter, barely pushed off the bounds,
+#: and stop at ``tol`` = 1e-6
+WARM_START_IPOPT_OPTIONS = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
+                            "ipopt.warm_start_bound_push": 1e-8, "ipopt.warm_start_mult_bound_push": 1e-8,
+                            "ipopt.tol": 1e-6}
 
 
 def casadi_version() -> str:
@@ -74,9 +83,14 @@ def casadi_continuous(ca, model, x, u, a):
 class CasadiStrategy(NlpStrategy):
     """:class:`NlpStrategy` whose NLP solve is CasADi's IPOPT on the same problem (Pacejka tire
     features only).  ``casadi_options``: extra ``nlpsol`` options (e.g. ``{"ipopt.tol": 1e-6}``);
-    ``build_s``: seconds spent constructing CasADi solvers so far (left out of ``solve_ms``)."""
+    ``build_s``: seconds spent constructing CasADi solvers so far (left out of ``solve_ms``).
 
-    def __init__(self, program, track, safe_input, casadi_options=None):
+    With ``ipopt.warm_start_init_point`` = ``yes`` a warm solve passes the multipliers
+    (``lam_x0``, ``lam_g0``) of the previous successful solve: shifted one stage like the plan
+    (:meth:`shift_multipliers`; ``shift_multipliers=False``: as they were); a cold solve, or one
+    after a failure, starts from zero multipliers."""
+
+    def __init__(self, program, track, safe_input, casadi_options=None, shift_multipliers: bool = True):
         import casadi  # noqa: F401  (optional dependency: fail here, not mid-race)
         for fm in (program.model.features_front, program.model.features_rear):
             if not isinstance(fm, PacejkaFeatures):
@@ -87,6 +101,8 @@ class CasadiStrategy(NlpStrategy):
         self.casadi_options.update(casadi_options or {})
         self.casadi_solvers = {}  #: substep count -> CasADi solver
         self.build_s = 0.0
+        self.shift_multipliers_ = bool(shift_multipliers)
+        self.multipliers = None  #: (lam_x, lam_g) of the last successful warm-startable solve
         self._collect_program_data()
 
     def _make_solver(self):
@@ -99,6 +115,32 @@ class CasadiStrategy(NlpStrategy):
     def set_solver_option(self, name: str, value) -> None:
         self.casadi_options[name] = value
         self.casadi_solvers.clear()
+
+    @property
+    def warm_starts_multipliers(self) -> bool:
+        return self.casadi_options.get("ipopt.warm_start_init_point") == "yes"
+
+    def shift_multipliers(self, lam_x, lam_g):
+        """The multipliers of a plan shifted by one stage (as :func:`guesses.shift` shifts the
+        plan): per stage-major block (states, θ, inputs, v_θ, slacks; the dynamics, the linear
+        rows and the band rows), the first stage dropped and the last repeated; α and u_prev,
+        fixed by their bounds, keep theirs."""
+        p = self.program
+        N = p.N
+        out_x = np.array(lam_x, dtype=float)
+        for idx, per in ((p.ix, 6), (p.ith, 1), (p.iu, 2), (p.ivs, 1), (p.isl, 1)):
+            v = out_x[idx]
+            out_x[idx] = np.r_[v[per:], v[-per:]]
+        out_g = np.array(lam_g, dtype=float)
+        sizes = [6 * N] + [len(lb) for _, lb, _, _ in self._const_lin] + [2 * N]  # the order of g
+        start = 0
+        for n in sizes:
+            if n % N == 0:  # one block of n / N rows per stage
+                per = n // N
+                v = out_g[start:start + n].copy()
+                out_g[start:start + n] = np.r_[v[per:], v[-per:]]
+            start += n
+        return out_x, out_g
 
     # ------------------------------------------------------------------ program data
     def _collect_program_data(self):
@@ -210,10 +252,21 @@ class CasadiStrategy(NlpStrategy):
         solver = self.casadi_solvers[M]
         lbx, ubx, par, lbg, ubg = self.numbers()
         x0 = np.clip(guess if start is None else start, lbx, ubx)
-        r = solver(x0=x0, p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        warm = self.warm_starts_multipliers
+        duals = {}
+        if warm and not cold and self.multipliers is not None:
+            lam_x, lam_g = self.multipliers
+            if self.shift_multipliers_:
+                lam_x, lam_g = self.shift_multipliers(lam_x, lam_g)
+            if lam_x.shape == lbx.shape and lam_g.shape == lbg.shape:
+                duals = {"lam_x0": lam_x, "lam_g0": lam_g}
+        r = solver(x0=x0, p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **duals)
         stats = solver.stats()
         z = np.asarray(r["x"], dtype=float).ravel()
         ok = bool(stats.get("success", False))
+        if warm:
+            self.multipliers = ((np.asarray(r["lam_x"], dtype=float).ravel(),
+                                 np.asarray(r["lam_g"], dtype=float).ravel()) if ok else None)
         rs = str(stats.get("return_status", ""))
         status = (SolutionResult.kSolutionFound if ok else
                   SolutionResult.kIterationLimit if "Maximum_Iterations" in rs or "Maximum_CpuTime" in rs
@@ -226,11 +279,12 @@ class CasadiStrategy(NlpStrategy):
 
 
 def CasadiMpcc(track, front_features, rear_features, params=PAPER_PARAMS, settings=None,
-               casadi_options=None) -> Mpcc:
+               casadi_options=None, shift_multipliers: bool = True) -> Mpcc:
     """The :class:`Mpcc` of these arguments solved by :class:`CasadiStrategy` (default settings:
     the NLP without the lean path's warm-start QPs, i.e. CasADi's IPOPT from the shifted plan)."""
     settings = settings if settings is not None else MpccSettings.make(qp_warm_start=0)
     if settings.is_rti:
         raise ValueError("CasadiMpcc solves the NLP: settings.solver must be 'snopt' or 'ipopt'")
     return Mpcc(track, front_features, rear_features, params=params, settings=settings,
-                backend=partial(CasadiStrategy, casadi_options=casadi_options))
+                backend=partial(CasadiStrategy, casadi_options=casadi_options,
+                                shift_multipliers=shift_multipliers))
