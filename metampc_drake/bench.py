@@ -20,7 +20,17 @@ steps).  Solvers:
 * ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
   (:mod:`metampc_drake.control.mpcc.casadi`; skipped when casadi is not installed).  Its
   IPOPT converges to ``tol`` = 1e-8, so its lap is the converged-NLP reference of
-  ``lap_time_vs_converged``.
+  ``lap_time_vs_converged``; ``casadi_ipopt_warm``: the same with IPOPT's warm start
+  (``casadi.WARM_START_IPOPT_OPTIONS``: the previous solve's multipliers, shifted, a small
+  initial barrier parameter, ``tol`` = 1e-6), the strongest CasADi peer a user would write.
+
+The main job's controller (``mmpc_snopt``, ``mmpc_rti``): ``metampc race``'s defaults, i.e. MMPC
+from the shipped checkpoint, its tire weights learned online by the BLR, on the unseen tire
+(``defaults.UNSEEN_TIRE``) with the MPCC's default horizon (not ``horizon``), solved by SNOPT
+(the lean path) or by RTI in the QP form of the learned controllers
+(``experiments.race_config.rti_deviation_of``); the same noise seed and standing start.  Their
+entries carry the same figures, and ``controller``, ``tire`` and ``N``;
+``main_job_lap_time_vs_snopt`` compares their laps with ``mmpc_snopt``'s.
 
 Per solver: ``median_ms``, ``p95_ms``, ``p99_ms``, ``max_ms`` of the per-step solve time (the
 controller's ``solve_ms``: the whole ``Mpcc.solve`` call, updates included) over the warm steps
@@ -49,9 +59,9 @@ from importlib.metadata import PackageNotFoundError, version
 import numpy as np
 import torch
 
-from .bench_variants import RTI_TIGHTENING, SOLVERS
+from .bench_variants import CASADI_SOLVERS, MAIN_JOB_SOLVERS, RTI_TIGHTENING, SOLVERS
 from .blr import RecursiveBLR
-from .defaults import data_path
+from .defaults import SHIPPED, data_path
 from .experiments import tires
 from .experiments.race import simulate_race
 from .models.tires import base_tire_pair
@@ -81,10 +91,11 @@ def make_mpcc(solver: str, track, tires, horizon: int):
     """The ground-truth MPCC of ``tires`` with ``solver`` (one of :data:`SOLVERS`) and its α."""
     from .control.mpcc import MpccSettings, ground_truth_mpcc
     from .features.pacejka import PacejkaFeatures, pacejka_alpha
-    if solver == "casadi_ipopt":
-        from .control.mpcc.casadi import CasadiMpcc
+    if solver in CASADI_SOLVERS:
+        from .control.mpcc.casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
         mpcc = CasadiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
-                          settings=MpccSettings.make(horizon=horizon, qp_warm_start=0))
+                          settings=MpccSettings.make(horizon=horizon, qp_warm_start=0),
+                          casadi_options=WARM_START_IPOPT_OPTIONS if solver == "casadi_ipopt_warm" else None)
         return mpcc, pacejka_alpha(tires)
     if solver == "rti_absolute":  # the RTI QP in the plan's variables
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_deviation=False)
@@ -95,15 +106,36 @@ def make_mpcc(solver: str, track, tires, horizon: int):
     return ground_truth_mpcc(track, tires, horizon=horizon, solver=solver)
 
 
+def main_job(solver: str):
+    """The main job's race (``metampc race`` defaults) with ``solver`` (a key of
+    :data:`MAIN_JOB_SOLVERS`): (config, track, plant tires, MMPC, its initial α, tire model)."""
+    from .experiments.race import make_controller
+    from .experiments.race_config import RaceConfig
+    from .features.checkpoint import feature_model_from_checkpoint
+    config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver])
+    track, tires = config.load_track(), config.plant_tires()
+    model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
+    mpcc, alpha = make_controller("mmpc", track, tires, solver=config.solver, horizon=config.horizon, model=model,
+                                  rti_deviation=config.rti_deviation("mmpc"), rti_tightening=config.rti_tightening)
+    return config, track, tires, mpcc, alpha, model
+
+
 def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | None = None,
                 seed: int = 0) -> dict:
     """One closed-loop run of the race diagram with ``solver``; the per-solver figures."""
-    track, tires = Track.paper(), base_tire_pair()
-    mpcc, alpha = make_mpcc(solver, track, tires, horizon)
-    timed = _Timed(mpcc)
     limit = None if steps is None else steps / 30.0
-    t0 = time.perf_counter()
-    run = simulate_race(track, tires, timed, alpha, laps=laps, seed=seed, time_limit=limit)
+    if solver in MAIN_JOB_SOLVERS:
+        config, track, tires, mpcc, alpha, model = main_job(solver)
+        timed = _Timed(mpcc)
+        t0 = time.perf_counter()
+        run = simulate_race(track, tires, timed, alpha, laps=laps, seed=seed, time_limit=limit,
+                            tire_model=model, forgetting=config.blr_forgetting())
+    else:
+        track, tires = Track.paper(), base_tire_pair()
+        mpcc, alpha = make_mpcc(solver, track, tires, horizon)
+        timed = _Timed(mpcc)
+        t0 = time.perf_counter()
+        run = simulate_race(track, tires, timed, alpha, laps=laps, seed=seed, time_limit=limit)
     wall = time.perf_counter() - t0
     fig = figures(run, track, laps, mpcc.margin)
     rec = timed.records
@@ -123,10 +155,13 @@ def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | N
         "initialize_wall_s": run["initialize_wall_s"],
         "advance_wall_s": run["advance_wall_s"],
     }
-    if solver == "casadi_ipopt":
+    if solver in CASADI_SOLVERS:
         from .control.mpcc.casadi import casadi_version
         out["casadi"] = casadi_version()
         out["solver_build_s"] = float(mpcc.strategy.build_s)  # excluded from the solve times
+    if solver in MAIN_JOB_SOLVERS:
+        out.update({"controller": "mmpc", "tire": {"front": tires.front.as_dict(), "rear": tires.rear.as_dict()},
+                    "N": int(mpcc.N)})
     return out
 
 
@@ -201,7 +236,7 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int |
                       "seed": seed, "plant_hz": 120, "control_hz": 30},
            "mpcc": {}, "real_time_factor": {}, "real_time_factor_after_initialize": {}}
     for s in solvers:
-        if s == "casadi_ipopt":
+        if s in CASADI_SOLVERS:
             try:
                 import casadi  # noqa: F401  (optional: the [bench] extra)
             except ImportError:
@@ -219,7 +254,12 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int |
                      f"({out['real_time_factor_after_initialize'][s]:.2f} after initialization)")
     ref = out["mpcc"].get("casadi_ipopt", {}).get("lap_time_s")
     out["lap_time_vs_converged"] = {s: (r["lap_time_s"] / ref - 1.0 if ref and r.get("lap_time_s") else None)
-                                    for s, r in out["mpcc"].items()}
+                                    for s, r in out["mpcc"].items() if s not in MAIN_JOB_SOLVERS}
+    if any(s in MAIN_JOB_SOLVERS for s in out["mpcc"]):  # the main job's laps (another tire) against SNOPT's
+        ref = out["mpcc"].get("mmpc_snopt", {}).get("lap_time_s")
+        out["main_job_lap_time_vs_snopt"] = {s: (r["lap_time_s"] / ref - 1.0 if ref and r.get("lap_time_s")
+                                                 else None)
+                                             for s, r in out["mpcc"].items() if s in MAIN_JOB_SOLVERS}
     snopt, cas = out["mpcc"].get("snopt", {}), out["mpcc"].get("casadi_ipopt", {})
     out["snopt_speedup_vs_casadi_ipopt"] = (cas["median_ms"] / snopt["median_ms"]
                                             if "median_ms" in snopt and "median_ms" in cas else None)

@@ -2,8 +2,15 @@
 imports: the command line's help lists them before numpy is loaded (its thread limits come
 first)."""
 
-#: the MPCC solver variants of ``metampc bench``
-SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "rti_tight", "casadi_ipopt")
+#: the MPCC solver variants of ``metampc bench``: the ground truth's, then the main job's controller
+#: (``mmpc_*``: MMPC on the unseen tire)
+SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "rti_tight", "casadi_ipopt",
+           "casadi_ipopt_warm", "mmpc_snopt", "mmpc_rti")
+#: the variants solved by CasADi (skipped when casadi is not installed)
+CASADI_SOLVERS = ("casadi_ipopt", "casadi_ipopt_warm")
+#: the variants that race the main job's controller: ``metampc race``'s MMPC (shipped checkpoint)
+#: on its unseen tire and horizon, with this solver
+MAIN_JOB_SOLVERS = {"mmpc_snopt": "snopt", "mmpc_rti": "rti"}
 #: ``Mpcc(rti_tightening=...)`` (m) of the bench's ``rti_tight``, also the value the help of
 #: ``--rti-tightening`` suggests: the smallest measured that kept the ground-truth RTI within the
 #: lean SNOPT's boundary violation (see benchmarks/README.md)

@@ -115,6 +115,56 @@ def test_casadi_backend_takes_the_lean_paths_qp_warm_start(track):
     assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(a.cost))
 
 
+class _Recording:
+    """A CasADi solver that records the arguments of every call."""
+
+    def __init__(self, solver):
+        self.solver, self.calls = solver, []
+
+    def __call__(self, **kw):
+        self.calls.append(kw)
+        return self.solver(**kw)
+
+    def stats(self):
+        return self.solver.stats()
+
+
+@pytest.mark.parametrize("shift", [True, False])
+def test_casadi_ipopt_warm_start_reaches_the_default_optimum(track, shift):
+    """IPOPT's warm start (the previous solve's multipliers, shifted or as they were, a small
+    initial barrier parameter) reaches the optimum of CasADi's default IPOPT on a warm solve."""
+    pytest.importorskip("casadi")
+    from metampc_drake.control.mpcc.casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
+    ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
+    settings = MpccSettings.make(horizon=8, qp_warm_start=0)
+    plain = CasadiMpcc(track, ff, fr, settings=settings)
+    warm = CasadiMpcc(track, ff, fr, settings=settings, casadi_options=WARM_START_IPOPT_OPTIONS,
+                      shift_multipliers=shift)
+    alpha = pacejka_alpha(TIRES)
+    x0 = _moving_state(track)
+    sol, z = plain.solve(x0, alpha)
+    sw, zw = warm.solve(x0, alpha)
+    assert sol.success and sw.success, (sol.status, sw.status)
+    assert warm.strategy.multipliers is not None  # kept for the next solve
+    lam_x, lam_g = warm.strategy.multipliers
+    sx, sg = warm.strategy.shift_multipliers(lam_x, lam_g)
+    N = warm.N
+    np.testing.assert_array_equal(sx[warm.program.iu[:-2]], lam_x[warm.program.iu[2:]])
+    np.testing.assert_array_equal(sg[:6 * (N - 1)], lam_g[6:6 * N])  # the dynamics rows
+    np.testing.assert_array_equal(sg[-2:], lam_g[-2:])  # the last band row repeated
+    M = int(warm.program.model.substeps)
+    spy = warm.strategy.casadi_solvers[M] = _Recording(warm.strategy.casadi_solvers[M])
+    a, _ = plain.solve(sol.X[1], alpha, plain.shift(z))
+    b, zb = warm.solve(sol.X[1], alpha, warm.shift(zw))
+    assert a.success and b.success, (a.status, b.status)
+    assert "lam_x0" in spy.calls[0] and "lam_g0" in spy.calls[0]
+    np.testing.assert_array_equal(spy.calls[0]["lam_g0"], sg if shift else lam_g)
+    assert warm.is_feasible(zb, 1e-5)
+    np.testing.assert_allclose(b.U, a.U, atol=1e-3)
+    np.testing.assert_allclose(b.X, a.X, atol=1e-3)
+    assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(a.cost))
+
+
 @pytest.mark.slow
 def test_bench_cli_smoke(tmp_path):
     from metampc_drake.cli import main
@@ -142,6 +192,35 @@ def test_bench_cli_smoke(tmp_path):
         assert "skipped" in d["mpcc"]["casadi_ipopt"]
     assert set(d["meta_train_s"]) == {"mmpc", "mmpc-gp", "alpaca"}
     assert d["blr_update_us"] > 0
+
+
+@pytest.mark.slow
+def test_bench_races_the_main_jobs_controller_and_the_warm_casadi_peer(tmp_path):
+    """``mmpc_snopt``/``mmpc_rti`` (the main job's MMPC on the unseen tire) and ``casadi_ipopt_warm``
+    carry every figure of a ground-truth entry."""
+    from metampc_drake.cli import main
+    from metampc_drake.defaults import UNSEEN_TIRE
+    out = tmp_path / "bench.json"
+    solvers = ["rti", "mmpc_snopt", "mmpc_rti", "casadi_ipopt_warm"]
+    assert main(["bench", "--steps", "3", "--horizon", "8", "--solvers", ",".join(solvers),
+                 "--no-meta-train", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    gt = d["mpcc"]["rti"]
+    for s in ("mmpc_snopt", "mmpc_rti"):
+        r = d["mpcc"][s]
+        assert set(gt) <= set(r)
+        assert r["controller"] == "mmpc" and r["N"] == 25  # the main job's horizon, not --horizon
+        assert r["tire"]["rear"] == pytest.approx(dict(zip(("B", "C", "D"), UNSEEN_TIRE)))
+        assert r["control_steps"] == 4 and r["median_ms"] > 0 and r["lap_time_s"] is None
+        assert d["real_time_factor"][s] > 0 and d["real_time_factor_after_initialize"][s] > 0
+        assert s not in d["lap_time_vs_converged"] and d["main_job_lap_time_vs_snopt"][s] is None
+    try:
+        import casadi  # noqa: F401
+    except ImportError:
+        assert "skipped" in d["mpcc"]["casadi_ipopt_warm"]
+    else:
+        r = d["mpcc"]["casadi_ipopt_warm"]
+        assert set(gt) <= set(r) and r["control_steps"] == 4 and r["failures"] == 0
 
 
 def test_bench_rejects_unknown_solver(tmp_path, capsys):
