@@ -22,7 +22,9 @@ steps).  Solvers:
   IPOPT converges to ``tol`` = 1e-8, so its lap is the converged-NLP reference of
   ``lap_time_vs_converged``; ``casadi_ipopt_warm``: the same with IPOPT's warm start
   (``casadi.WARM_START_IPOPT_OPTIONS``: the previous solve's multipliers, shifted, a small
-  initial barrier parameter, ``tol`` = 1e-6), the strongest CasADi peer a user would write.
+  initial barrier parameter, ``tol`` = 1e-6), the strongest CasADi peer a user would write;
+  ``casadi_rti``: an SQP real-time iteration written in CasADi, one QP of the same NLP per step
+  (OSQP through CasADi's ``conic``; :mod:`metampc_drake.control.mpcc.casadi_rti`).
 
 The main job's controller (``mmpc_snopt``, ``mmpc_rti``): ``metampc race``'s defaults, i.e. MMPC
 from the shipped checkpoint, its tire weights learned online by the BLR, on the unseen tire
@@ -91,6 +93,11 @@ def make_mpcc(solver: str, track, tires, horizon: int):
     """The ground-truth MPCC of ``tires`` with ``solver`` (one of :data:`SOLVERS`) and its α."""
     from .control.mpcc import MpccSettings, ground_truth_mpcc
     from .features.pacejka import PacejkaFeatures, pacejka_alpha
+    if solver == "casadi_rti":
+        from .control.mpcc.casadi_rti import CasadiRtiMpcc
+        mpcc = CasadiRtiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
+                             settings=MpccSettings.make(horizon=horizon, qp_warm_start=0))
+        return mpcc, pacejka_alpha(tires)
     if solver in CASADI_SOLVERS:
         from .control.mpcc.casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
         mpcc = CasadiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),

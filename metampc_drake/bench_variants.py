@@ -5,9 +5,9 @@ first)."""
 #: the MPCC solver variants of ``metampc bench``: the ground truth's, then the main job's controller
 #: (``mmpc_*``: MMPC on the unseen tire)
 SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "rti_tight", "casadi_ipopt",
-           "casadi_ipopt_warm", "mmpc_snopt", "mmpc_rti")
+           "casadi_ipopt_warm", "casadi_rti", "mmpc_snopt", "mmpc_rti")
 #: the variants solved by CasADi (skipped when casadi is not installed)
-CASADI_SOLVERS = ("casadi_ipopt", "casadi_ipopt_warm")
+CASADI_SOLVERS = ("casadi_ipopt", "casadi_ipopt_warm", "casadi_rti")
 #: the variants that race the main job's controller: ``metampc race``'s MMPC (shipped checkpoint)
 #: on its unseen tire and horizon, with this solver
 MAIN_JOB_SOLVERS = {"mmpc_snopt": "snopt", "mmpc_rti": "rti"}

@@ -165,6 +165,34 @@ def test_casadi_ipopt_warm_start_reaches_the_default_optimum(track, shift):
     assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(a.cost))
 
 
+def test_casadi_rti_step_from_converged_plan_stays_near_the_nlp(track):
+    """The CasADi SQP-RTI: from the shifted converged plan, one QP (OSQP) lands near IPOPT's next
+    optimum, as the Drake RTI does (test_rti_step_from_converged_plan_stays_near_the_nlp)."""
+    pytest.importorskip("casadi")
+    from metampc_drake.control.mpcc.casadi import CasadiMpcc
+    from metampc_drake.control.mpcc.casadi_rti import CasadiRtiMpcc
+    ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
+    settings = MpccSettings.make(horizon=10, qp_warm_start=0)
+    nlp = CasadiMpcc(track, ff, fr, settings=settings)
+    rti = CasadiRtiMpcc(track, ff, fr, settings=settings)
+    alpha = pacejka_alpha(TIRES)
+    x0 = _moving_state(track)
+    sol, z = nlp.solve(x0, alpha)
+    cold, _ = rti.solve(x0, alpha)  # a cold start is IPOPT's
+    assert sol.success and cold.success
+    np.testing.assert_allclose(cold.U, sol.U, atol=1e-6)
+    x1 = sol.X[1]
+    s_nlp, _ = nlp.solve(x1, alpha, nlp.shift(z))
+    s_rti, z_rti = rti.solve(x1, alpha, rti.shift(z))
+    assert s_nlp.success and s_rti.success, (s_nlp.status, s_rti.status)
+    assert s_rti.iterations == 1 and s_rti.solves == 1
+    assert np.max(np.abs(s_rti.u - s_nlp.u)) < 0.02
+    assert np.max(np.abs(s_rti.U - s_nlp.U)) < 0.1
+    assert np.max(np.abs(s_rti.X[:, :2] - s_nlp.X[:, :2])) < 0.02
+    assert abs(s_rti.cost - s_nlp.cost) < 0.01 * abs(s_nlp.cost)
+    assert abs(s_rti.cost - rti.cost(z_rti)) < 1e-8  # its cost is the program's at the plan
+
+
 @pytest.mark.slow
 def test_bench_cli_smoke(tmp_path):
     from metampc_drake.cli import main
@@ -201,7 +229,7 @@ def test_bench_races_the_main_jobs_controller_and_the_warm_casadi_peer(tmp_path)
     from metampc_drake.cli import main
     from metampc_drake.defaults import UNSEEN_TIRE
     out = tmp_path / "bench.json"
-    solvers = ["rti", "mmpc_snopt", "mmpc_rti", "casadi_ipopt_warm"]
+    solvers = ["rti", "mmpc_snopt", "mmpc_rti", "casadi_ipopt_warm", "casadi_rti"]
     assert main(["bench", "--steps", "3", "--horizon", "8", "--solvers", ",".join(solvers),
                  "--no-meta-train", "--json", str(out)]) == 0
     d = json.loads(out.read_text())
@@ -217,10 +245,11 @@ def test_bench_races_the_main_jobs_controller_and_the_warm_casadi_peer(tmp_path)
     try:
         import casadi  # noqa: F401
     except ImportError:
-        assert "skipped" in d["mpcc"]["casadi_ipopt_warm"]
+        assert "skipped" in d["mpcc"]["casadi_ipopt_warm"] and "skipped" in d["mpcc"]["casadi_rti"]
     else:
-        r = d["mpcc"]["casadi_ipopt_warm"]
-        assert set(gt) <= set(r) and r["control_steps"] == 4 and r["failures"] == 0
+        for s in ("casadi_ipopt_warm", "casadi_rti"):
+            r = d["mpcc"][s]
+            assert set(gt) <= set(r) and r["control_steps"] == 4 and r["failures"] == 0
 
 
 def test_bench_rejects_unknown_solver(tmp_path, capsys):

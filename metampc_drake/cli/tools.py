@@ -43,9 +43,10 @@ def add_bench(sub):
                         "that warm-start the default; rti_absolute: RTI with the QP in the plan's "
                         "variables, as the learned controllers run it; rti_tight: RTI with the track "
                         f"band narrowed by {1e3 * RTI_TIGHTENING:g} mm; casadi_ipopt_warm: CasADi's IPOPT "
-                        "with its warm start; mmpc_snopt, mmpc_rti: the main job's controller, `metampc race`'s "
-                        "MMPC on the unseen tire at its default horizon; the casadi variants are skipped when "
-                        "casadi is not installed)")
+                        "with its warm start; casadi_rti: an SQP-RTI in CasADi (one OSQP QP per step); "
+                        "mmpc_snopt, mmpc_rti: the main job's controller, `metampc race`'s MMPC on the unseen "
+                        "tire at its default horizon; the casadi variants are skipped when casadi is not "
+                        "installed)")
     p.add_argument("--horizon", type=positive_int, default=30, metavar="N",
                    help="MPCC stages of the ground-truth variants (default 30)")
     p.add_argument("--laps", type=positive_int, default=1)

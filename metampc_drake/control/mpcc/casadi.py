@@ -175,6 +175,12 @@ class CasadiStrategy(NlpStrategy):
     def build_solver(self, M: int):
         """The CasADi ``nlpsol`` of the program with ``M`` RK4 substeps per stage."""
         import casadi as ca
+        return ca.nlpsol(f"mpcc_M{M}", "ipopt", self.nlp(M), self.casadi_options)
+
+    def nlp(self, M: int) -> dict:
+        """The program with ``M`` RK4 substeps per stage in CasADi symbols: ``{"x": z, "p":
+        parameters (:meth:`numbers`), "f": cost, "g": constraints}``."""
+        import casadi as ca
         p = self.program
         N, nv = p.N, p.num_vars
         z = ca.SX.sym("z", nv)
@@ -211,8 +217,7 @@ class CasadiStrategy(NlpStrategy):
             zt = z[self._trk_idx[k].tolist()]
             pos = nk[0] * zt[0] + nk[1] * zt[1]
             g.append(ca.vertcat(pos - zt[2], pos + zt[2]))
-        nlp = {"x": z, "p": P, "f": f, "g": ca.vertcat(*g)}
-        return ca.nlpsol(f"mpcc_M{M}", "ipopt", nlp, self.casadi_options)
+        return {"x": z, "p": P, "f": f, "g": ca.vertcat(*g)}
 
     def numbers(self):
         """Bounds and parameters from the Drake program's current (updated in place) data."""
