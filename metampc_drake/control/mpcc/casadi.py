@@ -101,7 +101,7 @@ class CasadiStrategy(NlpStrategy):
         self.casadi_options.update(casadi_options or {})
         self.casadi_solvers = {}  #: substep count -> CasADi solver
         self.build_s = 0.0
-        self.shift_multipliers_ = bool(shift_multipliers)
+        self.shifted_multipliers = bool(shift_multipliers)  #: pass them shifted one stage
         self.multipliers = None  #: (lam_x, lam_g) of the last successful warm-startable solve
         self._collect_program_data()
 
@@ -261,7 +261,7 @@ class CasadiStrategy(NlpStrategy):
         duals = {}
         if warm and not cold and self.multipliers is not None:
             lam_x, lam_g = self.multipliers
-            if self.shift_multipliers_:
+            if self.shifted_multipliers:
                 lam_x, lam_g = self.shift_multipliers(lam_x, lam_g)
             if lam_x.shape == lbx.shape and lam_g.shape == lbg.shape:
                 duals = {"lam_x0": lam_x, "lam_g0": lam_g}

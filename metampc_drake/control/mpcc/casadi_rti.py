@@ -61,17 +61,22 @@ class CasadiRtiStrategy(CasadiStrategy):
         qp = ca.conic(f"qp_M{M}", self.qp_solver, {"h": H.sparsity(), "a": J.sparsity()}, self.qp_options)
         return lin, cost, qp
 
-    def run(self, z, cold: bool, prep=None):
-        if cold:
-            return super().run(z, cold, prep)  # IPOPT's converged NLP
-        M = int(self.program.model.substeps)
+    def qp_functions_of(self, M: int):
+        """The QP functions of ``M`` substeps, built on first use (their set-up time is left out of ``solve_ms``)."""
         if M not in self.qp_functions:
             t0 = time.perf_counter()
             self.qp_functions[M] = self.build_qp(M)
             dt = time.perf_counter() - t0
             self.build_s += dt
             self.setup_s += dt
-        lin, cost, qp = self.qp_functions[M]
+        return self.qp_functions[M]
+
+    def run(self, z, cold: bool, prep=None):
+        M = int(self.program.model.substeps)
+        if cold:
+            self.qp_functions_of(M)  # built with the cold start, not in the first warm step
+            return super().run(z, cold, prep)  # IPOPT's converged NLP
+        lin, cost, qp = self.qp_functions_of(M)
         lbx, ubx, par, lbg, ubg = self.numbers()
         z = np.clip(z, lbx, ubx)
         H, grad, gz, J = lin(z, par)
