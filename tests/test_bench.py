@@ -132,6 +132,84 @@ def test_casadi_transcription_is_the_prediction_model(track):
         np.testing.assert_allclose(np.asarray(fun(X[k], U[k], alpha)).ravel(), f[:, k], rtol=1e-13, atol=1e-12)
 
 
+class _Recording:
+    """A CasADi solver that records the arguments of every call."""
+
+    def __init__(self, solver):
+        self.solver, self.calls = solver, []
+
+    def __call__(self, **kw):
+        self.calls.append(kw)
+        return self.solver(**kw)
+
+    def stats(self):
+        return self.solver.stats()
+
+
+@pytest.mark.parametrize("shift", [True, False])
+def test_casadi_ipopt_warm_start_reaches_the_default_optimum(track, shift):
+    """IPOPT's warm start (the previous solve's multipliers, shifted or as they were, a small
+    initial barrier parameter) reaches the optimum of CasADi's default IPOPT on a warm solve."""
+    pytest.importorskip("casadi")
+    from metampc_drake.control.mpcc.casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
+    ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
+    settings = MpccSettings.make(horizon=8, qp_warm_start=0)
+    plain = CasadiMpcc(track, ff, fr, settings=settings)
+    warm = CasadiMpcc(track, ff, fr, settings=settings, casadi_options=WARM_START_IPOPT_OPTIONS,
+                      shift_multipliers=shift)
+    alpha = pacejka_alpha(TIRES)
+    x0 = _moving_state(track)
+    sol, z = plain.solve(x0, alpha)
+    sw, zw = warm.solve(x0, alpha)
+    assert sol.success and sw.success, (sol.status, sw.status)
+    assert warm.strategy.multipliers is not None  # kept for the next solve
+    lam_x, lam_g = warm.strategy.multipliers
+    sx, sg = warm.strategy.shift_multipliers(lam_x, lam_g)
+    N = warm.N
+    np.testing.assert_array_equal(sx[warm.program.iu[:-2]], lam_x[warm.program.iu[2:]])
+    np.testing.assert_array_equal(sg[:6 * (N - 1)], lam_g[6:6 * N])  # the dynamics rows
+    np.testing.assert_array_equal(sg[-2:], lam_g[-2:])  # the last band row repeated
+    M = int(warm.program.model.substeps)
+    spy = warm.strategy.casadi_solvers[M] = _Recording(warm.strategy.casadi_solvers[M])
+    a, _ = plain.solve(sol.X[1], alpha, plain.shift(z))
+    b, zb = warm.solve(sol.X[1], alpha, warm.shift(zw))
+    assert a.success and b.success, (a.status, b.status)
+    assert "lam_x0" in spy.calls[0] and "lam_g0" in spy.calls[0]
+    np.testing.assert_array_equal(spy.calls[0]["lam_g0"], sg if shift else lam_g)
+    assert warm.is_feasible(zb, 1e-5)
+    np.testing.assert_allclose(b.U, a.U, atol=1e-3)
+    np.testing.assert_allclose(b.X, a.X, atol=1e-3)
+    assert abs(a.cost - b.cost) < 1e-5 * max(1.0, abs(a.cost))
+
+
+def test_casadi_rti_step_from_converged_plan_stays_near_the_nlp(track):
+    """The CasADi SQP-RTI: from the shifted converged plan, one QP (OSQP) lands near IPOPT's next
+    optimum, as the Drake RTI does (test_rti_step_from_converged_plan_stays_near_the_nlp)."""
+    pytest.importorskip("casadi")
+    from metampc_drake.control.mpcc.casadi import CasadiMpcc
+    from metampc_drake.control.mpcc.casadi_rti import CasadiRtiMpcc
+    ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
+    settings = MpccSettings.make(horizon=10, qp_warm_start=0)
+    nlp = CasadiMpcc(track, ff, fr, settings=settings)
+    rti = CasadiRtiMpcc(track, ff, fr, settings=settings)
+    alpha = pacejka_alpha(TIRES)
+    x0 = _moving_state(track)
+    sol, z = nlp.solve(x0, alpha)
+    cold, _ = rti.solve(x0, alpha)  # a cold start is IPOPT's
+    assert sol.success and cold.success
+    np.testing.assert_allclose(cold.U, sol.U, atol=1e-6)
+    x1 = sol.X[1]
+    s_nlp, _ = nlp.solve(x1, alpha, nlp.shift(z))
+    s_rti, z_rti = rti.solve(x1, alpha, rti.shift(z))
+    assert s_nlp.success and s_rti.success, (s_nlp.status, s_rti.status)
+    assert s_rti.iterations == 1 and s_rti.solves == 1
+    assert np.max(np.abs(s_rti.u - s_nlp.u)) < 0.02
+    assert np.max(np.abs(s_rti.U - s_nlp.U)) < 0.1
+    assert np.max(np.abs(s_rti.X[:, :2] - s_nlp.X[:, :2])) < 0.02
+    assert abs(s_rti.cost - s_nlp.cost) < 0.01 * abs(s_nlp.cost)
+    assert abs(s_rti.cost - rti.cost(z_rti)) < 1e-8  # its cost is the program's at the plan
+
+
 @pytest.mark.slow
 def test_bench_cli_smoke(tmp_path):
     from metampc_drake.cli import main
@@ -159,6 +237,36 @@ def test_bench_cli_smoke(tmp_path):
         assert "skipped" in d["mpcc"]["casadi_ipopt"]
     assert set(d["meta_train_s"]) == {"mmpc", "mmpc-gp", "alpaca"}
     assert d["blr_update_us"] > 0
+
+
+@pytest.mark.slow
+def test_bench_races_the_main_jobs_controller_and_the_warm_casadi_peer(tmp_path):
+    """``mmpc_snopt``/``mmpc_rti`` (the main job's MMPC on the unseen tire) and ``casadi_ipopt_warm``
+    carry every figure of a ground-truth entry."""
+    from metampc_drake.cli import main
+    from metampc_drake.defaults import UNSEEN_TIRE
+    out = tmp_path / "bench.json"
+    solvers = ["rti", "mmpc_snopt", "mmpc_rti", "casadi_ipopt_warm", "casadi_rti"]
+    assert main(["bench", "--steps", "3", "--horizon", "8", "--solvers", ",".join(solvers),
+                 "--no-meta-train", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    gt = d["mpcc"]["rti"]
+    for s in ("mmpc_snopt", "mmpc_rti"):
+        r = d["mpcc"][s]
+        assert set(gt) <= set(r)
+        assert r["controller"] == "mmpc" and r["N"] == 25  # the main job's horizon, not --horizon
+        assert r["tire"]["rear"] == pytest.approx(dict(zip(("B", "C", "D"), UNSEEN_TIRE)))
+        assert r["control_steps"] == 4 and r["median_ms"] > 0 and r["lap_time_s"] is None
+        assert d["real_time_factor"][s] > 0 and d["real_time_factor_after_initialize"][s] > 0
+        assert s not in d["lap_time_vs_converged"] and d["main_job_lap_time_vs_snopt"][s] is None
+    try:
+        import casadi  # noqa: F401
+    except ImportError:
+        assert "skipped" in d["mpcc"]["casadi_ipopt_warm"] and "skipped" in d["mpcc"]["casadi_rti"]
+    else:
+        for s in ("casadi_ipopt_warm", "casadi_rti"):
+            r = d["mpcc"][s]
+            assert set(gt) <= set(r) and r["control_steps"] == 4 and r["failures"] == 0
 
 
 def test_bench_rejects_unknown_solver(tmp_path, capsys):
