@@ -146,7 +146,7 @@ def test_bench_cli_smoke(tmp_path):
 
 def test_bench_rejects_unknown_solver(tmp_path, capsys):
     from metampc_drake.cli import main
-    assert main(["bench", "--solvers", "rti,nope", "--steps", "1", "--json", str(tmp_path / "b.json")]) == 1
+    assert main(["bench", "--solvers", "rti,nope", "--steps", "1", "--json", str(tmp_path / "b.json")]) == 2
     assert "nope" in capsys.readouterr().err
 
 

@@ -47,10 +47,10 @@ def test_help(command):
 @pytest.mark.slow
 @pytest.mark.parametrize("args, message", [
     (["meta-train", "--method", "maml", "--out", "x.pt"], "argument --method: invalid choice: 'maml'"),
-    (["meta-train", "--features", "0", "--out", "x.pt"], "argument --features: must be a positive integer, got 0"),
-    (["meta-train", "--features", "-3", "--out", "x.pt"], "argument --features: must be a positive integer, got -3"),
+    (["meta-train", "--features", "0", "--out", "x.pt"], "argument --features: must be in 1..256, got 0"),
+    (["meta-train", "--features", "-3", "--out", "x.pt"], "argument --features: must be in 1..256, got -3"),
     (["mountain-car", "--theta1", "nan"], "argument --theta1: expected a finite number, got 'nan'"),
-    (["elbo-landscape", "--num", "0"], "argument --num: must be a positive integer, got 0"),
+    (["elbo-landscape", "--num", "0"], "argument --num: must be in 2..100000, got 0"),
 ])
 def test_bad_arguments_exit_2(tmp_path, args, message):
     r = run_cli(*args, "--json", "out.json", cwd=tmp_path)
@@ -65,7 +65,7 @@ def test_bad_arguments_in_process(capsys):
     with pytest.raises(SystemExit) as e:
         main(["meta-train", "--features", "-3", "--out", "x.pt"])
     assert e.value.code == 2
-    assert "must be a positive integer, got -3" in capsys.readouterr().err
+    assert "must be in 1..256, got -3" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------- bad checkpoints

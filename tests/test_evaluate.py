@@ -164,7 +164,7 @@ class _Stop(Exception):
 
 def test_rti_qp_needs_the_rti_solver(capsys):
     for command in (["race"], ["evaluate", "--out", "x"]):
-        assert main([*command, "--rti-qp", "plan", "--solver", "snopt"]) == 1
+        assert main([*command, "--rti-qp", "plan", "--solver", "snopt"]) == 2  # a conflict: a usage error
         assert "--rti-qp plan is for --solver rti" in capsys.readouterr().err
 
 
@@ -207,7 +207,7 @@ def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
     with pytest.raises(_Stop):
         main(["race", "--controller", "ground-truth", "--solver", "rti", "--rti-tightening", "0.0015"])
     assert built == [(0.0015, 0.03)]
-    assert main(["race", "--rti-tightening", "0.002", "--solver", "snopt"]) == 1
+    assert main(["race", "--rti-tightening", "0.002", "--solver", "snopt"]) == 2
     assert "--rti-tightening is for --solver rti" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["race", "--solver", "rti", "--rti-tightening", "-1"])

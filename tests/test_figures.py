@@ -137,18 +137,18 @@ def test_bad_evaluate_dir_exits_1(tmp_path, setup, needle):
 
 
 @pytest.mark.slow
-def test_out_is_a_file_exits_1(tmp_path):
+def test_out_is_a_file_exits_2(tmp_path):
     target = tmp_path / "figs"
     target.write_text("not a folder")
     r = run_cli("figures", "--out", target, "--only", "tire_fits")
-    assert r.returncode == 1 and "exists and is not a directory" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "exists and is not a directory" in r.stderr and "Traceback" not in r.stderr
     assert target.read_text() == "not a folder"
 
 
 @pytest.mark.slow
-def test_unknown_figure_name_exits_1(tmp_path):
+def test_unknown_figure_name_exits_2(tmp_path):
     r = run_cli("figures", "--out", tmp_path / "figs", "--only", "fig9")
-    assert r.returncode == 1 and "unknown figure 'fig9'" in r.stderr and not (tmp_path / "figs").exists()
+    assert r.returncode == 2 and "unknown figure 'fig9'" in r.stderr and not (tmp_path / "figs").exists()
 
 
 @pytest.mark.slow

@@ -175,7 +175,7 @@ def test_cli_meshcat_html(tmp_path, capsys):
     assert_self_contained(out.read_text())
 
 
-def test_cli_meshcat_html_to_a_directory_exits_1(tmp_path, capsys):
-    assert main(["race", "--controller", "ground-truth", "--meshcat-html", str(tmp_path)]) == 1
+def test_cli_meshcat_html_to_a_directory_exits_2(tmp_path, capsys):
+    assert main(["race", "--controller", "ground-truth", "--meshcat-html", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "--meshcat-html" in err and "is a directory" in err

@@ -1,6 +1,7 @@
 """What every command shares: argument types (argparse exits 2 on a bad value), the one-line
-user error (exit 1), the thread limits, the JSON output and the loaders of input files that
-turn a bad file into a :class:`UserError`.
+errors (:class:`UsageError`: a bad argument, exit 2; :class:`UserError`: a bad file, exit 1), the
+thread limits, the checks of output paths (before any work), the JSON output and the loaders of
+input files that turn a bad file into a :class:`UserError`.
 
 Library modules are imported inside the functions of the CLI: numpy and torch must not load
 before :func:`single_thread` has set the thread limits, and ``--help`` stays quick.
@@ -17,8 +18,24 @@ from ..bench_variants import RTI_TIGHTENING
 from ..defaults import RTI_QP_FORMS
 
 
+#: exit statuses of every command (the README's table)
+EXIT_OK, EXIT_BAD_FILE, EXIT_USAGE, EXIT_NOT_COMPLETED, EXIT_INTERNAL = 0, 1, 2, 3, 4
+#: seeds: Drake's RandomGenerator is a 32-bit Mersenne twister (a larger seed wraps round to a
+#: smaller one), so every seed a command uses (seed + i included) is in [0, 2**32)
+SEED_LIMIT = 2 ** 32
+#: MPC horizons (stages) a command accepts: the MPCC needs 2; beyond 200 the NLP's memory grows
+#: past what a laptop has
+HORIZON_RANGE = (2, 200)
+MAX_LAPS, MAX_REALIZATIONS = 20, 100_000
+
+
 class UserError(Exception):
-    """A problem with the user's input: printed as one line, exit status 1."""
+    """A problem with an input file (track, checkpoint, dataset, directory): one line, exit 1."""
+
+
+class UsageError(Exception):
+    """A bad argument (a value out of range, options that conflict, an output path that cannot be
+    written): one line, exit 2, like argparse's own errors."""
 
 
 def single_thread():
@@ -39,6 +56,44 @@ def positive_int(text):
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
     return value
+
+
+def seed_arg(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+    if not 0 <= value < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**32) (Drake's 32-bit random generator), got {value}")
+    return value
+
+
+def check_seed_range(seed, count, what):
+    """``seed .. seed + count - 1`` must all be seeds (the commands use consecutive seeds)."""
+    if seed + count > SEED_LIMIT:
+        raise UsageError(f"--seed {seed} with {count} {what} uses seeds up to {seed + count - 1}, beyond 2**32 - 1")
+
+
+def int_range(lo, hi, why=""):
+    """An argparse type: an integer in [lo, hi]."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}{why}, got {value}")
+        return value
+    return parse
+
+
+horizon_arg = int_range(*HORIZON_RANGE, " (MPC stages)")
+laps_arg = int_range(1, MAX_LAPS)
+realizations_arg = int_range(1, MAX_REALIZATIONS)
+
+
+def workers_arg(text):
+    return int_range(1, 4 * (os.cpu_count() or 1), f" (4 × the {os.cpu_count()} CPUs)")(text)
 
 
 def finite_float(text):
@@ -62,6 +117,13 @@ def nonnegative_float(text):
     value = finite_float(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be ≥ 0, got {value}")
+    return value
+
+
+def grip_change_arg(text):
+    value = finite_float(text)
+    if not 0.0 < value <= 1.5:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1.5] (a factor on the tire's peak force D), got {value}")
     return value
 
 
@@ -120,21 +182,107 @@ def add_rti_qp(p, what="of the controller"):
 
 def check_rti_options(args):
     if args.rti_qp != "auto" and args.solver != "rti":
-        raise UserError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
+        raise UsageError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
     if args.rti_tightening and args.solver != "rti":
-        raise UserError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")
+        raise UsageError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")
+
+
+def check_rti_tightening(args, track):
+    """The tightened band must leave room: M < the track's narrowest half width − the MPCC's margin."""
+    if not args.rti_tightening:
+        return
+    import numpy as np
+
+    from ..control.mpcc import MpccSettings
+    s = np.linspace(0.0, track.length, max(4 * track.n_points, 2000), endpoint=False)
+    left, right = track.half_widths(s)
+    room = float(min(left.min(), right.min())) - MpccSettings().margin
+    if args.rti_tightening >= room:
+        raise UsageError(f"--rti-tightening {args.rti_tightening:g} leaves no band: the track's narrowest half width "
+                         f"minus the {MpccSettings().margin:g} m margin is {room:.4f} m")
+
+
+#: plausible tires: each of B, C, D within this factor of the paper's base rear tire
+TIRE_FACTOR = 4.0
+
+
+def check_tire(tire):
+    """``--tire B,C,D`` within :data:`TIRE_FACTOR` of the base tire (the 7 training tasks scale it by
+    0.8..1.2; a tire far outside is not a car this model describes)."""
+    from ..models.tires import base_rear_tire
+    base = base_rear_tire()
+    for name, value, ref in zip("BCD", tire, (base.B, base.C, base.D)):
+        if not ref / TIRE_FACTOR <= value <= ref * TIRE_FACTOR:
+            raise UsageError(f"--tire: {name} = {value:g} is not within a factor {TIRE_FACTOR:g} of the base tire's "
+                             f"{ref:g} ({ref / TIRE_FACTOR:.4g}..{ref * TIRE_FACTOR:.4g})")
 
 
 # ----------------------------------------------------------------------------- input and output
 
-def write_json(path, payload):
+def _writable_ancestor(path: Path, option: str):
+    """The nearest existing ancestor of ``path`` must be a writable directory (the missing ones are
+    created when the output is written)."""
+    for parent in path.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UsageError(f"{option} {path}: {parent} is not a directory")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise UsageError(f"{option} {path}: directory {parent} is not writable")
+            return
+
+
+def check_output_file(path, option, extensions=None):
+    """Refuse (exit 2) an output file that could not be written, before any work: a directory, a
+    read-only file, a parent that is a file or not writable; ``extensions``: the allowed suffixes."""
     if path is None:
         return
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise UsageError(f"{option} {path}: is a directory")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise UsageError(f"{option} {path}: file is not writable")
+    if extensions is not None and path.suffix.lower().lstrip(".") not in extensions:
+        raise UsageError(f"{option} {path}: {'no file extension' if not path.suffix else 'cannot write ' + path.suffix} "
+                         f"(choose one of {', '.join('.' + e for e in sorted(extensions))})")
+    _writable_ancestor(path, option)
+
+
+def plot_extensions():
+    """The file types matplotlib can write (its canvas says which)."""
+    from matplotlib.backend_bases import FigureCanvasBase
+    return set(FigureCanvasBase.get_supported_filetypes())
+
+
+def check_plot(path, option="--plot"):
+    if path is not None:
+        check_output_file(path, option, plot_extensions())
+
+
+def check_output_dir(path, option):
+    """Refuse (exit 2) an output directory that is a file or cannot be written, before any work."""
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise UsageError(f"{option} {path}: exists and is not a directory")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise UsageError(f"{option} {path}: directory is not writable")
+        return
+    _writable_ancestor(path, option)
+
+
+def write_json(path, payload):
+    """Write ``payload`` atomically (temporary file + rename; no temporary file is left on failure)."""
+    if path is None:
+        return
+    path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2) + "\n")
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(payload, indent=2) + "\n")
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise UserError(f"cannot write --json {path}: {e.strerror or e}") from None
     print(f"wrote {path}")
 
 

@@ -3,8 +3,16 @@ Library modules are imported inside the commands (see :mod:`.common`)."""
 
 from __future__ import annotations
 
+import sys
+
 from ..defaults import SHIPPED, SHIPPED_DATASET, data_path
-from .common import UserError, add_common, finite_float, load_model, positive_int, write_json
+from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, check_output_file, check_plot,
+                     check_seed_range, finite_float, horizon_arg, int_range, load_model, positive_float,
+                     realizations_arg, seed_arg, write_json)
+
+#: ``--theta1``: at most this factor times the steepest training slope (paper §4.1: θ1 of the
+#: training tasks 0.3..0.6; far beyond, the car is not the one the features were learned for)
+THETA1_FACTOR = 10.0
 
 
 def load_dataset(path):
@@ -13,6 +21,11 @@ def load_dataset(path):
         return exp.load_dataset(path)
     except (OSError, ValueError, KeyError) as e:
         raise UserError(f"cannot load dataset {path}: {e}") from None
+
+
+def check_data_source(args):
+    if args.data and args.collect:
+        raise UsageError("--data and --collect exclude each other (load a dataset or simulate one)")
 
 
 def collected_or_shipped(args):
@@ -29,6 +42,9 @@ def collected_or_shipped(args):
 def cmd_collect(args):
     from ..experiments import mountain_car as exp
     from ..models import mountain_car as mc
+    check_seed_range(args.seed, len(mc.TRAIN_THETA1), "tasks")
+    check_output_file(args.out, "--out")
+    check_output_file(args.json, "--json")
     data = exp.collect(mc.TRAIN_THETA1, seed0=args.seed, solver=args.solver)
     exp.save_dataset(data, args.out)
     summary = {"tasks": [{"theta1": t["theta1"], "seed": t["seed"], "points": len(t["y"]), "steps": t["steps"]}
@@ -39,10 +55,11 @@ def cmd_collect(args):
 
 def cmd_elbo_landscape(args):
     from ..experiments import mountain_car as exp
-    if args.num < 2:
-        raise UserError("--num must be at least 2")
     if args.sigma_max <= args.sigma_min:
-        raise UserError("--sigma-max must be greater than --sigma-min")
+        raise UsageError("--sigma-max must be greater than --sigma-min")
+    check_data_source(args)
+    check_output_file(args.json, "--json")
+    check_plot(args.plot)
     data = collected_or_shipped(args)
     payload, minima = exp.elbo_landscape(data, args.sigma_min, args.sigma_max, args.num, prior_var=args.prior_var,
                                          noise_std=args.noise_std)
@@ -55,7 +72,16 @@ def cmd_elbo_landscape(args):
 
 
 def cmd_mountain_car(args):
+    """Exit 3 when the closed loop did not reach the goal in every realization."""
     from ..experiments import mountain_car as exp
+    from ..models import mountain_car as mc
+    limit = THETA1_FACTOR * max(abs(t) for t in mc.TRAIN_THETA1)
+    if abs(args.theta1) > limit:
+        raise UsageError(f"--theta1 {args.theta1:g} is implausible: |θ1| ≤ {limit:g} ({THETA1_FACTOR:g} × the "
+                         f"steepest training slope {max(mc.TRAIN_THETA1):g})")
+    check_seed_range(args.seed, args.realizations, "realizations")
+    check_output_file(args.json, "--json")
+    check_plot(args.plot)
     ckpt = args.checkpoint or data_path(SHIPPED["mountain-car"]["mmpc"])
     model = load_model(ckpt)
     if model.features.input_dim != 1 or model.output_dim != 1:
@@ -76,6 +102,11 @@ def cmd_mountain_car(args):
         from ..plotting import plot_mountain_car
         plot_mountain_car(result, args.plot)
         print(f"wrote {args.plot}")
+    if not cl["reached_goal"]:
+        print(f"metampc mountain-car: the closed loop did not always reach the goal (exit {EXIT_NOT_COMPLETED})",
+              file=sys.stderr)
+        return EXIT_NOT_COMPLETED
+    return None
 
 
 # ----------------------------------------------------------------------------- parsers
@@ -83,7 +114,7 @@ def cmd_mountain_car(args):
 def add_collect(sub):
     p = sub.add_parser("collect", help="collect mountain-car meta-training data with the perfect-model MPC")
     p.add_argument("--out", required=True, metavar="NPZ")
-    p.add_argument("--seed", type=int, default=0, help="noise seed of the first task (task i uses seed+i)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="noise seed of the first task (task i uses seed+i)")
     add_common(p)
     p.set_defaults(func=cmd_collect)
 
@@ -92,9 +123,9 @@ def add_elbo_landscape(sub):
     p = sub.add_parser("elbo-landscape", help="-ELBO of the known cosine basis over its frequency sigma")
     p.add_argument("--sigma-min", type=finite_float, default=-5.0)
     p.add_argument("--sigma-max", type=finite_float, default=5.0)
-    p.add_argument("--num", type=positive_int, default=201)
-    p.add_argument("--prior-var", type=finite_float, default=1.0, help="prior variance λ of α (fixed)")
-    p.add_argument("--noise-std", type=finite_float, default=0.001, help="noise std σ_w (fixed)")
+    p.add_argument("--num", type=int_range(2, 100_000), default=201, help="grid points, 2..100000 (default 201)")
+    p.add_argument("--prior-var", type=positive_float, default=1.0, help="prior variance λ of α (fixed)")
+    p.add_argument("--noise-std", type=positive_float, default=0.001, help="noise std σ_w (fixed)")
     p.add_argument("--data", metavar="NPZ")
     p.add_argument("--collect", action="store_true")
     p.add_argument("--plot", metavar="PNG")
@@ -105,14 +136,15 @@ def add_elbo_landscape(sub):
 def add_mountain_car(sub):
     p = sub.add_parser("mountain-car", help="residual prediction and closed-loop MMPC on one test slope")
     p.add_argument("--checkpoint", metavar="CKPT", help="default: the shipped MMPC (SoR, E = 4) checkpoint")
-    p.add_argument("--theta1", type=finite_float, default=1.3)
-    p.add_argument("--seed", type=int, default=100, help="noise seed of the first realization")
-    p.add_argument("--realizations", type=positive_int, default=10, metavar="R",
+    p.add_argument("--theta1", type=finite_float, default=1.3,
+                   help=f"test slope, |θ1| ≤ {THETA1_FACTOR:g} × the steepest training slope (default 1.3)")
+    p.add_argument("--seed", type=seed_arg, default=100, help="noise seed of the first realization")
+    p.add_argument("--realizations", type=realizations_arg, default=10, metavar="R",
                    help="noise realizations (seeds seed..seed+R-1); residual figures pool them")
     p.add_argument("--noise", choices=("evidence", "meta"), default="evidence",
                    help="σ² of the residual prediction: re-estimated on the task by type-II ML (default) "
                         "or the meta-trained one")
-    p.add_argument("--horizon", type=positive_int, default=40)
+    p.add_argument("--horizon", type=horizon_arg, default=40, help="MPC stages, 2..200 (default 40)")
     p.add_argument("--plot", metavar="PNG")
     add_common(p)
     p.set_defaults(func=cmd_mountain_car)

@@ -7,9 +7,11 @@ import sys
 from pathlib import Path
 
 from ..defaults import GRIP_FORGETTING, SHIPPED, UNSEEN_TIRE, data_path
-from .common import (UserError, add_common, add_rti_qp, add_rti_tightening, check_rti_options, forgetting_arg,
-                     load_model, load_track, methods_arg, positive_float, positive_int, single_thread, tire_arg,
-                     write_json)
+from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, add_rti_qp, add_rti_tightening,
+                     check_output_dir, check_output_file, check_plot, check_rti_options, check_rti_tightening,
+                     check_seed_range, check_tire, forgetting_arg, grip_change_arg, horizon_arg, int_range, laps_arg,
+                     load_model, load_track, methods_arg, positive_float, realizations_arg, seed_arg, single_thread,
+                     tire_arg, workers_arg, write_json)
 
 
 def race_config(args, **fields):
@@ -23,6 +25,9 @@ def race_config(args, **fields):
 
 def cmd_collect_tires(args):
     single_thread()  # numpy/torch are not loaded yet at this point
+    check_seed_range(args.seed, 7, "tire tasks")
+    check_output_file(args.out, "--out")
+    check_output_file(args.json, "--json")
     from ..experiments import tires
     data = tires.collect_tire_data(seed0=args.seed, points_per_task=args.points, solver=args.solver,
                                    progress=not args.quiet)
@@ -35,18 +40,30 @@ def cmd_collect_tires(args):
 
 
 def race_meshcat(args):
-    """A recording Meshcat for ``--meshcat`` / ``--meshcat-html``, else None."""
+    """A recording Meshcat for ``--meshcat`` / ``--meshcat-html``, else None.
+
+    Drake's Meshcat records only inside a running instance, and every instance serves a websocket:
+    for ``--meshcat-html`` alone it listens on localhost only, silently (no URL is printed: nobody
+    is meant to connect), and closes with the command."""
     if not (args.meshcat or args.meshcat_html):
         return None
-    if args.meshcat_html and Path(args.meshcat_html).is_dir():
-        raise UserError(f"--meshcat-html {args.meshcat_html}: is a directory")
-    from pydrake.geometry import Meshcat
+    import logging
+
+    from pydrake.geometry import Meshcat, MeshcatParams
 
     from ..systems.race_visualizer import start_recording
+    drake_log = logging.getLogger("drake")
+    level = drake_log.level
     try:
-        meshcat = Meshcat()
+        if args.meshcat:
+            meshcat = Meshcat()
+        else:
+            drake_log.setLevel(logging.WARNING)  # Drake announces the URL at INFO
+            meshcat = Meshcat(MeshcatParams(host="localhost"))
     except RuntimeError as e:
         raise UserError(f"cannot start Meshcat: {e}") from None
+    finally:
+        drake_log.setLevel(level)
     if args.meshcat:
         print(f"Meshcat: watch the race at {meshcat.web_url()}", flush=True)
     start_recording(meshcat)
@@ -68,9 +85,24 @@ def finish_meshcat(meshcat, args):
         input(f"Meshcat replay at {meshcat.web_url()}; press Enter to quit ")
 
 
+def check_race_arguments(args, learned):
+    """Everything about ``race``/``evaluate`` arguments that needs no file (exit 2), before any work."""
+    check_rti_options(args)
+    check_tire(args.tire)
+    check_output_file(args.json, "--json")
+    if args.checkpoint and getattr(args, "controller", None) not in (None, *learned):
+        raise UsageError(f"--checkpoint is for the learning controllers ({', '.join(learned)})")
+
+
 def cmd_race(args):
+    """Race; writes only the outputs asked for (``--json``, ``--plot``, ``--meshcat-html``).
+    Exit 3 when the car did not complete its laps."""
     from ..experiments import race as exp
+    check_race_arguments(args, exp.LEARNED)
+    check_plot(args.plot)
+    check_output_file(args.meshcat_html, "--meshcat-html")
     track = load_track(args.track)
+    check_rti_tightening(args, track)
     config = race_config(args, laps=args.laps, seed=args.seed)
     model = None
     if args.controller in exp.LEARNED:
@@ -79,19 +111,24 @@ def cmd_race(args):
         if model.output_dim != 2 or model.features.input_dim != 1:
             raise UserError(f"{ckpt}: not a race-car tire checkpoint (input_dim {model.features.input_dim}, "
                             f"output_dim {model.output_dim}; expected 1 and 2)")
-    elif args.checkpoint:
-        raise UserError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
-    check_rti_options(args)
     meshcat = race_meshcat(args)
     result, run = exp.race(args.controller, config, model=model, track=track, meshcat=meshcat)
     print_race(result, track, args.laps)
     write_json(args.json, result)
     if args.plot:
         from ..plotting import plot_grip_change, plot_race
-        (plot_grip_change if config.grip_change is not None else plot_race)(track, run, result, args.plot)
+        try:
+            (plot_grip_change if config.grip_change is not None else plot_race)(track, run, result, args.plot)
+        except OSError as e:
+            raise UserError(f"cannot write --plot {args.plot}: {e.strerror or e}") from None
         print(f"wrote {args.plot}")
     if meshcat is not None:
         finish_meshcat(meshcat, args)
+    if not result["completed"]:
+        print(f"metampc race: the race did not complete: {result['laps_completed']}/{args.laps} laps "
+              f"(exit {EXIT_NOT_COMPLETED})", file=sys.stderr)
+        return EXIT_NOT_COMPLETED
+    return None
 
 
 def print_race(result, track, laps):
@@ -114,17 +151,24 @@ def print_race(result, track, laps):
 
 
 def cmd_evaluate(args):
+    """Monte Carlo; exit 3 when races did not complete (not counted when ``--time-limit`` stops them)."""
     from ..experiments import evaluate as ev
-    check_rti_options(args)
-    if args.track:
-        load_track(args.track)  # a clear error before any worker starts
+    from ..experiments.race import LEARNED
+    check_race_arguments(args, LEARNED)
+    check_seed_range(args.seed, args.realizations, "realizations")
+    check_output_dir(args.out, "--out")
     ckpts = {}
     for item in args.checkpoint or []:
         name, _, path = item.partition("=")
         if not path:
-            raise UserError(f"--checkpoint takes METHOD=PATH, got {item!r}")
-        load_model(path)
+            raise UsageError(f"--checkpoint takes METHOD=PATH, got {item!r}")
+        if name not in LEARNED or name not in args.methods:
+            raise UsageError(f"--checkpoint {item}: {name!r} is not one of the learning methods evaluated "
+                             f"({', '.join(m for m in args.methods if m in LEARNED) or 'none'})")
         ckpts[name] = path
+    check_rti_tightening(args, load_track(args.track))  # a clear error before any worker starts
+    for path in ckpts.values():
+        load_model(path)
     try:
         config = ev.evaluation_config(args.methods, race_config(args, laps=1, seed=args.seed, time_limit=args.time_limit),
                                       ckpts)
@@ -144,16 +188,30 @@ def cmd_evaluate(args):
     print(f"wall time {summary['wall_time_s']:.0f} s for {summary['computed']} realizations ({summary['engine']}, "
           f"{args.workers} workers); wrote {Path(args.out) / 'summary.json'}")
     write_json(args.json, summary)
+    incomplete = sum(entry["n_incomplete"] for entry in summary["methods"].values())
+    if incomplete and args.time_limit is None:
+        print(f"metampc evaluate: {incomplete} race(s) did not complete lap 1 (exit {EXIT_NOT_COMPLETED})",
+              file=sys.stderr)
+        return EXIT_NOT_COMPLETED
+    return None
 
 
 def cmd_figures(args):
     single_thread()  # numpy/torch are not loaded yet at this point
+    check_output_dir(args.out, "--out")
+    check_output_file(args.json, "--json")
     from ..figures import FigureConfig, FigureInputError, make_figures
+    only = None if args.only is None else [n.strip() for n in args.only.split(",")]
+    from ..figures import FIGURES
+    unknown = [n for n in only or [] if n not in FIGURES]
+    if unknown or only == []:
+        raise UsageError(f"--only: unknown figure {', '.join(map(repr, unknown)) or '(none given)'}; "
+                         f"choose from {', '.join(FIGURES)}")
     overrides = {"seed": args.seed} if args.solver is None else {"seed": args.seed, "solver": args.solver}
     config = FigureConfig.quick(**overrides) if args.quick else FigureConfig(**overrides)
     try:
         manifest = make_figures(args.out, quick=args.quick, evaluate_dir=args.evaluate_dir, config=config,
-                                only=None if args.only is None else [n.strip() for n in args.only.split(",")])
+                                only=only)
     except FigureInputError as e:
         raise UserError(str(e)) from None
     print(f"{len(manifest['figures'])} figures in {args.out} ({manifest['seconds']:.0f} s)"
@@ -166,8 +224,8 @@ def cmd_figures(args):
 def add_collect_tires(sub):
     p = sub.add_parser("collect-tires", help="collect race-car tire (slip, force) data: nominal MPCC, 7 tasks, 1 lap")
     p.add_argument("--out", required=True, metavar="NPZ")
-    p.add_argument("--seed", type=int, default=0, help="noise seed of the first task (task i uses seed+i)")
-    p.add_argument("--points", type=positive_int, default=200, help="samples per task (default 200)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="noise seed of the first task (task i uses seed+i)")
+    p.add_argument("--points", type=int_range(1, 100_000), default=200, help="samples per task (default 200)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
     p.add_argument("--solver", choices=("snopt", "ipopt", "rti"), default="rti",
@@ -190,42 +248,45 @@ def add_race(sub):
                    help="rear Pacejka tire of the plant (front: same B, C and D·l_r/l_f); default: "
                         f"{','.join(map(str, UNSEEN_TIRE))}, the base tire with B, C, D × 1.2, none of the "
                         "7 meta-training tasks")
-    p.add_argument("--grip-change", type=positive_float, metavar="F",
-                   help="scale tire D by F over the second half of every lap (paper: 0.64)")
-    p.add_argument("--laps", type=positive_int, default=2)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--horizon", type=positive_int, metavar="N", help="MPCC horizon (default: the MPCC's)")
-    p.add_argument("--plot", metavar="PNG", default="out/race.png", help="default out/race.png")
+    p.add_argument("--grip-change", type=grip_change_arg, metavar="F",
+                   help="scale tire D by F in (0, 1.5] over the second half of every lap (paper: 0.64)")
+    p.add_argument("--laps", type=laps_arg, default=2, help="1..20 (default 2)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="noise seed in [0, 2**32) (default 0)")
+    p.add_argument("--horizon", type=horizon_arg, metavar="N", help="MPCC horizon, 2..200 (default: the MPCC's)")
+    p.add_argument("--plot", metavar="PNG", help="plot the race here (any extension matplotlib writes; "
+                                                 "default: no plot)")
     p.add_argument("--forgetting", type=forgetting_arg, metavar="LAMBDA",
                    help=f"forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1, no "
                         f"forgetting; with --grip-change {GRIP_FORGETTING}: a memory of about 10 samples)")
     p.add_argument("--meshcat", action="store_true", help="show the race live in Drake's Meshcat (prints its URL)")
     p.add_argument("--meshcat-html", metavar="FILE",
-                   help="save a recorded Meshcat replay of the race as a self-contained HTML file")
+                   help="save a recorded Meshcat replay of the race as a self-contained HTML file (records "
+                        "in a Meshcat on localhost, no URL printed)")
     add_rti_qp(p)
     add_rti_tightening(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"))
-    p.set_defaults(func=cmd_race, json="out/race.json")
+    p.set_defaults(func=cmd_race)
 
 
 def add_evaluate(sub):
     p = sub.add_parser("evaluate", help="Monte Carlo over noise realizations: first-lap RMSE of each "
                                         "controller w.r.t. the ground-truth MPCC (paper Fig. car_lap_rmse)")
-    p.add_argument("--realizations", type=positive_int, default=20, metavar="N",
-                   help="noise seeds seed..seed+N-1 (default 20)")
+    p.add_argument("--realizations", type=realizations_arg, default=20, metavar="N",
+                   help="noise seeds seed..seed+N-1, N in 1..100000 (default 20)")
     p.add_argument("--methods", type=methods_arg, default=["ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca"],
                    metavar="A,B,...", help="default ground-truth,nominal,mmpc,mmpc-gp,alpaca")
-    p.add_argument("--workers", type=positive_int, default=1, metavar="K", help="local processes (default 1)")
+    p.add_argument("--workers", type=workers_arg, default=1, metavar="K",
+                   help="local processes, 1..4 × the CPUs (default 1)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (e.g. tcp://host:8786): run there")
     p.add_argument("--tire", type=tire_arg, metavar="B,C,D", default=list(UNSEEN_TIRE),
                    help="rear tire of the plant (default: the unseen tire of `metampc race`)")
-    p.add_argument("--grip-change", type=positive_float, metavar="F")
+    p.add_argument("--grip-change", type=grip_change_arg, metavar="F", help="in (0, 1.5], as for race")
     p.add_argument("--track", metavar="JSON")
     p.add_argument("--checkpoint", action="append", metavar="METHOD=CKPT", help="override a shipped checkpoint")
     p.add_argument("--forgetting", type=forgetting_arg, metavar="LAMBDA",
                    help=f"tire BLR forgetting factor (default 1; with --grip-change {GRIP_FORGETTING})")
-    p.add_argument("--seed", type=int, default=0, help="first noise seed (default 0)")
-    p.add_argument("--horizon", type=positive_int, metavar="N")
+    p.add_argument("--seed", type=seed_arg, default=0, help="first noise seed (default 0)")
+    p.add_argument("--horizon", type=horizon_arg, metavar="N", help="MPCC horizon, 2..200")
     p.add_argument("--time-limit", type=positive_float, metavar="S",
                    help="stop every race after S simulated seconds (quick checks: an unfinished lap has no RMSE)")
     p.add_argument("--out", required=True, metavar="DIR")
@@ -247,7 +308,7 @@ def add_figures(sub):
     p.add_argument("--only", metavar="NAME[,NAME]",
                    help="only these figures: mc_trajectories, mc_neg_elbo, mc_residuals, tire_fits, race_laps, "
                         "rmse_boxplot, grip_change (default: all)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed of the race runs")
+    p.add_argument("--seed", type=seed_arg, default=0, help="noise seed of the race runs")
     p.add_argument("--solver", choices=("snopt", "ipopt", "rti"),
                    help="MPCC solver of the race runs (default snopt, rti with --quick)")
     p.add_argument("--json", metavar="PATH", help="also write the manifest (figures.json) here")

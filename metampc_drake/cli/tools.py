@@ -4,22 +4,26 @@ diagrams).  Library modules are imported inside the commands (see :mod:`.common`
 from __future__ import annotations
 
 from ..bench_variants import RTI_TIGHTENING, SOLVERS
-from .common import UserError, positive_int, single_thread, write_json
+from .common import (UsageError, UserError, check_output_dir, check_output_file, horizon_arg, int_range, laps_arg,
+                     positive_int, seed_arg, single_thread, write_json)
 
 
 def cmd_bench(args):
     single_thread()  # BLAS/OpenMP/torch threads = 1 before numpy loads
+    check_output_file(args.json, "--json")
     from .. import bench
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
     bad = [s for s in solvers if s not in bench.SOLVERS]
-    if bad:
-        raise UserError(f"unknown solver(s) {', '.join(bad)}; choose from {', '.join(bench.SOLVERS)}")
+    if bad or not solvers:
+        raise UsageError(f"unknown solver(s) {', '.join(bad) or '(none)'}; choose from {', '.join(bench.SOLVERS)}")
     result = bench.run_bench(solvers=solvers, horizon=args.horizon, laps=args.laps, steps=args.steps,
                              seed=args.seed, meta_train=not args.no_meta_train)
     write_json(args.json, result)
 
 
 def cmd_diagrams(args):
+    check_output_dir(args.out, "--out")
+    check_output_file(args.json, "--json")
     from .. import diagram_pictures as pics
     try:
         paths = pics.write_svgs(args.out, max_depth=args.max_depth)
@@ -44,11 +48,11 @@ def add_bench(sub):
                         "variables, as the learned controllers run it; rti_tight: RTI with the track "
                         f"band narrowed by {1e3 * RTI_TIGHTENING:g} mm; casadi_ipopt is skipped when casadi "
                         "is not installed)")
-    p.add_argument("--horizon", type=positive_int, default=30, metavar="N", help="MPCC stages (default 30)")
-    p.add_argument("--laps", type=positive_int, default=1)
+    p.add_argument("--horizon", type=horizon_arg, default=30, metavar="N", help="MPCC stages, 2..200 (default 30)")
+    p.add_argument("--laps", type=laps_arg, default=1, help="1..20 (default 1)")
     p.add_argument("--steps", type=positive_int, metavar="K",
                    help="stop after K control steps (1/30 s each) instead of the laps")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_arg, default=0)
     p.add_argument("--no-meta-train", action="store_true", help="skip the meta-training timings")
     p.set_defaults(func=cmd_bench)
 
@@ -57,7 +61,7 @@ def add_diagrams(sub):
     p = sub.add_parser("diagrams", help="render the Drake diagrams to SVG with Graphviz's dot "
                                         "(docs/diagrams/*.svg)")
     p.add_argument("--out", metavar="DIR", default="docs/diagrams", help="default docs/diagrams")
-    p.add_argument("--max-depth", type=positive_int, default=1, metavar="D",
-                   help="depth of nested diagrams to expand (default 1)")
+    p.add_argument("--max-depth", type=int_range(1, 10), default=1, metavar="D",
+                   help="depth of nested diagrams to expand, 1..10 (default 1)")
     p.add_argument("--json", metavar="PATH", help="write the list of pictures as JSON here")
     p.set_defaults(func=cmd_diagrams)

@@ -6,8 +6,9 @@ from __future__ import annotations
 import time
 
 from ..defaults import data_path
-from .common import UserError, add_common, positive_float, positive_int, write_json
-from .mountain_car import collected_or_shipped
+from .common import (UsageError, UserError, add_common, check_output_file, int_range, positive_float, seed_arg,
+                     write_json)
+from .mountain_car import check_data_source, collected_or_shipped
 
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 
@@ -28,12 +29,15 @@ def cmd_meta_train(args):
     from ..experiments import mountain_car as exp
     from ..features.checkpoint import save_checkpoint
     from ..features.training import meta_train
+    check_data_source(args)
+    check_output_file(args.out, "--out")
+    check_output_file(args.json, "--json")
     t0 = time.perf_counter()
     if args.system == "race-car":
         # 14 single-output tasks (7 front + 7 rear) over one basis -> 2-output checkpoint (experiments/tires.py)
         from ..experiments import tires  # only here: it loads the race diagram's Drake modules
         if args.method not in tires.METHODS:
-            raise UserError(f"--system race-car supports --method {', '.join(tires.METHODS)}, not {args.method}")
+            raise UsageError(f"--system race-car supports --method {', '.join(tires.METHODS)}, not {args.method}")
         ckpt = tires.meta_train_tires(_tire_data(args), args.method, num_features=args.features, seed=args.seed,
                                       prior_spread=args.prior_spread, progress=not args.quiet)
     else:
@@ -55,8 +59,9 @@ def add_meta_train(sub):
     p = sub.add_parser("meta-train", help="meta-train features and write a checkpoint")
     p.add_argument("--system", choices=("mountain-car", "race-car"), default="mountain-car")
     p.add_argument("--method", choices=METHODS, default="mmpc")
-    p.add_argument("--features", type=positive_int, default=4, metavar="E", help="number of basis functions E")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--features", type=int_range(1, 256), default=4, metavar="E",
+                   help="number of basis functions E, 1..256 (default 4)")
+    p.add_argument("--seed", type=seed_arg, default=0)
     p.add_argument("--out", required=True, metavar="CKPT")
     p.add_argument("--data", metavar="NPZ", help="dataset from `metampc collect` (default: the shipped one)")
     p.add_argument("--collect", action="store_true", help="collect the data afresh by simulation instead")
