@@ -22,8 +22,10 @@ import re
 import sys
 from pathlib import Path
 
-# keys whose values are wall-clock measurements or describe where/how a run ran, not what it computed
-EVALUATE_IGNORED = re.compile(r"^(timing|wall_time_s|computed|workers|scheduler|engine)$")
+# keys whose values are wall-clock measurements or describe where/how a run ran, not what it computed;
+# a result file's provenance (the hash of config.json and the method list) repeats what config.json
+# and the file's methods say, and is absent from files of earlier versions
+EVALUATE_IGNORED = re.compile(r"^(timing|wall_time_s|computed|workers|scheduler|engine|provenance)$")
 BENCH_IGNORED = re.compile(r"(_ms|_us)$|wall|timing|real_time_factor|speedup|^solver_build_s$"
                            r"|^meta_train_s$|^machine$")
 SEED_FILE = re.compile(r"^seed_\d+\.json$")

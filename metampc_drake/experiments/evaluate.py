@@ -15,17 +15,24 @@ Output directory
     ``--scheduler`` may differ (they change how many and where, not what).
 ``DIR/results/seed_SSSSSS.json``
     one file per realization, written atomically (temporary file + ``os.replace``) as soon as
-    it finishes, so a killed run loses at most the realizations in flight.  A restart computes
-    only the seeds whose file is missing.  Contents: ``{"seed", "methods": {NAME: figures}}``
-    with the figures of :func:`race_figures` and the lap-1 path (every 4th 120 Hz sample).
-    Everything but ``timing`` (solve times) is reproducible bit for bit per seed.
+    it finishes, so a killed run loses at most the realizations in flight.  Contents:
+    ``{"seed", "methods": {NAME: figures}, "provenance": {"config_sha256", "methods"}}`` with the
+    figures of :func:`race_figures` and the lap-1 path (every 4th 120 Hz sample); the provenance
+    is the SHA-256 of the canonical ``config.json`` (:func:`config_sha256`) and the method list.
+    Everything but ``timing`` (solve times) is reproducible bit for bit per seed.  A restart
+    computes only the seeds without a file that proves its realization (:func:`check_result`:
+    its seed is the file name's, its methods and configuration hash are this run's, its figures
+    well formed); the others are recomputed and counted.  Files of earlier versions, without
+    the provenance, are accepted when the rest holds (``config.json`` vouches for them).  A
+    directory with results but no ``config.json`` is refused: nothing says what they are.
 ``DIR/summary.json``
     ``{"methods": {NAME: {"median", "q1", "q3", "n", "n_incomplete", "mean", "whisker_low",
     "whisker_high", "values", ...}}, "paper": ..., "wall_time_s", "workers", ...}`` over seeds
     ``seed0 .. seed0+N−1``; ``DIR/rmse_box.png``, the box plot.
 
-Engines: in-process for one worker, a local process pool (``spawn``) for several, or a Dask
-``distributed.Client`` at a scheduler address.  Each worker builds its own diagrams (Drake
+Engines: in-process for one worker, a local process pool (``spawn``; its workers end when the
+parent process does, even after a SIGKILL) for several, or a Dask ``distributed.Client`` at a
+scheduler address.  Each worker builds its own diagrams (Drake
 systems do not pickle) and returns plain JSON-able values, so results are identical per seed
 whatever the engine.
 """
@@ -34,8 +41,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import multiprocessing
 import os
+import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -124,6 +134,12 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
     return config
 
 
+def config_sha256(config: dict) -> str:
+    """SHA-256 of the canonical JSON of ``config`` (sorted keys, no spaces): what a result file
+    carries to prove which configuration it belongs to."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
 def race_config_of(config: dict, seed: int) -> RaceConfig:
     """The :class:`RaceConfig` of an evaluation ``config``'s races on noise seed ``seed`` (its
     QP forms are per method: ``config["rti_deviation"]``)."""
@@ -206,26 +222,87 @@ def _write_atomic(path: Path, payload: dict):
     os.replace(tmp, path)
 
 
-def _read_result(path: Path, methods) -> dict | None:
-    """A finished realization's file, or None if it is missing or incomplete."""
+def _number(value, *, none=False) -> bool:
+    return (value is None and none) or (isinstance(value, (int, float)) and not isinstance(value, bool))
+
+
+def _count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _figures_problem(fig) -> str | None:
+    """What is wrong with one method's figures of a result file (None: well formed)."""
+    if not isinstance(fig, dict):
+        return "figures are not an object"
+    if not isinstance(fig.get("completed"), bool) or not isinstance(fig.get("crashed", False), bool):
+        return "'completed'/'crashed' are not true/false"
+    for key in ("lap_time_s", "rmse_vs_ground_truth", "rmse_vs_ground_truth_time"):
+        if not _number(fig.get(key), none=True) or (fig.get(key) is not None and not math.isfinite(fig[key])):
+            return f"{key!r} is not a finite number or null"
+    if not _number(fig.get("max_boundary_violation_m"), none=True):
+        return "'max_boundary_violation_m' is not a number"
+    if not (_count(fig.get("solver_failures")) and _count(fig.get("solves"))):
+        return "'solver_failures'/'solves' are not counts"
+    if not isinstance(fig.get("path"), dict):
+        return "'path' is not an object"
+    return None
+
+
+def check_result(payload, config: dict, seed: int, digest: str | None = None) -> str | None:
+    """Why ``payload`` (a parsed result file) does not prove that it is realization ``seed`` of
+    ``config``, or None if it does (``digest``: :func:`config_sha256` of ``config``)."""
+    if not isinstance(payload, dict):
+        return "not an object"
+    if not _count(payload.get("seed")) or payload["seed"] != seed:
+        return f"its seed {payload.get('seed')!r} is not the file's {seed}"
+    methods = payload.get("methods")
+    if not isinstance(methods, dict) or set(methods) != set(config["methods"]):
+        return "its methods are not this evaluation's"
+    provenance = payload.get("provenance")
+    if provenance is not None:  # absent in files of earlier versions: config.json vouches for them
+        if not isinstance(provenance, dict):
+            return "its provenance is not an object"
+        if provenance.get("config_sha256") != (digest or config_sha256(config)):
+            return "its configuration hash is not this evaluation's"
+        if provenance.get("methods") != list(config["methods"]):
+            return "its method list is not this evaluation's"
+    for name, fig in methods.items():
+        problem = _figures_problem(fig)
+        if problem is not None:
+            return f"method {name!r}: {problem}"
+    return None
+
+
+def _read_result(path: Path, config: dict, seed: int, digest: str | None = None) -> tuple[dict | None, str | None]:
+    """(payload, None) for a file that proves realization ``seed``; (None, None) when there is no
+    file; (None, why) when there is one that does not."""
+    if not path.exists():
+        return None, None
+    if not path.is_file():
+        raise EvaluationError(f"{path}: not a regular file; remove it")
     try:
         payload = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(payload, dict) or set(payload.get("methods", {})) != set(methods):
-        return None
-    return payload
+    except (OSError, ValueError, RecursionError):
+        return None, "not readable JSON"
+    problem = check_result(payload, config, seed, digest)
+    return (None, problem) if problem else (payload, None)
 
 
 def prepare_directory(out, config: dict) -> Path:
     """Create ``out`` or check that its earlier run used the same configuration."""
     out = Path(out)
-    (out / RESULTS).mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
+    if not cfg_path.exists() and (out / RESULTS).is_dir() and any((out / RESULTS).glob("seed_*.json")):
+        raise EvaluationError(f"{out} has results but no config.json: nothing says which configuration they "
+                              "belong to; use another --out or remove the directory")
+    try:
+        (out / RESULTS).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise EvaluationError(f"cannot create {out / RESULTS}: {e.strerror or e}") from None
     if cfg_path.exists():
         try:
             earlier = json.loads(cfg_path.read_text())
-        except ValueError as e:
+        except (OSError, ValueError) as e:
             raise EvaluationError(f"{cfg_path}: not valid JSON ({e})") from None
         if earlier != config:
             diff = sorted(k for k in set(earlier) | set(config) if earlier.get(k) != config.get(k))
@@ -238,9 +315,39 @@ def prepare_directory(out, config: dict) -> Path:
     return out
 
 
+def audit_results(out: Path, config: dict, realizations: int) -> tuple[list, dict]:
+    """(seeds to compute, {seed: why its file was refused}) of seeds ``seed0 .. seed0+N−1``."""
+    digest = config_sha256(config)
+    todo, refused = [], {}
+    for seed in range(config["seed0"], config["seed0"] + realizations):
+        payload, problem = _read_result(_result_path(out, seed), config, seed, digest)
+        if payload is None:
+            todo.append(seed)
+        if problem is not None:
+            refused[seed] = problem
+    return todo, refused
+
+
 def missing_seeds(out: Path, config: dict, realizations: int) -> list:
-    seeds = range(config["seed0"], config["seed0"] + realizations)
-    return [s for s in seeds if _read_result(_result_path(out, s), config["methods"]) is None]
+    return audit_results(out, config, realizations)[0]
+
+
+def _die_with_parent(parent: int):
+    """Pool worker initializer: exit as soon as the parent process is gone (a SIGKILLed parent
+    cannot shut its pool down; the orphaned worker is re-parented, which this thread notices)."""
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """A ``spawn`` process pool whose workers end with this process."""
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_die_with_parent, initargs=(os.getpid(),))
 
 
 def _run_engine(config, seeds, workers, scheduler):
@@ -255,23 +362,36 @@ def _run_engine(config, seeds, workers, scheduler):
         for seed in seeds:
             yield realization(config, seed)
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with process_pool(workers) as pool:
             futures = [pool.submit(realization, config, seed) for seed in seeds]
             for future in as_completed(futures):
                 yield future.result()
 
 
+def _stderr(message: str):
+    print(message, file=sys.stderr)
+
+
 def evaluate(config: dict, realizations: int, out, *, workers: int = 1, scheduler: str | None = None,
-             progress: bool = True, plot: bool = True) -> dict:
-    """Run (or resume) an evaluation into ``out``; returns the summary (also ``summary.json``)."""
+             progress: bool = True, plot: bool = True, log=_stderr) -> dict:
+    """Run (or resume) an evaluation into ``out``; returns the summary (also ``summary.json``).
+    Result files that do not prove their realization are recomputed, and ``log`` says how many."""
     for entry in config["checkpoints"].values():  # before any worker starts
         _checkpoint_path(entry)
     out = prepare_directory(out, config)
-    todo = missing_seeds(out, config, realizations)
+    todo, refused = audit_results(out, config, realizations)
+    if refused:
+        reasons = {}
+        for why in refused.values():
+            reasons[why] = reasons.get(why, 0) + 1
+        log(f"evaluate: recomputing {len(refused)} result file(s) that do not prove their realization: "
+            + "; ".join(f"{n} × {why}" for why, n in reasons.items()))
+    digest = config_sha256(config)
     start = time.perf_counter()
     bar = tqdm(total=realizations, initial=realizations - len(todo), unit="realization",
                disable=not progress, desc="evaluate")
     for result in _run_engine(config, todo, workers, scheduler):
+        result["provenance"] = {"config_sha256": digest, "methods": list(config["methods"])}
         _write_atomic(_result_path(out, result["seed"]), result)
         bar.update(1)
     bar.close()
@@ -308,9 +428,10 @@ def summarize(out, config: dict, realizations: int) -> dict:
     out = Path(out)
     seeds = list(range(config["seed0"], config["seed0"] + realizations))
     per = {m: [] for m in config["methods"]}
+    digest = config_sha256(config)
     for seed in seeds:
-        payload = _read_result(_result_path(out, seed), config["methods"])
-        if payload is None:
+        payload, _ = _read_result(_result_path(out, seed), config, seed, digest)
+        if payload is None:  # missing or not proven: never counted
             continue
         for m, fig in payload["methods"].items():
             per[m].append(fig)
