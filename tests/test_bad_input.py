@@ -226,11 +226,14 @@ def test_missing_parent_directories_are_created_when_the_output_is_written(tmp_p
 @pytest.mark.parametrize("argv, needle", [
     (["race", "--track", "{missing}"], "{missing}"),
     (["race", "--track", "{garbage}"], "{garbage}"),
-    (["race", "--checkpoint", "{json}"], "{json}"),
+    (["race", "--checkpoint", "{json}"], "checkpoint file {json} is not a torch checkpoint (looks like JSON)"),
     (["mountain-car", "--checkpoint", "{garbage}"], "{garbage}"),
     (["evaluate", "--out", "{tmp}/ev", "--checkpoint", "mmpc={garbage}"], "{garbage}"),
     (["evaluate", "--out", "{tmp}/ev", "--track", "{garbage}"], "{garbage}"),
-    (["meta-train", "--out", "{tmp}/c.pt", "--data", "{garbage}"], "cannot load dataset"),
+    (["meta-train", "--out", "{tmp}/c.pt", "--data", "{garbage}"], "cannot load dataset {garbage}: not an .npz archive"),
+    (["meta-train", "--out", "{tmp}/c.pt", "--system", "race-car", "--data", "{json}"], "not an .npz archive"),
+    (["elbo-landscape", "--data", "{json}"], "cannot load dataset {json}: not an .npz archive"),
+    (["race", "--track", "{tmp}"], "cannot read track file"),
     (["elbo-landscape", "--data", "{missing}"], "cannot load dataset"),
     (["figures", "--out", "{tmp}/f", "--evaluate-dir", "{missing}"], "no such directory"),
 ])
@@ -353,11 +356,14 @@ def test_evaluate_with_races_that_did_not_complete_exits_3_unless_a_time_limit_s
     def fake(config, realizations, out, **kwargs):
         entry = {"n": 1, "n_rmse": 0, "median": None, "q1": None, "q3": None, "paper": None, "solver_failures": 0,
                  "n_incomplete": 1}
-        return {"methods": {"nominal": entry}, "wall_time_s": 1.0, "computed": 1, "engine": "in-process"}
+        reference = {"n": 1, "n_incomplete": 1, "lap_time_s": {"median": None}}  # no lap finished: printed, no crash
+        return {"methods": {"ground-truth": reference, "nominal": entry}, "wall_time_s": 1.0, "computed": 1,
+                "engine": "in-process"}
     monkeypatch.setattr(ev, "evaluate", fake)
     argv = ["evaluate", "--out", tmp_path / "ev", "--methods", "ground-truth,nominal", "--realizations", "1"]
     code, err = run(argv, capsys)
-    assert code == 3 and "1 race(s) did not complete lap 1" in err
+    assert code == 3 and "2 race(s) did not complete lap 1" in err
+    assert "ground-truth: n 1, lap 1 median none finished" in run.out
     assert run([*argv, "--time-limit", "1"], capsys)[0] == 0
 
 

@@ -286,6 +286,14 @@ def write_json(path, payload):
     print(f"wrote {path}")
 
 
+def check_npz(path):
+    """A dataset must be an ``.npz`` archive (numpy's own message for another file speaks of pickles)."""
+    import zipfile
+    path = Path(path)
+    if path.is_file() and not zipfile.is_zipfile(path):
+        raise UserError(f"cannot load dataset {path}: not an .npz archive (the format `metampc collect` writes)")
+
+
 def load_model(path):
     from ..features.checkpoint import CheckpointError, feature_model_from_checkpoint, load_checkpoint
     try:

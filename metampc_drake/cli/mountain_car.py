@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 
 from ..defaults import SHIPPED, SHIPPED_DATASET, data_path
-from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, check_output_file, check_plot,
+from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, check_npz, check_output_file, check_plot,
                      check_seed_range, finite_float, horizon_arg, int_range, load_model, positive_float,
                      realizations_arg, seed_arg, write_json)
 
@@ -17,6 +17,7 @@ THETA1_FACTOR = 10.0
 
 def load_dataset(path):
     from ..experiments import mountain_car as exp
+    check_npz(path)
     try:
         return exp.load_dataset(path)
     except (OSError, ValueError, KeyError) as e:

@@ -178,7 +178,8 @@ def cmd_evaluate(args):
         raise UserError(str(e)) from None
     for name, entry in summary["methods"].items():
         if name == "ground-truth":
-            print(f"{name:>12}: n {entry['n']}, lap 1 median {entry['lap_time_s']['median']:.3f} s")
+            lap = entry["lap_time_s"]["median"]
+            print(f"{name:>12}: n {entry['n']}, lap 1 median " + ("none finished" if lap is None else f"{lap:.3f} s"))
             continue
         paper = entry["paper"]
         print(f"{name:>12}: n {entry['n_rmse']}/{entry['n']}, RMSE median {entry['median'] or float('nan'):.4f} m "

@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 from ..defaults import data_path
-from .common import (UsageError, UserError, add_common, check_output_file, int_range, positive_float, seed_arg,
+from .common import (UsageError, UserError, add_common, check_npz, check_output_file, int_range, positive_float, seed_arg,
                      write_json)
 from .mountain_car import check_data_source, collected_or_shipped
 
@@ -16,6 +16,7 @@ METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 def _tire_data(args):
     from ..experiments import tires
     if args.data:
+        check_npz(args.data)
         try:
             return tires.load_tire_data(args.data)
         except (OSError, ValueError, KeyError) as e:
