@@ -49,8 +49,7 @@ def no_work(monkeypatch):
 
 SEED_TOO_BIG = str(2 ** 32)
 
-
-@pytest.mark.parametrize("argv, needle", [
+BAD_ARGUMENTS = [
     # seeds: Drake's RandomGenerator is 32-bit (2**32 would repeat seed 0); negative seeds are no seed
     (["collect", "--out", "d.npz", "--seed", "-1"], "argument --seed: must be in [0, 2**32)"),
     (["collect-tires", "--out", "d.npz", "--seed", SEED_TOO_BIG], "argument --seed: must be in [0, 2**32)"),
@@ -92,7 +91,10 @@ SEED_TOO_BIG = str(2 ** 32)
     (["race", "--tire=-1,1,1"], "expected three positive numbers B,C,D"),
     (["race", "--rti-tightening", "-1", "--solver", "rti"], "must be ≥ 0"),
     (["race", "--controller", "drunk"], "invalid choice: 'drunk'"),
-])
+]
+
+
+@pytest.mark.parametrize("argv, needle", BAD_ARGUMENTS)
 def test_bad_argument_exits_2_before_any_work(tmp_path, monkeypatch, capsys, no_work, argv, needle):
     monkeypatch.chdir(tmp_path)
     code, err = run(argv, capsys)
@@ -101,7 +103,7 @@ def test_bad_argument_exits_2_before_any_work(tmp_path, monkeypatch, capsys, no_
     assert list(tmp_path.iterdir()) == []  # nothing written
 
 
-@pytest.mark.parametrize("argv, needle", [
+IMPLAUSIBLE_OR_CONFLICTING = [
     # implausible physical values, refused with the reason
     (["mountain-car", "--theta1", "1e6"], "--theta1 1e+06 is implausible: |θ1| ≤ 6 (10 × the steepest training slope 0.6)"),
     (["mountain-car", "--theta1", "-6.5"], "is implausible"),
@@ -127,7 +129,10 @@ def test_bad_argument_exits_2_before_any_work(tmp_path, monkeypatch, capsys, no_
     (["bench", "--solvers", "rti,nope"], "unknown solver(s) nope"),
     (["bench", "--solvers", ","], "unknown solver(s) (none)"),
     (["figures", "--out", "f", "--only", "fig9"], "--only: unknown figure 'fig9'"),
-])
+]
+
+
+@pytest.mark.parametrize("argv, needle", IMPLAUSIBLE_OR_CONFLICTING)
 def test_implausible_value_or_conflict_exits_2_with_one_line(tmp_path, monkeypatch, capsys, no_work, argv, needle):
     monkeypatch.chdir(tmp_path)
     code, err = run(argv, capsys)
@@ -171,7 +176,7 @@ def _outputs(tmp_path):
     return a_file, a_dir
 
 
-@pytest.mark.parametrize("argv, needle", [
+BAD_OUTPUTS = [
     (["race", "--json", "{dir}"], "--json {dir}: is a directory"),
     (["race", "--json", "{file}/r.json"], "is not a directory"),
     (["race", "--plot", "{dir}/race.xyz"], "--plot {dir}/race.xyz: cannot write .xyz (choose one of"),
@@ -192,7 +197,10 @@ def _outputs(tmp_path):
     (["mountain-car", "--json", "{dir}"], "is a directory"),
     (["elbo-landscape", "--plot", "{dir}/e.unknown"], "cannot write .unknown"),
     (["bench", "--json", "{dir}"], "is a directory"),
-])
+]
+
+
+@pytest.mark.parametrize("argv, needle", BAD_OUTPUTS)
 def test_output_that_cannot_be_written_exits_2_before_any_work(tmp_path, capsys, no_work, argv, needle):
     a_file, a_dir = _outputs(tmp_path)
     argv = [a.format(file=a_file, dir=a_dir) for a in argv]
@@ -223,7 +231,7 @@ def test_missing_parent_directories_are_created_when_the_output_is_written(tmp_p
 
 # ----------------------------------------------------------------------------- exit 1: files
 
-@pytest.mark.parametrize("argv, needle", [
+BAD_FILES = [
     (["race", "--track", "{missing}"], "{missing}"),
     (["race", "--track", "{garbage}"], "{garbage}"),
     (["race", "--checkpoint", "{json}"], "checkpoint file {json} is not a torch checkpoint (looks like JSON)"),
@@ -236,7 +244,10 @@ def test_missing_parent_directories_are_created_when_the_output_is_written(tmp_p
     (["race", "--track", "{tmp}"], "cannot read track file"),
     (["elbo-landscape", "--data", "{missing}"], "cannot load dataset"),
     (["figures", "--out", "{tmp}/f", "--evaluate-dir", "{missing}"], "no such directory"),
-])
+]
+
+
+@pytest.mark.parametrize("argv, needle", BAD_FILES)
 def test_bad_input_file_exits_1_with_one_line(tmp_path, capsys, no_work, argv, needle):
     names = {"tmp": tmp_path, "missing": tmp_path / "missing.json", "garbage": tmp_path / "garbage.bin",
              "json": tmp_path / "ckpt.json"}
@@ -382,7 +393,29 @@ def test_unexpected_error_is_one_line_exit_4_and_debug_shows_it(monkeypatch, cap
 
 
 def test_every_subcommand_is_covered():
-    """The cases above name every subcommand (a new one must join the rule)."""
+    """Every subcommand has cases of a bad argument and of an output it cannot write; every one that
+    reads an input file has a bad-file case (a new command must join the rule)."""
     commands = set(cli.build_parser()._subparsers._group_actions[0].choices)
     assert commands == {"collect", "meta-train", "elbo-landscape", "mountain-car", "collect-tires", "race",
                         "evaluate", "figures", "bench", "diagrams"}
+    usage = {argv[0] for argv, _ in BAD_ARGUMENTS + IMPLAUSIBLE_OR_CONFLICTING}
+    outputs = {argv[0] for argv, _ in BAD_OUTPUTS}
+    files = {argv[0] for argv, _ in BAD_FILES}
+    assert usage == commands and outputs == commands
+    assert files == commands - {"collect", "collect-tires", "bench", "diagrams"}  # these read no file
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("argv, code, needle", [
+    (["race", "--seed", "-1"], 2, "argument --seed: must be in [0, 2**32)"),
+    (["race", "--horizon", "100000"], 2, "argument --horizon: must be in 2..200"),
+    (["race", "--solver", "rti", "--rti-tightening", "0.5"], 2, "leaves no band"),
+    (["race", "--track", "/dev/zero"], 1, "larger than"),
+])
+def test_a_real_interpreter_gives_the_same_status_and_no_traceback(tmp_path, argv, code, needle):
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "metampc_drake", *argv], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == code and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []
