@@ -32,16 +32,20 @@ class Forbidden(Exception):
 
 @pytest.fixture
 def no_work(monkeypatch):
-    """Any race, evaluation, mountain-car run, collection or training fails the test: refusals come first."""
+    """Any race, evaluation, mountain-car run, collection or benchmark fails the test: refusals come
+    first (``figures`` checks its inputs before its runs itself).  The modules are imported before
+    patching, so that none binds a patched name for good."""
+    from metampc_drake import bench, figures
     from metampc_drake.experiments import evaluate as ev
     from metampc_drake.experiments import mountain_car as mc_exp
     from metampc_drake.experiments import race as race_exp
+    from metampc_drake.experiments import tires
 
     def forbidden(*args, **kwargs):
         raise Forbidden("work started before the arguments were checked")
 
     for module, name in ((race_exp, "race"), (ev, "evaluate"), (mc_exp, "evaluate"), (mc_exp, "collect"),
-                         (race_exp, "simulate_race")):
+                         (race_exp, "simulate_race"), (bench, "run_bench"), (tires, "collect_tire_data")):
         monkeypatch.setattr(module, name, forbidden)
 
 
