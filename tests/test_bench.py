@@ -271,7 +271,7 @@ def test_bench_races_the_main_jobs_controller_and_the_warm_casadi_peer(tmp_path)
 
 def test_bench_rejects_unknown_solver(tmp_path, capsys):
     from metampc_drake.cli import main
-    assert main(["bench", "--solvers", "rti,nope", "--steps", "1", "--json", str(tmp_path / "b.json")]) == 1
+    assert main(["bench", "--solvers", "rti,nope", "--steps", "1", "--json", str(tmp_path / "b.json")]) == 2
     assert "nope" in capsys.readouterr().err
 
 
