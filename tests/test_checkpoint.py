@@ -276,6 +276,8 @@ def test_non_torch_files_diagnosed(tmp_path):
     """A JSON or text file given as a checkpoint is named as such (not "pickle carries code")."""
     cases = {"track.json": (b'{"X": [0.0, 1.0], "Y": [2.0, 3.0]}', "looks like JSON"),
              "list.json": (b"  [1, 2, 3]", "looks like JSON"),
+             "nested.json": (b"[[0.1, 0.2], []]", "looks like JSON"),
+             "pyproject.toml": (b'[build-system]\nrequires = ["setuptools"]\n', "looks like text: '[build-system]"),
              "notes.txt": ("weights: see the README — ünïcode".encode(), "looks like text: 'weights"),
              "blob.bin": (bytes(range(256)) * 4, "unknown binary content")}
     for name, (data, kind) in cases.items():

@@ -383,8 +383,9 @@ def _not_torch(head: bytes):
     if head.startswith(b"PK") or (len(head) >= 2 and head[0] == 0x80 and 2 <= head[1] <= 5):
         return None
     text = head.lstrip()
-    if text[:1] in (b"{", b"["):
-        return "looks like JSON"
+    first, second = text[:1], text[1:].lstrip()[:1]
+    if first == b"{" or (first == b"[" and second and second in b'{["]-0123456789'):
+        return "looks like JSON"  # an object or an array of values (a TOML/INI "[section]" is text)
     try:
         head.decode("utf-8")
     except UnicodeDecodeError as e:
