@@ -246,16 +246,21 @@ class CasadiStrategy(NlpStrategy):
             ubg.append(t.upper_bound())
         return lbx, ubx, par, np.concatenate(lbg), np.concatenate(ubg)
 
-    def solve_nlp(self, guess, cold, start=None):
-        """IPOPT (CasADi) from ``start`` (the lean path's QP plan) or the prepared ``guess``."""
-        M = int(self.program.model.substeps)
-        if M not in self.casadi_solvers:
+    def built(self, cache: dict, M: int, build):
+        """``cache[M]``, built by ``build(M)`` on first use; the build time counts as set-up
+        (``build_s``, ``setup_s``: left out of ``solve_ms``)."""
+        if M not in cache:
             t0 = time.perf_counter()
-            self.casadi_solvers[M] = self.build_solver(M)
+            cache[M] = build(M)
             dt = time.perf_counter() - t0
             self.build_s += dt
             self.setup_s += dt
-        solver = self.casadi_solvers[M]
+        return cache[M]
+
+    def solve_nlp(self, guess, cold, start=None):
+        """IPOPT (CasADi) from ``start`` (the lean path's QP plan) or the prepared ``guess``."""
+        M = int(self.program.model.substeps)
+        solver = self.built(self.casadi_solvers, M, self.build_solver)
         lbx, ubx, par, lbg, ubg = self.numbers()
         x0 = np.clip(guess if start is None else start, lbx, ubx)
         warm = self.warm_starts_multipliers

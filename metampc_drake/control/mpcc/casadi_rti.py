@@ -15,7 +15,6 @@ cold start (the first solve, and after failures) is IPOPT's converged NLP, as in
 
 from __future__ import annotations
 
-import time
 from functools import partial
 
 import numpy as np
@@ -63,13 +62,7 @@ class CasadiRtiStrategy(CasadiStrategy):
 
     def qp_functions_of(self, M: int):
         """The QP functions of ``M`` substeps, built on first use (their set-up time is left out of ``solve_ms``)."""
-        if M not in self.qp_functions:
-            t0 = time.perf_counter()
-            self.qp_functions[M] = self.build_qp(M)
-            dt = time.perf_counter() - t0
-            self.build_s += dt
-            self.setup_s += dt
-        return self.qp_functions[M]
+        return self.built(self.qp_functions, M, self.build_qp)
 
     def run(self, z, cold: bool, prep=None):
         M = int(self.program.model.substeps)
