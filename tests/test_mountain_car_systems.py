@@ -324,9 +324,8 @@ def test_mpc_plan_meets_model_to_1e_6_with_default_options(shipped_model):
 
 def test_mpc_plan_meets_model_tightly_with_tight_solver_tolerance(shipped_model):
     """The ~1e-6 residual is the solver's tolerance, not a modelling error: tighten it and it vanishes."""
-    from pydrake.solvers import SnoptSolver
     problem = MountainCarMpc(shipped_model.features, horizon=40)
-    problem._options.SetOption(SnoptSolver.id(), "Major feasibility tolerance", 1e-10)
+    problem.set_solver_option("Major feasibility tolerance", 1e-10)
     alpha = shipped_model.prior_mean[0]
     sol, z = problem.solve(np.array([-0.5, 0.0]), alpha)
     X, U, _ = plan_parts(problem, z)

@@ -133,6 +133,10 @@ class MountainCarMpc:
         self.prog.SetDecisionVariableValueInVector(self.U, np.r_[Up[1:], Up[-1:]], out)
         return out
 
+    def set_solver_option(self, name: str, value) -> None:
+        """Set one option of the solver (SNOPT's names), e.g. a tighter feasibility tolerance."""
+        self._options.SetOption(self._solver.solver_id(), name, value)
+
     def solve(self, x0, alpha, guess=None) -> tuple[MpcSolution, np.ndarray]:
         """Solve from state x0 with weights α; returns the solution and the full decision vector.
 
