@@ -63,9 +63,11 @@ import torch
 
 from .bench_variants import CASADI_SOLVERS, MAIN_JOB_SOLVERS, RTI_TIGHTENING, SOLVERS
 from .blr import RecursiveBLR
+from .control.mpcc import MpccSettings, ground_truth_mpcc
 from .defaults import SHIPPED, data_path
 from .experiments import tires
 from .experiments.race import simulate_race
+from .features.pacejka import PacejkaFeatures, pacejka_alpha
 from .models.tires import base_tire_pair
 from .models.track import Track
 from .race_metrics import figures
@@ -91,8 +93,6 @@ class _Timed:
 
 def make_mpcc(solver: str, track, tires, horizon: int):
     """The ground-truth MPCC of ``tires`` with ``solver`` (one of :data:`SOLVERS`) and its α."""
-    from .control.mpcc import MpccSettings, ground_truth_mpcc
-    from .features.pacejka import PacejkaFeatures, pacejka_alpha
     if solver == "casadi_rti":
         from .control.mpcc.casadi_rti import CasadiRtiMpcc
         mpcc = CasadiRtiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),

@@ -47,6 +47,7 @@ import os
 import sys
 import threading
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
@@ -55,6 +56,7 @@ import torch
 from tqdm import tqdm
 
 from .. import race_metrics as metrics
+from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
 from ..defaults import SHIPPED, data_path
 from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from . import race as exp
@@ -151,7 +153,6 @@ def race_config_of(config: dict, seed: int) -> RaceConfig:
 
 def _solver_options(solver: str) -> dict:
     """The MPCC's default options for ``solver`` (a changed default changes every result)."""
-    from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
     options = default_solver_options(solver)
     if solver in ("snopt", "ipopt"):  # the lean path's SQP warm start (a change refuses older directories)
         return {**options, "qp_warm_start": DEFAULT_QP_WARM_START}
@@ -328,10 +329,6 @@ def audit_results(out: Path, config: dict, realizations: int) -> tuple[list, dic
     return todo, refused
 
 
-def missing_seeds(out: Path, config: dict, realizations: int) -> list:
-    return audit_results(out, config, realizations)[0]
-
-
 def _die_with_parent(parent: int):
     """Pool worker initializer: exit as soon as the parent process is gone (a SIGKILLed parent
     cannot shut its pool down; the orphaned worker is re-parented, which this thread notices)."""
@@ -381,9 +378,7 @@ def evaluate(config: dict, realizations: int, out, *, workers: int = 1, schedule
     out = prepare_directory(out, config)
     todo, refused = audit_results(out, config, realizations)
     if refused:
-        reasons = {}
-        for why in refused.values():
-            reasons[why] = reasons.get(why, 0) + 1
+        reasons = Counter(refused.values())
         log(f"evaluate: recomputing {len(refused)} result file(s) that do not prove their realization: "
             + "; ".join(f"{n} × {why}" for why, n in reasons.items()))
     digest = config_sha256(config)

@@ -43,9 +43,14 @@ class SolveStrategy:
         self.solver_id = self.solver.solver_id()
         self.options_dict = default_solver_options(solver_name, qp_solver)
         self.options_dict.update(self.settings.solver_options or {})
-        self.options = SolverOptions()
-        for k, v in self.options_dict.items():
-            self.options.SetOption(self.solver_id, k, v)
+        self.options = self.solver_options_with()
+
+    def solver_options_with(self, **changes) -> SolverOptions:
+        """Drake SolverOptions of :attr:`options_dict` with ``changes`` on top."""
+        options = SolverOptions()
+        for k, v in {**self.options_dict, **changes}.items():
+            options.SetOption(self.solver_id, k, v)
+        return options
 
     @property
     def solver_options(self) -> dict:
@@ -188,12 +193,8 @@ class NlpStrategy(SolveStrategy):
         #: SNOPT options of the capped passes
         self.capped_options = []
         if self.qp is not None and s.solver == "snopt" and self.solver is not None:
-            for cap in s.nlp.warm_major_iterations:
-                o = SolverOptions()
-                for k, v in self.options_dict.items():
-                    o.SetOption(self.solver_id, k, v)
-                o.SetOption(self.solver_id, "Major iterations limit", cap)
-                self.capped_options.append(o)
+            self.capped_options = [self.solver_options_with(**{"Major iterations limit": cap})
+                                   for cap in s.nlp.warm_major_iterations]
 
     def _make_solver(self):
         """The Drake NLP solver (None in a backend that solves the NLP itself)."""
