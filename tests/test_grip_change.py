@@ -8,7 +8,6 @@ import pytest
 
 from metampc_drake import race_metrics as metrics
 from metampc_drake.features.pacejka import PacejkaFeatures
-from metampc_drake.experiments import race as exp
 from metampc_drake.models.tires import GripSchedule, PacejkaTire
 from metampc_drake.systems.race_car import GripScaledWeights
 
