@@ -12,8 +12,7 @@ steps).  Solvers:
   ``snopt_full``: SNOPT from the shifted plan (``qp_warm_start=0``), the baseline;
 * ``rti``: one linearization + one Clarabel QP per step, the QP in deviation variables (the
   default: solved to its tolerance); ``rti_absolute``: the same QP in the plan's variables
-  (``rti_deviation=False``, the formulation of the controllers with model error, whose
-  interior point stops early: see :mod:`metampc_drake.control.mpcc`, "RTI QP variables");
+  (``rti_deviation=False``, whose interior point stops early: docs/mpcc.md, "RTI QP variables");
   ``rti_tight``: ``rti`` with the band narrowed by ``bench_variants.RTI_TIGHTENING`` on each side
   (``Mpcc(rti_tightening=...)``; its boundary violation is still measured against the nominal
   ``margin``: see :mod:`metampc_drake.control.mpcc`, "RTI constraint tightening");
@@ -29,8 +28,8 @@ steps).  Solvers:
 The main job's controller (``mmpc_snopt``, ``mmpc_rti``): ``metampc race``'s defaults, i.e. MMPC
 from the shipped checkpoint, its tire weights learned online by the BLR, on the unseen tire
 (``defaults.UNSEEN_TIRE``) with the MPCC's default horizon (not ``horizon``), solved by SNOPT
-(the lean path) or by RTI in the QP form of the learned controllers
-(``experiments.race_config.rti_deviation_of``); the same noise seed and standing start.  Their
+(the lean path) or by RTI (``RaceConfig.mpcc_settings``: the QP in deviation variables, the
+races' slip bound); the same noise seed and standing start.  Their
 entries carry the same figures, and ``controller``, ``tire`` and ``N``;
 ``main_job_lap_time_vs_snopt`` compares their laps with ``mmpc_snopt``'s.
 
@@ -122,8 +121,7 @@ def main_job(solver: str):
     config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver])
     track, tires = config.load_track(), config.plant_tires()
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
-    mpcc, alpha = make_controller("mmpc", track, tires, solver=config.solver, horizon=config.horizon, model=model,
-                                  rti_deviation=config.rti_deviation("mmpc"), rti_tightening=config.rti_tightening)
+    mpcc, alpha = make_controller("mmpc", track, tires, settings=config.mpcc_settings(), model=model)
     return config, track, tires, mpcc, alpha, model
 
 

@@ -17,9 +17,12 @@ SHIPPED_DATASET = "mountain_car_tasks.npz"
 GRIP_FORGETTING = 0.9
 #: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
 UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
-#: ``--rti-qp`` choices (``experiments.race.rti_deviation_for``): ``auto`` (deviation variables for
-#: the ground truth, the plan's for the controllers with model error), ``deviation``, ``plan``
-RTI_QP_FORMS = ("auto", "deviation", "plan")
+#: ``--rti-qp`` choices, for every controller and its reference alike: ``deviation`` (the QP in
+#: Δ = z − z̄, solved to its tolerance; the default) or ``plan`` (the plan's variables)
+RTI_QP_FORMS = ("deviation", "plan")
+#: rad, the races' slip-angle bound |s_f|, |s_r| ≤ SLIP_MAX in the MPCC (soft): the slips the
+#: meta-training data cover and the tire model is trusted on (docs/results.md, "Fidelity")
+SLIP_MAX = 0.4
 
 
 def data_path(name: str) -> Path:

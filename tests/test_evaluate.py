@@ -132,30 +132,37 @@ def test_shipped_checkpoints_are_named_and_a_changed_checkpoint_is_refused(tmp_p
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("rti_qp, learned", [("auto", False), ("deviation", True), ("plan", False)])
-def test_rti_qp_form_reaches_the_controllers_and_the_reference_keeps_deviation(monkeypatch, rti_qp, learned):
-    """``--rti-qp``: the compared controllers' ``Mpcc.settings.rti.deviation`` follows the choice (auto: plan
-    variables for a controller with model error), the ground-truth reference stays in deviation
-    variables; the configuration records both."""
+@pytest.mark.parametrize("changes", [{}, {"rti_qp": "plan"}, {"rti_tightening": 0.0015}, {"slip_max": None},
+                                     {"slip_max": 0.3, "rti_qp": "plan"}])
+def test_every_controller_and_the_reference_share_one_mpcc_configuration(monkeypatch, changes):
+    """Like for like: the reference race and every compared controller get the same MPCC settings
+    (QP form, tightening, slip bound), which the configuration records; ``metampc race`` too."""
     from metampc_drake.experiments import race as exp
     from metampc_drake.experiments.race_config import RaceConfig
     from metampc_drake.models.tires import base_tire_pair
     from metampc_drake.models.track import Track
-    config = ev.make_config(["ground-truth", "nominal"], rti_qp=rti_qp, **QUICK)
-    assert config["rti_deviation"] == {"ground-truth": True, "nominal": learned}
-    built = {}
+    config = ev.make_config(["ground-truth", "nominal"], **QUICK, **changes)
+    expected = {"rti_qp": "deviation", "rti_tightening": 0.0, "slip_max": 0.4, **changes}
+    assert {k: config[k] for k in expected} == expected
+    built = []
 
-    def stop(track, tires, mpcc, alpha, **kwargs):
-        built[len(built)] = mpcc.settings.rti.deviation
-        raise _Stop
+    def record(track, tires, mpcc, alpha, **kwargs):
+        s = mpcc.settings
+        built.append((s.rti.deviation, s.rti.tightening, s.bounds.slip_max))
+        if len(built) in (2, 4):
+            raise _Stop
+        return real(track, tires, mpcc, alpha, **kwargs)
 
-    monkeypatch.setattr(exp, "simulate_race", stop)
+    real = exp.simulate_race
+    monkeypatch.setattr(exp, "simulate_race", record)
     with pytest.raises(_Stop):
-        ev.realization(config, 0)  # the reference race first
-    assert built == {0: True}
+        ev.realization(config, 0)  # the reference race, then the nominal controller's
+    want = (expected["rti_qp"] == "deviation", expected["rti_tightening"], expected["slip_max"])
+    assert built == [want, want]
+    race = RaceConfig(solver="rti", time_limit=0.2, **changes)
     with pytest.raises(_Stop):
-        exp.race("nominal", RaceConfig(solver="rti", rti_qp=rti_qp), track=Track.paper(), tires=base_tire_pair())
-    assert built == {0: True, 1: learned}
+        exp.race("nominal", race, track=Track.paper(), tires=base_tire_pair())  # the controller, then its reference
+    assert built == [want] * 4
 
 
 class _Stop(Exception):
@@ -168,27 +175,7 @@ def test_rti_qp_needs_the_rti_solver(capsys):
         assert "--rti-qp plan is for --solver rti" in capsys.readouterr().err
 
 
-def test_rti_tightening_reaches_the_evaluated_controllers_not_the_reference(monkeypatch):
-    """``metampc evaluate --rti-tightening M``: the configuration records M (only when nonzero, so
-    that earlier directories keep their configuration), the compared controller gets it, the
-    ground-truth reference keeps none; refused for an NLP solver."""
-    from metampc_drake.experiments import race as exp
-    assert "rti_tightening" not in ev.make_config(["ground-truth", "nominal"], **QUICK)
-    config = ev.make_config(["ground-truth", "nominal"], rti_tightening=0.0015, **QUICK)
-    assert config["rti_tightening"] == 0.0015
-    built = []
-
-    def record(track, tires, mpcc, alpha, **kwargs):
-        built.append(mpcc.settings.rti.tightening)
-        if len(built) == 2:
-            raise _Stop
-        return real(track, tires, mpcc, alpha, **kwargs)
-
-    real = exp.simulate_race
-    monkeypatch.setattr(exp, "simulate_race", record)
-    with pytest.raises(_Stop):
-        ev.realization(config, 0)  # the reference race, then the nominal controller's
-    assert built == [0.0, 0.0015]
+def test_rti_tightening_is_refused_for_an_nlp_solver():
     with pytest.raises(ev.EvaluationError, match="rti solver"):
         ev.make_config(["nominal"], **{**QUICK, "solver": "snopt"}, rti_tightening=0.001)
 

@@ -465,4 +465,6 @@ def test_a_car_that_leaves_the_track_stops_the_race_as_crashed():
     assert run["t"][-1] < exp.LAP_TIME_LIMIT_S
     off = metrics.boundary_violation(track, run["state"], run["progress"][:, 0], 0.0)
     assert off[-1] > exp.CRASH_DISTANCE_M - 0.05 and off.max() > exp.CRASH_DISTANCE_M
-    assert np.all(off[:-60] <= exp.CRASH_DISTANCE_M)  # it stopped within the last 0.5 s chunk
+    checks = np.flatnonzero(np.isclose(np.mod(run["t"], 0.5), 0.0) & (run["t"] > 0))  # every 0.5 s chunk's end
+    assert np.all(off[checks[:-1]] <= exp.CRASH_DISTANCE_M)  # it stopped at the first check beyond
+    assert checks[-1] == len(off) - 1

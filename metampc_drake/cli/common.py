@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 
 from ..bench_variants import RTI_TIGHTENING
-from ..defaults import RTI_QP_FORMS
+from ..defaults import RTI_QP_FORMS, SLIP_MAX
 
 
 #: exit statuses of every command (the README's table)
@@ -172,16 +172,31 @@ def add_rti_tightening(p, what="the controller's track band"):
                         "the ground-truth RTI within the NLP's violation: docs/results.md; default 0)")
 
 
-def add_rti_qp(p, what="of the controller"):
-    p.add_argument("--rti-qp", choices=RTI_QP_FORMS, default="auto",
-                   help=f"with --solver rti, the QP form {what}: deviation (Δ = z − z̄, solved to "
-                        "its tolerance), plan (the plan's variables, whose interior point stops "
-                        "early), auto (deviation for the ground truth, plan for the others: "
-                        "docs/mpcc.md; default)")
+def add_rti_qp(p):
+    p.add_argument("--rti-qp", choices=RTI_QP_FORMS, default="deviation",
+                   help="with --solver rti, the QP form of every controller and of the ground-truth "
+                        "reference: deviation (Δ = z − z̄, solved to its tolerance; default) or plan "
+                        "(the plan's variables: docs/mpcc.md)")
+
+
+def slip_max_arg(text):
+    """``--slip-max``: an angle in (0, 1.5) rad, or ``none``."""
+    if text.strip().lower() == "none":
+        return None
+    value = positive_float(text)
+    if not value < 1.5:
+        raise argparse.ArgumentTypeError(f"a slip angle below 1.5 rad (or none), got {text!r}")
+    return value
+
+
+def add_slip_max(p):
+    p.add_argument("--slip-max", type=slip_max_arg, default=SLIP_MAX, metavar="RAD",
+                   help=f"soft bound on the front and rear slip angles in every controller's MPCC and the "
+                        f"reference's (rad, or none; default {SLIP_MAX}: the slips the meta-training data cover)")
 
 
 def check_rti_options(args):
-    if args.rti_qp != "auto" and args.solver != "rti":
+    if args.rti_qp != "deviation" and args.solver != "rti":
         raise UsageError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
     if args.rti_tightening and args.solver != "rti":
         raise UsageError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..defaults import GRIP_FORGETTING, SHIPPED, UNSEEN_TIRE, data_path
-from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, add_rti_qp, add_rti_tightening,
+from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, add_rti_qp, add_rti_tightening, add_slip_max,
                      check_output_dir, check_output_file, check_plot, check_rti_options, check_rti_tightening,
                      check_seed_range, check_tire, forgetting_arg, grip_change_arg, horizon_arg, int_range, laps_arg,
                      load_model, load_track, methods_arg, positive_float, realizations_arg, seed_arg, single_thread,
@@ -20,7 +20,7 @@ def race_config(args, **fields):
     from ..experiments.race_config import RaceConfig
     return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
                       solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
-                      **fields)
+                      slip_max=args.slip_max, **fields)
 
 
 def cmd_collect_tires(args):
@@ -30,7 +30,7 @@ def cmd_collect_tires(args):
     check_output_file(args.json, "--json")
     from ..experiments import tires
     data = tires.collect_tire_data(seed0=args.seed, points_per_task=args.points, solver=args.solver,
-                                   progress=not args.quiet)
+                                   progress=not args.quiet, controller=args.controller)
     tires.save_tire_data(data, args.out)
     summary = {"tasks": [{"tires": t["tires"].tolist(), "seed": t["seed"], "points": int(len(t["s"])),
                           "steps": int(len(t["t"])), "valid_steps": t["valid"], "progress_m": t["lap_progress_m"]}
@@ -131,6 +131,17 @@ def cmd_race(args):
     return None
 
 
+def mpcc_configuration(result) -> str:
+    """One line of a race result's MPCC configuration."""
+    parts = [result["solver"], f"N = {result['horizon']}"]
+    if result["solver"] == "rti":
+        parts.append(f"{result['rti_qp']} QP")
+        if result["rti_tightening_m"]:
+            parts.append(f"tightening {result['rti_tightening_m']:g} m")
+    parts.append("no slip bound" if result["slip_max_rad"] is None else f"slip ≤ {result['slip_max_rad']:g} rad")
+    return ", ".join(parts)
+
+
 def print_race(result, track, laps):
     names = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
     ms = result["solve_ms"] or {}
@@ -146,7 +157,8 @@ def print_race(result, track, laps):
               f"solve p99 {ms.get('p99', float('nan')):.1f} ms")
     if result["rmse_vs_ground_truth"] is not None:
         print(f"first-lap RMSE vs ground truth: {result['rmse_vs_ground_truth']:.4f} m at equal progress, "
-              f"{result['rmse_vs_ground_truth_time']:.4f} m at equal time")
+              f"{result['rmse_vs_ground_truth_time']:.4f} m at equal time (the reference: the ground-truth "
+              f"MPCC in the same configuration: {mpcc_configuration(result)})")
     for ev in (result.get("grip") or {}).get("changes", []):
         rec = (f"not within the {ev['observed_s']:.2f} s observed" if ev["recovery_s"] is None
                else f"{ev['recovery_s']:.2f} s")
@@ -227,7 +239,11 @@ def cmd_figures(args):
 # ----------------------------------------------------------------------------- parsers
 
 def add_collect_tires(sub):
-    p = sub.add_parser("collect-tires", help="collect race-car tire (slip, force) data: nominal MPCC, 7 tasks, 1 lap")
+    p = sub.add_parser("collect-tires", help="collect race-car tire (slip, force) data: each task's ground-truth "
+                                             "MPCC, 7 tasks, 1 lap")
+    p.add_argument("--controller", choices=("ground-truth", "nominal"), default="ground-truth",
+                   help="who races each task: its own ground-truth MPCC (default: racing slips) or the base "
+                        "tire's MPCC (the dataset of version 1: spins)")
     p.add_argument("--out", required=True, metavar="NPZ")
     p.add_argument("--seed", type=seed_arg, default=0, help="noise seed of the first task (task i uses seed+i)")
     p.add_argument("--points", type=int_range(1, 100_000), default=200, help="samples per task (default 200)")
@@ -269,6 +285,7 @@ def add_race(sub):
                         "in a Meshcat on localhost, no URL printed)")
     add_rti_qp(p)
     add_rti_tightening(p)
+    add_slip_max(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race)
 
@@ -296,8 +313,9 @@ def add_evaluate(sub):
                    help="stop every race after S simulated seconds (quick checks: an unfinished lap has no RMSE)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_rti_qp(p, "of the compared controllers (the ground-truth reference keeps deviation)")
-    add_rti_tightening(p, "the compared controllers' track band (not the ground-truth reference's)")
+    add_rti_qp(p)
+    add_rti_tightening(p, "every controller's track band (the reference's too)")
+    add_slip_max(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_evaluate)
 

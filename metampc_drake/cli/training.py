@@ -11,6 +11,7 @@ from .common import (UsageError, UserError, add_common, check_npz, check_output_
 from .mountain_car import check_data_source, collected_or_shipped
 
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
+MOUNTAIN_CAR_PRIOR_SPREAD = 4.0
 
 
 def _tire_data(args):
@@ -39,12 +40,14 @@ def cmd_meta_train(args):
         from ..experiments import tires  # only here: it loads the race diagram's Drake modules
         if args.method not in tires.METHODS:
             raise UsageError(f"--system race-car supports --method {', '.join(tires.METHODS)}, not {args.method}")
+        spread = tires.PRIOR_SPREAD if args.prior_spread is None else args.prior_spread
         ckpt = tires.meta_train_tires(_tire_data(args), args.method, num_features=args.features, seed=args.seed,
-                                      prior_spread=args.prior_spread, progress=not args.quiet)
+                                      prior_spread=spread, mirror=not args.no_mirror, progress=not args.quiet)
     else:
         data = collected_or_shipped(args)
         ckpt = meta_train(exp.training_tasks(data), args.method, num_features=args.features, seed=args.seed,
-                          system=args.system, progress=not args.quiet, prior_spread=args.prior_spread)
+                          system=args.system, progress=not args.quiet,
+                          prior_spread=MOUNTAIN_CAR_PRIOR_SPREAD if args.prior_spread is None else args.prior_spread)
     save_checkpoint(ckpt, args.out)
     info = ckpt["training"]
     summary = {"method": args.method, "system": args.system, "features": int(ckpt["num_features"]),
@@ -66,8 +69,11 @@ def add_meta_train(sub):
     p.add_argument("--out", required=True, metavar="CKPT")
     p.add_argument("--data", metavar="NPZ", help="dataset from `metampc collect` (default: the shipped one)")
     p.add_argument("--collect", action="store_true", help="collect the data afresh by simulation instead")
-    p.add_argument("--prior-spread", type=positive_float, default=4.0, metavar="K",
-                   help="widen the between-task spread of the online prior by K (std factor; default 4)")
+    p.add_argument("--prior-spread", type=positive_float, metavar="K",
+                   help="widen the between-task spread of the online prior by K (std factor; default "
+                        f"{MOUNTAIN_CAR_PRIOR_SPREAD:g} for the mountain car, 1 for the race car)")
+    p.add_argument("--no-mirror", action="store_true",
+                   help="race car: train on the samples only, not also on their mirror images (-s, -F)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_common(p)
     p.set_defaults(func=cmd_meta_train)

@@ -57,11 +57,11 @@ from tqdm import tqdm
 
 from .. import race_metrics as metrics
 from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
-from ..defaults import SHIPPED, data_path
+from ..defaults import SHIPPED, SLIP_MAX, data_path
 from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from . import race as exp
 from .race import CONTROLLERS, LEARNED
-from .race_config import RaceConfig, rti_deviation_for
+from .race_config import RaceConfig
 
 DEFAULT_METHODS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 RESULTS = "results"
@@ -82,12 +82,12 @@ def _sha256(path) -> str:
 
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snopt", horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
-                rti_qp="auto", rti_tightening=0.0) -> dict:
+                rti_qp="deviation", rti_tightening=0.0, slip_max=SLIP_MAX) -> dict:
     """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
     is taken as given, 1 by default)."""
     race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
-                      horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, laps=1, seed=seed0,
-                      time_limit=time_limit)
+                      horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, slip_max=slip_max, laps=1,
+                      seed=seed0, time_limit=time_limit)
     return evaluation_config(methods, race, checkpoints)
 
 
@@ -97,10 +97,9 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
     ``race``: the races' set-up, its ``seed`` the first noise seed and ``laps`` 1 (the RMSE is of
     lap 1); its ``track`` an ORCA JSON path or None (the paper's track).  ``checkpoints``:
     method -> path for the learned methods (default: the shipped ones).  A ``time_limit`` (s)
-    stops every race early (quick checks; a lap not finished has no RMSE).  ``rti_qp`` (RTI
-    only): the QP form of the compared controllers; the ground-truth reference keeps its own.
-    ``rti_tightening`` (RTI only, m): the compared controllers' (the reference keeps none);
-    recorded only when nonzero, so that earlier directories stay valid.
+    stops every race early (quick checks; a lap not finished has no RMSE).  The MPCC
+    configuration (solver, horizon, RTI QP form and tightening, slip bound) is every method's and
+    the reference's.
     """
     methods = list(dict.fromkeys(methods))
     bad = [m for m in methods if m not in CONTROLLERS]
@@ -122,17 +121,15 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
     config = {"methods": methods, "tire": [float(v) for v in race.tire],
               "grip_change": None if race.grip_change is None else float(race.grip_change), "solver": solver,
               "solver_options": _solver_options(solver),
-              "rti_deviation": ({m: rti_deviation_for(m, "auto" if m == "ground-truth" else race.rti_qp)
-                                 for m in dict.fromkeys(["ground-truth", *methods])}
-                                if solver == "rti" else None),
+              "rti_qp": race.rti_qp if solver == "rti" else None,
+              "rti_tightening": float(race.rti_tightening) if solver == "rti" else None,
+              "slip_max": None if race.slip_max is None else float(race.slip_max),
               "horizon": None if race.horizon is None else int(race.horizon),
               "track": None if track is None else str(Path(track).resolve()),
               "track_sha256": None if track is None else _sha256(track),
               "checkpoints": ckpts, "forgetting": float(race.blr_forgetting()), "seed0": int(race.seed),
               "laps": int(race.laps),
               "time_limit": None if race.time_limit is None else float(race.time_limit)}
-    if race.rti_tightening:
-        config["rti_tightening"] = float(race.rti_tightening)
     return config
 
 
@@ -143,12 +140,11 @@ def config_sha256(config: dict) -> str:
 
 
 def race_config_of(config: dict, seed: int) -> RaceConfig:
-    """The :class:`RaceConfig` of an evaluation ``config``'s races on noise seed ``seed`` (its
-    QP forms are per method: ``config["rti_deviation"]``)."""
+    """The :class:`RaceConfig` of an evaluation ``config``'s races on noise seed ``seed``."""
     return RaceConfig(track=config["track"], tire=tuple(config["tire"]), grip_change=config["grip_change"],
                       forgetting=config["forgetting"], solver=config["solver"], horizon=config["horizon"],
-                      rti_tightening=config.get("rti_tightening", 0.0), laps=config["laps"], seed=seed,
-                      time_limit=config["time_limit"])
+                      rti_qp=config["rti_qp"] or "deviation", rti_tightening=config["rti_tightening"] or 0.0,
+                      slip_max=config["slip_max"], laps=config["laps"], seed=seed, time_limit=config["time_limit"])
 
 
 def _solver_options(solver: str) -> dict:
@@ -196,7 +192,6 @@ def realization(config: dict, seed: int) -> dict:
     torch.set_num_threads(1)
     race = race_config_of(config, seed)
     track, tires = race.load_track(), race.plant_tires()
-    forms = config.get("rti_deviation") or {}  # the ground truth's is always its own (deviation)
     reference, gt = exp.reference_race(race, track, tires)
     results = {}
     for method in config["methods"]:
@@ -206,7 +201,7 @@ def realization(config: dict, seed: int) -> dict:
         model = None
         if method in exp.LEARNED:
             model = feature_model_from_checkpoint(load_checkpoint(_checkpoint_path(config["checkpoints"][method])))
-        run, mpcc = exp.run_controller(method, race, track, tires, model=model, rti_deviation=forms.get(method))
+        run, mpcc = exp.run_controller(method, race, track, tires, model=model)
         results[method] = race_figures(track, run, reference, mpcc.margin)
     return {"seed": int(seed), "methods": results}
 
@@ -418,11 +413,37 @@ def box_stats(values) -> dict:
 PAPER_NAMES = {"mmpc": "MMPC", "mmpc-gp": "MMPC-GP", "alpaca": "Alpaca"}
 
 
+def path_rmse(path: dict, reference: dict) -> float | None:
+    """The equal-progress RMSE (``race_metrics.rmse_equal_progress``) of two logged lap-1 paths
+    (``race_figures``' ``path``: progress ``s`` and offset ``e_c`` at 30 Hz)."""
+    s, e = np.asarray(path["s"], float), np.asarray(path["e_c"], float)
+    s_ref, e_ref = np.asarray(reference["s"], float), np.asarray(reference["e_c"], float)
+    if s.size == 0 or s_ref.size == 0:
+        return None
+    order = np.argsort(s_ref, kind="stable")
+    return float(np.sqrt(np.mean((e - np.interp(s, s_ref[order], e_ref[order])) ** 2)))
+
+
+def noise_floor(per_seed: dict) -> list:
+    """The ground truth against itself under another noise seed: :func:`path_rmse` of the
+    ground-truth lap of seed ``k + 1`` against that of seed ``k``, for consecutive completed seeds."""
+    seeds = sorted(per_seed)
+    out = []
+    for a, b in zip(seeds, seeds[1:]):
+        fa, fb = per_seed[a], per_seed[b]
+        if b == a + 1 and fa["completed"] and fb["completed"]:
+            value = path_rmse(fb["path"], fa["path"])
+            if value is not None:
+                out.append(value)
+    return out
+
+
 def summarize(out, config: dict, realizations: int) -> dict:
     """``summary.json`` contents from the result files of seeds ``seed0 .. seed0+N−1``."""
     out = Path(out)
     seeds = list(range(config["seed0"], config["seed0"] + realizations))
     per = {m: [] for m in config["methods"]}
+    gt_by_seed = {}
     digest = config_sha256(config)
     for seed in seeds:
         payload, _ = _read_result(_result_path(out, seed), config, seed, digest)
@@ -430,6 +451,8 @@ def summarize(out, config: dict, realizations: int) -> dict:
             continue
         for m, fig in payload["methods"].items():
             per[m].append(fig)
+        if "ground-truth" in payload["methods"]:
+            gt_by_seed[seed] = payload["methods"]["ground-truth"]
     paper = json.loads(data_path("paper_figures.json").read_text())["race_car_first_lap_cumulative_rmse"]["boxes"]
     methods = {}
     for m, figs in per.items():
@@ -446,7 +469,9 @@ def summarize(out, config: dict, realizations: int) -> dict:
                       "max_boundary_violation_m": max((f["max_boundary_violation_m"] for f in figs), default=None),
                       "paper": paper.get(PAPER_NAMES.get(m, ""), None)})
         methods[m] = entry
-    return {"methods": methods, "realizations": realizations, "seeds": [seeds[0], seeds[-1]] if seeds else [],
+    floors = {"ground_truth_other_noise": dict(box_stats(noise_floor(gt_by_seed)), about=(
+        "the ground-truth lap of seed k+1 against that of seed k (30 Hz paths): what noise alone moves"))}
+    return {"methods": methods, "floors": floors, "realizations": realizations, "seeds": [seeds[0], seeds[-1]] if seeds else [],
             "metric": "rmse_vs_ground_truth: first-lap RMS of the contouring-offset difference to the "
                       "ground-truth MPCC at equal progress, same noise seed (m)",
             "config": config}

@@ -22,7 +22,7 @@ from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
 from ..race_metrics import (LAP_TIME_LIMIT_S, boundary_violation, figures, grip_change_figures, over_budget,
                             rmse_equal_progress, rmse_equal_time, tire_prediction_error)
-from .race_config import RaceConfig, rti_deviation_of
+from .race_config import RaceConfig
 
 CONTROLLERS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 LEARNED = ("mmpc", "mmpc-gp", "alpaca")
@@ -30,13 +30,12 @@ LEARNED = ("mmpc", "mmpc-gp", "alpaca")
 CRASH_DISTANCE_M = 0.5
 
 
-def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt", horizon: int | None = None,
-                    params=PAPER_PARAMS, model=None, rti_deviation: bool | None = None,
-                    rti_tightening: float = 0.0):
+def make_controller(name: str, track, tires: TirePair, *, settings: MpccSettings | None = None,
+                    params=PAPER_PARAMS, model=None, **changes):
     """The MPCC problem and its tire weights α (for a learned controller: the initial α).
 
-    ``rti_deviation`` (RTI only): the QP formulation; None: :func:`rti_deviation_of` the controller.
-    ``rti_tightening`` (RTI only, m): ``MpccSettings.make(rti_tightening=...)``, the band narrowed on each side.
+    ``settings``: the MPCC's (default: ``MpccSettings.make(**changes)``, e.g. ``solver="rti"``);
+    every controller takes the same settings, only the tire model differs.
 
     ``ground-truth`` knows the plant's tires exactly (Pacejka features of the true B, C and
     α = [D_f, D_r]); ``nominal`` uses the base tire of the meta-training set, no learning;
@@ -45,13 +44,11 @@ def make_controller(name: str, track, tires: TirePair, *, solver: str = "snopt",
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
-    changes = {"solver": solver}
-    if solver == "rti":
-        changes["rti_deviation"] = rti_deviation_of(name) if rti_deviation is None else bool(rti_deviation)
-        changes["rti_tightening"] = float(rti_tightening)
-    if horizon is not None:
-        changes["horizon"] = horizon
-    kwargs = {"params": params, "settings": MpccSettings.make(**changes)}
+    if settings is None:
+        settings = MpccSettings.make(**changes)
+    elif changes:
+        settings = settings.replace(**changes)
+    kwargs = {"params": params, "settings": settings}
     if name in LEARNED:
         if model is None or model.output_dim != 2 or model.features.input_dim != 1:
             raise ValueError(f"controller {name!r} needs a 2-output tire model over the 1-D slip")
@@ -104,16 +101,13 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
 
 
 def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, *, model=None,
-                   rti_deviation: bool | None = None, params=PAPER_PARAMS, meshcat=None):
-    """Build ``controller``'s MPCC (:func:`make_controller`) and race it under ``config``.
-
-    ``model``: the tire FeatureModel of a learning controller; ``rti_deviation``: the RTI QP form
-    (None: ``config.rti_deviation(controller)``).  Returns (logged run, the MPCC).
-    """
+                   params=PAPER_PARAMS, meshcat=None):
+    """Build ``controller``'s MPCC (:func:`make_controller`, ``config.mpcc_settings()``) and race
+    it under ``config``.  ``model``: the tire FeatureModel of a learning controller.  Returns
+    (logged run, the MPCC)."""
     learned = controller in LEARNED
-    form = config.rti_deviation(controller) if rti_deviation is None else rti_deviation
-    mpcc, alpha = make_controller(controller, track, tires, solver=config.solver, horizon=config.horizon, params=params,
-                                  model=model, rti_deviation=form, rti_tightening=config.rti_tightening)
+    mpcc, alpha = make_controller(controller, track, tires, settings=config.mpcc_settings(), params=params,
+                                  model=model)
     run = simulate_race(track, tires, mpcc, alpha, laps=config.laps, seed=config.seed, grip=config.grip_schedule(),
                         params=params, tire_model=model if learned else None, forgetting=config.blr_forgetting(),
                         grip_aware=controller == "ground-truth", time_limit=config.time_limit, meshcat=meshcat)
@@ -122,10 +116,9 @@ def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, 
 
 def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_PARAMS):
     """The reference of the RMSE figures: one lap of the ground-truth MPCC (which knows the grip
-    schedule) under the same noise seed, in its own QP form and without tightening.  Returns
-    (logged run, its MPCC)."""
-    return run_controller("ground-truth", replace(config, laps=1, rti_qp="auto", rti_tightening=0.0), track, tires,
-                          params=params)
+    schedule) in the same MPCC configuration and under the same noise seed.  Returns (logged run,
+    its MPCC)."""
+    return run_controller("ground-truth", replace(config, laps=1), track, tires, params=params)
 
 
 def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: TirePair | None = None,
@@ -154,12 +147,10 @@ def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: 
         if learned:
             run["tire_error"] = tire_prediction_error(run, model)
         result["grip"] = grip_change_figures(run, track, grip, run.get("tire_error"))
-    solver = config.solver
-    result.update({"controller": controller, "seed": int(config.seed), "solver": solver, "horizon": int(mpcc.N),
-                   "rti_qp": None if solver != "rti" else "deviation" if mpcc.settings.rti.deviation else "plan",
-                   "rti_tightening_m": float(mpcc.settings.rti.tightening) if solver == "rti" else None,
-                   "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
-                   "margin_m": float(mpcc.margin), "track": {"name": track.name, "length_m": float(track.length)},
+    result.update({"controller": controller, "seed": int(config.seed), **config.describe_mpcc(),
+                   "reference": None if controller == "ground-truth" else
+                   "ground-truth MPCC, the same configuration and noise seed, 1 lap",
+                   "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT, "track": {"name": track.name, "length_m": float(track.length)},
                    "tires": {"front": tires.front.as_dict(), "rear": tires.rear.as_dict()},
                    "forgetting": float(config.blr_forgetting()) if learned else None,
                    "grip_change": None if grip is None else {"factor": grip.factor, "start": grip.start,

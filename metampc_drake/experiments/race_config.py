@@ -1,34 +1,21 @@
 """The set-up of a race (paper §4.2), one frozen object shared by ``metampc race``, ``evaluate``
 and ``figures``: the track, the plant's tires and grip change, the tire BLR's forgetting, the
-MPCC (solver, horizon, RTI QP form and tightening), laps, noise seed and time limit."""
+MPCC configuration (solver, horizon, RTI QP form and tightening, slip bound), laps, noise seed and
+time limit.  Every controller of a race and its ground-truth reference use the same MPCC
+configuration (:meth:`RaceConfig.mpcc_settings`): a difference between them is the model's."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..defaults import GRIP_FORGETTING, RTI_QP_FORMS, UNSEEN_TIRE
+from ..control.mpcc import MpccSettings
+from ..defaults import GRIP_FORGETTING, RTI_QP_FORMS, SLIP_MAX, UNSEEN_TIRE
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
 from ..models.track import Track
 
 #: a grip change scales the plant's tire D over this part of every lap (lap fractions; paper §4.2)
 GRIP_START, GRIP_END = 0.5, 1.0
-
-
-def rti_deviation_of(controller: str) -> bool:
-    """The RTI QP formulation of a controller (``MpccSettings.make(rti_deviation=...)``): the ground truth, whose
-    model is exact, solves each QP in the deviation variables, to its tolerance; the controllers
-    with model error (nominal, learned) keep the QP in the plan's variables, whose early stop
-    leaves the plan at a centred interior point, a margin they need (see docs/mpcc.md, "RTI QP
-    variables")."""
-    return controller == "ground-truth"
-
-
-def rti_deviation_for(controller: str, rti_qp: str = "auto") -> bool:
-    """``MpccSettings.make(rti_deviation=...)`` of ``controller`` under the ``--rti-qp`` choice ``rti_qp``."""
-    if rti_qp not in RTI_QP_FORMS:
-        raise ValueError(f"unknown RTI QP form {rti_qp!r}; choose one of {', '.join(RTI_QP_FORMS)}")
-    return rti_deviation_of(controller) if rti_qp == "auto" else rti_qp == "deviation"
 
 
 @dataclass(frozen=True)
@@ -41,11 +28,16 @@ class RaceConfig:
     forgetting: float | None = None  #: tire BLR forgetting per 120 Hz update; None: see blr_forgetting
     solver: str = "snopt"  #: MPCC solver: snopt, ipopt (the NLP) or rti
     horizon: int | None = None  #: MPCC horizon N; None: the MPCC's default
-    rti_qp: str = "auto"  #: RTI QP form of the controller (defaults.RTI_QP_FORMS)
-    rti_tightening: float = 0.0  #: RTI only: the controller's track band narrowed by this (m) each side
+    rti_qp: str = "deviation"  #: RTI QP form (defaults.RTI_QP_FORMS)
+    rti_tightening: float = 0.0  #: RTI only: the track band narrowed by this (m) each side
+    slip_max: float | None = SLIP_MAX  #: rad, the MPCC's soft slip-angle bound; None: none
     laps: int = 2
     seed: int = 0  #: process-noise seed
     time_limit: float | None = None  #: stop after this many simulated seconds; None: the lap limit
+
+    def __post_init__(self):
+        if self.rti_qp not in RTI_QP_FORMS:
+            raise ValueError(f"unknown RTI QP form {self.rti_qp!r}; choose one of {', '.join(RTI_QP_FORMS)}")
 
     def load_track(self) -> Track:
         return Track.paper() if self.track is None else Track.from_orca_json(self.track)
@@ -63,6 +55,19 @@ class RaceConfig:
             return self.forgetting
         return 1.0 if self.grip_change is None else GRIP_FORGETTING
 
-    def rti_deviation(self, controller: str) -> bool:
-        """``MpccSettings.make(rti_deviation=...)`` of ``controller`` under :attr:`rti_qp`."""
-        return rti_deviation_for(controller, self.rti_qp)
+    def mpcc_settings(self) -> MpccSettings:
+        """The MPCC settings of every controller of the race and of its reference."""
+        changes = {"solver": self.solver, "slip_max": self.slip_max}
+        if self.solver == "rti":
+            changes.update(rti_deviation=self.rti_qp == "deviation", rti_tightening=float(self.rti_tightening))
+        if self.horizon is not None:
+            changes["horizon"] = self.horizon
+        return MpccSettings.make(**changes)
+
+    def describe_mpcc(self) -> dict:
+        """The MPCC configuration as recorded in results (JSON-able)."""
+        rti = self.solver == "rti"
+        s = self.mpcc_settings()
+        return {"solver": self.solver, "horizon": int(s.horizon), "rti_qp": self.rti_qp if rti else None,
+                "rti_tightening_m": float(self.rti_tightening) if rti else None,
+                "slip_max_rad": self.slip_max, "margin_m": float(s.margin), "v_max": float(s.bounds.v_max)}

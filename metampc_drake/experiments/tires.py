@@ -3,10 +3,12 @@
 Data collection (:func:`collect_tire_data`)
 --------------------------------------------
 For each of the 7 meta-training tasks (:func:`~metampc_drake.models.tires.all_task_tire_pairs`, front
-rule ``D_f = D_r l_r / l_f``) the NOMINAL MPCC (base tire model, no learning) races one lap of the
-paper track (``Track.paper()``) in the race diagram (``experiments.race.simulate_race``) with the
-plant's tires set to that task, process noise on (the plant's default level), noise seed
-``seed0 + i`` for task ``i``.  From the LOGGED 120 Hz signals only (never from the true tire
+rule ``D_f = D_r l_r / l_f``) that task's own GROUND-TRUTH MPCC (it knows the task's tires; RTI in
+deviation variables, no slip bound) races one lap of the paper track (``Track.paper()``) in the
+race diagram (``experiments.race.simulate_race``) with the plant's tires set to that task, process
+noise on (the plant's default level), noise seed ``seed0 + i`` for task ``i``: the slips of a
+racing line, not of a controller that spins (``controller="nominal"``, the base tire's MPCC, was
+the dataset of version 1).  From the LOGGED 120 Hz signals only (never from the true tire
 function) each step ``k → k+1`` gives one sample per tire:
 
 * logged alignment: ``state[k+1] = plant(state[k], u[k])`` (checked in the tests);
@@ -19,6 +21,10 @@ function) each step ``k → k+1`` gives one sample per tire:
 * samples with ``min(v_x,k, v_x,k+1) < 0.3 m/s`` are rejected (standing start);
 * ``points_per_task`` samples are picked evenly spaced over the remaining steps of the lap, with a
   seeded random phase (``numpy.random.default_rng(seed)``, stride = n_valid / points).
+
+The lateral tire curve is odd, ``F(−s) = −F(s)``, and a counter-clockwise track visits one sign of
+slip far more than the other: meta-training (:func:`meta_train_tires`, ``mirror=True``) adds every
+sample's mirror image ``(−s, −F)`` (:func:`mirrored`), so that the basis and the prior see both.
 
 Dataset file (:func:`save_tire_data`, format ``metampc_drake.tire_tasks``): per task ``i``
 ``task{i}_s`` (P, 2) slips [front, rear] (rad), ``task{i}_F`` (P, 2) forces [front, rear] (N),
@@ -39,7 +45,9 @@ assembled here:
 * MMPC / MMPC-GP prior, per output: recompute each task's BLR posterior in original units
   (:func:`metampc_drake.blr.batch_posterior` with the meta-trained basis prior and σ² — identical to
   the posteriors inside ``meta_train``, BLR being scale-equivariant), then the task-moments rule
-  (:func:`~metampc_drake.features.training.task_moments`, spread = ``prior_spread``, default 4)
+  (:func:`~metampc_drake.features.training.task_moments`, spread = ``prior_spread``, default
+  :data:`PRIOR_SPREAD` = 1: a wider prior lets the curve beyond the slips seen so far swing by
+  about the force itself, docs/results.md)
   over the 7 FRONT posteriors for output 0 and over the 7 REAR posteriors for output 1;
 * ALPaCA prior: the learned ALPaCA prior ``N(ᾱ₀, σ²Λ₀⁻¹)`` (shared by all 14 tasks) for both outputs.
 
@@ -70,6 +78,10 @@ DATASET_VERSION = 1
 VX_REJECT = 0.3  #: samples with v_x below this (m/s) at either end of the step are rejected
 OUTPUTS = ("front", "rear")
 METHODS = ("mmpc", "mmpc-gp", "alpaca")
+#: default between-task spread factor of the tire prior (``task_moments``)
+PRIOR_SPREAD = 1.0
+#: meta-training data collection controllers: each task's own ground truth, or the base tire's MPCC
+COLLECTORS = ("ground-truth", "nominal")
 
 
 def _pair_vector(tires) -> np.ndarray:
@@ -104,13 +116,16 @@ def pick_evenly(valid_idx: np.ndarray, points: int, seed: int) -> np.ndarray:
 
 
 def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = "rti", *, laps: int = 1,
-                      noise: bool = True, progress: bool = False) -> dict:
-    """Race the nominal MPCC on each of the 7 tasks and form (slip, force) samples (module doc)."""
+                      noise: bool = True, progress: bool = False, controller: str = "ground-truth") -> dict:
+    """Race ``controller`` (each task's ground truth, or the nominal MPCC) on each of the 7 tasks
+    and form (slip, force) samples (module doc)."""
+    if controller not in COLLECTORS:
+        raise ValueError(f"unknown collecting controller {controller!r}; choose one of {', '.join(COLLECTORS)}")
     track = Track.paper()
     tasks = []
     for i, tires in enumerate(all_task_tire_pairs(PAPER_PARAMS)):
         seed = seed0 + i
-        mpcc, alpha = race.make_controller("nominal", track, tires, solver=solver)
+        mpcc, alpha = race.make_controller(controller, track, tires, solver=solver)
         run = race.simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, noise=noise)
         s, F, valid = tire_samples(run["state"], run["u"], RACE_PLANT_DT, PAPER_PARAMS)
         idx = pick_evenly(np.flatnonzero(valid), points_per_task, seed)
@@ -120,7 +135,9 @@ def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = 
         if progress:
             print(f"task {i}: {len(run['t'])} steps, {int(valid.sum())} valid, progress "
                   f"{run['progress'][-1, 1]:.2f} m", flush=True)
-    info = {"controller": "nominal (base tire model, no learning)", "track": "Track.paper()",
+    info = {"controller": ("each task's own ground-truth MPCC (it knows the task's tires), no slip bound"
+                           if controller == "ground-truth" else "nominal (base tire model, no learning)"),
+            "track": "Track.paper()",
             "laps": laps, "solver": solver, "process_noise": bool(noise), "dt": RACE_PLANT_DT,
             "seed0": seed0, "points_per_task": points_per_task, "vx_reject_mps": VX_REJECT,
             "slip": "slip_angles((x_k + x_{k+1})/2, u_k) (step midpoint)",
@@ -190,11 +207,30 @@ def task_posteriors(model_or_ckpt, data: dict, output: int | None = None):
     return np.stack(means), np.stack(covs)
 
 
-def meta_train_tires(data: dict, method: str, num_features: int = 14, seed: int = 0, *, prior_spread: float = 4.0,
-                     progress: bool = False, **kwargs) -> dict:
-    """Meta-train on the 14 single-output tasks and assemble the 2-output checkpoint (module doc)."""
+def mirrored(data: dict) -> dict:
+    """The dataset with every sample also as its mirror image ``(−s, −F)`` (front and rear): the
+    lateral tire curve is odd, ``F(−s) = −F(s)``."""
+    out = {k: v for k, v in data.items() if k != "tasks"}
+    out["info"] = dict(data.get("info", {}), augmentation="each (s, F) also as (-s, -F): the tire curve is odd")
+    out["tasks"] = []
+    for t in data["tasks"]:
+        u = dict(t)
+        u["s"] = np.concatenate([t["s"], -np.asarray(t["s"])])
+        u["F"] = np.concatenate([t["F"], -np.asarray(t["F"])])
+        u["index"] = np.concatenate([t["index"], t["index"]])
+        out["tasks"].append(u)
+    return out
+
+
+def meta_train_tires(data: dict, method: str, num_features: int = 14, seed: int = 0, *,
+                     prior_spread: float = PRIOR_SPREAD, mirror: bool = True, progress: bool = False,
+                     **kwargs) -> dict:
+    """Meta-train on the 14 single-output tasks (with ``mirror``: of :func:`mirrored` data) and
+    assemble the 2-output checkpoint (module doc)."""
     if method not in METHODS:
         raise ValueError(f"race-car meta-training supports {', '.join(METHODS)}, not {method!r}")
+    if mirror:
+        data = mirrored(data)
     ck1 = meta_train(training_tasks(data), method, num_features=num_features, seed=seed, system="race-car",
                      progress=progress, prior_spread=prior_spread, **kwargs)
     E = int(ck1["num_features"])

@@ -67,6 +67,7 @@ __all__ = [
     "INPUT_NAMES",
     "drivetrain_force",
     "slip_angles",
+    "slip_angle_jacobians",
     "tire_forces",
     "bicycle_dynamics",
     "continuous_dynamics",
@@ -249,6 +250,27 @@ def slip_angles(x, u, params: CarParams = PAPER_PARAMS, vx_min: float | None = V
     s_f = delta - _atan2(vy + omega * params.lf, vxs)
     s_r = -_atan2(vy - omega * params.lr, vxs)
     return s_f, s_r
+
+
+def slip_angle_jacobians(x, u, params: CarParams = PAPER_PARAMS, vx_min: float | None = VX_MIN):
+    """Slip angles ``(s_f, s_r)`` (B,) of float ``x`` (6, B), ``u`` (2, B) and their gradients
+    ``∂s_f/∂[x, u]``, ``∂s_r/∂[x, u]`` (B, 8): the derivatives :func:`bicycle_dynamics` uses (the
+    clamp's derivative is 0 below ``vx_min``), for slip-angle constraints."""
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    vx, vy, omega = x[3], x[4], x[5]
+    if vx_min is None:
+        vxs, dvxs = vx, np.ones_like(vx)
+    else:
+        vxs, dvxs = np.maximum(vx, vx_min), (vx > vx_min).astype(float)
+    lf, lr = params.lf, params.lr
+    yf, yr = vy + omega * lf, vy - omega * lr
+    rf, rr = 1.0 / (yf * yf + vxs * vxs), 1.0 / (yr * yr + vxs * vxs)
+    Jf = np.zeros((x.shape[1], 8))
+    Jr = np.zeros((x.shape[1], 8))
+    Jf[:, 3], Jf[:, 4], Jf[:, 5], Jf[:, 7] = yf * rf * dvxs, -vxs * rf, -lf * vxs * rf, 1.0
+    Jr[:, 3], Jr[:, 4], Jr[:, 5] = yr * rr * dvxs, -vxs * rr, lr * vxs * rr
+    return u[1] - np.arctan2(yf, vxs), -np.arctan2(yr, vxs), Jf, Jr
 
 
 @quiet_on_objects

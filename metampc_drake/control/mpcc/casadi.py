@@ -170,6 +170,8 @@ class CasadiStrategy(NlpStrategy):
                 e = b.evaluator()
                 self._const_lin.append((np.array(e.GetDenseA()), np.array(e.lower_bound()),
                                         np.array(e.upper_bound()), i))
+        if p.slip_max is not None:
+            raise ValueError("the CasADi transcription has no slip-angle bound: use bounds.slip_max=None")
         if prog.generic_costs() or len(prog.generic_constraints()) != 1:
             raise RuntimeError("unexpected Drake program structure for the CasADi twin")
 

@@ -15,11 +15,25 @@ import numpy as np
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.solvers import BoundingBoxConstraint, LinearEqualityConstraint, MathematicalProgram
 
+from ...models.race_car import slip_angle_jacobians
 from .contouring import TrackLinearization
 from .model import FeatureBicycle
 from .settings import MpccSettings
 
 __all__ = ["LinearRows", "QuadraticTerm", "MpccProgram"]
+
+
+def _autodiff_values(z, r, J):
+    """AutoDiff values ``r`` with Jacobian ``J`` (∂r/∂z) chained to ``z``'s derivatives (skipped
+    when they are the identity, as solvers pass them)."""
+    n = len(z)
+    d0, d1 = z[0].derivatives(), z[-1].derivatives()
+    identity = (d0.size == n and d0[0] == 1.0 and np.count_nonzero(d0) == 1
+                and d1[-1] == 1.0 and np.count_nonzero(d1) == 1)
+    if not identity:
+        grad = ExtractGradient(z)
+        J = J @ grad if grad.size else np.zeros((len(r), 0))
+    return InitializeAutoDiff(r, J)[:, 0]
 
 
 class LinearRows:
@@ -35,6 +49,13 @@ class LinearRows:
         self.equality = isinstance(self.ev, LinearEqualityConstraint)
         self.lb, self.ub = np.array(self.ev.lower_bound()), np.array(self.ev.upper_bound())
         self.idx = np.asarray(prog.FindDecisionVariableIndices(binding.variables()))
+        self.varying = False  #: A is replaced by set_rows (a linearization), not only the bounds
+
+    def set_rows(self, A, lb, ub):
+        """New coefficients and bounds (plan variables), e.g. of a linearization."""
+        self.A = np.asarray(A, dtype=float)
+        self.varying = True
+        self.set(lb, ub)
 
     def set(self, lb, ub):
         self.lb = np.broadcast_to(np.asarray(lb, dtype=float), self.lb.shape).copy()
@@ -48,6 +69,8 @@ class LinearRows:
             lb, ub = lb - shift, ub - shift
         if self.equality:
             self.ev.UpdateCoefficients(self.A, lb)
+        elif self.varying:
+            self.ev.UpdateCoefficients(self.A, lb, ub)
         else:
             self.ev.UpdateLowerBound(lb)
             self.ev.UpdateUpperBound(ub)
@@ -76,7 +99,8 @@ class MpccProgram:
     """The program of ``settings`` over ``model``: the NLP (``linearized=False``) or the RTI QP.
 
     Public data: ``prog``; the variables ``x`` (N+1, 6), ``th``, ``u`` (N, 2), ``vs``, ``sl``,
-    ``u_prev``, ``alpha``; their index maps; ``num_vars`` and ``num_core_vars`` (the variables both
+    ``u_prev``, ``alpha``, ``slip_slack`` (N, 2; only with ``bounds.slip_max``); their index maps
+    (``islip`` for the slip slacks, empty without the bound); ``num_vars`` and ``num_core_vars`` (the variables both
     forms share: a plan of either is a warm start of the other); ``stage_costs`` and ``band_rows``
     (per-stage evaluators); ``dynamics_binding`` (NLP); ``linearization`` (the current track
     data), ``dynamics_rows`` ((A, b) of the linearized dynamics in the plan's variables, RTI)."""
@@ -104,6 +128,10 @@ class MpccProgram:
         self.sl = prog.NewContinuousVariables(N, "slack")
         self.u_prev = prog.NewContinuousVariables(2, "u_prev")
         self.alpha = prog.NewContinuousVariables(E, "alpha")
+        #: slip-angle bound (rad) and its slacks ε_f,k, ε_r,k ≥ 0 (shared by the NLP and the QP)
+        self.slip_max = s.bounds.slip_max
+        self.slip_slack = (prog.NewContinuousVariables(N, 2, "slip_slack") if self.slip_max is not None
+                           else np.zeros((0, 2), dtype=object))
         rows = lambda binding: LinearRows(binding, prog)  # noqa: E731
 
         # pinned parameters (bounding boxes moved by each solve)
@@ -115,19 +143,24 @@ class MpccProgram:
         self._add_dynamics(prog)
         static = self._add_constant_rows_and_costs(prog)  #: bindings whose data never change
         self._add_stage_rows(prog)
+        self.slip_rows = self._add_slip_bound(prog)
 
         self.prog = prog
         self.num_vars = prog.num_vars()
         idx = lambda v: np.asarray(prog.FindDecisionVariableIndices(np.ravel(v)))  # noqa: E731
         self.ix, self.ith, self.iu = idx(self.x), idx(self.th), idx(self.u)
         self.ivs, self.isl, self.iup, self.ia = idx(self.vs), idx(self.sl), idx(self.u_prev), idx(self.alpha)
+        self.islip = idx(self.slip_slack) if self.slip_slack.size else np.zeros(0, dtype=int)
 
         # every binding's data in the plan's variables, for the deviation form of the RTI QP
         self._rows = [self.x0_box, self.th0_box, self.uprev_box, self.alpha_box, self.delta_box,
                       self.th_box] + [r for r in static if isinstance(r, LinearRows)]
         self._quadratics = [q for q in static if isinstance(q, QuadraticTerm)]
+        if self.slip_max is not None:
+            self._rows.append(self._slip_box)
+            self._quadratics.append(self._slip_cost)
         if self.linearized:
-            self._rows += [self.u_step_box, self.x_step_box] + self._step_slack_boxes
+            self._rows += [self.u_step_box, self.x_step_box] + self._step_slack_boxes + self.slip_rows
             self._quadratics += self._step_costs
         self._stage_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.th[k]]) for k in range(1, N + 1)])
         self._track_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.sl[k - 1]]) for k in range(1, N + 1)])
@@ -223,6 +256,87 @@ class MpccProgram:
             self.band_rows.append(prog.AddLinearConstraint(
                 np.array([[1.0, 0.0, -1.0], [1.0, 0.0, 1.0]]), [-np.inf, -1.0], [1.0, np.inf],
                 vc).evaluator())
+
+    def _add_slip_bound(self, prog):
+        """The soft slip-angle bound ``|s_k| ≤ s_max + ε_k`` (front and rear, k = 0..N−1) with
+        ``ε ≥ 0`` at ρ_1 ε + ρ_2 ε²: the slacks' box and cost, and the rows: one nonlinear
+        evaluator with analytic Jacobian (NLP), or per stage the linearization
+        ``s̄_k + J_k ([x_k, u_k] − [x̄_k, ū_k])`` written by :meth:`linearize_dynamics` (RTI).
+        Returns the RTI's per-stage rows (empty for the NLP or without the bound)."""
+        if self.slip_max is None:
+            self.slip_binding = None
+            return []
+        N, w = self.N, self.settings.weights
+        eps = self.slip_slack.ravel()
+        self._slip_box = LinearRows(prog.AddBoundingBoxConstraint(0.0, np.inf, eps), prog)
+        self._slip_cost = QuadraticTerm(prog.AddQuadraticCost(2.0 * w.slack_l2 * np.eye(2 * N), w.slack_l1 * np.ones(2 * N),
+                                                              eps, is_convex=True), prog)
+        inf, smax = np.inf, self.slip_max
+        lb, ub = np.tile([-inf, -smax], 2 * N), np.tile([smax, inf], 2 * N)
+        self.slip_binding = None
+        if not self.linearized:
+            v = np.concatenate([self.x[:N].ravel(), self.u.ravel(), eps])
+            self.slip_binding = prog.AddConstraint(self._slip_constraint, lb, ub, v, "slip_bound")
+            pattern = []
+            for k in range(N):
+                for t in range(2):
+                    cols = list(range(6 * k, 6 * k + 6)) + [6 * N + 2 * k, 6 * N + 2 * k + 1, 8 * N + 2 * k + t]
+                    pattern += [(4 * k + 2 * t + j, c) for j in range(2) for c in cols]
+            self.slip_binding.evaluator().SetGradientSparsityPattern(pattern)
+            return []
+        rows = []
+        for k in range(N):  # rows [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r] over [x_k, u_k, ε_k]
+            v = np.concatenate([self.x[k], self.u[k], self.slip_slack[k]])
+            rows.append(LinearRows(prog.AddLinearConstraint(np.zeros((4, 10)), lb[:4], ub[:4], v), prog))
+        return rows
+
+    def slip_values(self, X, U, jacobian=False):
+        """The slip angles (N, 2) [front, rear] of stages k = 0..N−1 of states ``X`` (≥ N, 6) and
+        inputs ``U`` (N, 2) under the model's clamp; with ``jacobian`` also ∂/∂[x_k, u_k] (N, 2, 8)."""
+        N = self.N
+        sf, sr, Jf, Jr = slip_angle_jacobians(np.asarray(X)[:N].T, np.asarray(U).T, self.model.params,
+                                              self.model.vx_min)
+        s = np.stack([sf, sr], axis=1)
+        return (s, np.stack([Jf, Jr], axis=1)) if jacobian else s
+
+    def _slip_rows_about(self, X, U):
+        """The RTI's linearized slip rows about stages (X, U), in the plan's variables."""
+        s, J = self.slip_values(X, U, jacobian=True)
+        Jz = np.einsum("kti,ki->kt", J, np.concatenate([np.asarray(X)[:self.N], U], axis=1))
+        smax = self.slip_max
+        for k, rows in enumerate(self.slip_rows):
+            A = np.zeros((4, 10))
+            lb, ub = np.full(4, -np.inf), np.full(4, np.inf)
+            for t in range(2):
+                A[2 * t:2 * t + 2, :8] = J[k, t]
+                A[2 * t, 8 + t], A[2 * t + 1, 8 + t] = -1.0, 1.0
+                c = Jz[k, t] - s[k, t]  # J v − (J v̄ − s̄) is the linearized slip
+                ub[2 * t], lb[2 * t + 1] = smax + c, -smax + c
+            rows.set_rows(A, lb, ub)
+            if not self.deviation:
+                rows.write()
+
+    def _slip_constraint(self, v):
+        N = self.N
+        vals = v if v.dtype != object else ExtractValue(v).ravel()
+        vals = np.asarray(vals, dtype=float)
+        X = vals[:6 * N].reshape(N, 6)
+        U = vals[6 * N:8 * N].reshape(N, 2)
+        eps = vals[8 * N:].reshape(N, 2)
+        if v.dtype != object:
+            s = self.slip_values(X, U)
+            return np.stack([s - eps, s + eps], axis=2).ravel()  # per k: f−, f+, r−, r+
+        s, J = self.slip_values(X, U, jacobian=True)
+        r = np.stack([s - eps, s + eps], axis=2).ravel()
+        G = np.zeros((4 * N, 10 * N))
+        for k in range(N):
+            for t in range(2):
+                for j, sign in enumerate((-1.0, 1.0)):
+                    row = 4 * k + 2 * t + j
+                    G[row, 6 * k:6 * k + 6] = J[k, t, :6]
+                    G[row, 6 * N + 2 * k:6 * N + 2 * k + 2] = J[k, t, 6:]
+                    G[row, 8 * N + 2 * k + t] = sign
+        return _autodiff_values(v, r, G)
 
     def _add_soft_box(self, prog, v, name):
         """Rows ``[v − ε ≤ ub; v + ε ≥ lb]`` with slack ``ε ≥ 0`` costing ρ_1 ε + ρ_2 ε²; bounds
@@ -338,6 +452,8 @@ class MpccProgram:
                 self._dyn_lin[k].UpdateCoefficients(A[k], b[k])
         self.set_soft_box(self.u_step_box, U.ravel(), np.tile(self.step_u, N))
         self.set_soft_box(self.x_step_box, X[1:, 3:].ravel(), np.tile(self.step_x, N))
+        if self.slip_rows:
+            self._slip_rows_about(X, U)
         return True
 
     def write_deviation(self, zbar):
@@ -393,16 +509,8 @@ class MpccProgram:
         if z.dtype != object:
             return self.dynamics_values(np.asarray(z, dtype=float), False)
         self.gradient_evaluations += 1
-        v = ExtractValue(z).ravel()
-        r, J = self.dynamics_values(v, True)
-        n = len(v)
-        d0, d1 = z[0].derivatives(), z[-1].derivatives()
-        identity = (d0.size == n and d0[0] == 1.0 and np.count_nonzero(d0) == 1
-                    and d1[-1] == 1.0 and np.count_nonzero(d1) == 1)
-        if not identity:  # general chain rule (solvers always pass the identity)
-            grad = ExtractGradient(z)
-            J = J @ grad if grad.size else np.zeros((len(r), 0))
-        return InitializeAutoDiff(r, J)[:, 0]
+        r, J = self.dynamics_values(ExtractValue(z).ravel(), True)
+        return _autodiff_values(z, r, J)
 
     # ------------------------------------------------------------------ plans
     def embed(self, z) -> np.ndarray:

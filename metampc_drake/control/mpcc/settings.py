@@ -113,6 +113,15 @@ class MpccBounds(_Replace):
     steer_speed_lo: float = 0.0
     steer_speed_hi: float = 0.0
     v_max: float = 5.0  #: m/s, bounds v_x (k = 1..N) and v_θ
+    #: rad, soft bound |s_f,k|, |s_r,k| ≤ slip_max on the slip angles of stages k = 0..N−1, at the
+    #: track slack's exact-penalty weights: the range the tire model is trusted on (None: no bound)
+    slip_max: Optional[float] = None
+
+    def __post_init__(self):
+        if self.slip_max is not None:
+            if not (np.isfinite(self.slip_max) and 0.0 < self.slip_max < np.pi / 2):
+                raise ValueError(f"slip_max must be an angle in (0, π/2) rad or None, got {self.slip_max!r}")
+            object.__setattr__(self, "slip_max", float(self.slip_max))
 
 
 @dataclass(frozen=True)
@@ -195,6 +204,7 @@ _GROUPS = {
             "rti_soft_steps": "soft_steps", "rti_step_u": "step_u", "rti_step_x": "step_x",
             "rti_relinearize_track": "relinearize_track", "rti_deviation": "deviation",
             "rti_tightening": "tightening"},
+    "bounds": {"slip_max": "slip_max", "v_max": "v_max"},
     "cold": {"cold_iterations": "iterations", "cold_speed": "speed",
              "cold_restart_after": "restart_after", "reproject_lag": "reproject_lag",
              "cold_theta_tol": "theta_tol"},
@@ -213,7 +223,8 @@ class MpccSettings(_Replace):
 
     ``MpccSettings.make(solver="rti", horizon=30, rti_deviation=False)`` builds one from the flat
     names (``rti_*`` of :class:`RtiOptions`, ``cold_*`` of :class:`ColdStart`, ``qp_warm_start``
-    and ``warm_major_iterations`` of :class:`NlpOptions`); :meth:`replace` takes the same names.
+    and ``warm_major_iterations`` of :class:`NlpOptions`, ``slip_max`` and ``v_max`` of
+    :class:`MpccBounds`); :meth:`replace` takes the same names.
     """
 
     horizon: int = 25
