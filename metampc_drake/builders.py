@@ -162,6 +162,8 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
         builder.Connect(plant.GetOutputPort("state"), estimator.GetInputPort("state"))
         builder.Connect(controller.GetOutputPort("control"), estimator.GetInputPort("control"))
         builder.Connect(estimator.GetOutputPort("alpha_mean"), controller.GetInputPort("alpha"))
+        if controller.HasInputPort("alpha_cov"):  # a cautious MPCC: the posterior covariance too
+            builder.Connect(estimator.GetOutputPort("alpha_cov"), controller.GetInputPort("alpha_cov"))
     if noise:
         source = builder.AddNamedSystem(
             "process_noise", RandomSource(RandomDistribution.kGaussian, 3, RACE_PLANT_DT))
@@ -182,6 +184,8 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
         loggers["alpha_mean"] = LogVectorOutput(estimator.GetOutputPort("alpha_mean"), builder, RACE_CONTROL_DT)
         loggers["estimator_stats"] = LogVectorOutput(estimator.GetOutputPort("estimator_stats"), builder,
                                                      RACE_CONTROL_DT)
+        # the plans of a learning controller: where its model is asked for forces
+        loggers["plan"] = LogVectorOutput(controller.GetOutputPort("plan"), builder, RACE_CONTROL_DT)
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
     diagram = builder.Build()

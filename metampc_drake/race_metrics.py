@@ -32,6 +32,8 @@ Figures of one race (``metampc race`` JSON, :func:`figures`):
   ``‖p_k − p_k^GT‖`` at equal 120 Hz time steps over the first lap of the shorter run.  It
   also charges being a few ms ahead or behind (at 3 m/s, 10 ms is 3 cm), so it is larger.
 * ``grip`` (grip-change races only): see :func:`grip_change_figures`.
+* ``planned_force_error`` (a learning controller, ``metampc race`` with 2 laps or more):
+  :func:`planned_force_error` after lap 1.
 """
 
 from __future__ import annotations
@@ -130,6 +132,30 @@ def tire_prediction_error(run: dict, model, window: float = 0.25) -> np.ndarray:
     lo = np.searchsorted(t, t_alpha - window, side="right")
     count = np.maximum(hi - lo, 1)
     return np.sqrt((csum[hi] - csum[lo]) / count)
+
+
+def planned_force_error(run: dict, program, model, tires, t_from: float) -> dict:
+    """The learned tire model's force error where the MPCC plans: at the slips of every stage of
+    every plan logged from ``t_from`` on (``plan`` log; ``program``: the MPCC's program, for its
+    index maps and slip angles), ``Φ(s)ᵀμ_α`` at the estimate logged with the plan against the
+    true Pacejka ``tires`` (N; no grip change).  RMS and max over stages, plans and both tires,
+    and the largest planned slip."""
+    t_plan, plans = run["t_control"], run["plan"]
+    keep = t_plan >= t_from
+    mu = run["alpha_mean"].reshape(len(run["t_alpha"]), model.output_dim, -1)
+    j = np.clip(np.searchsorted(run["t_alpha"], t_plan[keep], side="right") - 1, 0, len(run["t_alpha"]) - 1)
+    errors, slips = [], []
+    for z, m in zip(plans[keep], mu[j]):
+        s = program.slip_values(program.states_of(z), program.inputs_of(z))  # (N, 2)
+        for i, true in enumerate((tires.front, tires.rear)):
+            pred = model.features.batch(s[:, i:i + 1]) @ m[i]
+            errors.append(pred - true(s[:, i]))
+        slips.append(np.abs(s))
+    if not errors:
+        return {"plans": 0, "rms_N": None, "max_N": None, "max_planned_slip_rad": None}
+    e = np.concatenate(errors)
+    return {"plans": int(keep.sum()), "rms_N": float(np.sqrt(np.mean(e ** 2))), "max_N": float(np.max(np.abs(e))),
+            "max_planned_slip_rad": float(np.max(np.concatenate(slips)))}
 
 
 def grip_change_figures(run: dict, track, grip, error=None, window: float = 1.0,

@@ -53,13 +53,14 @@ EXPECTED = {
     "race_mpcc_learned": (
         {"plant": "RaceCarPlant", "mpcc": "MpcController", "estimator": "TireForceEstimator",
          "process_noise": "RandomSource", **{f"log_{n}": "VectorLogSink" for n in (
-             "state", "progress", "tire", "u", "solve_stats", "alpha_mean", "estimator_stats")}},
+             "state", "progress", "tire", "u", "solve_stats", "alpha_mean", "estimator_stats", "plan")}},
         {("mpcc", "state"): ("plant", "state"), ("plant", "u"): ("mpcc", "control"),
          ("estimator", "state"): ("plant", "state"), ("estimator", "control"): ("mpcc", "control"),
          ("mpcc", "alpha"): ("estimator", "alpha_mean"), ("plant", "process_noise"): ("process_noise", "output"),
          **loggers(state=("plant", "state"), progress=("plant", "progress"), tire=("plant", "tire"),
                    u=("mpcc", "control"), solve_stats=("mpcc", "solve_stats"),
-                   alpha_mean=("estimator", "alpha_mean"), estimator_stats=("estimator", "estimator_stats"))}),
+                   alpha_mean=("estimator", "alpha_mean"), estimator_stats=("estimator", "estimator_stats"),
+                   plan=("mpcc", "plan"))}),
 }
 
 

@@ -195,6 +195,12 @@ def add_slip_max(p):
                         f"reference's (rad, or none; default {SLIP_MAX}: the slips the meta-training data cover)")
 
 
+def add_cautious(p):
+    p.add_argument("--cautious", type=nonnegative_float, default=0.0, metavar="K",
+                   help="a learning controller's cautious mode: tighten its slip bound and track band by K "
+                        "standard deviations of the predicted tire force (default 0: off; docs/mpcc.md)")
+
+
 def check_rti_options(args):
     if args.rti_qp != "deviation" and args.solver != "rti":
         raise UsageError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")

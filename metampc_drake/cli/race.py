@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..defaults import GRIP_FORGETTING, SHIPPED, UNSEEN_TIRE, data_path
-from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, add_rti_qp, add_rti_tightening, add_slip_max,
+from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, add_rti_qp, add_rti_tightening, add_slip_max, add_cautious,
                      check_output_dir, check_output_file, check_plot, check_rti_options, check_rti_tightening,
                      check_seed_range, check_tire, forgetting_arg, grip_change_arg, horizon_arg, int_range, laps_arg,
                      load_model, load_track, methods_arg, positive_float, realizations_arg, seed_arg, single_thread,
@@ -20,7 +20,7 @@ def race_config(args, **fields):
     from ..experiments.race_config import RaceConfig
     return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
                       solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
-                      slip_max=args.slip_max, **fields)
+                      slip_max=args.slip_max, cautious=args.cautious, **fields)
 
 
 def cmd_collect_tires(args):
@@ -139,6 +139,8 @@ def mpcc_configuration(result) -> str:
         if result["rti_tightening_m"]:
             parts.append(f"tightening {result['rti_tightening_m']:g} m")
     parts.append("no slip bound" if result["slip_max_rad"] is None else f"slip ≤ {result['slip_max_rad']:g} rad")
+    if result.get("cautious"):
+        parts.append(f"cautious κ = {result['cautious']:g}")
     return ", ".join(parts)
 
 
@@ -159,6 +161,11 @@ def print_race(result, track, laps):
         print(f"first-lap RMSE vs ground truth: {result['rmse_vs_ground_truth']:.4f} m at equal progress, "
               f"{result['rmse_vs_ground_truth_time']:.4f} m at equal time (the reference: the ground-truth "
               f"MPCC in the same configuration: {mpcc_configuration(result)})")
+    pfe = result.get("planned_force_error")
+    if pfe and pfe["plans"]:
+        print(f"tire force error where the MPCC plans after lap 1: RMS {1e3 * pfe['rms_N']:.1f} mN, max "
+              f"{1e3 * pfe['max_N']:.1f} mN over {pfe['plans']} plans (planned slips up to "
+              f"{pfe['max_planned_slip_rad']:.2f} rad)")
     for ev in (result.get("grip") or {}).get("changes", []):
         rec = (f"not within the {ev['observed_s']:.2f} s observed" if ev["recovery_s"] is None
                else f"{ev['recovery_s']:.2f} s")
@@ -286,6 +293,7 @@ def add_race(sub):
     add_rti_qp(p)
     add_rti_tightening(p)
     add_slip_max(p)
+    add_cautious(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_race)
 
@@ -316,6 +324,7 @@ def add_evaluate(sub):
     add_rti_qp(p)
     add_rti_tightening(p, "every controller's track band (the reference's too)")
     add_slip_max(p)
+    add_cautious(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"))
     p.set_defaults(func=cmd_evaluate)
 

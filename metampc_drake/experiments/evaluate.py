@@ -82,12 +82,12 @@ def _sha256(path) -> str:
 
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snopt", horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
-                rti_qp="deviation", rti_tightening=0.0, slip_max=SLIP_MAX) -> dict:
+                rti_qp="deviation", rti_tightening=0.0, slip_max=SLIP_MAX, cautious=0.0) -> dict:
     """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
     is taken as given, 1 by default)."""
     race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
-                      horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, slip_max=slip_max, laps=1,
-                      seed=seed0, time_limit=time_limit)
+                      horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, slip_max=slip_max, cautious=cautious,
+                      laps=1, seed=seed0, time_limit=time_limit)
     return evaluation_config(methods, race, checkpoints)
 
 
@@ -124,6 +124,7 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
               "rti_qp": race.rti_qp if solver == "rti" else None,
               "rti_tightening": float(race.rti_tightening) if solver == "rti" else None,
               "slip_max": None if race.slip_max is None else float(race.slip_max),
+              "cautious": float(race.cautious),
               "horizon": None if race.horizon is None else int(race.horizon),
               "track": None if track is None else str(Path(track).resolve()),
               "track_sha256": None if track is None else _sha256(track),
@@ -144,7 +145,7 @@ def race_config_of(config: dict, seed: int) -> RaceConfig:
     return RaceConfig(track=config["track"], tire=tuple(config["tire"]), grip_change=config["grip_change"],
                       forgetting=config["forgetting"], solver=config["solver"], horizon=config["horizon"],
                       rti_qp=config["rti_qp"] or "deviation", rti_tightening=config["rti_tightening"] or 0.0,
-                      slip_max=config["slip_max"], laps=config["laps"], seed=seed, time_limit=config["time_limit"])
+                      slip_max=config["slip_max"], cautious=config["cautious"], laps=config["laps"], seed=seed, time_limit=config["time_limit"])
 
 
 def _solver_options(solver: str) -> dict:

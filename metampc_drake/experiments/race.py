@@ -20,8 +20,9 @@ from ..control.mpcc import Mpcc, MpccSettings
 from ..features.pacejka import PacejkaFeatures, pacejka_alpha
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
-from ..race_metrics import (LAP_TIME_LIMIT_S, boundary_violation, figures, grip_change_figures, over_budget,
-                            rmse_equal_progress, rmse_equal_time, tire_prediction_error)
+from ..race_metrics import (LAP_TIME_LIMIT_S, boundary_violation, first_lap_end, figures, grip_change_figures,
+                            over_budget, planned_force_error, rmse_equal_progress, rmse_equal_time,
+                            tire_prediction_error)
 from .race_config import RaceConfig
 
 CONTROLLERS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
@@ -34,8 +35,9 @@ def make_controller(name: str, track, tires: TirePair, *, settings: MpccSettings
                     params=PAPER_PARAMS, model=None, **changes):
     """The MPCC problem and its tire weights α (for a learned controller: the initial α).
 
-    ``settings``: the MPCC's (default: ``MpccSettings.make(**changes)``, e.g. ``solver="rti"``);
-    every controller takes the same settings, only the tire model differs.
+    ``settings``: the MPCC's (default: ``MpccSettings.make(**changes)``, e.g. ``solver="rti"``;
+    ``horizon=None`` keeps the default); every controller takes the same settings, only the tire
+    model differs.
 
     ``ground-truth`` knows the plant's tires exactly (Pacejka features of the true B, C and
     α = [D_f, D_r]); ``nominal`` uses the base tire of the meta-training set, no learning;
@@ -44,6 +46,8 @@ def make_controller(name: str, track, tires: TirePair, *, settings: MpccSettings
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    if changes.get("horizon", 0) is None:
+        del changes["horizon"]
     if settings is None:
         settings = MpccSettings.make(**changes)
     elif changes:
@@ -143,6 +147,10 @@ def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: 
         result["rmse_vs_ground_truth"] = rmse_equal_progress(run, reference, track)
         result["rmse_vs_ground_truth_time"] = rmse_equal_time(run, reference, track.length)
         run["reference"] = reference
+    result["planned_force_error"] = None
+    end = first_lap_end(run, track.length)
+    if learned and grip is None and end is not None and end < len(run["t"]):  # where the plans go after lap 1
+        result["planned_force_error"] = planned_force_error(run, mpcc.program, model, tires, float(run["t"][end]))
     if grip is not None:
         if learned:
             run["tire_error"] = tire_prediction_error(run, model)

@@ -31,6 +31,7 @@ class RaceConfig:
     rti_qp: str = "deviation"  #: RTI QP form (defaults.RTI_QP_FORMS)
     rti_tightening: float = 0.0  #: RTI only: the track band narrowed by this (m) each side
     slip_max: float | None = SLIP_MAX  #: rad, the MPCC's soft slip-angle bound; None: none
+    cautious: float = 0.0  #: the cautious mode's κ (a learning controller's; 0: off)
     laps: int = 2
     seed: int = 0  #: process-noise seed
     time_limit: float | None = None  #: stop after this many simulated seconds; None: the lap limit
@@ -57,7 +58,7 @@ class RaceConfig:
 
     def mpcc_settings(self) -> MpccSettings:
         """The MPCC settings of every controller of the race and of its reference."""
-        changes = {"solver": self.solver, "slip_max": self.slip_max}
+        changes = {"solver": self.solver, "slip_max": self.slip_max, "cautious": float(self.cautious)}
         if self.solver == "rti":
             changes.update(rti_deviation=self.rti_qp == "deviation", rti_tightening=float(self.rti_tightening))
         if self.horizon is not None:
@@ -70,4 +71,5 @@ class RaceConfig:
         s = self.mpcc_settings()
         return {"solver": self.solver, "horizon": int(s.horizon), "rti_qp": self.rti_qp if rti else None,
                 "rti_tightening_m": float(self.rti_tightening) if rti else None,
-                "slip_max_rad": self.slip_max, "margin_m": float(s.margin), "v_max": float(s.bounds.v_max)}
+                "slip_max_rad": self.slip_max, "cautious": float(self.cautious), "margin_m": float(s.margin),
+                "v_max": float(s.bounds.v_max)}

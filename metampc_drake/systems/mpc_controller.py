@@ -35,6 +35,9 @@ class MpcController(LeafSystem):
         self.problem = problem
         self.DeclareVectorInputPort("state", problem.nx)
         self.DeclareVectorInputPort("alpha", problem.num_features)
+        #: the weights' posterior covariance, for a problem that uses it (a cautious MPCC)
+        self._alpha_cov = (self.DeclareVectorInputPort("alpha_cov", problem.alpha_cov_size)
+                           if getattr(problem, "uses_alpha_cov", False) else None)
         self._u = self.DeclareDiscreteState(problem.nu)
         self._plan = self.DeclareDiscreteState(problem.num_vars)
         self._stats = self.DeclareDiscreteState(BasicVector(np.zeros(len(STATS))))
@@ -58,6 +61,9 @@ class MpcController(LeafSystem):
         stats = context.get_discrete_state(self._stats).get_value().copy()
         have_plan = stats[3] > stats[2]  # at least one successful solve so far
         solve_ms, ok, iterations = 0.0, False, 0
+        if self._alpha_cov is not None:
+            cov = self._alpha_cov.Eval(context) if self._alpha_cov.HasValue(context) else None
+            problem.set_alpha_cov(cov if cov is None or np.all(np.isfinite(cov)) else None)
         if np.all(np.isfinite(x)) and np.all(np.isfinite(alpha)):
             guess = problem.shift(plan) if have_plan else None  # None: the problem's cold start
             sol, z = problem.solve(x, alpha, guess)

@@ -58,6 +58,30 @@ class Mpcc:
         self.strategy = backend(self.program, track, self.safe_input)
         self.consecutive_failures = 0  #: failed solves since the last success
         self.safe_stop_speed = 0.2  #: m/s, see safe_input
+        #: the tire posterior's covariance (Σ_f, Σ_r) for the cautious mode (set_alpha_cov)
+        self.alpha_cov = None
+
+    @property
+    def uses_alpha_cov(self) -> bool:
+        """Whether the controller takes the tire posterior's covariance (the cautious mode)."""
+        return self.settings.cautious > 0.0
+
+    @property
+    def alpha_cov_size(self) -> int:
+        """Entries of the covariance input: Σ_f (E_f × E_f) then Σ_r (E_r × E_r), row-major."""
+        return self.model.E_f ** 2 + self.model.E_r ** 2
+
+    def set_alpha_cov(self, cov) -> None:
+        """The tire weights' posterior covariance for the next solves: the flat Σ_f then Σ_r (the
+        tire estimator's ``alpha_cov``), or None (no caution)."""
+        if cov is None:
+            self.alpha_cov = None
+            return
+        cov = np.asarray(cov, dtype=float).ravel()
+        Ef, Er = self.model.E_f, self.model.E_r
+        if cov.size != Ef * Ef + Er * Er or not np.all(np.isfinite(cov)):
+            raise ValueError(f"alpha_cov must hold {Ef * Ef + Er * Er} finite entries, got {cov.size}")
+        self.alpha_cov = (cov[:Ef * Ef].reshape(Ef, Ef), cov[Ef * Ef:].reshape(Er, Er))
 
     # ------------------------------------------------------------------ shortcuts
     N = property(lambda self: self.settings.horizon)
@@ -136,7 +160,7 @@ class Mpcc:
         """Prepare the program for a solve from the guess ``z`` (pinned and clipped in place): the
         parameters, steering limits, substeps and track linearization; returns the preparation
         (which the lean NLP path's QP program takes over)."""
-        prep = guesses.prepare_guess(self.program, self.track, z, x0, theta0, u_prev, alpha)
+        prep = guesses.prepare_guess(self.program, self.track, z, x0, theta0, u_prev, alpha, self.alpha_cov)
         self.program.prepare(z, prep)
         return prep
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from ...models.race_car import CarParams
 from ...models.track import Track
+from . import cautious
 from .contouring import TrackLinearization, linearize_track
 from .program import MpccProgram
 from .settings import MpccBounds
@@ -32,6 +33,8 @@ class Preparation:
     steer_limit: np.ndarray  #: |δ_k| bounds, k = 0..N−1
     substeps: int  #: RK4 substeps per stage
     linearization: TrackLinearization
+    band_margin: float | np.ndarray = 0.0  #: the band's distance from each edge (per stage: cautious)
+    slip_bound: np.ndarray | None = None  #: the slip bound per tire (front, rear), None: no bound
 
 
 def wrap_diff(d: float, length: float) -> float:
@@ -49,9 +52,28 @@ def steer_limit(bounds: MpccBounds, vx) -> np.ndarray:
     return b.delta_max * np.clip(r, 0.0, 1.0)
 
 
-def prepare_guess(program: MpccProgram, track: Track, z, x0, theta0, u_prev, alpha) -> Preparation:
+def caution(program: MpccProgram, X, U, alpha, alpha_cov):
+    """The cautious mode's (slip bound per tire, band margin per stage) for a guess (X, U) and the
+    tire posterior (``alpha``, ``alpha_cov`` = (Σ_f, Σ_r)) (:mod:`.cautious`)."""
+    s, model = program.settings, program.model
+    a_f, a_r = model.split_alpha(alpha)
+    feats = (model.features_front, model.features_rear)
+    bound = None
+    if program.slip_max is not None:
+        bound = np.array([cautious.slip_tightening(f, a, c, program.slip_max, s.cautious)
+                          for f, a, c in zip(feats, (a_f, a_r), alpha_cov)])
+    slips = program.slip_values(X, U)
+    sigma = np.hypot(*(cautious.force_std(f, c, slips[:, t]) for t, (f, c) in enumerate(zip(feats, alpha_cov))))
+    extra = cautious.band_tightening(sigma, s.Ts, model.params.m, s.cautious, s.cautious_cap)
+    return bound, s.band_margin + extra
+
+
+def prepare_guess(program: MpccProgram, track: Track, z, x0, theta0, u_prev, alpha,
+                  alpha_cov=None) -> Preparation:
     """Pin x_0, α, u_prev in the guess ``z`` and clip its inputs to the bounds and rate bounds (in
-    place); the steering limits and substeps from its speeds, the track linearized about its θ."""
+    place); the steering limits and substeps from its speeds, the track linearized about its θ;
+    with ``settings.cautious`` and the tire posterior's ``alpha_cov`` (Σ_f, Σ_r), the cautious
+    slip bound and band (:func:`caution`)."""
     p = program
     z[p.ix[:6]] = x0
     z[p.ia] = alpha
@@ -73,8 +95,12 @@ def prepare_guess(program: MpccProgram, track: Track, z, x0, theta0, u_prev, alp
     z[p.ivs] = np.clip(z[p.ivs], 0.0, b.v_max)
     # substeps from the clipped guess: the RTI then linearizes at the same points
     substeps = p.model.stable_substeps(X[:-1], z[p.iu].reshape(N, 2), alpha)
-    lin = linearize_track(track, p.settings.weights, p.settings.band_margin, z[p.ith])
-    return Preparation(x0, theta0, u_prev, alpha, lim, substeps, lin)
+    bound = None if p.slip_max is None else np.full(2, p.slip_max)
+    margin = p.settings.band_margin
+    if p.settings.cautious > 0.0 and alpha_cov is not None:
+        bound, margin = caution(p, X, z[p.iu].reshape(N, 2), alpha, alpha_cov)
+    lin = linearize_track(track, p.settings.weights, margin, z[p.ith])
+    return Preparation(x0, theta0, u_prev, alpha, lim, substeps, lin, margin, bound)
 
 
 def reproject(program: MpccProgram, track: Track, guess, x0, reproject_lag: float):

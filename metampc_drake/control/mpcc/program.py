@@ -130,6 +130,8 @@ class MpccProgram:
         self.alpha = prog.NewContinuousVariables(E, "alpha")
         #: slip-angle bound (rad) and its slacks ε_f,k, ε_r,k ≥ 0 (shared by the NLP and the QP)
         self.slip_max = s.bounds.slip_max
+        #: the bound in force per tire (front, rear): ``slip_max`` unless the cautious mode tightens it
+        self.slip_bound = None if self.slip_max is None else np.full(2, self.slip_max)
         self.slip_slack = (prog.NewContinuousVariables(N, 2, "slip_slack") if self.slip_max is not None
                            else np.zeros((0, 2), dtype=object))
         rows = lambda binding: LinearRows(binding, prog)  # noqa: E731
@@ -167,6 +169,8 @@ class MpccProgram:
         self._dyn_idx = np.stack([idx(np.concatenate([self.x[k], self.u[k], self.x[k + 1]])) for k in range(N)])
         self.linearization = None  #: the TrackLinearization the program holds
         self.steer_limit = None  #: the |δ_k| bounds the program holds
+        #: the band's distance from each edge: the settings' (a float) or per stage k = 1..N (cautious mode)
+        self.band_margin = s.band_margin
 
     # ------------------------------------------------------------------ building blocks
     def _add_dynamics(self, prog):
@@ -303,7 +307,7 @@ class MpccProgram:
         """The RTI's linearized slip rows about stages (X, U), in the plan's variables."""
         s, J = self.slip_values(X, U, jacobian=True)
         Jz = np.einsum("kti,ki->kt", J, np.concatenate([np.asarray(X)[:self.N], U], axis=1))
-        smax = self.slip_max
+        bound = self.slip_bound
         for k, rows in enumerate(self.slip_rows):
             A = np.zeros((4, 10))
             lb, ub = np.full(4, -np.inf), np.full(4, np.inf)
@@ -311,10 +315,22 @@ class MpccProgram:
                 A[2 * t:2 * t + 2, :8] = J[k, t]
                 A[2 * t, 8 + t], A[2 * t + 1, 8 + t] = -1.0, 1.0
                 c = Jz[k, t] - s[k, t]  # J v − (J v̄ − s̄) is the linearized slip
-                ub[2 * t], lb[2 * t + 1] = smax + c, -smax + c
+                ub[2 * t], lb[2 * t + 1] = bound[t] + c, -bound[t] + c
             rows.set_rows(A, lb, ub)
             if not self.deviation:
                 rows.write()
+
+    def set_slip_bound(self, bound):
+        """The slip bound per tire (2,) (rad) from the next solve on (RTI: the next linearization)."""
+        bound = np.asarray(bound, dtype=float)
+        if self.slip_bound is None or np.array_equal(bound, self.slip_bound):
+            return
+        self.slip_bound = bound.copy()
+        if self.slip_binding is not None:
+            inf = np.inf
+            ev = self.slip_binding.evaluator()
+            ev.UpdateLowerBound(np.tile([-inf, -bound[0], -inf, -bound[1]], self.N))
+            ev.UpdateUpperBound(np.tile([bound[0], inf, bound[1], inf], self.N))
 
     def _slip_constraint(self, v):
         N = self.N
@@ -426,6 +442,9 @@ class MpccProgram:
         self.pin(z, prep.x0, prep.theta0, prep.u_prev, prep.alpha)
         self.set_steer_limit(prep.steer_limit)
         self.model.substeps = prep.substeps
+        self.band_margin = prep.band_margin
+        if prep.slip_bound is not None:
+            self.set_slip_bound(prep.slip_bound)
         self.set_linearization(prep.linearization)
 
     def linearize_dynamics(self, z) -> bool:

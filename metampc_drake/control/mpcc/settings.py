@@ -243,6 +243,10 @@ class MpccSettings(_Replace):
     nlp: NlpOptions = field(default_factory=NlpOptions)
     rti: RtiOptions = field(default_factory=RtiOptions)
     cold: ColdStart = field(default_factory=ColdStart)
+    #: the cautious mode's κ: slip bound and band tightened by κ standard deviations of the
+    #: predicted tire force (:mod:`.cautious`; 0: off), the band by at most ``cautious_cap`` (m)
+    cautious: float = 0.0
+    cautious_cap: float = 0.05
 
     def __post_init__(self):
         if self.horizon < 2:
@@ -261,6 +265,11 @@ class MpccSettings(_Replace):
         object.__setattr__(self, "trust_region", float(self.trust_region))
         object.__setattr__(self, "accept_feasible_iterate", bool(self.accept_feasible_iterate))
         object.__setattr__(self, "feasibility_tol", float(self.feasibility_tol))
+        for name in ("cautious", "cautious_cap"):
+            value = float(getattr(self, name))
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number ≥ 0, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, value)
         object.__setattr__(self, "weights", self.weights or MpccWeights())
         object.__setattr__(self, "bounds", self.bounds or MpccBounds())
         if self.solver_options is not None:

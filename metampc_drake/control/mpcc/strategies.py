@@ -129,8 +129,7 @@ class RtiStrategy(SolveStrategy):
         residual, best = np.inf, None
         for it in range(n_iter + rti.extra_iterations):
             if it > 0 and rti.relinearize_track:
-                p.set_linearization(linearize_track(self.track, self.settings.weights,
-                                                    self.settings.band_margin, z[p.ith]))
+                p.set_linearization(linearize_track(self.track, self.settings.weights, p.band_margin, z[p.ith]))
             if not p.linearize_dynamics(z):
                 if result is None:
                     x0 = z[p.ix[:6]]
