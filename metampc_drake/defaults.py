@@ -14,7 +14,7 @@ SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
 SHIPPED_DATASET = "mountain_car_tasks.npz"
 #: default forgetting factor of the tire BLR under a grip change (per 120 Hz update; how it was
 #: chosen: docs/results.md)
-GRIP_FORGETTING = 0.9
+GRIP_FORGETTING = 0.8
 #: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
 UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
 #: ``--rti-qp`` choices, for every controller and its reference alike: ``deviation`` (the QP in
@@ -23,6 +23,9 @@ RTI_QP_FORMS = ("deviation", "plan")
 #: rad, the races' slip-angle bound |s_f|, |s_r| ≤ SLIP_MAX in the MPCC (soft): the slips the
 #: meta-training data cover and the tire model is trusted on (docs/results.md, "Fidelity")
 SLIP_MAX = 0.4
+#: QPs per control step of the races' real-time iteration (the second re-linearizes about the first's
+#: plan: one QP cannot follow the jump of the tire weights at a grip change; docs/results.md)
+RTI_ITERATIONS = 2
 
 
 def data_path(name: str) -> Path:

@@ -48,7 +48,7 @@ import numpy as np
 
 from . import race_metrics as metrics
 from .builders import perfect_model
-from .defaults import SHIPPED, SHIPPED_DATASET, data_path
+from .defaults import SHIPPED, SHIPPED_DATASET, SLIP_MAX, data_path
 from .experiments import mountain_car as mc_exp
 from .experiments import race as race_exp
 from .experiments import tires as tire_exp
@@ -67,6 +67,7 @@ FIGURES = {
     "race_laps": "fig5_race_laps.png",
     "rmse_boxplot": "fig6_rmse_boxplot.png",
     "grip_change": "fig7_grip_change.png",
+    "tire_slips": "fig8_tire_slips.png",
 }
 RACE_METHODS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 SUMMARY_KEYS = ("median", "q1", "q3", "n")
@@ -293,6 +294,34 @@ def fig_tire_fits(paper: dict, path, points: int) -> dict:
     return {"tasks": rows, "max_gap_to_paper_curves_N": ref_gap}
 
 
+def fig_tire_slips(path, slip_max: float) -> dict:
+    """Histogram of the shipped tire dataset's slips per task (front and rear), with the races' slip
+    bound: the range the learned curves are trained on against the range the MPCC may plan in."""
+    data = tire_exp.load_tire_data(data_path("race_car_tire_tasks.npz"))
+    tasks = data["tasks"]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(2.0 * len(tasks), 2.4), sharey=True)
+    bins = np.linspace(-0.8, 0.8, 33)
+    rows = []
+    for i, (ax, task) in enumerate(zip(axes, tasks)):
+        s = np.asarray(task["s"])
+        ax.hist(s[:, 0], bins, alpha=0.6, label="front")
+        ax.hist(s[:, 1], bins, alpha=0.6, label="rear")
+        for x in (-slip_max, slip_max):
+            ax.axvline(x, color="k", lw=0.8, ls="--")
+        ax.set_title(f"task {i}", fontsize=8)
+        ax.set_xlabel("slip (rad)", fontsize=7)
+        ax.tick_params(labelsize=6)
+        a = np.abs(s)
+        rows.append({"max_abs_slip": float(a.max()), "share_beyond_0.3": float((a > 0.3).mean()),
+                     "share_beyond_slip_max": float((a > slip_max).mean())})
+    axes[0].legend(fontsize=6)
+    axes[0].set_ylabel("samples", fontsize=7)
+    fig.suptitle(f"tire data per task ({data['info'].get('controller', '')}); dashed: the races' slip bound "
+                 f"{slip_max:g} rad", fontsize=8)
+    save_figure(fig, path)
+    return {"tasks": rows, "slip_max": slip_max}
+
+
 # ----------------------------------------------------------------------------- race
 
 def race_run(method: str, config: RaceConfig, track, tires) -> tuple[dict, dict]:
@@ -421,6 +450,8 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
             done("mc_residuals", fig_mc_residuals(mc_runs, paper, out_dir / FIGURES["mc_residuals"]))
     if "tire_fits" in wanted:
         done("tire_fits", fig_tire_fits(paper, out_dir / FIGURES["tire_fits"], cfg.curve_points))
+    if "tire_slips" in wanted:
+        done("tire_slips", fig_tire_slips(out_dir / FIGURES["tire_slips"], SLIP_MAX))
 
     race = cfg.race_config()
     track, tires = race.load_track(), race.plant_tires()

@@ -12,7 +12,8 @@ Figures of one race (``metampc race`` JSON, :func:`figures`):
   ``experiments.race.CRASH_DISTANCE_M`` (0.5 m) beyond a track edge (not completed).
 * ``max_boundary_violation_m``: the largest distance of the car's centre beyond the track edge
   pulled in by the MPCC's car margin, ``max(0, e_c − (w_left − margin), −e_c − (w_right −
-  margin))`` over every 120 Hz sample; 0 if the centre never left the allowed band.
+  margin))`` over the 120 Hz samples of the race's laps (not those logged after the finish, before
+  the simulation stopped); 0 if the centre never left the allowed band.
 * ``solve_ms``: median, p95, p99, max of the controller's per-step solve time (all tries of a
   step included); ``solver_failures``: steps whose solve failed (the fallback plan was applied).
 * ``over_budget_share`` (``metampc race`` only, :func:`over_budget`): the share of control
@@ -222,12 +223,14 @@ def figures(run: dict, track, laps: int, margin: float) -> dict:
     solved = stats[:, 3] > 0  # samples taken after at least one solve
     ms = stats[solved, 0]
     final = run["final_solve_stats"]
+    racing = progress[:, 1] < laps * track.length  # the samples before the finish
+    racing[0] = True
     return {
         "completed": len(times) >= laps and all(dt <= LAP_TIME_LIMIT_S for dt in times),
         "crashed": bool(run.get("crashed", False)),
         "laps_completed": len(times),
         "lap_times": times,
-        "max_boundary_violation_m": float(np.max(boundary_violation(track, x, progress[:, 0], margin))),
+        "max_boundary_violation_m": float(np.max(boundary_violation(track, x[racing], progress[racing, 0], margin))),
         "solve_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
                      "p99": float(np.percentile(ms, 99)), "max": float(np.max(ms))} if ms.size else None,
         "solver_failures": int(final[2]),

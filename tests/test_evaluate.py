@@ -133,22 +133,22 @@ def test_shipped_checkpoints_are_named_and_a_changed_checkpoint_is_refused(tmp_p
 
 
 @pytest.mark.parametrize("changes", [{}, {"rti_qp": "plan"}, {"rti_tightening": 0.0015}, {"slip_max": None},
-                                     {"slip_max": 0.3, "rti_qp": "plan"}])
+                                     {"slip_max": 0.3, "rti_qp": "plan", "rti_iterations": 1}])
 def test_every_controller_and_the_reference_share_one_mpcc_configuration(monkeypatch, changes):
     """Like for like: the reference race and every compared controller get the same MPCC settings
-    (QP form, tightening, slip bound), which the configuration records; ``metampc race`` too."""
+    (QP form, tightening, QPs per step, slip bound), which the configuration records; ``metampc race`` too."""
     from metampc_drake.experiments import race as exp
     from metampc_drake.experiments.race_config import RaceConfig
     from metampc_drake.models.tires import base_tire_pair
     from metampc_drake.models.track import Track
     config = ev.make_config(["ground-truth", "nominal"], **QUICK, **changes)
-    expected = {"rti_qp": "deviation", "rti_tightening": 0.0, "slip_max": 0.4, **changes}
+    expected = {"rti_qp": "deviation", "rti_tightening": 0.0, "rti_iterations": 2, "slip_max": 0.4, **changes}
     assert {k: config[k] for k in expected} == expected
     built = []
 
     def record(track, tires, mpcc, alpha, **kwargs):
         s = mpcc.settings
-        built.append((s.rti.deviation, s.rti.tightening, s.bounds.slip_max))
+        built.append((s.rti.deviation, s.rti.tightening, s.rti.iterations, s.bounds.slip_max))
         if len(built) in (2, 4):
             raise _Stop
         return real(track, tires, mpcc, alpha, **kwargs)
@@ -157,7 +157,8 @@ def test_every_controller_and_the_reference_share_one_mpcc_configuration(monkeyp
     monkeypatch.setattr(exp, "simulate_race", record)
     with pytest.raises(_Stop):
         ev.realization(config, 0)  # the reference race, then the nominal controller's
-    want = (expected["rti_qp"] == "deviation", expected["rti_tightening"], expected["slip_max"])
+    want = (expected["rti_qp"] == "deviation", expected["rti_tightening"], expected["rti_iterations"],
+            expected["slip_max"])
     assert built == [want, want]
     race = RaceConfig(solver="rti", time_limit=0.2, **changes)
     with pytest.raises(_Stop):

@@ -289,6 +289,23 @@ def test_boundary_violation_known_overshoot(track):
     np.testing.assert_array_equal(at(-(right - margin - d)), 0.0)
 
 
+def test_violation_counts_only_the_samples_of_the_race(track):
+    """``max_boundary_violation_m`` is over the samples before the finish: the simulation stops at
+    the end of a 0.5 s chunk, and what the car does after its last lap is not the race's."""
+    L = track.length
+    s = np.linspace(0.0, 1.2 * L, 200)
+    p, n = track.position(np.mod(s, L)), track.normal(np.mod(s, L))
+    left, _ = track.half_widths(np.mod(s, L))
+    offset = np.where(s >= L, left + 0.05, 0.0)  # 5 cm beyond the edge after the finish
+    x = np.zeros((len(s), 6))
+    x[:, :2] = p + offset[:, None] * n
+    x[:, 3] = 3.0
+    run = {"state": x, "progress": np.column_stack([np.mod(s, L), s]), "t": np.arange(len(s)) / 120.0,
+           "solve_stats": np.ones((len(s), 6)), "final_solve_stats": np.array([0.0, 1.0, 0.0, 50.0, 0.0, 1.0])}
+    assert metrics.figures(run, track, 1, 0.03)["max_boundary_violation_m"] == 0.0
+    assert metrics.figures(run, track, 2, 0.03)["max_boundary_violation_m"] == pytest.approx(0.08, abs=1e-9)
+
+
 @pytest.mark.slow
 def test_rmse_equal_time(paper_runs, track):
     _, run, _, _ = paper_runs

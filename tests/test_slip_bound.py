@@ -159,3 +159,18 @@ def test_mirrored_dataset_is_odd_and_doubled():
     np.testing.assert_array_equal(F[5:], -F[:5])
     np.testing.assert_array_equal(s[:5], data["tasks"][0]["s"])
     assert "augmentation" in m["info"] and "augmentation" not in data["info"]
+
+
+def test_nlp_slip_constraint_gradient_matches_finite_differences(track):
+    """The NLP's slip-bound evaluator: its AutoDiff gradient against central differences of its
+    values, over the states, inputs and slacks of every stage."""
+    m, _ = ground_truth_mpcc(track, TIRES, horizon=6, slip_max=0.3)
+    ev = m.program.slip_binding.evaluator()
+    X, U = _random_stages(6, seed=2)
+    X[:, 3] = np.abs(X[:, 3]) + 0.2
+    eps = np.random.default_rng(3).uniform(0, 0.1, (6, 2))
+    v = np.concatenate([X.ravel(), U.ravel(), eps.ravel()])
+    G = ExtractGradient(ev.Eval(InitializeAutoDiff(v)))
+    h = 1e-6
+    fd = np.column_stack([(ev.Eval(v + h * e) - ev.Eval(v - h * e)) / (2 * h) for e in np.eye(v.size)])
+    np.testing.assert_allclose(G, fd, atol=1e-7)

@@ -80,6 +80,21 @@ def test_dataset_shape(data):
     assert len(T.training_tasks(data)) == 14
 
 
+def test_racing_data_cover_the_slip_bound_and_hold_no_spin(data):
+    """The shipped data are racing (each task's own ground truth): no sample beyond
+    RACING_SLIP_RANGE, and every task's front and rear slips reach the races' slip bound (the range
+    the MPCC may plan in is the range the curves are trained on); the recorded maximum is the data's."""
+    from metampc_drake.defaults import SLIP_MAX
+    assert data["info"]["controller"].startswith("each task's own ground-truth MPCC")
+    worst = 0.0
+    for t in data["tasks"]:
+        a = np.abs(t["s"])
+        assert a.max() <= T.RACING_SLIP_RANGE
+        assert np.all(a.max(axis=0) >= SLIP_MAX)
+        worst = max(worst, float(a.max()))
+    assert data["info"]["max_abs_slip_rad"] == worst
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_shipped_checkpoints(method):
     ck = load_checkpoint(data_path(f"race_car_{method}.pt"))

@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 
 from ..bench_variants import RTI_TIGHTENING
-from ..defaults import RTI_QP_FORMS, SLIP_MAX
+from ..defaults import RTI_ITERATIONS, RTI_QP_FORMS, SLIP_MAX
 
 
 #: exit statuses of every command (the README's table)
@@ -195,6 +195,11 @@ def add_slip_max(p):
                         f"reference's (rad, or none; default {SLIP_MAX}: the slips the meta-training data cover)")
 
 
+def add_rti_iterations(p):
+    p.add_argument("--rti-iterations", type=int_range(1, 10), default=RTI_ITERATIONS, metavar="K",
+                   help=f"with --solver rti, QPs per control step, 1..10 (default {RTI_ITERATIONS})")
+
+
 def add_cautious(p):
     p.add_argument("--cautious", type=nonnegative_float, default=0.0, metavar="K",
                    help="a learning controller's cautious mode: tighten its slip bound and track band by K "
@@ -204,6 +209,8 @@ def add_cautious(p):
 def check_rti_options(args):
     if args.rti_qp != "deviation" and args.solver != "rti":
         raise UsageError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
+    if args.rti_iterations != RTI_ITERATIONS and args.solver != "rti":
+        raise UsageError(f"--rti-iterations is for --solver rti (got --solver {args.solver})")
     if args.rti_tightening and args.solver != "rti":
         raise UsageError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..defaults import GRIP_FORGETTING, SHIPPED, UNSEEN_TIRE, data_path
 from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, add_rti_qp, add_rti_tightening, add_slip_max, add_cautious,
+                     add_rti_iterations,
                      check_output_dir, check_output_file, check_plot, check_rti_options, check_rti_tightening,
                      check_seed_range, check_tire, forgetting_arg, grip_change_arg, horizon_arg, int_range, laps_arg,
                      load_model, load_track, methods_arg, positive_float, realizations_arg, seed_arg, single_thread,
@@ -20,7 +21,7 @@ def race_config(args, **fields):
     from ..experiments.race_config import RaceConfig
     return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
                       solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
-                      slip_max=args.slip_max, cautious=args.cautious, **fields)
+                      rti_iterations=args.rti_iterations, slip_max=args.slip_max, cautious=args.cautious, **fields)
 
 
 def cmd_collect_tires(args):
@@ -135,7 +136,7 @@ def mpcc_configuration(result) -> str:
     """One line of a race result's MPCC configuration."""
     parts = [result["solver"], f"N = {result['horizon']}"]
     if result["solver"] == "rti":
-        parts.append(f"{result['rti_qp']} QP")
+        parts.append(f"{result['rti_qp']} QP × {result['rti_iterations']}")
         if result["rti_tightening_m"]:
             parts.append(f"tightening {result['rti_tightening_m']:g} m")
     parts.append("no slip bound" if result["slip_max_rad"] is None else f"slip ≤ {result['slip_max_rad']:g} rad")
@@ -285,13 +286,14 @@ def add_race(sub):
                                                  "default: no plot)")
     p.add_argument("--forgetting", type=forgetting_arg, metavar="LAMBDA",
                    help=f"forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1, no "
-                        f"forgetting; with --grip-change {GRIP_FORGETTING}: a memory of about 10 samples)")
+                        f"forgetting; with --grip-change {GRIP_FORGETTING}: a memory of about 5 samples)")
     p.add_argument("--meshcat", action="store_true", help="show the race live in Drake's Meshcat (prints its URL)")
     p.add_argument("--meshcat-html", metavar="FILE",
                    help="save a recorded Meshcat replay of the race as a self-contained HTML file (records "
                         "in a Meshcat on localhost, no URL printed)")
     add_rti_qp(p)
     add_rti_tightening(p)
+    add_rti_iterations(p)
     add_slip_max(p)
     add_cautious(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"))
@@ -323,6 +325,7 @@ def add_evaluate(sub):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_rti_qp(p)
     add_rti_tightening(p, "every controller's track band (the reference's too)")
+    add_rti_iterations(p)
     add_slip_max(p)
     add_cautious(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"))
@@ -338,7 +341,7 @@ def add_figures(sub):
                    help="output folder of `metampc evaluate` (its summary.json feeds the RMSE box plot; "
                         "without it that figure is skipped)")
     p.add_argument("--only", metavar="NAME[,NAME]",
-                   help="only these figures: mc_trajectories, mc_neg_elbo, mc_residuals, tire_fits, race_laps, "
+                   help="only these figures: mc_trajectories, mc_neg_elbo, mc_residuals, tire_fits, tire_slips, race_laps, "
                         "rmse_boxplot, grip_change (default: all)")
     p.add_argument("--seed", type=seed_arg, default=0, help="noise seed of the race runs")
     p.add_argument("--solver", choices=("snopt", "ipopt", "rti"),

@@ -57,7 +57,7 @@ from tqdm import tqdm
 
 from .. import race_metrics as metrics
 from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
-from ..defaults import SHIPPED, SLIP_MAX, data_path
+from ..defaults import RTI_ITERATIONS, SHIPPED, SLIP_MAX, data_path
 from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from . import race as exp
 from .race import CONTROLLERS, LEARNED
@@ -82,11 +82,13 @@ def _sha256(path) -> str:
 
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snopt", horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
-                rti_qp="deviation", rti_tightening=0.0, slip_max=SLIP_MAX, cautious=0.0) -> dict:
+                rti_qp="deviation", rti_tightening=0.0, rti_iterations=RTI_ITERATIONS, slip_max=SLIP_MAX,
+                cautious=0.0) -> dict:
     """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
     is taken as given, 1 by default)."""
     race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
-                      horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, slip_max=slip_max, cautious=cautious,
+                      horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, rti_iterations=rti_iterations,
+                      slip_max=slip_max, cautious=cautious,
                       laps=1, seed=seed0, time_limit=time_limit)
     return evaluation_config(methods, race, checkpoints)
 
@@ -123,6 +125,7 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
               "solver_options": _solver_options(solver),
               "rti_qp": race.rti_qp if solver == "rti" else None,
               "rti_tightening": float(race.rti_tightening) if solver == "rti" else None,
+              "rti_iterations": int(race.rti_iterations) if solver == "rti" else None,
               "slip_max": None if race.slip_max is None else float(race.slip_max),
               "cautious": float(race.cautious),
               "horizon": None if race.horizon is None else int(race.horizon),
@@ -145,6 +148,7 @@ def race_config_of(config: dict, seed: int) -> RaceConfig:
     return RaceConfig(track=config["track"], tire=tuple(config["tire"]), grip_change=config["grip_change"],
                       forgetting=config["forgetting"], solver=config["solver"], horizon=config["horizon"],
                       rti_qp=config["rti_qp"] or "deviation", rti_tightening=config["rti_tightening"] or 0.0,
+                      rti_iterations=config["rti_iterations"] or RTI_ITERATIONS,
                       slip_max=config["slip_max"], cautious=config["cautious"], laps=config["laps"], seed=seed, time_limit=config["time_limit"])
 
 

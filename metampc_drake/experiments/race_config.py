@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..control.mpcc import MpccSettings
-from ..defaults import GRIP_FORGETTING, RTI_QP_FORMS, SLIP_MAX, UNSEEN_TIRE
+from ..defaults import GRIP_FORGETTING, RTI_ITERATIONS, RTI_QP_FORMS, SLIP_MAX, UNSEEN_TIRE
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
 from ..models.track import Track
@@ -30,6 +30,7 @@ class RaceConfig:
     horizon: int | None = None  #: MPCC horizon N; None: the MPCC's default
     rti_qp: str = "deviation"  #: RTI QP form (defaults.RTI_QP_FORMS)
     rti_tightening: float = 0.0  #: RTI only: the track band narrowed by this (m) each side
+    rti_iterations: int = RTI_ITERATIONS  #: RTI only: QPs per control step
     slip_max: float | None = SLIP_MAX  #: rad, the MPCC's soft slip-angle bound; None: none
     cautious: float = 0.0  #: the cautious mode's κ (a learning controller's; 0: off)
     laps: int = 2
@@ -60,7 +61,8 @@ class RaceConfig:
         """The MPCC settings of every controller of the race and of its reference."""
         changes = {"solver": self.solver, "slip_max": self.slip_max, "cautious": float(self.cautious)}
         if self.solver == "rti":
-            changes.update(rti_deviation=self.rti_qp == "deviation", rti_tightening=float(self.rti_tightening))
+            changes.update(rti_deviation=self.rti_qp == "deviation", rti_tightening=float(self.rti_tightening),
+                           rti_iterations=int(self.rti_iterations))
         if self.horizon is not None:
             changes["horizon"] = self.horizon
         return MpccSettings.make(**changes)
@@ -71,5 +73,6 @@ class RaceConfig:
         s = self.mpcc_settings()
         return {"solver": self.solver, "horizon": int(s.horizon), "rti_qp": self.rti_qp if rti else None,
                 "rti_tightening_m": float(self.rti_tightening) if rti else None,
+                "rti_iterations": int(self.rti_iterations) if rti else None,
                 "slip_max_rad": self.slip_max, "cautious": float(self.cautious), "margin_m": float(s.margin),
                 "v_max": float(s.bounds.v_max)}

@@ -80,6 +80,8 @@ OUTPUTS = ("front", "rear")
 METHODS = ("mmpc", "mmpc-gp", "alpaca")
 #: default between-task spread factor of the tire prior (``task_moments``)
 PRIOR_SPREAD = 1.0
+#: rad: no slip of racing data lies beyond this (the tire peaks near 0.7 rad; a spin slides past 1)
+RACING_SLIP_RANGE = 0.8
 #: meta-training data collection controllers: each task's own ground truth, or the base tire's MPCC
 COLLECTORS = ("ground-truth", "nominal")
 
@@ -140,6 +142,7 @@ def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = 
             "track": "Track.paper()",
             "laps": laps, "solver": solver, "process_noise": bool(noise), "dt": RACE_PLANT_DT,
             "seed0": seed0, "points_per_task": points_per_task, "vx_reject_mps": VX_REJECT,
+            "max_abs_slip_rad": float(max(np.max(np.abs(t["s"])) for t in tasks)),
             "slip": "slip_angles((x_k + x_{k+1})/2, u_k) (step midpoint)",
             "force": "lateral_forces_from_states(x_k, x_{k+1}, u_k, 1/120) from the logged states",
             "selection": "evenly spaced over the valid steps, seeded random phase (default_rng(seed))",

@@ -281,11 +281,15 @@ class MpccProgram:
         if not self.linearized:
             v = np.concatenate([self.x[:N].ravel(), self.u.ravel(), eps])
             self.slip_binding = prog.AddConstraint(self._slip_constraint, lb, ub, v, "slip_bound")
-            pattern = []
+            pattern, rows_idx, cols_idx = [], [], []
             for k in range(N):
                 for t in range(2):
-                    cols = list(range(6 * k, 6 * k + 6)) + [6 * N + 2 * k, 6 * N + 2 * k + 1, 8 * N + 2 * k + t]
-                    pattern += [(4 * k + 2 * t + j, c) for j in range(2) for c in cols]
+                    cols = list(range(6 * k, 6 * k + 6)) + [6 * N + 2 * k, 6 * N + 2 * k + 1]
+                    for j in range(2):
+                        rows_idx += [4 * k + 2 * t + j] * 8
+                        cols_idx += cols
+                        pattern += [(4 * k + 2 * t + j, c) for c in cols + [8 * N + 2 * k + t]]
+            self._slip_rows_idx, self._slip_cols_idx = np.array(rows_idx), np.array(cols_idx)
             self.slip_binding.evaluator().SetGradientSparsityPattern(pattern)
             return []
         rows = []
@@ -345,13 +349,9 @@ class MpccProgram:
         s, J = self.slip_values(X, U, jacobian=True)
         r = np.stack([s - eps, s + eps], axis=2).ravel()
         G = np.zeros((4 * N, 10 * N))
-        for k in range(N):
-            for t in range(2):
-                for j, sign in enumerate((-1.0, 1.0)):
-                    row = 4 * k + 2 * t + j
-                    G[row, 6 * k:6 * k + 6] = J[k, t, :6]
-                    G[row, 6 * N + 2 * k:6 * N + 2 * k + 2] = J[k, t, 6:]
-                    G[row, 8 * N + 2 * k + t] = sign
+        # rows 4k + 2t + j: ∂/∂[x_k, u_k] = J[k, t] (both j), ∂/∂ε_t,k = ∓1
+        G[self._slip_rows_idx, self._slip_cols_idx] = np.repeat(J, 2, axis=1).ravel()
+        G[np.arange(4 * N), 8 * N + np.repeat(np.arange(2 * N), 2)] = np.tile([-1.0, 1.0], 2 * N)
         return _autodiff_values(v, r, G)
 
     def _add_soft_box(self, prog, v, name):
