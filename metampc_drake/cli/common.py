@@ -161,14 +161,14 @@ def add_common(p, solvers=("snopt", "ipopt")):
     """``--json`` and ``--solver``."""
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
     p.add_argument("--solver", choices=solvers, default="snopt",
-                   help="snopt or ipopt: the full NLP" + (", rti: one QP per step (real-time iteration)"
+                   help="snopt or ipopt: the full NLP" + (", rti: the real-time iteration (QP per step)"
                                                           if "rti" in solvers else "") + " (default snopt)")
 
 
-def add_rti_tightening(p, what="the controller's track band"):
+def add_rti_tightening(p):
     p.add_argument("--rti-tightening", type=nonnegative_float, default=0.0, metavar="M",
-                   help=f"with --solver rti, narrow {what} by M metres on each side (the "
-                        f"violation is still measured against the nominal margin; {RTI_TIGHTENING} kept "
+                   help="with --solver rti, narrow every controller's track band (the reference's too) by M "
+                        f"metres on each side (the violation is still measured against the nominal margin; {RTI_TIGHTENING} kept "
                         "the ground-truth RTI within the NLP's violation: docs/results.md; default 0)")
 
 
@@ -204,6 +204,17 @@ def add_cautious(p):
     p.add_argument("--cautious", type=nonnegative_float, default=0.0, metavar="K",
                    help="a learning controller's cautious mode: tighten its slip bound and track band by K "
                         "standard deviations of the predicted tire force (default 0: off; docs/mpcc.md)")
+
+
+def add_mpcc_configuration(p):
+    """The options of the MPCC configuration that every controller of a race and its reference share:
+    ``--json``, ``--solver`` and the RTI, slip-bound and cautious options."""
+    add_rti_qp(p)
+    add_rti_tightening(p)
+    add_rti_iterations(p)
+    add_slip_max(p)
+    add_cautious(p)
+    add_common(p, solvers=("snopt", "ipopt", "rti"))
 
 
 def check_rti_options(args):

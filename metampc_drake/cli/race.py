@@ -7,8 +7,7 @@ import sys
 from pathlib import Path
 
 from ..defaults import GRIP_FORGETTING, SHIPPED, UNSEEN_TIRE, data_path
-from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, add_rti_qp, add_rti_tightening, add_slip_max, add_cautious,
-                     add_rti_iterations,
+from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_mpcc_configuration,
                      check_output_dir, check_output_file, check_plot, check_rti_options, check_rti_tightening,
                      check_seed_range, check_tire, forgetting_arg, grip_change_arg, horizon_arg, int_range, laps_arg,
                      load_model, load_track, methods_arg, positive_float, realizations_arg, seed_arg, single_thread,
@@ -291,12 +290,7 @@ def add_race(sub):
     p.add_argument("--meshcat-html", metavar="FILE",
                    help="save a recorded Meshcat replay of the race as a self-contained HTML file (records "
                         "in a Meshcat on localhost, no URL printed)")
-    add_rti_qp(p)
-    add_rti_tightening(p)
-    add_rti_iterations(p)
-    add_slip_max(p)
-    add_cautious(p)
-    add_common(p, solvers=("snopt", "ipopt", "rti"))
+    add_mpcc_configuration(p)
     p.set_defaults(func=cmd_race)
 
 
@@ -323,12 +317,7 @@ def add_evaluate(sub):
                    help="stop every race after S simulated seconds (quick checks: an unfinished lap has no RMSE)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_rti_qp(p)
-    add_rti_tightening(p, "every controller's track band (the reference's too)")
-    add_rti_iterations(p)
-    add_slip_max(p)
-    add_cautious(p)
-    add_common(p, solvers=("snopt", "ipopt", "rti"))
+    add_mpcc_configuration(p)
     p.set_defaults(func=cmd_evaluate)
 
 
