@@ -485,3 +485,17 @@ def test_a_car_that_leaves_the_track_stops_the_race_as_crashed():
     checks = np.flatnonzero(np.isclose(np.mod(run["t"], 0.5), 0.0) & (run["t"] > 0))  # every 0.5 s chunk's end
     assert np.all(off[checks[:-1]] <= exp.CRASH_DISTANCE_M)  # it stopped at the first check beyond
     assert checks[-1] == len(off) - 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("changes", [{"solver": "snopt"}, {"solver": "rti"}, {"solver": "rti", "rti_qp": "plan"}])
+def test_a_perfect_model_scores_zero_in_the_compared_configuration(changes):
+    """Like for like: the nominal controller on a plant whose tire IS the base tire (a perfect model)
+    drives its reference's lap exactly, in every configuration the races offer (the reference takes
+    the same MPCC settings); the floor of every learned figure is 0."""
+    base = base_tire_pair().rear
+    config = RaceConfig(tire=(base.B, base.C, base.D), laps=1, **changes)
+    result, run = exp.race("nominal", config, track=Track.paper())
+    assert result["completed"] and result["reference"]
+    assert result["rmse_vs_ground_truth"] == 0.0 and result["rmse_vs_ground_truth_time"] == 0.0
+    np.testing.assert_array_equal(run["state"][:len(run["reference"]["state"])], run["reference"]["state"])

@@ -161,7 +161,7 @@ def add_common(p, solvers=("snopt", "ipopt")):
     """``--json`` and ``--solver``."""
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
     p.add_argument("--solver", choices=solvers, default="snopt",
-                   help="snopt or ipopt: the full NLP" + (", rti: the real-time iteration (QP per step)"
+                   help="snopt or ipopt: the full NLP" + (", rti: the real-time iteration (QPs per step)"
                                                           if "rti" in solvers else "") + " (default snopt)")
 
 
