@@ -8,7 +8,8 @@ first input exists before the plant's first step).
 Problem protocol: ``num_vars``, ``nx``, ``nu``, ``num_features``, ``N``, ``shift(z)``,
 ``solve(x0, alpha, guess) -> (MpcSolution, z)`` (``guess=None``: a cold start of its choosing), ``inputs_of(z) -> (N, nu)``,
 ``states_of(z) -> (N+1, nx)``,
-``safe_input(x0) -> (nu,)``.
+``safe_input(x0) -> (nu,)``; optionally ``uses_alpha_cov``, ``alpha_cov_size`` and
+``set_alpha_cov(cov)`` (a problem that also takes the weights' posterior covariance).
 
 Failure handling: when a solve fails (solver status, non-finite result or non-finite measurement),
 the controller applies the next input of the shifted previous plan, keeps the shifted plan as the
@@ -26,7 +27,8 @@ STATS = ("solve_ms", "success", "failures", "solves", "consecutive_failures", "i
 
 
 class MpcController(LeafSystem):
-    """Input ports ``state`` (nx) and ``alpha`` (E); outputs ``control`` (nu), ``plan`` (the
+    """Input ports ``state`` (nx), ``alpha`` (E) and, for a problem that ``uses_alpha_cov``,
+    ``alpha_cov`` (``alpha_cov_size``; unconnected: none, non-finite: ignored); outputs ``control`` (nu), ``plan`` (the
     decision vector z), ``predicted_states`` ((N+1)·nx, the plan's predicted horizon, row-major)
     and ``solve_stats`` (see ``STATS``)."""
 

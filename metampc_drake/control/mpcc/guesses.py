@@ -33,8 +33,8 @@ class Preparation:
     steer_limit: np.ndarray  #: |δ_k| bounds, k = 0..N−1
     substeps: int  #: RK4 substeps per stage
     linearization: TrackLinearization
-    band_margin: float | np.ndarray = 0.0  #: the band's distance from each edge (per stage: cautious)
-    slip_bound: np.ndarray | None = None  #: the slip bound per tire (front, rear), None: no bound
+    band_margin: float | np.ndarray  #: the band's distance from each edge (per stage: cautious)
+    slip_bound: np.ndarray | None  #: the slip bound per tire (front, rear), None: no bound
 
 
 def wrap_diff(d: float, length: float) -> float:
