@@ -168,8 +168,9 @@ def add_common(p, solvers=("snopt", "ipopt")):
 def add_rti_tightening(p):
     p.add_argument("--rti-tightening", type=nonnegative_float, default=0.0, metavar="M",
                    help="with --solver rti, narrow every controller's track band (the reference's too) by M "
-                        f"metres on each side (the violation is still measured against the nominal margin; {RTI_TIGHTENING} kept "
-                        "the ground-truth RTI within the NLP's violation: docs/results.md; default 0)")
+                        "metres on each side (the violation is still measured against the nominal margin; "
+                        f"{RTI_TIGHTENING} kept the ground-truth RTI within the NLP's violation: docs/results.md; "
+                        "default 0)")
 
 
 def add_rti_qp(p):

@@ -149,7 +149,8 @@ def race_config_of(config: dict, seed: int) -> RaceConfig:
                       forgetting=config["forgetting"], solver=config["solver"], horizon=config["horizon"],
                       rti_qp=config["rti_qp"] or "deviation", rti_tightening=config["rti_tightening"] or 0.0,
                       rti_iterations=config["rti_iterations"] or RTI_ITERATIONS,
-                      slip_max=config["slip_max"], cautious=config["cautious"], laps=config["laps"], seed=seed, time_limit=config["time_limit"])
+                      slip_max=config["slip_max"], cautious=config["cautious"], laps=config["laps"], seed=seed,
+                      time_limit=config["time_limit"])
 
 
 def _solver_options(solver: str) -> dict:

@@ -158,7 +158,8 @@ def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: 
     result.update({"controller": controller, "seed": int(config.seed), **config.describe_mpcc(),
                    "reference": None if controller == "ground-truth" else
                    "ground-truth MPCC, the same configuration and noise seed, 1 lap",
-                   "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT, "track": {"name": track.name, "length_m": float(track.length)},
+                   "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
+                   "track": {"name": track.name, "length_m": float(track.length)},
                    "tires": {"front": tires.front.as_dict(), "rear": tires.rear.as_dict()},
                    "forgetting": float(config.blr_forgetting()) if learned else None,
                    "grip_change": None if grip is None else {"factor": grip.factor, "start": grip.start,
