@@ -200,3 +200,17 @@ def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
     with pytest.raises(SystemExit):
         main(["race", "--solver", "rti", "--rti-tightening", "-1"])
     assert "must be ≥ 0" in capsys.readouterr().err
+
+
+def test_noise_floor_pairs_consecutive_completed_seeds():
+    """``path_rmse`` is the equal-progress RMSE of two logged paths (a constant 3 mm offset is 3 mm,
+    a path against itself 0); ``noise_floor`` pairs seed k+1 with seed k only when both finished."""
+    s = np.linspace(0.0, 11.0, 300)
+    path = {"s": s.tolist(), "e_c": (0.02 * np.sin(s)).tolist()}
+    moved = {"s": (s + 0.001).tolist(), "e_c": (0.02 * np.sin(s + 0.001) + 0.003).tolist()}
+    assert ev.path_rmse(path, path) == 0.0
+    assert ev.path_rmse(moved, path) == pytest.approx(0.003, abs=1e-5)
+    figs = {k: {"completed": True, "path": path if k % 2 else moved} for k in (0, 1, 2, 4, 5)}
+    figs[5]["completed"] = False
+    floors = ev.noise_floor(figs)
+    assert len(floors) == 2 and floors == pytest.approx([0.003, 0.003], abs=1e-5)

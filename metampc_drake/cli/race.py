@@ -209,6 +209,10 @@ def cmd_evaluate(args):
               f"IQR [{entry['q1'] or float('nan'):.4f}, {entry['q3'] or float('nan'):.4f}]"
               + (f" (paper {paper['median']:.4f})" if paper else "")
               + f", solver failures {entry['solver_failures']}")
+    floor = summary["floors"]["ground_truth_other_noise"]
+    if floor["median"] is not None:
+        print(f"{'noise floor':>12}: the ground truth against itself under the next seed, median {floor['median']:.4f} m "
+              f"IQR [{floor['q1']:.4f}, {floor['q3']:.4f}]")
     print(f"wall time {summary['wall_time_s']:.0f} s for {summary['computed']} realizations ({summary['engine']}, "
           f"{args.workers} workers); wrote {Path(args.out) / 'summary.json'}")
     write_json(args.json, summary)
