@@ -373,7 +373,7 @@ def test_evaluate_with_races_that_did_not_complete_exits_3_unless_a_time_limit_s
                  "n_incomplete": 1}
         reference = {"n": 1, "n_incomplete": 1, "lap_time_s": {"median": None}}  # no lap finished: printed, no crash
         return {"methods": {"ground-truth": reference, "nominal": entry}, "wall_time_s": 1.0, "computed": 1,
-                "engine": "in-process"}
+                "engine": "in-process", "floors": {"ground_truth_other_noise": {"median": None}}}
     monkeypatch.setattr(ev, "evaluate", fake)
     argv = ["evaluate", "--out", tmp_path / "ev", "--methods", "ground-truth,nominal", "--realizations", "1"]
     code, err = run(argv, capsys)

@@ -219,7 +219,8 @@ class MpccSettings(_Replace):
     clamp ``vx_min``, ``weights``, ``bounds``, the ``solver`` ("snopt" | "ipopt": the NLP, "rti":
     one QP per iteration) with ``solver_options`` over its defaults, the failure rules
     (``accept_feasible_iterate``: an NLP stopped by its iteration limit at a point feasible to
-    ``feasibility_tol`` counts as a success) and the option groups ``nlp``, ``rti``, ``cold``.
+    ``feasibility_tol`` counts as a success), the option groups ``nlp``, ``rti``, ``cold``, and the
+    cautious mode's ``cautious`` κ and ``cautious_cap``.
 
     ``MpccSettings.make(solver="rti", horizon=30, rti_deviation=False)`` builds one from the flat
     names (``rti_*`` of :class:`RtiOptions`, ``cold_*`` of :class:`ColdStart`, ``qp_warm_start``
