@@ -7,8 +7,8 @@ rule ``D_f = D_r l_r / l_f``) that task's own GROUND-TRUTH MPCC (it knows the ta
 deviation variables, no slip bound) races one lap of the paper track (``Track.paper()``) in the
 race diagram (``experiments.race.simulate_race``) with the plant's tires set to that task, process
 noise on (the plant's default level), noise seed ``seed0 + i`` for task ``i``: the slips of a
-racing line, not of a controller that spins (``controller="nominal"``, the base tire's MPCC, was
-the dataset of version 1).  From the LOGGED 120 Hz signals only (never from the true tire
+racing line (``controller="nominal"``, the base tire's MPCC on every task, gives the slips of a
+controller whose model is wrong, spins included).  From the LOGGED 120 Hz signals only (never from the true tire
 function) each step ``k → k+1`` gives one sample per tire:
 
 * logged alignment: ``state[k+1] = plant(state[k], u[k])`` (checked in the tests);
