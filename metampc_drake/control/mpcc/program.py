@@ -100,9 +100,10 @@ class MpccProgram:
 
     Public data: ``prog``; the variables ``x`` (N+1, 6), ``th``, ``u`` (N, 2), ``vs``, ``sl``,
     ``u_prev``, ``alpha``, ``slip_slack`` (N, 2; only with ``bounds.slip_max``); their index maps
-    (``islip`` for the slip slacks, empty without the bound); ``num_vars`` and ``num_core_vars`` (the variables both
-    forms share: a plan of either is a warm start of the other); ``stage_costs`` and ``band_rows``
-    (per-stage evaluators); ``dynamics_binding`` (NLP); ``linearization`` (the current track
+    (``islip`` for the slip slacks, empty without the bound); ``num_vars`` and ``num_core_vars``
+    (the variables both forms share: a plan of either is a warm start of the other);
+    ``stage_costs`` and ``band_rows`` (per-stage evaluators); ``slip_binding`` (NLP) and
+    ``slip_rows`` (RTI, per stage) of the slip bound; ``dynamics_binding`` (NLP); ``linearization`` (the current track
     data), ``dynamics_rows`` ((A, b) of the linearized dynamics in the plan's variables, RTI)."""
 
     def __init__(self, settings: MpccSettings, model: FeatureBicycle, linearized: bool):
@@ -130,7 +131,7 @@ class MpccProgram:
         self.alpha = prog.NewContinuousVariables(E, "alpha")
         #: slip-angle bound (rad) and its slacks ε_f,k, ε_r,k ≥ 0 (shared by the NLP and the QP)
         self.slip_max = s.bounds.slip_max
-        #: the bound in force per tire (front, rear): ``slip_max`` unless the cautious mode tightens it
+        #: the bound per tire (front, rear) now in effect: ``slip_max`` unless the cautious mode tightens it
         self.slip_bound = None if self.slip_max is None else np.full(2, self.slip_max)
         self.slip_slack = (prog.NewContinuousVariables(N, 2, "slip_slack") if self.slip_max is not None
                            else np.zeros((0, 2), dtype=object))
@@ -273,8 +274,8 @@ class MpccProgram:
         N, w = self.N, self.settings.weights
         eps = self.slip_slack.ravel()
         self._slip_box = LinearRows(prog.AddBoundingBoxConstraint(0.0, np.inf, eps), prog)
-        self._slip_cost = QuadraticTerm(prog.AddQuadraticCost(2.0 * w.slack_l2 * np.eye(2 * N), w.slack_l1 * np.ones(2 * N),
-                                                              eps, is_convex=True), prog)
+        self._slip_cost = QuadraticTerm(prog.AddQuadraticCost(2.0 * w.slack_l2 * np.eye(2 * N),
+                                                              w.slack_l1 * np.ones(2 * N), eps, is_convex=True), prog)
         inf, smax = np.inf, self.slip_max
         lb, ub = np.tile([-inf, -smax], 2 * N), np.tile([smax, inf], 2 * N)
         self.slip_binding = None
@@ -309,18 +310,18 @@ class MpccProgram:
 
     def _slip_rows_about(self, X, U):
         """The RTI's linearized slip rows about stages (X, U), in the plan's variables."""
+        N = self.N
         s, J = self.slip_values(X, U, jacobian=True)
-        Jz = np.einsum("kti,ki->kt", J, np.concatenate([np.asarray(X)[:self.N], U], axis=1))
-        bound = self.slip_bound
+        Jz = np.einsum("kti,ki->kt", J, np.concatenate([np.asarray(X)[:N], U], axis=1))
+        c = Jz - s  # J v − (J v̄ − s̄) is the linearized slip
+        A = np.zeros((N, 4, 10))  # rows per stage: [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r]
+        A[:, :, :8] = np.repeat(J, 2, axis=1)
+        A[:, [0, 1, 2, 3], [8, 8, 9, 9]] = [-1.0, 1.0, -1.0, 1.0]
+        lb, ub = np.full((N, 4), -np.inf), np.full((N, 4), np.inf)
+        ub[:, [0, 2]] = self.slip_bound + c
+        lb[:, [1, 3]] = -self.slip_bound + c
         for k, rows in enumerate(self.slip_rows):
-            A = np.zeros((4, 10))
-            lb, ub = np.full(4, -np.inf), np.full(4, np.inf)
-            for t in range(2):
-                A[2 * t:2 * t + 2, :8] = J[k, t]
-                A[2 * t, 8 + t], A[2 * t + 1, 8 + t] = -1.0, 1.0
-                c = Jz[k, t] - s[k, t]  # J v − (J v̄ − s̄) is the linearized slip
-                ub[2 * t], lb[2 * t + 1] = bound[t] + c, -bound[t] + c
-            rows.set_rows(A, lb, ub)
+            rows.set_rows(A[k], lb[k], ub[k])
             if not self.deviation:
                 rows.write()
 
