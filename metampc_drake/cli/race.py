@@ -254,7 +254,7 @@ def add_collect_tires(sub):
                                              "MPCC, 7 tasks, 1 lap")
     p.add_argument("--controller", choices=("ground-truth", "nominal"), default="ground-truth",
                    help="who races each task: its own ground-truth MPCC (default: racing slips) or the base "
-                        "tire's MPCC (the dataset of version 1: spins)")
+                        "tire's MPCC (a model that is wrong on the other tasks: spins)")
     p.add_argument("--out", required=True, metavar="NPZ")
     p.add_argument("--seed", type=seed_arg, default=0, help="noise seed of the first task (task i uses seed+i)")
     p.add_argument("--points", type=int_range(1, 100_000), default=200, help="samples per task (default 200)")
