@@ -276,8 +276,7 @@ class MpccProgram:
         self._slip_box = LinearRows(prog.AddBoundingBoxConstraint(0.0, np.inf, eps), prog)
         self._slip_cost = QuadraticTerm(prog.AddQuadraticCost(2.0 * w.slack_l2 * np.eye(2 * N),
                                                               w.slack_l1 * np.ones(2 * N), eps, is_convex=True), prog)
-        inf, smax = np.inf, self.slip_max
-        lb, ub = np.tile([-inf, -smax], 2 * N), np.tile([smax, inf], 2 * N)
+        lb, ub = self._slip_row_bounds(self.slip_bound)
         self.slip_binding = None
         if not self.linearized:
             v = np.concatenate([self.x[:N].ravel(), self.u.ravel(), eps])
@@ -325,6 +324,12 @@ class MpccProgram:
             if not self.deviation:
                 rows.write()
 
+    def _slip_row_bounds(self, bound):
+        """(lb, ub) of the 4N rows [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r] per stage."""
+        inf = np.inf
+        return (np.tile([-inf, -bound[0], -inf, -bound[1]], self.N),
+                np.tile([bound[0], inf, bound[1], inf], self.N))
+
     def set_slip_bound(self, bound):
         """The slip bound per tire (2,) (rad) from the next solve on (RTI: the next linearization)."""
         bound = np.asarray(bound, dtype=float)
@@ -332,23 +337,22 @@ class MpccProgram:
             return
         self.slip_bound = bound.copy()
         if self.slip_binding is not None:
-            inf = np.inf
+            lb, ub = self._slip_row_bounds(bound)
             ev = self.slip_binding.evaluator()
-            ev.UpdateLowerBound(np.tile([-inf, -bound[0], -inf, -bound[1]], self.N))
-            ev.UpdateUpperBound(np.tile([bound[0], inf, bound[1], inf], self.N))
+            ev.UpdateLowerBound(lb)
+            ev.UpdateUpperBound(ub)
 
     def _slip_constraint(self, v):
         N = self.N
-        vals = v if v.dtype != object else ExtractValue(v).ravel()
-        vals = np.asarray(vals, dtype=float)
+        autodiff = v.dtype == object
+        vals = np.asarray(ExtractValue(v).ravel() if autodiff else v, dtype=float)
         X = vals[:6 * N].reshape(N, 6)
         U = vals[6 * N:8 * N].reshape(N, 2)
         eps = vals[8 * N:].reshape(N, 2)
-        if v.dtype != object:
-            s = self.slip_values(X, U)
-            return np.stack([s - eps, s + eps], axis=2).ravel()  # per k: f−, f+, r−, r+
-        s, J = self.slip_values(X, U, jacobian=True)
-        r = np.stack([s - eps, s + eps], axis=2).ravel()
+        s, J = self.slip_values(X, U, jacobian=True) if autodiff else (self.slip_values(X, U), None)
+        r = np.stack([s - eps, s + eps], axis=2).ravel()  # per k: f−, f+, r−, r+
+        if not autodiff:
+            return r
         G = np.zeros((4 * N, 10 * N))
         # rows 4k + 2t + j: ∂/∂[x_k, u_k] = J[k, t] (both j), ∂/∂ε_t,k = ∓1
         G[self._slip_rows_idx, self._slip_cols_idx] = np.repeat(J, 2, axis=1).ravel()
