@@ -23,13 +23,15 @@ steps).  Solvers:
   (``casadi.WARM_START_IPOPT_OPTIONS``: the previous solve's multipliers, shifted, a small
   initial barrier parameter, ``tol`` = 1e-6), the strongest CasADi peer a user would write;
   ``casadi_rti``: an SQP real-time iteration written in CasADi, one QP of the same NLP per step
-  (OSQP through CasADi's ``conic``; :mod:`metampc_drake.control.mpcc.casadi_rti`).
+  (OSQP through CasADi's ``conic``; :mod:`metampc_drake.control.mpcc.casadi_rti`);
+* ``rti_piqp``: ``rti`` with its QP solved by PIQP on the program's own sparse arrays
+  (:mod:`metampc_drake.control.mpcc.sparse_qp`; skipped when piqp is not installed).
 
-The main job's controller (``mmpc_snopt``, ``mmpc_rti``): ``metampc race``'s defaults, i.e. MMPC
+The main job's controller (``mmpc_snopt``, ``mmpc_rti``, ``mmpc_rti_piqp``): ``metampc race``'s defaults, i.e. MMPC
 from the shipped checkpoint, its tire weights learned online by the BLR, on the unseen tire
 (``defaults.UNSEEN_TIRE``) with the MPCC's default horizon (not ``horizon``), solved by SNOPT
 (the lean path) or by RTI (``RaceConfig.mpcc_settings``: the QP in deviation variables, the
-races' slip bound); the same noise seed and standing start.  Their
+races' slip bound; ``mmpc_rti_piqp``: solved by PIQP); the same noise seed and standing start.  Their
 entries carry the same figures, and ``controller``, ``tire`` and ``N``;
 ``main_job_lap_time_vs_snopt`` compares their laps with ``mmpc_snopt``'s.
 
@@ -60,7 +62,7 @@ from importlib.metadata import PackageNotFoundError, version
 import numpy as np
 import torch
 
-from .bench_variants import CASADI_SOLVERS, MAIN_JOB_SOLVERS, RTI_TIGHTENING, SOLVERS
+from .bench_variants import CASADI_SOLVERS, MAIN_JOB_SOLVERS, PIQP_SOLVERS, RTI_TIGHTENING, SOLVERS
 from .blr import RecursiveBLR
 from .control.mpcc import MpccSettings, ground_truth_mpcc
 from .defaults import SHIPPED, data_path
@@ -107,6 +109,8 @@ def make_mpcc(solver: str, track, tires, horizon: int):
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_deviation=False)
     if solver == "rti_tight":  # RTI with the band narrowed by RTI_TIGHTENING on each side
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_tightening=RTI_TIGHTENING)
+    if solver == "rti_piqp":  # RTI with its QP solved by PIQP on the program's arrays
+        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", qp_solver="piqp")
     if solver == "snopt_full":  # SNOPT from the shifted plan, no SQP warm start
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="snopt", qp_warm_start=0)
     return ground_truth_mpcc(track, tires, horizon=horizon, solver=solver)
@@ -118,7 +122,7 @@ def main_job(solver: str):
     from .experiments.race import make_controller
     from .experiments.race_config import RaceConfig
     from .features.checkpoint import feature_model_from_checkpoint
-    config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver])
+    config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver], qp_solver="piqp" if solver in PIQP_SOLVERS else "clarabel")
     track, tires = config.load_track(), config.plant_tires()
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
     mpcc, alpha = make_controller("mmpc", track, tires, settings=config.mpcc_settings(), model=model)
@@ -246,6 +250,12 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int |
                 import casadi  # noqa: F401  (optional: the [bench] extra)
             except ImportError:
                 out["mpcc"][s] = {"skipped": "casadi is not installed (pip install metampc_drake[bench])"}
+                out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
+                continue
+        if s in PIQP_SOLVERS:
+            from .control.mpcc.sparse_qp import piqp_available
+            if not piqp_available():
+                out["mpcc"][s] = {"skipped": "piqp is not installed (pip install metampc_drake[fast])"}
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
                 continue
         r = closed_loop(s, horizon=horizon, laps=laps, steps=steps, seed=seed)

@@ -20,6 +20,9 @@ UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
 #: ``--rti-qp`` choices, for every controller and its reference alike: ``deviation`` (the QP in
 #: Δ = z − z̄, solved to its tolerance; the default) or ``plan`` (the plan's variables)
 RTI_QP_FORMS = ("deviation", "plan")
+#: ``--qp-solver`` choices of the races' RTI: ``clarabel`` (through Drake; the default) or ``piqp``
+#: (on the MPCC program's own sparse arrays, no Drake round trip; ``pip install piqp``; docs/mpcc.md)
+RTI_QP_SOLVERS = ("clarabel", "piqp")
 #: rad, the races' slip-angle bound |s_f|, |s_r| ≤ SLIP_MAX in the MPCC (soft): the slips the
 #: meta-training data cover and the tire model is trusted on (docs/results.md, "Fidelity")
 SLIP_MAX = 0.4

@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 
 from ..bench_variants import RTI_TIGHTENING
-from ..defaults import RTI_ITERATIONS, RTI_QP_FORMS, SLIP_MAX
+from ..defaults import RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX
 
 
 #: exit statuses of every command (the README's table)
@@ -196,6 +196,13 @@ def add_slip_max(p):
                         f"reference's (rad, or none; default {SLIP_MAX}: the slips the meta-training data cover)")
 
 
+def add_qp_solver(p):
+    p.add_argument("--qp-solver", choices=RTI_QP_SOLVERS, default="clarabel",
+                   help="with --solver rti, the QP solver of every controller and of the reference: clarabel "
+                        "(through Drake; default) or piqp (on the MPCC's own sparse arrays, no Drake round "
+                        "trip; pip install piqp)")
+
+
 def add_rti_iterations(p):
     p.add_argument("--rti-iterations", type=int_range(1, 10), default=RTI_ITERATIONS, metavar="K",
                    help=f"with --solver rti, QPs per control step, 1..10 (default {RTI_ITERATIONS})")
@@ -213,6 +220,7 @@ def add_mpcc_configuration(p):
     add_rti_qp(p)
     add_rti_tightening(p)
     add_rti_iterations(p)
+    add_qp_solver(p)
     add_slip_max(p)
     add_cautious(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"))
@@ -225,6 +233,14 @@ def check_rti_options(args):
         raise UsageError(f"--rti-iterations is for --solver rti (got --solver {args.solver})")
     if args.rti_tightening and args.solver != "rti":
         raise UsageError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")
+    if args.qp_solver != "clarabel":
+        if args.solver != "rti":
+            raise UsageError(f"--qp-solver {args.qp_solver} is for --solver rti (got --solver {args.solver})")
+        if args.rti_qp != "deviation":
+            raise UsageError(f"--qp-solver {args.qp_solver} solves the deviation QP (got --rti-qp {args.rti_qp})")
+        from ..control.mpcc.sparse_qp import piqp_available
+        if not piqp_available():
+            raise UsageError(f"--qp-solver {args.qp_solver} needs the piqp package: pip install piqp")
 
 
 def check_rti_tightening(args, track):

@@ -20,7 +20,8 @@ def race_config(args, **fields):
     from ..experiments.race_config import RaceConfig
     return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
                       solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
-                      rti_iterations=args.rti_iterations, slip_max=args.slip_max, cautious=args.cautious, **fields)
+                      rti_iterations=args.rti_iterations, qp_solver=args.qp_solver, slip_max=args.slip_max,
+                      cautious=args.cautious, **fields)
 
 
 def cmd_collect_tires(args):
@@ -135,7 +136,8 @@ def mpcc_configuration(result) -> str:
     """One line of a race result's MPCC configuration."""
     parts = [result["solver"], f"N = {result['horizon']}"]
     if result["solver"] == "rti":
-        parts.append(f"{result['rti_qp']} QP × {result['rti_iterations']}")
+        parts.append(f"{result['rti_qp']} QP × {result['rti_iterations']}"
+                     + (f" ({result['qp_solver']})" if result.get("qp_solver", "clarabel") != "clarabel" else ""))
         if result["rti_tightening_m"]:
             parts.append(f"tightening {result['rti_tightening_m']:g} m")
     parts.append("no slip bound" if result["slip_max_rad"] is None else f"slip ≤ {result['slip_max_rad']:g} rad")

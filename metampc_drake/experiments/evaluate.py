@@ -83,12 +83,12 @@ def _sha256(path) -> str:
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snopt", horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
                 rti_qp="deviation", rti_tightening=0.0, rti_iterations=RTI_ITERATIONS, slip_max=SLIP_MAX,
-                cautious=0.0) -> dict:
+                cautious=0.0, qp_solver="clarabel") -> dict:
     """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
     is taken as given, 1 by default)."""
     race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
                       horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, rti_iterations=rti_iterations,
-                      slip_max=slip_max, cautious=cautious,
+                      qp_solver=qp_solver, slip_max=slip_max, cautious=cautious,
                       laps=1, seed=seed0, time_limit=time_limit)
     return evaluation_config(methods, race, checkpoints)
 
@@ -122,7 +122,7 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
             ckpts[m]["sha256"] = _sha256(path)
     config = {"methods": methods, "tire": [float(v) for v in race.tire],
               "grip_change": None if race.grip_change is None else float(race.grip_change), "solver": solver,
-              "solver_options": _solver_options(solver),
+              "solver_options": _solver_options(solver, race.qp_solver),
               "rti_qp": race.rti_qp if solver == "rti" else None,
               "rti_tightening": float(race.rti_tightening) if solver == "rti" else None,
               "rti_iterations": int(race.rti_iterations) if solver == "rti" else None,
@@ -149,16 +149,18 @@ def race_config_of(config: dict, seed: int) -> RaceConfig:
                       forgetting=config["forgetting"], solver=config["solver"], horizon=config["horizon"],
                       rti_qp=config["rti_qp"] or "deviation", rti_tightening=config["rti_tightening"] or 0.0,
                       rti_iterations=config["rti_iterations"] or RTI_ITERATIONS,
+                      qp_solver=config["solver_options"].get("qp_solver", "clarabel") if config["solver"] == "rti" else "clarabel",
                       slip_max=config["slip_max"], cautious=config["cautious"], laps=config["laps"], seed=seed,
                       time_limit=config["time_limit"])
 
 
-def _solver_options(solver: str) -> dict:
-    """The MPCC's default options for ``solver`` (a changed default changes every result)."""
-    options = default_solver_options(solver)
+def _solver_options(solver: str, qp_solver: str = "clarabel") -> dict:
+    """The MPCC's default options for ``solver`` (``qp_solver`` in RTI mode; a changed default
+    changes every result)."""
+    options = default_solver_options(solver, qp_solver)
     if solver in ("snopt", "ipopt"):  # the lean path's SQP warm start (a change refuses older directories)
         return {**options, "qp_warm_start": DEFAULT_QP_WARM_START}
-    return {"qp_solver": "clarabel", **options} if solver == "rti" else options
+    return {"qp_solver": qp_solver, **options} if solver == "rti" else options
 
 
 def race_figures(track, run: dict, reference: dict | None, margin: float) -> dict:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..control.mpcc import MpccSettings
-from ..defaults import GRIP_FORGETTING, RTI_ITERATIONS, RTI_QP_FORMS, SLIP_MAX, UNSEEN_TIRE
+from ..defaults import GRIP_FORGETTING, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX, UNSEEN_TIRE
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
 from ..models.track import Track
@@ -31,6 +31,7 @@ class RaceConfig:
     rti_qp: str = "deviation"  #: RTI QP form (defaults.RTI_QP_FORMS)
     rti_tightening: float = 0.0  #: RTI only: the track band narrowed by this (m) each side
     rti_iterations: int = RTI_ITERATIONS  #: RTI only: QPs per control step
+    qp_solver: str = "clarabel"  #: RTI only: the QP solver (defaults.RTI_QP_SOLVERS)
     slip_max: float | None = SLIP_MAX  #: rad, the MPCC's soft slip-angle bound; None: none
     cautious: float = 0.0  #: the cautious mode's κ (a learning controller's; 0: off)
     laps: int = 2
@@ -40,6 +41,10 @@ class RaceConfig:
     def __post_init__(self):
         if self.rti_qp not in RTI_QP_FORMS:
             raise ValueError(f"unknown RTI QP form {self.rti_qp!r}; choose one of {', '.join(RTI_QP_FORMS)}")
+        if self.qp_solver not in RTI_QP_SOLVERS:
+            raise ValueError(f"unknown QP solver {self.qp_solver!r}; choose one of {', '.join(RTI_QP_SOLVERS)}")
+        if self.qp_solver != "clarabel" and self.solver != "rti":
+            raise ValueError(f"qp_solver {self.qp_solver!r} is for the rti solver (got {self.solver!r})")
 
     def load_track(self) -> Track:
         return Track.paper() if self.track is None else Track.from_orca_json(self.track)
@@ -62,7 +67,7 @@ class RaceConfig:
         changes = {"solver": self.solver, "slip_max": self.slip_max, "cautious": float(self.cautious)}
         if self.solver == "rti":
             changes.update(rti_deviation=self.rti_qp == "deviation", rti_tightening=float(self.rti_tightening),
-                           rti_iterations=int(self.rti_iterations))
+                           rti_iterations=int(self.rti_iterations), qp_solver=self.qp_solver)
         if self.horizon is not None:
             changes["horizon"] = self.horizon
         return MpccSettings.make(**changes)
@@ -74,5 +79,6 @@ class RaceConfig:
         return {"solver": self.solver, "horizon": int(s.horizon), "rti_qp": self.rti_qp if rti else None,
                 "rti_tightening_m": float(self.rti_tightening) if rti else None,
                 "rti_iterations": int(self.rti_iterations) if rti else None,
+                "qp_solver": self.qp_solver if rti else None,
                 "slip_max_rad": self.slip_max, "cautious": float(self.cautious), "margin_m": float(s.margin),
                 "v_max": float(s.bounds.v_max)}

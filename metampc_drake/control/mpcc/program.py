@@ -61,12 +61,17 @@ class LinearRows:
         self.lb = np.broadcast_to(np.asarray(lb, dtype=float), self.lb.shape).copy()
         self.ub = np.broadcast_to(np.asarray(ub, dtype=float), self.ub.shape).copy()
 
-    def write(self, zbar=None):
+    def bounds_about(self, zbar=None):
+        """(lb, ub) in the plan's variables, or shifted to Δ = z − z̄ about ``zbar``."""
         lb, ub = self.lb, self.ub
         if zbar is not None:
             v = zbar[self.idx]
             shift = v if self.box else self.A @ v
             lb, ub = lb - shift, ub - shift
+        return lb, ub
+
+    def write(self, zbar=None):
+        lb, ub = self.bounds_about(zbar)
         if self.equality:
             self.ev.UpdateCoefficients(self.A, lb)
         elif self.varying:
@@ -86,12 +91,17 @@ class QuadraticTerm:
         self.Q, self.b, self.c = np.array(self.ev.Q()), np.array(self.ev.b()), float(self.ev.c())
         self.idx = np.asarray(prog.FindDecisionVariableIndices(binding.variables()))
 
-    def write(self, zbar=None):
+    def linear_about(self, zbar=None):
+        """(b, c) in the plan's variables, or re-expanded about ``zbar`` (class docstring)."""
         b, c = self.b, self.c
         if zbar is not None:
             v = zbar[self.idx]
             Qv = self.Q @ v
             b, c = b + Qv, c + float(v @ (self.b + 0.5 * Qv))
+        return b, c
+
+    def write(self, zbar=None):
+        b, c = self.linear_about(zbar)
         self.ev.UpdateCoefficients(self.Q, b, c, is_convex=True)
 
 
@@ -172,6 +182,32 @@ class MpccProgram:
         self.steer_limit = None  #: the |δ_k| bounds the program holds
         #: the band's distance from each edge: the settings' (a float) or per stage k = 1..N (cautious mode)
         self.band_margin = s.band_margin
+
+    # ------------------------------------------------------------------ the QP's parts
+    @property
+    def linear_rows(self) -> list:
+        """Every linear binding's :class:`LinearRows` but the per-stage band and dynamics rows (RTI)."""
+        return self._rows
+
+    @property
+    def quadratic_terms(self) -> list:
+        """Every constant-Hessian :class:`QuadraticTerm` (the per-stage contouring/lag costs apart)."""
+        return self._quadratics
+
+    @property
+    def stage_index(self) -> np.ndarray:
+        """(N, 3) indices of [X_k, Y_k, θ_k], k = 1..N: the contouring/lag costs' variables."""
+        return self._stage_idx
+
+    @property
+    def track_index(self) -> np.ndarray:
+        """(N, 3) indices of [X_k, Y_k, slack_{k−1}], k = 1..N: the band rows' variables."""
+        return self._track_idx
+
+    @property
+    def dynamics_index(self) -> np.ndarray:
+        """(N, 14) indices of [x_k, u_k, x_{k+1}], k = 0..N−1: the linearized dynamics' variables."""
+        return self._dyn_idx
 
     # ------------------------------------------------------------------ building blocks
     def _add_dynamics(self, prog):
@@ -487,6 +523,16 @@ class MpccProgram:
             r.write(zbar)
         for q in self._quadratics:
             q.write(zbar)
+        Q, b2, c2, A, lb2, ub2, Ad, bd2 = self.stage_data_about(zbar)
+        for k in range(self.N):
+            self.stage_costs[k].UpdateCoefficients(Q[k], b2[k], c2[k], is_convex=True)
+            self.band_rows[k].UpdateCoefficients(A[k], lb2[k], ub2[k])
+            self._dyn_lin[k].UpdateCoefficients(Ad[k], bd2[k])
+
+    def stage_data_about(self, zbar):
+        """The per-stage data re-expanded about ``zbar`` (Δ = z − z̄): the contouring/lag costs
+        (Q, b, c) over ``[X_k, Y_k, θ_k]``, the band rows (A, lb, ub) over ``[X_k, Y_k, slack]``
+        and the linearized dynamics (A, b) over ``[x_k, u_k, x_{k+1}]``, k = 1..N (dynamics 0..N−1)."""
         lin = self.linearization
         Q, bq, cq = lin.Q, lin.b, lin.c
         v = zbar[self._stage_idx]
@@ -497,10 +543,7 @@ class MpccProgram:
         lb2, ub2 = lb - sh, ub - sh
         Ad, bd = self.dynamics_rows
         bd2 = bd - np.einsum("kij,kj->ki", Ad, zbar[self._dyn_idx])
-        for k in range(self.N):
-            self.stage_costs[k].UpdateCoefficients(Q[k], b2[k], c2[k], is_convex=True)
-            self.band_rows[k].UpdateCoefficients(A[k], lb2[k], ub2[k])
-            self._dyn_lin[k].UpdateCoefficients(Ad[k], bd2[k])
+        return Q, b2, c2, A, lb2, ub2, Ad, bd2
 
     # ------------------------------------------------------------------ dynamics evaluator
     def dynamics_values(self, v, jacobian):

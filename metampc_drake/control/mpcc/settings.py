@@ -52,7 +52,9 @@ DEFAULT_QP_WARM_START = 2
 #: ``solver`` choices: the full NLP with SNOPT or IPOPT, or the real-time iteration (QP).
 SOLVERS = ("snopt", "ipopt", "rti")
 #: QP solvers of the RTI mode.
-QP_SOLVERS = ("clarabel", "osqp")
+#: the RTI's QP solvers: Clarabel or OSQP through Drake, or PIQP on the program's own sparse
+#: arrays (:mod:`.sparse_qp`; ``pip install piqp``; deviation form only)
+QP_SOLVERS = ("clarabel", "osqp", "piqp")
 #: Clarabel options (``solver_options``) of an RTI whose QP in the plan's variables
 #: (``RtiOptions.deviation=False``) stops at a duality gap of 1e-6 instead of 1e-5 (see
 #: docs/mpcc.md, "RTI QP variables").
@@ -63,6 +65,7 @@ DEFAULT_QP_OPTIONS = {
     "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4,
                  "iterative_refinement_enable": False},
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
+    "piqp": {"eps_abs": 1e-6, "eps_rel": 1e-6},
 }
 
 
@@ -256,6 +259,8 @@ class MpccSettings(_Replace):
             raise ValueError("substeps must be ≥ 1")
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
+        if self.rti.qp_solver == "piqp" and not self.rti.deviation:
+            raise ValueError("qp_solver='piqp' solves the RTI QP in deviation variables: it needs rti_deviation=True")
         if self.rti.tightening and self.solver != "rti":
             raise ValueError(f"rti_tightening is for solver='rti' (got solver={self.solver!r})")
         object.__setattr__(self, "horizon", int(self.horizon))

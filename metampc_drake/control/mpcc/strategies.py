@@ -17,6 +17,7 @@ from .contouring import linearize_track
 from .guesses import Preparation
 from .program import MpccProgram
 from .settings import default_solver_options
+from .sparse_qp import DeviationQp
 
 __all__ = ["SolveStrategy", "RtiStrategy", "NlpStrategy"]
 
@@ -106,14 +107,30 @@ class RtiStrategy(SolveStrategy):
             raise ValueError("the RTI strategy solves the linearized program")
         super().__init__(program, track, safe_input)
         self.rti = rti = self.settings.rti
+        self.direct = None  #: the PIQP backend on the program's own arrays (qp_solver "piqp")
+        if rti.qp_solver == "piqp":
+            self.solver = self.solver_id = self.options = None
+            self.options_dict = default_solver_options("rti", "piqp")
+            self.options_dict.update(self.settings.solver_options or {})
+            self.direct = DeviationQp(program, self.options_dict)
+            return
         self.solver = ClarabelSolver() if rti.qp_solver == "clarabel" else OsqpSolver()
         if not self.solver.available() or not self.solver.enabled():
             raise RuntimeError(f"QP solver {rti.qp_solver!r} is not available in this Drake build")
         self._set_options("rti", rti.qp_solver)
 
+    def set_solver_option(self, name: str, value) -> None:
+        if self.direct is None:
+            return super().set_solver_option(name, value)
+        self.options_dict[name] = value
+        self.direct = DeviationQp(self.program, self.options_dict)
+
     def solve_qp(self, z):
         """One QP about the iterate ``z`` (dynamics linearized there): its result and plan."""
         p = self.program
+        if self.direct is not None:
+            result = self.direct.solve(z)
+            return result, z + result.GetSolution()
         if not p.deviation:
             result = self.solver.Solve(p.prog, z, self.options)
             return result, result.GetSolution()

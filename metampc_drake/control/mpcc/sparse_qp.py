@@ -1,0 +1,194 @@
+"""The RTI QP of an :class:`~.program.MpccProgram` in deviation variables as sparse arrays, solved
+by PIQP without a round trip through Drake (``RtiOptions.qp_solver="piqp"``; docs/mpcc.md,
+"QP solvers").
+
+The problem stays the program's: every term is read from the program's own data (its linear
+rows, quadratic terms and per-stage data, re-expanded about z̄ as
+:meth:`~.program.MpccProgram.write_deviation` writes them into the MathematicalProgram), so the
+arrays here are the same QP that Drake would hand to Clarabel::
+
+    min ½ ΔᵀPΔ + qᵀΔ + c   s.t.   A_eq Δ = b,   h_l ≤ G Δ ≤ h_u,   x_l ≤ Δ ≤ x_u
+
+with the pinned variables (x_l = x_u) as equality rows.  The sparsity pattern is fixed when the
+solver is set up, explicit zeros kept, so every later QP only updates values and PIQP reuses its
+symbolic factorization.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.solvers import SolutionResult
+
+__all__ = ["DeviationQp", "QpResult", "piqp_available"]
+
+
+def piqp_available() -> bool:
+    try:
+        import piqp  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class _Pattern:
+    """A fixed sparse pattern of COO entries (duplicates summed; ``upper``: only i ≤ j kept) and the
+    map from the entries to its CSC slots: :meth:`matrix` builds the matrix of entry values."""
+
+    def __init__(self, rows, cols, shape, upper=False):
+        import scipy.sparse as sp
+        self._sp = sp
+        rows, cols = np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)
+        self.keep = rows <= cols if upper else np.ones(rows.size, dtype=bool)
+        key = cols[self.keep] * shape[0] + rows[self.keep]  # column-major order = CSC order
+        slots, self.slot = np.unique(key, return_inverse=True)
+        self.nnz = slots.size
+        self.indices = (slots % shape[0]).astype(np.int32)
+        self.indptr = np.searchsorted(slots // shape[0], np.arange(shape[1] + 1)).astype(np.int32)
+        self.shape = shape
+
+    def matrix(self, values):
+        data = np.bincount(self.slot, weights=np.asarray(values)[self.keep], minlength=self.nnz)
+        return self._sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+
+class QpResult:
+    """The part of a Drake MathematicalProgramResult that the RTI reads, of one PIQP solve."""
+
+    def __init__(self, status: SolutionResult, x, cost: float):
+        self._status, self._x, self._cost = status, x, cost
+
+    def is_success(self):
+        return self._status == SolutionResult.kSolutionFound
+
+    def get_solution_result(self):
+        return self._status
+
+    def get_optimal_cost(self):
+        return self._cost
+
+    def GetSolution(self):
+        return self._x
+
+
+class DeviationQp:
+    """The RTI QP of ``program`` (deviation form) assembled from its data and solved by PIQP
+    (``options``: PIQP settings by name, e.g. ``settings.DEFAULT_QP_OPTIONS["piqp"]``)."""
+
+    def __init__(self, program, options=None):
+        if not program.deviation:
+            raise ValueError("the PIQP backend solves the QP in deviation variables (rti_deviation=True)")
+        if not piqp_available():
+            raise RuntimeError("qp_solver='piqp' needs the piqp package: pip install piqp")
+        self.program = p = program
+        self.options = dict(options or {})
+        n = p.num_vars
+        self.n = n
+        self.boxes = [r for r in p.linear_rows if r.box]
+        self.rows = [r for r in p.linear_rows if not r.box]
+        #: per row group its entries: the slip rows' (re-linearized each QP) all, the others'
+        #: (constant coefficients) their nonzeros
+        varying = {id(r) for r in p.slip_rows}
+        self._row_entries = [np.nonzero(np.ones_like(r.A) if id(r) in varying else r.A) for r in self.rows]
+        # objective: the quadratic terms (constant Q: their nonzeros) and the per-stage costs
+        I, J, self._P_const = [], [], []
+        for q in p.quadratic_terms:
+            a, b = np.nonzero(q.Q)
+            I.append(q.idx[a]), J.append(q.idx[b]), self._P_const.append(q.Q[a, b])
+        si = p.stage_index  # (N, 3)
+        I.append(np.repeat(si, 3, axis=1).ravel()), J.append(np.tile(si, (1, 3)).ravel())
+        self._P = _Pattern(np.concatenate(I), np.concatenate(J), (n, n), upper=True)
+        self._P_const = np.concatenate(self._P_const)
+        self._q_idx = np.concatenate([q.idx for q in p.quadratic_terms] + [si.ravel()])
+        self._solver, self._key = None, None
+        self.iterations = 0  #: PIQP's iterations of the last solve
+
+    # ------------------------------------------------------------------ assembly
+    def _row_blocks(self, zbar):
+        """Per row group: (row pattern, column pattern, values, lb, ub, equality)."""
+        p = self.program
+        out = []
+        for r, (a, b) in zip(self.rows, self._row_entries):
+            lb, ub = r.bounds_about(zbar)
+            out.append((a, r.idx[b], r.A[a, b], lb, ub, r.equality))
+        Q, b2, c2, A, lb2, ub2, Ad, bd2 = p.stage_data_about(zbar)
+        N = p.N
+        ti, di = p.track_index, p.dynamics_index  # (N, 3), (N, 14)
+        out.append((np.repeat(np.arange(2 * N), 3), np.repeat(ti, 2, axis=0).ravel(), A.ravel(),
+                    lb2.ravel(), ub2.ravel(), False))
+        out.append((np.repeat(np.arange(6 * N), 14), np.repeat(di, 6, axis=0).ravel(), Ad.ravel(),
+                    bd2.ravel(), bd2.ravel(), True))
+        return out, (Q, b2, c2)
+
+    def assemble(self, zbar):
+        """The QP about ``zbar``: a dict of P (upper triangle), q, c, A, b, G, h_l, h_u, x_l, x_u
+        (scipy CSC matrices and arrays, in the program's variable order)."""
+        n = self.n
+        blocks, (Q, b2, c2) = self._row_blocks(zbar)
+        # variable bounds: the intersection of the boxes; pinned variables become equality rows
+        x_l, x_u = np.full(n, -np.inf), np.full(n, np.inf)
+        for r in self.boxes:
+            lb, ub = r.bounds_about(zbar)
+            np.maximum.at(x_l, r.idx, lb)
+            np.minimum.at(x_u, r.idx, ub)
+        fixed = np.flatnonzero(x_l == x_u)
+        eq_rows, eq_cols, eq_vals, b = [], [], [], []
+        g_rows, g_cols, g_vals, h_l, h_u = [], [], [], [], []
+        neq = nineq = 0
+        for rows, cols, vals, lb, ub, equality in blocks:
+            m = lb.size
+            if equality:
+                eq_rows.append(rows + neq), eq_cols.append(cols), eq_vals.append(vals), b.append(lb)
+                neq += m
+            else:
+                g_rows.append(rows + nineq), g_cols.append(cols), g_vals.append(vals), h_l.append(lb), h_u.append(ub)
+                nineq += m
+        eq_rows.append(np.arange(fixed.size) + neq), eq_cols.append(fixed), eq_vals.append(np.ones(fixed.size))
+        b.append(x_l[fixed])
+        neq += fixed.size
+        x_l[fixed], x_u[fixed] = -np.inf, np.inf
+        key = (fixed.tobytes(), neq, nineq)
+        if key != self._key:  # a new structure: new patterns (and a new solver set-up)
+            self._A = _Pattern(np.concatenate(eq_rows), np.concatenate(eq_cols), (neq, n))
+            self._G = _Pattern(np.concatenate(g_rows), np.concatenate(g_cols), (nineq, n))
+            self._key, self._solver = key, None
+        # objective
+        p = self.program
+        lin_b, const = [], 0.0
+        for q in p.quadratic_terms:
+            bq, cq = q.linear_about(zbar)
+            lin_b.append(bq)
+            const += cq
+        qv = np.bincount(self._q_idx, weights=np.concatenate(lin_b + [b2.ravel()]), minlength=n)
+        return {"P": self._P.matrix(np.concatenate([self._P_const, Q.ravel()])), "q": qv,
+                "c": const + float(np.sum(c2)), "A": self._A.matrix(np.concatenate(eq_vals)), "b": np.concatenate(b),
+                "G": self._G.matrix(np.concatenate(g_vals)), "h_l": np.concatenate(h_l), "h_u": np.concatenate(h_u),
+                "x_l": x_l, "x_u": x_u}
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, zbar) -> QpResult:
+        """Solve the QP about the plan ``zbar``; the result's solution is Δ."""
+        import piqp
+        qp = self.assemble(zbar)
+        args = dict(P=qp["P"], c=qp["q"], A=qp["A"], b=qp["b"], G=qp["G"], h_l=qp["h_l"], h_u=qp["h_u"],
+                    x_l=qp["x_l"], x_u=qp["x_u"])
+        if self._solver is None:
+            self._solver = piqp.SparseSolver()
+            self._solver.settings.verbose = False
+            for name, value in self.options.items():
+                setattr(self._solver.settings, name, value)
+            self._solver.setup(**args)
+        else:
+            self._solver.update(**args)
+        status = self._solver.solve()
+        res = self._solver.result
+        self.iterations = int(res.info.iter)
+        x = np.array(res.x)
+        code = _STATUS.get(status.name if hasattr(status, "name") else str(status), SolutionResult.kSolverSpecificError)
+        cost = float(0.5 * x @ (qp["P"] @ x + qp["P"].T @ x - qp["P"].diagonal() * x) + qp["q"] @ x + qp["c"])
+        return QpResult(code, x, cost)
+
+
+_STATUS = {"PIQP_SOLVED": SolutionResult.kSolutionFound,
+           "PIQP_MAX_ITER_REACHED": SolutionResult.kIterationLimit,
+           "PIQP_PRIMAL_INFEASIBLE": SolutionResult.kInfeasibleConstraints,
+           "PIQP_DUAL_INFEASIBLE": SolutionResult.kUnbounded}

@@ -1,0 +1,111 @@
+"""The RTI QP assembled from the MPCC program's own data (``control/mpcc/sparse_qp.py``) and solved
+by PIQP: the same QP as the Drake MathematicalProgram that Clarabel solves (read back binding by
+binding here, a second implementation), the same optimum, and a race that agrees with Clarabel's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc
+from metampc_drake.control.mpcc import sparse_qp
+from metampc_drake.experiments import race as exp
+from metampc_drake.experiments.race_config import RaceConfig
+from metampc_drake.models import tires as tr
+from metampc_drake.models.track import Track
+
+pytest.importorskip("piqp")
+
+TIRES = tr.base_tire_pair()
+TIGHT_CLARABEL = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8,
+                  "iterative_refinement_enable": True}
+
+
+@pytest.fixture(scope="module")
+def track():
+    return Track.paper()
+
+
+def drake_qp(prog):
+    """(P, q, c) of a MathematicalProgram's quadratic costs, read back from its bindings (dense)."""
+    n = prog.num_vars()
+    P, q, c = np.zeros((n, n)), np.zeros(n), 0.0
+    for b in prog.quadratic_costs():
+        idx = np.asarray(prog.FindDecisionVariableIndices(b.variables()))
+        e = b.evaluator()
+        P[np.ix_(idx, idx)] += e.Q()
+        q[idx] += e.b()
+        c += e.c()
+    return P, q, c
+
+
+def _prepared(track, horizon=10):
+    """An RTI MPCC in the races' form (deviation QP, slip bound) after a cold start and one warm
+    step: its program holds a linearization; and the plan z̄ it was linearized about."""
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=horizon, solver="rti", slip_max=0.4,
+                                    solver_options=TIGHT_CLARABEL)
+    s0 = 0.3
+    p0 = track.position(s0)
+    x0 = np.array([p0[0], p0[1], float(track.heading(s0)), 1.5, 0.0, 0.0])
+    sol, z = mpcc.solve(x0, alpha)
+    assert sol.success
+    return mpcc, alpha, z
+
+
+def test_assembled_qp_is_the_drake_program(track):
+    """P, q and c equal the Drake program's (as write_deviation writes it) for a plan z̄; PIQP's
+    optimum satisfies every constraint of the Drake program and has Clarabel's optimal value."""
+    mpcc, alpha, z = _prepared(track)
+    p = mpcc.program
+    rng = np.random.default_rng(0)
+    zbar = p.embed(z) + 1e-3 * rng.normal(size=p.num_vars) * (rng.random(p.num_vars) < 0.5)
+    zbar[p.ix[:6]], zbar[p.ith[0]], zbar[p.iup], zbar[p.ia] = z[p.ix[:6]], z[p.ith[0]], z[p.iup], z[p.ia]
+    p.write_deviation(zbar)
+    P_ref, q_ref, c_ref = drake_qp(p.prog)
+    qp = sparse_qp.DeviationQp(p, {"eps_abs": 1e-10, "eps_rel": 1e-10})
+    data = qp.assemble(zbar)
+    U = data["P"].toarray()
+    assert np.allclose(np.triu(U, 1), np.triu(P_ref, 1), atol=1e-12, rtol=0)
+    np.testing.assert_allclose(np.diag(U), np.diag(P_ref), atol=1e-12, rtol=0)
+    assert not np.tril(U, -1).any()  # the upper triangle only
+    np.testing.assert_allclose(data["q"], q_ref, atol=1e-12, rtol=0)
+    assert data["c"] == pytest.approx(c_ref, rel=1e-12, abs=1e-12)
+
+    result = qp.solve(zbar)
+    assert result.is_success()
+    delta = result.GetSolution()
+    assert p.prog.CheckSatisfied(p.prog.GetAllConstraints(), delta, 1e-7)
+    drake = mpcc.strategy.solver.Solve(p.prog, np.zeros(p.num_vars), mpcc.strategy.options)
+    assert drake.is_success()
+    assert p.prog.CheckSatisfied(p.prog.GetAllConstraints(), drake.GetSolution(), 1e-7)
+    f = result.get_optimal_cost()
+    assert f == pytest.approx(drake.get_optimal_cost(), rel=1e-8, abs=1e-8)
+    assert f == pytest.approx(float(np.sum(p.prog.EvalBindings(p.prog.GetAllCosts(), delta))), rel=1e-10, abs=1e-10)
+
+
+def test_piqp_race_follows_the_clarabel_race(track):
+    """The ground-truth RTI race (no noise, 1.5 s) with PIQP stays within 3 mm of Clarabel's, with
+    no failed solve: the QP solver is a backend, not a different controller."""
+    runs = {}
+    for qp_solver in ("clarabel", "piqp"):
+        mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", slip_max=0.4, qp_solver=qp_solver)
+        run = exp.simulate_race(track, TIRES, mpcc, alpha, laps=1, seed=0, noise=False, time_limit=1.5)
+        assert run["final_solve_stats"][2] == 0
+        runs[qp_solver] = run
+    a, b = runs["clarabel"]["state"], runs["piqp"]["state"]
+    n = min(len(a), len(b))
+    assert n > 150
+    gap = np.max(np.hypot(a[:n, 0] - b[:n, 0], a[:n, 1] - b[:n, 1]))
+    assert gap < 3e-3  # measured 1.3 mm: the two answers differ within the QP tolerances
+
+
+def test_piqp_needs_the_deviation_form_and_the_package(track, monkeypatch):
+    with pytest.raises(ValueError, match="deviation"):
+        MpccSettings.make(solver="rti", qp_solver="piqp", rti_deviation=False)
+    with pytest.raises(ValueError, match="rti solver"):
+        RaceConfig(solver="snopt", qp_solver="piqp")
+    with pytest.raises(ValueError, match="unknown QP solver"):
+        RaceConfig(solver="rti", qp_solver="qpoases")
+    monkeypatch.setattr(sparse_qp, "piqp_available", lambda: False)
+    with pytest.raises(RuntimeError, match="pip install piqp"):
+        ground_truth_mpcc(track, TIRES, horizon=5, solver="rti", qp_solver="piqp")
