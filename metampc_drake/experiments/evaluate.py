@@ -57,6 +57,7 @@ from tqdm import tqdm
 
 from .. import race_metrics as metrics
 from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
+from ..control.mpcc.cold_starts import ColdStartMemo
 from ..defaults import RTI_ITERATIONS, SHIPPED, SLIP_MAX, data_path
 from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from . import race as exp
@@ -190,17 +191,24 @@ def _checkpoint_path(entry: dict) -> Path:
     return path
 
 
+#: the first cold starts of this process's controllers (every realization starts from the same
+#: state and prior: the same computation, done once per process; exact)
+_COLD_STARTS = ColdStartMemo()
+
+
 def realization(config: dict, seed: int) -> dict:
     """Race the ground truth and every method of ``config`` on noise seed ``seed`` (lap 1).
 
-    Runs in any process (a pool or Dask worker): builds its own track, models and diagrams.
+    Runs in any process (a pool or Dask worker): builds its own track, models and diagrams; the
+    controllers' first cold starts come from the process's :class:`ColdStartMemo` after the first
+    realization (so the first step's solve time is the memo's, not the NLP's).
     """
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     torch.set_num_threads(1)
     race = race_config_of(config, seed)
     track, tires = race.load_track(), race.plant_tires()
-    reference, gt = exp.reference_race(race, track, tires)
+    reference, gt = exp.reference_race(race, track, tires, cold_start_memo=_COLD_STARTS)
     results = {}
     for method in config["methods"]:
         if method == "ground-truth":
@@ -209,7 +217,7 @@ def realization(config: dict, seed: int) -> dict:
         model = None
         if method in exp.LEARNED:
             model = feature_model_from_checkpoint(load_checkpoint(_checkpoint_path(config["checkpoints"][method])))
-        run, mpcc = exp.run_controller(method, race, track, tires, model=model)
+        run, mpcc = exp.run_controller(method, race, track, tires, model=model, cold_start_memo=_COLD_STARTS)
         results[method] = race_figures(track, run, reference, mpcc.margin)
     return {"seed": int(seed), "methods": results}
 

@@ -105,24 +105,27 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
 
 
 def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, *, model=None,
-                   params=PAPER_PARAMS, meshcat=None):
+                   params=PAPER_PARAMS, meshcat=None, cold_start_memo=None):
     """Build ``controller``'s MPCC (:func:`make_controller`, ``config.mpcc_settings()``) and race
-    it under ``config``.  ``model``: the tire FeatureModel of a learning controller.  Returns
-    (logged run, the MPCC)."""
+    it under ``config``.  ``model``: the tire FeatureModel of a learning controller;
+    ``cold_start_memo``: a :class:`~metampc_drake.control.mpcc.cold_starts.ColdStartMemo` for the
+    MPCC's first cold start.  Returns (logged run, the MPCC)."""
     learned = controller in LEARNED
     mpcc, alpha = make_controller(controller, track, tires, settings=config.mpcc_settings(), params=params,
                                   model=model)
+    mpcc.cold_start_memo = cold_start_memo
     run = simulate_race(track, tires, mpcc, alpha, laps=config.laps, seed=config.seed, grip=config.grip_schedule(),
                         params=params, tire_model=model if learned else None, forgetting=config.blr_forgetting(),
                         grip_aware=controller == "ground-truth", time_limit=config.time_limit, meshcat=meshcat)
     return run, mpcc
 
 
-def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_PARAMS):
+def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_PARAMS, cold_start_memo=None):
     """The reference of the RMSE figures: one lap of the ground-truth MPCC (which knows the grip
     schedule) in the same MPCC configuration and under the same noise seed.  Returns (logged run,
     its MPCC)."""
-    return run_controller("ground-truth", replace(config, laps=1), track, tires, params=params)
+    return run_controller("ground-truth", replace(config, laps=1), track, tires, params=params,
+                          cold_start_memo=cold_start_memo)
 
 
 def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: TirePair | None = None,

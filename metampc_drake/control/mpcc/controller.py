@@ -60,6 +60,9 @@ class Mpcc:
         self.safe_stop_speed = 0.2  #: m/s, see safe_input
         #: the tire posterior's covariance (Σ_f, Σ_r) for the cautious mode (set_alpha_cov)
         self.alpha_cov = None
+        #: a :class:`~.cold_starts.ColdStartMemo` for this controller's first cold start, or None
+        self.cold_start_memo = None
+        self._cold_started = False
 
     @property
     def uses_alpha_cov(self) -> bool:
@@ -131,6 +134,20 @@ class Mpcc:
         return self._done(sol2, z2, t_start)
 
     def _cold_solve(self, x0, alpha):
+        memo = None if self._cold_started else self.cold_start_memo
+        self._cold_started = True
+        if memo is not None:
+            key = memo.key(self, x0, alpha)
+            hit = memo.get(key)
+            if hit is not None:  # the answer, and the RK4 substeps the next shift propagates with
+                sol, z, self.model.substeps = hit
+                return sol, z
+        sol, z = self._cold_solve_from_scratch(x0, alpha)
+        if memo is not None:
+            memo.put(key, sol, z, self.model.substeps)
+        return sol, z
+
+    def _cold_solve_from_scratch(self, x0, alpha):
         theta0 = float(self.track.project(x0[0], x0[1])[0])
         z = self.cold_start(x0, alpha, theta0)
         solves = iterations = 0
