@@ -91,9 +91,10 @@ class FeatureBicycle:
         G[:, 5, self.E_f:] = D[:, 5, 1, None] * Pr
         return f, A, Bu, G
 
-    def discrete(self, x, u, alpha, jacobian: bool = False):
+    def discrete(self, x, u, alpha, jacobian: bool = False, wrt_alpha: bool = True):
         """One stage ``x⁺ = RK4(x, u)`` over ``Ts`` (``substeps`` RK4 steps) for x (6, B),
-        u (2, B).  With ``jacobian`` also ``∂x⁺/∂[x, u, α]`` (B, 6, 8 + E)."""
+        u (2, B).  With ``jacobian`` also ``∂x⁺/∂[x, u, α]`` (B, 6, 8 + E), or only ``∂x⁺/∂[x, u]``
+        (B, 6, 8) without ``wrt_alpha`` (the same values: each column is propagated alone)."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         h = self.Ts / self.substeps
@@ -106,7 +107,7 @@ class FeatureBicycle:
                 x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
             return x
         nb = x.shape[1]
-        nz = 8 + self.num_features
+        nz = 8 + self.num_features if wrt_alpha else 8
         S = np.zeros((nb, 6, nz))
         S[:, :, :6] = np.eye(6)
 
@@ -114,7 +115,8 @@ class FeatureBicycle:
             f, A, Bu, G = self.continuous(xs, u, alpha, True)
             dk = np.matmul(A, dxs)
             dk[:, :, 6:8] += Bu
-            dk[:, :, 8:] += G
+            if wrt_alpha:
+                dk[:, :, 8:] += G
             return f, dk
 
         for _ in range(self.substeps):

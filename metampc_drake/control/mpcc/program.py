@@ -496,11 +496,10 @@ class MpccProgram:
         X = z[self.ix].reshape(N + 1, 6)
         U = z[self.iu].reshape(N, 2)
         a = z[self.ia]
-        with np.errstate(all="ignore"):
-            F, S = self.model.discrete(X[:-1].T, U.T, a, jacobian=True)
+        with np.errstate(all="ignore"):  # α is pinned at ᾱ: its term vanishes, ∂/∂α is not needed
+            F, S = self.model.discrete(X[:-1].T, U.T, a, jacobian=True, wrt_alpha=False)
         if not (np.all(np.isfinite(F)) and np.all(np.isfinite(S))):
             return False
-        S = S[:, :, :8]  # α is pinned at ᾱ: its term vanishes
         zbar = np.concatenate([X[:-1], U], axis=1)  # (N, 8)
         b = F.T - np.einsum("kij,kj->ki", S, zbar)
         A = np.zeros((N, 6, 14))
