@@ -33,7 +33,8 @@ from the shipped checkpoint, its tire weights learned online by the BLR, on the 
 (the lean path) or by RTI (``RaceConfig.mpcc_settings``: the QP in deviation variables, the
 races' slip bound; ``mmpc_rti_piqp``: solved by PIQP); the same noise seed and standing start.  Their
 entries carry the same figures, and ``controller``, ``tire`` and ``N``;
-``main_job_lap_time_vs_snopt`` compares their laps with ``mmpc_snopt``'s.
+``main_job_lap_time_vs_snopt`` compares their first laps with ``mmpc_snopt``'s.  They race the main
+job's laps (2; the ground-truth variants 1) unless ``laps`` is given; every entry records its ``laps``.
 
 Per solver: ``median_ms``, ``p95_ms``, ``p99_ms``, ``max_ms`` of the per-step solve time (the
 controller's ``solve_ms``: the whole ``Mpcc.solve`` call, updates included) over the warm steps
@@ -129,17 +130,20 @@ def main_job(solver: str):
     return config, track, tires, mpcc, alpha, model
 
 
-def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | None = None,
+def closed_loop(solver: str, *, horizon: int = 30, laps: int | None = None, steps: int | None = None,
                 seed: int = 0) -> dict:
-    """One closed-loop run of the race diagram with ``solver``; the per-solver figures."""
+    """One closed-loop run of the race diagram with ``solver``; the per-solver figures.  ``laps``:
+    None races the variant's own (the ground truth's 1, the main job's ``RaceConfig.laps``)."""
     limit = None if steps is None else steps / 30.0
     if solver in MAIN_JOB_SOLVERS:
         config, track, tires, mpcc, alpha, model = main_job(solver)
+        laps = config.laps if laps is None else laps
         timed = _Timed(mpcc)
         t0 = time.perf_counter()
         run = simulate_race(track, tires, timed, alpha, laps=laps, seed=seed, time_limit=limit,
                             tire_model=model, forgetting=config.blr_forgetting())
     else:
+        laps = 1 if laps is None else laps
         track, tires = Track.paper(), base_tire_pair()
         mpcc, alpha = make_mpcc(solver, track, tires, horizon)
         timed = _Timed(mpcc)
@@ -154,6 +158,7 @@ def closed_loop(solver: str, *, horizon: int = 30, laps: int = 1, steps: int | N
         "p99_ms": float(np.percentile(warm, 99)), "max_ms": float(np.max(warm)),
         "lap_time_s": float(fig["lap_times"][0]) if fig["lap_times"] else None,
         "lap_times_s": [float(v) for v in fig["lap_times"]],
+        "laps": int(laps),
         "completed": bool(fig["completed"]),
         "failures": int(fig["solver_failures"]),
         "max_boundary_violation_m": fig["max_boundary_violation_m"],
@@ -236,7 +241,7 @@ def time_update_us(E: int = 14, n: int = 20000, forgetting: float = 1.0, seed: i
     return float(np.median(times) * 1e6)
 
 
-def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int = 1, steps: int | None = None,
+def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int | None = None, steps: int | None = None,
               seed: int = 0, meta_train: bool = True, progress=print) -> dict:
     """All figures of ``metampc bench`` (see the module docstring)."""
     Ts = 1.0 / 30.0

@@ -17,6 +17,10 @@ SHIPPED_DATASET = "mountain_car_tasks.npz"
 GRIP_FORGETTING = 0.8
 #: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
 UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
+#: the MPCC solver of races and evaluations unless ``--solver`` says otherwise: the real-time
+#: iteration, which keeps the 30 Hz period on the learned tire (SNOPT's warm solves do not:
+#: benchmarks/README.md, issue 16)
+RACE_SOLVER = "rti"
 #: ``--rti-qp`` choices, for every controller and its reference alike: ``deviation`` (the QP in
 #: Δ = z − z̄, solved to its tolerance; the default) or ``plan`` (the plan's variables)
 RTI_QP_FORMS = ("deviation", "plan")

@@ -117,7 +117,9 @@ IMPLAUSIBLE_OR_CONFLICTING = [
     # option conflicts
     (["race", "--rti-tightening", "0.002", "--solver", "snopt"], "--rti-tightening is for --solver rti"),
     (["race", "--rti-qp", "plan", "--solver", "ipopt"], "--rti-qp plan is for --solver rti"),
-    (["evaluate", "--out", "ev", "--rti-qp", "plan"], "--rti-qp plan is for --solver rti"),
+    (["evaluate", "--out", "ev", "--rti-qp", "plan", "--solver", "snopt"], "--rti-qp plan is for --solver rti"),
+    (["race", "--qp-solver", "piqp", "--solver", "snopt"], "--qp-solver piqp is for --solver rti"),
+    (["evaluate", "--out", "ev", "--qp-solver", "piqp", "--rti-qp", "plan"], "--qp-solver piqp solves the deviation QP"),
     (["race", "--controller", "nominal", "--checkpoint", "x.pt"], "--checkpoint is for the learning controllers"),
     (["evaluate", "--out", "ev", "--checkpoint", "mmpc"], "--checkpoint takes METHOD=PATH"),
     (["evaluate", "--out", "ev", "--methods", "ground-truth,nominal", "--checkpoint", "mmpc=x.pt"],

@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 
 from ..bench_variants import RTI_TIGHTENING
-from ..defaults import RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX
+from ..defaults import RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX
 
 
 #: exit statuses of every command (the README's table)
@@ -157,12 +157,12 @@ def methods_arg(text):
 
 # ----------------------------------------------------------------------------- shared arguments
 
-def add_common(p, solvers=("snopt", "ipopt")):
+def add_common(p, solvers=("snopt", "ipopt"), default="snopt"):
     """``--json`` and ``--solver``."""
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
-    p.add_argument("--solver", choices=solvers, default="snopt",
+    p.add_argument("--solver", choices=solvers, default=default,
                    help="snopt or ipopt: the full NLP" + (", rti: the real-time iteration (QPs per step)"
-                                                          if "rti" in solvers else "") + " (default snopt)")
+                                                          if "rti" in solvers else "") + f" (default {default})")
 
 
 def add_rti_tightening(p):
@@ -223,7 +223,7 @@ def add_mpcc_configuration(p):
     add_qp_solver(p)
     add_slip_max(p)
     add_cautious(p)
-    add_common(p, solvers=("snopt", "ipopt", "rti"))
+    add_common(p, solvers=("snopt", "ipopt", "rti"), default=RACE_SOLVER)
 
 
 def check_rti_options(args):

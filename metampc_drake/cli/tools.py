@@ -45,15 +45,16 @@ def add_bench(sub):
                    help=f"comma-separated subset of {','.join(SOLVERS)} "
                         "(default: all; snopt_full: SNOPT from the shifted plan, without the 2 RTI QPs "
                         "that warm-start the default; rti_absolute: RTI with the QP in the plan's "
-                        "variables, as the learned controllers run it; rti_tight: RTI with the track "
+                        "variables (for comparison: every race uses the deviation form); rti_tight: RTI with the track "
                         f"band narrowed by {1e3 * RTI_TIGHTENING:g} mm; casadi_ipopt_warm: CasADi's IPOPT "
                         "with its warm start; casadi_rti: an SQP-RTI in CasADi (one OSQP QP per step); "
-                        "mmpc_snopt, mmpc_rti: the main job's controller, `metampc race`'s MMPC on the unseen "
-                        "tire at its default horizon; the casadi variants are skipped when casadi is not "
-                        "installed)")
+                        "mmpc_snopt, mmpc_rti, mmpc_rti_piqp: the main job's controller, `metampc race`'s MMPC on "
+                        "the unseen tire at its default horizon and laps; rti_piqp, mmpc_rti_piqp: the RTI QP by "
+                        "PIQP; the casadi and piqp variants are skipped when the package is not installed)")
     p.add_argument("--horizon", type=horizon_arg, default=30, metavar="N",
                    help="MPCC stages of the ground-truth variants, 2..200 (default 30)")
-    p.add_argument("--laps", type=laps_arg, default=1, help="1..20 (default 1)")
+    p.add_argument("--laps", type=laps_arg, default=None,
+                   help="1..20 (default: 1 for the ground-truth variants, the main job's 2 for the mmpc_* ones)")
     p.add_argument("--steps", type=positive_int, metavar="K",
                    help="stop after K control steps (1/30 s each) instead of the laps")
     p.add_argument("--seed", type=seed_arg, default=0)

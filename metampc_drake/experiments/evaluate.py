@@ -58,7 +58,7 @@ from tqdm import tqdm
 from .. import race_metrics as metrics
 from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
 from ..control.mpcc.cold_starts import ColdStartMemo
-from ..defaults import RTI_ITERATIONS, SHIPPED, SLIP_MAX, data_path
+from ..defaults import RACE_SOLVER, RTI_ITERATIONS, SHIPPED, SLIP_MAX, data_path
 from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from . import race as exp
 from .race import CONTROLLERS, LEARNED
@@ -81,7 +81,7 @@ def _sha256(path) -> str:
     return h.hexdigest()
 
 
-def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver="snopt", horizon=None,
+def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver=RACE_SOLVER, horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
                 rti_qp="deviation", rti_tightening=0.0, rti_iterations=RTI_ITERATIONS, slip_max=SLIP_MAX,
                 cautious=0.0, qp_solver="clarabel") -> dict:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..control.mpcc import MpccSettings
-from ..defaults import GRIP_FORGETTING, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX, UNSEEN_TIRE
+from ..defaults import GRIP_FORGETTING, RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX, UNSEEN_TIRE
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
 from ..models.track import Track
@@ -26,7 +26,7 @@ class RaceConfig:
     tire: tuple = UNSEEN_TIRE  #: rear Pacejka (B, C, D) of the plant; front: same B, C, D·l_r/l_f
     grip_change: float | None = None  #: scale the plant's D by this over GRIP_START..GRIP_END of a lap
     forgetting: float | None = None  #: tire BLR forgetting per 120 Hz update; None: see blr_forgetting
-    solver: str = "snopt"  #: MPCC solver: snopt, ipopt (the NLP) or rti
+    solver: str = RACE_SOLVER  #: MPCC solver: rti (the default), or snopt, ipopt (the NLP)
     horizon: int | None = None  #: MPCC horizon N; None: the MPCC's default
     rti_qp: str = "deviation"  #: RTI QP form (defaults.RTI_QP_FORMS)
     rti_tightening: float = 0.0  #: RTI only: the track band narrowed by this (m) each side
