@@ -25,13 +25,15 @@ steps).  Solvers:
   ``casadi_rti``: an SQP real-time iteration written in CasADi, one QP of the same NLP per step
   (OSQP through CasADi's ``conic``; :mod:`metampc_drake.control.mpcc.casadi_rti`);
 * ``rti_piqp``: ``rti`` with its QP solved by PIQP on the program's own sparse arrays
-  (:mod:`metampc_drake.control.mpcc.sparse_qp`; skipped when piqp is not installed).
+  (:mod:`metampc_drake.control.mpcc.sparse_qp`; skipped when piqp is not installed); ``rti_fast``:
+  that, and the linearization compiled (``model_backend="numba"``, :mod:`metampc_drake.control.mpcc.compiled`).
 
-The main job's controller (``mmpc_snopt``, ``mmpc_rti``, ``mmpc_rti_piqp``): ``metampc race``'s defaults, i.e. MMPC
+The main job's controller (``mmpc_snopt``, ``mmpc_rti``, ``mmpc_rti_piqp``, ``mmpc_rti_fast``): ``metampc race``'s defaults, i.e. MMPC
 from the shipped checkpoint, its tire weights learned online by the BLR, on the unseen tire
 (``defaults.UNSEEN_TIRE``) with the MPCC's default horizon (not ``horizon``), solved by SNOPT
 (the lean path) or by RTI (``RaceConfig.mpcc_settings``: the QP in deviation variables, the
-races' slip bound; ``mmpc_rti_piqp``: solved by PIQP); the same noise seed and standing start.  Their
+races' slip bound; ``mmpc_rti_piqp``: solved by PIQP; ``mmpc_rti_fast``: and the model compiled); the
+same noise seed and standing start.  Their
 entries carry the same figures, and ``controller``, ``tire`` and ``N``;
 ``main_job_lap_time_vs_snopt`` compares their first laps with ``mmpc_snopt``'s.  They race the main
 job's laps (2; the ground-truth variants 1) unless ``laps`` is given; every entry records its ``laps``.
@@ -63,7 +65,7 @@ from importlib.metadata import PackageNotFoundError, version
 import numpy as np
 import torch
 
-from .bench_variants import CASADI_SOLVERS, MAIN_JOB_SOLVERS, PIQP_SOLVERS, RTI_TIGHTENING, SOLVERS
+from .bench_variants import CASADI_SOLVERS, MAIN_JOB_SOLVERS, NUMBA_SOLVERS, PIQP_SOLVERS, RTI_TIGHTENING, SOLVERS
 from .blr import RecursiveBLR
 from .control.mpcc import MpccSettings, ground_truth_mpcc
 from .defaults import SHIPPED, data_path
@@ -112,6 +114,8 @@ def make_mpcc(solver: str, track, tires, horizon: int):
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_tightening=RTI_TIGHTENING)
     if solver == "rti_piqp":  # RTI with its QP solved by PIQP on the program's arrays
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", qp_solver="piqp")
+    if solver == "rti_fast":  # and its linearization compiled
+        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", qp_solver="piqp", model_backend="numba")
     if solver == "snopt_full":  # SNOPT from the shifted plan, no SQP warm start
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="snopt", qp_warm_start=0)
     return ground_truth_mpcc(track, tires, horizon=horizon, solver=solver)
@@ -123,7 +127,8 @@ def main_job(solver: str):
     from .experiments.race import make_controller
     from .experiments.race_config import RaceConfig
     from .features.checkpoint import feature_model_from_checkpoint
-    config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver], qp_solver="piqp" if solver in PIQP_SOLVERS else "clarabel")
+    config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver], qp_solver="piqp" if solver in PIQP_SOLVERS else "clarabel",
+                        model_backend="numba" if solver in NUMBA_SOLVERS else "numpy")
     track, tires = config.load_track(), config.plant_tires()
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
     mpcc, alpha = make_controller("mmpc", track, tires, settings=config.mpcc_settings(), model=model)
@@ -257,10 +262,11 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int | None = None, st
                 out["mpcc"][s] = {"skipped": "casadi is not installed (pip install metampc_drake[bench])"}
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
                 continue
-        if s in PIQP_SOLVERS:
+        if s in PIQP_SOLVERS or s in NUMBA_SOLVERS:
+            from .control.mpcc.compiled import available as numba_available
             from .control.mpcc.sparse_qp import piqp_available
-            if not piqp_available():
-                out["mpcc"][s] = {"skipped": "piqp is not installed (pip install metampc_drake[fast])"}
+            if not piqp_available() or (s in NUMBA_SOLVERS and not numba_available()):
+                out["mpcc"][s] = {"skipped": "piqp or numba is not installed (pip install metampc_drake[fast])"}
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
                 continue
         r = closed_loop(s, horizon=horizon, laps=laps, steps=steps, seed=seed)

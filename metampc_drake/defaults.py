@@ -27,6 +27,9 @@ RTI_QP_FORMS = ("deviation", "plan")
 #: ``--qp-solver`` choices of the races' RTI: ``clarabel`` (through Drake; the default) or ``piqp``
 #: (on the MPCC program's own sparse arrays, no Drake round trip; ``pip install piqp``; docs/mpcc.md)
 RTI_QP_SOLVERS = ("clarabel", "piqp")
+#: ``--model-backend`` choices: how the RTI linearization evaluates the prediction model, numpy (the
+#: default) or numba (compiled; ``pip install numba``; docs/mpcc.md)
+MODEL_BACKENDS = ("numpy", "numba")
 #: rad, the races' slip-angle bound |s_f|, |s_r| ≤ SLIP_MAX in the MPCC (soft): the slips the
 #: meta-training data cover and the tire model is trusted on (docs/results.md, "Fidelity")
 SLIP_MAX = 0.4

@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 
 from ..bench_variants import RTI_TIGHTENING
-from ..defaults import RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX
+from ..defaults import MODEL_BACKENDS, RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX
 
 
 #: exit statuses of every command (the README's table)
@@ -203,6 +203,12 @@ def add_qp_solver(p):
                         "trip; pip install piqp)")
 
 
+def add_model_backend(p):
+    p.add_argument("--model-backend", choices=MODEL_BACKENDS, default="numpy",
+                   help="how every controller's RTI linearization (and the reference's) evaluates the model: "
+                        "numpy (default) or numba (compiled, equal to round-off; pip install numba)")
+
+
 def add_rti_iterations(p):
     p.add_argument("--rti-iterations", type=int_range(1, 10), default=RTI_ITERATIONS, metavar="K",
                    help=f"with --solver rti, QPs per control step, 1..10 (default {RTI_ITERATIONS})")
@@ -221,6 +227,7 @@ def add_mpcc_configuration(p):
     add_rti_tightening(p)
     add_rti_iterations(p)
     add_qp_solver(p)
+    add_model_backend(p)
     add_slip_max(p)
     add_cautious(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"), default=RACE_SOLVER)
@@ -241,6 +248,10 @@ def check_rti_options(args):
         from ..control.mpcc.sparse_qp import piqp_available
         if not piqp_available():
             raise UsageError(f"--qp-solver {args.qp_solver} needs the piqp package: pip install piqp")
+    if args.model_backend == "numba":
+        from ..control.mpcc.compiled import available
+        if not available():
+            raise UsageError("--model-backend numba needs the numba package: pip install numba")
 
 
 def check_rti_tightening(args, track):

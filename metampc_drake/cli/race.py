@@ -20,7 +20,8 @@ def race_config(args, **fields):
     from ..experiments.race_config import RaceConfig
     return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
                       solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
-                      rti_iterations=args.rti_iterations, qp_solver=args.qp_solver, slip_max=args.slip_max,
+                      rti_iterations=args.rti_iterations, qp_solver=args.qp_solver,
+                      model_backend=args.model_backend, slip_max=args.slip_max,
                       cautious=args.cautious, **fields)
 
 
@@ -138,6 +139,8 @@ def mpcc_configuration(result) -> str:
     if result["solver"] == "rti":
         parts.append(f"{result['rti_qp']} QP × {result['rti_iterations']}"
                      + (f" ({result['qp_solver']})" if result.get("qp_solver", "clarabel") != "clarabel" else ""))
+    if result.get("model_backend", "numpy") != "numpy":
+        parts.append(f"{result['model_backend']} model")
         if result["rti_tightening_m"]:
             parts.append(f"tightening {result['rti_tightening_m']:g} m")
     parts.append("no slip bound" if result["slip_max_rad"] is None else f"slip ≤ {result['slip_max_rad']:g} rad")

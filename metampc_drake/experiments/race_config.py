@@ -32,6 +32,7 @@ class RaceConfig:
     rti_tightening: float = 0.0  #: RTI only: the track band narrowed by this (m) each side
     rti_iterations: int = RTI_ITERATIONS  #: RTI only: QPs per control step
     qp_solver: str = "clarabel"  #: RTI only: the QP solver (defaults.RTI_QP_SOLVERS)
+    model_backend: str = "numpy"  #: how the RTI linearization evaluates the model: numpy or numba
     slip_max: float | None = SLIP_MAX  #: rad, the MPCC's soft slip-angle bound; None: none
     cautious: float = 0.0  #: the cautious mode's κ (a learning controller's; 0: off)
     laps: int = 2
@@ -64,7 +65,8 @@ class RaceConfig:
 
     def mpcc_settings(self) -> MpccSettings:
         """The MPCC settings of every controller of the race and of its reference."""
-        changes = {"solver": self.solver, "slip_max": self.slip_max, "cautious": float(self.cautious)}
+        changes = {"solver": self.solver, "slip_max": self.slip_max, "cautious": float(self.cautious),
+                   "model_backend": self.model_backend}
         if self.solver == "rti":
             changes.update(rti_deviation=self.rti_qp == "deviation", rti_tightening=float(self.rti_tightening),
                            rti_iterations=int(self.rti_iterations), qp_solver=self.qp_solver)
@@ -79,6 +81,6 @@ class RaceConfig:
         return {"solver": self.solver, "horizon": int(s.horizon), "rti_qp": self.rti_qp if rti else None,
                 "rti_tightening_m": float(self.rti_tightening) if rti else None,
                 "rti_iterations": int(self.rti_iterations) if rti else None,
-                "qp_solver": self.qp_solver if rti else None,
+                "qp_solver": self.qp_solver if rti else None, "model_backend": self.model_backend,
                 "slip_max_rad": self.slip_max, "cautious": float(self.cautious), "margin_m": float(s.margin),
                 "v_max": float(s.bounds.v_max)}

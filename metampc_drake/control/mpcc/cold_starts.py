@@ -36,7 +36,7 @@ class ColdStartMemo:
         cov = None if mpcc.alpha_cov is None else [np.asarray(c) for c in mpcc.alpha_cov]
         parts = (type(s).__module__, type(s).__qualname__, sorted(s.solver_options.items()), mpcc.settings,
                  mpcc.params, mpcc.model.features_front, mpcc.model.features_rear,
-                 (t.name, t._C, t._inner, t._outer), np.asarray(x0, float), np.asarray(alpha, float), cov)
+                 (t.name, t.centre, t.inner, t.outer), np.asarray(x0, float), np.asarray(alpha, float), cov)
         return hashlib.sha256(pickle.dumps(parts, protocol=4)).hexdigest()
 
     def get(self, key):

@@ -51,7 +51,7 @@ class Mpcc:
         self.track = track
         self.params = params
         self.model = FeatureBicycle(params, front_features, rear_features, s.Ts, s.vx_min,
-                                    s.substeps, s.max_substeps)
+                                    s.substeps, s.max_substeps, backend=s.model_backend)
         self.program = MpccProgram(s, self.model, linearized=s.is_rti)
         if backend is None:
             backend = RtiStrategy if s.is_rti else NlpStrategy

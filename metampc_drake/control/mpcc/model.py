@@ -26,7 +26,7 @@ class FeatureBicycle:
     ``[min_substeps, max_substeps]``."""
 
     def __init__(self, params: CarParams, front: FeatureMap, rear: FeatureMap, Ts: float,
-                 vx_min, substeps: int = 1, max_substeps: int = 16):
+                 vx_min, substeps: int = 1, max_substeps: int = 16, backend: str = "numpy"):
         for name, fm in (("front", front), ("rear", rear)):
             if getattr(fm, "input_dim", None) != 1:
                 raise ValueError(f"{name} tire features must take the 1-D slip, got input_dim="
@@ -40,6 +40,14 @@ class FeatureBicycle:
         self.E_f, self.E_r = front.num_features, rear.num_features
         self.num_features = self.E_f + self.E_r
         self._memo_key, self._memo_value = None, None  #: last continuous(..., jacobian=True)
+        #: "numpy", or "numba": the RK4 stage with ∂x⁺/∂[x, u] compiled (:mod:`.compiled`)
+        self.backend = backend
+        self._compiled = None
+        if backend == "numba":
+            from .compiled import CompiledStage
+            self._compiled = CompiledStage(self)
+        elif backend != "numpy":
+            raise ValueError(f"unknown model backend {backend!r}; choose numpy or numba")
 
     def clear_memo(self):
         """Forget the memo of :meth:`continuous` (the values are recomputed, the same)."""
@@ -94,9 +102,12 @@ class FeatureBicycle:
     def discrete(self, x, u, alpha, jacobian: bool = False, wrt_alpha: bool = True):
         """One stage ``x⁺ = RK4(x, u)`` over ``Ts`` (``substeps`` RK4 steps) for x (6, B),
         u (2, B).  With ``jacobian`` also ``∂x⁺/∂[x, u, α]`` (B, 6, 8 + E), or only ``∂x⁺/∂[x, u]``
-        (B, 6, 8) without ``wrt_alpha`` (the same values: each column is propagated alone)."""
+        (B, 6, 8) without ``wrt_alpha`` (the same values: each column is propagated alone; with the
+        ``numba`` backend compiled, equal to round-off)."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
+        if jacobian and not wrt_alpha and self._compiled is not None:
+            return self._compiled(x, u, alpha, self.substeps)
         h = self.Ts / self.substeps
         if not jacobian:
             for _ in range(self.substeps):

@@ -12,11 +12,12 @@ from typing import Mapping, Optional
 
 import numpy as np
 
+from ...defaults import MODEL_BACKENDS
 from ...models.race_car import VX_MIN
 
 __all__ = [
     "MpccWeights", "MpccBounds", "NlpOptions", "RtiOptions", "ColdStart", "MpccSettings",
-    "SOLVERS", "QP_SOLVERS", "DEFAULT_SNOPT_OPTIONS", "DEFAULT_IPOPT_OPTIONS", "DEFAULT_QP_OPTIONS",
+    "SOLVERS", "QP_SOLVERS", "MODEL_BACKENDS", "DEFAULT_SNOPT_OPTIONS", "DEFAULT_IPOPT_OPTIONS", "DEFAULT_QP_OPTIONS",
     "DEFAULT_QP_WARM_START", "RTI_TIGHT_QP_OPTIONS", "default_solver_options",
 ]
 
@@ -55,6 +56,8 @@ SOLVERS = ("snopt", "ipopt", "rti")
 #: the RTI's QP solvers: Clarabel or OSQP through Drake, or PIQP on the program's own sparse
 #: arrays (:mod:`.sparse_qp`; ``pip install piqp``; deviation form only)
 QP_SOLVERS = ("clarabel", "osqp", "piqp")
+#: how the RTI's linearization evaluates the prediction model (:mod:`.compiled` for numba):
+#: ``defaults.MODEL_BACKENDS``
 #: Clarabel options (``solver_options``) of an RTI whose QP in the plan's variables
 #: (``RtiOptions.deviation=False``) stops at a duality gap of 1e-6 instead of 1e-5 (see
 #: docs/mpcc.md, "RTI QP variables").
@@ -251,6 +254,9 @@ class MpccSettings(_Replace):
     #: predicted tire force (:mod:`.cautious`; 0: off), the band by at most ``cautious_cap`` (m)
     cautious: float = 0.0
     cautious_cap: float = 0.05
+    #: how the RTI linearization evaluates the model: "numpy", or "numba" (compiled; ``pip install
+    #: numba``; equal to round-off)
+    model_backend: str = "numpy"
 
     def __post_init__(self):
         if self.horizon < 2:
@@ -259,6 +265,8 @@ class MpccSettings(_Replace):
             raise ValueError("substeps must be ≥ 1")
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
+        if self.model_backend not in MODEL_BACKENDS:
+            raise ValueError(f"unknown model_backend {self.model_backend!r}; choose one of {', '.join(MODEL_BACKENDS)}")
         if self.rti.qp_solver == "piqp" and not self.rti.deviation:
             raise ValueError("qp_solver='piqp' solves the RTI QP in deviation variables: it needs rti_deviation=True")
         if self.rti.tightening and self.solver != "rti":

@@ -1,0 +1,88 @@
+"""The compiled RK4 stage (``control/mpcc/compiled.py``, ``model_backend="numba"``) against the numpy
+one it replaces, for every tire basis the race car ships (SoR, tanh network, Pacejka), across the
+v_x clamp and the substep counts the MPCC uses; and an RTI race with it against numpy's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc
+from metampc_drake.control.mpcc.model import FeatureBicycle
+from metampc_drake.defaults import SHIPPED, data_path
+from metampc_drake.experiments import race as exp
+from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+from metampc_drake.features.pacejka import PacejkaFeatures
+from metampc_drake.models import tires as tr
+from metampc_drake.models.race_car import PAPER_PARAMS, VX_MIN
+from metampc_drake.models.track import Track
+
+pytest.importorskip("numba")
+
+
+def _stages(n=30, seed=0):
+    rng = np.random.default_rng(seed)
+    X = np.vstack([rng.normal(size=(3, n)), rng.uniform(-0.2, 4.0, n), rng.normal(0, 0.4, n), rng.normal(0, 3, n)])
+    U = np.vstack([rng.uniform(-0.1, 1.0, n), rng.uniform(-0.35, 0.35, n)])
+    return X, U
+
+
+def _feature_models():
+    base = tr.base_tire_pair()
+    yield "pacejka", PacejkaFeatures.of(base.front), PacejkaFeatures.of(base.rear), np.array([base.front.D, base.rear.D])
+    for method in ("mmpc", "alpaca"):  # SoR and tanh-network features
+        model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"][method])))
+        yield method, model.features, model.features, np.concatenate([model.prior_mean[0], model.prior_mean[1]])
+
+
+@pytest.mark.parametrize("substeps", [1, 3, 16])
+def test_the_compiled_stage_is_numpys(substeps):
+    X, U = _stages()
+    for name, front, rear, alpha in _feature_models():
+        plain = FeatureBicycle(PAPER_PARAMS, front, rear, 1 / 30, VX_MIN, substeps, 16)
+        fast = FeatureBicycle(PAPER_PARAMS, front, rear, 1 / 30, VX_MIN, substeps, 16, backend="numba")
+        x_ref, S_ref = plain.discrete(X, U, alpha, jacobian=True, wrt_alpha=False)
+        x, S = fast.discrete(X, U, alpha, jacobian=True, wrt_alpha=False)
+        assert S.shape == S_ref.shape == (X.shape[1], 6, 8), name
+        np.testing.assert_allclose(x, x_ref, rtol=1e-12, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(S, S_ref, rtol=1e-10, atol=1e-10 * np.abs(S_ref).max(), err_msg=name)
+        # the rest of the model (no Jacobian, or with ∂/∂α) stays numpy's, to the bit
+        np.testing.assert_array_equal(fast.discrete(X, U, alpha), plain.discrete(X, U, alpha))
+
+
+def test_unknown_backend_and_missing_numba(monkeypatch):
+    with pytest.raises(ValueError, match="model_backend"):
+        MpccSettings.make(model_backend="jax")
+    from metampc_drake.control.mpcc import compiled
+    monkeypatch.setattr(compiled, "available", lambda: False)
+    with pytest.raises(RuntimeError, match="pip install numba"):
+        ground_truth_mpcc(Track.paper(), tr.base_tire_pair(), horizon=5, solver="rti", model_backend="numba")
+
+
+def test_an_rti_race_with_the_compiled_model_follows_numpys():
+    """The ground-truth RTI race (no noise, 1.5 s): the compiled linearization changes nothing a
+    race can see (within 0.1 mm), with no failed solve."""
+    track, tires = Track.paper(), tr.base_tire_pair()
+    states = []
+    for backend in ("numpy", "numba"):
+        mpcc, alpha = ground_truth_mpcc(track, tires, horizon=20, solver="rti", slip_max=0.4, model_backend=backend)
+        run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=0, noise=False, time_limit=1.5)
+        assert run["final_solve_stats"][2] == 0
+        states.append(run["state"])
+    n = min(len(s) for s in states)
+    assert np.max(np.hypot(*(states[0][:n, :2] - states[1][:n, :2]).T)) < 1e-4
+
+
+def test_an_evaluation_records_the_backend_only_when_compiled():
+    """Directories made before the option keep their configuration (no key: numpy); a compiled one
+    is another configuration, and its races take the backend back."""
+    from metampc_drake.defaults import UNSEEN_TIRE
+    from metampc_drake.experiments import evaluate as ev
+    plain = ev.make_config(["ground-truth"], tire=UNSEEN_TIRE)
+    fast = ev.make_config(["ground-truth"], tire=UNSEEN_TIRE, model_backend="numba", qp_solver="piqp")
+    assert "model_backend" not in plain and fast["model_backend"] == "numba"
+    assert ev.config_sha256(plain) != ev.config_sha256(fast)
+    race = ev.race_config_of(fast, 3)
+    assert (race.model_backend, race.qp_solver, race.seed) == ("numba", "piqp", 3)
+    assert ev.race_config_of(plain, 0).model_backend == "numpy"
+    assert race.mpcc_settings().model_backend == "numba"
