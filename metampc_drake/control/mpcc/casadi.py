@@ -24,7 +24,7 @@ from ...features.pacejka import PacejkaFeatures
 from ...models.race_car import PAPER_PARAMS
 from .controller import Mpcc
 from .settings import MpccSettings
-from .strategies import NlpStrategy
+from .strategies import NlpStrategy, SolverResult
 
 __all__ = ["CasadiStrategy", "CasadiMpcc", "casadi_version", "DEFAULT_CASADI_IPOPT_OPTIONS",
            "WARM_START_IPOPT_OPTIONS"]
@@ -42,22 +42,6 @@ WARM_START_IPOPT_OPTIONS = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init
 def casadi_version() -> str:
     import casadi
     return str(casadi.__version__)
-
-
-class CasadiResult:
-    """The part of a Drake MathematicalProgramResult that :meth:`SolveStrategy.solution` reads."""
-
-    def __init__(self, success: bool, status: SolutionResult, cost: float):
-        self._ok, self._status, self._cost = success, status, cost
-
-    def is_success(self):
-        return self._ok
-
-    def get_solution_result(self):
-        return self._status
-
-    def get_optimal_cost(self):
-        return self._cost
 
 
 def casadi_continuous(ca, model, x, u, a):
@@ -284,7 +268,7 @@ class CasadiStrategy(NlpStrategy):
         status = (SolutionResult.kSolutionFound if ok else
                   SolutionResult.kIterationLimit if "Maximum_Iterations" in rs or "Maximum_CpuTime" in rs
                   else SolutionResult.kSolverSpecificError)
-        sol, z = self.solution(CasadiResult(ok, status, float(r["f"])), z, cold, 1)
+        sol, z = self.solution(SolverResult(status, float(r["f"])), z, cold, 1)
         sol.iterations = int(stats.get("iter_count", 0))
         if not ok:
             sol.status += f"({rs})"

@@ -21,9 +21,10 @@ import numpy as np
 from pydrake.solvers import SolutionResult
 
 from ...models.race_car import PAPER_PARAMS
-from .casadi import CasadiResult, CasadiStrategy
+from .casadi import CasadiStrategy
 from .controller import Mpcc
 from .settings import MpccSettings
+from .strategies import SolverResult
 
 __all__ = ["CasadiRtiStrategy", "CasadiRtiMpcc", "OSQP_OPTIONS"]
 
@@ -86,7 +87,7 @@ class CasadiRtiStrategy(CasadiStrategy):
         z_new = z + np.asarray(r["x"], dtype=float).ravel()
         status = SolutionResult.kSolutionFound if ok else SolutionResult.kSolverSpecificError
         f = float(cost(z_new, par)) if ok and np.all(np.isfinite(z_new)) else float("nan")
-        sol, z_new = self.solution(CasadiResult(ok, status, f), z_new, cold, 1,
+        sol, z_new = self.solution(SolverResult(status, f), z_new, cold, 1,
                                    max_residual=self.settings.rti.max_residual)
         if not ok:
             sol.status += f"({qp.stats().get('return_status', '')})"

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.solvers import SolutionResult
 
-__all__ = ["DeviationQp", "QpResult", "piqp_available"]
+__all__ = ["DeviationQp", "piqp_available"]
 
 
 def piqp_available() -> bool:
@@ -49,25 +49,6 @@ class _Pattern:
     def matrix(self, values):
         data = np.bincount(self.slot, weights=np.asarray(values)[self.keep], minlength=self.nnz)
         return self._sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
-
-
-class QpResult:
-    """The part of a Drake MathematicalProgramResult that the RTI reads, of one PIQP solve."""
-
-    def __init__(self, status: SolutionResult, x, cost: float):
-        self._status, self._x, self._cost = status, x, cost
-
-    def is_success(self):
-        return self._status == SolutionResult.kSolutionFound
-
-    def get_solution_result(self):
-        return self._status
-
-    def get_optimal_cost(self):
-        return self._cost
-
-    def GetSolution(self):
-        return self._x
 
 
 class DeviationQp:
@@ -165,7 +146,7 @@ class DeviationQp:
                 "x_l": x_l, "x_u": x_u}
 
     # ------------------------------------------------------------------ solve
-    def solve(self, zbar) -> QpResult:
+    def solve(self, zbar):
         """Solve the QP about the plan ``zbar``; the result's solution is Δ."""
         import piqp
         qp = self.assemble(zbar)
@@ -185,7 +166,8 @@ class DeviationQp:
         x = np.array(res.x)
         code = _STATUS.get(status.name if hasattr(status, "name") else str(status), SolutionResult.kSolverSpecificError)
         cost = float(0.5 * x @ (qp["P"] @ x + qp["P"].T @ x - qp["P"].diagonal() * x) + qp["q"] @ x + qp["c"])
-        return QpResult(code, x, cost)
+        from .strategies import SolverResult  # (strategies imports this module)
+        return SolverResult(code, cost, x)
 
 
 _STATUS = {"PIQP_SOLVED": SolutionResult.kSolutionFound,
