@@ -109,3 +109,27 @@ def test_piqp_needs_the_deviation_form_and_the_package(track, monkeypatch):
     monkeypatch.setattr(sparse_qp, "piqp_available", lambda: False)
     with pytest.raises(RuntimeError, match="pip install piqp"):
         ground_truth_mpcc(track, TIRES, horizon=5, solver="rti", qp_solver="piqp")
+
+
+def test_a_qp_piqp_refuses_is_a_failed_solve_not_a_crash(track, monkeypatch):
+    """Data PIQP cannot solve (here: a non-finite objective) give a failed solve, reported (the
+    controller then falls back on its plan), and the next QP is solved again."""
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", qp_solver="piqp")
+    qp = mpcc.strategy.direct
+    assemble = qp.assemble
+
+    def broken(zbar):
+        data = assemble(zbar)
+        data["q"][0] = np.nan
+        return data
+
+    x0 = np.array([0.15, -1.05, 0.0, 0.05, 0.0, 0.0])
+    sol, z = mpcc.solve(x0, alpha)
+    assert sol.success
+    good = mpcc.shift(z)
+    monkeypatch.setattr(qp, "assemble", broken)
+    bad, _ = mpcc.solve(x0, alpha, good)
+    assert not bad.success
+    monkeypatch.setattr(qp, "assemble", assemble)
+    again, _ = mpcc.solve(x0, alpha, good)
+    assert again.success

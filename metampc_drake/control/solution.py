@@ -9,9 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.solvers import IpoptSolver, SnoptSolver
+from pydrake.solvers import IpoptSolver, SnoptSolver, SolutionResult
 
-__all__ = ["NLP_SOLVERS", "make_solver", "MpcSolution", "MpccSolution"]
+__all__ = ["NLP_SOLVERS", "make_solver", "MpcSolution", "MpccSolution", "SolverResult"]
 
 #: the Drake NLP solvers by name
 NLP_SOLVERS = ("snopt", "ipopt")
@@ -25,6 +25,26 @@ def make_solver(name: str):
     if not solver.available() or not solver.enabled():
         raise RuntimeError(f"solver {name!r} is not available in this Drake build")
     return solver
+
+
+class SolverResult:
+    """What the MPCC's solve strategies read of a Drake MathematicalProgramResult, for a solver
+    outside Drake (CasADi, PIQP): its status, optimal cost and solution."""
+
+    def __init__(self, status: SolutionResult, cost: float, x=None):
+        self._status, self._cost, self._x = status, cost, x
+
+    def is_success(self):
+        return self._status == SolutionResult.kSolutionFound
+
+    def get_solution_result(self):
+        return self._status
+
+    def get_optimal_cost(self):
+        return self._cost
+
+    def GetSolution(self):
+        return self._x
 
 
 @dataclass

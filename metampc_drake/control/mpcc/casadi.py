@@ -22,9 +22,10 @@ from pydrake.solvers import SolutionResult
 
 from ...features.pacejka import PacejkaFeatures
 from ...models.race_car import PAPER_PARAMS
+from ..solution import SolverResult
 from .controller import Mpcc
 from .settings import MpccSettings
-from .strategies import NlpStrategy, SolverResult
+from .strategies import NlpStrategy
 
 __all__ = ["CasadiStrategy", "CasadiMpcc", "casadi_version", "DEFAULT_CASADI_IPOPT_OPTIONS",
            "WARM_START_IPOPT_OPTIONS"]

@@ -21,10 +21,10 @@ import numpy as np
 from pydrake.solvers import SolutionResult
 
 from ...models.race_car import PAPER_PARAMS
+from ..solution import SolverResult
 from .casadi import CasadiStrategy
 from .controller import Mpcc
 from .settings import MpccSettings
-from .strategies import SolverResult
 
 __all__ = ["CasadiRtiStrategy", "CasadiRtiMpcc", "OSQP_OPTIONS"]
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 import numpy as np
 from pydrake.solvers import SolutionResult
 
+from ..solution import SolverResult
+
 __all__ = ["DeviationQp", "piqp_available"]
 
 
@@ -152,21 +154,24 @@ class DeviationQp:
         qp = self.assemble(zbar)
         args = dict(P=qp["P"], c=qp["q"], A=qp["A"], b=qp["b"], G=qp["G"], h_l=qp["h_l"], h_u=qp["h_u"],
                     x_l=qp["x_l"], x_u=qp["x_u"])
-        if self._solver is None:
-            self._solver = piqp.SparseSolver()
-            self._solver.settings.verbose = False
-            for name, value in self.options.items():
-                setattr(self._solver.settings, name, value)
-            self._solver.setup(**args)
-        else:
-            self._solver.update(**args)
-        status = self._solver.solve()
+        try:
+            if self._solver is None:
+                self._solver = piqp.SparseSolver()
+                self._solver.settings.verbose = False
+                for name, value in self.options.items():
+                    setattr(self._solver.settings, name, value)
+                self._solver.setup(**args)
+            else:
+                self._solver.update(**args)
+            status = self._solver.solve()
+        except (ValueError, RuntimeError, TypeError):  # refused data: a failed solve, not a crash
+            self._solver = None
+            return SolverResult(SolutionResult.kSolverSpecificError, float("nan"), np.zeros(self.n))
         res = self._solver.result
         self.iterations = int(res.info.iter)
         x = np.array(res.x)
         code = _STATUS.get(status.name if hasattr(status, "name") else str(status), SolutionResult.kSolverSpecificError)
         cost = float(0.5 * x @ (qp["P"] @ x + qp["P"].T @ x - qp["P"].diagonal() * x) + qp["q"] @ x + qp["c"])
-        from .strategies import SolverResult  # (strategies imports this module)
         return SolverResult(code, cost, x)
 
 

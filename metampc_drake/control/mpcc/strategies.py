@@ -19,27 +19,7 @@ from .program import MpccProgram
 from .settings import default_solver_options
 from .sparse_qp import DeviationQp
 
-__all__ = ["SolveStrategy", "RtiStrategy", "NlpStrategy", "SolverResult"]
-
-
-class SolverResult:
-    """The part of a Drake MathematicalProgramResult that :meth:`SolveStrategy.solution` and the RTI
-    read, for a solver outside Drake (CasADi, PIQP): its status, optimal cost and solution."""
-
-    def __init__(self, status: SolutionResult, cost: float, x=None):
-        self._status, self._cost, self._x = status, cost, x
-
-    def is_success(self):
-        return self._status == SolutionResult.kSolutionFound
-
-    def get_solution_result(self):
-        return self._status
-
-    def get_optimal_cost(self):
-        return self._cost
-
-    def GetSolution(self):
-        return self._x
+__all__ = ["SolveStrategy", "RtiStrategy", "NlpStrategy"]
 
 
 class SolveStrategy:
