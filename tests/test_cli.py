@@ -253,3 +253,15 @@ def test_meta_train_mmpc_reproduces_shipped_checkpoint(tmp_path):
     assert_same(new, again)
     assert_same(new, ref, rtol=1e-8)
     assert float(ref["training"]["final_loss"]) < float(ref["training"]["initial_loss"])
+
+def test_races_default_to_the_real_time_iteration():
+    """The main job and evaluations race with RTI unless told otherwise (issue 16: SNOPT's warm
+    solves miss the 30 Hz period on the learned tire); the mountain-car MPC keeps SNOPT."""
+    from metampc_drake.cli import build_parser
+    from metampc_drake.experiments.race_config import RaceConfig
+    parser = build_parser()
+    assert parser.parse_args(["race"]).solver == "rti"
+    assert parser.parse_args(["evaluate", "--out", "x"]).solver == "rti"
+    assert parser.parse_args(["race", "--solver", "snopt"]).solver == "snopt"
+    assert parser.parse_args(["mountain-car"]).solver == "snopt"
+    assert RaceConfig().solver == "rti" and RaceConfig().mpcc_settings().is_rti
