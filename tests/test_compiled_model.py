@@ -46,8 +46,17 @@ def test_the_compiled_stage_is_numpys(substeps):
         assert S.shape == S_ref.shape == (X.shape[1], 6, 8), name
         np.testing.assert_allclose(x, x_ref, rtol=1e-12, atol=1e-12, err_msg=name)
         np.testing.assert_allclose(S, S_ref, rtol=1e-10, atol=1e-10 * np.abs(S_ref).max(), err_msg=name)
-        # the rest of the model (no Jacobian, or with ∂/∂α) stays numpy's, to the bit
-        np.testing.assert_array_equal(fast.discrete(X, U, alpha), plain.discrete(X, U, alpha))
+        # the states alone (residuals, shifts) come from the same compiled arithmetic, to the bit
+        np.testing.assert_array_equal(fast.discrete(X, U, alpha), x)
+        np.testing.assert_allclose(plain.discrete(X, U, alpha), x, rtol=1e-12, atol=1e-12, err_msg=name)
+        # with ∂/∂α the model stays numpy's, to the bit
+        np.testing.assert_array_equal(fast.discrete(X, U, alpha, jacobian=True)[1],
+                                      plain.discrete(X, U, alpha, jacobian=True)[1])
+        # the continuous ∂f/∂x of the substep choice, and the choice itself
+        A_ref = plain.continuous(X, U, alpha, True)[1]
+        np.testing.assert_allclose(fast._compiled.state_jacobians(X, U, alpha), A_ref, rtol=1e-12,
+                                   atol=1e-12 * np.abs(A_ref).max(), err_msg=name)
+        assert fast.stable_substeps(X.T, U.T, alpha) == plain.stable_substeps(X.T, U.T, alpha), name
 
 
 def test_unknown_backend_and_missing_numba(monkeypatch):

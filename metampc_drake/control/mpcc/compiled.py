@@ -191,12 +191,62 @@ def _build():
                     S_out[b, i, j] = S[i, j]
         return Xn, S_out
 
-    return rk4
+    @nb.njit(cache=True)
+    def rk4_values(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, Ts, M):
+        """x⁺ (6, n) of M RK4 steps over Ts per stage (rk4's states, without the sensitivities)."""
+        n = X.shape[1]
+        Xn = np.empty((6, n))
+        h = Ts / M
+        f = np.empty(6)
+        A = np.empty((6, 6))
+        B = np.empty((6, 2))
+        k = np.empty((4, 6))
+        xs = np.empty(6)
+        x = np.empty(6)
+        u = np.empty(2)
+        for b in range(n):
+            for i in range(6):
+                x[i] = X[i, b]
+            u[0], u[1] = U[0, b], U[1, b]
+            for _ in range(M):
+                for st in range(4):
+                    c = 0.0 if st == 0 else (0.5 * h if st < 3 else h)
+                    for i in range(6):
+                        xs[i] = x[i] + c * k[st - 1, i] if st > 0 else x[i]
+                    continuous(xs, u, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, f, A, B)
+                    for i in range(6):
+                        k[st, i] = f[i]
+                for i in range(6):
+                    x[i] = x[i] + (h / 6.0) * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
+            for i in range(6):
+                Xn[i, b] = x[i]
+        return Xn
+
+    @nb.njit(cache=True)
+    def state_jacobians(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min):
+        """∂f/∂x (n, 6, 6) of the continuous dynamics at the points X (6, n), U (2, n)."""
+        n = X.shape[1]
+        out = np.empty((n, 6, 6))
+        f = np.empty(6)
+        A = np.empty((6, 6))
+        B = np.empty((6, 2))
+        x = np.empty(6)
+        u = np.empty(2)
+        for b in range(n):
+            for i in range(6):
+                x[i] = X[i, b]
+            u[0], u[1] = U[0, b], U[1, b]
+            continuous(x, u, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, f, A, B)
+            out[b] = A
+        return out
+
+    return rk4, rk4_values, state_jacobians
 
 
 class CompiledStage:
     """``(x⁺, ∂x⁺/∂[x, u])`` of a :class:`~.model.FeatureBicycle`'s RK4 stage, compiled (the first
-    call compiles, or loads numba's cache)."""
+    call compiles, or loads numba's cache); :meth:`values` the states alone, :meth:`state_jacobians`
+    the continuous ∂f/∂x that the substep choice reads."""
 
     def __init__(self, model):
         global _KERNEL
@@ -209,12 +259,22 @@ class CompiledStage:
         self.model = model
         if _KERNEL is None:
             _KERNEL = _build()
-        self.kernel = _KERNEL
+        self.kernel, self.values_kernel, self.jacobians_kernel = _KERNEL
 
-    def __call__(self, X, U, alpha, substeps: int):
+    def _args(self, X, U, alpha):
         m = self.model
         a_f, a_r = m.split_alpha(alpha)
         vx_min = -np.inf if m.vx_min is None else float(m.vx_min)
-        return self.kernel(np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(U, dtype=float),
-                           *self.front, np.ascontiguousarray(a_f), *self.rear, np.ascontiguousarray(a_r),
-                           self.P, vx_min, float(m.Ts), int(substeps))
+        return (np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(U, dtype=float),
+                *self.front, np.ascontiguousarray(a_f), *self.rear, np.ascontiguousarray(a_r), self.P, vx_min)
+
+    def __call__(self, X, U, alpha, substeps: int):
+        return self.kernel(*self._args(X, U, alpha), float(self.model.Ts), int(substeps))
+
+    def values(self, X, U, alpha, substeps: int) -> np.ndarray:
+        """x⁺ (6, n) of X (6, n), U (2, n): the states of :meth:`__call__`, to the bit."""
+        return self.values_kernel(*self._args(X, U, alpha), float(self.model.Ts), int(substeps))
+
+    def state_jacobians(self, X, U, alpha) -> np.ndarray:
+        """∂f/∂x (n, 6, 6) of the continuous model at X (6, n), U (2, n)."""
+        return self.jacobians_kernel(*self._args(X, U, alpha))

@@ -102,12 +102,15 @@ class FeatureBicycle:
     def discrete(self, x, u, alpha, jacobian: bool = False, wrt_alpha: bool = True):
         """One stage ``x⁺ = RK4(x, u)`` over ``Ts`` (``substeps`` RK4 steps) for x (6, B),
         u (2, B).  With ``jacobian`` also ``∂x⁺/∂[x, u, α]`` (B, 6, 8 + E), or only ``∂x⁺/∂[x, u]``
-        (B, 6, 8) without ``wrt_alpha`` (the same values: each column is propagated alone; with the
-        ``numba`` backend compiled, equal to round-off)."""
+        (B, 6, 8) without ``wrt_alpha`` (the same values: each column is propagated alone).  The
+        ``numba`` backend compiles the states and ∂x⁺/∂[x, u] (equal to numpy's to round-off);
+        ∂/∂α stays numpy's."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
-        if jacobian and not wrt_alpha and self._compiled is not None:
-            return self._compiled(x, u, alpha, self.substeps)
+        if self._compiled is not None and not (jacobian and wrt_alpha):
+            if jacobian:
+                return self._compiled(x, u, alpha, self.substeps)
+            return self._compiled.values(x, u, alpha, self.substeps)
         h = self.Ts / self.substeps
         if not jacobian:
             for _ in range(self.substeps):
@@ -148,7 +151,10 @@ class FeatureBicycle:
         X = np.asarray(X, dtype=float)
         U = np.asarray(U, dtype=float)
         with np.errstate(all="ignore"):
-            _, A, _, _ = self.continuous(X.T, U.T, alpha, True)
+            if self._compiled is not None:
+                A = self._compiled.state_jacobians(X.T, U.T, alpha)
+            else:
+                _, A, _, _ = self.continuous(X.T, U.T, alpha, True)
         A = A[:, 3:, 3:]
         finite = np.all(np.isfinite(A), axis=(1, 2))  # a diverged guess must not raise here
         rho = float(np.abs(np.linalg.eigvals(A[finite])).max()) if finite.any() else np.inf

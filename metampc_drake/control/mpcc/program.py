@@ -36,6 +36,12 @@ def _autodiff_values(z, r, J):
     return InitializeAutoDiff(r, J)[:, 0]
 
 
+def _filled(v, shape) -> np.ndarray:
+    """A new float array of ``shape`` from ``v`` (an array of that shape, or one to broadcast)."""
+    a = np.asarray(v, dtype=float)
+    return a.copy() if a.shape == shape else np.broadcast_to(a, shape).copy()
+
+
 class LinearRows:
     """A linear binding ``lb ≤ A v ≤ ub`` (bounding box, equality or inequality) with its bounds
     kept in the plan's variables; :meth:`write` puts them into the program as they are, or shifted
@@ -58,8 +64,8 @@ class LinearRows:
         self.set(lb, ub)
 
     def set(self, lb, ub):
-        self.lb = np.broadcast_to(np.asarray(lb, dtype=float), self.lb.shape).copy()
-        self.ub = np.broadcast_to(np.asarray(ub, dtype=float), self.ub.shape).copy()
+        self.lb = _filled(lb, self.lb.shape)
+        self.ub = _filled(ub, self.ub.shape)
 
     def bounds_about(self, zbar=None):
         """(lb, ub) in the plan's variables, or shifted to Δ = z − z̄ about ``zbar``."""
@@ -164,6 +170,10 @@ class MpccProgram:
         self.ix, self.ith, self.iu = idx(self.x), idx(self.th), idx(self.u)
         self.ivs, self.isl, self.iup, self.ia = idx(self.vs), idx(self.sl), idx(self.u_prev), idx(self.alpha)
         self.islip = idx(self.slip_slack) if self.slip_slack.size else np.zeros(0, dtype=int)
+        #: RTI: (A (N, 4, 10), lb, ub (N, 4)) of the slip rows, as written into ``slip_rows``
+        self.slip_data = None
+        self._slip_idx = (np.stack([r.idx for r in self.slip_rows]) if self.slip_rows
+                          else np.zeros((0, 10), dtype=int))
 
         # every binding's data in the plan's variables, for the deviation form of the RTI QP
         self._rows = [self.x0_box, self.th0_box, self.uprev_box, self.alpha_box, self.delta_box,
@@ -203,6 +213,12 @@ class MpccProgram:
     def track_index(self) -> np.ndarray:
         """(N, 3) indices of [X_k, Y_k, slack_{k−1}], k = 1..N: the band rows' variables."""
         return self._track_idx
+
+    @property
+    def slip_index(self) -> np.ndarray:
+        """(N, 10) indices of [x_k, u_k, ε_f,k, ε_r,k], k = 0..N−1: the RTI slip rows' variables
+        (no rows without the bound)."""
+        return self._slip_idx
 
     @property
     def dynamics_index(self) -> np.ndarray:
@@ -355,6 +371,7 @@ class MpccProgram:
         lb, ub = np.full((N, 4), -np.inf), np.full((N, 4), np.inf)
         ub[:, [0, 2]] = self.slip_bound + c
         lb[:, [1, 3]] = -self.slip_bound + c
+        self.slip_data = (A, lb, ub)
         for k, rows in enumerate(self.slip_rows):
             rows.set_rows(A[k], lb[k], ub[k])
             if not self.deviation:

@@ -63,12 +63,14 @@ QP_SOLVERS = ("clarabel", "osqp", "piqp")
 #: docs/mpcc.md, "RTI QP variables").
 RTI_TIGHT_QP_OPTIONS = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6}
 #: QP solver options of the RTI mode: interior-point tolerances looser than Clarabel's defaults,
-#: no iterative refinement of the KKT solves.
+#: no iterative refinement of the KKT solves; PIQP to the same residual and gap tolerances as
+#: Clarabel, its Ruiz scaling computed on the first QP and kept (the later QPs differ in values only).
 DEFAULT_QP_OPTIONS = {
     "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4,
                  "iterative_refinement_enable": False},
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
-    "piqp": {"eps_abs": 1e-6, "eps_rel": 1e-6},
+    "piqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "eps_duality_gap_abs": 1e-5, "eps_duality_gap_rel": 1e-5,
+             "preconditioner_reuse_on_update": True},
 }
 
 

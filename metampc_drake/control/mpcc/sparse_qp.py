@@ -67,11 +67,12 @@ class DeviationQp:
         n = p.num_vars
         self.n = n
         self.boxes = [r for r in p.linear_rows if r.box]
-        self.rows = [r for r in p.linear_rows if not r.box]
-        #: per row group its entries: the slip rows' (re-linearized each QP) all, the others'
-        #: (constant coefficients) their nonzeros
-        varying = {id(r) for r in p.slip_rows}
-        self._row_entries = [np.nonzero(np.ones_like(r.A) if id(r) in varying else r.A) for r in self.rows]
+        slip = {id(r) for r in p.slip_rows}  # re-linearized each QP: one block, every entry
+        self.rows = [r for r in p.linear_rows if not r.box and id(r) not in slip]
+        if p.slip_rows and [id(r) for r in p.linear_rows if not r.box][-len(p.slip_rows):] != [id(r) for r in p.slip_rows]:
+            raise AssertionError("the slip rows are expected last among the program's rows")
+        #: per row group its nonzeros (constant coefficients)
+        self._row_entries = [np.nonzero(r.A) for r in self.rows]
         # objective: the quadratic terms (constant Q: their nonzeros) and the per-stage costs
         I, J, self._P_const = [], [], []
         for q in p.quadratic_terms:
@@ -93,8 +94,14 @@ class DeviationQp:
         for r, (a, b) in zip(self.rows, self._row_entries):
             lb, ub = r.bounds_about(zbar)
             out.append((a, r.idx[b], r.A[a, b], lb, ub, r.equality))
-        Q, b2, c2, A, lb2, ub2, Ad, bd2 = p.stage_data_about(zbar)
         N = p.N
+        if p.slip_rows:  # [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r] per stage, as the rows hold them
+            As, lbs, ubs = p.slip_data
+            si = p.slip_index
+            shift = np.matmul(As, zbar[si][:, :, None])[:, :, 0]
+            out.append((np.repeat(np.arange(4 * N), 10), np.repeat(si, 4, axis=0).ravel(), As.ravel(),
+                        (lbs - shift).ravel(), (ubs - shift).ravel(), False))
+        Q, b2, c2, A, lb2, ub2, Ad, bd2 = p.stage_data_about(zbar)
         ti, di = p.track_index, p.dynamics_index  # (N, 3), (N, 14)
         out.append((np.repeat(np.arange(2 * N), 3), np.repeat(ti, 2, axis=0).ravel(), A.ravel(),
                     lb2.ravel(), ub2.ravel(), False))
@@ -171,7 +178,8 @@ class DeviationQp:
         self.iterations = int(res.info.iter)
         x = np.array(res.x)
         code = _STATUS.get(status.name if hasattr(status, "name") else str(status), SolutionResult.kSolverSpecificError)
-        cost = float(0.5 * x @ (qp["P"] @ x + qp["P"].T @ x - qp["P"].diagonal() * x) + qp["q"] @ x + qp["c"])
+        P = qp["P"]  # the upper triangle U: ½ xᵀ(U + Uᵀ − diag U)x = xᵀUx − ½ xᵀ diag(U) x
+        cost = float(x @ (P @ x) - 0.5 * x @ (P.diagonal() * x) + qp["q"] @ x + qp["c"])
         return SolverResult(code, cost, x)
 
 
