@@ -4,7 +4,7 @@ the standard library: the command line reads them before numpy loads."""
 
 from __future__ import annotations
 
-from importlib import resources
+from importlib import resources, util
 from pathlib import Path
 
 #: shipped checkpoints, per system and method (files in ``metampc_drake/data``)
@@ -24,11 +24,11 @@ RACE_SOLVER = "rti"
 #: ``--rti-qp`` choices, for every controller and its reference alike: ``deviation`` (the QP in
 #: Δ = z − z̄, solved to its tolerance; the default) or ``plan`` (the plan's variables)
 RTI_QP_FORMS = ("deviation", "plan")
-#: ``--qp-solver`` choices of the races' RTI: ``clarabel`` (through Drake; the default) or ``piqp``
-#: (on the MPCC program's own sparse arrays, no Drake round trip; ``pip install piqp``; docs/mpcc.md)
+#: ``--qp-solver`` choices of the races' RTI: ``clarabel`` (through Drake) or ``piqp`` (on the MPCC
+#: program's own sparse arrays, no Drake round trip; ``pip install piqp``; docs/mpcc.md)
 RTI_QP_SOLVERS = ("clarabel", "piqp")
-#: ``--model-backend`` choices: how the RTI linearization evaluates the prediction model, numpy (the
-#: default) or numba (compiled; ``pip install numba``; docs/mpcc.md)
+#: ``--model-backend`` choices: how the RTI linearization evaluates the prediction model, numpy or
+#: numba (compiled; ``pip install numba``; docs/mpcc.md)
 MODEL_BACKENDS = ("numpy", "numba")
 #: rad, the races' slip-angle bound |s_f|, |s_r| ≤ SLIP_MAX in the MPCC (soft): the slips the
 #: meta-training data cover and the tire model is trusted on (docs/results.md, "Fidelity")
@@ -41,3 +41,13 @@ RTI_ITERATIONS = 2
 def data_path(name: str) -> Path:
     """The path of the shipped data file ``name``."""
     return Path(str(resources.files("metampc_drake") / "data" / name))
+
+
+def race_backends(solver: str, rti_qp: str = "deviation") -> tuple[str, str]:
+    """The (QP solver, model backend) of a race's MPCC that does not name them: for the RTI, PIQP
+    (deviation form only) and the compiled model where the ``fast`` extra is installed (the faster
+    pair: docs/mpcc.md, "QP solvers"), else Clarabel and numpy; for the NLP, Clarabel and numpy."""
+    if solver != "rti":
+        return "clarabel", "numpy"
+    return ("piqp" if rti_qp == "deviation" and util.find_spec("piqp") else "clarabel",
+            "numba" if util.find_spec("numba") else "numpy")

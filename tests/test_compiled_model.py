@@ -87,7 +87,7 @@ def test_an_evaluation_records_the_backend_only_when_compiled():
     is another configuration, and its races take the backend back."""
     from metampc_drake.defaults import UNSEEN_TIRE
     from metampc_drake.experiments import evaluate as ev
-    plain = ev.make_config(["ground-truth"], tire=UNSEEN_TIRE)
+    plain = ev.make_config(["ground-truth"], tire=UNSEEN_TIRE, model_backend="numpy", qp_solver="clarabel")
     fast = ev.make_config(["ground-truth"], tire=UNSEEN_TIRE, model_backend="numba", qp_solver="piqp")
     assert "model_backend" not in plain and fast["model_backend"] == "numba"
     assert ev.config_sha256(plain) != ev.config_sha256(fast)

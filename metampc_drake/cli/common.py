@@ -197,16 +197,17 @@ def add_slip_max(p):
 
 
 def add_qp_solver(p):
-    p.add_argument("--qp-solver", choices=RTI_QP_SOLVERS, default="clarabel",
+    p.add_argument("--qp-solver", choices=RTI_QP_SOLVERS, default=None,
                    help="with --solver rti, the QP solver of every controller and of the reference: clarabel "
-                        "(through Drake; default) or piqp (on the MPCC's own sparse arrays, no Drake round "
-                        "trip; pip install piqp)")
+                        "(through Drake) or piqp (on the MPCC's own sparse arrays, no Drake round trip; pip "
+                        "install piqp; default: piqp if installed, else clarabel)")
 
 
 def add_model_backend(p):
-    p.add_argument("--model-backend", choices=MODEL_BACKENDS, default="numpy",
-                   help="how every controller's RTI linearization (and the reference's) evaluates the model: "
-                        "numpy (default) or numba (compiled, equal to round-off; pip install numba)")
+    p.add_argument("--model-backend", choices=MODEL_BACKENDS, default=None,
+                   help="how every controller's RTI (and the reference's) evaluates the model: numpy or numba "
+                        "(compiled, equal to round-off; pip install numba; default with --solver rti: numba "
+                        "if installed, else numpy)")
 
 
 def add_rti_iterations(p):
@@ -240,7 +241,7 @@ def check_rti_options(args):
         raise UsageError(f"--rti-iterations is for --solver rti (got --solver {args.solver})")
     if args.rti_tightening and args.solver != "rti":
         raise UsageError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")
-    if args.qp_solver != "clarabel":
+    if args.qp_solver not in (None, "clarabel"):
         if args.solver != "rti":
             raise UsageError(f"--qp-solver {args.qp_solver} is for --solver rti (got --solver {args.solver})")
         if args.rti_qp != "deviation":

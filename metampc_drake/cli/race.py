@@ -137,12 +137,12 @@ def mpcc_configuration(result) -> str:
     """One line of a race result's MPCC configuration."""
     parts = [result["solver"], f"N = {result['horizon']}"]
     if result["solver"] == "rti":
-        parts.append(f"{result['rti_qp']} QP × {result['rti_iterations']}"
-                     + (f" ({result['qp_solver']})" if result.get("qp_solver", "clarabel") != "clarabel" else ""))
-    if result.get("model_backend", "numpy") != "numpy":
-        parts.append(f"{result['model_backend']} model")
+        parts.append(f"{result['rti_qp']} QP × {result['rti_iterations']} ({result.get('qp_solver', 'clarabel')})")
+        parts.append(f"{result.get('model_backend', 'numpy')} model")
         if result["rti_tightening_m"]:
             parts.append(f"tightening {result['rti_tightening_m']:g} m")
+    elif result.get("model_backend", "numpy") != "numpy":
+        parts.append(f"{result['model_backend']} model")
     parts.append("no slip bound" if result["slip_max_rad"] is None else f"slip ≤ {result['slip_max_rad']:g} rad")
     if result.get("cautious"):
         parts.append(f"cautious κ = {result['cautious']:g}")

@@ -84,9 +84,10 @@ def _sha256(path) -> str:
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver=RACE_SOLVER, horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
                 rti_qp="deviation", rti_tightening=0.0, rti_iterations=RTI_ITERATIONS, slip_max=SLIP_MAX,
-                cautious=0.0, qp_solver="clarabel", model_backend="numpy") -> dict:
+                cautious=0.0, qp_solver=None, model_backend=None) -> dict:
     """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
-    is taken as given, 1 by default)."""
+    is taken as given, 1 by default; ``qp_solver``, ``model_backend``: None takes
+    :func:`~metampc_drake.defaults.race_backends`)."""
     race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
                       horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, rti_iterations=rti_iterations,
                       qp_solver=qp_solver, model_backend=model_backend, slip_max=slip_max, cautious=cautious,

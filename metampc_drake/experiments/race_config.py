@@ -9,7 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..control.mpcc import MpccSettings
-from ..defaults import GRIP_FORGETTING, RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX, UNSEEN_TIRE
+from ..defaults import (GRIP_FORGETTING, RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX,
+                        UNSEEN_TIRE, race_backends)
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
 from ..models.track import Track
@@ -31,8 +32,8 @@ class RaceConfig:
     rti_qp: str = "deviation"  #: RTI QP form (defaults.RTI_QP_FORMS)
     rti_tightening: float = 0.0  #: RTI only: the track band narrowed by this (m) each side
     rti_iterations: int = RTI_ITERATIONS  #: RTI only: QPs per control step
-    qp_solver: str = "clarabel"  #: RTI only: the QP solver (defaults.RTI_QP_SOLVERS)
-    model_backend: str = "numpy"  #: how the RTI linearization evaluates the model: numpy or numba
+    qp_solver: str | None = None  #: RTI only: the QP solver (defaults.RTI_QP_SOLVERS); None: race_backends
+    model_backend: str | None = None  #: how the RTI evaluates the model, numpy or numba; None: race_backends
     slip_max: float | None = SLIP_MAX  #: rad, the MPCC's soft slip-angle bound; None: none
     cautious: float = 0.0  #: the cautious mode's κ (a learning controller's; 0: off)
     laps: int = 2
@@ -40,6 +41,11 @@ class RaceConfig:
     time_limit: float | None = None  #: stop after this many simulated seconds; None: the lap limit
 
     def __post_init__(self):
+        qp_solver, model_backend = race_backends(self.solver, self.rti_qp)
+        if self.qp_solver is None:
+            object.__setattr__(self, "qp_solver", qp_solver)
+        if self.model_backend is None:
+            object.__setattr__(self, "model_backend", model_backend)
         if self.rti_qp not in RTI_QP_FORMS:
             raise ValueError(f"unknown RTI QP form {self.rti_qp!r}; choose one of {', '.join(RTI_QP_FORMS)}")
         if self.qp_solver not in RTI_QP_SOLVERS:

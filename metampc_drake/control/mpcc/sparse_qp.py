@@ -155,6 +155,11 @@ class DeviationQp:
                 "x_l": x_l, "x_u": x_u}
 
     # ------------------------------------------------------------------ solve
+    def reset(self):
+        """Drop the PIQP instance: the next QP is set up afresh (its scaling and factorization
+        pattern computed on that QP), so what follows does not depend on the QPs before."""
+        self._solver = None
+
     def solve(self, zbar):
         """Solve the QP about the plan ``zbar``; the result's solution is Δ."""
         import piqp

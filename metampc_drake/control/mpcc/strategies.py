@@ -139,6 +139,14 @@ class RtiStrategy(SolveStrategy):
         return result, z + result.GetSolution()
 
     def run(self, z, cold: bool, prep: Preparation | None = None):
+        sol, z = self._run(z, cold)
+        if cold and self.direct is not None:
+            # the warm QPs after a cold start begin with a fresh PIQP set-up (its scaling from their
+            # first QP), whether the cold start was computed or taken from a ColdStartMemo
+            self.direct.reset()
+        return sol, z
+
+    def _run(self, z, cold: bool):
         p, rti = self.program, self.rti
         n_iter = max(1, rti.cold_iterations if cold else rti.iterations)
         result = None
