@@ -32,8 +32,9 @@ The main job's controller (``mmpc_snopt``, ``mmpc_rti``, ``mmpc_rti_piqp``, ``mm
 from the shipped checkpoint, its tire weights learned online by the BLR, on the unseen tire
 (``defaults.UNSEEN_TIRE``) with the MPCC's default horizon (not ``horizon``), solved by SNOPT
 (the lean path) or by RTI (``RaceConfig.mpcc_settings``: the QP in deviation variables, the
-races' slip bound; ``mmpc_rti_piqp``: solved by PIQP; ``mmpc_rti_fast``: and the model compiled); the
-same noise seed and standing start.  Their
+races' slip bound; ``mmpc_rti``: by Clarabel with the numpy model, the fallback without the
+``fast`` extra; ``mmpc_rti_piqp``: solved by PIQP; ``mmpc_rti_fast``: and the model compiled, the
+main job where the extra is installed); the same noise seed and standing start.  Their
 entries carry the same figures, and ``controller``, ``tire`` and ``N``;
 ``main_job_lap_time_vs_snopt`` compares their first laps with ``mmpc_snopt``'s.  They race the main
 job's laps (2; the ground-truth variants 1) unless ``laps`` is given; every entry records its ``laps``.

@@ -265,3 +265,26 @@ def test_races_default_to_the_real_time_iteration():
     assert parser.parse_args(["race", "--solver", "snopt"]).solver == "snopt"
     assert parser.parse_args(["mountain-car"]).solver == "snopt"
     assert RaceConfig().solver == "rti" and RaceConfig().mpcc_settings().is_rti
+
+
+def test_rti_races_take_the_fast_backends_where_installed(monkeypatch):
+    """An RTI race that names no QP solver or model backend takes PIQP and the compiled model when
+    both packages are importable and Clarabel/numpy when not (the fast extra is optional); the NLP
+    and the plan-variable QP keep Clarabel/numpy; a named choice is kept."""
+    from importlib import util
+
+    from metampc_drake import defaults
+    from metampc_drake.experiments.race_config import RaceConfig
+    pytest.importorskip("piqp")
+    pytest.importorskip("numba")
+    real = util.find_spec
+    for missing, expected in ((set(), ("piqp", "numba")), ({"piqp"}, ("clarabel", "numba")),
+                              ({"piqp", "numba"}, ("clarabel", "numpy"))):
+        monkeypatch.setattr(defaults.util, "find_spec", lambda name: None if name in missing else real(name))
+        config = RaceConfig()
+        assert (config.qp_solver, config.model_backend) == expected, missing
+        assert (config.mpcc_settings().rti.qp_solver, config.mpcc_settings().model_backend) == expected
+    monkeypatch.setattr(defaults.util, "find_spec", real)
+    assert (RaceConfig(solver="snopt").qp_solver, RaceConfig(solver="snopt").model_backend) == ("clarabel", "numpy")
+    assert RaceConfig(rti_qp="plan").qp_solver == "clarabel"
+    assert RaceConfig(qp_solver="clarabel", model_backend="numpy").model_backend == "numpy"

@@ -5,6 +5,7 @@ that computes them; the key tells different problems apart."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from metampc_drake.control.mpcc import ground_truth_mpcc
 from metampc_drake.control.mpcc.cold_starts import ColdStartMemo
@@ -20,10 +21,17 @@ def _without_timing(result):
     return result
 
 
-def test_a_memo_hit_is_the_computation(monkeypatch):
+@pytest.mark.parametrize("backends", [("clarabel", "numpy"), ("piqp", "numba")])
+def test_a_memo_hit_is_the_computation(monkeypatch, backends):
     """Seed 1 raced with a fresh memo (every cold start computed) and after seed 0 filled it (every
-    cold start a hit): the same per-method figures and logged paths."""
-    config = ev.make_config(["ground-truth", "mmpc"], tire=UNSEEN_TIRE, solver="rti", time_limit=0.6)
+    cold start a hit): the same per-method figures and logged paths, with Drake's Clarabel and with
+    PIQP (a solver instance with state: set up afresh after a cold start)."""
+    qp_solver, model_backend = backends
+    if qp_solver == "piqp":
+        pytest.importorskip("piqp")
+        pytest.importorskip("numba")
+    config = ev.make_config(["ground-truth", "mmpc"], tire=UNSEEN_TIRE, solver="rti", time_limit=0.6,
+                            qp_solver=qp_solver, model_backend=model_backend)
     monkeypatch.setattr(ev, "_COLD_STARTS", ColdStartMemo())
     computed = _without_timing(ev.realization(config, 1))
     assert ev._COLD_STARTS.hits == 0 and ev._COLD_STARTS.misses == 2

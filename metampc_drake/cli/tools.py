@@ -48,10 +48,12 @@ def add_bench(sub):
                         "variables (for comparison: every race uses the deviation form); rti_tight: RTI with the track "
                         f"band narrowed by {1e3 * RTI_TIGHTENING:g} mm; casadi_ipopt_warm: CasADi's IPOPT "
                         "with its warm start; casadi_rti: an SQP-RTI in CasADi (one OSQP QP per step); "
-                        "mmpc_snopt, mmpc_rti, mmpc_rti_piqp: the main job's controller, `metampc race`'s MMPC on "
-                        "the unseen tire at its default horizon and laps; rti_piqp, mmpc_rti_piqp: the RTI QP by "
-                        "PIQP; rti_fast, mmpc_rti_fast: and the model compiled by numba; the casadi, piqp and "
-                        "numba variants are skipped when the package is not installed)")
+                        "mmpc_*: the main job's controller, `metampc race`'s MMPC on the unseen tire at its "
+                        "default horizon and laps (mmpc_rti_fast: its default with the fast extra, mmpc_rti: "
+                        "without); rti, mmpc_rti: the RTI QP by Clarabel, the model in numpy; rti_piqp, "
+                        "mmpc_rti_piqp: the RTI QP by PIQP; rti_fast, mmpc_rti_fast: and the model compiled by "
+                        "numba; the casadi, piqp and numba variants are skipped when the package is not "
+                        "installed)")
     p.add_argument("--horizon", type=horizon_arg, default=30, metavar="N",
                    help="MPCC stages of the ground-truth variants, 2..200 (default 30)")
     p.add_argument("--laps", type=laps_arg, default=None,
