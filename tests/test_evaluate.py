@@ -83,6 +83,19 @@ def test_a_different_configuration_is_refused_and_nothing_is_lost(tmp_path, conf
 
 
 @pytest.mark.slow
+def test_recycled_pool_workers_give_identical_results(tmp_path, config, straight, monkeypatch):
+    """A worker replaced after every realization (pydrake keeps each diagram alive until its process
+    ends: evaluate.REALIZATIONS_PER_WORKER) gives the same figures; one worker with more
+    realizations than a process may race goes to a pool too."""
+    monkeypatch.setattr(ev, "REALIZATIONS_PER_WORKER", 1)
+    assert ev.engine_of(1, None, 2) == "process-pool" and ev.engine_of(1, None, 1) == "in-process"
+    out = tmp_path / "recycled"
+    summary = ev.evaluate(config, 2, out, workers=1, progress=False, plot=False)
+    assert summary["engine"] == "process-pool"
+    assert _results(out) == _results(straight[0])
+
+
+@pytest.mark.slow
 def test_process_pool_and_dask_local_cluster_give_identical_results(tmp_path, config, straight):
     distributed = pytest.importorskip("distributed")
     pool_out = tmp_path / "pool"

@@ -356,10 +356,29 @@ def _die_with_parent(parent: int):
     threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
 
 
-def process_pool(workers: int) -> ProcessPoolExecutor:
-    """A ``spawn`` process pool whose workers end with this process."""
+#: realizations a pool worker races before a fresh process replaces it.  pydrake 1.51 keeps every
+#: diagram with a Python LeafSystem alive until its process ends (RobotLocomotion/drake issues
+#: 22515, 23924), about 30 MB per realization: a worker that raced 400 of them held 12 GB.  A
+#: new worker pays its imports and first cold starts again (a few seconds).
+REALIZATIONS_PER_WORKER = 40
+
+
+def process_pool(workers: int, tasks_per_worker: int | None = None) -> ProcessPoolExecutor:
+    """A ``spawn`` process pool whose workers end with this process, each replaced after
+    ``tasks_per_worker`` tasks (Python ≥ 3.11; None: never)."""
+    kwargs = {}
+    if tasks_per_worker is not None and sys.version_info >= (3, 11):
+        kwargs["max_tasks_per_child"] = int(tasks_per_worker)
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_die_with_parent, initargs=(os.getpid(),))
+                               initializer=_die_with_parent, initargs=(os.getpid(),), **kwargs)
+
+
+def engine_of(workers: int, scheduler: str | None, realizations: int) -> str:
+    """Where :func:`evaluate` races: on a Dask cluster, in this process (one worker and at most
+    :data:`REALIZATIONS_PER_WORKER` realizations), or in a process pool (its workers recycled)."""
+    if scheduler is not None:
+        return "dask"
+    return "in-process" if workers <= 1 and realizations <= REALIZATIONS_PER_WORKER else "process-pool"
 
 
 def _run_engine(config, seeds, workers, scheduler):
@@ -370,11 +389,11 @@ def _run_engine(config, seeds, workers, scheduler):
             futures = client.map(realization, [config] * len(seeds), seeds, pure=False)
             for future in dask_completed(futures):
                 yield future.result()
-    elif workers <= 1:
+    elif engine_of(workers, scheduler, len(seeds)) == "in-process":
         for seed in seeds:
             yield realization(config, seed)
     else:
-        with process_pool(workers) as pool:
+        with process_pool(max(1, workers), REALIZATIONS_PER_WORKER) as pool:
             futures = [pool.submit(realization, config, seed) for seed in seeds]
             for future in as_completed(futures):
                 yield future.result()
@@ -408,7 +427,7 @@ def evaluate(config: dict, realizations: int, out, *, workers: int = 1, schedule
     wall = time.perf_counter() - start
     summary = summarize(out, config, realizations)
     summary.update({"wall_time_s": wall, "computed": len(todo), "workers": workers, "scheduler": scheduler,
-                    "engine": "dask" if scheduler else ("process-pool" if workers > 1 else "in-process")})
+                    "engine": engine_of(workers, scheduler, len(todo))})
     _write_atomic(out / "summary.json", summary)
     if plot:
         from ..plotting import plot_rmse_box  # here: plotting selects matplotlib's Agg backend
