@@ -17,7 +17,7 @@ from ...features.pacejka import PacejkaFeatures
 
 __all__ = ["available", "pack_features", "CompiledStage"]
 
-SOR, NEURAL, PACEJKA = 0, 1, 2  #: feature kinds of pack_features (the kernels in :mod:`._kernels` read them)
+SOR, NEURAL, PACEJKA = 0, 1, 2  #: feature kinds of pack_features (the kernels in :mod:`.numba_kernels` read them)
 _KERNEL = None
 
 
@@ -45,8 +45,8 @@ def pack_features(fm):
 
 
 def _build():
-    from . import _kernels  # numba is imported here, by the numba backend only
-    return _kernels.rk4, _kernels.rk4_values, _kernels.state_jacobians
+    from . import numba_kernels  # numba is imported here, by the numba backend only
+    return numba_kernels.rk4, numba_kernels.rk4_values, numba_kernels.state_jacobians
 
 
 class CompiledStage:
