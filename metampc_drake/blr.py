@@ -31,6 +31,7 @@ __all__ = [
     "prior_info_vector",
     "info_update",
     "info_to_moments",
+    "normalized_innovation",
     "RecursiveBLR",
     "SequentialMeanBLR",
     "sequential_mean_update",
@@ -287,6 +288,28 @@ def info_to_moments(state_vec, E: int):
     L = _chol_lower(Lam)
     mean = cho_solve((L, True), b, check_finite=False)
     return mean, _inv_from_chol(L)
+
+
+def normalized_innovation(state_vec, phi, y, noise_var) -> float:
+    """Squared innovation of a new sample ``(φ, y)`` before it is assimilated, normalized by its
+    predictive variance: ``ν² = (y − φᵀμ)² / (σ² + φᵀΣφ)`` (μ, Σ: the posterior of ``state_vec``).
+
+    Under the BLR's own model ν² is χ²₁, independent of the earlier samples' (the prediction-error
+    decomposition of the marginal likelihood); :mod:`metampc_drake.change_test` sums it over a
+    window.  One Cholesky of Λ: ``φᵀΣφ = |L⁻¹φ|²``, ``φᵀμ = (L⁻¹φ)ᵀ(L⁻¹b)``.
+    """
+    v = np.asarray(state_vec, dtype=float).reshape(-1)
+    E = int(round((math.sqrt(1 + 4 * v.size) - 1) / 2))
+    if state_size(E) != v.size:
+        raise ValueError(f"state vector length {v.size} is not E + E² for any E")
+    s2 = _check_noise_var(noise_var)
+    phi = _as_phi(phi, E)
+    y = _as_scalar(y)
+    b, Lam = unpack_info(v, E)
+    L = _chol_lower(Lam)
+    w = solve_triangular(L, phi, lower=True, check_finite=False)
+    r = y - float(w @ solve_triangular(L, b, lower=True, check_finite=False))
+    return r * r / (s2 + float(w @ w))
 
 
 # --------------------------------------------------------------------------------------------

@@ -67,8 +67,9 @@ class MountainCarDiagram:
 
 def build_mountain_car_diagram(theta1: float, model: FeatureModel, *, learn: bool = True,
                                horizon: int = 40, solver: str = "snopt", noise: bool = True,
-                               forgetting: float = 1.0) -> MountainCarDiagram:
-    """Plant + MPC (+ BLR estimator when ``learn``) + process noise + loggers.
+                               forgetting: float = 1.0, change_test=None) -> MountainCarDiagram:
+    """Plant + MPC (+ BLR estimator when ``learn``, with ``forgetting`` and ``change_test`` as
+    :class:`BlrEstimator` takes them) + process noise + loggers.
 
     ``learn=False`` runs the MPC with α fixed at the model's prior mean (with ``perfect_model``
     this is the nominal perfect-knowledge MPC that collects the meta-training data).
@@ -85,7 +86,7 @@ def build_mountain_car_diagram(theta1: float, model: FeatureModel, *, learn: boo
     if learn:
         estimator = builder.AddNamedSystem(
             "estimator", BlrEstimator(model, mountain_car_observation, 2, 1, Ts, offset=Ts / 3,
-                                      forgetting=forgetting))
+                                      forgetting=forgetting, change_test=change_test))
         builder.Connect(plant.GetOutputPort("state"), estimator.GetInputPort("state"))
         builder.Connect(controller.GetOutputPort("control"), estimator.GetInputPort("control"))
         builder.Connect(estimator.GetOutputPort("alpha_mean"), controller.GetInputPort("alpha"))
@@ -125,7 +126,7 @@ class RaceDiagram:
 
 
 def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noise: bool = True,
-                       noise_std=None, tire_model=None, forgetting: float = 1.0,
+                       noise_std=None, tire_model=None, forgetting: float = 1.0, change_test=None,
                        grip_aware: bool = False, meshcat=None) -> RaceDiagram:
     """Race-car plant (120 Hz) + MPCC controller (30 Hz) + process noise + loggers.
 
@@ -158,7 +159,7 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     else:  # Algorithm 1: the tire weights come from the online BLR, updated at 120 Hz
         estimator = builder.AddNamedSystem("estimator", TireForceEstimator(
             tire_model, params or PAPER_PARAMS, period=RACE_PLANT_DT, offset=RACE_PLANT_DT / 3,
-            forgetting=forgetting))
+            forgetting=forgetting, change_test=change_test))
         builder.Connect(plant.GetOutputPort("state"), estimator.GetInputPort("state"))
         builder.Connect(controller.GetOutputPort("control"), estimator.GetInputPort("control"))
         builder.Connect(estimator.GetOutputPort("alpha_mean"), controller.GetInputPort("alpha"))

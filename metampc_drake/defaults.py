@@ -12,9 +12,11 @@ SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
            "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
 #: the shipped mountain-car meta-training dataset
 SHIPPED_DATASET = "mountain_car_tasks.npz"
-#: default forgetting factor of the tire BLR under a grip change (per 120 Hz update; how it was
-#: chosen: docs/results.md)
-GRIP_FORGETTING = 0.8
+#: the tire BLR's change test under a grip change (``change_test.ChangeTest``): the window of
+#: normalized innovations (samples at 120 Hz) and the false-alarm probability per test (how they
+#: were chosen: docs/results.md, "Grip change")
+CHANGE_WINDOW = 6
+CHANGE_ALARM = 1e-3
 #: rear tire of the main job: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2
 UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
 #: the MPCC solver of races and evaluations unless ``--solver`` says otherwise: the real-time

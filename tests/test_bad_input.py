@@ -91,6 +91,8 @@ BAD_ARGUMENTS = [
     (["evaluate", "--out", "ev", "--grip-change", "-0.5"], "argument --grip-change"),
     (["race", "--forgetting", "0"], "argument --forgetting: must be in (0, 1]"),
     (["race", "--forgetting", "1.01"], "argument --forgetting: must be in (0, 1]"),
+    (["race", "--change-alarm", "1"], "argument --change-alarm: must be in [0, 1)"),
+    (["evaluate", "--out", "ev", "--change-alarm", "-0.1"], "argument --change-alarm: must be in [0, 1)"),
     (["race", "--tire", "1,2"], "expected three positive numbers B,C,D"),
     (["race", "--tire=-1,1,1"], "expected three positive numbers B,C,D"),
     (["race", "--rti-tightening", "-1", "--solver", "rti"], "must be ≥ 0"),

@@ -10,7 +10,7 @@ import metampc_drake
 ROOT = Path(metampc_drake.__file__).parent
 #: layer of each top-level module or subpackage; a module may import its own layer and those below
 LAYERS = {
-    "defaults": 0, "bench_variants": 0, "blr": 0, "models": 0, "features": 0, "control": 0,
+    "defaults": 0, "bench_variants": 0, "blr": 0, "change_test": 0, "models": 0, "features": 0, "control": 0,
     "race_metrics": 0,  # numpy on logged runs
     "systems": 1, "builders": 2,
     "plotting": 3,  # drawing, used by experiments.evaluate

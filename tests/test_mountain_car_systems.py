@@ -175,9 +175,9 @@ def test_estimator_single_update_equals_batch_blr(shipped_model):
     est.GetInputPort("state").FixValue(ctx, x_prev)
     est.GetInputPort("control").FixValue(ctx, [0.0])
     est.ExecuteInitializationEvents(ctx)  # remembers x_prev
-    assert est_stats(est, ctx) == {"updates": 0, "rejected": 0}
+    assert est_stats(est, ctx) == {"updates": 0, "rejected": 0, "resets": 0}
     est_step(est, ctx, x, u)
-    assert est_stats(est, ctx) == {"updates": 1, "rejected": 0}
+    assert est_stats(est, ctx) == {"updates": 1, "rejected": 0, "resets": 0}
     # the residual of §4.1 and the features of the checkpoint, computed by hand
     y = x[1] - x_prev[1] - TS * THETA2 * u
     phi = sor_phi_by_hand(x_prev[0])[None, :]
@@ -207,14 +207,14 @@ def test_estimator_rejects_nan_measurement(shipped_model):
     est_step(est, ctx, x1, 1.0)
     mean1, cov1 = est_moments(est, ctx, E)
     est_step(est, ctx, [np.nan, 0.01], 1.0)
-    assert est_stats(est, ctx) == {"updates": 1, "rejected": 1}
+    assert est_stats(est, ctx) == {"updates": 1, "rejected": 1, "resets": 0}
     mean2, cov2 = est_moments(est, ctx, E)
     np.testing.assert_array_equal(mean2, mean1)
     np.testing.assert_array_equal(cov2, cov1)
     # a NaN input is rejected the same way
     x2 = closed_form_step(x1, -1.0, 0.9)
     est_step(est, ctx, x2, -1.0)  # no valid x_prev after the NaN: nothing to pair with, nothing counted
-    assert est_stats(est, ctx) == {"updates": 1, "rejected": 1}
+    assert est_stats(est, ctx) == {"updates": 1, "rejected": 1, "resets": 0}
     est_step(est, ctx, closed_form_step(x2, 0.5, 0.9), np.nan)
     assert est_stats(est, ctx)["rejected"] == 2
     np.testing.assert_array_equal(est_moments(est, ctx, E)[0], mean1)
@@ -239,7 +239,7 @@ def test_estimator_sequence_equals_batch_blr(shipped_model):
         P.append(x[0])
         Y.append(x_next[1] - x[1] - TS * THETA2 * u)
         x = x_next
-    assert est_stats(est, ctx) == {"updates": 30, "rejected": 0}
+    assert est_stats(est, ctx) == {"updates": 30, "rejected": 0, "resets": 0}
     raw = shipped_raw()
     mu_p, S_p = raw["prior"]["mean"].numpy()[0], raw["prior"]["cov"].numpy()[0]
     Phi = np.stack([sor_phi_by_hand(p) for p in P])
@@ -261,7 +261,7 @@ def test_estimator_rejects_overflowing_features():
     est.GetInputPort("control").FixValue(ctx, [0.0])
     est.ExecuteInitializationEvents(ctx)
     est_step(est, ctx, [-0.5, 0.01], 0.0)
-    assert est_stats(est, ctx) == {"updates": 0, "rejected": 1}
+    assert est_stats(est, ctx) == {"updates": 0, "rejected": 1, "resets": 0}
     np.testing.assert_array_equal(est_moments(est, ctx, 1)[0], [0.5])
 
 

@@ -146,7 +146,7 @@ def test_ports_and_one_update_by_hand():
     est = TireForceEstimator(model, P)
     assert isinstance(est, BlrEstimator)
     assert ports(est, "in") == {"state": 6, "control": 2}
-    assert ports(est, "out") == {"alpha_mean": 2 * E, "alpha_cov": 2 * E * E, "estimator_stats": 2}
+    assert ports(est, "out") == {"alpha_mean": 2 * E, "alpha_cov": 2 * E * E, "estimator_stats": len(STATS)}
     attr = est.GetUniquePeriodicDiscreteUpdateAttribute()
     assert attr.period_sec() == pytest.approx(DT) and attr.offset_sec() == pytest.approx(DT / 3)
     x0 = np.array([0.3, -0.2, 0.4, 1.8, 0.04, 0.9])
@@ -157,7 +157,7 @@ def test_ports_and_one_update_by_hand():
     np.testing.assert_allclose(mean0, 0.0, atol=1e-15)
     np.testing.assert_allclose(cov0.reshape(2, E, E), [np.eye(E)] * 2, atol=1e-14)
     step(est, ctx, x1, u)
-    assert stats(est, ctx) == {"updates": 1, "rejected": 0}
+    assert stats(est, ctx) == {"updates": 1, "rejected": 0, "resets": 0}
     # the measurement by hand: 2×2 solve of the lateral dynamics at the midpoint
     xm, d = 0.5 * (x0 + x1), u[1]
     A = np.array([[np.cos(d), 1.0], [P.lf * np.cos(d), -P.lr]])
@@ -187,7 +187,7 @@ def test_estimator_recovers_true_weights_and_matches_batch():
         data.append(obs(X[k], U[k], X[k + 1]))
     kept = [m for m in data if m is not None]
     s = stats(est, ctx)
-    assert s == {"updates": len(kept), "rejected": N - len(kept)} and len(kept) > 300
+    assert s == {"updates": len(kept), "rejected": N - len(kept), "resets": 0} and len(kept) > 300
     mean, cov = outputs(est, ctx)
     for k, alpha in enumerate((ALPHA_F, ALPHA_R)):
         slips = np.array([z[k, 0] for z, _ in kept])
@@ -212,25 +212,25 @@ def test_rejected_measurements_are_counted_and_leave_estimate_bit_identical():
     ctx = start(est, X[0])
     for k in range(10):
         step(est, ctx, X[k + 1], U[k])
-    assert stats(est, ctx) == {"updates": 10, "rejected": 0}
+    assert stats(est, ctx) == {"updates": 10, "rejected": 0, "resets": 0}
     mean1, cov1 = outputs(est, ctx)
     u = U[10]
     # slow: v_x below the 0.3 m/s threshold
     slow = X[10].copy(); slow[3] = 0.25
     step(est, ctx, slow, u)
-    assert stats(est, ctx) == {"updates": 10, "rejected": 1}   # (x_10 → slow) rejected
+    assert stats(est, ctx) == {"updates": 10, "rejected": 1, "resets": 0}   # (x_10 → slow) rejected
     step(est, ctx, rc.rk4_step(slow, u, DT, tires, P), u)
-    assert stats(est, ctx) == {"updates": 10, "rejected": 2}
+    assert stats(est, ctx) == {"updates": 10, "rejected": 2, "resets": 0}
     # NaN state: rejected; the next state has no valid predecessor (not counted)
     step(est, ctx, np.r_[X[11][:5], np.nan], u)
     assert stats(est, ctx)["rejected"] == 3
     step(est, ctx, X[11], u)
-    assert stats(est, ctx) == {"updates": 10, "rejected": 3}
+    assert stats(est, ctx) == {"updates": 10, "rejected": 3, "resets": 0}
     # huge slip (|s| > 0.6 rad): v_y = 2 v_x
     skid = X[11].copy(); skid[4] = 2 * skid[3]   # huge slip, also at the midpoint of the jump
     step(est, ctx, skid, u)
     step(est, ctx, rc.rk4_step(skid, u, DT, tires, P), u)
-    assert stats(est, ctx) == {"updates": 10, "rejected": 5}
+    assert stats(est, ctx) == {"updates": 10, "rejected": 5, "resets": 0}
     mean2, cov2 = outputs(est, ctx)
     np.testing.assert_array_equal(mean2, mean1)
     np.testing.assert_array_equal(cov2, cov1)
@@ -273,7 +273,7 @@ def test_bad_per_output_feature_inputs_are_rejected(z):
     ctx = start(est, [0.0])
     before = outputs(est, ctx)
     step(est, ctx, [0.0], [0.0])
-    assert stats(est, ctx) == {"updates": 0, "rejected": 1}
+    assert stats(est, ctx) == {"updates": 0, "rejected": 1, "resets": 0}
     for p0, p1 in zip(before, outputs(est, ctx)):
         np.testing.assert_array_equal(p0, p1)
 

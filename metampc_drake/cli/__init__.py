@@ -18,12 +18,12 @@ import argparse
 import os
 import sys
 
-from ..defaults import GRIP_FORGETTING, SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
+from ..defaults import SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
 from . import mountain_car, race, tools, training
 from .common import (EXIT_BAD_FILE, EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, UsageError, UserError,
                      single_thread)
 
-__all__ = ["GRIP_FORGETTING", "SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
+__all__ = ["SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
 #: commands that run MPCs in this process: one BLAS/OpenMP/torch thread, set before numpy loads
 SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate")
 

@@ -134,6 +134,13 @@ def forgetting_arg(text):
     return value
 
 
+def change_alarm_arg(text):
+    value = finite_float(text)
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1) (a false-alarm probability; 0: off), got {value}")
+    return value
+
+
 def tire_arg(text):
     parts = text.split(",")
     try:

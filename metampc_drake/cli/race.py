@@ -6,10 +6,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..defaults import GRIP_FORGETTING, SHIPPED, UNSEEN_TIRE, data_path
+from ..defaults import CHANGE_ALARM, CHANGE_WINDOW, SHIPPED, UNSEEN_TIRE, data_path
 from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_mpcc_configuration,
                      check_output_dir, check_output_file, check_plot, check_rti_options, check_rti_tightening,
-                     check_seed_range, check_tire, forgetting_arg, grip_change_arg, horizon_arg, int_range, laps_arg,
+                     check_seed_range, check_tire, change_alarm_arg, forgetting_arg, grip_change_arg, horizon_arg, int_range, laps_arg,
                      load_model, load_track, methods_arg, positive_float, realizations_arg, seed_arg, single_thread,
                      tire_arg, workers_arg, write_json)
 
@@ -22,7 +22,7 @@ def race_config(args, **fields):
                       solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
                       rti_iterations=args.rti_iterations, qp_solver=args.qp_solver,
                       model_backend=args.model_backend, slip_max=args.slip_max,
-                      cautious=args.cautious, **fields)
+                      cautious=args.cautious, change_alarm=args.change_alarm, **fields)
 
 
 def cmd_collect_tires(args):
@@ -171,6 +171,11 @@ def print_race(result, track, laps):
         print(f"tire force error where the MPCC plans after lap 1: RMS {1e3 * pfe['rms_N']:.1f} mN, max "
               f"{1e3 * pfe['max_N']:.1f} mN over {pfe['plans']} plans (planned slips up to "
               f"{pfe['max_planned_slip_rad']:.2f} rad)")
+    if result.get("change_test"):
+        ct = result["change_test"]
+        times = ", ".join(f"{t:.2f}" for t in ct["reset_times_s"]) or "none"
+        print(f"tire BLR change test (window {ct['window']}, false alarm {ct['false_alarm']:g}): "
+              f"{ct['resets']} resets, at t = {times} s")
     for ev in (result.get("grip") or {}).get("changes", []):
         rec = (f"not within the {ev['observed_s']:.2f} s observed" if ev["recovery_s"] is None
                else f"{ev['recovery_s']:.2f} s")
@@ -293,14 +298,23 @@ def add_race(sub):
     p.add_argument("--plot", metavar="PNG", help="plot the race here (any extension matplotlib writes; "
                                                  "default: no plot)")
     p.add_argument("--forgetting", type=forgetting_arg, metavar="LAMBDA",
-                   help=f"forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1, no "
-                        f"forgetting; with --grip-change {GRIP_FORGETTING}: a memory of about 5 samples)")
+                   help="forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1, no "
+                        "forgetting)")
+    add_change_alarm(p)
     p.add_argument("--meshcat", action="store_true", help="show the race live in Drake's Meshcat (prints its URL)")
     p.add_argument("--meshcat-html", metavar="FILE",
                    help="save a recorded Meshcat replay of the race as a self-contained HTML file (records "
                         "in a Meshcat on localhost, no URL printed)")
     add_mpcc_configuration(p)
     p.set_defaults(func=cmd_race)
+
+
+def add_change_alarm(p):
+    p.add_argument("--change-alarm", type=change_alarm_arg, metavar="P",
+                   help="the tire BLR's change test: false-alarm probability per test of a χ² test on its "
+                        f"last {CHANGE_WINDOW} normalized innovations; when it fires the BLR drops its data "
+                        f"and relearns from the prior (0: off; default {CHANGE_ALARM:g} with --grip-change, "
+                        "else off; docs/method.md)")
 
 
 def add_evaluate(sub):
@@ -319,7 +333,8 @@ def add_evaluate(sub):
     p.add_argument("--track", metavar="JSON")
     p.add_argument("--checkpoint", action="append", metavar="METHOD=CKPT", help="override a shipped checkpoint")
     p.add_argument("--forgetting", type=forgetting_arg, metavar="LAMBDA",
-                   help=f"tire BLR forgetting factor (default 1; with --grip-change {GRIP_FORGETTING})")
+                   help="tire BLR forgetting factor (default 1)")
+    add_change_alarm(p)
     p.add_argument("--seed", type=seed_arg, default=0, help="first noise seed (default 0)")
     p.add_argument("--horizon", type=horizon_arg, metavar="N", help="MPCC horizon, 2..200")
     p.add_argument("--time-limit", type=positive_float, metavar="S",

@@ -84,11 +84,13 @@ def _sha256(path) -> str:
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver=RACE_SOLVER, horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
                 rti_qp="deviation", rti_tightening=0.0, rti_iterations=RTI_ITERATIONS, slip_max=SLIP_MAX,
-                cautious=0.0, qp_solver=None, model_backend=None) -> dict:
+                cautious=0.0, qp_solver=None, model_backend=None, change_alarm=None) -> dict:
     """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
     is taken as given, 1 by default; ``qp_solver``, ``model_backend``: None takes
-    :func:`~metampc_drake.defaults.race_backends`)."""
+    :func:`~metampc_drake.defaults.race_backends`; ``change_alarm``: as
+    :class:`~metampc_drake.experiments.race_config.RaceConfig` takes it)."""
     race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
+                      change_alarm=change_alarm,
                       horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, rti_iterations=rti_iterations,
                       qp_solver=qp_solver, model_backend=model_backend, slip_max=slip_max, cautious=cautious,
                       laps=1, seed=seed0, time_limit=time_limit)
@@ -138,6 +140,8 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
               "time_limit": None if race.time_limit is None else float(race.time_limit)}
     if race.model_backend != "numpy":  # (absent: numpy, as in directories made before the option)
         config["model_backend"] = race.model_backend
+    if race.blr_change_test() is not None:  # (absent: none, as in directories made before the option)
+        config["change_alarm"] = race.blr_change_test().false_alarm
     return config
 
 
@@ -155,6 +159,7 @@ def race_config_of(config: dict, seed: int) -> RaceConfig:
                       rti_iterations=config["rti_iterations"] or RTI_ITERATIONS,
                       qp_solver=config["solver_options"].get("qp_solver", "clarabel") if config["solver"] == "rti" else "clarabel",
                       model_backend=config.get("model_backend", "numpy"),
+                      change_alarm=config.get("change_alarm", 0.0),
                       slip_max=config["slip_max"], cautious=config["cautious"], laps=config["laps"], seed=seed,
                       time_limit=config["time_limit"])
 

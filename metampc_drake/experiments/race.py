@@ -66,14 +66,15 @@ def make_controller(name: str, track, tires: TirePair, *, settings: MpccSettings
 def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: int = 0,
                   grip: GripSchedule | None = None, params=PAPER_PARAMS, noise: bool = True,
                   time_limit: float | None = None, chunk: float = 0.5, tire_model=None,
-                  forgetting: float = 1.0, grip_aware: bool = False, meshcat=None) -> dict:
+                  forgetting: float = 1.0, change_test=None, grip_aware: bool = False, meshcat=None) -> dict:
     """Simulate the race diagram until ``laps`` laps are done, the time limit, or a crash (the
     car's centre more than :data:`CRASH_DISTANCE_M` beyond an edge, checked every ``chunk``
     seconds; ``run["crashed"]``); logged arrays, and the wall seconds of the simulator's
     initialization (``run["initialize_wall_s"]``: the controller's cold start) and of the
     ``AdvanceTo`` calls (``run["advance_wall_s"]``)."""
     bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
-                                tire_model=tire_model, forgetting=forgetting, grip_aware=grip_aware,
+                                tire_model=tire_model, forgetting=forgetting, change_test=change_test,
+                                grip_aware=grip_aware,
                                 meshcat=meshcat)
     wall0 = time.perf_counter()
     simulator, context = make_simulator(bundle.diagram, seed)
@@ -116,6 +117,7 @@ def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, 
     mpcc.cold_start_memo = cold_start_memo
     run = simulate_race(track, tires, mpcc, alpha, laps=config.laps, seed=config.seed, grip=config.grip_schedule(),
                         params=params, tire_model=model if learned else None, forgetting=config.blr_forgetting(),
+                        change_test=config.blr_change_test(),
                         grip_aware=controller == "ground-truth", time_limit=config.time_limit, meshcat=meshcat)
     return run, mpcc
 
@@ -154,6 +156,12 @@ def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: 
     end = first_lap_end(run, track.length)
     if learned and grip is None and end is not None and end < len(run["t"]):  # where the plans go after lap 1
         result["planned_force_error"] = planned_force_error(run, mpcc.program, model, tires, float(run["t"][end]))
+    test = config.blr_change_test() if learned else None
+    result["change_test"] = None
+    if test is not None:  # when the BLR's change test fired (to the 30 Hz log's resolution)
+        resets = run["estimator_stats"][:, 2]
+        result["change_test"] = {**test.as_dict(), "resets": int(resets[-1]),
+                                 "reset_times_s": run["t_alpha"][np.flatnonzero(np.diff(resets) > 0) + 1].tolist()}
     if grip is not None:
         if learned:
             run["tire_error"] = tire_prediction_error(run, model)

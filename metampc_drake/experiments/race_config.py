@@ -1,5 +1,5 @@
 """The set-up of a race (paper §4.2), one frozen object shared by ``metampc race``, ``evaluate``
-and ``figures``: the track, the plant's tires and grip change, the tire BLR's forgetting, the
+and ``figures``: the track, the plant's tires and grip change, the tire BLR's forgetting and change test, the
 MPCC configuration (solver, horizon, RTI QP form and tightening, slip bound), laps, noise seed and
 time limit.  Every controller of a race and its ground-truth reference use the same MPCC
 configuration (:meth:`RaceConfig.mpcc_settings`): a difference between them is the model's."""
@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..change_test import ChangeTest
 from ..control.mpcc import MpccSettings
-from ..defaults import (GRIP_FORGETTING, RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX,
+from ..defaults import (CHANGE_ALARM, CHANGE_WINDOW, RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX,
                         UNSEEN_TIRE, race_backends)
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
@@ -26,7 +27,10 @@ class RaceConfig:
     track: str | None = None  #: ORCA JSON file of the track; None: the paper's track
     tire: tuple = UNSEEN_TIRE  #: rear Pacejka (B, C, D) of the plant; front: same B, C, D·l_r/l_f
     grip_change: float | None = None  #: scale the plant's D by this over GRIP_START..GRIP_END of a lap
-    forgetting: float | None = None  #: tire BLR forgetting per 120 Hz update; None: see blr_forgetting
+    forgetting: float | None = None  #: tire BLR forgetting per 120 Hz update; None: 1 (none)
+    #: false-alarm probability of the tire BLR's change test; None: CHANGE_ALARM under a grip change,
+    #: else off; 0: off (see blr_change_test)
+    change_alarm: float | None = None
     solver: str = RACE_SOLVER  #: MPCC solver: rti (the default), or snopt, ipopt (the NLP)
     horizon: int | None = None  #: MPCC horizon N; None: the MPCC's default
     rti_qp: str = "deviation"  #: RTI QP form (defaults.RTI_QP_FORMS)
@@ -50,6 +54,8 @@ class RaceConfig:
             raise ValueError(f"unknown RTI QP form {self.rti_qp!r}; choose one of {', '.join(RTI_QP_FORMS)}")
         if self.qp_solver not in RTI_QP_SOLVERS:
             raise ValueError(f"unknown QP solver {self.qp_solver!r}; choose one of {', '.join(RTI_QP_SOLVERS)}")
+        if self.change_alarm is not None and not 0.0 <= self.change_alarm < 1.0:
+            raise ValueError(f"change_alarm must be in [0, 1), got {self.change_alarm!r}")
         if self.qp_solver != "clarabel" and self.solver != "rti":
             raise ValueError(f"qp_solver {self.qp_solver!r} is for the rti solver (got {self.solver!r})")
 
@@ -64,10 +70,16 @@ class RaceConfig:
         return None if self.grip_change is None else GripSchedule(self.grip_change, GRIP_START, GRIP_END)
 
     def blr_forgetting(self) -> float:
-        """The given forgetting factor, else 1 (none) or, under a grip change, ``GRIP_FORGETTING``."""
-        if self.forgetting is not None:
-            return self.forgetting
-        return 1.0 if self.grip_change is None else GRIP_FORGETTING
+        """The given forgetting factor, else 1 (none)."""
+        return 1.0 if self.forgetting is None else self.forgetting
+
+    def blr_change_test(self) -> ChangeTest | None:
+        """The tire BLR's change test: over ``CHANGE_WINDOW`` samples at the given false-alarm
+        probability, by default ``CHANGE_ALARM`` under a grip change and none otherwise."""
+        p = self.change_alarm
+        if p is None:
+            p = CHANGE_ALARM if self.grip_change is not None else 0.0
+        return ChangeTest(CHANGE_WINDOW, float(p)) if p > 0.0 else None
 
     def mpcc_settings(self) -> MpccSettings:
         """The MPCC settings of every controller of the race and of its reference."""

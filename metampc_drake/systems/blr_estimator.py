@@ -24,6 +24,12 @@ Update rules
   covariance, NOT updated (as ``blr.SequentialMeanBLR.cov``).  Forgetting does not apply
   (``forgetting`` must be 1).
 
+With ``change_test`` (a :class:`~metampc_drake.change_test.ChangeTest`, exact BLR only) each
+output's normalized innovations are tested over a window before every update; when the test fires
+that output's data are dropped (its estimate is back at the prior) before the sample is
+assimilated, and ``resets`` counts it: a changing task (grip) without a forgetting that makes the
+estimate jitter between changes.
+
 Either way the Context fully describes the estimate.
 
 Measurements with a non-finite state, input, z or y, of the wrong shape, or that ``observe``
@@ -37,10 +43,11 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from .. import blr
+from ..change_test import ChangeTest
 from ..features.featuremap import FeatureModel
 
 #: layout of the ``estimator_stats`` output
-STATS = ("updates", "rejected")
+STATS = ("updates", "rejected", "resets")
 
 
 class BlrEstimator(LeafSystem):
@@ -50,14 +57,19 @@ class BlrEstimator(LeafSystem):
     row-major per output) and ``estimator_stats`` (see ``STATS``).
 
     ``sequential=None`` (default): exact recursive BLR; ``sequential=(eta, sigma_w)``: the
-    paper's sequential mean update (see the module docstring).
+    paper's sequential mean update (see the module docstring); ``change_test``: reset an output
+    to its prior when its innovations fail the test.
     """
 
     def __init__(self, model: FeatureModel, observe, nx: int, nu: int, period: float,
-                 offset: float = 0.0, forgetting: float = 1.0, sequential=None):
+                 offset: float = 0.0, forgetting: float = 1.0, sequential=None,
+                 change_test: ChangeTest | None = None):
         super().__init__()
         self.model, self.observe = model, observe
         self.forgetting = float(forgetting)
+        self.change_test = change_test
+        if change_test is not None and sequential is not None:
+            raise ValueError("the change test applies to the exact BLR, not the sequential mean update")
         if not (0.0 < self.forgetting <= 1.0):
             raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
         E, D = model.num_features, model.output_dim
@@ -85,6 +97,8 @@ class BlrEstimator(LeafSystem):
         # memory: [x_prev (nx), have_prev]
         self._memory = self.DeclareDiscreteState(nx + 1)
         self._stats = self.DeclareDiscreteState(len(STATS))
+        if change_test is not None:  # per output [ν²_1..ν²_W, count]
+            self._window = self.DeclareDiscreteState(np.tile(change_test.initial_state(), D))
         self.DeclareVectorOutputPort("alpha_mean", D * E, self._calc_mean,
                                      prerequisites_of_calc={self.discrete_state_ticket(self._info)})
         self.DeclareVectorOutputPort("alpha_cov", D * E * E, self._calc_cov,
@@ -133,12 +147,18 @@ class BlrEstimator(LeafSystem):
         if have_prev:
             measurement = self.observe(x_prev, u, x) if x_ok and np.all(np.isfinite(u)) else None
             info = context.get_discrete_state(self._info).get_value()
-            new_info = self._assimilate(info, measurement)
-            if new_info is None:
+            window = (None if self.change_test is None
+                      else context.get_discrete_state(self._window).get_value())
+            new = self._assimilate(info, measurement, window)
+            if new is None:
                 stats[1] += 1
             else:
+                new_info, new_window, resets = new
                 stats[0] += 1
+                stats[2] += resets
                 discrete_state.get_mutable_vector(self._info).SetFromVector(new_info)
+                if new_window is not None:
+                    discrete_state.get_mutable_vector(self._window).SetFromVector(new_window)
         discrete_state.get_mutable_vector(self._stats).SetFromVector(stats)
         discrete_state.get_mutable_vector(self._memory).SetFromVector(np.r_[np.nan_to_num(x), float(x_ok)])
 
@@ -163,8 +183,9 @@ class BlrEstimator(LeafSystem):
             return None
         return phis
 
-    def _assimilate(self, info, measurement):
-        """The updated estimator state, or None when the measurement is rejected."""
+    def _assimilate(self, info, measurement, window=None):
+        """(updated estimator state, updated change-test window or None, resets), or None when
+        the measurement is rejected."""
         if measurement is None:
             return None
         z, y = measurement
@@ -180,11 +201,20 @@ class BlrEstimator(LeafSystem):
                 eta, sigma_w = self.sequential
                 return np.concatenate([
                     blr.sequential_mean_update(info[d * E:(d + 1) * E], phis[d], y[d], eta, sigma_w)
-                    for d in range(self._D)])
+                    for d in range(self._D)]), None, 0
             n = blr.state_size(self._E)
-            return np.concatenate([
-                blr.info_update(info[d * n:(d + 1) * n], phis[d], y[d], self.model.noise_var[d],
-                                self.forgetting, self._prior_info[d])
-                for d in range(self._D)])
+            parts, windows, resets = [], [], 0
+            for d in range(self._D):
+                part = info[d * n:(d + 1) * n]
+                if self.change_test is not None:
+                    m = self.change_test.state_size
+                    nis = blr.normalized_innovation(part, phis[d], y[d], self.model.noise_var[d])
+                    w, fired = self.change_test.push(window[d * m:(d + 1) * m], nis)
+                    windows.append(w)
+                    if fired:  # a new task: drop the data, back to the prior
+                        part, resets = self._prior_info[d], resets + 1
+                parts.append(blr.info_update(part, phis[d], y[d], self.model.noise_var[d],
+                                             self.forgetting, self._prior_info[d]))
+            return np.concatenate(parts), (np.concatenate(windows) if windows else None), resets
         except ValueError:  # e.g. |φ|²/σ² overflows: reject, as for any meaningless measurement
             return None

@@ -77,12 +77,13 @@ class TireForceEstimator(BlrEstimator):
     ``model`` has D = 2 outputs (0: front, 1: rear) over a 1-D slip basis.  ``offset`` defaults to
     ``period / 3``: after the plant's step at k·period (offset 0) and before a controller at
     2·period/3, so the ``control`` input read is the one the plant held over the step.
-    ``sequential=(eta, sigma_w)`` selects the paper's sequential mean update (see BlrEstimator).
+    ``sequential=(eta, sigma_w)`` selects the paper's sequential mean update, ``change_test`` the
+    reset on a failed innovation test (see BlrEstimator).
     """
 
     def __init__(self, model: FeatureModel, params: CarParams = PAPER_PARAMS,
                  period: float = TIRE_DT, offset: float | None = None, forgetting: float = 1.0,
-                 *, vx_min: float = 0.3, max_slip: float = 0.6, sequential=None):
+                 *, vx_min: float = 0.3, max_slip: float = 0.6, sequential=None, change_test=None):
         if model.output_dim != 2:
             raise ValueError(f"the tire model needs 2 outputs (front, rear), got {model.output_dim}")
         if model.features.input_dim != 1:
@@ -91,4 +92,4 @@ class TireForceEstimator(BlrEstimator):
         self.params = params
         super().__init__(model, tire_observation(params, period, vx_min, max_slip), nx=6, nu=2,
                          period=period, offset=period / 3.0 if offset is None else offset,
-                         forgetting=forgetting, sequential=sequential)
+                         forgetting=forgetting, sequential=sequential, change_test=change_test)
