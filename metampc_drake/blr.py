@@ -179,6 +179,14 @@ def state_size(E: int) -> int:
     return E + E * E
 
 
+def _features_of_state(n: int) -> int:
+    """E of a flat information state of ``n = E + E²`` entries, or ValueError."""
+    E = int(round((math.sqrt(1 + 4 * n) - 1) / 2))
+    if state_size(E) != n:
+        raise ValueError(f"state vector length {n} is not E + E² for any E")
+    return E
+
+
 def pack_info(b, Lam) -> np.ndarray:
     """Pack information vector b (E,) and precision Λ (E, E) into one flat float vector."""
     b = np.asarray(b, dtype=float).reshape(-1)
@@ -248,10 +256,7 @@ def info_update(state_vec, phi, y, noise_var, forgetting=1.0, prior_info=None):
     only when ``forgetting < 1``.  Raises ValueError on non-finite phi or y.
     """
     v = np.array(state_vec, dtype=float).reshape(-1)        # copy: the input is not mutated
-    n = v.size
-    E = int(round((math.sqrt(1 + 4 * n) - 1) / 2))
-    if state_size(E) != n:
-        raise ValueError(f"state vector length {n} is not E + E² for any E")
+    E = _features_of_state(v.size)
     lam = _check_forgetting(forgetting)
     s2 = _check_noise_var(noise_var)
     phi = _as_phi(phi, E)
@@ -299,9 +304,7 @@ def normalized_innovation(state_vec, phi, y, noise_var) -> float:
     window.  One Cholesky of Λ: ``φᵀΣφ = |L⁻¹φ|²``, ``φᵀμ = (L⁻¹φ)ᵀ(L⁻¹b)``.
     """
     v = np.asarray(state_vec, dtype=float).reshape(-1)
-    E = int(round((math.sqrt(1 + 4 * v.size) - 1) / 2))
-    if state_size(E) != v.size:
-        raise ValueError(f"state vector length {v.size} is not E + E² for any E")
+    E = _features_of_state(v.size)
     s2 = _check_noise_var(noise_var)
     phi = _as_phi(phi, E)
     y = _as_scalar(y)
