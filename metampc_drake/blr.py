@@ -31,6 +31,7 @@ __all__ = [
     "prior_info_vector",
     "info_update",
     "info_to_moments",
+    "info_to_mean",
     "normalized_innovation",
     "RecursiveBLR",
     "SequentialMeanBLR",
@@ -293,6 +294,12 @@ def info_to_moments(state_vec, E: int):
     L = _chol_lower(Lam)
     mean = cho_solve((L, True), b, check_finite=False)
     return mean, _inv_from_chol(L)
+
+
+def info_to_mean(state_vec, E: int) -> np.ndarray:
+    """The posterior mean ``μ_m = Λ⁻¹ b`` alone (the mean of :func:`info_to_moments`, to the bit)."""
+    b, Lam = unpack_info(state_vec, E)
+    return cho_solve((_chol_lower(Lam), True), b, check_finite=False)
 
 
 def normalized_innovation(state_vec, phi, y, noise_var) -> float:

@@ -127,7 +127,7 @@ class RaceDiagram:
 
 def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noise: bool = True,
                        noise_std=None, tire_model=None, forgetting: float = 1.0, change_test=None,
-                       grip_aware: bool = False, meshcat=None) -> RaceDiagram:
+                       grip_aware: bool = False, meshcat=None, full_logs: bool = True) -> RaceDiagram:
     """Race-car plant (120 Hz) + MPCC controller (30 Hz) + process noise + loggers.
 
     ``mpcc`` is a problem object of the controller protocol (``control.mpcc.Mpcc``) whose tire
@@ -139,6 +139,8 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     weights are scaled by the grip factor at the plant's progress (:class:`GripScaledWeights`),
     the ground truth that knows the changing grip.  With a ``pydrake.geometry.Meshcat``, a
     ``RaceVisualizer`` named "visualizer" shows the plant state and the MPCC's predicted horizon.
+    ``full_logs=False`` leaves out the loggers of the true tire signals, the tire estimate and the
+    plans, which only plots and the grip and planned-force figures read (Monte Carlo scores do not).
     """
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", RaceCarPlant(
@@ -177,14 +179,16 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     loggers = {
         "state": LogVectorOutput(plant.GetOutputPort("state"), builder, RACE_PLANT_DT),
         "progress": LogVectorOutput(plant.GetOutputPort("progress"), builder, RACE_PLANT_DT),
-        "tire": LogVectorOutput(plant.GetOutputPort("tire"), builder, RACE_PLANT_DT),
         "u": LogVectorOutput(controller.GetOutputPort("control"), builder, RACE_PLANT_DT),
         "solve_stats": LogVectorOutput(controller.GetOutputPort("solve_stats"), builder, RACE_CONTROL_DT),
     }
+    if full_logs:
+        loggers["tire"] = LogVectorOutput(plant.GetOutputPort("tire"), builder, RACE_PLANT_DT)
     if estimator is not None:
-        loggers["alpha_mean"] = LogVectorOutput(estimator.GetOutputPort("alpha_mean"), builder, RACE_CONTROL_DT)
         loggers["estimator_stats"] = LogVectorOutput(estimator.GetOutputPort("estimator_stats"), builder,
                                                      RACE_CONTROL_DT)
+    if estimator is not None and full_logs:
+        loggers["alpha_mean"] = LogVectorOutput(estimator.GetOutputPort("alpha_mean"), builder, RACE_CONTROL_DT)
         # the plans of a learning controller: where its model is asked for forces
         loggers["plan"] = LogVectorOutput(controller.GetOutputPort("plan"), builder, RACE_CONTROL_DT)
     for name, logger in loggers.items():

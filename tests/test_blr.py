@@ -9,6 +9,7 @@ from metampc_drake.blr import (
     RecursiveBLR,
     SequentialMeanBLR,
     batch_posterior,
+    info_to_mean,
     info_to_moments,
     info_update,
     prior_info_vector,
@@ -234,6 +235,7 @@ def test_state_vector_round_trip_and_info_update(lam):
         assert np.array_equal(v, blr.state_vector())
     m, C = info_to_moments(v, E)
     assert np.array_equal(m, blr.mean) and np.array_equal(C, blr.cov)
+    assert np.array_equal(info_to_mean(v, E), m)  # the mean alone, to the bit
     # round trip
     other = RecursiveBLR.from_state_vector(blr.state_vector(), mu_p, S_p, s2, lam)
     assert np.array_equal(other.state_vector(), blr.state_vector())

@@ -217,7 +217,7 @@ def realization(config: dict, seed: int) -> dict:
     torch.set_num_threads(1)
     race = race_config_of(config, seed)
     track, tires = race.load_track(), race.plant_tires()
-    reference, gt = exp.reference_race(race, track, tires, cold_start_memo=_COLD_STARTS)
+    reference, gt = exp.reference_race(race, track, tires, cold_start_memo=_COLD_STARTS, full_logs=False)
     results = {}
     for method in config["methods"]:
         if method == "ground-truth":
@@ -226,7 +226,8 @@ def realization(config: dict, seed: int) -> dict:
         model = None
         if method in exp.LEARNED:
             model = feature_model_from_checkpoint(load_checkpoint(_checkpoint_path(config["checkpoints"][method])))
-        run, mpcc = exp.run_controller(method, race, track, tires, model=model, cold_start_memo=_COLD_STARTS)
+        run, mpcc = exp.run_controller(method, race, track, tires, model=model, cold_start_memo=_COLD_STARTS,
+                                       full_logs=False)
         results[method] = race_figures(track, run, reference, mpcc.margin)
     return {"seed": int(seed), "methods": results}
 

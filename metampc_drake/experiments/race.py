@@ -66,7 +66,8 @@ def make_controller(name: str, track, tires: TirePair, *, settings: MpccSettings
 def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: int = 0,
                   grip: GripSchedule | None = None, params=PAPER_PARAMS, noise: bool = True,
                   time_limit: float | None = None, chunk: float = 0.5, tire_model=None,
-                  forgetting: float = 1.0, change_test=None, grip_aware: bool = False, meshcat=None) -> dict:
+                  forgetting: float = 1.0, change_test=None, grip_aware: bool = False, meshcat=None,
+                  full_logs: bool = True) -> dict:
     """Simulate the race diagram until ``laps`` laps are done, the time limit, or a crash (the
     car's centre more than :data:`CRASH_DISTANCE_M` beyond an edge, checked every ``chunk``
     seconds; ``run["crashed"]``); logged arrays, and the wall seconds of the simulator's
@@ -74,8 +75,7 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
     ``AdvanceTo`` calls (``run["advance_wall_s"]``)."""
     bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
                                 tire_model=tire_model, forgetting=forgetting, change_test=change_test,
-                                grip_aware=grip_aware,
-                                meshcat=meshcat)
+                                grip_aware=grip_aware, meshcat=meshcat, full_logs=full_logs)
     wall0 = time.perf_counter()
     simulator, context = make_simulator(bundle.diagram, seed)
     wall1 = time.perf_counter()
@@ -106,11 +106,12 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
 
 
 def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, *, model=None,
-                   params=PAPER_PARAMS, meshcat=None, cold_start_memo=None):
+                   params=PAPER_PARAMS, meshcat=None, cold_start_memo=None, full_logs: bool = True):
     """Build ``controller``'s MPCC (:func:`make_controller`, ``config.mpcc_settings()``) and race
     it under ``config``.  ``model``: the tire FeatureModel of a learning controller;
     ``cold_start_memo``: a :class:`~metampc_drake.control.mpcc.cold_starts.ColdStartMemo` for the
-    MPCC's first cold start.  Returns (logged run, the MPCC)."""
+    MPCC's first cold start; ``full_logs``: as :func:`~metampc_drake.builders.build_race_diagram`
+    takes it.  Returns (logged run, the MPCC)."""
     learned = controller in LEARNED
     mpcc, alpha = make_controller(controller, track, tires, settings=config.mpcc_settings(), params=params,
                                   model=model)
@@ -118,16 +119,18 @@ def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, 
     run = simulate_race(track, tires, mpcc, alpha, laps=config.laps, seed=config.seed, grip=config.grip_schedule(),
                         params=params, tire_model=model if learned else None, forgetting=config.blr_forgetting(),
                         change_test=config.blr_change_test(),
-                        grip_aware=controller == "ground-truth", time_limit=config.time_limit, meshcat=meshcat)
+                        grip_aware=controller == "ground-truth", time_limit=config.time_limit, meshcat=meshcat,
+                        full_logs=full_logs)
     return run, mpcc
 
 
-def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_PARAMS, cold_start_memo=None):
+def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_PARAMS, cold_start_memo=None,
+                   full_logs: bool = True):
     """The reference of the RMSE figures: one lap of the ground-truth MPCC (which knows the grip
     schedule) in the same MPCC configuration and under the same noise seed.  Returns (logged run,
     its MPCC)."""
     return run_controller("ground-truth", replace(config, laps=1), track, tires, params=params,
-                          cold_start_memo=cold_start_memo)
+                          cold_start_memo=cold_start_memo, full_logs=full_logs)
 
 
 def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: TirePair | None = None,

@@ -27,6 +27,7 @@ whose progress fraction ``p = (s mod L) / L`` lies in ``[start, end)`` (an inter
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from importlib import resources
 from typing import List
@@ -57,8 +58,13 @@ class PacejkaTire:
     C: float
     D: float
 
-    @quiet_on_objects
     def __call__(self, s):
+        if type(s) is float:  # the plant's one slip at a time, without numpy's scalar overhead
+            return self.D * math.sin(self.C * math.atan(self.B * s))
+        return self._curve(s)
+
+    @quiet_on_objects
+    def _curve(self, s):
         return self.D * np.sin(self.C * np.arctan(self.B * s))
 
     @quiet_on_objects

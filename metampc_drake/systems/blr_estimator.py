@@ -121,10 +121,13 @@ class BlrEstimator(LeafSystem):
         return [blr.info_to_moments(info[d * n:(d + 1) * n], E) for d in range(self._D)]
 
     def _calc_mean(self, context, output):
+        info = context.get_discrete_state(self._info).get_value()
         if self.sequential is not None:
-            output.SetFromVector(context.get_discrete_state(self._info).get_value())
+            output.SetFromVector(info)
             return
-        output.SetFromVector(np.concatenate([m for m, _ in self.moments(context)]))
+        n = blr.state_size(self._E)
+        output.SetFromVector(np.concatenate([blr.info_to_mean(info[d * n:(d + 1) * n], self._E)
+                                             for d in range(self._D)]))
 
     def _calc_cov(self, context, output):
         if self.sequential is not None:

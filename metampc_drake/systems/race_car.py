@@ -133,6 +133,7 @@ class RaceCarPlant(LeafSystem):
         self.n_substeps = int(n_substeps)
         self.projection_window = float(projection_window)
         self.lap_length = float(self.track.length)
+        self._tire_memo = None  #: (parameter values, tires, grip schedule, {factor: scaled tires})
         tires = base_tire_pair(params) if tires is None else tires
         grip = GripSchedule.none() if grip is None else grip
         if noise_std is None:
@@ -238,10 +239,18 @@ class RaceCarPlant(LeafSystem):
         return 0.0 if self.lap_length - s < 1e-9 * self.lap_length else s
 
     def _current_tires(self, context):
-        """``(tires scaled by the grip factor at the current progress, grip factor)``."""
+        """``(tires scaled by the grip factor at the current progress, grip factor)``; the tire
+        pairs of a parameter set are built once (a memo keyed by the parameters' values)."""
         s = context.get_discrete_state(self.progress_index).get_value()[0]
-        factor = float(self.get_grip(context).factor_at(s, self.lap_length))
-        return self.get_tires(context).scaled(factor), factor
+        key = (context.get_numeric_parameter(self.tire_index).get_value().tobytes(),
+               context.get_numeric_parameter(self.grip_index).get_value().tobytes())
+        if self._tire_memo is None or self._tire_memo[0] != key:
+            self._tire_memo = (key, self.get_tires(context), self.get_grip(context), {})
+        _, tires, grip, scaled = self._tire_memo
+        factor = float(grip.factor_at(s, self.lap_length))
+        if factor not in scaled:
+            scaled[factor] = tires.scaled(factor)
+        return scaled[factor], factor
 
     def _calc_tire(self, context, output):
         x = context.get_discrete_state(self.state_index).get_value()

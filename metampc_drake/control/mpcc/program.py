@@ -172,6 +172,9 @@ class MpccProgram:
         self.islip = idx(self.slip_slack) if self.slip_slack.size else np.zeros(0, dtype=int)
         #: RTI: (A (N, 4, 10), lb, ub (N, 4)) of the slip rows, as written into ``slip_rows``
         self.slip_data = None
+        #: RTI: write the slip rows into their MathematicalProgram bindings too (False when the QP
+        #: is solved from ``slip_data`` alone, the PIQP backend)
+        self.mirror_slip_rows = True
         self._slip_idx = (np.stack([r.idx for r in self.slip_rows]) if self.slip_rows
                           else np.zeros((0, 10), dtype=int))
 
@@ -372,6 +375,8 @@ class MpccProgram:
         ub[:, [0, 2]] = self.slip_bound + c
         lb[:, [1, 3]] = -self.slip_bound + c
         self.slip_data = (A, lb, ub)
+        if not self.mirror_slip_rows:
+            return
         for k, rows in enumerate(self.slip_rows):
             rows.set_rows(A[k], lb[k], ub[k])
             if not self.deviation:

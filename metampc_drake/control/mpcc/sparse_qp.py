@@ -34,7 +34,8 @@ def piqp_available() -> bool:
 
 class _Pattern:
     """A fixed sparse pattern of COO entries (duplicates summed; ``upper``: only i ≤ j kept) and the
-    map from the entries to its CSC slots: :meth:`matrix` builds the matrix of entry values."""
+    map from the entries to its CSC slots: :meth:`matrix` gives the matrix of entry values (one CSC
+    matrix per pattern, its values replaced by each call: valid until the next)."""
 
     def __init__(self, rows, cols, shape, upper=False):
         import scipy.sparse as sp
@@ -47,10 +48,15 @@ class _Pattern:
         self.indices = (slots % shape[0]).astype(np.int32)
         self.indptr = np.searchsorted(slots // shape[0], np.arange(shape[1] + 1)).astype(np.int32)
         self.shape = shape
+        self._matrix = None
 
     def matrix(self, values):
         data = np.bincount(self.slot, weights=np.asarray(values)[self.keep], minlength=self.nnz)
-        return self._sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
+        if self._matrix is None:
+            self._matrix = self._sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
+        else:
+            self._matrix.data = data
+        return self._matrix
 
 
 class DeviationQp:
@@ -111,7 +117,7 @@ class DeviationQp:
 
     def assemble(self, zbar):
         """The QP about ``zbar``: a dict of P (upper triangle), q, c, A, b, G, h_l, h_u, x_l, x_u
-        (scipy CSC matrices and arrays, in the program's variable order)."""
+        (scipy CSC matrices, valid until the next call, and arrays, in the program's variable order)."""
         n = self.n
         blocks, (Q, b2, c2) = self._row_blocks(zbar)
         # variable bounds: the intersection of the boxes; pinned variables become equality rows

@@ -113,6 +113,7 @@ class RtiStrategy(SolveStrategy):
             self.options_dict = default_solver_options("rti", "piqp")
             self.options_dict.update(self.settings.solver_options or {})
             self.direct = DeviationQp(program, self.options_dict)
+            program.mirror_slip_rows = False  # the QP reads program.slip_data, not the bindings
             return
         self.solver = ClarabelSolver() if rti.qp_solver == "clarabel" else OsqpSolver()
         if not self.solver.available() or not self.solver.enabled():
