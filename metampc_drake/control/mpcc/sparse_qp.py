@@ -73,6 +73,7 @@ class DeviationQp:
         n = p.num_vars
         self.n = n
         self.boxes = [r for r in p.linear_rows if r.box]
+        self._box_idx = np.concatenate([r.idx for r in self.boxes])  # a box's A is I: shift z̄[idx]
         slip = {id(r) for r in p.slip_rows}  # re-linearized each QP: one block, every entry
         self.rows = [r for r in p.linear_rows if not r.box and id(r) not in slip]
         if p.slip_rows and [id(r) for r in p.linear_rows if not r.box][-len(p.slip_rows):] != [id(r) for r in p.slip_rows]:
@@ -122,10 +123,9 @@ class DeviationQp:
         blocks, (Q, b2, c2) = self._row_blocks(zbar)
         # variable bounds: the intersection of the boxes; pinned variables become equality rows
         x_l, x_u = np.full(n, -np.inf), np.full(n, np.inf)
-        for r in self.boxes:
-            lb, ub = r.bounds_about(zbar)
-            np.maximum.at(x_l, r.idx, lb)
-            np.minimum.at(x_u, r.idx, ub)
+        v = zbar[self._box_idx]
+        np.maximum.at(x_l, self._box_idx, np.concatenate([r.lb for r in self.boxes]) - v)
+        np.minimum.at(x_u, self._box_idx, np.concatenate([r.ub for r in self.boxes]) - v)
         fixed = np.flatnonzero(x_l == x_u)
         eq_rows, eq_cols, eq_vals, b = [], [], [], []
         g_rows, g_cols, g_vals, h_l, h_u = [], [], [], [], []
