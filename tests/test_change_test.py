@@ -87,11 +87,11 @@ def features(s):
     return np.exp(-((s - Z[:, 0]) ** 2) / (2 * 0.15 ** 2))
 
 
-def test_a_grip_jump_resets_that_tire_whose_estimate_then_is_the_batch_posterior_since():
+def test_a_grip_jump_resets_the_task_whose_estimates_then_are_the_batch_posteriors_since():
     """The plant's tires are the feature model (F = Φ(s)ᵀα); after 60 noise-free steps the rear
-    force is scaled by 0.64. No reset before the jump, one of the rear within a window after it;
-    then the rear's estimate is the batch posterior, from the prior, of the samples since, and
-    the front's that of all samples."""
+    force is scaled by 0.64. No reset before the jump and one within a window after it (the
+    rear's test fires); it resets the task, so from then on both tires' estimates are the batch
+    posteriors, from the prior, of the samples since."""
     s = np.linspace(-0.5, 0.5, 201)
     Phi = np.stack([features(v) for v in s])
     alphas = [np.linalg.lstsq(Phi, 0.3 * np.sin(1.5 * np.arctan(4.0 * s)) * k, rcond=None)[0] for k in (1.0, 0.9)]
@@ -106,7 +106,7 @@ def test_a_grip_jump_resets_that_tire_whose_estimate_then_is_the_batch_posterior
     est.GetInputPort("state").FixValue(ctx, x)
     est.GetInputPort("control").FixValue(ctx, np.zeros(2))
     est.ExecuteInitializationEvents(ctx)
-    kept, everything, resets = [], [], []
+    kept, everything, resets = [], [], []  # samples since the last reset, all samples
     for k in range(100):
         grip = 1.0 if k < 60 else 0.64
         tires = tuple((lambda a, g: (lambda v: g * float(features(float(v)) @ a)))(a, g)
@@ -129,9 +129,10 @@ def test_a_grip_jump_resets_that_tire_whose_estimate_then_is_the_batch_posterior
         x = x_next
     assert len(resets) == 1 and 60 <= resets[0][0] <= 60 + test.window and resets[0][1] == 1
     mean = est.GetOutputPort("alpha_mean").Eval(ctx)
-    for d, samples in ((0, everything), (1, kept)):  # the rear relearned, the front kept its data
-        Phi_k = np.stack([features(z[d, 0]) for z, _ in samples])
-        m_ref, _ = blr.batch_posterior(np.zeros(E), np.eye(E), NOISE_VAR, Phi_k, np.array([y[d] for _, y in samples]))
+    assert len(kept) < len(everything)
+    for d in range(2):  # the task changed: the front relearned too
+        Phi_k = np.stack([features(z[d, 0]) for z, _ in kept])
+        m_ref, _ = blr.batch_posterior(np.zeros(E), np.eye(E), NOISE_VAR, Phi_k, np.array([y[d] for _, y in kept]))
         np.testing.assert_allclose(mean[d * E:(d + 1) * E], m_ref, rtol=1e-6, atol=1e-8)
 
 

@@ -25,10 +25,10 @@ Update rules
   (``forgetting`` must be 1).
 
 With ``change_test`` (a :class:`~metampc_drake.change_test.ChangeTest`, exact BLR only) each
-output's normalized innovations are tested over a window before every update; when the test fires
-that output's data are dropped (its estimate is back at the prior) before the sample is
-assimilated, and ``resets`` counts it: a changing task (grip) without a forgetting that makes the
-estimate jitter between changes.
+output's normalized innovations are tested over a window before every update. When any output's
+test fires, the task has changed: every output's data are dropped (the estimates are back at the
+prior) before the sample is assimilated, and ``resets`` counts it. This follows a changing task
+(grip) without a forgetting that makes the estimate jitter between changes.
 
 Either way the Context fully describes the estimate.
 
@@ -206,18 +206,21 @@ class BlrEstimator(LeafSystem):
                     blr.sequential_mean_update(info[d * E:(d + 1) * E], phis[d], y[d], eta, sigma_w)
                     for d in range(self._D)]), None, 0
             n = blr.state_size(self._E)
-            parts, windows, resets = [], [], 0
-            for d in range(self._D):
-                part = info[d * n:(d + 1) * n]
-                if self.change_test is not None:
-                    m = self.change_test.state_size
-                    nis = blr.normalized_innovation(part, phis[d], y[d], self.model.noise_var[d])
-                    w, fired = self.change_test.push(window[d * m:(d + 1) * m], nis)
-                    windows.append(w)
-                    if fired:  # a new task: drop the data, back to the prior
-                        part, resets = self._prior_info[d], resets + 1
-                parts.append(blr.info_update(part, phis[d], y[d], self.model.noise_var[d],
-                                             self.forgetting, self._prior_info[d]))
+            parts = [info[d * n:(d + 1) * n] for d in range(self._D)]
+            windows, resets = None, 0
+            if self.change_test is not None:
+                m = self.change_test.state_size
+                tested = [self.change_test.push(window[d * m:(d + 1) * m],
+                                                blr.normalized_innovation(parts[d], phis[d], y[d],
+                                                                          self.model.noise_var[d]))
+                          for d in range(self._D)]
+                windows = [w for w, _ in tested]
+                if any(fired for _, fired in tested):  # a new task: every output back to its prior
+                    parts = list(self._prior_info)
+                    windows = [self.change_test.initial_state()] * self._D
+                    resets = 1
+            parts = [blr.info_update(parts[d], phis[d], y[d], self.model.noise_var[d], self.forgetting,
+                                     self._prior_info[d]) for d in range(self._D)]
             return np.concatenate(parts), (np.concatenate(windows) if windows else None), resets
         except ValueError:  # e.g. |φ|²/σ² overflows: reject, as for any meaningless measurement
             return None
