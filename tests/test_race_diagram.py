@@ -189,6 +189,24 @@ def test_same_seed_is_bit_identical_other_seed_differs(paper_runs):
     assert np.max(np.abs(run0["state"][1:n, 3:] - run1["state"][1:n, 3:])) > 1e-3
 
 
+def test_monte_carlo_logs_are_the_full_logs_of_the_same_race(track, tires):
+    """``full_logs=False`` (evaluate) leaves out the tire, estimate and plan logs and changes no
+    logged signal of the race: a learning controller, 1 s."""
+    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+    from metampc_drake.defaults import SHIPPED, data_path
+    model = feature_model_from_checkpoint(data_path(SHIPPED["race-car"]["mmpc"]))
+    runs = []
+    for full in (True, False):
+        mpcc, alpha = exp.make_controller("mmpc", track, tires, solver="rti", model=model)
+        runs.append(exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=2, time_limit=1.0,
+                                      tire_model=model, full_logs=full))
+    full, lean = runs
+    assert {"tire", "alpha_mean", "plan"} <= set(full) and not {"tire", "alpha_mean", "plan"} & set(lean)
+    for key in ("state", "progress", "u", "t", "t_control", "estimator_stats"):
+        np.testing.assert_array_equal(full[key], lean[key], err_msg=key)
+    np.testing.assert_array_equal(full["solve_stats"][:, 1:], lean["solve_stats"][:, 1:])  # col 0: wall ms
+
+
 @pytest.mark.slow
 def test_ground_truth_lap_on_orca_track(tires):
     orca = Track.from_orca_json(ORCA_JSON)
