@@ -2,6 +2,7 @@
 per seed in-process, in a local process pool and on a Dask LocalCluster, summary statistics."""
 
 import json
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -80,6 +81,21 @@ def test_a_different_configuration_is_refused_and_nothing_is_lost(tmp_path, conf
     rc = main(["evaluate", "--out", str(out), "--realizations", "1", "--methods", ",".join(METHODS),
                "--solver", "ipopt", "--horizon", "10", "--time-limit", "1.5", "--quiet"])
     assert rc == 1
+
+
+def test_recycled_map_replaces_each_worker_at_its_limit_with_tasks_queued():
+    """12 tasks on 2 workers replaced after 3 tasks each: every task runs, no process runs more than
+    3, and it finishes (a pool with ``max_tasks_per_child`` hangs here on Python 3.11–3.14,
+    CPython gh-115634: evaluate stalled after 80 realizations on 2 workers)."""
+    import os
+    import threading
+    pids = []
+    t = threading.Thread(target=lambda: pids.extend(ev.recycled_map(os.getpid, [()] * 12, 2, 3)), daemon=True)
+    t.start()
+    t.join(timeout=120)
+    assert not t.is_alive(), "recycled_map hung"
+    counts = Counter(pids)
+    assert len(pids) == 12 and max(counts.values()) <= 3 and len(counts) >= 4 and os.getpid() not in counts
 
 
 @pytest.mark.slow

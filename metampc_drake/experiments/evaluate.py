@@ -48,7 +48,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
@@ -369,14 +369,47 @@ def _die_with_parent(parent: int):
 REALIZATIONS_PER_WORKER = 40
 
 
-def process_pool(workers: int, tasks_per_worker: int | None = None) -> ProcessPoolExecutor:
-    """A ``spawn`` process pool whose workers end with this process, each replaced after
-    ``tasks_per_worker`` tasks (Python ≥ 3.11; None: never)."""
-    kwargs = {}
-    if tasks_per_worker is not None and sys.version_info >= (3, 11):
-        kwargs["max_tasks_per_child"] = int(tasks_per_worker)
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """A ``spawn`` process pool whose workers end with this process."""
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_die_with_parent, initargs=(os.getpid(),), **kwargs)
+                               initializer=_die_with_parent, initargs=(os.getpid(),))
+
+
+def recycled_map(fn, args, workers: int, tasks_per_worker: int):
+    """Yield ``fn(*a)`` for every ``a`` of ``args``, in completion order, from ``workers`` processes,
+    each replaced by a fresh one after ``tasks_per_worker`` tasks.  Each process is a one-worker
+    pool given one task at a time and shut down at its limit.  (Not ``max_tasks_per_child``: with
+    tasks queued, Python 3.11–3.14's executor stops replacing the workers that reach it and hangs;
+    CPython issue gh-115634.)"""
+    todo = iter(args)
+    slots = [[None, tasks_per_worker] for _ in range(max(1, workers))]  # [pool, tasks it ran]
+    running = {}
+
+    def feed(slot):
+        a = next(todo, None)
+        if a is None:
+            return
+        if slot[1] >= tasks_per_worker:  # its process is idle (one task at a time): replace it
+            if slot[0] is not None:
+                slot[0].shutdown(wait=True)
+            slot[0], slot[1] = process_pool(1), 0
+        running[slot[0].submit(fn, *a)] = slot
+        slot[1] += 1
+
+    try:
+        for slot in slots:
+            feed(slot)
+        while running:
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                slot = running.pop(future)
+                result = future.result()
+                feed(slot)
+                yield result
+    finally:
+        for pool, _ in slots:
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
 
 
 def engine_of(workers: int, scheduler: str | None, realizations: int) -> str:
@@ -399,10 +432,7 @@ def _run_engine(config, seeds, workers, scheduler):
         for seed in seeds:
             yield realization(config, seed)
     else:
-        with process_pool(max(1, workers), REALIZATIONS_PER_WORKER) as pool:
-            futures = [pool.submit(realization, config, seed) for seed in seeds]
-            for future in as_completed(futures):
-                yield future.result()
+        yield from recycled_map(realization, [(config, seed) for seed in seeds], workers, REALIZATIONS_PER_WORKER)
 
 
 def _stderr(message: str):
