@@ -57,8 +57,8 @@ class BlrEstimator(LeafSystem):
     row-major per output) and ``estimator_stats`` (see ``STATS``).
 
     ``sequential=None`` (default): exact recursive BLR; ``sequential=(eta, sigma_w)``: the
-    paper's sequential mean update (see the module docstring); ``change_test``: reset an output
-    to its prior when its innovations fail the test.
+    paper's sequential mean update (see the module docstring); ``change_test``: reset every output
+    to its prior when any output's innovations fail the test.
     """
 
     def __init__(self, model: FeatureModel, observe, nx: int, nu: int, period: float,
