@@ -159,8 +159,10 @@ def test_local_projection_converges_in_a_few_newton_steps(paper, path):
         counts = []
         for p, s in zip(P, s_true):
             calls.clear()
-            X, Y = (p[:1], p[1:]) if path == "vector" else (float(p[0]), float(p[1]))
-            s_hat, _, e_l = paper.project(X, Y, s_guess=s + 0.02, window=0.5)
+            if path == "vector":
+                s_hat, _, e_l = paper.project(p[:1], p[1:], s_guess=s + 0.02, window=0.5)
+            else:  # the Python float path itself (project takes its compiled twin where numba is)
+                s_hat, _, e_l = paper._project_point(float(p[0]), float(p[1]), s + 0.02, 0.5)
             counts.append(len(calls) - extra)
             assert abs(np.ravel(e_l)[0]) < 1e-12
             assert abs(_wrap(np.ravel(s_hat)[0] - s, paper.length)) < 1e-9

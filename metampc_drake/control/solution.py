@@ -29,9 +29,11 @@ def make_solver(name: str):
 
 class SolverResult:
     """What the MPCC's solve strategies read of a Drake MathematicalProgramResult, for a solver
-    outside Drake (CasADi, PIQP): its status, optimal cost and solution."""
+    outside Drake (CasADi, PIQP): its status, optimal cost and solution.  ``cost`` may be a
+    function of no arguments, evaluated on the first :meth:`get_optimal_cost` (most QPs' costs
+    are never read)."""
 
-    def __init__(self, status: SolutionResult, cost: float, x=None):
+    def __init__(self, status: SolutionResult, cost, x=None):
         self._status, self._cost, self._x = status, cost, x
 
     def is_success(self):
@@ -41,6 +43,8 @@ class SolverResult:
         return self._status
 
     def get_optimal_cost(self):
+        if callable(self._cost):
+            self._cost = float(self._cost())
         return self._cost
 
     def GetSolution(self):

@@ -58,6 +58,8 @@ from typing import Callable, Tuple
 
 import numpy as np
 
+from . import compiled_kernels
+
 __all__ = [
     "CarParams",
     "PAPER_PARAMS",
@@ -390,6 +392,11 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
     if n_substeps < 1:
         raise ValueError("n_substeps must be >= 1")
     if _is_float_vector(x, 6) and _is_float_vector(u, 2):
+        front, rear = _split_tires(tires)
+        kernels = compiled_kernels()
+        if kernels is not None and type(front) is PacejkaTire and type(rear) is PacejkaTire:
+            return kernels.rk4_step(x, u[0], u[1], _pacejka_array(front, rear), _car_array(params), float(dt),
+                                    int(n_substeps), math.nan if vx_min is None else float(vx_min))
         return _rk4_step_floats(x, u, dt, tires, params, n_substeps, vx_min)
     h = dt / n_substeps
     x = _as_array(x)
@@ -408,6 +415,19 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
 
 def _is_float_vector(a, n: int) -> bool:
     return type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (n,)
+
+
+@functools.lru_cache(maxsize=64)
+def _pacejka_array(front, rear) -> np.ndarray:
+    """``[B_f, C_f, D_f, B_r, C_r, D_r]`` for the compiled plant step."""
+    return np.array([front.B, front.C, front.D, rear.B, rear.C, rear.D], dtype=float)
+
+
+@functools.lru_cache(maxsize=8)
+def _car_array(params) -> np.ndarray:
+    """``[m, I_z, l_f, l_r, C_m1, C_m2, C_r0, C_r2]`` for the compiled plant step."""
+    p = params
+    return np.array([p.m, p.Iz, p.lf, p.lr, p.Cm1, p.Cm2, p.Cr0, p.Cr2], dtype=float)
 
 
 def _rk4_step_floats(x, u, dt, tires, params, n_substeps, vx_min):
@@ -485,3 +505,6 @@ def lateral_forces_from_states(x0, x1, u, dt: float, params: CarParams = PAPER_P
     xm = 0.5 * (x0 + x1)
     return lateral_forces_from_derivatives(
         xm, u, (x1[4] - x0[4]) / dt, (x1[5] - x0[5]) / dt, params)
+
+
+from .tires import PacejkaTire  # noqa: E402  (last: tires imports this module)

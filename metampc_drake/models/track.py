@@ -40,6 +40,7 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
+from . import compiled_kernels
 from .polyline import (PolylineError, closed_segments, cross, crossing_pairs, drop_repeats,
                        first_loop, ray_hits, resample_closed_polyline, signed_area, turn_angles)
 from .track_file import (CLOSURE_FACTOR, MAX_EXTENT_M, MAX_FILE_BYTES, MAX_LENGTH_M, MAX_POINTS,
@@ -219,6 +220,9 @@ class Track:
         coef = [p.c for p in (self._cs, self._d1, self._d2)]  # (order, pieces, 2) each
         self._pieces = list(map(tuple, np.concatenate(
             [c.transpose(1, 2, 0).reshape(c.shape[1], -1) for c in coef], axis=1).tolist()))
+        # the same, as arrays, for the compiled twin of _project_point (models.compiled_plant)
+        self._kernel_data = (self._dense_s, np.ascontiguousarray(self._dense_xy), self._dense_h,
+                             np.array(self._breaks), np.array(self._pieces))
 
     # ---------------------------------------------------------------- construction / I/O
     @classmethod
@@ -362,9 +366,16 @@ class Track:
         bracketed Newton refinement of ``t(s)·(p − c(s)) = 0``.  ``s`` is in
         ``[0, length)``; robust across the start/finish line.  Vectorized over points
         (``s_guess`` broadcast to them); one point given as scalars takes a float path with
-        the same result (:meth:`_project_point`).
+        the same result (:meth:`_project_point`; with a guess and numba installed, its compiled
+        twin in :mod:`.compiled_plant`, the same floats again).
         """
         if np.ndim(X) == 0 and np.ndim(Y) == 0 and np.ndim(s_guess) == 0:
+            kernels = compiled_kernels()
+            if (kernels is not None and s_guess is not None and math.isfinite(X) and math.isfinite(Y)
+                    and math.isfinite(s_guess) and math.isfinite(window) and window >= 0.0):
+                s, e_c, e_l = kernels.project_point(float(X), float(Y), float(s_guess), float(window), self.length,
+                                                    *self._kernel_data)
+                return np.float64(s), np.float64(e_c), np.float64(e_l)
             try:
                 return self._project_point(float(X), float(Y), s_guess, window)
             except (OverflowError, ValueError, ZeroDivisionError):

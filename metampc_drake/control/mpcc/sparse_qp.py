@@ -48,6 +48,9 @@ class _Pattern:
         self.indices = (slots % shape[0]).astype(np.int32)
         self.indptr = np.searchsorted(slots // shape[0], np.arange(shape[1] + 1)).astype(np.int32)
         self.shape = shape
+        self.columns = np.repeat(np.arange(shape[1]), np.diff(self.indptr))  #: each slot's column
+        #: per slot ½ on the diagonal, 1 off it: ½ xᵀ(U + Uᵀ)x = Σ weight·U_ij x_i x_j for the upper triangle U
+        self.half_weights = np.where(self.indices == self.columns, 0.5, 1.0)
         self._matrix = None
 
     def matrix(self, values):
@@ -189,9 +192,11 @@ class DeviationQp:
         self.iterations = int(res.info.iter)
         x = np.array(res.x)
         code = _STATUS.get(status.name if hasattr(status, "name") else str(status), SolutionResult.kSolverSpecificError)
-        P = qp["P"]  # the upper triangle U: ½ xᵀ(U + Uᵀ − diag U)x = xᵀUx − ½ xᵀ diag(U) x
-        cost = float(x @ (P @ x) - 0.5 * x @ (P.diagonal() * x) + qp["q"] @ x + qp["c"])
-        return SolverResult(code, cost, x)
+        # ½ xᵀPx + qᵀx + c from the upper triangle's entries (off-diagonal ones count twice in
+        # P), on copies: the arrays are reused by the next QP, and the cost is read lazily
+        w, q, c = self._P.half_weights * qp["P"].data, qp["q"].copy(), qp["c"]
+        rows, cols = self._P.indices, self._P.columns
+        return SolverResult(code, lambda: float(np.dot(w * x[rows], x[cols]) + q @ x + c), x)
 
 
 _STATUS = {"PIQP_SOLVED": SolutionResult.kSolutionFound,

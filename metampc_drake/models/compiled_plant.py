@@ -1,0 +1,157 @@
+"""The race-car plant's two float paths, compiled with numba: the RK4 step with Pacejka tires
+(:func:`metampc_drake.models.race_car.rk4_step` on one state) and the projection of one point on
+the track (:meth:`metampc_drake.models.track.Track.project` with a guess).  Each does the same
+operations in the same order, with the same libm calls, as its Python twin, so the floats are the
+same bit for bit (tested), at a fraction of the cost.  Imported only where numba is installed
+(the ``fast`` extra); without it the Python paths run, so a race's floats do not depend on
+whether numba is there.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True)
+def _f(z, T, delta, cd, sd, tire, car, lo):
+    """The bicycle's ẋ at ``z`` (6,): :func:`~metampc_drake.models.race_car._rk4_step_floats`'s
+    ``f``, term for term. ``tire`` = [B_f, C_f, D_f, B_r, C_r, D_r]; ``car`` = [m, I_z, l_f, l_r,
+    C_m1, C_m2, C_r0, C_r2]; ``lo``: the slip's v_x clamp (NaN: none)."""
+    m, Iz, lf, lr = car[0], car[1], car[2], car[3]
+    psi, vx, vy, om = z[2], z[3], z[4], z[5]
+    vxs = vx
+    if not math.isnan(lo) and lo > vx:  # max(vx, lo), as Python's max picks it
+        vxs = lo
+    s_f = delta - math.atan2(vy + om * lf, vxs)
+    s_r = -math.atan2(vy - om * lr, vxs)
+    F_f = tire[2] * math.sin(tire[1] * math.atan(tire[0] * s_f))
+    F_r = tire[5] * math.sin(tire[4] * math.atan(tire[3] * s_r))
+    F_x = (car[4] - car[5] * vx) * T - car[6] - car[7] * vx * vx
+    cpsi, spsi = math.cos(psi), math.sin(psi)
+    out = np.empty(6)
+    out[0] = vx * cpsi - vy * spsi
+    out[1] = vx * spsi + vy * cpsi
+    out[2] = om
+    out[3] = (F_x - F_f * sd + m * vy * om) / m
+    out[4] = (F_r + F_f * cd - m * vx * om) / m
+    out[5] = (F_f * lf * cd - F_r * lr) / Iz
+    return out
+
+
+@nb.njit(cache=True)
+def rk4_step(x, T, delta, tire, car, dt, n_substeps, lo):
+    """``n_substeps`` classical RK4 steps over ``dt`` of the state ``x`` (6,), ``[T, δ]`` held."""
+    cd, sd = math.cos(delta), math.sin(delta)
+    h = dt / n_substeps
+    z = x.copy()
+    y = np.empty(6)
+    for _ in range(n_substeps):
+        k1 = _f(z, T, delta, cd, sd, tire, car, lo)
+        for i in range(6):
+            y[i] = z[i] + 0.5 * h * k1[i]
+        k2 = _f(y, T, delta, cd, sd, tire, car, lo)
+        for i in range(6):
+            y[i] = z[i] + 0.5 * h * k2[i]
+        k3 = _f(y, T, delta, cd, sd, tire, car, lo)
+        for i in range(6):
+            y[i] = z[i] + h * k3[i]
+        k4 = _f(y, T, delta, cd, sd, tire, car, lo)
+        for i in range(6):
+            z[i] = z[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    return z
+
+
+@nb.njit(cache=True)
+def _wrap(s, length):
+    """``Track.wrap`` of a float: numpy's float modulo, then ``[0, length)``."""
+    r = s % length
+    return 0.0 if r >= length else r
+
+
+@nb.njit(cache=True)
+def _round_half_even(v):
+    """Python's ``round(v)`` of a finite float, as an int."""
+    r = math.floor(v)
+    d = v - r
+    if d > 0.5 or (d == 0.5 and r % 2.0 != 0.0):
+        r += 1.0
+    return int(r)
+
+
+@nb.njit(cache=True)
+def _piece(s, breaks, pieces, out):
+    """``Track._piece``: ``out`` = c(s), c'(s), c''(s) as (x, y) pairs (periodic ``s``)."""
+    b0 = breaks[0]
+    s = b0 + (s - b0) % (breaks[breaks.shape[0] - 1] - b0)
+    i = np.searchsorted(breaks, s, side="right") - 1
+    i = min(max(i, 0), pieces.shape[0] - 1)
+    t = s - breaks[i]
+    t2 = t * t
+    t3 = t2 * t
+    c = pieces[i]  # ax, bx, cx, dx, ay, by, cy, dy, ex, fx, gx, ey, fy, gy, hx, kx, hy, ky
+    out[0] = c[3] + c[2] * t + c[1] * t2 + c[0] * t3
+    out[1] = c[7] + c[6] * t + c[5] * t2 + c[4] * t3
+    out[2] = c[10] + c[9] * t + c[8] * t2
+    out[3] = c[13] + c[12] * t + c[11] * t2
+    out[4] = c[15] + c[14] * t
+    out[5] = c[17] + c[16] * t
+
+
+@nb.njit(cache=True)
+def _g(s, X, Y, breaks, pieces, w):
+    _piece(s, breaks, pieces, w)
+    rx, ry = w[0] - X, w[1] - Y
+    return w[2] * rx + w[3] * ry, (w[2] * w[2] + w[3] * w[3]) + (w[4] * rx + w[5] * ry)
+
+
+@nb.njit(cache=True)
+def project_point(X, Y, s_guess, window, length, dense_s, dense_xy, dense_h, breaks, pieces):
+    """``Track._project_point`` with a guess, for finite ``X``, ``Y``, ``s_guess``: (s, e_c, e_l)."""
+    nd = dense_xy.shape[0]
+    half = min(int(math.ceil(window / dense_h)), nd // 2)
+    base = _round_half_even(_wrap(s_guess, length) / dense_h)
+    idx, best = -1, 0.0
+    for k in range(base - half, base + half + 1):
+        j = k % nd
+        dx, dy = dense_xy[j, 0] - X, dense_xy[j, 1] - Y
+        d = dx * dx + dy * dy
+        if idx < 0 or d < best:  # np.argmin: the first minimum
+            idx, best = j, d
+    s0 = dense_s[idx]
+    w = np.empty(6)
+    h = dense_h
+    lo, hi = s0 - h, s0 + h
+    bracketed = _g(lo, X, Y, breaks, pieces, w)[0] <= 0.0 <= _g(hi, X, Y, breaks, pieces, w)[0]
+    s = s0
+    tol = 1e-14 * max(length, 1.0)
+    for _ in range(60):
+        gs, dg = _g(s, X, Y, breaks, pieces, w)
+        if bracketed and gs < 0.0:
+            lo = s
+        elif bracketed and gs > 0.0:
+            hi = s
+        newton = s - gs / dg if dg != 0.0 else math.nan
+        if math.isfinite(newton) and dg > 0.0 and lo <= newton <= hi:
+            new = newton
+        else:
+            new = 0.5 * (lo + hi) if bracketed else s
+        done = abs(new - s) <= tol
+        s = new
+        if done:
+            break
+    _piece(s, breaks, pieces, w)
+    cx, cy = w[0], w[1]
+    _piece(s0, breaks, pieces, w)
+    c0x, c0y = w[0], w[1]
+    if (cx - X) * (cx - X) + (cy - Y) * (cy - Y) > (c0x - X) * (c0x - X) + (c0y - Y) * (c0y - Y):
+        s = s0
+    s = _wrap(s, length)
+    _piece(s, breaks, pieces, w)
+    cx, cy, tx, ty = w[0], w[1], w[2], w[3]
+    norm = np.hypot(tx, ty)
+    tx, ty = tx / norm, ty / norm
+    dx, dy = X - cx, Y - cy
+    return s, -ty * dx + tx * dy, -(tx * dx + ty * dy)

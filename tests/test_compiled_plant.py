@@ -1,0 +1,76 @@
+"""The plant's compiled float paths (models/compiled_plant.py, numba) against their Python twins:
+the same floats bit for bit, so a race does not depend on whether numba is installed."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from metampc_drake.models import compiled_kernels  # noqa: E402
+from metampc_drake.models import race_car as rc  # noqa: E402
+from metampc_drake.models.race_car import PAPER_PARAMS  # noqa: E402
+from metampc_drake.models.tires import PacejkaTire, TirePair  # noqa: E402
+from metampc_drake.models.track import Track  # noqa: E402
+
+DATA = Path(__file__).parent / "data"
+TIRES = TirePair(PacejkaTire(3.1, 1.2, 0.31), PacejkaTire(3.3204, 1.0617, 0.2055))
+CAR = np.array([PAPER_PARAMS.m, PAPER_PARAMS.Iz, PAPER_PARAMS.lf, PAPER_PARAMS.lr,
+                PAPER_PARAMS.Cm1, PAPER_PARAMS.Cm2, PAPER_PARAMS.Cr0, PAPER_PARAMS.Cr2])
+
+
+def _states(n, seed):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        # v_x from below zero (the slip clamp active) to racing speed; spins and full lock
+        x = np.array([rng.normal(), rng.normal(), 3 * rng.normal(), rng.uniform(-0.5, 4.0),
+                      0.5 * rng.normal(), 4 * rng.normal()])
+        yield x, np.array([rng.uniform(-0.1, 1.0), rng.uniform(-0.4, 0.4)])
+
+
+@pytest.mark.parametrize("vx_min,substeps", [(rc.VX_MIN, 4), (None, 1), (0.3, 3)])
+def test_compiled_rk4_step_is_the_python_float_step_bit_for_bit(vx_min, substeps):
+    k = compiled_kernels()
+    tire = np.array([TIRES.front.B, TIRES.front.C, TIRES.front.D, TIRES.rear.B, TIRES.rear.C, TIRES.rear.D])
+    lo = math.nan if vx_min is None else vx_min
+    for x, u in _states(3000, substeps):
+        python = rc._rk4_step_floats(x, u, 1 / 120, TIRES, PAPER_PARAMS, substeps, vx_min)
+        compiled = k.rk4_step(x, u[0], u[1], tire, CAR, 1 / 120, substeps, lo)
+        np.testing.assert_array_equal(compiled, python)
+
+
+def test_rk4_step_takes_the_compiled_path_for_pacejka_tires_only(monkeypatch):
+    """Pacejka tires: the kernel (its answer, counted); any other tire callable: Python."""
+    k = compiled_kernels()
+    calls = []
+    real = k.rk4_step
+    monkeypatch.setattr(k, "rk4_step", lambda *a: (calls.append(1), real(*a))[1])
+    x, u = next(_states(1, 7))
+    a = rc.rk4_step(x, u, 1 / 120, TIRES, PAPER_PARAMS, 4)
+    assert calls == [1]
+    other = TirePair(lambda s: TIRES.front(s), lambda s: TIRES.rear(s))
+    b = rc.rk4_step(x, u, 1 / 120, other, PAPER_PARAMS, 4)
+    assert calls == [1]
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("which", ["paper", "orca"])
+def test_compiled_projection_is_the_python_float_projection_bit_for_bit(which):
+    """Random points within and beyond the band, guesses off by up to 5 cm, across the
+    start/finish line, several windows: (s, e_c, e_l) the same floats."""
+    tr = Track.paper() if which == "paper" else Track.from_orca_json(DATA / "orca_track.json")
+    L = tr.length
+    rng = np.random.default_rng(3)
+    s = np.concatenate([[0.0, 1e-9, L - 1e-9, L - 1e-3], rng.uniform(-0.5, L + 0.5, 3000)])
+    P = tr.position(s) + rng.uniform(-0.3, 0.3, (s.size, 1)) * tr.normal(s)
+    guesses = s + rng.uniform(-0.05, 0.05, s.size)
+    k = compiled_kernels()
+    for i in range(s.size):
+        window = (0.05, 0.3, 1.0)[i % 3]
+        python = tr._project_point(float(P[i, 0]), float(P[i, 1]), float(guesses[i]), window)
+        compiled = k.project_point(float(P[i, 0]), float(P[i, 1]), float(guesses[i]), window, L, *tr._kernel_data)
+        assert compiled == tuple(float(v) for v in python)
+        public = tr.project(float(P[i, 0]), float(P[i, 1]), s_guess=float(guesses[i]), window=window)
+        assert tuple(float(v) for v in public) == compiled
