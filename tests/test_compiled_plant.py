@@ -54,6 +54,18 @@ def test_rk4_step_takes_the_compiled_path_for_pacejka_tires_only(monkeypatch):
     b = rc.rk4_step(x, u, 1 / 120, other, PAPER_PARAMS, 4)
     assert calls == [1]
     np.testing.assert_array_equal(a, b)
+    # a non-finite state keeps the Python path (and its behaviour: NaN through, math errors raised)
+    x_nan = x.copy()
+    x_nan[4] = np.nan
+    np.testing.assert_array_equal(rc.rk4_step(x_nan, u, 1 / 120, TIRES, PAPER_PARAMS, 4),
+                                  rc._rk4_step_floats(x_nan, u, 1 / 120, TIRES, PAPER_PARAMS, 4, rc.VX_MIN))
+    x_inf = x.copy()
+    x_inf[2] = np.inf
+    with pytest.raises(ValueError):
+        rc._rk4_step_floats(x_inf, u, 1 / 120, TIRES, PAPER_PARAMS, 4, rc.VX_MIN)
+    with pytest.raises(ValueError):
+        rc.rk4_step(x_inf, u, 1 / 120, TIRES, PAPER_PARAMS, 4)
+    assert calls == [1]
 
 
 @pytest.mark.parametrize("which", ["paper", "orca"])

@@ -394,7 +394,9 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
     if _is_float_vector(x, 6) and _is_float_vector(u, 2):
         front, rear = _split_tires(tires)
         kernels = compiled_kernels()
-        if kernels is not None and type(front) is PacejkaTire and type(rear) is PacejkaTire:
+        if (kernels is not None and type(front) is PacejkaTire and type(rear) is PacejkaTire
+                and all(map(math.isfinite, x)) and math.isfinite(u[0]) and math.isfinite(u[1])):
+            # (non-finite states keep the Python path: math.sin raises where numba's gives NaN)
             return kernels.rk4_step(x, u[0], u[1], _pacejka_array(front, rear), _car_array(params), float(dt),
                                     int(n_substeps), math.nan if vx_min is None else float(vx_min))
         return _rk4_step_floats(x, u, dt, tires, params, n_substeps, vx_min)
