@@ -86,3 +86,18 @@ def test_compiled_projection_is_the_python_float_projection_bit_for_bit(which):
         assert compiled == tuple(float(v) for v in python)
         public = tr.project(float(P[i, 0]), float(P[i, 1]), s_guess=float(guesses[i]), window=window)
         assert tuple(float(v) for v in public) == compiled
+
+
+@pytest.mark.parametrize("which", ["paper", "orca"])
+def test_compiled_track_frames_are_the_four_methods_bit_for_bit(which):
+    """Track.frames (the MPCC's track linearization reads it at every stage) against position,
+    tangent and the two half widths (scipy's spline, numpy's interp): the same floats at the
+    knots, at and across the start/finish line, beyond one lap and at random points."""
+    tr = Track.paper() if which == "paper" else Track.from_orca_json(DATA / "orca_track.json")
+    L = tr.length
+    s = np.concatenate([[0.0, 1e-9, L - 1e-9, L, -1e-9, 2 * L + 0.3], tr._knots,
+                        np.random.default_rng(4).uniform(-1.0, 2 * L, 5000)])
+    frames = tr.frames(s)
+    assert frames[0].shape == (s.size, 2) and frames[2].shape == (s.size,)
+    for got, want in zip(frames, (tr.position(s), tr.tangent(s), *tr.half_widths(s))):
+        np.testing.assert_array_equal(got, want)

@@ -1,6 +1,7 @@
-"""The race-car plant's two float paths, compiled with numba: the RK4 step with Pacejka tires
-(:func:`metampc_drake.models.race_car.rk4_step` on one state) and the projection of one point on
-the track (:meth:`metampc_drake.models.track.Track.project` with a guess).  Each does the same
+"""The race car's per-step float paths, compiled with numba: the plant's RK4 step with Pacejka
+tires (:func:`metampc_drake.models.race_car.rk4_step` on one state), the projection of one point
+on the track (:meth:`metampc_drake.models.track.Track.project` with a guess) and the track's frame
+at the MPCC's stages (:meth:`~metampc_drake.models.track.Track.frames`).  Each does the same
 operations in the same order, with the same libm calls, as its Python twin, so the floats are the
 same bit for bit (tested), at a fraction of the cost.  Imported only where numba is installed
 (the ``fast`` extra); without it the Python paths run, so a race's floats do not depend on
@@ -155,3 +156,32 @@ def project_point(X, Y, s_guess, window, length, dense_s, dense_xy, dense_h, bre
     tx, ty = tx / norm, ty / norm
     dx, dy = X - cx, Y - cy
     return s, -ty * dx + tx * dy, -(tx * dx + ty * dy)
+
+
+@nb.njit(cache=True)
+def _interp(x, xp, fp):
+    """``np.interp`` of one finite ``x`` within ``[xp[0], xp[-1]]``, its formula and branches."""
+    j = np.searchsorted(xp, x, side="right") - 1
+    if j >= xp.shape[0] - 1 or xp[j] == x:
+        return fp[min(j, xp.shape[0] - 1)]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    return slope * (x - xp[j]) + fp[j]
+
+
+@nb.njit(cache=True)
+def frames(s, length, breaks, pieces, s_ext, w_left, w_right):
+    """``Track.frames`` of finite ``s`` (n,): centre (n, 2), unit tangent (n, 2), left and right
+    half widths (n,)."""
+    n = s.shape[0]
+    c, t = np.empty((n, 2)), np.empty((n, 2))
+    wl, wr = np.empty(n), np.empty(n)
+    w = np.empty(6)
+    for i in range(n):
+        si = _wrap(s[i], length)
+        _piece(si, breaks, pieces, w)
+        norm = np.hypot(w[2], w[3])
+        c[i, 0], c[i, 1] = w[0], w[1]
+        t[i, 0], t[i, 1] = w[2] / norm, w[3] / norm
+        wl[i] = _interp(si, s_ext, w_left)
+        wr[i] = _interp(si, s_ext, w_right)
+    return c, t, wl, wr

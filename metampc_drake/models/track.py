@@ -223,6 +223,8 @@ class Track:
         # the same, as arrays, for the compiled twin of _project_point (models.compiled_plant)
         self._kernel_data = (self._dense_s, np.ascontiguousarray(self._dense_xy), self._dense_h,
                              np.array(self._breaks), np.array(self._pieces))
+        self._frame_data = (np.array(self._breaks), np.array(self._pieces), self._s_ext,
+                            np.append(self._w_left, self._w_left[0]), np.append(self._w_right, self._w_right[0]))
 
     # ---------------------------------------------------------------- construction / I/O
     @classmethod
@@ -345,6 +347,17 @@ class Track:
     def half_widths(self, s) -> Tuple[np.ndarray, np.ndarray]:
         """``(left, right)`` half widths at ``s``."""
         return self.half_width_left(s), self.half_width_right(s)
+
+    def frames(self, s) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(position, tangent, half_width_left, half_width_right)`` at the points ``s`` (n,), as
+        the four methods give them: what the MPCC's track linearization reads at its stages (one
+        compiled pass where numba is installed, the same floats)."""
+        s = np.asarray(s, dtype=float)
+        kernels = compiled_kernels()
+        if kernels is not None and s.ndim == 1 and np.all(np.isfinite(s)):
+            return kernels.frames(s, self.length, *self._frame_data)
+        wl, wr = self.half_widths(s)
+        return self.position(s), self.tangent(s), wl, wr
 
     def errors(self, X, Y, s) -> Tuple[np.ndarray, np.ndarray]:
         """``(e_contour, e_lag)`` of point(s) ``(X, Y)`` w.r.t. the reference ``c(s)``."""

@@ -36,9 +36,7 @@ def linearize_track(track: Track, weights: MpccWeights, band_margin: float, thet
     w = weights
     theta_bar = np.asarray(theta_bar, dtype=float)
     tb = theta_bar[1:]
-    c = track.position(tb)
-    t = track.tangent(tb)
-    wl, wr = track.half_widths(tb)
+    c, t, wl, wr = track.frames(tb)
     n = np.stack([-t[:, 1], t[:, 0]], axis=1)
     nc = np.sum(n * c, axis=1)
     tc = np.sum(t * c, axis=1)
