@@ -208,6 +208,9 @@ class Track:
         self.left_boundary = "inner" if s_in > 0 else "outer"
         self._w_left, self._w_right = t_left, t_right
         self._s_ext = np.append(self._knots, self.length)
+        # the half widths over _s_ext (periodic: the first repeated at s = L), for np.interp
+        self._w_left_ext = np.append(t_left, t_left[0])
+        self._w_right_ext = np.append(t_right, t_right[0])
 
         # dense sampling for the coarse projection search
         n_dense = max(2000, int(math.ceil(self.length / _DENSE_SPACING)))
@@ -220,11 +223,10 @@ class Track:
         coef = [p.c for p in (self._cs, self._d1, self._d2)]  # (order, pieces, 2) each
         self._pieces = list(map(tuple, np.concatenate(
             [c.transpose(1, 2, 0).reshape(c.shape[1], -1) for c in coef], axis=1).tolist()))
-        # the same, as arrays, for the compiled twin of _project_point (models.compiled_plant)
-        self._kernel_data = (self._dense_s, np.ascontiguousarray(self._dense_xy), self._dense_h,
-                             np.array(self._breaks), np.array(self._pieces))
-        self._frame_data = (np.array(self._breaks), np.array(self._pieces), self._s_ext,
-                            np.append(self._w_left, self._w_left[0]), np.append(self._w_right, self._w_right[0]))
+        # the same, as arrays, for the compiled twins of _project_point and frames (models.compiled_plant)
+        breaks, pieces = np.array(self._breaks), np.array(self._pieces)
+        self._kernel_data = (self._dense_s, np.ascontiguousarray(self._dense_xy), self._dense_h, breaks, pieces)
+        self._frame_data = (breaks, pieces, self._s_ext, self._w_left_ext, self._w_right_ext)
 
     # ---------------------------------------------------------------- construction / I/O
     @classmethod
@@ -339,10 +341,10 @@ class Track:
         return cross(d1, d2) / sp ** 3
 
     def half_width_left(self, s):
-        return np.interp(self.wrap(s), self._s_ext, np.append(self._w_left, self._w_left[0]))
+        return np.interp(self.wrap(s), self._s_ext, self._w_left_ext)
 
     def half_width_right(self, s):
-        return np.interp(self.wrap(s), self._s_ext, np.append(self._w_right, self._w_right[0]))
+        return np.interp(self.wrap(s), self._s_ext, self._w_right_ext)
 
     def half_widths(self, s) -> Tuple[np.ndarray, np.ndarray]:
         """``(left, right)`` half widths at ``s``."""
