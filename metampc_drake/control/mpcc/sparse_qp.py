@@ -94,74 +94,97 @@ class DeviationQp:
         self._P_const = np.concatenate(self._P_const)
         self._q_idx = np.concatenate([q.idx for q in p.quadratic_terms] + [si.ravel()])
         self._solver, self._key = None, None
+        self._eq_blocks = None  #: the row layout (:meth:`_static_layout`, on the first QP)
         self.iterations = 0  #: PIQP's iterations of the last solve
 
     # ------------------------------------------------------------------ assembly
-    def _row_blocks(self, zbar):
-        """Per row group: (row pattern, column pattern, values, lb, ub, equality)."""
-        p = self.program
-        out = []
-        for r, (a, b) in zip(self.rows, self._row_entries):
-            lb, ub = r.bounds_about(zbar)
-            out.append((a, r.idx[b], r.A[a, b], lb, ub, r.equality))
-        N = p.N
-        if p.slip_rows:  # [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r] per stage, as the rows hold them
-            As, lbs, ubs = p.slip_data
-            si = p.slip_index
-            shift = np.matmul(As, zbar[si][:, :, None])[:, :, 0]
-            out.append((np.repeat(np.arange(4 * N), 10), np.repeat(si, 4, axis=0).ravel(), As.ravel(),
-                        (lbs - shift).ravel(), (ubs - shift).ravel(), False))
-        Q, b2, c2, A, lb2, ub2, Ad, bd2 = p.stage_data_about(zbar)
-        ti, di = p.track_index, p.dynamics_index  # (N, 3), (N, 14)
-        out.append((np.repeat(np.arange(2 * N), 3), np.repeat(ti, 2, axis=0).ravel(), A.ravel(),
-                    lb2.ravel(), ub2.ravel(), False))
-        out.append((np.repeat(np.arange(6 * N), 14), np.repeat(di, 6, axis=0).ravel(), Ad.ravel(),
-                    bd2.ravel(), bd2.ravel(), True))
-        return out, (Q, b2, c2)
+    def _static_layout(self):
+        """What no QP changes, computed once: the constant row groups' coefficients split into
+        equality and inequality blocks, and the boxes' entries in the order of ``np.maximum.at``
+        (each variable's first entry, then its second ones, ...: the same sequence of max/min)."""
+        p, N = self.program, self.program.N
+        self._eq_groups = [i for i, r in enumerate(self.rows) if r.equality]
+        self._in_groups = [i for i, r in enumerate(self.rows) if not r.equality]
+        ent = [(a, r.idx[b], r.A[a, b]) for r, (a, b) in zip(self.rows, self._row_entries)]
+        # per block (row pattern, column pattern): the constant groups, then the varying ones
+        si, ti, di = p.slip_index, p.track_index, p.dynamics_index
+        slip = ((np.repeat(np.arange(4 * N), 10), np.repeat(si, 4, axis=0).ravel()),) if p.slip_rows else ()
+        track = (np.repeat(np.arange(2 * N), 3), np.repeat(ti, 2, axis=0).ravel())
+        dyn = (np.repeat(np.arange(6 * N), 14), np.repeat(di, 6, axis=0).ravel())
+        eq_sizes = [self.rows[i].lb.size for i in self._eq_groups] + [6 * N]
+        in_sizes = [self.rows[i].lb.size for i in self._in_groups] + [4 * N] * len(slip) + [2 * N]
+        # each block's rows offset by the rows of the blocks before it
+        shifted = lambda blocks, sizes: [(r + off, c) for (r, c), off in zip(blocks, np.cumsum([0] + sizes[:-1]))]  # noqa: E731
+        self._eq_blocks = shifted([ent[i][:2] for i in self._eq_groups] + [dyn], eq_sizes)
+        self._in_blocks = shifted([ent[i][:2] for i in self._in_groups] + list(slip) + [track], in_sizes)
+        self._eq_const = [ent[i][2] for i in self._eq_groups]
+        self._in_const = [ent[i][2] for i in self._in_groups]
+        self._eq_size, self._in_size = sum(eq_sizes), sum(in_sizes)
+        idx = self._box_idx
+        seen, layer = {}, np.empty(idx.size, dtype=np.int64)
+        for j, v in enumerate(idx.tolist()):  # how many entries of the same variable come before
+            layer[j] = seen.get(v, 0)
+            seen[v] = layer[j] + 1
+        self._box_layers = [np.flatnonzero(layer == L) for L in range(int(layer.max()) + 1 if idx.size else 0)]
+
+    def _bounds(self, zbar):
+        """(x_l, x_u) of Δ: the intersection of the boxes about ``zbar``, as
+        ``np.maximum.at`` / ``np.minimum.at`` would compute it."""
+        n, idx = self.n, self._box_idx
+        v = zbar[idx]
+        lo = np.concatenate([r.lb for r in self.boxes]) - v
+        hi = np.concatenate([r.ub for r in self.boxes]) - v
+        x_l, x_u = np.full(n, -np.inf), np.full(n, np.inf)
+        for L, pos in enumerate(self._box_layers):
+            j = idx[pos]
+            x_l[j] = np.maximum(x_l[j], lo[pos])
+            x_u[j] = np.minimum(x_u[j], hi[pos])
+        return x_l, x_u
 
     def assemble(self, zbar):
         """The QP about ``zbar``: a dict of P (upper triangle), q, c, A, b, G, h_l, h_u, x_l, x_u
         (scipy CSC matrices, valid until the next call, and arrays, in the program's variable order)."""
-        n = self.n
-        blocks, (Q, b2, c2) = self._row_blocks(zbar)
+        p, n = self.program, self.n
+        if self._eq_blocks is None:
+            self._static_layout()
+        # rows: the constant groups' bounds shifted by A z̄, the varying blocks' data about z̄
+        bounds = [r.bounds_about(zbar) for r in self.rows]
+        Q, b2, c2, A, lb2, ub2, Ad, bd2 = p.stage_data_about(zbar)
+        in_lb, in_ub, in_vals = [bounds[i][0] for i in self._in_groups], [bounds[i][1] for i in self._in_groups], []
+        if p.slip_rows:  # [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r] per stage, as the rows hold them
+            As, lbs, ubs = p.slip_data
+            shift = np.matmul(As, zbar[p.slip_index][:, :, None])[:, :, 0]
+            in_vals.append(As.ravel())
+            in_lb.append((lbs - shift).ravel())
+            in_ub.append((ubs - shift).ravel())
+        in_vals.append(A.ravel())
+        in_lb.append(lb2.ravel())
+        in_ub.append(ub2.ravel())
         # variable bounds: the intersection of the boxes; pinned variables become equality rows
-        x_l, x_u = np.full(n, -np.inf), np.full(n, np.inf)
-        v = zbar[self._box_idx]
-        np.maximum.at(x_l, self._box_idx, np.concatenate([r.lb for r in self.boxes]) - v)
-        np.minimum.at(x_u, self._box_idx, np.concatenate([r.ub for r in self.boxes]) - v)
+        x_l, x_u = self._bounds(zbar)
         fixed = np.flatnonzero(x_l == x_u)
-        eq_rows, eq_cols, eq_vals, b = [], [], [], []
-        g_rows, g_cols, g_vals, h_l, h_u = [], [], [], [], []
-        neq = nineq = 0
-        for rows, cols, vals, lb, ub, equality in blocks:
-            m = lb.size
-            if equality:
-                eq_rows.append(rows + neq), eq_cols.append(cols), eq_vals.append(vals), b.append(lb)
-                neq += m
-            else:
-                g_rows.append(rows + nineq), g_cols.append(cols), g_vals.append(vals), h_l.append(lb), h_u.append(ub)
-                nineq += m
-        eq_rows.append(np.arange(fixed.size) + neq), eq_cols.append(fixed), eq_vals.append(np.ones(fixed.size))
-        b.append(x_l[fixed])
-        neq += fixed.size
+        b = np.concatenate([bounds[i][0] for i in self._eq_groups] + [bd2.ravel(), x_l[fixed]])
         x_l[fixed], x_u[fixed] = -np.inf, np.inf
-        key = (fixed.tobytes(), neq, nineq)
+        key = fixed.tobytes()
         if key != self._key:  # a new structure: new patterns (and a new solver set-up)
-            self._A = _Pattern(np.concatenate(eq_rows), np.concatenate(eq_cols), (neq, n))
-            self._G = _Pattern(np.concatenate(g_rows), np.concatenate(g_cols), (nineq, n))
+            m = self._eq_size
+            self._A = _Pattern(np.concatenate([r for r, _ in self._eq_blocks] + [np.arange(fixed.size) + m]),
+                               np.concatenate([c for _, c in self._eq_blocks] + [fixed]), (m + fixed.size, n))
+            self._G = _Pattern(np.concatenate([r for r, _ in self._in_blocks]),
+                               np.concatenate([c for _, c in self._in_blocks]), (self._in_size, n))
             self._key, self._solver = key, None
         # objective
-        p = self.program
         lin_b, const = [], 0.0
         for q in p.quadratic_terms:
             bq, cq = q.linear_about(zbar)
             lin_b.append(bq)
             const += cq
         qv = np.bincount(self._q_idx, weights=np.concatenate(lin_b + [b2.ravel()]), minlength=n)
+        eq_vals = np.concatenate(self._eq_const + [Ad.ravel(), np.ones(fixed.size)])
         return {"P": self._P.matrix(np.concatenate([self._P_const, Q.ravel()])), "q": qv,
-                "c": const + float(np.sum(c2)), "A": self._A.matrix(np.concatenate(eq_vals)), "b": np.concatenate(b),
-                "G": self._G.matrix(np.concatenate(g_vals)), "h_l": np.concatenate(h_l), "h_u": np.concatenate(h_u),
-                "x_l": x_l, "x_u": x_u}
+                "c": const + float(np.sum(c2)), "A": self._A.matrix(eq_vals), "b": b,
+                "G": self._G.matrix(np.concatenate(self._in_const + in_vals)), "h_l": np.concatenate(in_lb),
+                "h_u": np.concatenate(in_ub), "x_l": x_l, "x_u": x_u}
 
     # ------------------------------------------------------------------ solve
     def reset(self):
