@@ -478,6 +478,32 @@ def test_lean_snopt_with_learned_features(track):
     assert mpcc.is_feasible(z) and sol.dynamics_residual < 1e-5
 
 
+def test_substep_choice_is_the_smallest_stable_count(track):
+    """The RK4 substeps are the smallest M in [min, max] with ρ(∂f/∂(v_x, v_y, ω)) · Ts / M ≤ 2.5
+    over every stage, from each stage's eigenvalues here, on plans from a crawl (stiff: many
+    substeps) to racing speed (one), with the numpy and the numba model."""
+    rng = np.random.default_rng(7)
+    for backend in ("numpy", "numba"):
+        mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, solver="rti", model_backend=backend)
+        model = mpcc.model
+        seen = set()
+        for vx_top in (0.05, 0.1, 0.2, 0.4, 1.0, 2.0, 4.0):
+            for _ in range(20):
+                X = np.tile(straight_state(track), (10, 1))
+                X[:, 3] = rng.uniform(0.02, vx_top, 10)
+                X[:, 4] = rng.normal(0.0, 0.1 * vx_top, 10)
+                X[:, 5] = rng.normal(0.0, 1.0, 10)
+                U = np.column_stack([rng.uniform(-0.1, 1.0, 10), rng.uniform(-0.3, 0.3, 10)])
+                _, A, _, _ = model.continuous(X.T, U.T, alpha, True)
+                rho = max(np.abs(np.linalg.eigvals(A[k, 3:, 3:])).max() for k in range(10))
+                want = next((M for M in range(model.min_substeps, model.max_substeps + 1)
+                             if rho * model.Ts / M <= 2.5), model.max_substeps)
+                got = model.stable_substeps(X, U, alpha)
+                assert got == want, (backend, vx_top, rho)
+                seen.add(got)
+        assert min(seen) == model.min_substeps and max(seen) > 8 and len(seen) > 3
+
+
 def test_diverged_guess_is_a_counted_failure_not_an_exception(track):
     """A finite but absurd measurement (v_x = 1e150) makes the cold-start rollout overflow; the
     solve reports a failure (the controller falls back) instead of raising from the substep

@@ -157,7 +157,17 @@ class FeatureBicycle:
                 _, A, _, _ = self.continuous(X.T, U.T, alpha, True)
         A = A[:, 3:, 3:]
         finite = np.all(np.isfinite(A), axis=(1, 2))  # a diverged guess must not raise here
-        rho = float(np.abs(np.linalg.eigvals(A[finite])).max()) if finite.any() else np.inf
+        if not finite.any():
+            return self.max_substeps
+        A = A[finite]
+        # ρ(A_k) ≤ min(‖A_k‖_∞, ‖A_k‖_1): a stage whose bound allows min_substeps cannot raise M,
+        # so only the others need their eigenvalues (the same M as from every stage's)
+        absA = np.abs(A)
+        bound = np.minimum(absA.sum(axis=2).max(axis=1), absA.sum(axis=1).max(axis=1))
+        open_ = bound * self.Ts / 2.5 > self.min_substeps * (1.0 - 1e-9)
+        if not open_.any():
+            return self.min_substeps
+        rho = float(np.abs(np.linalg.eigvals(A[open_])).max())
         M = int(np.ceil(rho * self.Ts / 2.5)) if np.isfinite(rho) else self.max_substeps
         return int(np.clip(M, self.min_substeps, self.max_substeps))
 

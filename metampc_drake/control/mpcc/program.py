@@ -136,6 +136,7 @@ class MpccProgram:
         self._dyn_memo_key, self._dyn_memo_value = None, None
         self.step_u = np.asarray(s.rti.step_u, dtype=float)  #: |ΔT|, |Δδ| per RTI step
         self.step_x = np.asarray(s.rti.step_x, dtype=float)  #: |Δv_x|, |Δv_y|, |Δω|
+        self._step_u_stages, self._step_x_stages = np.tile(self.step_u, N), np.tile(self.step_x, N)
 
         prog = MathematicalProgram()
         self.x = prog.NewContinuousVariables(N + 1, 6, "x")
@@ -347,6 +348,8 @@ class MpccProgram:
             self._slip_rows_idx, self._slip_cols_idx = np.array(rows_idx), np.array(cols_idx)
             self.slip_binding.evaluator().SetGradientSparsityPattern(pattern)
             return []
+        self._slip_A_slacks = np.zeros((N, 4, 10))  # the rows' slack columns (the rest: the linearization)
+        self._slip_A_slacks[:, [0, 1, 2, 3], [8, 8, 9, 9]] = [-1.0, 1.0, -1.0, 1.0]
         rows = []
         for k in range(N):  # rows [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r] over [x_k, u_k, ε_k]
             v = np.concatenate([self.x[k], self.u[k], self.slip_slack[k]])
@@ -368,12 +371,11 @@ class MpccProgram:
         s, J = self.slip_values(X, U, jacobian=True)
         Jz = np.einsum("kti,ki->kt", J, np.concatenate([np.asarray(X)[:N], U], axis=1))
         c = Jz - s  # J v − (J v̄ − s̄) is the linearized slip
-        A = np.zeros((N, 4, 10))  # rows per stage: [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r]
-        A[:, :, :8] = np.repeat(J, 2, axis=1)
-        A[:, [0, 1, 2, 3], [8, 8, 9, 9]] = [-1.0, 1.0, -1.0, 1.0]
+        A = self._slip_A_slacks.copy()  # rows per stage: [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r]
+        A[:, :, :8] = J.repeat(2, axis=1)
         lb, ub = np.full((N, 4), -np.inf), np.full((N, 4), np.inf)
-        ub[:, [0, 2]] = self.slip_bound + c
-        lb[:, [1, 3]] = -self.slip_bound + c
+        ub[:, 0::2] = self.slip_bound + c
+        lb[:, 1::2] = -self.slip_bound + c
         self.slip_data = (A, lb, ub)
         if not self.mirror_slip_rows:
             return
@@ -465,8 +467,11 @@ class MpccProgram:
             rows.write()
 
     def set_soft_box(self, rows: LinearRows, centre, half_width):
-        inf = np.full(len(centre), np.inf)
-        self.set(rows, np.concatenate([-inf, centre - half_width]), np.concatenate([centre + half_width, inf]))
+        n = len(centre)
+        lb, ub = np.empty(2 * n), np.empty(2 * n)
+        lb[:n], lb[n:] = -np.inf, centre - half_width
+        ub[:n], ub[n:] = centre + half_width, np.inf
+        self.set(rows, lb, ub)
 
     def soften_step_boxes(self, soft: bool):
         """The RTI step bounds soft (slack ε ≥ 0) or hard (ε = 0)."""
@@ -531,8 +536,8 @@ class MpccProgram:
         if not self.deviation:
             for k in range(N):
                 self._dyn_lin[k].UpdateCoefficients(A[k], b[k])
-        self.set_soft_box(self.u_step_box, U.ravel(), np.tile(self.step_u, N))
-        self.set_soft_box(self.x_step_box, X[1:, 3:].ravel(), np.tile(self.step_x, N))
+        self.set_soft_box(self.u_step_box, U.ravel(), self._step_u_stages)
+        self.set_soft_box(self.x_step_box, X[1:, 3:].ravel(), self._step_x_stages)
         if self.slip_rows:
             self._slip_rows_about(X, U)
         return True
