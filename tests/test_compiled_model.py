@@ -95,3 +95,19 @@ def test_an_evaluation_records_the_backend_only_when_compiled():
     assert (race.model_backend, race.qp_solver, race.seed) == ("numba", "piqp", 3)
     assert ev.race_config_of(plain, 0).model_backend == "numpy"
     assert race.mpcc_settings().model_backend == "numba"
+
+
+def test_closed_form_spectral_radii_are_lapacks():
+    """The substep choice's closed-form max |λ| of 3×3 matrices equals LAPACK's (numpy's eigvals)
+    to 1e-7 relative over six decades of scale, and to 1e-4 at triple roots (the cubic's worst
+    case, inside the 1e-3 margin within which the choice falls back to LAPACK)."""
+    pytest.importorskip("numba")
+    from metampc_drake.control.mpcc import numba_kernels
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(20000, 3, 3)) * np.exp(rng.uniform(-7, 7, size=(20000, 1, 1)))
+    ref = np.abs(np.linalg.eigvals(A)).max(axis=1)
+    np.testing.assert_allclose(numba_kernels.spectral_radii(A), ref, rtol=1e-7, atol=0)
+    Q = np.linalg.qr(rng.normal(size=(2000, 3, 3)))[0]
+    lam = rng.normal(size=2000)
+    B = Q * lam[:, None, None] @ np.transpose(Q, (0, 2, 1))  # Q diag(λ, λ, λ) Qᵀ
+    np.testing.assert_allclose(numba_kernels.spectral_radii(B), np.abs(lam), rtol=1e-4, atol=0)

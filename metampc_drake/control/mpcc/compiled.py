@@ -46,13 +46,14 @@ def pack_features(fm):
 
 def _build():
     from . import numba_kernels  # numba is imported here, by the numba backend only
-    return numba_kernels.rk4, numba_kernels.rk4_values, numba_kernels.state_jacobians
+    return numba_kernels.rk4, numba_kernels.rk4_values, numba_kernels.state_jacobians, numba_kernels.spectral_radii
 
 
 class CompiledStage:
     """``(x⁺, ∂x⁺/∂[x, u])`` of a :class:`~.model.FeatureBicycle`'s RK4 stage, compiled (the first
     call compiles, or loads numba's cache); :meth:`values` the states alone, :meth:`state_jacobians`
-    the continuous ∂f/∂x that the substep choice reads."""
+    the continuous ∂f/∂x that the substep choice reads; :attr:`spectral_radii` max |λ| of (n, 3, 3)
+    matrices in closed form."""
 
     def __init__(self, model):
         global _KERNEL
@@ -65,7 +66,7 @@ class CompiledStage:
         self.model = model
         if _KERNEL is None:
             _KERNEL = _build()
-        self.kernel, self.values_kernel, self.jacobians_kernel = _KERNEL
+        self.kernel, self.values_kernel, self.jacobians_kernel, self.spectral_radii = _KERNEL
 
     def _args(self, X, U, alpha):
         m = self.model

@@ -7,6 +7,8 @@ discretized by RK4 with the sensitivities propagated through its stages (docs/mp
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ...features.featuremap import FeatureMap
@@ -160,6 +162,10 @@ class FeatureBicycle:
         if not finite.any():
             return self.max_substeps
         A = A[finite]
+        if self._compiled is not None:  # ρ in closed form: the same M unless ρ Ts / 2.5 is near an integer
+            r = float(self._compiled.spectral_radii(np.ascontiguousarray(A)).max()) * self.Ts / 2.5
+            if np.isfinite(r) and abs(r - round(r)) > 1e-3 * max(r, 1.0):
+                return min(max(math.ceil(r), self.min_substeps), self.max_substeps)
         # ρ(A_k) ≤ min(‖A_k‖_∞, ‖A_k‖_1): a stage whose bound allows min_substeps cannot raise M,
         # so only the others need their eigenvalues (the same M as from every stage's)
         absA = np.abs(A)
@@ -168,8 +174,8 @@ class FeatureBicycle:
         if not open_.any():
             return self.min_substeps
         rho = float(np.abs(np.linalg.eigvals(A[open_])).max())
-        M = int(np.ceil(rho * self.Ts / 2.5)) if np.isfinite(rho) else self.max_substeps
-        return int(np.clip(M, self.min_substeps, self.max_substeps))
+        M = math.ceil(rho * self.Ts / 2.5) if np.isfinite(rho) else self.max_substeps
+        return min(max(M, self.min_substeps), self.max_substeps)
 
     def step(self, x, u, alpha) -> np.ndarray:
         """The discretized prediction model for one state (6,) and input (2,)."""

@@ -205,3 +205,40 @@ def state_jacobians(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min):
         continuous(x, u, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, f, A, B)
         out[b] = A
     return out
+
+@nb.njit(cache=True)
+def spectral_radii(A):
+    """max |λ| of each 3×3 matrix of A (n, 3, 3), from the roots of its characteristic polynomial
+    λ³ − tr λ² + m λ − det (Cardano; the trigonometric form for three real roots): the substep
+    choice's stiffness, to ~1e-8 relative (LAPACK's eigenvalues differ in the last digits)."""
+    n = A.shape[0]
+    out = np.empty(n)
+    for k in range(n):
+        a, b, c = A[k, 0, 0], A[k, 0, 1], A[k, 0, 2]
+        d, e, f = A[k, 1, 0], A[k, 1, 1], A[k, 1, 2]
+        g, h, i = A[k, 2, 0], A[k, 2, 1], A[k, 2, 2]
+        tr = a + e + i
+        m = (a * e - b * d) + (a * i - c * g) + (e * i - f * h)
+        det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        s = tr / 3.0  # λ = t + s: t³ + p t + q = 0
+        p = m - tr * tr / 3.0
+        q = -2.0 * tr * tr * tr / 27.0 + tr * m / 3.0 - det
+        disc = (q / 2.0) ** 2 + (p / 3.0) ** 3
+        if disc > 0.0:  # one real root and a complex pair
+            r = np.sqrt(disc)
+            u = np.cbrt(-q / 2.0 + r)
+            v = np.cbrt(-q / 2.0 - r)
+            re = -(u + v) / 2.0 + s
+            im = np.sqrt(3.0) / 2.0 * (u - v)
+            out[k] = max(abs(u + v + s), np.sqrt(re * re + im * im))
+        elif p < 0.0:  # three real roots
+            rr = 2.0 * np.sqrt(-p / 3.0)
+            arg = min(1.0, max(-1.0, 3.0 * q / (p * rr)))
+            th = np.arccos(arg) / 3.0
+            best = 0.0
+            for j in range(3):
+                best = max(best, abs(rr * np.cos(th - 2.0 * np.pi * j / 3.0) + s))
+            out[k] = best
+        else:  # a triple root
+            out[k] = abs(s)
+    return out
