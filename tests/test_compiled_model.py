@@ -111,3 +111,28 @@ def test_closed_form_spectral_radii_are_lapacks():
     lam = rng.normal(size=2000)
     B = Q * lam[:, None, None] @ np.transpose(Q, (0, 2, 1))  # Q diag(λ, λ, λ) Qᵀ
     np.testing.assert_allclose(numba_kernels.spectral_radii(B), np.abs(lam), rtol=1e-4, atol=0)
+
+
+@pytest.mark.parametrize("which", ["paper", "orca"])
+def test_compiled_track_linearization_is_numpys_bit_for_bit(which, monkeypatch):
+    """linearize_track's compiled arrays (costs, band rows) equal its numpy path's to the bit, with
+    the settings' margin and with a per-stage margin (the cautious mode's), across the
+    start/finish line."""
+    pytest.importorskip("numba")
+    from pathlib import Path
+    from metampc_drake.control.mpcc import contouring
+    from metampc_drake.models.track import Track
+    track = (Track.paper() if which == "paper"
+             else Track.from_orca_json(Path(__file__).parent / "data" / "orca_track.json"))
+    weights = MpccSettings().weights
+    rng = np.random.default_rng(5)
+    cases = []
+    for start in (0.0, track.length - 0.4, rng.uniform(0, track.length), -0.2):
+        tb = start + np.cumsum(np.r_[0.0, rng.uniform(0.0, 0.12, 30)])
+        cases += [(tb, 0.03), (tb, rng.uniform(0.0, 0.05, 30))]
+    compiled = [contouring.linearize_track(track, weights, m, tb) for tb, m in cases]
+    monkeypatch.setattr(contouring, "_kernel", lambda: None)
+    for got, (tb, m) in zip(compiled, cases):
+        want = contouring.linearize_track(track, weights, m, tb)
+        for name in ("theta_bar", "Q", "b", "c", "A", "lb", "ub"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,14 +30,31 @@ class TrackLinearization:
     ub: np.ndarray
 
 
+@functools.cache
+def _kernel():
+    """numba's :func:`~.numba_kernels.track_linearization`, or None without numba."""
+    try:
+        from .numba_kernels import track_linearization
+    except ImportError:
+        return None
+    return track_linearization
+
+
 def linearize_track(track: Track, weights: MpccWeights, band_margin: float, theta_bar) -> TrackLinearization:
     """The stage costs and band rows about θ̄_1..θ̄_N; the band keeps ``band_margin`` (m) from each
     edge.  With the centre line ``c̄``, tangent ``t̄``, left normal ``n̄`` at θ̄:
-    ``e_c = n̄ᵀ(p − c̄)``, ``e_l = −t̄ᵀ(p − c̄) + (θ − θ̄)``."""
+    ``e_c = n̄ᵀ(p − c̄)``, ``e_l = −t̄ᵀ(p − c̄) + (θ − θ̄)``.  Compiled where numba is installed
+    (the same floats)."""
     w = weights
     theta_bar = np.asarray(theta_bar, dtype=float)
     tb = theta_bar[1:]
     c, t, wl, wr = track.frames(tb)
+    kernel = _kernel()
+    if kernel is not None:
+        margin = np.broadcast_to(np.asarray(band_margin, dtype=float), tb.shape).copy()
+        arrays = kernel(c, t, wl, wr, np.ascontiguousarray(tb), float(w.q_c), float(w.q_l),
+                        float(w.terminal_factor), margin)
+        return TrackLinearization(theta_bar.copy(), *arrays)
     n = np.stack([-t[:, 1], t[:, 0]], axis=1)
     nc = np.sum(n * c, axis=1)
     tc = np.sum(t * c, axis=1)

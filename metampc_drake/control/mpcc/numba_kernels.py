@@ -1,6 +1,8 @@
-"""The numba kernels of :mod:`.compiled` (imported only by the ``numba`` model backend): the
+"""The numba kernels of :mod:`.compiled` (imported by the ``numba`` model backend): the
 bicycle's continuous dynamics and Jacobians at one point, the RK4 stage with its sensitivities
-∂x⁺/∂[x, u], the stage's states alone, and ∂f/∂x at points.  Module-level functions, so that
+∂x⁺/∂[x, u], the stage's states alone, ∂f/∂x at points and the spectral radii of the substep
+choice; and, wherever numba is installed, the track linearization's arrays (the same floats as
+:mod:`.contouring`'s numpy).  Module-level functions, so that
 numba's on-disk cache holds them across processes (kernels made inside a function are compiled
 again by every process).
 """
@@ -242,3 +244,38 @@ def spectral_radii(A):
         else:  # a triple root
             out[k] = abs(s)
     return out
+
+@nb.njit(cache=True)
+def track_linearization(c, t, wl, wr, tb, q_c, q_l, terminal_factor, margin):
+    """:func:`.contouring.linearize_track`'s arrays from the frames (c, t, wl, wr) at θ̄ (n,) and
+    the per-stage band margin (n,): the same operations in the same order, so the same floats."""
+    n = tb.shape[0]
+    Q = np.empty((n, 3, 3))
+    bvec = np.empty((n, 3))
+    const = np.empty(n)
+    A = np.empty((n, 2, 3))
+    lb = np.empty((n, 2))
+    ub = np.empty((n, 2))
+    ac = np.empty(3)
+    al = np.empty(3)
+    for k in range(n):
+        n0, n1 = -t[k, 1], t[k, 0]
+        nc = n0 * c[k, 0] + n1 * c[k, 1]
+        tc = t[k, 0] * c[k, 0] + t[k, 1] * c[k, 1]
+        qc, ql = q_c, q_l
+        if k == n - 1:
+            qc *= terminal_factor
+            ql *= terminal_factor
+        ac[0], ac[1], ac[2] = n0, n1, 0.0
+        al[0], al[1], al[2] = -t[k, 0], -t[k, 1], 1.0
+        b_c, b_l = -nc, tc - tb[k]
+        for i in range(3):
+            for j in range(3):
+                Q[k, i, j] = 2.0 * (qc * ac[i] * ac[j] + ql * al[i] * al[j])
+            bvec[k, i] = 2.0 * ((qc * b_c) * ac[i] + (ql * b_l) * al[i])
+        const[k] = qc * (b_c * b_c) + ql * (b_l * b_l)
+        A[k, 0, 0], A[k, 0, 1], A[k, 0, 2] = n0, n1, -1.0
+        A[k, 1, 0], A[k, 1, 1], A[k, 1, 2] = n0, n1, 1.0
+        lb[k, 0], lb[k, 1] = -np.inf, nc - (wr[k] - margin[k])
+        ub[k, 0], ub[k, 1] = nc + (wl[k] - margin[k]), np.inf
+    return Q, bvec, const, A, lb, ub
