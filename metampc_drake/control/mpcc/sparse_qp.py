@@ -94,12 +94,12 @@ class DeviationQp:
         self._P_const = np.concatenate(self._P_const)
         self._q_idx = np.concatenate([q.idx for q in p.quadratic_terms] + [si.ravel()])
         self._solver, self._key = None, None
-        self._eq_blocks = None  #: the row layout (:meth:`_static_layout`, on the first QP)
+        self._static_layout()
         self.iterations = 0  #: PIQP's iterations of the last solve
 
     # ------------------------------------------------------------------ assembly
     def _static_layout(self):
-        """What no QP changes, computed once: the constant row groups' coefficients split into
+        """What no QP changes, computed at set-up: the constant row groups' coefficients split into
         equality and inequality blocks, and the boxes' entries in the order of ``np.maximum.at``
         (each variable's first entry, then its second ones, ...: the same sequence of max/min)."""
         p, N = self.program, self.program.N
@@ -113,8 +113,9 @@ class DeviationQp:
         dyn = (np.repeat(np.arange(6 * N), 14), np.repeat(di, 6, axis=0).ravel())
         eq_sizes = [self.rows[i].lb.size for i in self._eq_groups] + [6 * N]
         in_sizes = [self.rows[i].lb.size for i in self._in_groups] + [4 * N] * len(slip) + [2 * N]
-        # each block's rows offset by the rows of the blocks before it
-        shifted = lambda blocks, sizes: [(r + off, c) for (r, c), off in zip(blocks, np.cumsum([0] + sizes[:-1]))]  # noqa: E731
+        def shifted(blocks, sizes):  # each block's rows offset by the rows of the blocks before it
+            return [(r + off, c) for (r, c), off in zip(blocks, np.cumsum([0] + sizes[:-1]))]
+
         self._eq_blocks = shifted([ent[i][:2] for i in self._eq_groups] + [dyn], eq_sizes)
         self._in_blocks = shifted([ent[i][:2] for i in self._in_groups] + list(slip) + [track], in_sizes)
         self._eq_const = [ent[i][2] for i in self._eq_groups]
@@ -135,7 +136,7 @@ class DeviationQp:
         lo = np.concatenate([r.lb for r in self.boxes]) - v
         hi = np.concatenate([r.ub for r in self.boxes]) - v
         x_l, x_u = np.full(n, -np.inf), np.full(n, np.inf)
-        for L, pos in enumerate(self._box_layers):
+        for pos in self._box_layers:
             j = idx[pos]
             x_l[j] = np.maximum(x_l[j], lo[pos])
             x_u[j] = np.minimum(x_u[j], hi[pos])
@@ -145,8 +146,6 @@ class DeviationQp:
         """The QP about ``zbar``: a dict of P (upper triangle), q, c, A, b, G, h_l, h_u, x_l, x_u
         (scipy CSC matrices, valid until the next call, and arrays, in the program's variable order)."""
         p, n = self.program, self.n
-        if self._eq_blocks is None:
-            self._static_layout()
         # rows: the constant groups' bounds shifted by A z̄, the varying blocks' data about z̄
         bounds = [r.bounds_about(zbar) for r in self.rows]
         Q, b2, c2, A, lb2, ub2, Ad, bd2 = p.stage_data_about(zbar)
