@@ -482,8 +482,9 @@ def test_substep_choice_is_the_smallest_stable_count(track):
     """The RK4 substeps are the smallest M in [min, max] with ρ(∂f/∂(v_x, v_y, ω)) · Ts / M ≤ 2.5
     over every stage, from each stage's eigenvalues here, on plans from a crawl (stiff: many
     substeps) to racing speed (one), with the numpy and the numba model."""
+    from metampc_drake.control.mpcc import compiled
     rng = np.random.default_rng(7)
-    for backend in ("numpy", "numba"):
+    for backend in ("numpy", "numba") if compiled.available() else ("numpy",):
         mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, solver="rti", model_backend=backend)
         model = mpcc.model
         seen = set()
