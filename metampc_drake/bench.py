@@ -66,7 +66,8 @@ from importlib.metadata import PackageNotFoundError, version
 import numpy as np
 import torch
 
-from .bench_variants import CASADI_SOLVERS, MAIN_JOB_SOLVERS, NUMBA_SOLVERS, PIQP_SOLVERS, RTI_TIGHTENING, SOLVERS
+from .bench_variants import (CASADI_SOLVERS, MAIN_JOB_SOLVERS, NUMBA_SOLVERS, PIQP_SOLVERS, RICCATI_SOLVERS, RTI_TIGHTENING,
+                             SOLVERS)
 from .blr import RecursiveBLR
 from .control.mpcc import MpccSettings, ground_truth_mpcc
 from .defaults import SHIPPED, data_path
@@ -117,6 +118,8 @@ def make_mpcc(solver: str, track, tires, horizon: int):
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", qp_solver="piqp")
     if solver == "rti_fast":  # and its linearization compiled
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", qp_solver="piqp", model_backend="numba")
+    if solver == "rti_riccati":  # the same with the QP in stage form, the Riccati interior point
+        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", qp_solver="riccati", model_backend="numba")
     if solver == "snopt_full":  # SNOPT from the shifted plan, no SQP warm start
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="snopt", qp_warm_start=0)
     return ground_truth_mpcc(track, tires, horizon=horizon, solver=solver)
@@ -128,7 +131,8 @@ def main_job(solver: str):
     from .experiments.race import make_controller
     from .experiments.race_config import RaceConfig
     from .features.checkpoint import feature_model_from_checkpoint
-    config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver], qp_solver="piqp" if solver in PIQP_SOLVERS else "clarabel",
+    qp_solver = "riccati" if solver in RICCATI_SOLVERS else "piqp" if solver in PIQP_SOLVERS else "clarabel"
+    config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver], qp_solver=qp_solver,
                         model_backend="numba" if solver in NUMBA_SOLVERS else "numpy")
     track, tires = config.load_track(), config.plant_tires()
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
@@ -266,7 +270,7 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int | None = None, st
         if s in PIQP_SOLVERS or s in NUMBA_SOLVERS:
             from .control.mpcc.compiled import available as numba_available
             from .control.mpcc.sparse_qp import piqp_available
-            if not piqp_available() or (s in NUMBA_SOLVERS and not numba_available()):
+            if (s in PIQP_SOLVERS and not piqp_available()) or (s in NUMBA_SOLVERS and not numba_available()):
                 out["mpcc"][s] = {"skipped": "piqp or numba is not installed (pip install metampc_drake[fast])"}
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
                 continue

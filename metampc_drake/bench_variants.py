@@ -4,17 +4,21 @@ first)."""
 
 #: the MPCC solver variants of ``metampc bench``: the ground truth's, then the main job's controller
 #: (``mmpc_*``: MMPC on the unseen tire)
-SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "rti_tight", "rti_piqp", "rti_fast", "casadi_ipopt",
-           "casadi_ipopt_warm", "casadi_rti", "mmpc_snopt", "mmpc_rti", "mmpc_rti_piqp", "mmpc_rti_fast")
+SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "rti_tight", "rti_piqp", "rti_fast", "rti_riccati",
+           "casadi_ipopt", "casadi_ipopt_warm", "casadi_rti", "mmpc_snopt", "mmpc_rti", "mmpc_rti_piqp", "mmpc_rti_fast",
+           "mmpc_rti_riccati")
 #: the variants solved by CasADi (skipped when casadi is not installed)
 CASADI_SOLVERS = ("casadi_ipopt", "casadi_ipopt_warm", "casadi_rti")
 #: the variants whose RTI QP goes to PIQP on the program's own arrays (skipped when piqp is not installed)
 PIQP_SOLVERS = ("rti_piqp", "mmpc_rti_piqp", "rti_fast", "mmpc_rti_fast")
+#: the variants whose RTI QP goes to the Riccati interior point (``qp_solver="riccati"``; numba)
+RICCATI_SOLVERS = ("rti_riccati", "mmpc_rti_riccati")
 #: the variants whose RTI linearization is compiled (``model_backend="numba"``; skipped without numba)
-NUMBA_SOLVERS = ("rti_fast", "mmpc_rti_fast")
+NUMBA_SOLVERS = ("rti_fast", "mmpc_rti_fast") + RICCATI_SOLVERS
 #: the variants that race the main job's controller: ``metampc race``'s MMPC (shipped checkpoint)
 #: on its unseen tire and horizon, with this solver
-MAIN_JOB_SOLVERS = {"mmpc_snopt": "snopt", "mmpc_rti": "rti", "mmpc_rti_piqp": "rti", "mmpc_rti_fast": "rti"}
+MAIN_JOB_SOLVERS = {"mmpc_snopt": "snopt", "mmpc_rti": "rti", "mmpc_rti_piqp": "rti", "mmpc_rti_fast": "rti",
+                    "mmpc_rti_riccati": "rti"}
 #: ``Mpcc(rti_tightening=...)`` (m) of the bench's ``rti_tight``, also the value the help of
 #: ``--rti-tightening`` suggests: the smallest measured that kept the ground-truth RTI within the
 #: lean SNOPT's boundary violation (see benchmarks/README.md)

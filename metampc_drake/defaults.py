@@ -26,9 +26,10 @@ RACE_SOLVER = "rti"
 #: ``--rti-qp`` choices, for every controller and its reference alike: ``deviation`` (the QP in
 #: Δ = z − z̄, solved to its tolerance; the default) or ``plan`` (the plan's variables)
 RTI_QP_FORMS = ("deviation", "plan")
-#: ``--qp-solver`` choices of the races' RTI: ``clarabel`` (through Drake) or ``piqp`` (on the MPCC
-#: program's own sparse arrays, no Drake round trip; ``pip install piqp``; docs/mpcc.md)
-RTI_QP_SOLVERS = ("clarabel", "piqp")
+#: ``--qp-solver`` choices of the races' RTI: ``clarabel`` (through Drake), ``piqp`` (on the MPCC
+#: program's own sparse arrays, no Drake round trip; ``pip install piqp``) or ``riccati`` (the same
+#: arrays in stage form, a Riccati interior point; ``pip install numba``; docs/mpcc.md)
+RTI_QP_SOLVERS = ("clarabel", "piqp", "riccati")
 #: ``--model-backend`` choices: how the RTI linearization evaluates the prediction model, numpy or
 #: numba (compiled; ``pip install numba``; docs/mpcc.md)
 MODEL_BACKENDS = ("numpy", "numba")

@@ -206,8 +206,9 @@ def add_slip_max(p):
 def add_qp_solver(p):
     p.add_argument("--qp-solver", choices=RTI_QP_SOLVERS, default=None,
                    help="with --solver rti, the QP solver of every controller and of the reference: clarabel "
-                        "(through Drake) or piqp (on the MPCC's own sparse arrays, no Drake round trip; pip "
-                        "install piqp; default: piqp if installed, else clarabel)")
+                        "(through Drake), piqp (on the MPCC's own sparse arrays, no Drake round trip; pip "
+                        "install piqp) or riccati (the same QP in stage form, a Riccati interior point; pip "
+                        "install numba); default: piqp if installed, else clarabel")
 
 
 def add_model_backend(p):
@@ -254,8 +255,11 @@ def check_rti_options(args):
         if args.rti_qp != "deviation":
             raise UsageError(f"--qp-solver {args.qp_solver} solves the deviation QP (got --rti-qp {args.rti_qp})")
         from ..control.mpcc.sparse_qp import piqp_available
-        if not piqp_available():
-            raise UsageError(f"--qp-solver {args.qp_solver} needs the piqp package: pip install piqp")
+        from ..control.mpcc.stage_qp import riccati_available
+        if args.qp_solver == "piqp" and not piqp_available():
+            raise UsageError("--qp-solver piqp needs the piqp package: pip install piqp")
+        if args.qp_solver == "riccati" and not riccati_available():
+            raise UsageError("--qp-solver riccati needs the numba package: pip install numba")
     if args.model_backend == "numba":
         from ..control.mpcc.compiled import available
         if not available():

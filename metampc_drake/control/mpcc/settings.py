@@ -53,9 +53,10 @@ DEFAULT_QP_WARM_START = 2
 #: ``solver`` choices: the full NLP with SNOPT or IPOPT, or the real-time iteration (QP).
 SOLVERS = ("snopt", "ipopt", "rti")
 #: QP solvers of the RTI mode.
-#: the RTI's QP solvers: Clarabel or OSQP through Drake, or PIQP on the program's own sparse
-#: arrays (:mod:`.sparse_qp`; ``pip install piqp``; deviation form only)
-QP_SOLVERS = ("clarabel", "osqp", "piqp")
+#: the RTI's QP solvers: Clarabel or OSQP through Drake, PIQP on the program's own sparse arrays
+#: (:mod:`.sparse_qp`; ``pip install piqp``), or the Riccati interior point on the same arrays in
+#: stage form (:mod:`.stage_qp`; ``pip install numba``); the last two in deviation form only
+QP_SOLVERS = ("clarabel", "osqp", "piqp", "riccati")
 #: how the RTI's linearization evaluates the prediction model (:mod:`.compiled` for numba):
 #: ``defaults.MODEL_BACKENDS``
 #: Clarabel options (``solver_options``) of an RTI whose QP in the plan's variables
@@ -64,13 +65,15 @@ QP_SOLVERS = ("clarabel", "osqp", "piqp")
 RTI_TIGHT_QP_OPTIONS = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6}
 #: QP solver options of the RTI mode: interior-point tolerances looser than Clarabel's defaults,
 #: no iterative refinement of the KKT solves; PIQP to the same residual and gap tolerances as
-#: Clarabel, its Ruiz scaling computed on the first QP and kept (the later QPs differ in values only).
+#: Clarabel, its Ruiz scaling computed on the first QP and kept (the later QPs differ in values only);
+#: the Riccati interior point to residuals of 1e-6 (∞-norm) and a complementarity gap of 1e-5.
 DEFAULT_QP_OPTIONS = {
     "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4,
                  "iterative_refinement_enable": False},
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
     "piqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "eps_duality_gap_abs": 1e-5, "eps_duality_gap_rel": 1e-5,
              "preconditioner_reuse_on_update": True},
+    "riccati": {"tol": 1e-6, "gap_tol": 1e-5, "max_iter": 50},
 }
 
 
@@ -269,8 +272,11 @@ class MpccSettings(_Replace):
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if self.model_backend not in MODEL_BACKENDS:
             raise ValueError(f"unknown model_backend {self.model_backend!r}; choose one of {', '.join(MODEL_BACKENDS)}")
-        if self.rti.qp_solver == "piqp" and not self.rti.deviation:
-            raise ValueError("qp_solver='piqp' solves the RTI QP in deviation variables: it needs rti_deviation=True")
+        if self.rti.qp_solver in ("piqp", "riccati") and not self.rti.deviation:
+            raise ValueError(f"qp_solver={self.rti.qp_solver!r} solves the RTI QP in deviation variables: it needs "
+                             "rti_deviation=True")
+        if self.rti.qp_solver == "riccati" and not self.rti.soft_steps:
+            raise ValueError("qp_solver='riccati' needs soft step bounds (rti_soft_steps=True)")
         if self.rti.tightening and self.solver != "rti":
             raise ValueError(f"rti_tightening is for solver='rti' (got solver={self.solver!r})")
         object.__setattr__(self, "horizon", int(self.horizon))

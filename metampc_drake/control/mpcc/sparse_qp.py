@@ -68,9 +68,8 @@ class DeviationQp:
 
     def __init__(self, program, options=None):
         if not program.deviation:
-            raise ValueError("the PIQP backend solves the QP in deviation variables (rti_deviation=True)")
-        if not piqp_available():
-            raise RuntimeError("qp_solver='piqp' needs the piqp package: pip install piqp")
+            raise ValueError(f"the {type(self).__name__} backend solves the QP in deviation variables (rti_deviation=True)")
+        self._check_backend(program)
         self.program = p = program
         self.options = dict(options or {})
         n = p.num_vars
@@ -96,6 +95,10 @@ class DeviationQp:
         self._solver, self._key = None, None
         self._static_layout()
         self.iterations = 0  #: PIQP's iterations of the last solve
+
+    def _check_backend(self, program):
+        if not piqp_available():
+            raise RuntimeError("qp_solver='piqp' needs the piqp package: pip install piqp")
 
     # ------------------------------------------------------------------ assembly
     def _static_layout(self):
@@ -212,10 +215,13 @@ class DeviationQp:
             return SolverResult(SolutionResult.kSolverSpecificError, float("nan"), np.zeros(self.n))
         res = self._solver.result
         self.iterations = int(res.info.iter)
-        x = np.array(res.x)
         code = _STATUS.get(status.name if hasattr(status, "name") else str(status), SolutionResult.kSolverSpecificError)
-        # ½ xᵀPx + qᵀx + c from the upper triangle's entries (off-diagonal ones count twice in
-        # P), on copies: the arrays are reused by the next QP, and the cost is read lazily
+        return self._result(code, qp, np.array(res.x))
+
+    def _result(self, code, qp, x):
+        """The SolverResult of Δ = ``x`` for ``qp``, its cost ½ xᵀPx + qᵀx + c read lazily from the
+        upper triangle's entries (off-diagonal ones count twice in P), on copies: the arrays are
+        reused by the next QP."""
         w, q, c = self._P.half_weights * qp["P"].data, qp["q"].copy(), qp["c"]
         rows, cols = self._P.indices, self._P.columns
         return SolverResult(code, lambda: float(np.dot(w * x[rows], x[cols]) + q @ x + c), x)

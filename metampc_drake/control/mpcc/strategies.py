@@ -18,6 +18,10 @@ from .guesses import Preparation
 from .program import MpccProgram
 from .settings import default_solver_options
 from .sparse_qp import DeviationQp
+from .stage_qp import StageQp
+
+#: the RTI backends that solve the program's own arrays, by ``RtiOptions.qp_solver``
+DIRECT_QP = {"piqp": DeviationQp, "riccati": StageQp}
 
 __all__ = ["SolveStrategy", "RtiStrategy", "NlpStrategy"]
 
@@ -107,12 +111,13 @@ class RtiStrategy(SolveStrategy):
             raise ValueError("the RTI strategy solves the linearized program")
         super().__init__(program, track, safe_input)
         self.rti = rti = self.settings.rti
-        self.direct = None  #: the PIQP backend on the program's own arrays (qp_solver "piqp")
-        if rti.qp_solver == "piqp":
+        #: the backend on the program's own arrays (qp_solver "piqp" or "riccati")
+        self.direct = None
+        if rti.qp_solver in DIRECT_QP:
             self.solver = self.solver_id = self.options = None
-            self.options_dict = default_solver_options("rti", "piqp")
+            self.options_dict = default_solver_options("rti", rti.qp_solver)
             self.options_dict.update(self.settings.solver_options or {})
-            self.direct = DeviationQp(program, self.options_dict)
+            self.direct = DIRECT_QP[rti.qp_solver](program, self.options_dict)
             program.mirror_slip_rows = False  # the QP reads program.slip_data, not the bindings
             return
         self.solver = ClarabelSolver() if rti.qp_solver == "clarabel" else OsqpSolver()
@@ -124,7 +129,7 @@ class RtiStrategy(SolveStrategy):
         if self.direct is None:
             return super().set_solver_option(name, value)
         self.options_dict[name] = value
-        self.direct = DeviationQp(self.program, self.options_dict)
+        self.direct = type(self.direct)(self.program, self.options_dict)
 
     def solve_qp(self, z):
         """One QP about the iterate ``z`` (dynamics linearized there): its result and plan."""

@@ -1,0 +1,423 @@
+"""A primal-dual interior point for the MPCC's RTI QP in stage form, its Newton steps by a Riccati
+recursion (numba; docs/mpcc.md, "QP solvers").
+
+The problem (:class:`~.stage_qp.StageQp` writes the program's QP in this form)::
+
+    min  Σ_k ½ z_kᵀ H_k z_k + g_kᵀ z_k + Σ_e ½ h_e ε_e² + c_e ε_e
+    s.t. s_{k+1} = A_k s_k + B_k w_k + c_k  (k < N),   s_0 fixed,
+         d_jᵀ y_{k(j)} ≥ f_j                (one-sided rows j)
+
+with z_k = [s_k, w_k] the stage's NX = 10 states and NW = 3 inputs (none at k = N), ε the slacks
+(each row holds at most one, so the slacks have a diagonal Newton block) and y_k = [z_k, ε of stage k].
+A row stores its entries as (index, value): index < NZ a stage variable, ≥ NZ the slack index − NZ;
+``sup[e]`` are the stage variables of slack e's rows and ``vpos`` each entry's place in them.
+
+Mehrotra's predictor–corrector (Nocedal & Wright, *Numerical Optimization*, Alg. 16.4, with the
+rows' slacks t = Dy − f ≥ 0 and multipliers λ ≥ 0): each iteration eliminates t, λ and then ε
+(a rank-one update of H_k per slack), factorizes the equality-constrained stage problem by the
+Riccati recursion (the Cholesky factor of R + BᵀPB, K = L⁻¹(S + BᵀPA), P) and solves it twice,
+for the affine and the centred step.  Stops when the stationarity, row and dynamics residuals are
+below ``tol`` (∞-norm) and the complementarity tᵀλ below ``gap_tol``.  The dynamics never depend
+on the states ≥ NA (the previous inputs), which the loops skip.
+"""
+
+import numpy as np
+import numba as nb
+
+__all__ = ["NZ", "NX", "NW", "NA", "solve"]
+
+NX, NW = 10, 3  #: stage states [x, θ, u_prev, v_s,prev] and inputs [T, δ, v_s]
+NZ = NX + NW
+NA = 7  #: A_k[:, NA:] = 0 and A_k[NA:, :] = 0: the dynamics act on the first NA states only
+#: the rows' slacks and multipliers at the start: t = max(Dy − f, T0), λ = L0 (t·λ = 1; on a
+#: ground-truth lap's QPs, 10 iterations in the median against 12 for T0 = L0 = 1)
+T0, L0 = 0.1, 10.0
+
+
+@nb.njit(cache=True)
+def _factor(Hr, A, B, N, Ls, Ks, Ps, PA, PB, M):
+    P = Ps[N]
+    for i in range(NX):
+        for j in range(NX):
+            P[i, j] = Hr[N, i, j]
+    for k in range(N - 1, -1, -1):
+        P = Ps[k + 1]
+        Ak, Bk = A[k], B[k]
+        for i in range(NX):
+            for j in range(NA):
+                s = 0.0
+                for l in range(NA):
+                    s += P[i, l] * Ak[l, j]
+                PA[i, j] = s
+            for j in range(NW):
+                s = 0.0
+                for l in range(NX):
+                    s += P[i, l] * Bk[l, j]
+                PB[i, j] = s
+        for i in range(NX):
+            for j in range(i + 1):
+                s = Hr[k, i, j]
+                if i < NA and j < NA:
+                    for l in range(NA):
+                        s += Ak[l, i] * PA[l, j]
+                M[i, j] = s
+        for i in range(NW):
+            for j in range(NX):
+                s = Hr[k, NX + i, j]
+                if j < NA:
+                    for l in range(NX):
+                        s += Bk[l, i] * PA[l, j]
+                M[NX + i, j] = s
+            for j in range(i + 1):
+                s = Hr[k, NX + i, NX + j]
+                for l in range(NX):
+                    s += Bk[l, i] * PB[l, j]
+                M[NX + i, NX + j] = s
+        L = Ls[k]
+        K = Ks[k]
+        for j in range(NW):
+            s = M[NX + j, NX + j]
+            for l in range(j):
+                s -= L[j, l] * L[j, l]
+            if not s > 0.0:
+                return False
+            d = np.sqrt(s)
+            L[j, j] = d
+            for i in range(j + 1, NW):
+                s = M[NX + i, NX + j]
+                for l in range(j):
+                    s -= L[i, l] * L[j, l]
+                L[i, j] = s / d
+        for c in range(NX):
+            for i in range(NW):
+                s = M[NX + i, c]
+                for j in range(i):
+                    s -= L[i, j] * K[j, c]
+                K[i, c] = s / L[i, i]
+        Pk = Ps[k]
+        for i in range(NX):
+            for j in range(i + 1):
+                s = M[i, j]
+                for l in range(NW):
+                    s -= K[l, i] * K[l, j]
+                Pk[i, j] = s
+                Pk[j, i] = s
+    return True
+
+
+@nb.njit(cache=True)
+def _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu, ps, kv):
+    for i in range(NX):
+        ps[N, i] = gr[N, i]
+    Pc = np.empty(NX)
+    rh = np.empty(NW)
+    t = np.empty(NW)
+    for k in range(N - 1, -1, -1):
+        P = Ps[k + 1]
+        for i in range(NX):
+            s = ps[k + 1, i]
+            for l in range(NX):
+                s += P[i, l] * rdyn[k, l]
+            Pc[i] = s
+        for i in range(NW):
+            s = gr[k, NX + i]
+            for l in range(NX):
+                s += B[k, l, i] * Pc[l]
+            rh[i] = s
+        L = Ls[k]
+        for i in range(NW):
+            s = rh[i]
+            for j in range(i):
+                s -= L[i, j] * kv[k, j]
+            kv[k, i] = s / L[i, i]
+        K = Ks[k]
+        for i in range(NX):
+            s = gr[k, i]
+            if i < NA:
+                for l in range(NA):
+                    s += A[k, l, i] * Pc[l]
+            for l in range(NW):
+                s -= K[l, i] * kv[k, l]
+            ps[k, i] = s
+    for i in range(NX):
+        dz[0, i] = 0.0
+    for k in range(N):
+        for i in range(NW):
+            s = kv[k, i]
+            for l in range(NX):
+                s += Ks[k, i, l] * dz[k, l]
+            t[i] = s
+        L = Ls[k]
+        for i in range(NW - 1, -1, -1):
+            s = t[i]
+            for j in range(i + 1, NW):
+                s -= L[j, i] * t[j]
+            t[i] = s / L[i, i]
+        for i in range(NW):
+            dz[k, NX + i] = -t[i]
+        for i in range(NX):
+            s = rdyn[k, i]
+            if i < NA:
+                for l in range(NA):
+                    s += A[k, i, l] * dz[k, l]
+            for l in range(NW):
+                s += B[k, i, l] * dz[k, NX + l]
+            dz[k + 1, i] = s
+        P = Ps[k + 1]
+        for i in range(NX):
+            s = ps[k + 1, i]
+            for l in range(NX):
+                s += P[i, l] * dz[k + 1, l]
+            nu[k + 1, i] = s
+    for i in range(NW):
+        dz[N, NX + i] = 0.0
+
+
+@nb.njit(cache=True)
+def _dot(j, cidx, cval, cnnz, cstage, yz, ye):
+    k = cstage[j]
+    s = 0.0
+    for a in range(cnnz[j]):
+        c = cidx[j, a]
+        s += cval[j, a] * (yz[k, c] if c < NZ else ye[c - NZ])
+    return s
+
+
+@nb.njit(cache=True)
+def _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t, lam, nu, r0z, r0e, rp, rdyn):
+    """r0 = Hy + g − D'λ (without E'ν), rp = Dy − f − t, rdyn; returns (‖r_d‖∞ with E'ν, ‖rp‖∞, ‖rdyn‖∞, μ)."""
+    N = A.shape[0]
+    m = cf.shape[0]
+    for k in range(N + 1):
+        for i in range(NZ):
+            s = gz[k, i]
+            for l in range(NZ):
+                s += Hz[k, i, l] * yz[k, l]
+            r0z[k, i] = s
+    for e in range(He.shape[0]):
+        r0e[e] = He[e] * ye[e] + ge[e]
+    rpn = 0.0
+    mu = 0.0
+    for j in range(m):
+        k = cstage[j]
+        s = 0.0
+        lj = lam[j]
+        for a in range(cnnz[j]):
+            cc = cidx[j, a]
+            v = cval[j, a]
+            if cc < NZ:
+                s += v * yz[k, cc]
+                r0z[k, cc] -= v * lj
+            else:
+                s += v * ye[cc - NZ]
+                r0e[cc - NZ] -= v * lj
+        rp[j] = s - cf[j] - t[j]
+        rpn = max(rpn, abs(rp[j]))
+        mu += t[j] * lj
+    rdn = 0.0
+    for k in range(N):
+        for i in range(NX):
+            s = c[k, i] - yz[k + 1, i]
+            for l in range(NA):
+                s += A[k, i, l] * yz[k, l]
+            for l in range(NW):
+                s += B[k, i, l] * yz[k, NX + l]
+            rdyn[k, i] = s
+            rdn = max(rdn, abs(s))
+    rd = 0.0
+    for k in range(N + 1):
+        lo = NX if k == 0 else 0
+        hi = NX if k == N else NZ
+        for i in range(lo, hi):
+            s = r0z[k, i]
+            if k < N:
+                if i < NX:
+                    if i < NA:
+                        for l in range(NX):
+                            s += A[k, l, i] * nu[k + 1, l]
+                else:
+                    for l in range(NX):
+                        s += B[k, l, i - NX] * nu[k + 1, l]
+            if i < NX and k > 0:
+                s -= nu[k, i]
+            rd = max(rd, abs(s))
+    for e in range(He.shape[0]):
+        rd = max(rd, abs(r0e[e]))
+    return rd, rpn, rdn, mu / max(m, 1)
+
+
+@nb.njit(cache=True)
+def _condense(Hz, He, cidx, cval, cnnz, cstage, cvpos, cslack, estage, sup, nsup, t, lam, Hr, hes, V):
+    N1 = Hz.shape[0]
+    for k in range(N1):
+        for i in range(NZ):
+            for l in range(NZ):
+                Hr[k, i, l] = Hz[k, i, l]
+    ne = He.shape[0]
+    for e in range(ne):
+        hes[e] = He[e]
+        for i in range(nsup[e]):
+            V[e, i] = 0.0
+    for j in range(cnnz.shape[0]):
+        k = cstage[j]
+        sig = lam[j] / t[j]
+        n = cnnz[j]
+        e = cslack[j]
+        for a in range(n):
+            ca = cidx[j, a]
+            if ca >= NZ:
+                hes[e] += sig * cval[j, a] * cval[j, a]
+                continue
+            va = cval[j, a] * sig
+            for b in range(n):
+                cb = cidx[j, b]
+                if cb < NZ:
+                    Hr[k, ca, cb] += va * cval[j, b]
+                else:
+                    V[e, cvpos[j, a]] += va * cval[j, b]
+    for e in range(ne):
+        k = estage[e]
+        h = hes[e]
+        ns = nsup[e]
+        for a in range(ns):
+            va = V[e, a] / h
+            ia = sup[e, a]
+            for b in range(ns):
+                Hr[k, ia, sup[e, b]] -= va * V[e, b]
+    k = N1 - 1
+    for i in range(NX, NZ):  # stage N has no input
+        for l in range(NZ):
+            Hr[k, i, l] = 0.0
+            Hr[k, l, i] = 0.0
+        Hr[k, i, i] = 1.0
+
+
+@nb.njit(cache=True)
+def _rhs(r0z, r0e, cidx, cval, cnnz, cstage, cslack, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre):
+    N1 = r0z.shape[0]
+    for k in range(N1):
+        for i in range(NZ):
+            gr[k, i] = r0z[k, i]
+    for e in range(r0e.shape[0]):
+        gre[e] = r0e[e]
+    for j in range(cnnz.shape[0]):
+        k = cstage[j]
+        w = (rc[j] + lam[j] * rp[j]) / t[j]
+        for a in range(cnnz[j]):
+            cc = cidx[j, a]
+            if cc < NZ:
+                gr[k, cc] += cval[j, a] * w
+            else:
+                gre[cc - NZ] += cval[j, a] * w
+    for e in range(r0e.shape[0]):
+        k = estage[e]
+        f = gre[e] / hes[e]
+        for a in range(nsup[e]):
+            gr[k, sup[e, a]] -= V[e, a] * f
+
+
+@nb.njit(cache=True)
+def _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, lam, rc, rp, de, dt, dl):
+    for e in range(gre.shape[0]):
+        k = estage[e]
+        s = gre[e]
+        for a in range(nsup[e]):
+            s += V[e, a] * dz[k, sup[e, a]]
+        de[e] = -s / hes[e]
+    ap, ad = np.inf, np.inf
+    for j in range(cnnz.shape[0]):
+        dt[j] = _dot(j, cidx, cval, cnnz, cstage, dz, de) + rp[j]
+        dl[j] = -(rc[j] + lam[j] * dt[j]) / t[j]
+        if dt[j] < 0.0:
+            ap = min(ap, -t[j] / dt[j])
+        if dl[j] < 0.0:
+            ad = min(ad, -lam[j] / dl[j])
+    return ap, ad
+
+
+@nb.njit(cache=True)
+def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, cstage, cvpos, cslack, cf,
+          tol, gap_tol, max_iter, yz, ye):
+    """min Σ_k ½z_k'Hz_k z_k + gz_k'z_k + Σ_e ½He_e y_e² + ge_e y_e  s.t. s_{k+1} = A_k s_k + B_k w_k + c_k,
+    s_0 = s0, constraints ≥ f.  Returns (iterations, status: 0 solved, 1 iteration limit, 2 failed)."""
+    N = A.shape[0]
+    ne = He.shape[0]
+    m = cf.shape[0]
+    yz[:, :] = 0.0
+    ye[:] = 0.0
+    for i in range(NX):
+        yz[0, i] = s0[i]
+    t = np.empty(m)
+    lam = np.full(m, L0)
+    for j in range(m):
+        t[j] = max(_dot(j, cidx, cval, cnnz, cstage, yz, ye) - cf[j], T0)
+    nu = np.zeros((N + 1, NX))
+    nu_new = np.zeros((N + 1, NX))
+    Ls = np.zeros((N, NW, NW))
+    Ks = np.zeros((N, NW, NX))
+    Ps = np.zeros((N + 1, NX, NX))
+    PA = np.empty((NX, NX))
+    PB = np.empty((NX, NW))
+    M = np.empty((NZ, NZ))
+    ps = np.empty((N + 1, NX))
+    kv = np.empty((N, NW))
+    Hr = np.empty((N + 1, NZ, NZ))
+    hes = np.empty(ne)
+    V = np.zeros((ne, sup.shape[1]))
+    r0z = np.empty((N + 1, NZ))
+    r0e = np.empty(ne)
+    gr = np.empty((N + 1, NZ))
+    gre = np.empty(ne)
+    rdyn = np.empty((N, NX))
+    rp = np.empty(m)
+    dz = np.empty((N + 1, NZ))
+    de = np.empty(ne)
+    dt = np.empty(m)
+    dl = np.empty(m)
+    rc = np.empty(m)
+    status = 1
+    it = 0
+    for it in range(max_iter + 1):
+        rd, rpn, rdn, mu = _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t, lam, nu,
+                                      r0z, r0e, rp, rdyn)
+        if rd <= tol and rpn <= tol and rdn <= tol and mu * m <= gap_tol:
+            status = 0
+            break
+        if not (np.isfinite(rd) and np.isfinite(rpn) and np.isfinite(rdn) and np.isfinite(mu)):
+            status = 2
+            break
+        if it == max_iter:
+            break
+        _condense(Hz, He, cidx, cval, cnnz, cstage, cvpos, cslack, estage, sup, nsup, t, lam, Hr, hes, V)
+        if not _factor(Hr, A, B, N, Ls, Ks, Ps, PA, PB, M):
+            status = 2
+            break
+        for j in range(m):
+            rc[j] = t[j] * lam[j]
+        _rhs(r0z, r0e, cidx, cval, cnnz, cstage, cslack, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre)
+        _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu_new, ps, kv)
+        ap, ad = _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, lam, rc, rp, de, dt, dl)
+        ap, ad = min(1.0, ap), min(1.0, ad)
+        mua = 0.0
+        for j in range(m):
+            mua += (t[j] + ap * dt[j]) * (lam[j] + ad * dl[j])
+        mua /= max(m, 1)
+        sigma = (mua / mu) ** 3 if mu > 0 else 0.0
+        for j in range(m):
+            rc[j] = t[j] * lam[j] + dt[j] * dl[j] - sigma * mu
+        _rhs(r0z, r0e, cidx, cval, cnnz, cstage, cslack, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre)
+        _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu_new, ps, kv)
+        ap, ad = _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, lam, rc, rp, de, dt, dl)
+        ap, ad = min(1.0, 0.99 * ap), min(1.0, 0.99 * ad)
+        for k in range(N + 1):
+            for i in range(NZ):
+                yz[k, i] += ap * dz[k, i]
+        for e in range(ne):
+            ye[e] += ap * de[e]
+        for j in range(m):
+            t[j] += ap * dt[j]
+            lam[j] += ad * dl[j]
+        for k in range(1, N + 1):
+            for i in range(NX):
+                nu[k, i] += ad * (nu_new[k, i] - nu[k, i])
+    return it, status

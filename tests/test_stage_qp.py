@@ -1,0 +1,303 @@
+"""The RTI QP in stage form (``control/mpcc/stage_qp.py``) and its Riccati interior point
+(``control/mpcc/riccati_ip.py``): the stage form is the sparse QP (its cost, rows and dynamics
+evaluated both ways at random points), the Riccati step is the dense KKT solution, the interior
+point reaches Clarabel's optimum on random stage problems and on the MPCC's QPs, and a race with it
+follows the Clarabel race."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from pydrake.solvers import ClarabelSolver, MathematicalProgram, SolverOptions  # noqa: E402
+
+from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc  # noqa: E402
+from metampc_drake.control.mpcc import riccati_ip as ip  # noqa: E402
+from metampc_drake.experiments import race as exp  # noqa: E402
+from metampc_drake.models import tires as tr  # noqa: E402
+from metampc_drake.models.track import Track  # noqa: E402
+
+TIRES = tr.base_tire_pair()
+TIGHT_CLARABEL = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8,
+                  "iterative_refinement_enable": True}
+
+
+@pytest.fixture(scope="module")
+def track():
+    return Track.paper()
+
+
+def _prepared(track, horizon=10):
+    """A Riccati-RTI MPCC in the races' form after a cold start, and its plan."""
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=horizon, solver="rti", slip_max=0.4, qp_solver="riccati",
+                                    solver_options={"tol": 1e-9, "gap_tol": 1e-9, "max_iter": 80})
+    p0 = track.position(0.3)
+    x0 = np.array([p0[0], p0[1], float(track.heading(0.3)), 1.5, 0.0, 0.0])
+    sol, z = mpcc.solve(x0, alpha)
+    assert sol.success
+    return mpcc, alpha, z
+
+
+def _perturbed(p, z, rng):
+    zbar = p.embed(z) + 1e-3 * rng.normal(size=p.num_vars) * (rng.random(p.num_vars) < 0.5)
+    zbar[p.ix[:6]], zbar[p.ith[0]], zbar[p.iup], zbar[p.ia] = z[p.ix[:6]], z[p.ith[0]], z[p.iup], z[p.ia]
+    return zbar
+
+
+def _stage_point(stage, x):
+    """The stage variables (yz, ye) of the program's variables ``x`` (every copy of u_k, v_s,k set)."""
+    lay, m, N = stage._layout, stage._maps, stage.program.N
+    yz = np.zeros((N + 1, ip.NZ))
+    for v in np.flatnonzero(lay.core):
+        for k, loc in lay.member[v].items():
+            yz[k, loc] = x[v]
+    return yz, x[m["slacks"]]
+
+
+def _stage_values(args, yz, ye):
+    """Cost, one-sided row values and dynamics residuals of the stage problem ``args`` at (yz, ye)."""
+    Hz, gz, He, ge, _, _, _, A, B, c, _, cidx, cval, cnnz, cstage, _, _, cf = args
+    cost = sum(0.5 * yz[k] @ Hz[k] @ yz[k] + gz[k] @ yz[k] for k in range(len(Hz))) + np.sum(0.5 * He * ye ** 2 + ge * ye)
+    rows = np.array([sum(cval[j, a] * (yz[cstage[j], i] if i < ip.NZ else ye[i - ip.NZ])
+                         for a, i in enumerate(cidx[j, :cnnz[j]])) - cf[j] for j in range(len(cf))])
+    dyn = np.array([A[k] @ yz[k, :ip.NX] + B[k] @ yz[k, ip.NX:] + c[k] - yz[k + 1, :ip.NX] for k in range(len(A))])
+    return cost, rows, dyn
+
+
+def test_stage_form_is_the_sparse_qp(track):
+    """At random points the stage form has the sparse QP's cost (up to the pinned variables' constant
+    linear terms), the same one-sided row values (the finite sides of G's rows and of the free
+    variables' bounds) and, as dynamics residuals, its transition rows' residuals; every stage's
+    Hessian is positive semidefinite (the split of the rate costs)."""
+    mpcc, alpha, z = _prepared(track)
+    p, stage = mpcc.program, mpcc.strategy.direct
+    rng = np.random.default_rng(3)
+    zbar = _perturbed(p, z, rng)
+    qp = stage.assemble(zbar)
+    args = stage.stage_problem(qp)
+    m = stage._maps
+    A = qp["A"].toarray()
+    pinned_rows = np.flatnonzero((A != 0).sum(axis=1) == 1)
+    trans_rows = np.flatnonzero((A != 0).sum(axis=1) > 1)
+    pinned_vars = A[pinned_rows].nonzero()[1]
+    U = qp["P"].toarray()
+    P = U + U.T - np.diag(np.diag(U))
+    G = qp["G"].toarray()
+    for trial in range(3):
+        x = rng.normal(size=p.num_vars)
+        x[pinned_vars] = qp["b"][pinned_rows]
+        cost, rows, dyn = _stage_values(args, *_stage_point(stage, x))
+        free = np.setdiff1d(np.arange(p.num_vars), pinned_vars)
+        q = qp["q"]
+        assert cost + q[pinned_vars] @ x[pinned_vars] == pytest.approx(0.5 * x @ P @ x + q @ x, rel=1e-12, abs=1e-12)
+        g, xl, xu = G @ x, qp["x_l"][free], qp["x_u"][free]
+        expect = np.concatenate([(g - qp["h_l"])[np.isfinite(qp["h_l"])], (qp["h_u"] - g)[np.isfinite(qp["h_u"])],
+                                 (x[free] - xl)[np.isfinite(xl)], (xu - x[free])[np.isfinite(xu)]])
+        np.testing.assert_allclose(np.sort(rows), np.sort(expect), rtol=0, atol=1e-12)
+        residual = (A @ x - qp["b"])[trans_rows]
+        np.testing.assert_allclose(np.sort(-dyn[:, :7].ravel()), np.sort(residual), rtol=0, atol=1e-12)
+        assert not dyn[:, 7:].any()  # s_{k+1}[7:] = w_k holds for the copies
+    assert min(np.linalg.eigvalsh(Hk).min() for Hk in args[0]) > -1e-9
+    assert m["ne"] == 2 * p.N + p.N + 5 * p.N  # slip, band and step slacks
+
+
+def _random_ocp(rng, N=6, rows=True):
+    """A random stage problem of the kernel's sizes: convex stage costs, stable-ish transitions
+    (A_k zero beyond NA, B_k's last rows the identity), box rows on inputs and one state, and per
+    stage a soft bound with one slack."""
+    NX, NW, NZ, NA = ip.NX, ip.NW, ip.NZ, ip.NA
+    Hz = np.zeros((N + 1, NZ, NZ))
+    for k in range(N + 1):
+        M = rng.normal(size=(NZ, NZ))
+        Hz[k] = M @ M.T / NZ + 0.1 * np.eye(NZ)
+    Hz[N, NX:, :] = Hz[N, :, NX:] = 0.0
+    gz = rng.normal(size=(N + 1, NZ))
+    gz[N, NX:] = 0.0
+    A = np.zeros((N, NX, NX))
+    A[:, :NA, :NA] = np.eye(NA) + 0.1 * rng.normal(size=(N, NA, NA))
+    B = np.zeros((N, NX, NW))
+    B[:, :NA] = 0.3 * rng.normal(size=(N, NA, NW))
+    B[:, NA:] = np.eye(NW)
+    c = 0.1 * rng.normal(size=(N, NX))
+    c[:, NA:] = 0.0
+    s0 = rng.normal(size=NX)
+    # rows: |w_k| ≤ 0.3 (boxes), and x_k[0] + x_k[1] ≤ 0.2 + ε_k, ε_k ≥ 0 (soft, one slack per stage)
+    cidx, cval, cstage, cf, cnnz, cslack, cvpos = [], [], [], [], [], [], []
+    def row(k, entries, f, slack=-1, vpos=()):
+        cidx.append([i for i, _ in entries] + [0] * (12 - len(entries)))
+        cval.append([v for _, v in entries] + [0.0] * (12 - len(entries)))
+        cvpos.append(list(vpos) + [-1] * (12 - len(vpos)))
+        cstage.append(k), cf.append(f), cnnz.append(len(entries)), cslack.append(max(slack, 0))
+    ne = N if rows else 0
+    if rows:
+        for k in range(N):
+            for i in range(NX, NZ):
+                row(k, [(i, 1.0)], -0.3)
+                row(k, [(i, -1.0)], -0.3)
+        for k in range(1, N + 1):
+            e = k - 1
+            row(k, [(0, -1.0), (1, -1.0), (NZ + e, 1.0)], -0.2, e, (0, 1))
+            row(k, [(NZ + e, 1.0)], 0.0, e)
+    He = 2.0 * np.ones(ne)
+    ge = np.ones(ne)
+    estage = np.arange(1, ne + 1, dtype=np.int64)
+    sup = np.tile(np.array([0, 1], dtype=np.int64), (ne, 1)) if ne else np.zeros((0, 2), dtype=np.int64)
+    nsup = np.full(ne, 2, dtype=np.int64)
+    table = lambda v, dtype: np.array(v, dtype=dtype).reshape(-1, 12)  # noqa: E731
+    cidx_a, cval_a, cvpos_a = table(cidx, np.int64), table(cval, float), table(cvpos, np.int64)
+    return (Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx_a, cval_a, np.array(cnnz, dtype=np.int64),
+            np.array(cstage, dtype=np.int64), cvpos_a, np.array(cslack, dtype=np.int64), np.array(cf, dtype=float))
+
+
+def _dense(args):
+    """The stage problem as one dense QP over [z_0 … z_N, ε] with s_0 and w_N pinned:
+    (H, g, Aeq, beq, D, f) for min ½yᵀHy + gᵀy s.t. Aeq y = beq, D y ≥ f."""
+    Hz, gz, He, ge, estage, _, _, A, B, c, s0, cidx, cval, cnnz, cstage, _, _, cf = args
+    NX, NZ = ip.NX, ip.NZ
+    N, ne = len(A), len(He)
+    n = (N + 1) * NZ + ne
+    H, g = np.zeros((n, n)), np.zeros(n)
+    for k in range(N + 1):
+        H[k * NZ:(k + 1) * NZ, k * NZ:(k + 1) * NZ] = Hz[k]
+        g[k * NZ:(k + 1) * NZ] = gz[k]
+    H[(N + 1) * NZ:, (N + 1) * NZ:] = np.diag(He)
+    g[(N + 1) * NZ:] = ge
+    eq, beq = [], []
+    for i in range(NX):  # s_0 pinned
+        r = np.zeros(n)
+        r[i] = 1.0
+        eq.append(r), beq.append(s0[i])
+    for i in range(NX, NZ):  # no input at stage N
+        r = np.zeros(n)
+        r[N * NZ + i] = 1.0
+        eq.append(r), beq.append(0.0)
+    for k in range(N):
+        for i in range(NX):
+            r = np.zeros(n)
+            r[k * NZ:k * NZ + NX] = A[k, i]
+            r[k * NZ + NX:(k + 1) * NZ] = B[k, i]
+            r[(k + 1) * NZ + i] = -1.0
+            eq.append(r), beq.append(-c[k, i])
+    D = np.zeros((len(cf), n))
+    for j in range(len(cf)):
+        for a in range(cnnz[j]):
+            i = cidx[j, a]
+            D[j, cstage[j] * NZ + i if i < NZ else (N + 1) * NZ + i - NZ] += cval[j, a]
+    return H, g, np.array(eq), np.array(beq), D, np.asarray(cf)
+
+
+def _tight():
+    options = SolverOptions()
+    for name, value in TIGHT_CLARABEL.items():
+        options.SetOption(ClarabelSolver().solver_id(), name, value)
+    return options
+
+
+def _unpack(yz, ye):
+    return np.concatenate([yz.ravel(), ye])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_riccati_step_is_the_kkt_solution(seed):
+    """Without rows the problem is an equality-constrained QP: one Riccati step from the start gives
+    the dense KKT system's solution (numpy's solve), and the next iteration stops."""
+    args = _random_ocp(np.random.default_rng(seed), rows=False)
+    H, g, Aeq, beq, _, _ = _dense(args)
+    n, me = len(g), len(beq)
+    K = np.block([[H, Aeq.T], [Aeq, np.zeros((me, me))]])
+    y_ref = np.linalg.solve(K, np.concatenate([-g, beq]))[:n]
+    N = len(args[7])
+    yz, ye = np.empty((N + 1, ip.NZ)), np.empty(0)
+    it, status = ip.solve(*args, 1e-10, 1e-10, 10, yz, ye)
+    assert status == 0 and it == 1
+    np.testing.assert_allclose(_unpack(yz, ye), y_ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_interior_point_reaches_clarabels_optimum(seed):
+    """With box rows and soft rows (a slack each), the interior point's answer is Clarabel's (tight
+    tolerances, through Drake) on the same dense QP."""
+    args = _random_ocp(np.random.default_rng(seed))
+    H, g, Aeq, beq, D, f = _dense(args)
+    prog = MathematicalProgram()
+    y = prog.NewContinuousVariables(len(g), "y")
+    prog.AddQuadraticCost(H, g, y, is_convex=True)
+    prog.AddLinearEqualityConstraint(Aeq, beq, y)
+    prog.AddLinearConstraint(D, f, np.full(len(f), np.inf), y)
+    ref = ClarabelSolver().Solve(prog, None, _tight())
+    assert ref.is_success()
+    N, ne = len(args[7]), len(args[2])
+    yz, ye = np.empty((N + 1, ip.NZ)), np.empty(ne)
+    it, status = ip.solve(*args, 1e-10, 1e-10, 60, yz, ye)
+    assert status == 0
+    sol = _unpack(yz, ye)
+    np.testing.assert_allclose(sol, ref.GetSolution(y), rtol=0, atol=1e-6)
+    assert np.min(D @ sol - f) > -1e-9
+    assert 0.5 * sol @ H @ sol + g @ sol == pytest.approx(ref.get_optimal_cost(), rel=1e-9, abs=1e-9)
+
+
+def test_riccati_solves_the_mpcc_qp_to_clarabels_optimum(track):
+    """On the MPCC's QP about perturbed plans, the Riccati answer satisfies every constraint of the
+    Drake program and has Clarabel's optimal value (tight tolerances, the QP Drake holds)."""
+    mpcc, alpha, z = _prepared(track)
+    p, stage = mpcc.program, mpcc.strategy.direct
+    rng = np.random.default_rng(0)
+    clarabel, options = ClarabelSolver(), _tight()
+    for trial in range(3):
+        zbar = _perturbed(p, z, rng)
+        result = stage.solve(zbar)
+        assert result.is_success()
+        delta = result.GetSolution()
+        p.write_deviation(zbar)
+        assert p.prog.CheckSatisfied(p.prog.GetAllConstraints(), delta, 1e-7)
+        ref = clarabel.Solve(p.prog, np.zeros(p.num_vars), options)
+        assert ref.is_success()
+        assert result.get_optimal_cost() == pytest.approx(ref.get_optimal_cost(), rel=1e-7, abs=1e-8)
+
+
+def test_riccati_race_follows_the_clarabel_race(track):
+    """The ground-truth RTI race (no noise, 1.5 s) with the Riccati QP stays within 3 mm of
+    Clarabel's, with no failed solve."""
+    runs = {}
+    for qp_solver in ("clarabel", "riccati"):
+        mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", slip_max=0.4, qp_solver=qp_solver)
+        run = exp.simulate_race(track, TIRES, mpcc, alpha, laps=1, seed=0, noise=False, time_limit=1.5)
+        assert run["final_solve_stats"][2] == 0
+        runs[qp_solver] = run
+    a, b = runs["clarabel"]["state"], runs["riccati"]["state"]
+    n = min(len(a), len(b))
+    assert n > 150
+    assert np.max(np.hypot(a[:n, 0] - b[:n, 0], a[:n, 1] - b[:n, 1])) < 3e-3
+
+
+def test_riccati_needs_the_deviation_form_and_soft_steps():
+    with pytest.raises(ValueError, match="deviation"):
+        MpccSettings.make(solver="rti", qp_solver="riccati", rti_deviation=False)
+    with pytest.raises(ValueError, match="soft step"):
+        MpccSettings.make(solver="rti", qp_solver="riccati", rti_soft_steps=False)
+
+
+def test_a_qp_the_riccati_backend_refuses_is_a_failed_solve_not_a_crash(track, monkeypatch):
+    """Non-finite data give a failed solve (the controller falls back on its plan), and the next QP
+    is solved again."""
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", qp_solver="riccati")
+    qp = mpcc.strategy.direct
+    assemble = qp.assemble
+
+    def broken(zbar):
+        data = assemble(zbar)
+        data["q"][0] = np.nan
+        return data
+
+    x0 = np.array([0.15, -1.05, 0.0, 0.05, 0.0, 0.0])
+    sol, z = mpcc.solve(x0, alpha)
+    assert sol.success
+    good = mpcc.shift(z)
+    monkeypatch.setattr(qp, "assemble", broken)
+    bad, _ = mpcc.solve(x0, alpha, good)
+    assert not bad.success
+    monkeypatch.setattr(qp, "assemble", assemble)
+    again, _ = mpcc.solve(x0, alpha, good)
+    assert again.success
