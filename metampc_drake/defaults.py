@@ -47,10 +47,15 @@ def data_path(name: str) -> Path:
 
 
 def race_backends(solver: str, rti_qp: str = "deviation") -> tuple[str, str]:
-    """The (QP solver, model backend) of a race's MPCC that does not name them: for the RTI, PIQP
-    (deviation form only) and the compiled model where the ``fast`` extra is installed (the faster
-    pair: docs/mpcc.md, "QP solvers"), else Clarabel and numpy; for the NLP, Clarabel and numpy."""
+    """The (QP solver, model backend) of a race's MPCC that does not name them: for the RTI, the
+    Riccati interior point and the compiled model where numba is installed (the ``fast`` extra; the
+    fastest pair: docs/mpcc.md, "QP solvers"), else PIQP where it is, else Clarabel (the plan-variable
+    QP: Clarabel), with numpy; for the NLP, Clarabel and numpy."""
     if solver != "rti":
         return "clarabel", "numpy"
-    return ("piqp" if rti_qp == "deviation" and util.find_spec("piqp") else "clarabel",
-            "numba" if util.find_spec("numba") else "numpy")
+    numba = bool(util.find_spec("numba"))
+    if rti_qp != "deviation":
+        qp = "clarabel"
+    else:
+        qp = "riccati" if numba else "piqp" if util.find_spec("piqp") else "clarabel"
+    return qp, "numba" if numba else "numpy"

@@ -268,9 +268,9 @@ def test_races_default_to_the_real_time_iteration():
 
 
 def test_rti_races_take_the_fast_backends_where_installed(monkeypatch):
-    """An RTI race that names no QP solver or model backend takes PIQP and the compiled model when
-    both packages are importable and Clarabel/numpy when not (the fast extra is optional); the NLP
-    and the plan-variable QP keep Clarabel/numpy; a named choice is kept."""
+    """An RTI race that names no QP solver or model backend takes the Riccati QP and the compiled
+    model where numba is importable, PIQP where only it is, and Clarabel/numpy without either (the
+    fast extra is optional); the NLP and the plan-variable QP keep Clarabel; a named choice is kept."""
     from importlib import util
 
     from metampc_drake import defaults
@@ -278,8 +278,8 @@ def test_rti_races_take_the_fast_backends_where_installed(monkeypatch):
     pytest.importorskip("piqp")
     pytest.importorskip("numba")
     real = util.find_spec
-    for missing, expected in ((set(), ("piqp", "numba")), ({"piqp"}, ("clarabel", "numba")),
-                              ({"piqp", "numba"}, ("clarabel", "numpy"))):
+    for missing, expected in ((set(), ("riccati", "numba")), ({"piqp"}, ("riccati", "numba")),
+                              ({"numba"}, ("piqp", "numpy")), ({"piqp", "numba"}, ("clarabel", "numpy"))):
         monkeypatch.setattr(defaults.util, "find_spec", lambda name: None if name in missing else real(name))
         config = RaceConfig()
         assert (config.qp_solver, config.model_backend) == expected, missing

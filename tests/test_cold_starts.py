@@ -21,14 +21,14 @@ def _without_timing(result):
     return result
 
 
-@pytest.mark.parametrize("backends", [("clarabel", "numpy"), ("piqp", "numba")])
+@pytest.mark.parametrize("backends", [("clarabel", "numpy"), ("piqp", "numba"), ("riccati", "numba")])
 def test_a_memo_hit_is_the_computation(monkeypatch, backends):
     """Seed 1 raced with a fresh memo (every cold start computed) and after seed 0 filled it (every
     cold start a hit): the same per-method figures and logged paths, with Drake's Clarabel and with
     PIQP (a solver instance with state: set up afresh after a cold start)."""
     qp_solver, model_backend = backends
-    if qp_solver == "piqp":
-        pytest.importorskip("piqp")
+    if qp_solver != "clarabel":
+        pytest.importorskip(qp_solver if qp_solver == "piqp" else "numba")
         pytest.importorskip("numba")
     config = ev.make_config(["ground-truth", "mmpc"], tire=UNSEEN_TIRE, solver="rti", time_limit=0.6,
                             qp_solver=qp_solver, model_backend=model_backend)
