@@ -17,7 +17,9 @@ rows' slacks t = Dy − f ≥ 0 and multipliers λ ≥ 0): each iteration elimin
 (a rank-one update of H_k per slack), factorizes the equality-constrained stage problem by the
 Riccati recursion (the Cholesky factor of R + BᵀPB, K = L⁻¹(S + BᵀPA), P) and solves it twice,
 for the affine and the centred step.  Stops when the stationarity, row and dynamics residuals are
-below ``tol`` (∞-norm) and the complementarity tᵀλ below ``gap_tol``.  The dynamics never depend
+below ``tol`` (∞-norm; the stationarity residual relative to 1 + the largest of its terms Hy, g,
+Dᵀλ, Eᵀν, as PIQP's test, since it cannot fall below their round-off) and the complementarity tᵀλ
+below ``gap_tol``.  The dynamics never depend
 on the states ≥ NA (the previous inputs), which the loops skip.
 """
 
@@ -184,18 +186,26 @@ def _dot(j, cidx, cval, cnnz, cstage, yz, ye):
 
 
 @nb.njit(cache=True)
-def _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t, lam, nu, r0z, r0e, rp, rdyn):
-    """r0 = Hy + g − D'λ (without E'ν), rp = Dy − f − t, rdyn; returns (‖r_d‖∞ with E'ν, ‖rp‖∞, ‖rdyn‖∞, μ)."""
+def _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t, lam, nu, r0z, r0e, rp, rdyn, dlz,
+               dle):
+    """r0 = Hy + g − D'λ (without E'ν), rp = Dy − f − t, rdyn; returns (‖r_d‖∞ with E'ν, the largest
+    ∞-norm of its terms Hy, g, D'λ, E'ν, ‖rp‖∞, ‖rdyn‖∞, μ)."""
     N = A.shape[0]
     m = cf.shape[0]
+    scale = 0.0
     for k in range(N + 1):
         for i in range(NZ):
-            s = gz[k, i]
+            s = 0.0
             for l in range(NZ):
                 s += Hz[k, i, l] * yz[k, l]
-            r0z[k, i] = s
+            scale = max(scale, abs(s), abs(gz[k, i]))
+            r0z[k, i] = s + gz[k, i]
+            dlz[k, i] = 0.0
     for e in range(He.shape[0]):
-        r0e[e] = He[e] * ye[e] + ge[e]
+        s = He[e] * ye[e]
+        scale = max(scale, abs(s), abs(ge[e]))
+        r0e[e] = s + ge[e]
+        dle[e] = 0.0
     rpn = 0.0
     mu = 0.0
     for j in range(m):
@@ -207,13 +217,20 @@ def _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t,
             v = cval[j, a]
             if cc < NZ:
                 s += v * yz[k, cc]
-                r0z[k, cc] -= v * lj
+                dlz[k, cc] += v * lj
             else:
                 s += v * ye[cc - NZ]
-                r0e[cc - NZ] -= v * lj
+                dle[cc - NZ] += v * lj
         rp[j] = s - cf[j] - t[j]
         rpn = max(rpn, abs(rp[j]))
         mu += t[j] * lj
+    for k in range(N + 1):
+        for i in range(NZ):
+            scale = max(scale, abs(dlz[k, i]))
+            r0z[k, i] -= dlz[k, i]
+    for e in range(He.shape[0]):
+        scale = max(scale, abs(dle[e]))
+        r0e[e] -= dle[e]
     rdn = 0.0
     for k in range(N):
         for i in range(NX):
@@ -229,21 +246,22 @@ def _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t,
         lo = NX if k == 0 else 0
         hi = NX if k == N else NZ
         for i in range(lo, hi):
-            s = r0z[k, i]
+            en = 0.0
             if k < N:
                 if i < NX:
                     if i < NA:
                         for l in range(NX):
-                            s += A[k, l, i] * nu[k + 1, l]
+                            en += A[k, l, i] * nu[k + 1, l]
                 else:
                     for l in range(NX):
-                        s += B[k, l, i - NX] * nu[k + 1, l]
+                        en += B[k, l, i - NX] * nu[k + 1, l]
             if i < NX and k > 0:
-                s -= nu[k, i]
-            rd = max(rd, abs(s))
+                en -= nu[k, i]
+            scale = max(scale, abs(en))
+            rd = max(rd, abs(r0z[k, i] + en))
     for e in range(He.shape[0]):
         rd = max(rd, abs(r0e[e]))
-    return rd, rpn, rdn, mu / max(m, 1)
+    return rd, scale, rpn, rdn, mu / max(m, 1)
 
 
 @nb.njit(cache=True)
@@ -366,6 +384,8 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
     V = np.zeros((ne, sup.shape[1]))
     r0z = np.empty((N + 1, NZ))
     r0e = np.empty(ne)
+    dlz = np.empty((N + 1, NZ))
+    dle = np.empty(ne)
     gr = np.empty((N + 1, NZ))
     gre = np.empty(ne)
     rdyn = np.empty((N, NX))
@@ -378,9 +398,9 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
     status = 1
     it = 0
     for it in range(max_iter + 1):
-        rd, rpn, rdn, mu = _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t, lam, nu,
-                                      r0z, r0e, rp, rdyn)
-        if rd <= tol and rpn <= tol and rdn <= tol and mu * m <= gap_tol:
+        rd, scale, rpn, rdn, mu = _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t, lam,
+                                             nu, r0z, r0e, rp, rdyn, dlz, dle)
+        if rd <= tol * (1.0 + scale) and rpn <= tol and rdn <= tol and mu * m <= gap_tol:
             status = 0
             break
         if not (np.isfinite(rd) and np.isfinite(rpn) and np.isfinite(rdn) and np.isfinite(mu)):
