@@ -1,6 +1,7 @@
 """The RTI QP assembled from the MPCC program's own data (``control/mpcc/sparse_qp.py``) and solved
 by PIQP: the same QP as the Drake MathematicalProgram that Clarabel solves (read back binding by
-binding here, a second implementation), the same optimum, and a race that agrees with Clarabel's."""
+binding here, a second implementation), the same optimum, and a race that agrees with Clarabel's;
+a QP the backend refuses (PIQP, or the Riccati interior point of ``stage_qp.py``) is a failed solve."""
 
 from __future__ import annotations
 
@@ -11,15 +12,10 @@ from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc
 from metampc_drake.control.mpcc import sparse_qp
 from metampc_drake.experiments import race as exp
 from metampc_drake.experiments.race_config import RaceConfig
-from metampc_drake.models import tires as tr
 from metampc_drake.models.track import Track
+from qp_cases import TIGHT_CLARABEL, TIRES, perturbed, prepared
 
 pytest.importorskip("piqp")
-
-TIRES = tr.base_tire_pair()
-TIGHT_CLARABEL = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8,
-                  "iterative_refinement_enable": True}
-
 
 @pytest.fixture(scope="module")
 def track():
@@ -39,27 +35,12 @@ def drake_qp(prog):
     return P, q, c
 
 
-def _prepared(track, horizon=10):
-    """An RTI MPCC in the races' form (deviation QP, slip bound) after a cold start and one warm
-    step: its program holds a linearization; and the plan z̄ it was linearized about."""
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=horizon, solver="rti", slip_max=0.4,
-                                    solver_options=TIGHT_CLARABEL)
-    s0 = 0.3
-    p0 = track.position(s0)
-    x0 = np.array([p0[0], p0[1], float(track.heading(s0)), 1.5, 0.0, 0.0])
-    sol, z = mpcc.solve(x0, alpha)
-    assert sol.success
-    return mpcc, alpha, z
-
-
 def test_assembled_qp_is_the_drake_program(track):
     """P, q and c equal the Drake program's (as write_deviation writes it) for a plan z̄; PIQP's
     optimum satisfies every constraint of the Drake program and has Clarabel's optimal value."""
-    mpcc, alpha, z = _prepared(track)
+    mpcc, alpha, z = prepared(track, solver_options=TIGHT_CLARABEL)
     p = mpcc.program
-    rng = np.random.default_rng(0)
-    zbar = p.embed(z) + 1e-3 * rng.normal(size=p.num_vars) * (rng.random(p.num_vars) < 0.5)
-    zbar[p.ix[:6]], zbar[p.ith[0]], zbar[p.iup], zbar[p.ia] = z[p.ix[:6]], z[p.ith[0]], z[p.iup], z[p.ia]
+    zbar = perturbed(p, z, np.random.default_rng(0))
     p.write_deviation(zbar)
     P_ref, q_ref, c_ref = drake_qp(p.prog)
     qp = sparse_qp.DeviationQp(p, {"eps_abs": 1e-10, "eps_rel": 1e-10})
@@ -83,16 +64,20 @@ def test_assembled_qp_is_the_drake_program(track):
     assert f == pytest.approx(float(np.sum(p.prog.EvalBindings(p.prog.GetAllCosts(), delta))), rel=1e-10, abs=1e-10)
 
 
-def test_piqp_race_follows_the_clarabel_race(track):
-    """The ground-truth RTI race (no noise, 1.5 s) with PIQP stays within 3 mm of Clarabel's, with
-    no failed solve: the QP solver is a backend, not a different controller."""
+@pytest.mark.parametrize("backend", ["piqp", "riccati"])
+def test_the_backends_race_follows_the_clarabel_race(track, backend):
+    """The ground-truth RTI race (no noise, 1.5 s) with PIQP, or with the Riccati interior point on
+    the stage form, stays within 3 mm of Clarabel's, with no failed solve: the QP solver is a
+    backend, not a different controller."""
+    if backend == "riccati":
+        pytest.importorskip("numba")
     runs = {}
-    for qp_solver in ("clarabel", "piqp"):
+    for qp_solver in ("clarabel", backend):
         mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", slip_max=0.4, qp_solver=qp_solver)
         run = exp.simulate_race(track, TIRES, mpcc, alpha, laps=1, seed=0, noise=False, time_limit=1.5)
         assert run["final_solve_stats"][2] == 0
         runs[qp_solver] = run
-    a, b = runs["clarabel"]["state"], runs["piqp"]["state"]
+    a, b = runs["clarabel"]["state"], runs[backend]["state"]
     n = min(len(a), len(b))
     assert n > 150
     gap = np.max(np.hypot(a[:n, 0] - b[:n, 0], a[:n, 1] - b[:n, 1]))
@@ -111,10 +96,14 @@ def test_piqp_needs_the_deviation_form_and_the_package(track, monkeypatch):
         ground_truth_mpcc(track, TIRES, horizon=5, solver="rti", qp_solver="piqp")
 
 
-def test_a_qp_piqp_refuses_is_a_failed_solve_not_a_crash(track, monkeypatch):
-    """Data PIQP cannot solve (here: a non-finite objective) give a failed solve, reported (the
-    controller then falls back on its plan), and the next QP is solved again."""
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", qp_solver="piqp")
+@pytest.mark.parametrize("qp_solver", ["piqp", "riccati"])
+def test_a_qp_the_backend_refuses_is_a_failed_solve_not_a_crash(track, monkeypatch, qp_solver):
+    """Data the backend cannot solve (here: a non-finite objective) give a failed solve, reported
+    (the controller then falls back on its plan), and the next QP is solved again: PIQP on the
+    sparse QP and the Riccati interior point on its stage form alike."""
+    if qp_solver == "riccati":
+        pytest.importorskip("numba")
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", qp_solver=qp_solver)
     qp = mpcc.strategy.direct
     assemble = qp.assemble
 

@@ -1,8 +1,8 @@
 """The RTI QP in stage form (``control/mpcc/stage_qp.py``) and its Riccati interior point
 (``control/mpcc/riccati_ip.py``): the stage form is the sparse QP (its cost, rows and dynamics
 evaluated both ways at random points), the Riccati step is the dense KKT solution, the interior
-point reaches Clarabel's optimum on random stage problems and on the MPCC's QPs, and a race with it
-follows the Clarabel race."""
+point reaches Clarabel's optimum on random stage problems and on the MPCC's QPs (its race against
+Clarabel's, and a QP it refuses, are in ``test_sparse_qp.py`` with PIQP's)."""
 
 from __future__ import annotations
 
@@ -11,39 +11,19 @@ import pytest
 
 pytest.importorskip("numba")
 
-from pydrake.solvers import ClarabelSolver, MathematicalProgram, SolverOptions  # noqa: E402
+from pydrake.solvers import ClarabelSolver, MathematicalProgram  # noqa: E402
 
-from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc  # noqa: E402
+from metampc_drake.control.mpcc import MpccSettings  # noqa: E402
 from metampc_drake.control.mpcc import riccati_ip as ip  # noqa: E402
-from metampc_drake.experiments import race as exp  # noqa: E402
-from metampc_drake.models import tires as tr  # noqa: E402
 from metampc_drake.models.track import Track  # noqa: E402
+from qp_cases import perturbed, prepared, tight_clarabel  # noqa: E402
 
-TIRES = tr.base_tire_pair()
-TIGHT_CLARABEL = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8,
-                  "iterative_refinement_enable": True}
+RICCATI = dict(qp_solver="riccati", solver_options={"tol": 1e-9, "gap_tol": 1e-9, "max_iter": 80})
 
 
 @pytest.fixture(scope="module")
-def track():
+def paper_track():
     return Track.paper()
-
-
-def _prepared(track, horizon=10):
-    """A Riccati-RTI MPCC in the races' form after a cold start, and its plan."""
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=horizon, solver="rti", slip_max=0.4, qp_solver="riccati",
-                                    solver_options={"tol": 1e-9, "gap_tol": 1e-9, "max_iter": 80})
-    p0 = track.position(0.3)
-    x0 = np.array([p0[0], p0[1], float(track.heading(0.3)), 1.5, 0.0, 0.0])
-    sol, z = mpcc.solve(x0, alpha)
-    assert sol.success
-    return mpcc, alpha, z
-
-
-def _perturbed(p, z, rng):
-    zbar = p.embed(z) + 1e-3 * rng.normal(size=p.num_vars) * (rng.random(p.num_vars) < 0.5)
-    zbar[p.ix[:6]], zbar[p.ith[0]], zbar[p.iup], zbar[p.ia] = z[p.ix[:6]], z[p.ith[0]], z[p.iup], z[p.ia]
-    return zbar
 
 
 def _stage_point(stage, x):
@@ -66,15 +46,15 @@ def _stage_values(args, yz, ye):
     return cost, rows, dyn
 
 
-def test_stage_form_is_the_sparse_qp(track):
+def test_stage_form_is_the_sparse_qp(paper_track):
     """At random points the stage form has the sparse QP's cost (up to the pinned variables' constant
     linear terms), the same one-sided row values (the finite sides of G's rows and of the free
     variables' bounds) and, as dynamics residuals, its transition rows' residuals; every stage's
     Hessian is positive semidefinite (the split of the rate costs)."""
-    mpcc, alpha, z = _prepared(track)
+    mpcc, alpha, z = prepared(paper_track, **RICCATI)
     p, stage = mpcc.program, mpcc.strategy.direct
     rng = np.random.default_rng(3)
-    zbar = _perturbed(p, z, rng)
+    zbar = perturbed(p, z, rng)
     qp = stage.assemble(zbar)
     args = stage.stage_problem(qp)
     m = stage._maps
@@ -188,13 +168,6 @@ def _dense(args):
     return H, g, np.array(eq), np.array(beq), D, np.asarray(cf)
 
 
-def _tight():
-    options = SolverOptions()
-    for name, value in TIGHT_CLARABEL.items():
-        options.SetOption(ClarabelSolver().solver_id(), name, value)
-    return options
-
-
 def _unpack(yz, ye):
     return np.concatenate([yz.ravel(), ye])
 
@@ -226,7 +199,7 @@ def test_interior_point_reaches_clarabels_optimum(seed):
     prog.AddQuadraticCost(H, g, y, is_convex=True)
     prog.AddLinearEqualityConstraint(Aeq, beq, y)
     prog.AddLinearConstraint(D, f, np.full(len(f), np.inf), y)
-    ref = ClarabelSolver().Solve(prog, None, _tight())
+    ref = ClarabelSolver().Solve(prog, None, tight_clarabel())
     assert ref.is_success()
     N, ne = len(args[7]), len(args[2])
     yz, ye = np.empty((N + 1, ip.NZ)), np.empty(ne)
@@ -238,15 +211,15 @@ def test_interior_point_reaches_clarabels_optimum(seed):
     assert 0.5 * sol @ H @ sol + g @ sol == pytest.approx(ref.get_optimal_cost(), rel=1e-9, abs=1e-9)
 
 
-def test_riccati_solves_the_mpcc_qp_to_clarabels_optimum(track):
+def test_riccati_solves_the_mpcc_qp_to_clarabels_optimum(paper_track):
     """On the MPCC's QP about perturbed plans, the Riccati answer satisfies every constraint of the
     Drake program and has Clarabel's optimal value (tight tolerances, the QP Drake holds)."""
-    mpcc, alpha, z = _prepared(track)
+    mpcc, alpha, z = prepared(paper_track, **RICCATI)
     p, stage = mpcc.program, mpcc.strategy.direct
     rng = np.random.default_rng(0)
-    clarabel, options = ClarabelSolver(), _tight()
+    clarabel, options = ClarabelSolver(), tight_clarabel()
     for trial in range(3):
-        zbar = _perturbed(p, z, rng)
+        zbar = perturbed(p, z, rng)
         result = stage.solve(zbar)
         assert result.is_success()
         delta = result.GetSolution()
@@ -257,47 +230,9 @@ def test_riccati_solves_the_mpcc_qp_to_clarabels_optimum(track):
         assert result.get_optimal_cost() == pytest.approx(ref.get_optimal_cost(), rel=1e-7, abs=1e-8)
 
 
-def test_riccati_race_follows_the_clarabel_race(track):
-    """The ground-truth RTI race (no noise, 1.5 s) with the Riccati QP stays within 3 mm of
-    Clarabel's, with no failed solve."""
-    runs = {}
-    for qp_solver in ("clarabel", "riccati"):
-        mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", slip_max=0.4, qp_solver=qp_solver)
-        run = exp.simulate_race(track, TIRES, mpcc, alpha, laps=1, seed=0, noise=False, time_limit=1.5)
-        assert run["final_solve_stats"][2] == 0
-        runs[qp_solver] = run
-    a, b = runs["clarabel"]["state"], runs["riccati"]["state"]
-    n = min(len(a), len(b))
-    assert n > 150
-    assert np.max(np.hypot(a[:n, 0] - b[:n, 0], a[:n, 1] - b[:n, 1])) < 3e-3
-
-
 def test_riccati_needs_the_deviation_form_and_soft_steps():
     with pytest.raises(ValueError, match="deviation"):
         MpccSettings.make(solver="rti", qp_solver="riccati", rti_deviation=False)
     with pytest.raises(ValueError, match="soft step"):
         MpccSettings.make(solver="rti", qp_solver="riccati", rti_soft_steps=False)
 
-
-def test_a_qp_the_riccati_backend_refuses_is_a_failed_solve_not_a_crash(track, monkeypatch):
-    """Non-finite data give a failed solve (the controller falls back on its plan), and the next QP
-    is solved again."""
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", qp_solver="riccati")
-    qp = mpcc.strategy.direct
-    assemble = qp.assemble
-
-    def broken(zbar):
-        data = assemble(zbar)
-        data["q"][0] = np.nan
-        return data
-
-    x0 = np.array([0.15, -1.05, 0.0, 0.05, 0.0, 0.0])
-    sol, z = mpcc.solve(x0, alpha)
-    assert sol.success
-    good = mpcc.shift(z)
-    monkeypatch.setattr(qp, "assemble", broken)
-    bad, _ = mpcc.solve(x0, alpha, good)
-    assert not bad.success
-    monkeypatch.setattr(qp, "assemble", assemble)
-    again, _ = mpcc.solve(x0, alpha, good)
-    assert again.success

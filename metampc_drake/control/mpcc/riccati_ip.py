@@ -38,6 +38,9 @@ T0, L0 = 0.1, 10.0
 
 @nb.njit(cache=True)
 def _factor(Hr, A, B, N, Ls, Ks, Ps, PA, PB, M):
+    """The Riccati recursion of the condensed stage Hessians Hr = [Q Sᵀ; S R] backwards from
+    P_N = Q_N: per stage L (Cholesky of R + BᵀPB), K = L⁻¹(S + BᵀPA) and P_k = Q + AᵀPA − KᵀK.
+    False if a pivot is not positive."""
     P = Ps[N]
     for i in range(NX):
         for j in range(NX):
@@ -109,6 +112,9 @@ def _factor(Hr, A, B, N, Ls, Ks, Ps, PA, PB, M):
 
 @nb.njit(cache=True)
 def _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu, ps, kv):
+    """The step dz of the factorized equality-constrained stage problem with gradient gr and
+    dynamics residual rdyn (Δs_{k+1} = AΔs_k + BΔw_k + rdyn_k, Δs_0 = 0), and the dynamics'
+    multipliers nu_k = P_k Δs_k + p_k (k ≥ 1): the value function's gradient."""
     for i in range(NX):
         ps[N, i] = gr[N, i]
     Pc = np.empty(NX)
@@ -177,6 +183,7 @@ def _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu, ps, kv):
 
 @nb.njit(cache=True)
 def _dot(j, cidx, cval, cnnz, cstage, yz, ye):
+    """Row j's value d_jᵀ y."""
     k = cstage[j]
     s = 0.0
     for a in range(cnnz[j]):
@@ -266,6 +273,8 @@ def _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t,
 
 @nb.njit(cache=True)
 def _condense(Hz, He, cidx, cval, cnnz, cstage, cvpos, cslack, estage, sup, nsup, t, lam, Hr, hes, V):
+    """Hr = H + DᵀΣD with the slacks eliminated (Σ = Λ/T): per slack its curvature hes, its
+    coupling V with the stage variables of its rows, and Hr_k −= V Vᵀ / hes."""
     N1 = Hz.shape[0]
     for k in range(N1):
         for i in range(NZ):
@@ -312,6 +321,8 @@ def _condense(Hz, He, cidx, cval, cnnz, cstage, cvpos, cslack, estage, sup, nsup
 
 @nb.njit(cache=True)
 def _rhs(r0z, r0e, cidx, cval, cnnz, cstage, cslack, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre):
+    """The Newton step's gradient r0 + DᵀT⁻¹(rc + Λ rp) (gre for the slacks), with the slacks
+    eliminated from the stage part gr."""
     N1 = r0z.shape[0]
     for k in range(N1):
         for i in range(NZ):
@@ -336,6 +347,8 @@ def _rhs(r0z, r0e, cidx, cval, cnnz, cstage, cslack, estage, sup, nsup, V, hes, 
 
 @nb.njit(cache=True)
 def _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, lam, rc, rp, de, dt, dl):
+    """The slacks' step de, the rows' slack and multiplier steps dt, dl, and the largest steps
+    that keep t and λ nonnegative (inf when nothing blocks)."""
     for e in range(gre.shape[0]):
         k = estage[e]
         s = gre[e]
@@ -356,8 +369,9 @@ def _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, la
 @nb.njit(cache=True)
 def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, cstage, cvpos, cslack, cf,
           tol, gap_tol, max_iter, yz, ye):
-    """min Σ_k ½z_k'Hz_k z_k + gz_k'z_k + Σ_e ½He_e y_e² + ge_e y_e  s.t. s_{k+1} = A_k s_k + B_k w_k + c_k,
-    s_0 = s0, constraints ≥ f.  Returns (iterations, status: 0 solved, 1 iteration limit, 2 failed)."""
+    """The problem of the module docstring (stage Hessians Hz, gradients gz, slack curvatures He and
+    gradients ge, transitions A, B, c, s_0 = s0, rows d_j ≥ f_j): its solution in yz (N+1, NZ) and
+    ye, and (iterations, status: 0 solved, 1 iteration limit, 2 breakdown or non-finite data)."""
     N = A.shape[0]
     ne = He.shape[0]
     m = cf.shape[0]

@@ -13,10 +13,10 @@ its variables are regrouped per stage k:
 
 Every cost entry and row goes to the first stage that holds all its variables; a coupling term
 whose variable enters that stage as a copy (u_{k−1} in s_k) also moves its magnitude from the
-variable's own diagonal to the copy's, so that each stage's Hessian stays positive semidefinite
-(the rate cost r(u_k − u_{k−1})² splits as r u_k² in stage k − 1 and r(u_k − u_{k−1})² ... exactly,
-with the sum unchanged).  The maps from the QP's sparse slots to the stage arrays are built once
-per sparsity pattern; each QP only scatters values.
+variable's own diagonal to the copy's.  So stage k holds the whole rate cost r(u_k − u_{k−1})²
+and each stage's Hessian stays positive semidefinite, with the sum unchanged.  The maps from the
+QP's sparse slots to the stage arrays are built once per sparsity pattern (DeviationQp makes new
+matrices when its pattern changes); each QP only scatters values.
 """
 
 from __future__ import annotations
