@@ -79,8 +79,8 @@ class StageQp(DeviationQp):
     def _check_backend(self, program):
         if not riccati_available():
             raise RuntimeError("qp_solver='riccati' needs the numba package: pip install numba")
-        from . import riccati_ip
-        self._ip = riccati_ip
+        from . import riccati_ip, stage_qp_kernels
+        self._ip, self._kernels = riccati_ip, stage_qp_kernels
         self._layout = _Layout(program, riccati_ip.NX, riccati_ip.NW)
         self._maps, self._rows_of = None, {}
 
@@ -244,7 +244,7 @@ class StageQp(DeviationQp):
             low, upp = np.flatnonzero(np.isfinite(lo)), np.flatnonzero(np.isfinite(hi))
             row = np.concatenate([low, upp])
             sign = np.concatenate([np.ones(low.size), -np.ones(upp.size)])
-            got = (low, upp, row, sign[:, None], m["ridx"][row], m["rnnz"][row], m["rstage"][row],
+            got = (low, upp, row, sign, m["ridx"][row], m["rnnz"][row], m["rstage"][row],
                    m["rvpos"][row], m["rslack"][row])
             self._rows_of[key] = got
         return got
@@ -259,33 +259,27 @@ class StageQp(DeviationQp):
             self._build(qp)
             self._map_A, self._map_G = qp["A"], qp["G"]
         m = self._maps
-        Pd, Ad, q, b = qp["P"].data, qp["A"].data, qp["q"], qp["b"]
-        if not (np.isfinite(Pd).all() and np.isfinite(q).all() and np.isfinite(Ad).all() and np.isfinite(b).all()
-                and np.isfinite(qp["G"].data).all()):
-            raise ValueError("the QP's data are not finite")
-        if np.any(Ad[m["one_src"]] != 1.0) or np.any(Ad[m["zero_src"]] != 0.0) or np.any(qp["G"].data[m["zero_slots"]] != 0.0):
-            raise ValueError("the QP's rows are not those its stage maps were built for")
-        w = Pd[m["hz_src"]]
-        w = np.where(m["hz_sign"] == 0, w, m["hz_sign"] * np.abs(w))
-        Hz = np.bincount(m["hz_dst"], weights=w, minlength=(N + 1) * NZ * NZ).reshape(N + 1, NZ, NZ)
-        He = np.zeros(m["ne"])
-        He[m["he_dst"]] = Pd[m["he_src"]]
-        gz = np.zeros((N + 1) * NZ)
-        gz[m["core_dst"]] = q[m["core"]]
-        AB = m["AB0"].copy()
-        AB.reshape(-1)[m["a_dst"]] = -Ad[m["a_src"]]
-        c = np.zeros(N * NX)
-        c[m["c_dst"]] = b[m["c_rows"]]
-        s0 = np.zeros(NX)
-        s0[m["s0_loc"]] = b[m["s0_rows"]]
-        rval = m["rval0"].copy()
-        rval.reshape(-1)[m["g_dst"]] = qp["G"].data[m["g_src"]]
         lo = np.concatenate([qp["h_l"], qp["x_l"][m["boxes"]]])
         hi = np.concatenate([qp["h_u"], qp["x_u"][m["boxes"]]])
         low, upp, row, sign, cidx, cnnz, cstage, cvpos, cslack = self._one_sided(lo, hi)
-        return (Hz, gz.reshape(N + 1, NZ), He, q[m["slacks"]], m["estage"], m["sup"], m["nsup"],
+        Hz, gz, c = np.zeros((N + 1) * NZ * NZ), np.zeros((N + 1) * NZ), np.zeros(N * NX)
+        He, ge, s0 = np.zeros(m["ne"]), np.empty(m["ne"]), np.zeros(NX)
+        AB = np.empty(m["AB0"].size)
+        cval, cf = np.empty((row.size, m["rval0"].shape[1])), np.empty(row.size)
+        status = self._kernels.write_stage_problem(
+            qp["P"].data, qp["A"].data, qp["G"].data, qp["q"], qp["b"], qp["h_l"], qp["h_u"], qp["x_l"], qp["x_u"],
+            m["hz_src"], m["hz_dst"], m["hz_sign"], m["he_src"], m["he_dst"], m["core"], m["core_dst"], m["a_src"],
+            m["a_dst"], m["c_rows"], m["c_dst"], m["s0_rows"], m["s0_loc"], m["g_src"], m["g_dst"], m["boxes"],
+            m["slacks"], m["one_src"], m["zero_src"], m["zero_slots"], low, upp, row, sign, m["AB0"].reshape(-1),
+            m["rval0"], Hz, He, gz, ge, AB, c, s0, cval, cf)
+        if status == 1:
+            raise ValueError("the QP's data are not finite")
+        if status == 2:
+            raise ValueError("the QP's rows are not those its stage maps were built for")
+        AB = AB.reshape(N, NX, NZ)
+        return (Hz.reshape(N + 1, NZ, NZ), gz.reshape(N + 1, NZ), He, ge, m["estage"], m["sup"], m["nsup"],
                 np.ascontiguousarray(AB[:, :, :NX]), np.ascontiguousarray(AB[:, :, NX:]), c.reshape(N, NX), s0,
-                cidx, sign * rval[row], cnnz, cstage, cvpos, cslack, np.concatenate([lo[low], -hi[upp]]))
+                cidx, cval, cnnz, cstage, cvpos, cslack, cf)
 
     def solve(self, zbar):
         """Solve the QP about the plan ``zbar``; the result's solution is Δ."""
