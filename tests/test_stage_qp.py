@@ -236,3 +236,16 @@ def test_riccati_needs_the_deviation_form_and_soft_steps():
     with pytest.raises(ValueError, match="soft step"):
         MpccSettings.make(solver="rti", qp_solver="riccati", rti_soft_steps=False)
 
+
+
+def test_controllers_of_one_structure_share_the_stage_maps(paper_track):
+    """The stage maps are built once per pattern and process: a second controller of the same
+    structure finds them (and solves as the first did), one of another structure (no slip bound:
+    no slip slacks) gets its own."""
+    a, _, za = prepared(paper_track, **RICCATI)
+    b, _, zb = prepared(paper_track, **RICCATI)
+    assert a.strategy.direct._maps is b.strategy.direct._maps
+    np.testing.assert_array_equal(za, zb)
+    c, _, _ = prepared(paper_track, **dict(RICCATI, slip_max=None))
+    assert c.strategy.direct._maps is not a.strategy.direct._maps
+    assert c.strategy.direct._maps["ne"] == a.strategy.direct._maps["ne"] - 2 * a.program.N

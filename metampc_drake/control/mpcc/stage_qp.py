@@ -15,11 +15,14 @@ Every cost entry and row goes to the first stage that holds all its variables; a
 whose variable enters that stage as a copy (u_{k−1} in s_k) also moves its magnitude from the
 variable's own diagonal to the copy's.  So stage k holds the whole rate cost r(u_k − u_{k−1})²
 and each stage's Hessian stays positive semidefinite, with the sum unchanged.  The maps from the
-QP's sparse slots to the stage arrays are built once per sparsity pattern (DeviationQp makes new
-matrices when its pattern changes); each QP only scatters values.
+QP's sparse slots to the stage arrays are built once per sparsity pattern and process (every
+controller of a Monte Carlo worker shares them; DeviationQp makes new matrices when its pattern
+changes); each QP only scatters values (:mod:`.stage_qp_kernels`).
 """
 
 from __future__ import annotations
+
+import hashlib
 
 import numpy as np
 from pydrake.solvers import SolutionResult
@@ -31,6 +34,9 @@ __all__ = ["StageQp", "riccati_available"]
 
 #: the most entries of one row (the slip rows: 8 stage variables and a slack)
 _MAX_ROW = 12
+#: the maps of the patterns seen in this process (by :meth:`StageQp._pattern_key`), at most _MAPS_KEPT
+_MAPS: dict = {}
+_MAPS_KEPT = 16
 
 
 def riccati_available() -> bool:
@@ -82,9 +88,31 @@ class StageQp(DeviationQp):
         from . import riccati_ip, stage_qp_kernels
         self._ip, self._kernels = riccati_ip, stage_qp_kernels
         self._layout = _Layout(program, riccati_ip.NX, riccati_ip.NW)
-        self._maps, self._rows_of = None, {}
+        self._maps = None
 
     # ------------------------------------------------------------------ the maps, once per pattern
+    def _pattern_key(self, qp):
+        """What the maps depend on: the program's variable layout, the three matrices' patterns and
+        which of their entries are zero (the structural zeros the maps drop or check)."""
+        p = self.program
+        parts = [np.asarray(x).tobytes() for x in (p.ix, p.ith, p.iu, p.ivs, p.iup, p.ia)]
+        for name in ("P", "A", "G"):
+            M = qp[name]
+            parts += [str(M.shape).encode(), M.indptr.tobytes(), M.indices.tobytes(), (M.data == 0.0).tobytes()]
+        return hashlib.sha256(b"|".join(parts)).digest()
+
+    def _maps_for(self, qp):
+        """The maps of ``qp``'s pattern: built once per process for each pattern (every controller
+        of a Monte Carlo run shares them), then looked up."""
+        key = self._pattern_key(qp)
+        maps = _MAPS.get(key)
+        if maps is None:
+            maps = self._build(qp)
+            if len(_MAPS) >= _MAPS_KEPT:
+                _MAPS.pop(next(iter(_MAPS)))
+            _MAPS[key] = maps
+        return maps
+
     def _build(self, qp):
         ip, lay, p = self._ip, self._layout, self.program
         NZ, NX, NA, N, n = ip.NZ, ip.NX, ip.NA, p.N, self.n
@@ -224,8 +252,8 @@ class StageQp(DeviationQp):
         AB0 = np.zeros((N, NX, NZ))
         AB0[:, NA:, NX:] = np.eye(NZ - NX)  # s_{k+1}[NA:] = w_k
         arr = lambda x: np.array(x, dtype=np.int64)  # noqa: E731
-        self._maps = dict(
-            ne=ne, slacks=arr(slacks), estage=arr([slack_stage[v] for v in slacks]), sup=sup,
+        return dict(
+            rows_of={}, ne=ne, slacks=arr(slacks), estage=arr([slack_stage[v] for v in slacks]), sup=sup,
             nsup=arr([len(s) for s in support]), ridx=ridx, rnnz=rnnz, rstage=rstage, rval0=rval0,
             rslack=rslack, rvpos=rvpos, g_src=arr(g_src), g_dst=arr(g_dst), zero_slots=arr(zero_slots),
             boxes=arr(boxes), hz_src=arr(hz_src), hz_dst=arr(hz_dst), hz_sign=arr(hz_sign),
@@ -233,12 +261,11 @@ class StageQp(DeviationQp):
             a_src=arr(a_src), a_dst=arr(a_dst), one_src=arr(one_src), zero_src=arr(zero_src), c_rows=arr(c_rows),
             c_dst=arr(c_dst), AB0=AB0, pinned_rows=arr([r for r, _, _ in pinned]), pinned_vars=arr([v for _, v, _ in pinned]),
             s0_rows=arr([r for r, _, loc in pinned if loc >= 0]), s0_loc=arr([loc for _, _, loc in pinned if loc >= 0]))
-        self._rows_of = {}
 
     def _one_sided(self, lo, hi):
         """The one-sided rows of the finite bounds (cached per pattern): row, sign, entries."""
         key = np.isfinite(lo).tobytes() + np.isfinite(hi).tobytes()
-        got = self._rows_of.get(key)
+        got = self._maps["rows_of"].get(key)
         if got is None:
             m = self._maps
             low, upp = np.flatnonzero(np.isfinite(lo)), np.flatnonzero(np.isfinite(hi))
@@ -246,7 +273,7 @@ class StageQp(DeviationQp):
             sign = np.concatenate([np.ones(low.size), -np.ones(upp.size)])
             got = (low, upp, row, sign, m["ridx"][row], m["rnnz"][row], m["rstage"][row],
                    m["rvpos"][row], m["rslack"][row])
-            self._rows_of[key] = got
+            self._maps["rows_of"][key] = got
         return got
 
     # ------------------------------------------------------------------ each QP
@@ -256,7 +283,7 @@ class StageQp(DeviationQp):
         ip, N = self._ip, self.program.N
         NZ, NX = ip.NZ, ip.NX
         if self._maps is None or qp["A"] is not self._map_A or qp["G"] is not self._map_G:
-            self._build(qp)
+            self._maps = self._maps_for(qp)
             self._map_A, self._map_G = qp["A"], qp["G"]
         m = self._maps
         lo = np.concatenate([qp["h_l"], qp["x_l"][m["boxes"]]])
