@@ -31,8 +31,8 @@ __all__ = ["NZ", "NX", "NW", "NA", "solve"]
 NX, NW = 10, 3  #: stage states [x, θ, u_prev, v_s,prev] and inputs [T, δ, v_s]
 NZ = NX + NW
 NA = 7  #: A_k[:, NA:] = 0 and A_k[NA:, :] = 0: the dynamics act on the first NA states only
-#: the rows' slacks and multipliers at the start: t = max(Dy − f, T0), λ = L0 (t·λ = 1; on a
-#: ground-truth lap's QPs, 10 iterations in the median against 12 for T0 = L0 = 1)
+#: the rows' slacks and multipliers at the start: t = max(Dy − f, T0), λ = L0 (t·λ = 1; the
+#: choice is measured in benchmarks/README.md, "eighth measurement")
 T0, L0 = 0.1, 10.0
 
 
@@ -320,7 +320,7 @@ def _condense(Hz, He, cidx, cval, cnnz, cstage, cvpos, cslack, estage, sup, nsup
 
 
 @nb.njit(cache=True)
-def _rhs(r0z, r0e, cidx, cval, cnnz, cstage, cslack, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre):
+def _rhs(r0z, r0e, cidx, cval, cnnz, cstage, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre):
     """The Newton step's gradient r0 + DᵀT⁻¹(rc + Λ rp) (gre for the slacks), with the slacks
     eliminated from the stage part gr."""
     N1 = r0z.shape[0]
@@ -428,7 +428,7 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
             break
         for j in range(m):
             rc[j] = t[j] * lam[j]
-        _rhs(r0z, r0e, cidx, cval, cnnz, cstage, cslack, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre)
+        _rhs(r0z, r0e, cidx, cval, cnnz, cstage, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre)
         _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu_new, ps, kv)
         ap, ad = _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, lam, rc, rp, de, dt, dl)
         ap, ad = min(1.0, ap), min(1.0, ad)
@@ -439,7 +439,7 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
         sigma = (mua / mu) ** 3 if mu > 0 else 0.0
         for j in range(m):
             rc[j] = t[j] * lam[j] + dt[j] * dl[j] - sigma * mu
-        _rhs(r0z, r0e, cidx, cval, cnnz, cstage, cslack, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre)
+        _rhs(r0z, r0e, cidx, cval, cnnz, cstage, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre)
         _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu_new, ps, kv)
         ap, ad = _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, lam, rc, rp, de, dt, dl)
         ap, ad = min(1.0, 0.99 * ap), min(1.0, 0.99 * ad)
