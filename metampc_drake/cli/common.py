@@ -208,7 +208,8 @@ def add_qp_solver(p):
                    help="with --solver rti, the QP solver of every controller and of the reference: clarabel "
                         "(through Drake), piqp (on the MPCC's own sparse arrays, no Drake round trip; pip "
                         "install piqp) or riccati (the same QP in stage form, a Riccati interior point; pip "
-                        "install numba); default: piqp if installed, else clarabel")
+                        "install numba); default: riccati where numba is installed, else piqp if installed, "
+                        "else clarabel")
 
 
 def add_model_backend(p):
@@ -254,11 +255,11 @@ def check_rti_options(args):
             raise UsageError(f"--qp-solver {args.qp_solver} is for --solver rti (got --solver {args.solver})")
         if args.rti_qp != "deviation":
             raise UsageError(f"--qp-solver {args.qp_solver} solves the deviation QP (got --rti-qp {args.rti_qp})")
+        from ..control.mpcc.compiled import available as numba_available
         from ..control.mpcc.sparse_qp import piqp_available
-        from ..control.mpcc.stage_qp import riccati_available
         if args.qp_solver == "piqp" and not piqp_available():
             raise UsageError("--qp-solver piqp needs the piqp package: pip install piqp")
-        if args.qp_solver == "riccati" and not riccati_available():
+        if args.qp_solver == "riccati" and not numba_available():
             raise UsageError("--qp-solver riccati needs the numba package: pip install numba")
     if args.model_backend == "numba":
         from ..control.mpcc.compiled import available

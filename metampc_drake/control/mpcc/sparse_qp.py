@@ -94,7 +94,7 @@ class DeviationQp:
         self._q_idx = np.concatenate([q.idx for q in p.quadratic_terms] + [si.ravel()])
         self._solver, self._key = None, None
         self._static_layout()
-        self.iterations = 0  #: PIQP's iterations of the last solve
+        self.iterations = 0  #: the solver's iterations of the last solve
 
     def _check_backend(self, program):
         if not piqp_available():

@@ -28,23 +28,16 @@ import numpy as np
 from pydrake.solvers import SolutionResult
 
 from ..solution import SolverResult
+from .compiled import available as numba_available
 from .sparse_qp import DeviationQp
 
-__all__ = ["StageQp", "riccati_available"]
+__all__ = ["StageQp"]
 
 #: the most entries of one row (the slip rows: 8 stage variables and a slack)
 _MAX_ROW = 12
 #: the maps of the patterns seen in this process (by :meth:`StageQp._pattern_key`), at most _MAPS_KEPT
 _MAPS: dict = {}
 _MAPS_KEPT = 16
-
-
-def riccati_available() -> bool:
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 class _Layout:
@@ -83,7 +76,7 @@ class StageQp(DeviationQp):
     ``tol``, ``gap_tol``, ``max_iter``; ``settings.DEFAULT_QP_OPTIONS["riccati"]``)."""
 
     def _check_backend(self, program):
-        if not riccati_available():
+        if not numba_available():
             raise RuntimeError("qp_solver='riccati' needs the numba package: pip install numba")
         from . import riccati_ip, stage_qp_kernels
         self._ip, self._kernels = riccati_ip, stage_qp_kernels
@@ -114,6 +107,7 @@ class StageQp(DeviationQp):
         return maps
 
     def _build(self, qp):
+        """The maps of ``qp``'s pattern (module docstring); ValueError if the QP is not of this form."""
         ip, lay, p = self._ip, self._layout, self.program
         NZ, NX, NA, N, n = ip.NZ, ip.NX, ip.NA, p.N, self.n
         A, G, P = qp["A"], qp["G"], qp["P"]
@@ -140,7 +134,7 @@ class StageQp(DeviationQp):
         rows, zero_slots = [], []
         for r in range(Gr.shape[0]):
             lo, hi = Gr.indptr[r], Gr.indptr[r + 1]
-            entries = [(int(v), g_slot[(r, int(v))]) for v, x in zip(Gr.indices[lo:hi], Gr.data[lo:hi])]
+            entries = [(int(v), g_slot[(r, int(v))]) for v in Gr.indices[lo:hi]]
             keep = [(v, s) for v, s in entries if not (slack[v] and G.data[s] == 0.0)]
             zero_slots += [s for v, s in entries if (v, s) not in keep]
             if sum(slack[v] for v, _ in keep) > 1:
