@@ -101,3 +101,20 @@ def test_compiled_track_frames_are_the_four_methods_bit_for_bit(which):
     assert frames[0].shape == (s.size, 2) and frames[2].shape == (s.size,)
     for got, want in zip(frames, (tr.position(s), tr.tangent(s), *tr.half_widths(s))):
         np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("which", ["paper", "orca"])
+def test_compiled_errors_of_one_point_are_the_vectorized_errors_bit_for_bit(which):
+    """Track.errors of one point (the controller's re-projection test, every step) against the
+    vectorized errors of the same points: the same floats at the knots, across the start/finish
+    line, beyond one lap and at random points off the centre line."""
+    tr = Track.paper() if which == "paper" else Track.from_orca_json(DATA / "orca_track.json")
+    L = tr.length
+    rng = np.random.default_rng(5)
+    s = np.concatenate([[0.0, 1e-9, L - 1e-9, L, -1e-9, 2 * L + 0.3], tr._knots, rng.uniform(-1.0, 2 * L, 3000)])
+    P = tr.position(s) + rng.uniform(-0.3, 0.3, (s.size, 2))
+    theta = s + rng.uniform(-0.2, 0.2, s.size)
+    want_c, want_l = tr.errors(P[:, 0], P[:, 1], theta)
+    for i in range(s.size):
+        e_c, e_l = tr.errors(float(P[i, 0]), float(P[i, 1]), float(theta[i]))
+        assert isinstance(e_c, np.float64) and (e_c, e_l) == (want_c[i], want_l[i])

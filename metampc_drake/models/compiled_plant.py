@@ -1,6 +1,7 @@
 """The race car's per-step float paths, compiled with numba: the plant's RK4 step with Pacejka
 tires (:func:`metampc_drake.models.race_car.rk4_step` on one state), the projection of one point
-on the track (:meth:`metampc_drake.models.track.Track.project` with a guess) and the track's frame
+on the track (:meth:`metampc_drake.models.track.Track.project` with a guess), the contouring and lag
+errors of one point (:meth:`~metampc_drake.models.track.Track.errors`) and the track's frame
 at the MPCC's stages (:meth:`~metampc_drake.models.track.Track.frames`).  Each does the same
 operations in the same order, with the same libm calls, as its Python twin, so the floats are the
 same bit for bit (tested), at a fraction of the cost.  Imported only where numba is installed
@@ -156,6 +157,17 @@ def project_point(X, Y, s_guess, window, length, dense_s, dense_xy, dense_h, bre
     tx, ty = tx / norm, ty / norm
     dx, dy = X - cx, Y - cy
     return s, -ty * dx + tx * dy, -(tx * dx + ty * dy)
+
+
+@nb.njit(cache=True)
+def errors_point(X, Y, s, length, breaks, pieces):
+    """``Track.errors`` of one finite point and progress: (e_c, e_l)."""
+    w = np.empty(6)
+    _piece(_wrap(s, length), breaks, pieces, w)
+    norm = np.hypot(w[2], w[3])
+    tx, ty = w[2] / norm, w[3] / norm
+    dx, dy = X - w[0], Y - w[1]
+    return -ty * dx + tx * dy, -(tx * dx + ty * dy)
 
 
 @nb.njit(cache=True)

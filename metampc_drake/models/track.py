@@ -362,7 +362,13 @@ class Track:
         return self.position(s), self.tangent(s), wl, wr
 
     def errors(self, X, Y, s) -> Tuple[np.ndarray, np.ndarray]:
-        """``(e_contour, e_lag)`` of point(s) ``(X, Y)`` w.r.t. the reference ``c(s)``."""
+        """``(e_contour, e_lag)`` of point(s) ``(X, Y)`` w.r.t. the reference ``c(s)`` (one point
+        given as scalars: compiled where numba is installed, the same floats)."""
+        if np.ndim(X) == 0 and np.ndim(Y) == 0 and np.ndim(s) == 0:
+            kernels = compiled_kernels()
+            if kernels is not None and math.isfinite(X) and math.isfinite(Y) and math.isfinite(s):
+                e_c, e_l = kernels.errors_point(float(X), float(Y), float(s), self.length, *self._frame_data[:2])
+                return np.float64(e_c), np.float64(e_l)
         X, Y, s = np.broadcast_arrays(np.asarray(X, float), np.asarray(Y, float),
                                       np.asarray(s, float))
         c = self.position(s)
