@@ -110,6 +110,17 @@ def _g(s, X, Y, breaks, pieces, w):
 
 
 @nb.njit(cache=True)
+def errors_point(X, Y, s, length, breaks, pieces):
+    """``Track.errors`` of one finite point and progress: (e_c, e_l)."""
+    w = np.empty(6)
+    _piece(_wrap(s, length), breaks, pieces, w)
+    norm = np.hypot(w[2], w[3])
+    tx, ty = w[2] / norm, w[3] / norm
+    dx, dy = X - w[0], Y - w[1]
+    return -ty * dx + tx * dy, -(tx * dx + ty * dy)
+
+
+@nb.njit(cache=True)
 def project_point(X, Y, s_guess, window, length, dense_s, dense_xy, dense_h, breaks, pieces):
     """``Track._project_point`` with a guess, for finite ``X``, ``Y``, ``s_guess``: (s, e_c, e_l)."""
     nd = dense_xy.shape[0]
@@ -151,23 +162,8 @@ def project_point(X, Y, s_guess, window, length, dense_s, dense_xy, dense_h, bre
     if (cx - X) * (cx - X) + (cy - Y) * (cy - Y) > (c0x - X) * (c0x - X) + (c0y - Y) * (c0y - Y):
         s = s0
     s = _wrap(s, length)
-    _piece(s, breaks, pieces, w)
-    cx, cy, tx, ty = w[0], w[1], w[2], w[3]
-    norm = np.hypot(tx, ty)
-    tx, ty = tx / norm, ty / norm
-    dx, dy = X - cx, Y - cy
-    return s, -ty * dx + tx * dy, -(tx * dx + ty * dy)
-
-
-@nb.njit(cache=True)
-def errors_point(X, Y, s, length, breaks, pieces):
-    """``Track.errors`` of one finite point and progress: (e_c, e_l)."""
-    w = np.empty(6)
-    _piece(_wrap(s, length), breaks, pieces, w)
-    norm = np.hypot(w[2], w[3])
-    tx, ty = w[2] / norm, w[3] / norm
-    dx, dy = X - w[0], Y - w[1]
-    return -ty * dx + tx * dy, -(tx * dx + ty * dy)
+    e_c, e_l = errors_point(X, Y, s, length, breaks, pieces)
+    return s, e_c, e_l
 
 
 @nb.njit(cache=True)
