@@ -174,3 +174,25 @@ def test_nlp_slip_constraint_gradient_matches_finite_differences(track):
     h = 1e-6
     fd = np.column_stack([(ev.Eval(v + h * e) - ev.Eval(v - h * e)) / (2 * h) for e in np.eye(v.size)])
     np.testing.assert_allclose(G, fd, atol=1e-7)
+
+
+def test_compiled_slip_rows_are_the_numpy_rows_bit_for_bit(track, monkeypatch):
+    """Where numba is installed the program's slips, gradients and linearized slip rows come from
+    :mod:`metampc_drake.models.compiled_plant`: the same floats as the numpy path, on random
+    stages on both sides of the v_x clamp (v_x below zero included)."""
+    pytest.importorskip("numba")
+    import metampc_drake.control.mpcc.program as program_module
+    mpcc, _ = ground_truth_mpcc(track, TIRES, solver="rti", slip_max=0.3)
+    p = mpcc.program
+    X, U = _random_stages(p.N + 1, seed=3)
+    X[::4, 3] = np.linspace(-0.3, p.model.vx_min, X[::4].shape[0])  # at and below the clamp
+    U = U[:p.N]
+    got = p.slip_values(X, U, jacobian=True)
+    p._slip_rows_about(X, U)
+    got_rows = p.slip_data
+    monkeypatch.setattr(program_module, "compiled_kernels", lambda: None)
+    want = p.slip_values(X, U, jacobian=True)
+    p._slip_rows_about(X, U)
+    for a, b in zip(got + got_rows, want + p.slip_data):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a, b)

@@ -1,8 +1,9 @@
 """The race car's per-step float paths, compiled with numba: the plant's RK4 step with Pacejka
 tires (:func:`metampc_drake.models.race_car.rk4_step` on one state), the projection of one point
 on the track (:meth:`metampc_drake.models.track.Track.project` with a guess), the contouring and lag
-errors of one point (:meth:`~metampc_drake.models.track.Track.errors`) and the track's frame
-at the MPCC's stages (:meth:`~metampc_drake.models.track.Track.frames`).  Each does the same
+errors of one point (:meth:`~metampc_drake.models.track.Track.errors`), the track's frame at the
+MPCC's stages (:meth:`~metampc_drake.models.track.Track.frames`) and the slip angles there with their
+gradients and linearized rows (:meth:`~metampc_drake.control.mpcc.program.MpccProgram.slip_values`).  Each does the same
 operations in the same order, with the same libm calls, as its Python twin, so the floats are the
 same bit for bit (tested), at a fraction of the cost.  Imported only where numba is installed
 (the ``fast`` extra); without it the Python paths run, so a race's floats do not depend on
@@ -164,6 +165,43 @@ def project_point(X, Y, s_guess, window, length, dense_s, dense_xy, dense_h, bre
     s = _wrap(s, length)
     e_c, e_l = errors_point(X, Y, s, length, breaks, pieces)
     return s, e_c, e_l
+
+
+@nb.njit(cache=True)
+def slip_jacobians(X, U, lf, lr, vx_min):
+    """``race_car.slip_angle_jacobians`` of stages X (n, ≥ 6), U (n, 2) with the clamp ``vx_min``,
+    stacked per stage: slips (n, 2) [front, rear] and their gradients (n, 2, 8)."""
+    n = U.shape[0]
+    s = np.empty((n, 2))
+    J = np.zeros((n, 2, 8))
+    for k in range(n):
+        vx, vy, omega = X[k, 3], X[k, 4], X[k, 5]
+        vxs = vx if (vx >= vx_min or vx != vx) else vx_min  # np.maximum(vx, vx_min)
+        dvxs = 1.0 if vx > vx_min else 0.0
+        yf, yr = vy + omega * lf, vy - omega * lr
+        rf, rr = 1.0 / (yf * yf + vxs * vxs), 1.0 / (yr * yr + vxs * vxs)
+        J[k, 0, 3], J[k, 0, 4], J[k, 0, 5], J[k, 0, 7] = yf * rf * dvxs, -vxs * rf, -lf * vxs * rf, 1.0
+        J[k, 1, 3], J[k, 1, 4], J[k, 1, 5] = yr * rr * dvxs, -vxs * rr, lr * vxs * rr
+        s[k, 0] = U[k, 1] - np.arctan2(yf, vxs)
+        s[k, 1] = -np.arctan2(yr, vxs)
+    return s, J
+
+
+@nb.njit(cache=True)
+def slip_rows(J, c, bound, A_slacks, A, lb, ub):
+    """The RTI's linearized slip rows [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r] per stage from
+    the gradients J (n, 2, 8) and c = J v̄ − s̄ (n, 2): A (n, 4, 10), lb, ub (n, 4)."""
+    for k in range(J.shape[0]):
+        for r in range(4):
+            t = r // 2
+            for i in range(8):
+                A[k, r, i] = J[k, t, i]
+            for i in range(8, 10):
+                A[k, r, i] = A_slacks[k, r, i]
+            if r % 2 == 0:
+                lb[k, r], ub[k, r] = -np.inf, bound[t] + c[k, t]
+            else:
+                lb[k, r], ub[k, r] = -bound[t] + c[k, t], np.inf
 
 
 @nb.njit(cache=True)

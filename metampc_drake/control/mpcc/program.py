@@ -15,6 +15,7 @@ import numpy as np
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.solvers import BoundingBoxConstraint, LinearEqualityConstraint, MathematicalProgram
 
+from ...models import compiled_kernels
 from ...models.race_car import slip_angle_jacobians
 from .contouring import TrackLinearization
 from .model import FeatureBicycle
@@ -360,6 +361,12 @@ class MpccProgram:
         """The slip angles (N, 2) [front, rear] of stages k = 0..N−1 of states ``X`` (≥ N, 6) and
         inputs ``U`` (N, 2) under the model's clamp; with ``jacobian`` also ∂/∂[x_k, u_k] (N, 2, 8)."""
         N = self.N
+        kernels = compiled_kernels()
+        if kernels is not None and self.model.vx_min is not None:  # the same floats, one compiled pass
+            X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
+            s, J = kernels.slip_jacobians(X[:N], U, self.model.params.lf, self.model.params.lr,
+                                          float(self.model.vx_min))
+            return (s, J) if jacobian else s
         sf, sr, Jf, Jr = slip_angle_jacobians(np.asarray(X)[:N].T, np.asarray(U).T, self.model.params,
                                               self.model.vx_min)
         s = np.stack([sf, sr], axis=1)
@@ -371,11 +378,16 @@ class MpccProgram:
         s, J = self.slip_values(X, U, jacobian=True)
         Jz = np.einsum("kti,ki->kt", J, np.concatenate([np.asarray(X)[:N], U], axis=1))
         c = Jz - s  # J v − (J v̄ − s̄) is the linearized slip
-        A = self._slip_A_slacks.copy()  # rows per stage: [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r]
-        A[:, :, :8] = J.repeat(2, axis=1)
-        lb, ub = np.full((N, 4), -np.inf), np.full((N, 4), np.inf)
-        ub[:, 0::2] = self.slip_bound + c
-        lb[:, 1::2] = -self.slip_bound + c
+        kernels = compiled_kernels()
+        if kernels is not None:
+            A, lb, ub = np.empty((N, 4, 10)), np.empty((N, 4)), np.empty((N, 4))
+            kernels.slip_rows(J, c, self.slip_bound, self._slip_A_slacks, A, lb, ub)
+        else:
+            A = self._slip_A_slacks.copy()  # rows per stage: [s_f − ε_f, s_f + ε_f, s_r − ε_r, s_r + ε_r]
+            A[:, :, :8] = J.repeat(2, axis=1)
+            lb, ub = np.full((N, 4), -np.inf), np.full((N, 4), np.inf)
+            ub[:, 0::2] = self.slip_bound + c
+            lb[:, 1::2] = -self.slip_bound + c
         self.slip_data = (A, lb, ub)
         if not self.mirror_slip_rows:
             return
