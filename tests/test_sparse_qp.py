@@ -64,6 +64,43 @@ def test_assembled_qp_is_the_drake_program(track):
     assert f == pytest.approx(float(np.sum(p.prog.EvalBindings(p.prog.GetAllCosts(), delta))), rel=1e-10, abs=1e-10)
 
 
+def test_compiled_assembly_is_the_numpy_assembly_bit_for_bit(track):
+    """Where numba is installed the box intersection and the sparse values come from
+    ``sparse_qp_kernels``: every array of the assembled QP is the numpy assembly's to the byte at
+    perturbed points; and the box intersection is ``np.maximum.at`` / ``np.minimum.at``'s for
+    variables in several boxes, with NaN and ±0 bounds."""
+    pytest.importorskip("numba")
+    from metampc_drake.control.mpcc import sparse_qp_kernels
+    mpcc, alpha, z = prepared(track)
+    qp = sparse_qp.DeviationQp(mpcc.program)
+    assert qp._qp_kernels is sparse_qp_kernels
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        zbar = perturbed(mpcc.program, z, rng)
+        got = {k: (v.data.copy(), v.indices.copy(), v.indptr.copy()) if hasattr(v, "indptr") else (np.array(v),)
+               for k, v in qp.assemble(zbar).items()}
+        qp._qp_kernels = None
+        want = qp.assemble(zbar)
+        qp._qp_kernels = sparse_qp_kernels
+        for k, v in want.items():
+            v = (v.data, v.indices, v.indptr) if hasattr(v, "indptr") else (np.array(v),)
+            assert all(a.tobytes() == b.tobytes() for a, b in zip(got[k], v)), k
+    n, m = 7, 40
+    idx = rng.integers(0, n - 1, m)  # the last variable in no box
+    lb, ub = rng.normal(size=m), rng.normal(size=m)
+    lb[[3, 11]], ub[[5, 17]] = np.nan, np.nan
+    lb[rng.random(m) < 0.2], ub[rng.random(m) < 0.2] = -0.0, 0.0
+    zbar = np.where(rng.random(n) < 0.3, 0.0, rng.normal(size=n))
+    x_l, x_u = np.empty(n), np.empty(n)
+    sparse_qp_kernels.box_bounds(zbar, idx, np.arange(m), lb, ub, x_l, x_u)
+    want_l, want_u = np.full(n, -np.inf), np.full(n, np.inf)
+    with np.errstate(invalid="ignore"):
+        np.maximum.at(want_l, idx, lb - zbar[idx])
+        np.minimum.at(want_u, idx, ub - zbar[idx])
+    assert x_l.tobytes() == want_l.tobytes() and x_u.tobytes() == want_u.tobytes()
+    assert np.isnan(x_l).any() and np.isnan(x_u).any()
+
+
 @pytest.mark.parametrize("backend", ["piqp", "riccati"])
 def test_the_backends_race_follows_the_clarabel_race(track, backend):
     """The ground-truth RTI race (no noise, 1.5 s) with PIQP, or with the Riccati interior point on

@@ -24,6 +24,15 @@ from ..solution import SolverResult
 __all__ = ["DeviationQp", "piqp_available"]
 
 
+def _sparse_kernels():
+    """:mod:`.sparse_qp_kernels` (the same floats, compiled), or None without numba."""
+    try:
+        from . import sparse_qp_kernels
+    except ImportError:
+        return None
+    return sparse_qp_kernels
+
+
 def piqp_available() -> bool:
     try:
         import piqp  # noqa: F401
@@ -51,10 +60,15 @@ class _Pattern:
         self.columns = np.repeat(np.arange(shape[1]), np.diff(self.indptr))  #: each slot's column
         #: per slot ½ on the diagonal, 1 off it: ½ xᵀ(U + Uᵀ)x = Σ weight·U_ij x_i x_j for the upper triangle U
         self.half_weights = np.where(self.indices == self.columns, 0.5, 1.0)
+        self._take = np.flatnonzero(self.keep)
         self._matrix = None
 
-    def matrix(self, values):
-        data = np.bincount(self.slot, weights=np.asarray(values)[self.keep], minlength=self.nnz)
+    def matrix(self, values, kernels=None):
+        if kernels is not None:
+            data = np.empty(self.nnz)
+            kernels.scatter_add(self.slot, self._take, np.asarray(values, dtype=float), data)
+        else:
+            data = np.bincount(self.slot, weights=np.asarray(values)[self.keep], minlength=self.nnz)
         if self._matrix is None:
             self._matrix = self._sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
         else:
@@ -94,6 +108,7 @@ class DeviationQp:
         self._q_idx = np.concatenate([q.idx for q in p.quadratic_terms] + [si.ravel()])
         self._solver, self._key = None, None
         self._static_layout()
+        self._qp_kernels = _sparse_kernels()
         self.iterations = 0  #: the solver's iterations of the last solve
 
     def _check_backend(self, program):
@@ -130,11 +145,18 @@ class DeviationQp:
             layer[j] = seen.get(v, 0)
             seen[v] = layer[j] + 1
         self._box_layers = [np.flatnonzero(layer == L) for L in range(int(layer.max()) + 1 if idx.size else 0)]
+        self._box_order = np.concatenate(self._box_layers) if self._box_layers else np.zeros(0, dtype=np.int64)
+        self._q_take = np.arange(self._q_idx.size)
 
     def _bounds(self, zbar):
         """(x_l, x_u) of Δ: the intersection of the boxes about ``zbar``, as
         ``np.maximum.at`` / ``np.minimum.at`` would compute it."""
         n, idx = self.n, self._box_idx
+        if self._qp_kernels is not None:
+            x_l, x_u = np.empty(n), np.empty(n)
+            self._qp_kernels.box_bounds(zbar, idx, self._box_order, np.concatenate([r.lb for r in self.boxes]),
+                                        np.concatenate([r.ub for r in self.boxes]), x_l, x_u)
+            return x_l, x_u
         v = zbar[idx]
         lo = np.concatenate([r.lb for r in self.boxes]) - v
         hi = np.concatenate([r.ub for r in self.boxes]) - v
@@ -181,11 +203,16 @@ class DeviationQp:
             bq, cq = q.linear_about(zbar)
             lin_b.append(bq)
             const += cq
-        qv = np.bincount(self._q_idx, weights=np.concatenate(lin_b + [b2.ravel()]), minlength=n)
+        kernels = self._qp_kernels
+        if kernels is not None:
+            qv = np.empty(n)
+            kernels.scatter_add(self._q_idx, self._q_take, np.concatenate(lin_b + [b2.ravel()]), qv)
+        else:
+            qv = np.bincount(self._q_idx, weights=np.concatenate(lin_b + [b2.ravel()]), minlength=n)
         eq_vals = np.concatenate(self._eq_const + [Ad.ravel(), np.ones(fixed.size)])
-        return {"P": self._P.matrix(np.concatenate([self._P_const, Q.ravel()])), "q": qv,
-                "c": const + float(np.sum(c2)), "A": self._A.matrix(eq_vals), "b": b,
-                "G": self._G.matrix(np.concatenate(self._in_const + in_vals)), "h_l": np.concatenate(in_lb),
+        return {"P": self._P.matrix(np.concatenate([self._P_const, Q.ravel()]), kernels), "q": qv,
+                "c": const + float(np.sum(c2)), "A": self._A.matrix(eq_vals, kernels), "b": b,
+                "G": self._G.matrix(np.concatenate(self._in_const + in_vals), kernels), "h_l": np.concatenate(in_lb),
                 "h_u": np.concatenate(in_ub), "x_l": x_l, "x_u": x_u}
 
     # ------------------------------------------------------------------ solve
