@@ -92,7 +92,7 @@ def _check_mean(prior_mean) -> np.ndarray:
     m = np.array(prior_mean, dtype=float).reshape(-1)
     if m.size == 0:
         raise ValueError("prior_mean must have at least one entry")
-    if not np.all(np.isfinite(m)):
+    if not np.isfinite(m).all():
         raise ValueError("prior_mean is not finite")
     return m
 
@@ -104,7 +104,7 @@ def _check_spd(S, E: int, name: str):
         S = S.reshape(1, 1)
     if S.shape != (E, E):
         raise ValueError(f"{name} must have shape ({E}, {E}), got {S.shape}")
-    if not np.all(np.isfinite(S)):
+    if not np.isfinite(S).all():
         raise ValueError(f"{name} is not finite")
     scale = max(np.max(np.abs(S)), np.finfo(float).tiny)
     if np.max(np.abs(S - S.T)) > 1e-10 * scale:
@@ -153,9 +153,9 @@ def batch_posterior(prior_mean, prior_cov, noise_var, Phi, y):
     y = np.asarray(y, dtype=float).reshape(-1)
     if y.shape[0] != Phi.shape[0]:
         raise ValueError(f"y must have {Phi.shape[0]} entries, got {y.shape[0]}")
-    if not np.all(np.isfinite(Phi)):
+    if not np.isfinite(Phi).all():
         raise ValueError("Phi is not finite")
-    if not np.all(np.isfinite(y)):
+    if not np.isfinite(y).all():
         raise ValueError("y is not finite")
 
     Pt = Phi @ L                                   # Φ̃ = Φ L
@@ -391,7 +391,7 @@ class RecursiveBLR:
     def set_state(self, state_vec):
         """Load a flat ``[b, vec(Λ)]`` vector (validated: length, finite, symmetric Λ)."""
         b, Lam = unpack_info(state_vec, self.E)
-        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(Lam))):
+        if not (np.isfinite(b).all() and np.isfinite(Lam).all()):
             raise ValueError("state vector is not finite")
         scale = max(np.max(np.abs(Lam)), np.finfo(float).tiny)
         if np.max(np.abs(Lam - Lam.T)) > 1e-10 * scale:
@@ -498,7 +498,7 @@ def sequential_mean_update(mean, phi, y, eta=0.0005, sigma_w=0.02):
     step = phi * (eta * r)
     mu *= 1.0 - eta * sigma_w ** 2
     mu += step
-    if not np.all(np.isfinite(mu)):
+    if not np.isfinite(mu).all():
         raise ValueError("sequential mean update overflowed")
     return mu
 

@@ -172,7 +172,7 @@ class MountainCarMpc:
         z = result.GetSolution()
         U = z[self._iu]
         X = z[self._ix].reshape(self.N + 1, 2)
-        ok = bool(result.is_success()) and bool(np.all(np.isfinite(z)))
+        ok = bool(result.is_success()) and bool(np.isfinite(z).all())
         return MpcSolution(U[:1].copy(), U, X, ok, solve_ms, self._gradient_evaluations), z
 
     def _multistart_solve(self, x0, alpha):

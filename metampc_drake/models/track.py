@@ -356,7 +356,7 @@ class Track:
         compiled pass where numba is installed, the same floats)."""
         s = np.asarray(s, dtype=float)
         kernels = compiled_kernels()
-        if kernels is not None and s.ndim == 1 and np.all(np.isfinite(s)):
+        if kernels is not None and s.ndim == 1 and np.isfinite(s).all():
             return kernels.frames(s, self.length, *self._frame_data)
         wl, wr = self.half_widths(s)
         return self.position(s), self.tangent(s), wl, wr

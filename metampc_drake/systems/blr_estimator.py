@@ -137,7 +137,7 @@ class BlrEstimator(LeafSystem):
 
     def _remember(self, context, discrete_state):
         x = self.get_input_port(0).Eval(context)
-        ok = float(np.all(np.isfinite(x)))
+        ok = float(np.isfinite(x).all())
         discrete_state.get_mutable_vector(self._memory).SetFromVector(np.r_[np.nan_to_num(x), ok])
 
     def _update(self, context, discrete_state):
@@ -146,9 +146,9 @@ class BlrEstimator(LeafSystem):
         memory = context.get_discrete_state(self._memory).get_value()
         x_prev, have_prev = memory[:self._nx], memory[self._nx] > 0
         stats = context.get_discrete_state(self._stats).get_value().copy()
-        x_ok = bool(np.all(np.isfinite(x)))
+        x_ok = bool(np.isfinite(x).all())
         if have_prev:
-            measurement = self.observe(x_prev, u, x) if x_ok and np.all(np.isfinite(u)) else None
+            measurement = self.observe(x_prev, u, x) if x_ok and np.isfinite(u).all() else None
             info = context.get_discrete_state(self._info).get_value()
             window = (None if self.change_test is None
                       else context.get_discrete_state(self._window).get_value())
@@ -171,7 +171,7 @@ class BlrEstimator(LeafSystem):
             z = np.asarray(z, dtype=float)
         except (TypeError, ValueError):
             return None
-        if not np.all(np.isfinite(z)):
+        if not np.isfinite(z).all():
             return None
         try:
             if z.ndim == 2:  # per-output feature inputs, one row per output
@@ -182,7 +182,7 @@ class BlrEstimator(LeafSystem):
                 phis = [self.model.features(z)] * self._D
         except ValueError:  # wrong feature-input dimension
             return None
-        if not all(np.all(np.isfinite(phi)) for phi in phis):
+        if not all(np.isfinite(phi).all() for phi in phis):
             return None
         return phis
 
@@ -193,7 +193,7 @@ class BlrEstimator(LeafSystem):
             return None
         z, y = measurement
         y = np.atleast_1d(np.asarray(y, dtype=float))
-        if y.shape != (self._D,) or not np.all(np.isfinite(y)):
+        if y.shape != (self._D,) or not np.isfinite(y).all():
             return None
         phis = self._features(z)
         if phis is None:

@@ -65,8 +65,8 @@ class MpcController(LeafSystem):
         solve_ms, ok, iterations = 0.0, False, 0
         if self._alpha_cov is not None:
             cov = self._alpha_cov.Eval(context) if self._alpha_cov.HasValue(context) else None
-            problem.set_alpha_cov(cov if cov is None or np.all(np.isfinite(cov)) else None)
-        if np.all(np.isfinite(x)) and np.all(np.isfinite(alpha)):
+            problem.set_alpha_cov(cov if cov is None or np.isfinite(cov).all() else None)
+        if np.isfinite(x).all() and np.isfinite(alpha).all():
             guess = problem.shift(plan) if have_plan else None  # None: the problem's cold start
             sol, z = problem.solve(x, alpha, guess)
             solve_ms, ok, iterations = sol.solve_ms, sol.success, getattr(sol, "iterations", 0)

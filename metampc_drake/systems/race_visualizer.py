@@ -113,7 +113,7 @@ class RaceVisualizer(LeafSystem):
         m, t = self.meshcat, context.get_time()
         x = self.get_input_port(0).Eval(context)
         m.SetSimulationTime(t)
-        if np.all(np.isfinite(x[:3])):
+        if np.isfinite(x[:3]).all():
             m.SetTransform(self._path("car"), RigidTransform(RotationMatrix.MakeZRotation(x[2]),
                                                              [x[0], x[1], self.car_size[2] / 2]), t)
         plan = self.get_input_port(1).Eval(context).reshape(self.N + 1, NX)

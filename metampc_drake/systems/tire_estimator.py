@@ -53,7 +53,7 @@ def tire_observation(params: CarParams = PAPER_PARAMS, dt: float = TIRE_DT, vx_m
         x_prev = np.asarray(x_prev, dtype=float).reshape(6)
         x = np.asarray(x, dtype=float).reshape(6)
         u = np.asarray(u_prev, dtype=float).reshape(2)
-        if not (np.all(np.isfinite(x_prev)) and np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+        if not (np.isfinite(x_prev).all() and np.isfinite(x).all() and np.isfinite(u).all()):
             return None
         if x_prev[3] < vx_min or x[3] < vx_min:
             return None
@@ -62,7 +62,7 @@ def tire_observation(params: CarParams = PAPER_PARAMS, dt: float = TIRE_DT, vx_m
             s_f, s_r = rc.slip_angles(0.5 * (x_prev + x), u, params, vx_min=None)
         z = np.array([[s_f], [s_r]], dtype=float)
         y = np.array([F_f, F_r], dtype=float)
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(y))):
+        if not (np.isfinite(z).all() and np.isfinite(y).all()):
             return None
         if np.max(np.abs(z)) > max_slip:
             return None

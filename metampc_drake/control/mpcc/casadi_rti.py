@@ -86,7 +86,7 @@ class CasadiRtiStrategy(CasadiStrategy):
         ok = bool(qp.stats().get("success", False))
         z_new = z + np.asarray(r["x"], dtype=float).ravel()
         status = SolutionResult.kSolutionFound if ok else SolutionResult.kSolverSpecificError
-        f = float(cost(z_new, par)) if ok and np.all(np.isfinite(z_new)) else float("nan")
+        f = float(cost(z_new, par)) if ok and np.isfinite(z_new).all() else float("nan")
         sol, z_new = self.solution(SolverResult(status, f), z_new, cold, 1,
                                    max_residual=self.settings.rti.max_residual)
         if not ok:

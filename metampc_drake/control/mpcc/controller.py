@@ -82,7 +82,7 @@ class Mpcc:
             return
         cov = np.asarray(cov, dtype=float).ravel()
         Ef, Er = self.model.E_f, self.model.E_r
-        if cov.size != Ef * Ef + Er * Er or not np.all(np.isfinite(cov)):
+        if cov.size != Ef * Ef + Er * Er or not np.isfinite(cov).all():
             raise ValueError(f"alpha_cov must hold {Ef * Ef + Er * Er} finite entries, got {cov.size}")
         self.alpha_cov = (cov[:Ef * Ef].reshape(Ef, Ef), cov[Ef * Ef:].reshape(Er, Er))
 
@@ -110,13 +110,13 @@ class Mpcc:
         x0 = np.asarray(x0, dtype=float).ravel()
         alpha = np.asarray(alpha, dtype=float).ravel()
         self.model.split_alpha(alpha)
-        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(alpha))):
+        if not (np.isfinite(x0).all() and np.isfinite(alpha).all()):
             z = np.asarray(guess, float) if guess is not None else np.zeros(self.num_vars)
             return self._failure(x0, t_start, "non-finite input"), z
         sol = z = None
         if guess is not None:
             guess = self.program.embed(guess)  # an NLP plan in RTI, or back
-            if guess.shape == (self.num_vars,) and np.all(np.isfinite(guess)):
+            if guess.shape == (self.num_vars,) and np.isfinite(guess).all():
                 z, theta0 = guesses.reproject(self.program, self.track, guess, x0,
                                               self.settings.cold.reproject_lag)
                 prep = self.prepare(z, x0, theta0, guess[self.program.iup], alpha)

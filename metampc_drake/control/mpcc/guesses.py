@@ -192,7 +192,7 @@ def shift(program: MpccProgram, z) -> np.ndarray:
     vs, sl, a = z[p.ivs], z[p.isl], z[p.ia]
     with np.errstate(all="ignore"):
         x_ext = p.model.step(X[-1], U[-1], a)
-    if not np.all(np.isfinite(x_ext)):
+    if not np.isfinite(x_ext).all():
         x_ext = X[-1].copy()
     out[p.ix] = np.vstack([X[1:], x_ext]).ravel()
     out[p.ith] = np.r_[th[1:], th[-1] + p.Ts * vs[-1]]

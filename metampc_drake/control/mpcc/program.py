@@ -537,7 +537,7 @@ class MpccProgram:
         a = z[self.ia]
         with np.errstate(all="ignore"):  # α is pinned at ᾱ: its term vanishes, ∂/∂α is not needed
             F, S = self.model.discrete(X[:-1].T, U.T, a, jacobian=True, wrt_alpha=False)
-        if not (np.all(np.isfinite(F)) and np.all(np.isfinite(S))):
+        if not (np.isfinite(F).all() and np.isfinite(S).all()):
             return False
         zbar = np.concatenate([X[:-1], U], axis=1)  # (N, 8)
         b = F.T - np.einsum("kij,kj->ki", S, zbar)

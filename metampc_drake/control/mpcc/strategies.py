@@ -76,14 +76,14 @@ class SolveStrategy:
         N = p.N
         X = z[p.ix].reshape(N + 1, 6)
         U = z[p.iu].reshape(N, 2)
-        finite = bool(np.all(np.isfinite(z)))
+        finite = bool(np.isfinite(z).all())
         ok = bool(result.is_success()) and finite
         status = result.get_solution_result().name
         if residual is None or not np.isfinite(residual):
             residual = float(np.max(np.abs(p.dynamics_residual(z)))) if finite else float("inf")
         if max_residual is not None and ok and residual > max_residual:
             ok, status = False, status + f"(dynamics residual {residual:.2g})"
-        if (not ok and self.settings.accept_feasible_iterate and np.all(np.isfinite(z))
+        if (not ok and self.settings.accept_feasible_iterate and np.isfinite(z).all()
                 and result.get_solution_result() == SolutionResult.kIterationLimit
                 and p.is_feasible(z)):
             ok, status = True, status + "(feasible iterate)"
@@ -174,7 +174,7 @@ class RtiStrategy(SolveStrategy):
                 p.soften_step_boxes(True)
                 result, z_new = self.solve_qp(z)
                 p.soften_step_boxes(False)
-            if not (result.is_success() and np.all(np.isfinite(z_new))):
+            if not (result.is_success() and np.isfinite(z_new).all()):
                 return self.solution(result, z_new, cold, it + 1, max_residual=rti.max_residual)
             step = float(np.max(np.abs(z_new[idx] - z[idx])))
             z = z_new
@@ -246,7 +246,7 @@ class NlpStrategy(SolveStrategy):
         zq[:self.program.num_core_vars] = z[:self.program.num_core_vars]
         q.prepare(zq, prep)
         qsol, zq = self.qp.run(zq, cold=False)
-        if qsol.success and np.all(np.isfinite(zq)):
+        if qsol.success and np.isfinite(zq).all():
             start = z.copy()  # (the NLP's own variables beyond the shared ones: from the guess)
             start[:self.program.num_core_vars] = zq[:self.program.num_core_vars]
             return start
@@ -267,7 +267,7 @@ class NlpStrategy(SolveStrategy):
             for i, options in enumerate(self.capped_options + [self.options]):
                 result = self.solver.Solve(p.prog, z, options)
                 sol, z = self.solution(result, result.GetSolution(), cold, i + 1)
-                if sol.success or not np.all(np.isfinite(z)):
+                if sol.success or not np.isfinite(z).all():
                     break
         else:
             result = self.solver.Solve(p.prog, guess if start is None else start, self.options)
