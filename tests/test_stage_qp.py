@@ -249,3 +249,24 @@ def test_controllers_of_one_structure_share_the_stage_maps(paper_track):
     c, _, _ = prepared(paper_track, **dict(RICCATI, slip_max=None))
     assert c.strategy.direct._maps is not a.strategy.direct._maps
     assert c.strategy.direct._maps["ne"] == a.strategy.direct._maps["ne"] - 2 * a.program.N
+
+
+def test_a_row_whose_slack_is_not_last_is_refused_not_misread():
+    """The interior point addresses a row's slack as its last entry: the same problem with one
+    soft row's entries reordered (slack first) stops with a breakdown instead of a wrong answer,
+    and with the stage entries reordered among themselves it has the same solution."""
+    args = list(_random_ocp(np.random.default_rng(0)))
+    cidx, cval, cvpos, cnnz = (a.copy() for a in (args[11], args[12], args[15], args[13]))
+    N, ne = len(args[7]), len(args[2])
+    j = int(np.flatnonzero(cnnz == 3)[0])  # a soft row: two stage entries, then its slack
+    yz, ye = np.empty((N + 1, ip.NZ)), np.empty(ne)
+    assert ip.solve(*args, 1e-10, 1e-10, 60, yz, ye)[1] == 0
+    ref = _unpack(yz, ye)
+    for order, status in (([2, 0, 1], 2), ([1, 0, 2], 0)):
+        a = list(args)
+        a[11], a[12], a[15] = cidx.copy(), cval.copy(), cvpos.copy()
+        a[11][j, :3], a[12][j, :3], a[15][j, :3] = cidx[j, order], cval[j, order], cvpos[j, order]
+        it, st = ip.solve(*a, 1e-10, 1e-10, 60, yz, ye)
+        assert st == status
+        if status == 0:
+            np.testing.assert_allclose(_unpack(yz, ye), ref, rtol=0, atol=1e-9)

@@ -9,8 +9,10 @@ The problem (:class:`~.stage_qp.StageQp` writes the program's QP in this form)::
 
 with z_k = [s_k, w_k] the stage's NX = 10 states and NW = 3 inputs (none at k = N), ε the slacks
 (each row holds at most one, so the slacks have a diagonal Newton block) and y_k = [z_k, ε of stage k].
-A row stores its entries as (index, value): index < NZ a stage variable, ≥ NZ the slack index − NZ;
-``sup[e]`` are the stage variables of slack e's rows and ``vpos`` each entry's place in them.
+A row stores its entries as (index, value): index < NZ a stage variable, ≥ NZ the slack index − NZ
+(a row's slack, if any, its last entry); ``sup[e]`` are the stage variables of slack e's rows and
+``vpos`` each entry's place in them.  The loops over rows address y flat, y = [yz.ravel(), ye],
+through each entry's place in it (``_flat_rows``, once per solve): no branch or call per entry.
 
 Mehrotra's predictor–corrector (Nocedal & Wright, *Numerical Optimization*, Alg. 16.4, with the
 rows' slacks t = Dy − f ≥ 0 and multipliers λ ≥ 0): each iteration eliminates t, λ and then ε
@@ -182,21 +184,42 @@ def _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu, ps, kv):
 
 
 @nb.njit(cache=True)
-def _dot(j, cidx, cval, cnnz, cstage, yz, ye):
-    """Row j's value d_jᵀ y."""
-    k = cstage[j]
+def _flat_rows(cidx, cnnz, cstage, N, cflat, cnz):
+    """Each entry's place in the flat y = [yz.ravel(), ye] (``cflat``) and each row's number of
+    stage entries (``cnz``); False unless a row's slack, if any, is its last entry."""
+    nzf = (N + 1) * NZ
+    for j in range(cnnz.shape[0]):
+        n = cnnz[j]
+        cnz[j] = n
+        for a in range(n):
+            cc = cidx[j, a]
+            if cc < NZ:
+                if cnz[j] < n:
+                    return False
+                cflat[j, a] = cstage[j] * NZ + cc
+            else:
+                if a != n - 1:
+                    return False
+                cnz[j] = a
+                cflat[j, a] = nzf + cc - NZ
+    return True
+
+
+@nb.njit(cache=True, inline="always")
+def _row_dot(j, cflat, cval, cnnz, y):
+    """Row j's value d_jᵀ y of the flat y."""
     s = 0.0
     for a in range(cnnz[j]):
-        c = cidx[j, a]
-        s += cval[j, a] * (yz[k, c] if c < NZ else ye[c - NZ])
+        s += cval[j, a] * y[cflat[j, a]]
     return s
 
 
 @nb.njit(cache=True)
-def _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t, lam, nu, r0z, r0e, rp, rdyn, dlz,
-               dle):
+def _residuals(Hz, gz, He, ge, A, B, c, cflat, cval, cnnz, cf, yz, ye, yflat, t, lam, nu, r0z, r0e, rp, rdyn, dlz,
+               dle, dlflat):
     """r0 = Hy + g − D'λ (without E'ν), rp = Dy − f − t, rdyn; returns (‖r_d‖∞ with E'ν, the largest
-    ∞-norm of its terms Hy, g, D'λ, E'ν, ‖rp‖∞, ‖rdyn‖∞, μ)."""
+    ∞-norm of its terms Hy, g, D'λ, E'ν, ‖rp‖∞, ‖rdyn‖∞, μ).  yz, ye are views of the flat
+    ``yflat``, dlz, dle of ``dlflat``."""
     N = A.shape[0]
     m = cf.shape[0]
     scale = 0.0
@@ -216,18 +239,13 @@ def _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t,
     rpn = 0.0
     mu = 0.0
     for j in range(m):
-        k = cstage[j]
         s = 0.0
         lj = lam[j]
         for a in range(cnnz[j]):
-            cc = cidx[j, a]
+            f = cflat[j, a]
             v = cval[j, a]
-            if cc < NZ:
-                s += v * yz[k, cc]
-                dlz[k, cc] += v * lj
-            else:
-                s += v * ye[cc - NZ]
-                dle[cc - NZ] += v * lj
+            s += v * yflat[f]
+            dlflat[f] += v * lj
         rp[j] = s - cf[j] - t[j]
         rpn = max(rpn, abs(rp[j]))
         mu += t[j] * lj
@@ -272,7 +290,7 @@ def _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t,
 
 
 @nb.njit(cache=True)
-def _condense(Hz, He, cidx, cval, cnnz, cstage, cvpos, cslack, estage, sup, nsup, t, lam, Hr, hes, V):
+def _condense(Hz, He, cidx, cval, cnnz, cnz, cstage, cvpos, cslack, estage, sup, nsup, t, lam, Hr, hes, V):
     """Hr = H + DᵀΣD with the slacks eliminated (Σ = Λ/T): per slack its curvature hes, its
     coupling V with the stage variables of its rows, and Hr_k −= V Vᵀ / hes."""
     N1 = Hz.shape[0]
@@ -289,19 +307,17 @@ def _condense(Hz, He, cidx, cval, cnnz, cstage, cvpos, cslack, estage, sup, nsup
         k = cstage[j]
         sig = lam[j] / t[j]
         n = cnnz[j]
+        nz = cnz[j]
         e = cslack[j]
-        for a in range(n):
+        for a in range(nz):
             ca = cidx[j, a]
-            if ca >= NZ:
-                hes[e] += sig * cval[j, a] * cval[j, a]
-                continue
             va = cval[j, a] * sig
-            for b in range(n):
-                cb = cidx[j, b]
-                if cb < NZ:
-                    Hr[k, ca, cb] += va * cval[j, b]
-                else:
-                    V[e, cvpos[j, a]] += va * cval[j, b]
+            for b in range(nz):
+                Hr[k, ca, cidx[j, b]] += va * cval[j, b]
+            if n > nz:
+                V[e, cvpos[j, a]] += va * cval[j, nz]
+        if n > nz:
+            hes[e] += sig * cval[j, nz] * cval[j, nz]
     for e in range(ne):
         k = estage[e]
         h = hes[e]
@@ -320,9 +336,9 @@ def _condense(Hz, He, cidx, cval, cnnz, cstage, cvpos, cslack, estage, sup, nsup
 
 
 @nb.njit(cache=True)
-def _rhs(r0z, r0e, cidx, cval, cnnz, cstage, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre):
+def _rhs(r0z, r0e, cflat, cval, cnnz, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre, gflat):
     """The Newton step's gradient r0 + DᵀT⁻¹(rc + Λ rp) (gre for the slacks), with the slacks
-    eliminated from the stage part gr."""
+    eliminated from the stage part gr (gr, gre: views of the flat ``gflat``)."""
     N1 = r0z.shape[0]
     for k in range(N1):
         for i in range(NZ):
@@ -330,14 +346,9 @@ def _rhs(r0z, r0e, cidx, cval, cnnz, cstage, estage, sup, nsup, V, hes, t, lam, 
     for e in range(r0e.shape[0]):
         gre[e] = r0e[e]
     for j in range(cnnz.shape[0]):
-        k = cstage[j]
         w = (rc[j] + lam[j] * rp[j]) / t[j]
         for a in range(cnnz[j]):
-            cc = cidx[j, a]
-            if cc < NZ:
-                gr[k, cc] += cval[j, a] * w
-            else:
-                gre[cc - NZ] += cval[j, a] * w
+            gflat[cflat[j, a]] += cval[j, a] * w
     for e in range(r0e.shape[0]):
         k = estage[e]
         f = gre[e] / hes[e]
@@ -346,9 +357,9 @@ def _rhs(r0z, r0e, cidx, cval, cnnz, cstage, estage, sup, nsup, V, hes, t, lam, 
 
 
 @nb.njit(cache=True)
-def _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, lam, rc, rp, de, dt, dl):
+def _recover(dz, gre, estage, sup, nsup, V, hes, cflat, cval, cnnz, dflat, t, lam, rc, rp, de, dt, dl):
     """The slacks' step de, the rows' slack and multiplier steps dt, dl, and the largest steps
-    that keep t and λ nonnegative (inf when nothing blocks)."""
+    that keep t and λ nonnegative (inf when nothing blocks); dz, de: views of the flat ``dflat``."""
     for e in range(gre.shape[0]):
         k = estage[e]
         s = gre[e]
@@ -357,12 +368,14 @@ def _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, la
         de[e] = -s / hes[e]
     ap, ad = np.inf, np.inf
     for j in range(cnnz.shape[0]):
-        dt[j] = _dot(j, cidx, cval, cnnz, cstage, dz, de) + rp[j]
-        dl[j] = -(rc[j] + lam[j] * dt[j]) / t[j]
-        if dt[j] < 0.0:
-            ap = min(ap, -t[j] / dt[j])
-        if dl[j] < 0.0:
-            ad = min(ad, -lam[j] / dl[j])
+        d = _row_dot(j, cflat, cval, cnnz, dflat) + rp[j]
+        dt[j] = d
+        g = -(rc[j] + lam[j] * d) / t[j]
+        dl[j] = g
+        if d < 0.0:
+            ap = min(ap, -t[j] / d)
+        if g < 0.0:
+            ad = min(ad, -lam[j] / g)
     return ap, ad
 
 
@@ -371,18 +384,27 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
           tol, gap_tol, max_iter, yz, ye):
     """The problem of the module docstring (stage Hessians Hz, gradients gz, slack curvatures He and
     gradients ge, transitions A, B, c, s_0 = s0, rows d_j ≥ f_j): its solution in yz (N+1, NZ) and
-    ye, and (iterations, status: 0 solved, 1 iteration limit, 2 breakdown or non-finite data)."""
+    ye, and (iterations, status: 0 solved, 1 iteration limit, 2 breakdown, non-finite data or a
+    row whose slack is not its last entry)."""
     N = A.shape[0]
     ne = He.shape[0]
     m = cf.shape[0]
     yz[:, :] = 0.0
     ye[:] = 0.0
+    nzf = (N + 1) * NZ
+    cflat = np.empty_like(cidx)
+    cnz = np.empty_like(cnnz)
+    if not _flat_rows(cidx, cnnz, cstage, N, cflat, cnz):
+        return 0, 2
+    yflat = np.zeros(nzf + ne)  # the iterate; yzi, yei its views, copied to yz, ye at the end
+    yzi = yflat[:nzf].reshape(N + 1, NZ)
+    yei = yflat[nzf:]
     for i in range(NX):
-        yz[0, i] = s0[i]
+        yzi[0, i] = s0[i]
     t = np.empty(m)
     lam = np.full(m, L0)
     for j in range(m):
-        t[j] = max(_dot(j, cidx, cval, cnnz, cstage, yz, ye) - cf[j], T0)
+        t[j] = max(_row_dot(j, cflat, cval, cnnz, yflat) - cf[j], T0)
     nu = np.zeros((N + 1, NX))
     nu_new = np.zeros((N + 1, NX))
     Ls = np.zeros((N, NW, NW))
@@ -398,22 +420,25 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
     V = np.zeros((ne, sup.shape[1]))
     r0z = np.empty((N + 1, NZ))
     r0e = np.empty(ne)
-    dlz = np.empty((N + 1, NZ))
-    dle = np.empty(ne)
-    gr = np.empty((N + 1, NZ))
-    gre = np.empty(ne)
+    dlflat = np.empty(nzf + ne)
+    dlz = dlflat[:nzf].reshape(N + 1, NZ)
+    dle = dlflat[nzf:]
+    gflat = np.empty(nzf + ne)
+    gr = gflat[:nzf].reshape(N + 1, NZ)
+    gre = gflat[nzf:]
     rdyn = np.empty((N, NX))
     rp = np.empty(m)
-    dz = np.empty((N + 1, NZ))
-    de = np.empty(ne)
+    dflat = np.empty(nzf + ne)
+    dz = dflat[:nzf].reshape(N + 1, NZ)
+    de = dflat[nzf:]
     dt = np.empty(m)
     dl = np.empty(m)
     rc = np.empty(m)
     status = 1
     it = 0
     for it in range(max_iter + 1):
-        rd, scale, rpn, rdn, mu = _residuals(Hz, gz, He, ge, A, B, c, cidx, cval, cnnz, cstage, cf, yz, ye, t, lam,
-                                             nu, r0z, r0e, rp, rdyn, dlz, dle)
+        rd, scale, rpn, rdn, mu = _residuals(Hz, gz, He, ge, A, B, c, cflat, cval, cnnz, cf, yzi, yei, yflat, t, lam,
+                                             nu, r0z, r0e, rp, rdyn, dlz, dle, dlflat)
         if rd <= tol * (1.0 + scale) and rpn <= tol and rdn <= tol and mu * m <= gap_tol:
             status = 0
             break
@@ -422,15 +447,15 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
             break
         if it == max_iter:
             break
-        _condense(Hz, He, cidx, cval, cnnz, cstage, cvpos, cslack, estage, sup, nsup, t, lam, Hr, hes, V)
+        _condense(Hz, He, cidx, cval, cnnz, cnz, cstage, cvpos, cslack, estage, sup, nsup, t, lam, Hr, hes, V)
         if not _factor(Hr, A, B, N, Ls, Ks, Ps, PA, PB, M):
             status = 2
             break
         for j in range(m):
             rc[j] = t[j] * lam[j]
-        _rhs(r0z, r0e, cidx, cval, cnnz, cstage, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre)
+        _rhs(r0z, r0e, cflat, cval, cnnz, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre, gflat)
         _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu_new, ps, kv)
-        ap, ad = _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, lam, rc, rp, de, dt, dl)
+        ap, ad = _recover(dz, gre, estage, sup, nsup, V, hes, cflat, cval, cnnz, dflat, t, lam, rc, rp, de, dt, dl)
         ap, ad = min(1.0, ap), min(1.0, ad)
         mua = 0.0
         for j in range(m):
@@ -439,19 +464,21 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
         sigma = (mua / mu) ** 3 if mu > 0 else 0.0
         for j in range(m):
             rc[j] = t[j] * lam[j] + dt[j] * dl[j] - sigma * mu
-        _rhs(r0z, r0e, cidx, cval, cnnz, cstage, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre)
+        _rhs(r0z, r0e, cflat, cval, cnnz, estage, sup, nsup, V, hes, t, lam, rc, rp, gr, gre, gflat)
         _solve(gr, A, B, rdyn, N, Ls, Ks, Ps, dz, nu_new, ps, kv)
-        ap, ad = _recover(dz, gre, estage, sup, nsup, V, hes, cidx, cval, cnnz, cstage, t, lam, rc, rp, de, dt, dl)
+        ap, ad = _recover(dz, gre, estage, sup, nsup, V, hes, cflat, cval, cnnz, dflat, t, lam, rc, rp, de, dt, dl)
         ap, ad = min(1.0, 0.99 * ap), min(1.0, 0.99 * ad)
         for k in range(N + 1):
             for i in range(NZ):
-                yz[k, i] += ap * dz[k, i]
+                yzi[k, i] += ap * dz[k, i]
         for e in range(ne):
-            ye[e] += ap * de[e]
+            yei[e] += ap * de[e]
         for j in range(m):
             t[j] += ap * dt[j]
             lam[j] += ad * dl[j]
         for k in range(1, N + 1):
             for i in range(NX):
                 nu[k, i] += ad * (nu_new[k, i] - nu[k, i])
+    yz[:, :] = yzi
+    ye[:] = yei
     return it, status

@@ -139,7 +139,7 @@ class StageQp(DeviationQp):
             zero_slots += [s for v, s in entries if (v, s) not in keep]
             if sum(slack[v] for v, _ in keep) > 1:
                 raise ValueError(f"QP row {r} holds two slacks")
-            rows.append(keep)
+            rows.append(sorted(keep, key=lambda e: bool(slack[e[0]])))  # the slack last (riccati_ip)
         slack_stage = {}
         for keep in rows:
             core = [v for v, _ in keep if lay.core[v]]
