@@ -22,6 +22,7 @@ import math
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg.lapack import dpotrs
 
 __all__ = [
     "batch_posterior",
@@ -297,9 +298,13 @@ def info_to_moments(state_vec, E: int):
 
 
 def info_to_mean(state_vec, E: int) -> np.ndarray:
-    """The posterior mean ``μ_m = Λ⁻¹ b`` alone (the mean of :func:`info_to_moments`, to the bit)."""
+    """The posterior mean ``μ_m = Λ⁻¹ b`` alone (the mean of :func:`info_to_moments`, to the bit:
+    LAPACK's ``potrs``, which ``cho_solve`` calls, without its wrapper's overhead)."""
     b, Lam = unpack_info(state_vec, E)
-    return cho_solve((_chol_lower(Lam), True), b, check_finite=False)
+    mean, info = dpotrs(_chol_lower(Lam), b, lower=1)
+    if info != 0:
+        raise ValueError(f"potrs failed (info {info})")
+    return mean
 
 
 def normalized_innovation(state_vec, phi, y, noise_var) -> float:

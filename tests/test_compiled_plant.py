@@ -118,3 +118,56 @@ def test_compiled_errors_of_one_point_are_the_vectorized_errors_bit_for_bit(whic
     for i in range(s.size):
         e_c, e_l = tr.errors(float(P[i, 0]), float(P[i, 1]), float(theta[i]))
         assert isinstance(e_c, np.float64) and (e_c, e_l) == (want_c[i], want_l[i])
+
+
+def test_compiled_tire_observation_is_the_python_one_bit_for_bit(monkeypatch):
+    """The tire estimator's measurement (slips and forces at the step midpoint) takes the compiled
+    twin for float states: the same floats and the same rejections (low v_x, slips beyond the
+    bound, non-finite values) as the numpy path, on consecutive plant steps and on random pairs."""
+    from metampc_drake.systems import tire_estimator as te
+    fast = te.tire_observation(PAPER_PARAMS)
+    monkeypatch.setattr(te, "compiled_kernels", lambda: None)
+    slow = te.tire_observation(PAPER_PARAMS)
+    rng = np.random.default_rng(5)
+    pairs = []
+    for x, u in _states(3000, 7):
+        x1 = rc._rk4_step_floats(x, u, 1 / 120, TIRES, PAPER_PARAMS, 4, rc.VX_MIN)
+        pairs.append((x, u, x1))
+        pairs.append((x, u, x + 0.05 * rng.normal(size=6)))
+    x, u, x1 = pairs[0]
+    for bad in (np.nan, np.inf):
+        pairs += [(np.r_[x[:4], bad, x[5]], u, x1), (x, np.array([u[0], bad]), x1), (x, u, np.r_[x1[:5], bad])]
+    pairs.append((x, np.array([0.5, np.pi / 2]), x1))  # cos δ = 6e-17: forces of 1e16, finite
+    kinds = {"accepted": 0, "rejected": 0}
+    for x, u, x1 in pairs:
+        a, b = fast(x, u, x1), slow(x, u, x1)
+        assert (a is None) == (b is None)
+        if a is None:
+            kinds["rejected"] += 1
+            continue
+        kinds["accepted"] += 1
+        assert a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes()
+        assert a[0].shape == b[0].shape == (2, 1) and a[1].shape == b[1].shape == (2,)
+    assert kinds["accepted"] > 1000 and kinds["rejected"] > 1000
+
+
+def test_the_plants_tire_output_is_the_python_one_bit_for_bit(monkeypatch):
+    """The plant's ``tire`` output (slips, Pacejka forces, grip factor) takes the compiled twin for
+    Pacejka tires: the same floats as slip_angles and the tire curves, across the v_x clamp."""
+    from metampc_drake.systems import race_car as plant_module
+    track = Track.paper()
+    plant = plant_module.RaceCarPlant(track, PAPER_PARAMS, tires=TIRES)
+    context = plant.CreateDefaultContext()
+    port = plant.GetOutputPort("tire")
+    outputs = []
+    for compiled in (True, False):
+        if not compiled:
+            monkeypatch.setattr(plant_module, "compiled_kernels", lambda: None)
+        values = []
+        for x, u in _states(2000, 11):
+            context.SetDiscreteState(plant.state_index, x)
+            plant.get_input_port(0).FixValue(context, u)
+            values.append(port.Eval(context).copy())
+        outputs.append(np.array(values))
+    assert outputs[0].tobytes() == outputs[1].tobytes()
+    assert np.isfinite(outputs[0]).all() and (outputs[0][:, 2] != 0).any()

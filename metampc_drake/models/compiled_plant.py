@@ -3,7 +3,8 @@ tires (:func:`metampc_drake.models.race_car.rk4_step` on one state), the project
 on the track (:meth:`metampc_drake.models.track.Track.project` with a guess), the contouring and lag
 errors of one point (:meth:`~metampc_drake.models.track.Track.errors`), the track's frame at the
 MPCC's stages (:meth:`~metampc_drake.models.track.Track.frames`) and the slip angles there with their
-gradients and linearized rows (:meth:`~metampc_drake.control.mpcc.program.MpccProgram.slip_values`).  Each does the same
+gradients and linearized rows (:meth:`~metampc_drake.control.mpcc.program.MpccProgram.slip_values`), the plant's tire
+output and the tire estimator's measurement (:func:`~metampc_drake.systems.tire_estimator.tire_observation`).  Each does the same
 operations in the same order, with the same libm calls, as its Python twin, so the floats are the
 same bit for bit (tested), at a fraction of the cost.  Imported only where numba is installed
 (the ``fast`` extra); without it the Python paths run, so a race's floats do not depend on
@@ -42,6 +43,53 @@ def _f(z, T, delta, cd, sd, tire, car, lo):
     out[4] = (F_r + F_f * cd - m * vx * om) / m
     out[5] = (F_f * lf * cd - F_r * lr) / Iz
     return out
+
+
+@nb.njit(cache=True)
+def tire_forces(x, delta, tire, car, lo):
+    """The plant's ``tire`` output at ``x`` (6,) and steering ``delta``: ``(s_f, s_r, F_f, F_r)``,
+    :func:`~metampc_drake.models.race_car.slip_angles` (v_x clamped below at ``lo``) and the
+    Pacejka curves, term for term (``tire``, ``car`` as in :func:`_f`)."""
+    lf, lr = car[2], car[3]
+    vx, vy, om = x[3], x[4], x[5]
+    vxs = vx
+    if lo > vx:  # max(vx, lo), as Python's max picks it
+        vxs = lo
+    s_f = delta - math.atan2(vy + om * lf, vxs)
+    s_r = -math.atan2(vy - om * lr, vxs)
+    return (s_f, s_r, tire[2] * math.sin(tire[1] * math.atan(tire[0] * s_f)),
+            tire[5] * math.sin(tire[4] * math.atan(tire[3] * s_r)))
+
+
+@nb.njit(cache=True)
+def tire_observation(x_prev, x, u, dt, vx_min, max_slip, car):
+    """:func:`~metampc_drake.systems.tire_estimator.tire_observation`'s measurement from ``x_prev → x``
+    (6,) under ``u`` (2,): ``(ok, s_f, s_r, F_f, F_r)``, the forces of
+    :func:`~metampc_drake.models.race_car.lateral_forces_from_states` and the slips of
+    :func:`~metampc_drake.models.race_car.slip_angles` at the step midpoint (no clamp), term for
+    term; ``ok`` False where that function rejects the step (a non-finite value, ``v_x < vx_min``
+    at either end, a slip beyond ``max_slip``). ``car`` as in :func:`_f`."""
+    for i in range(6):
+        if not (math.isfinite(x_prev[i]) and math.isfinite(x[i])):
+            return False, 0.0, 0.0, 0.0, 0.0
+    if not (math.isfinite(u[0]) and math.isfinite(u[1])):
+        return False, 0.0, 0.0, 0.0, 0.0
+    if x_prev[3] < vx_min or x[3] < vx_min:
+        return False, 0.0, 0.0, 0.0, 0.0
+    m, Iz, lf, lr = car[0], car[1], car[2], car[3]
+    delta = u[1]
+    vx, vy, om = 0.5 * (x_prev[3] + x[3]), 0.5 * (x_prev[4] + x[4]), 0.5 * (x_prev[5] + x[5])
+    a = m * ((x[4] - x_prev[4]) / dt + vx * om)
+    b = Iz * ((x[5] - x_prev[5]) / dt)
+    F_f = (a * lr + b) / ((lf + lr) * math.cos(delta))
+    F_r = (a * lf - b) / (lf + lr)
+    s_f = delta - math.atan2(vy + om * lf, vx)
+    s_r = -math.atan2(vy - om * lr, vx)
+    if not (math.isfinite(s_f) and math.isfinite(s_r) and math.isfinite(F_f) and math.isfinite(F_r)):
+        return False, 0.0, 0.0, 0.0, 0.0
+    if max(abs(s_f), abs(s_r)) > max_slip:
+        return False, 0.0, 0.0, 0.0, 0.0
+    return True, s_f, s_r, F_f, F_r
 
 
 @nb.njit(cache=True)

@@ -137,8 +137,14 @@ class BlrEstimator(LeafSystem):
 
     def _remember(self, context, discrete_state):
         x = self.get_input_port(0).Eval(context)
-        ok = float(np.isfinite(x).all())
-        discrete_state.get_mutable_vector(self._memory).SetFromVector(np.r_[np.nan_to_num(x), ok])
+        discrete_state.get_mutable_vector(self._memory).SetFromVector(self._memory_of(x, bool(np.isfinite(x).all())))
+
+    def _memory_of(self, x, x_ok: bool) -> np.ndarray:
+        """The memory ``[x (non-finite entries zeroed, as nan_to_num), x finite]``."""
+        out = np.empty(self._nx + 1)
+        out[:self._nx] = x if x_ok else np.nan_to_num(x)
+        out[self._nx] = float(x_ok)
+        return out
 
     def _update(self, context, discrete_state):
         x = self.get_input_port(0).Eval(context)
@@ -163,7 +169,7 @@ class BlrEstimator(LeafSystem):
                 if new_window is not None:
                     discrete_state.get_mutable_vector(self._window).SetFromVector(new_window)
         discrete_state.get_mutable_vector(self._stats).SetFromVector(stats)
-        discrete_state.get_mutable_vector(self._memory).SetFromVector(np.r_[np.nan_to_num(x), float(x_ok)])
+        discrete_state.get_mutable_vector(self._memory).SetFromVector(self._memory_of(x, x_ok))
 
     def _features(self, z):
         """Per-output feature vectors ``[φ_0, ..., φ_{D-1}]`` of ``z``, or None (reject)."""

@@ -21,6 +21,9 @@ error (central differences about the step midpoint).
 Rejected (``None``, counted by the estimator): ``v_x < vx_min`` at either state (the slip angles
 are meaningless at low speed and the force noise, ∝ 1/dt, dominates), any non-finite state,
 input, force or slip, or ``|s_f|`` or ``|s_r|`` above ``max_slip`` (rad).
+
+Where numba is installed, float states and inputs take the compiled twin
+(``compiled_plant.tire_observation``: the same floats and rejections, tested).
 """
 
 from __future__ import annotations
@@ -28,8 +31,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..features.featuremap import FeatureModel
+from ..models import compiled_kernels
 from ..models import race_car as rc
-from ..models.race_car import PAPER_PARAMS, CarParams
+from ..models.race_car import PAPER_PARAMS, CarParams, _is_float_vector
 from .blr_estimator import BlrEstimator
 
 __all__ = ["TIRE_DT", "tire_observation", "TireForceEstimator"]
@@ -48,8 +52,13 @@ def tire_observation(params: CarParams = PAPER_PARAMS, dt: float = TIRE_DT, vx_m
     dt, vx_min, max_slip = float(dt), float(vx_min), float(max_slip)
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
+    kernels = compiled_kernels()
+    car = rc._car_array(params)
 
     def observe(x_prev, u_prev, x):
+        if kernels is not None and _is_float_vector(x_prev, 6) and _is_float_vector(x, 6) and _is_float_vector(u_prev, 2):
+            ok, s_f, s_r, F_f, F_r = kernels.tire_observation(x_prev, x, u_prev, dt, vx_min, max_slip, car)
+            return (np.array([[s_f], [s_r]]), np.array([F_f, F_r])) if ok else None
         x_prev = np.asarray(x_prev, dtype=float).reshape(6)
         x = np.asarray(x, dtype=float).reshape(6)
         u = np.asarray(u_prev, dtype=float).reshape(2)
