@@ -20,19 +20,30 @@ import numpy as np
 
 
 @nb.njit(cache=True)
+def tire_forces(x, delta, tire, car, lo):
+    """The slip angles and Pacejka forces at ``x`` (6,) and steering ``delta``: ``(s_f, s_r, F_f,
+    F_r)``, :func:`~metampc_drake.models.race_car.slip_angles` (v_x clamped below at ``lo``; NaN:
+    no clamp) and the tire curves, term for term; the plant's ``tire`` output and :func:`_f`'s
+    forces (``tire``, ``car`` as in :func:`_f`)."""
+    lf, lr = car[2], car[3]
+    vx, vy, om = x[3], x[4], x[5]
+    vxs = vx
+    if lo > vx:  # max(vx, lo), as Python's max picks it
+        vxs = lo
+    s_f = delta - math.atan2(vy + om * lf, vxs)
+    s_r = -math.atan2(vy - om * lr, vxs)
+    return (s_f, s_r, tire[2] * math.sin(tire[1] * math.atan(tire[0] * s_f)),
+            tire[5] * math.sin(tire[4] * math.atan(tire[3] * s_r)))
+
+
+@nb.njit(cache=True)
 def _f(z, T, delta, cd, sd, tire, car, lo):
     """The bicycle's ẋ at ``z`` (6,): :func:`~metampc_drake.models.race_car._rk4_step_floats`'s
     ``f``, term for term. ``tire`` = [B_f, C_f, D_f, B_r, C_r, D_r]; ``car`` = [m, I_z, l_f, l_r,
     C_m1, C_m2, C_r0, C_r2]; ``lo``: the slip's v_x clamp (NaN: none)."""
     m, Iz, lf, lr = car[0], car[1], car[2], car[3]
     psi, vx, vy, om = z[2], z[3], z[4], z[5]
-    vxs = vx
-    if not math.isnan(lo) and lo > vx:  # max(vx, lo), as Python's max picks it
-        vxs = lo
-    s_f = delta - math.atan2(vy + om * lf, vxs)
-    s_r = -math.atan2(vy - om * lr, vxs)
-    F_f = tire[2] * math.sin(tire[1] * math.atan(tire[0] * s_f))
-    F_r = tire[5] * math.sin(tire[4] * math.atan(tire[3] * s_r))
+    _, _, F_f, F_r = tire_forces(z, delta, tire, car, lo)
     F_x = (car[4] - car[5] * vx) * T - car[6] - car[7] * vx * vx
     cpsi, spsi = math.cos(psi), math.sin(psi)
     out = np.empty(6)
@@ -43,22 +54,6 @@ def _f(z, T, delta, cd, sd, tire, car, lo):
     out[4] = (F_r + F_f * cd - m * vx * om) / m
     out[5] = (F_f * lf * cd - F_r * lr) / Iz
     return out
-
-
-@nb.njit(cache=True)
-def tire_forces(x, delta, tire, car, lo):
-    """The plant's ``tire`` output at ``x`` (6,) and steering ``delta``: ``(s_f, s_r, F_f, F_r)``,
-    :func:`~metampc_drake.models.race_car.slip_angles` (v_x clamped below at ``lo``) and the
-    Pacejka curves, term for term (``tire``, ``car`` as in :func:`_f`)."""
-    lf, lr = car[2], car[3]
-    vx, vy, om = x[3], x[4], x[5]
-    vxs = vx
-    if lo > vx:  # max(vx, lo), as Python's max picks it
-        vxs = lo
-    s_f = delta - math.atan2(vy + om * lf, vxs)
-    s_r = -math.atan2(vy - om * lr, vxs)
-    return (s_f, s_r, tire[2] * math.sin(tire[1] * math.atan(tire[0] * s_f)),
-            tire[5] * math.sin(tire[4] * math.atan(tire[3] * s_r)))
 
 
 @nb.njit(cache=True)
