@@ -152,8 +152,9 @@ def test_compiled_tire_observation_is_the_python_one_bit_for_bit(monkeypatch):
 
 
 def test_the_plants_tire_output_is_the_python_one_bit_for_bit(monkeypatch):
-    """The plant's ``tire`` output (slips, Pacejka forces, grip factor) takes the compiled twin for
-    Pacejka tires: the same floats as slip_angles and the tire curves, across the v_x clamp."""
+    """The plant's ``tire`` output (slips, Pacejka forces, grip factor: ``slips_and_forces``) takes
+    the compiled twin for Pacejka tires: the same floats as slip_angles and the tire curves, across
+    the v_x clamp."""
     from metampc_drake.systems import race_car as plant_module
     track = Track.paper()
     plant = plant_module.RaceCarPlant(track, PAPER_PARAMS, tires=TIRES)
@@ -162,7 +163,7 @@ def test_the_plants_tire_output_is_the_python_one_bit_for_bit(monkeypatch):
     outputs = []
     for compiled in (True, False):
         if not compiled:
-            monkeypatch.setattr(plant_module, "compiled_kernels", lambda: None)
+            monkeypatch.setattr(rc, "compiled_kernels", lambda: None)
         values = []
         for x, u in _states(2000, 11):
             context.SetDiscreteState(plant.state_index, x)

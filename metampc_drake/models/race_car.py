@@ -254,6 +254,21 @@ def slip_angles(x, u, params: CarParams = PAPER_PARAMS, vx_min: float | None = V
     return s_f, s_r
 
 
+def slips_and_forces(x, u, tires, params: CarParams = PAPER_PARAMS, vx_min: float | None = VX_MIN):
+    """``(s_f, s_r, F_f, F_r)``: :func:`slip_angles` and the tire forces there (the plant's ``tire``
+    output). Finite float states with Pacejka tires take the compiled twin where numba is
+    installed (``compiled_plant.tire_forces``: the same floats)."""
+    front, rear = _split_tires(tires)
+    kernels = compiled_kernels()
+    if (kernels is not None and type(front) is PacejkaTire and type(rear) is PacejkaTire
+            and is_float_vector(x, 6) and is_float_vector(u, 2) and all(map(math.isfinite, x))
+            and math.isfinite(u[1])):
+        return kernels.tire_forces(x, float(u[1]), pacejka_array(front, rear), car_array(params),
+                                   math.nan if vx_min is None else float(vx_min))
+    s_f, s_r = slip_angles(x, u, params, vx_min)
+    return s_f, s_r, front(s_f), rear(s_r)
+
+
 def slip_angle_jacobians(x, u, params: CarParams = PAPER_PARAMS, vx_min: float | None = VX_MIN):
     """Slip angles ``(s_f, s_r)`` (B,) of float ``x`` (6, B), ``u`` (2, B) and their gradients
     ``∂s_f/∂[x, u]``, ``∂s_r/∂[x, u]`` (B, 8): the derivatives :func:`bicycle_dynamics` uses (the
@@ -391,13 +406,13 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
     """
     if n_substeps < 1:
         raise ValueError("n_substeps must be >= 1")
-    if _is_float_vector(x, 6) and _is_float_vector(u, 2):
+    if is_float_vector(x, 6) and is_float_vector(u, 2):
         front, rear = _split_tires(tires)
         kernels = compiled_kernels()
         if (kernels is not None and type(front) is PacejkaTire and type(rear) is PacejkaTire
                 and all(map(math.isfinite, x)) and math.isfinite(u[0]) and math.isfinite(u[1])):
             # (non-finite states keep the Python path: math.sin raises where numba's gives NaN)
-            return kernels.rk4_step(x, u[0], u[1], _pacejka_array(front, rear), _car_array(params), float(dt),
+            return kernels.rk4_step(x, u[0], u[1], pacejka_array(front, rear), car_array(params), float(dt),
                                     int(n_substeps), math.nan if vx_min is None else float(vx_min))
         return _rk4_step_floats(x, u, dt, tires, params, n_substeps, vx_min)
     h = dt / n_substeps
@@ -415,19 +430,20 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
     return x
 
 
-def _is_float_vector(a, n: int) -> bool:
+def is_float_vector(a, n: int) -> bool:
+    """Is ``a`` a float64 array of shape (n,) (what the compiled float paths take)?"""
     return type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (n,)
 
 
 @functools.lru_cache(maxsize=64)
-def _pacejka_array(front, rear) -> np.ndarray:
-    """``[B_f, C_f, D_f, B_r, C_r, D_r]`` for the compiled plant step."""
+def pacejka_array(front, rear) -> np.ndarray:
+    """``[B_f, C_f, D_f, B_r, C_r, D_r]`` for the compiled plant paths."""
     return np.array([front.B, front.C, front.D, rear.B, rear.C, rear.D], dtype=float)
 
 
 @functools.lru_cache(maxsize=8)
-def _car_array(params) -> np.ndarray:
-    """``[m, I_z, l_f, l_r, C_m1, C_m2, C_r0, C_r2]`` for the compiled plant step."""
+def car_array(params) -> np.ndarray:
+    """``[m, I_z, l_f, l_r, C_m1, C_m2, C_r0, C_r2]`` for the compiled plant paths."""
     p = params
     return np.array([p.m, p.Iz, p.lf, p.lr, p.Cm1, p.Cm2, p.Cr0, p.Cr2], dtype=float)
 

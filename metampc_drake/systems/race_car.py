@@ -68,9 +68,8 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
 
-from ..models import compiled_kernels
 from ..models import race_car as rc
-from ..models.race_car import PAPER_PARAMS, VX_MIN, CarParams, _is_float_vector
+from ..models.race_car import PAPER_PARAMS, VX_MIN, CarParams
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, base_tire_pair
 from ..models.track import Track
 
@@ -257,14 +256,7 @@ class RaceCarPlant(LeafSystem):
         x = context.get_discrete_state(self.state_index).get_value()
         u = self.u_port.Eval(context)
         tires, factor = self._current_tires(context)
-        kernels = compiled_kernels()
-        if (kernels is not None and type(tires.front) is PacejkaTire and type(tires.rear) is PacejkaTire
-                and _is_float_vector(x, 6) and _is_float_vector(u, 2)):  # the same floats, compiled
-            s_f, s_r, F_f, F_r = kernels.tire_forces(x, float(u[1]), rc._pacejka_array(tires.front, tires.rear),
-                                                     rc._car_array(self.params), VX_MIN)
-        else:
-            s_f, s_r = rc.slip_angles(x, u, self.params)
-            F_f, F_r = tires.front(s_f), tires.rear(s_r)
+        s_f, s_r, F_f, F_r = rc.slips_and_forces(x, u, tires, self.params)
         output.SetFromVector([s_f, s_r, F_f, F_r, factor])
 
     def _update(self, context, discrete_state):

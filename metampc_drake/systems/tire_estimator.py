@@ -33,7 +33,7 @@ import numpy as np
 from ..features.featuremap import FeatureModel
 from ..models import compiled_kernels
 from ..models import race_car as rc
-from ..models.race_car import PAPER_PARAMS, CarParams, _is_float_vector
+from ..models.race_car import PAPER_PARAMS, CarParams, is_float_vector
 from .blr_estimator import BlrEstimator
 
 __all__ = ["TIRE_DT", "tire_observation", "TireForceEstimator"]
@@ -53,10 +53,10 @@ def tire_observation(params: CarParams = PAPER_PARAMS, dt: float = TIRE_DT, vx_m
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
     kernels = compiled_kernels()
-    car = rc._car_array(params)
+    car = rc.car_array(params)
 
     def observe(x_prev, u_prev, x):
-        if kernels is not None and _is_float_vector(x_prev, 6) and _is_float_vector(x, 6) and _is_float_vector(u_prev, 2):
+        if kernels is not None and is_float_vector(x_prev, 6) and is_float_vector(x, 6) and is_float_vector(u_prev, 2):
             ok, s_f, s_r, F_f, F_r = kernels.tire_observation(x_prev, x, u_prev, dt, vx_min, max_slip, car)
             return (np.array([[s_f], [s_r]]), np.array([F_f, F_r])) if ok else None
         x_prev = np.asarray(x_prev, dtype=float).reshape(6)
