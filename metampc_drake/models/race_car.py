@@ -259,10 +259,8 @@ def slips_and_forces(x, u, tires, params: CarParams = PAPER_PARAMS, vx_min: floa
     output). Finite float states with Pacejka tires take the compiled twin where numba is
     installed (``compiled_plant.tire_forces``: the same floats)."""
     front, rear = _split_tires(tires)
-    kernels = compiled_kernels()
-    if (kernels is not None and type(front) is PacejkaTire and type(rear) is PacejkaTire
-            and is_float_vector(x, 6) and is_float_vector(u, 2) and all(map(math.isfinite, x))
-            and math.isfinite(u[1])):
+    kernels = _pacejka_kernels(x, u, front, rear)
+    if kernels is not None:
         return kernels.tire_forces(x, float(u[1]), pacejka_array(front, rear), car_array(params),
                                    math.nan if vx_min is None else float(vx_min))
     s_f, s_r = slip_angles(x, u, params, vx_min)
@@ -408,10 +406,8 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
         raise ValueError("n_substeps must be >= 1")
     if is_float_vector(x, 6) and is_float_vector(u, 2):
         front, rear = _split_tires(tires)
-        kernels = compiled_kernels()
-        if (kernels is not None and type(front) is PacejkaTire and type(rear) is PacejkaTire
-                and all(map(math.isfinite, x)) and math.isfinite(u[0]) and math.isfinite(u[1])):
-            # (non-finite states keep the Python path: math.sin raises where numba's gives NaN)
+        kernels = _pacejka_kernels(x, u, front, rear)
+        if kernels is not None:
             return kernels.rk4_step(x, u[0], u[1], pacejka_array(front, rear), car_array(params), float(dt),
                                     int(n_substeps), math.nan if vx_min is None else float(vx_min))
         return _rk4_step_floats(x, u, dt, tires, params, n_substeps, vx_min)
@@ -428,6 +424,18 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
         k4 = f(x + h * k3)
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return x
+
+
+def _pacejka_kernels(x, u, front, rear):
+    """:mod:`.compiled_plant` for finite float ``x`` (6,), ``u`` (2,) with Pacejka tires where numba
+    is installed, else None (non-finite values keep the Python paths: ``math.sin`` raises where
+    numba's gives NaN)."""
+    kernels = compiled_kernels()
+    if (kernels is not None and type(front) is PacejkaTire and type(rear) is PacejkaTire
+            and is_float_vector(x, 6) and is_float_vector(u, 2) and all(map(math.isfinite, x))
+            and math.isfinite(u[0]) and math.isfinite(u[1])):
+        return kernels
+    return None
 
 
 def is_float_vector(a, n: int) -> bool:

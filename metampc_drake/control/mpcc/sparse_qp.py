@@ -20,17 +20,9 @@ import numpy as np
 from pydrake.solvers import SolutionResult
 
 from ..solution import SolverResult
+from .compiled import available as numba_available
 
 __all__ = ["DeviationQp", "piqp_available"]
-
-
-def _sparse_kernels():
-    """:mod:`.sparse_qp_kernels` (the same floats, compiled), or None without numba."""
-    try:
-        from . import sparse_qp_kernels
-    except ImportError:
-        return None
-    return sparse_qp_kernels
 
 
 def piqp_available() -> bool:
@@ -108,7 +100,10 @@ class DeviationQp:
         self._q_idx = np.concatenate([q.idx for q in p.quadratic_terms] + [si.ravel()])
         self._solver, self._key = None, None
         self._static_layout()
-        self._qp_kernels = _sparse_kernels()
+        self._qp_kernels = None  #: :mod:`.sparse_qp_kernels` where numba is installed (the same floats)
+        if numba_available():
+            from . import sparse_qp_kernels
+            self._qp_kernels = sparse_qp_kernels
         self.iterations = 0  #: the solver's iterations of the last solve
 
     def _check_backend(self, program):
