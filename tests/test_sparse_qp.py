@@ -65,8 +65,8 @@ def test_assembled_qp_is_the_drake_program(track):
 
 
 def test_compiled_assembly_is_the_numpy_assembly_bit_for_bit(track):
-    """Where numba is installed the box intersection and the sparse values come from
-    ``sparse_qp_kernels``: every array of the assembled QP is the numpy assembly's to the byte at
+    """Where numba is installed the QP is assembled by ``sparse_qp_kernels`` (one kernel once its
+    pattern is set up): every array of the assembled QP is the numpy assembly's to the byte at
     perturbed points; and the box intersection is ``np.maximum.at`` / ``np.minimum.at``'s for
     variables in several boxes, with NaN and ±0 bounds."""
     pytest.importorskip("numba")
@@ -75,6 +75,9 @@ def test_compiled_assembly_is_the_numpy_assembly_bit_for_bit(track):
     qp = sparse_qp.DeviationQp(mpcc.program)
     assert qp._qp_kernels is sparse_qp_kernels
     rng = np.random.default_rng(1)
+    served = []
+    compiled = qp._assemble_compiled
+    qp._assemble_compiled = lambda zbar: served.append(compiled(zbar)) or served[-1]
     for _ in range(5):
         zbar = perturbed(mpcc.program, z, rng)
         got = {k: (v.data.copy(), v.indices.copy(), v.indptr.copy()) if hasattr(v, "indptr") else (np.array(v),)
@@ -85,6 +88,8 @@ def test_compiled_assembly_is_the_numpy_assembly_bit_for_bit(track):
         for k, v in want.items():
             v = (v.data, v.indices, v.indptr) if hasattr(v, "indptr") else (np.array(v),)
             assert all(a.tobytes() == b.tobytes() for a, b in zip(got[k], v)), k
+    # the first QP set up the pattern; the others came from the one-kernel assembly
+    assert served[0] is None and all(qp is not None for qp in served[1:])
     n, m = 7, 40
     idx = rng.integers(0, n - 1, m)  # the last variable in no box
     lb, ub = rng.normal(size=m), rng.normal(size=m)

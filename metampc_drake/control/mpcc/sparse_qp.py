@@ -55,6 +55,11 @@ class _Pattern:
         self._take = np.flatnonzero(self.keep)
         self._matrix = None
 
+    def with_data(self, data):
+        """The pattern's matrix (set up by :meth:`matrix`) with the slot values ``data``."""
+        self._matrix.data = data
+        return self._matrix
+
     def matrix(self, values, kernels=None):
         if kernels is not None:
             data = np.empty(self.nnz)
@@ -101,6 +106,7 @@ class DeviationQp:
         self._solver, self._key = None, None
         self._static_layout()
         self._qp_kernels = None  #: :mod:`.sparse_qp_kernels` where numba is installed (the same floats)
+        self._compiled = None  #: what its assembly needs for the pattern set up last
         if numba_available():
             from . import sparse_qp_kernels
             self._qp_kernels = sparse_qp_kernels
@@ -165,6 +171,10 @@ class DeviationQp:
     def assemble(self, zbar):
         """The QP about ``zbar``: a dict of P (upper triangle), q, c, A, b, G, h_l, h_u, x_l, x_u
         (scipy CSC matrices, valid until the next call, and arrays, in the program's variable order)."""
+        if self._qp_kernels is not None:
+            qp = self._assemble_compiled(zbar)
+            if qp is not None:
+                return qp
         p, n = self.program, self.n
         # rows: the constant groups' bounds shifted by A z̄, the varying blocks' data about z̄
         bounds = [r.bounds_about(zbar) for r in self.rows]
@@ -205,10 +215,93 @@ class DeviationQp:
         else:
             qv = np.bincount(self._q_idx, weights=np.concatenate(lin_b + [b2.ravel()]), minlength=n)
         eq_vals = np.concatenate(self._eq_const + [Ad.ravel(), np.ones(fixed.size)])
-        return {"P": self._P.matrix(np.concatenate([self._P_const, Q.ravel()]), kernels), "q": qv,
-                "c": const + float(np.sum(c2)), "A": self._A.matrix(eq_vals, kernels), "b": b,
-                "G": self._G.matrix(np.concatenate(self._in_const + in_vals), kernels), "h_l": np.concatenate(in_lb),
-                "h_u": np.concatenate(in_ub), "x_l": x_l, "x_u": x_u}
+        qp = {"P": self._P.matrix(np.concatenate([self._P_const, Q.ravel()]), kernels), "q": qv,
+              "c": const + float(np.sum(c2)), "A": self._A.matrix(eq_vals, kernels), "b": b,
+              "G": self._G.matrix(np.concatenate(self._in_const + in_vals), kernels), "h_l": np.concatenate(in_lb),
+              "h_u": np.concatenate(in_ub), "x_l": x_l, "x_u": x_u}
+        if kernels is not None:
+            self._compiled = self._compiled_layout(fixed, qp)
+        return qp
+
+    def _compiled_layout(self, fixed, qp):
+        """What :func:`.sparse_qp_kernels.deviation_values` needs beyond the QP's varying data, for
+        the pattern just set up (pinned variables ``fixed``; ``qp``: a QP of it, for the sizes)."""
+        p, rows = self.program, self.rows
+        groups = self._eq_groups + self._in_groups
+        sizes = [rows[g].lb.size for g in groups]
+        dst, n_eq, n_in = [], 0, 0
+        for g, m in zip(groups, sizes):
+            if rows[g].equality:
+                dst.append(n_eq)
+                n_eq += m
+            else:
+                dst.append(n_in)
+                n_in += m
+        dst.append(n_in)  # where the slip and band rows begin in h_l, h_u
+        ints = lambda x: np.asarray(x, dtype=np.int64)  # noqa: E731
+        cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0)  # noqa: E731
+        quad = p.quadratic_terms
+
+        def values(pattern, constant):  # a pattern's entry values, the constant ones first
+            v = np.zeros(pattern.keep.size)
+            v[:sum(a.size for a in constant)] = cat(constant)
+            return v
+
+        slip_index = p.slip_index if p.slip_rows else np.zeros((0, 10), dtype=np.int64)
+        return dict(
+            groups=groups, A=[rows[g].A for g in groups], Q=[q.Q for q in quad], fixed=ints(fixed),
+            mats=cat([rows[g].A.ravel(order="F") for g in groups]),
+            mat_off=ints(np.cumsum([0] + [rows[g].A.size for g in groups])[:-1]),
+            mat_m=ints([rows[g].A.shape[0] for g in groups]), mat_n=ints([rows[g].A.shape[1] for g in groups]),
+            mat_idx=ints(cat([rows[g].idx for g in groups])),
+            idx_off=ints(np.cumsum([0] + [rows[g].idx.size for g in groups])[:-1]),
+            to_b=np.array([rows[g].equality for g in groups]), dst_off=ints(dst), n_eq_rows=n_eq,
+            quad=cat([q.Q.ravel(order="F") for q in quad]),
+            quad_off=ints(np.cumsum([0] + [q.Q.size for q in quad])[:-1]), quad_n=ints([q.idx.size for q in quad]),
+            quad_idx=ints(cat([q.idx for q in quad])), quad_ioff=ints(np.cumsum([0] + [q.idx.size for q in quad])[:-1]),
+            quad_b=cat([q.b for q in quad]), quad_c=np.array([q.c for q in quad], dtype=float),
+            slip_index=np.ascontiguousarray(slip_index, dtype=np.int64),
+            P_vals=values(self._P, [self._P_const]), P_start=self._P_const.size,
+            A_vals=values(self._A, self._eq_const), A_start=sum(a.size for a in self._eq_const),
+            G_vals=values(self._G, self._in_const), G_start=sum(a.size for a in self._in_const),
+            q_vals=np.empty(self._q_idx.size),
+            sizes=(self.n, qp["b"].size, qp["h_l"].size, self._P.nnz, self._A.nnz, self._G.nnz))
+
+    def _assemble_compiled(self, zbar):
+        """:meth:`assemble` by one numba kernel for the pattern set up last, the same floats; None
+        if there is none yet, or the program's constant rows or terms were replaced."""
+        c = self._compiled
+        if c is None:
+            return None
+        p, rows = self.program, self.rows
+        if (any(rows[g].A is not A for g, A in zip(c["groups"], c["A"]))
+                or any(q.Q is not Q for q, Q in zip(p.quadratic_terms, c["Q"]))):
+            return None
+        Q, b2, c2, A, lb2, ub2, Ad, bd2 = p.stage_data_about(zbar)
+        if p.slip_rows:
+            As, slb, sub = p.slip_data
+        else:
+            As, slb, sub = np.zeros((0, 4, 10)), np.zeros((0, 4)), np.zeros((0, 4))
+        n, nb, nh, nP, nA, nG = c["sizes"]
+        x_l, x_u, b, h_l, h_u, qv = (np.empty(n), np.empty(n), np.empty(nb), np.empty(nh), np.empty(nh),
+                                     np.empty(n))
+        P_data, A_data, G_data = np.empty(nP), np.empty(nA), np.empty(nG)
+        groups = c["groups"]
+        status, const = self._qp_kernels.deviation_values(
+            zbar, c["mats"], c["mat_off"], c["mat_m"], c["mat_n"], c["mat_idx"], c["idx_off"], c["to_b"], c["dst_off"],
+            np.concatenate([rows[g].lb for g in groups]), np.concatenate([rows[g].ub for g in groups]),
+            c["quad"], c["quad_off"], c["quad_n"], c["quad_idx"], c["quad_ioff"], c["quad_b"], c["quad_c"],
+            self._box_idx, self._box_order, np.concatenate([r.lb for r in self.boxes]),
+            np.concatenate([r.ub for r in self.boxes]), c["fixed"],
+            Q.ravel(), b2.ravel(), float(np.sum(c2)), np.ascontiguousarray(As), c["slip_index"],
+            np.ascontiguousarray(slb), np.ascontiguousarray(sub), A.ravel(), lb2.ravel(), ub2.ravel(), Ad.ravel(),
+            bd2.ravel(), self._P.slot, self._P._take, c["P_vals"], c["P_start"], self._A.slot, self._A._take,
+            c["A_vals"], c["A_start"], self._G.slot, self._G._take, c["G_vals"], c["G_start"], self._q_idx,
+            c["q_vals"], c["n_eq_rows"], x_l, x_u, b, h_l, h_u, qv, P_data, A_data, G_data)
+        if status != 0:
+            return None
+        return {"P": self._P.with_data(P_data), "q": qv, "c": float(const), "A": self._A.with_data(A_data), "b": b,
+                "G": self._G.with_data(G_data), "h_l": h_l, "h_u": h_u, "x_l": x_l, "x_u": x_u}
 
     # ------------------------------------------------------------------ solve
     def reset(self):
