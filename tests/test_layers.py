@@ -1,16 +1,21 @@
 """The package's layers (docs: math -> systems -> builders -> experiments -> figures/bench -> cli),
 read from the source by ``ast``: no module imports from a higher layer, none imports or reads
-another module's private (``_``) names."""
+another module's private (``_``) names; and every module imports on its own, first (no import
+cycle that only a lucky order hides)."""
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 import metampc_drake
 
 ROOT = Path(metampc_drake.__file__).parent
 #: layer of each top-level module or subpackage; a module may import its own layer and those below
 LAYERS = {
-    "defaults": 0, "bench_variants": 0, "blr": 0, "change_test": 0, "models": 0, "features": 0, "control": 0,
+    "defaults": 0, "bench_variants": 0, "blr": 0, "blr_kernels": 0, "change_test": 0, "models": 0, "features": 0, "control": 0,
     "race_metrics": 0,  # numpy on logged runs
     "systems": 1, "builders": 2,
     "plotting": 3,  # drawing, used by experiments.evaluate
@@ -74,3 +79,44 @@ def test_no_private_names_across_modules():
                     and node.attr.startswith("_") and not node.attr.startswith("__")):
                 leaks.append(f"{'.'.join(parts)}: {node.value.id}.{node.attr}")
     assert leaks == []
+
+
+#: run in a fresh interpreter: the third-party libraries imported once, then each of the package's
+#: modules imported first in a forked child (the package itself never imported by the parent)
+_FIRST_IMPORTS = r"""
+import importlib, os, sys, traceback
+import numpy, scipy, torch, pydrake.all  # noqa: F401  (shared by the children, not re-imported)
+try:
+    import numba  # noqa: F401
+except ImportError:
+    pass
+failed = []
+for name in sys.argv[1:]:
+    pid = os.fork()
+    if pid == 0:
+        try:
+            importlib.import_module(name)
+        except BaseException:
+            traceback.print_exc()
+            os._exit(1)
+        os._exit(0)
+    if os.waitpid(pid, 0)[1] != 0:
+        failed.append(name)
+print("FAILED", failed)
+sys.exit(1 if failed else 0)
+"""
+
+
+@pytest.mark.slow
+def test_every_module_imports_first():
+    """Each module of the package imported first, alone (as a notebook's first line would): none
+    fails (``models.tires`` once did, by a cycle with ``models.race_car``)."""
+    names = []
+    for parts, _ in _modules():
+        if parts[-1] == "__main__":
+            continue
+        names.append(".".join(["metampc_drake"] + (parts[:-1] if parts[-1] == "__init__" else parts)))
+    out = subprocess.run([sys.executable, "-c", _FIRST_IMPORTS, *names], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
+    assert "FAILED []" in out.stdout and len(names) > 60

@@ -426,12 +426,19 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
     return x
 
 
+@functools.cache
+def _pacejka_tire():
+    """:class:`.tires.PacejkaTire`, imported on first use: :mod:`.tires` imports this module."""
+    from .tires import PacejkaTire
+    return PacejkaTire
+
+
 def _pacejka_kernels(x, u, front, rear):
     """:mod:`.compiled_plant` for finite float ``x`` (6,), ``u`` (2,) with Pacejka tires where numba
     is installed, else None (non-finite values keep the Python paths: ``math.sin`` raises where
     numba's gives NaN)."""
     kernels = compiled_kernels()
-    if (kernels is not None and type(front) is PacejkaTire and type(rear) is PacejkaTire
+    if (kernels is not None and type(front) is _pacejka_tire() and type(rear) is _pacejka_tire()
             and is_float_vector(x, 6) and is_float_vector(u, 2) and all(map(math.isfinite, x))
             and math.isfinite(u[0]) and math.isfinite(u[1])):
         return kernels
@@ -532,5 +539,3 @@ def lateral_forces_from_states(x0, x1, u, dt: float, params: CarParams = PAPER_P
     return lateral_forces_from_derivatives(
         xm, u, (x1[4] - x0[4]) / dt, (x1[5] - x0[5]) / dt, params)
 
-
-from .tires import PacejkaTire  # noqa: E402  (last: tires imports this module)
