@@ -395,3 +395,36 @@ def test_in_diagram_with_plant_matches_batch_on_logged_pairs():
     pair = base_tire_pair(P)
     err = [np.abs(y - [pair.front(z[0, 0]), pair.rear(z[1, 0])]).max() for z, y in kept]
     assert max(err) < 5e-3
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+def test_compiled_update_is_the_numpy_one_bit_for_bit():
+    """Where numba is installed, SoR features of the slip take ``blr_kernels.sor_info_update``:
+    along a driven trajectory (the shipped MMPC basis and this file's), with non-finite and
+    overflowing samples mixed in, every estimate equals the numpy path's to the byte, and the
+    same samples are rejected."""
+    pytest.importorskip("numba")
+    from metampc_drake.defaults import SHIPPED, data_path
+    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+    X, U = trajectory(base_tire_pair(), 600, seed=3)
+    huge = FeatureModel(SoRFeatures(Z, ELL, 1e160), np.zeros((2, E)), np.stack([np.eye(E)] * 2), [1e-4, 1e-4])
+    shipped = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
+    for model in (make_model(), shipped, huge):
+        fast, slow = TireForceEstimator(model), TireForceEstimator(model)
+        slow._sor = None
+        assert fast._sor is not None
+        contexts = [start(est, X[0]) for est in (fast, slow)]
+        for k in range(1, len(X)):
+            x = X[k].copy()
+            if k % 97 == 0:
+                x[4] = np.nan
+            for est, ctx in zip((fast, slow), contexts):
+                step(est, ctx, x, U[k - 1])
+            a, b = (ctx.get_discrete_state(0).get_value() for ctx in contexts)
+            assert a.tobytes() == b.tobytes(), k
+        sa, sb = stats(fast, contexts[0]), stats(slow, contexts[1])
+        assert sa == sb and sa["rejected"] >= 6
+        if model is huge:  # |φ|²/σ² overflows: every sample rejected, the prior kept
+            assert sa["updates"] == 0
+        else:
+            assert sa["updates"] > 500

@@ -44,10 +44,31 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from .. import blr
 from ..change_test import ChangeTest
-from ..features.featuremap import FeatureModel
+from ..features.featuremap import FeatureModel, SoRFeatures
 
 #: layout of the ``estimator_stats`` output
 STATS = ("updates", "rejected", "resets")
+
+
+def _compiled_sor_update(model: FeatureModel):
+    """(kernel, Z, c, scale, noise variances) of :func:`metampc_drake.blr_kernels.sor_info_update`
+    for ``model``, or None: numba missing, another basis, or a noise variance the numpy path rejects."""
+    fm = model.features
+    noise_var = np.asarray(model.noise_var, dtype=float).reshape(-1)
+    if not (isinstance(fm, SoRFeatures) and fm.input_dim == 1 and noise_var.size == model.output_dim
+            and np.isfinite(noise_var).all() and (noise_var > 0.0).all()):
+        return None
+    try:
+        from .. import blr_kernels
+    except ImportError:
+        return None
+    c = -0.5 / fm.lengthscale**2  # as SoRFeatures computes it
+    return (blr_kernels.sor_info_update, np.ascontiguousarray(fm.Z[:, 0], dtype=float), float(c),
+            float(fm.outputscale), noise_var)
+
+
+def _is_float_array(a, shape) -> bool:
+    return isinstance(a, np.ndarray) and a.dtype == np.float64 and a.shape == shape
 
 
 class BlrEstimator(LeafSystem):
@@ -90,6 +111,11 @@ class BlrEstimator(LeafSystem):
             self._prior_info = None
             self._prior_cov_flat = np.concatenate([model.prior_cov[d].ravel() for d in range(D)])
             initial = np.asarray(model.prior_mean, dtype=float).reshape(-1).copy()
+        #: the compiled update (:mod:`metampc_drake.blr_kernels`, the same floats) where it applies:
+        #: exact BLR, no forgetting or change test, SoR features of a scalar input; else None
+        self._sor = None
+        if sequential is None and change_test is None and self.forgetting == 1.0:
+            self._sor = _compiled_sor_update(model)
         self.DeclareVectorInputPort("state", nx)
         self.DeclareVectorInputPort("control", nu)
         # exact: [b_d, vec(Λ_d)] per output; sequential: [μ_d] per output
@@ -198,6 +224,10 @@ class BlrEstimator(LeafSystem):
         if measurement is None:
             return None
         z, y = measurement
+        if self._sor is not None and _is_float_array(z, (self._D, 1)) and _is_float_array(y, (self._D,)):
+            out = np.empty(info.size)
+            kernel, Z, c, scale, noise_var = self._sor
+            return (out, None, 0) if kernel(info, z.reshape(-1), y, Z, c, scale, noise_var, out) else None
         y = np.atleast_1d(np.asarray(y, dtype=float))
         if y.shape != (self._D,) or not np.isfinite(y).all():
             return None
