@@ -136,3 +136,54 @@ def test_compiled_track_linearization_is_numpys_bit_for_bit(which, monkeypatch):
         want = contouring.linearize_track(track, weights, m, tb)
         for name in ("theta_bar", "Q", "b", "c", "A", "lb", "ub"):
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+
+
+def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monkeypatch):
+    """The guess's input clipping (``numba_kernels.clip_guess_inputs``: Python's min/max, NaN
+    included) gives the Python loop's plan to the byte, and the fused substep ratio
+    (``substep_ratio``) the same substep count as the Jacobian path, over random guesses and
+    states from racing speed to stiff near-standstill, with non-finite stages."""
+    from metampc_drake.control.mpcc import guesses
+    from metampc_drake.control.mpcc.compiled import CompiledStage
+    track = Track.paper()
+    mpcc, alpha = ground_truth_mpcc(track, tr.base_tire_pair(), settings=MpccSettings(solver="rti"))
+    p = mpcc.program
+    x0 = np.array([0.0, -1.05, 0.0, 1.0, 0.0, 0.0])
+    z = mpcc.cold_start(x0, alpha)
+    rng = np.random.default_rng(2)
+    kernels = guesses._kernels()
+    assert kernels is not None
+    for t in range(400):
+        zz = z.copy()
+        zz[p.iu] += rng.normal(0, 0.3, p.iu.size)
+        if t % 25 == 0:
+            zz[p.iu[5]] = np.nan
+        x, u_prev = zz[p.ix[:6]] + rng.normal(0, 0.05, 6), rng.normal(0, 0.3, 2)
+        plans = []
+        for k in (lambda: kernels, lambda: None):
+            monkeypatch.setattr(guesses, "_kernels", k)
+            plan = zz.copy()
+            prep = guesses.prepare_guess(p, track, plan, x, float(zz[p.ith[0]]), u_prev, alpha)
+            plans.append((plan.tobytes(), prep.substeps))
+        assert plans[0] == plans[1], t
+    model = p.model
+    if model._compiled is None:
+        model._compiled = CompiledStage(model)
+    fused = model._compiled.substep_ratio
+    counts = set()
+    for t in range(600):
+        X = z[p.ix].reshape(-1, 6)[:-1].copy()
+        X[:, 3] = rng.uniform(0.01, 4.0, X.shape[0]) ** rng.uniform(0.5, 3)
+        X[:, 4:] += rng.normal(0, 0.5, (X.shape[0], 2))
+        if t % 50 == 0:
+            X[3, 4] = np.inf
+        if t % 150 == 0:
+            X[:, 3] = np.nan
+        U = z[p.iu].reshape(-1, 2)
+        got = model.stable_substeps(X, U, alpha)
+        monkeypatch.setattr(model._compiled, "substep_ratio", lambda *a: (np.nan, 1))  # the Jacobian path
+        want = model.stable_substeps(X, U, alpha)
+        monkeypatch.setattr(model._compiled, "substep_ratio", fused)
+        assert got == want, t
+        counts.add(got)
+    assert {1, model.max_substeps} <= counts and len(counts) > 5

@@ -46,7 +46,8 @@ def pack_features(fm):
 
 def _build():
     from . import numba_kernels  # numba is imported here, by the numba backend only
-    return numba_kernels.rk4, numba_kernels.rk4_values, numba_kernels.state_jacobians, numba_kernels.spectral_radii
+    return (numba_kernels.rk4, numba_kernels.rk4_values, numba_kernels.state_jacobians, numba_kernels.spectral_radii,
+            numba_kernels.substep_ratio)
 
 
 class CompiledStage:
@@ -66,7 +67,7 @@ class CompiledStage:
         self.model = model
         if _KERNEL is None:
             _KERNEL = _build()
-        self.kernel, self.values_kernel, self.jacobians_kernel, self.spectral_radii = _KERNEL
+        self.kernel, self.values_kernel, self.jacobians_kernel, self.spectral_radii, self._ratio = _KERNEL
 
     def _args(self, X, U, alpha):
         m = self.model
@@ -85,3 +86,8 @@ class CompiledStage:
     def state_jacobians(self, X, U, alpha) -> np.ndarray:
         """∂f/∂x (n, 6, 6) of the continuous model at X (6, n), U (2, n)."""
         return self.jacobians_kernel(*self._args(X, U, alpha))
+
+    def substep_ratio(self, X, U, alpha):
+        """(max ρ(∂f/∂(v_x, v_y, ω))·Ts/2.5 over the finite stages, their number) at X (6, n), U (2, n)."""
+        r, m = self._ratio(*self._args(X, U, alpha), float(self.model.Ts))
+        return float(r), int(m)

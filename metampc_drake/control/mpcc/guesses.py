@@ -7,6 +7,7 @@ linearization about its θ).  The preparation is a value, so that two programs o
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,7 @@ import numpy as np
 from ...models.race_car import CarParams
 from ...models.track import Track
 from . import cautious
+from .compiled import available as numba_available
 from .contouring import TrackLinearization, linearize_track
 from .program import MpccProgram
 from .settings import MpccBounds
@@ -35,6 +37,15 @@ class Preparation:
     linearization: TrackLinearization
     band_margin: float | np.ndarray  #: the band's distance from each edge (per stage: cautious)
     slip_bound: np.ndarray | None  #: the slip bound per tire (front, rear), None: no bound
+
+
+@functools.cache
+def _kernels():
+    """:mod:`.numba_kernels` where numba is installed (the guess's clipping there: the same floats), else None."""
+    if not numba_available():
+        return None
+    from . import numba_kernels
+    return numba_kernels
 
 
 def wrap_diff(d: float, length: float) -> float:
@@ -85,13 +96,20 @@ def prepare_guess(program: MpccProgram, track: Track, z, x0, theta0, u_prev, alp
     du = np.array([b.dT_max, b.ddelta_max]) * Ts
     pT, pd = (float(v) for v in np.asarray(u_prev, dtype=float))
     dT, dd = float(du[0]), float(du[1])
-    Ul = U.tolist()
-    for k, (T, d) in enumerate(Ul):  # sequential clipping, plain floats (N small numpy calls cost more)
-        lk = float(lim[k])
-        pT = min(max(min(max(T, pT - dT), pT + dT), b.T_min), b.T_max)
-        pd = min(max(min(max(d, pd - dd), pd + dd), -lk), lk)
-        Ul[k] = (pT, pd)
-    z[p.iu] = np.asarray(Ul).ravel()
+    kernels = _kernels()
+    if kernels is not None:
+        Uc = np.empty((N, 2))
+        kernels.clip_guess_inputs(U, np.ascontiguousarray(lim, dtype=float), pT, pd, dT, dd, float(b.T_min),
+                                  float(b.T_max), Uc)
+        z[p.iu] = Uc.ravel()
+    else:
+        Ul = U.tolist()
+        for k, (T, d) in enumerate(Ul):  # sequential clipping, plain floats (N small numpy calls cost more)
+            lk = float(lim[k])
+            pT = min(max(min(max(T, pT - dT), pT + dT), b.T_min), b.T_max)
+            pd = min(max(min(max(d, pd - dd), pd + dd), -lk), lk)
+            Ul[k] = (pT, pd)
+        z[p.iu] = np.asarray(Ul).ravel()
     z[p.ivs] = np.clip(z[p.ivs], 0.0, b.v_max)
     # substeps from the clipped guess: the RTI then linearizes at the same points
     substeps = p.model.stable_substeps(X[:-1], z[p.iu].reshape(N, 2), alpha)

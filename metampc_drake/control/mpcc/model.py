@@ -152,6 +152,12 @@ class FeatureBicycle:
         ρ(∂f/∂(v_x, v_y, ω)) · Ts / M ≤ 2.5 over the given stages (1 at racing speed)."""
         X = np.asarray(X, dtype=float)
         U = np.asarray(U, dtype=float)
+        if self._compiled is not None:  # ρ in closed form: the same M unless ρ Ts / 2.5 is near an integer
+            r, finite = self._compiled.substep_ratio(X.T, U.T, alpha)
+            if not finite:  # a diverged guess must not raise here
+                return self.max_substeps
+            if np.isfinite(r) and abs(r - round(r)) > 1e-3 * max(r, 1.0):
+                return min(max(math.ceil(r), self.min_substeps), self.max_substeps)
         with np.errstate(all="ignore"):
             if self._compiled is not None:
                 A = self._compiled.state_jacobians(X.T, U.T, alpha)
@@ -162,10 +168,6 @@ class FeatureBicycle:
         if not finite.any():
             return self.max_substeps
         A = A[finite]
-        if self._compiled is not None:  # ρ in closed form: the same M unless ρ Ts / 2.5 is near an integer
-            r = float(self._compiled.spectral_radii(np.ascontiguousarray(A)).max()) * self.Ts / 2.5
-            if np.isfinite(r) and abs(r - round(r)) > 1e-3 * max(r, 1.0):
-                return min(max(math.ceil(r), self.min_substeps), self.max_substeps)
         # ρ(A_k) ≤ min(‖A_k‖_∞, ‖A_k‖_1): a stage whose bound allows min_substeps cannot raise M,
         # so only the others need their eigenvalues (the same M as from every stage's)
         absA = np.abs(A)

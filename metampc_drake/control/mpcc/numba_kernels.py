@@ -279,3 +279,51 @@ def track_linearization(c, t, wl, wr, tb, q_c, q_l, terminal_factor, margin):
         lb[k, 0], lb[k, 1] = -np.inf, nc - (wr[k] - margin[k])
         ub[k, 0], ub[k, 1] = nc + (wl[k] - margin[k]), np.inf
     return Q, bvec, const, A, lb, ub
+
+
+@nb.njit(cache=True)
+def _pymax(a, b):
+    return b if b > a else a  # Python's max(a, b), NaN included
+
+
+@nb.njit(cache=True)
+def _pymin(a, b):
+    return b if b < a else a  # Python's min(a, b)
+
+
+@nb.njit(cache=True)
+def clip_guess_inputs(U, lim, pT, pd, dT, dd, T_min, T_max, out):
+    """:func:`.guesses.prepare_guess`'s sequential clipping of the planned inputs U (N, 2) into
+    out (N, 2): each input within its rate bound of the previous one (``pT``, ``pd`` before the
+    first), the torque within [T_min, T_max] and the steering within ±lim[k]; Python's min/max."""
+    for k in range(U.shape[0]):
+        lk = lim[k]
+        pT = _pymin(_pymax(_pymin(_pymax(U[k, 0], pT - dT), pT + dT), T_min), T_max)
+        pd = _pymin(_pymax(_pymin(_pymax(U[k, 1], pd - dd), pd + dd), -lk), lk)
+        out[k, 0] = pT
+        out[k, 1] = pd
+
+
+@nb.njit(cache=True)
+def substep_ratio(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, Ts):
+    """``max ρ(∂f/∂(v_x, v_y, ω)) · Ts / 2.5`` over the stages X (6, n), U (2, n) whose Jacobian
+    block is finite (:func:`spectral_radii`), and how many were finite: the stiffness that
+    :meth:`~.model.FeatureBicycle.stable_substeps` reads, in its order of operations."""
+    J = state_jacobians(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min)
+    n = J.shape[0]
+    blocks = np.empty((n, 3, 3))
+    m = 0
+    for b in range(n):
+        ok = True
+        for i in range(3):
+            for j in range(3):
+                if not np.isfinite(J[b, 3 + i, 3 + j]):
+                    ok = False
+        if ok:
+            for i in range(3):
+                for j in range(3):
+                    blocks[m, i, j] = J[b, 3 + i, 3 + j]
+            m += 1
+    if m == 0:
+        return np.nan, 0
+    return spectral_radii(blocks[:m]).max() * Ts / 2.5, m

@@ -40,7 +40,13 @@ def _autodiff_values(z, r, J):
 def _filled(v, shape) -> np.ndarray:
     """A new float array of ``shape`` from ``v`` (an array of that shape, or one to broadcast)."""
     a = np.asarray(v, dtype=float)
-    return a.copy() if a.shape == shape else np.broadcast_to(a, shape).copy()
+    if a.shape == shape:
+        return a.copy()
+    if a.ndim == 0:  # a scalar (np.broadcast_to costs ~10x more)
+        out = np.empty(shape)
+        out.fill(a)
+        return out
+    return np.broadcast_to(a, shape).copy()
 
 
 class LinearRows:
