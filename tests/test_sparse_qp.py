@@ -154,13 +154,22 @@ def test_a_qp_the_backend_refuses_is_a_failed_solve_not_a_crash(track, monkeypat
         data["q"][0] = np.nan
         return data
 
+    values = qp._deviation_values
+
+    def broken_values(zbar, layout, out):  # the compiled stage path's values (x_l, x_u, b, h_l, h_u, q, ...)
+        const = values(zbar, layout, out)
+        out[5][0] = np.nan
+        return const
+
     x0 = np.array([0.15, -1.05, 0.0, 0.05, 0.0, 0.0])
     sol, z = mpcc.solve(x0, alpha)
     assert sol.success
     good = mpcc.shift(z)
     monkeypatch.setattr(qp, "assemble", broken)
+    monkeypatch.setattr(qp, "_deviation_values", broken_values)
     bad, _ = mpcc.solve(x0, alpha, good)
     assert not bad.success
     monkeypatch.setattr(qp, "assemble", assemble)
+    monkeypatch.setattr(qp, "_deviation_values", values)
     again, _ = mpcc.solve(x0, alpha, good)
     assert again.success

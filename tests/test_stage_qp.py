@@ -270,3 +270,36 @@ def test_a_row_whose_slack_is_not_last_is_refused_not_misread():
         assert st == status
         if status == 0:
             np.testing.assert_allclose(_unpack(yz, ye), ref, rtol=0, atol=1e-9)
+
+
+def test_the_compiled_stage_path_is_the_general_one_bit_for_bit(paper_track):
+    """After its first QP, StageQp writes each stage problem by two kernels (``deviation_values``,
+    ``stage_arrays``) into reused buffers: at perturbed points every argument of the interior point
+    and the solve's answer equal the general path's (assemble, then stage_problem) to the byte; a QP
+    with other one-sided rows (a bound made infinite) takes the general path and is then reused."""
+    from metampc_drake.control.mpcc.stage_qp import StageQp
+    mpcc, alpha, z = prepared(paper_track, **RICCATI)
+    stage = StageQp(mpcc.program, mpcc.strategy.options_dict)
+    rng = np.random.default_rng(4)
+    stage.stage_problem(stage.assemble(z))  # the general path sets the pattern and rows up
+    served = 0
+    for t in range(6):
+        zbar = perturbed(mpcc.program, z, rng)
+        if t == 3:  # another one-sided structure: a finite bound made infinite
+            box = mpcc.program.delta_box
+            box.set(np.full(box.lb.shape, -np.inf), box.ub)
+        fast = stage._stage_problem_compiled(zbar)
+        served += fast is not None
+        got = None if fast is None else [np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in fast[0]]
+        want = stage.stage_problem(stage.assemble(zbar))
+        if fast is not None:
+            assert len(got) == len(want)
+            for i, (a, b) in enumerate(zip(got, want)):
+                assert a.shape == b.shape and a.tobytes() == b.tobytes(), i
+            assert fast[1]["b"].tobytes() == stage.assemble(zbar)["b"].tobytes()
+        else:
+            assert t == 3
+        reused = stage.solve(zbar).GetSolution().copy()  # by the kernels (the rows are set up now)
+        stage._fast = None
+        assert stage.solve(zbar).GetSolution().tobytes() == reused.tobytes()  # by the general path
+    assert served == 5

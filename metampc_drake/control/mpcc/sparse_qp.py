@@ -270,22 +270,37 @@ class DeviationQp:
     def _assemble_compiled(self, zbar):
         """:meth:`assemble` by one numba kernel for the pattern set up last, the same floats; None
         if there is none yet, or the program's constant rows or terms were replaced."""
-        c = self._compiled
+        c = self._compiled_layout_now()
         if c is None:
             return None
-        p, rows = self.program, self.rows
-        if (any(rows[g].A is not A for g, A in zip(c["groups"], c["A"]))
-                or any(q.Q is not Q for q, Q in zip(p.quadratic_terms, c["Q"]))):
+        n, nb, nh, nP, nA, nG = c["sizes"]
+        out = (np.empty(n), np.empty(n), np.empty(nb), np.empty(nh), np.empty(nh), np.empty(n), np.empty(nP),
+               np.empty(nA), np.empty(nG))
+        const = self._deviation_values(zbar, c, out)
+        if const is None:
             return None
+        x_l, x_u, b, h_l, h_u, qv, P_data, A_data, G_data = out
+        return {"P": self._P.with_data(P_data), "q": qv, "c": const, "A": self._A.with_data(A_data), "b": b,
+                "G": self._G.with_data(G_data), "h_l": h_l, "h_u": h_u, "x_l": x_l, "x_u": x_u}
+
+    def _compiled_layout_now(self):
+        """The compiled assembly's layout if it still holds (the program's constant rows and terms
+        not replaced since), else None."""
+        c, p = self._compiled, self.program
+        if c is None or (any(self.rows[g].A is not A for g, A in zip(c["groups"], c["A"]))
+                         or any(q.Q is not Q for q, Q in zip(p.quadratic_terms, c["Q"]))):
+            return None
+        return c
+
+    def _deviation_values(self, zbar, c, out):
+        """:func:`.sparse_qp_kernels.deviation_values` about ``zbar`` into ``out`` = (x_l, x_u, b, h_l,
+        h_u, q, P, A and G data) for the layout ``c``: the constant c, or None (another pattern)."""
+        p, rows = self.program, self.rows
         Q, b2, c2, A, lb2, ub2, Ad, bd2 = p.stage_data_about(zbar)
         if p.slip_rows:
             As, slb, sub = p.slip_data
         else:
             As, slb, sub = np.zeros((0, 4, 10)), np.zeros((0, 4)), np.zeros((0, 4))
-        n, nb, nh, nP, nA, nG = c["sizes"]
-        x_l, x_u, b, h_l, h_u, qv = (np.empty(n), np.empty(n), np.empty(nb), np.empty(nh), np.empty(nh),
-                                     np.empty(n))
-        P_data, A_data, G_data = np.empty(nP), np.empty(nA), np.empty(nG)
         groups = c["groups"]
         status, const = self._qp_kernels.deviation_values(
             zbar, c["mats"], c["mat_off"], c["mat_m"], c["mat_n"], c["mat_idx"], c["idx_off"], c["to_b"], c["dst_off"],
@@ -297,11 +312,8 @@ class DeviationQp:
             np.ascontiguousarray(slb), np.ascontiguousarray(sub), A.ravel(), lb2.ravel(), ub2.ravel(), Ad.ravel(),
             bd2.ravel(), self._P.slot, self._P._take, c["P_vals"], c["P_start"], self._A.slot, self._A._take,
             c["A_vals"], c["A_start"], self._G.slot, self._G._take, c["G_vals"], c["G_start"], self._q_idx,
-            c["q_vals"], c["n_eq_rows"], x_l, x_u, b, h_l, h_u, qv, P_data, A_data, G_data)
-        if status != 0:
-            return None
-        return {"P": self._P.with_data(P_data), "q": qv, "c": float(const), "A": self._A.with_data(A_data), "b": b,
-                "G": self._G.with_data(G_data), "h_l": h_l, "h_u": h_u, "x_l": x_l, "x_u": x_u}
+            c["q_vals"], c["n_eq_rows"], *out)
+        return float(const) if status == 0 else None
 
     # ------------------------------------------------------------------ solve
     def reset(self):

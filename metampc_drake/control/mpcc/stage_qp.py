@@ -71,6 +71,14 @@ class _Layout:
         return k, [self.member[v][k] for v in variables]
 
 
+def _raise_for(status):
+    """The ValueError of a stage kernel's status (0: none)."""
+    if status == 1:
+        raise ValueError("the QP's data are not finite")
+    if status == 2:
+        raise ValueError("the QP's rows are not those its stage maps were built for")
+
+
 class StageQp(DeviationQp):
     """The RTI QP of ``program`` (deviation form) solved by :func:`.riccati_ip.solve` (``options``:
     ``tol``, ``gap_tol``, ``max_iter``; ``settings.DEFAULT_QP_OPTIONS["riccati"]``)."""
@@ -82,6 +90,7 @@ class StageQp(DeviationQp):
         self._ip, self._kernels = riccati_ip, stage_qp_kernels
         self._layout = _Layout(program, riccati_ip.NX, riccati_ip.NW)
         self._maps = None
+        self._fast = None  #: what :meth:`_stage_problem_compiled` reuses (set by :meth:`stage_problem`)
 
     # ------------------------------------------------------------------ the maps, once per pattern
     def _pattern_key(self, qp):
@@ -293,23 +302,64 @@ class StageQp(DeviationQp):
             m["a_dst"], m["c_rows"], m["c_dst"], m["s0_rows"], m["s0_loc"], m["g_src"], m["g_dst"], m["boxes"],
             m["slacks"], m["one_src"], m["zero_src"], m["zero_slots"], low, upp, row, sign, m["AB0"].reshape(-1),
             m["rval0"], Hz, He, gz, ge, AB, c, s0, cval, cf)
-        if status == 1:
-            raise ValueError("the QP's data are not finite")
-        if status == 2:
-            raise ValueError("the QP's rows are not those its stage maps were built for")
+        _raise_for(status)
+        layout = self._compiled_layout_now() if self._qp_kernels is not None else None
+        if layout is not None:  # the next QPs of this pattern and rows: by the kernels alone
+            self._fast = dict(layout=layout, maps=m, lo_mask=np.isfinite(lo), hi_mask=np.isfinite(hi),
+                              rows=(low, upp, row, sign, cidx, cnnz, cstage, cvpos, cslack))
         AB = AB.reshape(N, NX, NZ)
         return (Hz.reshape(N + 1, NZ, NZ), gz.reshape(N + 1, NZ), He, ge, m["estage"], m["sup"], m["nsup"],
                 np.ascontiguousarray(AB[:, :, :NX]), np.ascontiguousarray(AB[:, :, NX:]), c.reshape(N, NX), s0,
                 cidx, cval, cnnz, cstage, cvpos, cslack, cf)
 
+    def _stage_problem_compiled(self, zbar):
+        """(the arguments of :meth:`stage_problem`, the QP's P, q, c and b) about ``zbar`` by the two
+        kernels alone (``deviation_values``, ``stage_arrays``: the same floats), for the pattern and
+        one-sided rows of the last :meth:`stage_problem`; None where those do not hold."""
+        f = self._fast
+        if f is None or f["maps"] is not self._maps or f["layout"] is not self._compiled_layout_now():
+            return None
+        ip, N, m = self._ip, self.program.N, self._maps
+        NZ, NX = ip.NZ, ip.NX
+        if "bufs" not in f:
+            n, nb, nh, nP, nA, nG = f["layout"]["sizes"]
+            rows = f["rows"][2].size
+            f["out"] = tuple(np.empty(k) for k in (n, n, nb, nh, nh, n, nP, nA, nG))
+            f["bufs"] = (np.empty((N + 1) * NZ * NZ), np.empty(m["ne"]), np.empty((N + 1) * NZ), np.empty(m["ne"]),
+                         np.empty(m["AB0"].size), np.empty(N * NX), np.empty(NX),
+                         np.empty((rows, m["rval0"].shape[1])), np.empty(rows), np.empty((N, NX, NX)),
+                         np.empty((N, NX, NZ - NX)))
+        const = self._deviation_values(zbar, f["layout"], f["out"])
+        if const is None:
+            return None
+        x_l, x_u, b, h_l, h_u, qv, P_data, A_data, G_data = f["out"]
+        low, upp, row, sign, cidx, cnnz, cstage, cvpos, cslack = f["rows"]
+        Hz, He, gz, ge, AB, c, s0, cval, cf, A, B = f["bufs"]
+        status = self._kernels.stage_arrays(
+            P_data, A_data, G_data, qv, b, h_l, h_u, x_l, x_u, f["lo_mask"], f["hi_mask"], m["hz_src"], m["hz_dst"],
+            m["hz_sign"], m["he_src"], m["he_dst"], m["core"], m["core_dst"], m["a_src"], m["a_dst"], m["c_rows"],
+            m["c_dst"], m["s0_rows"], m["s0_loc"], m["g_src"], m["g_dst"], m["boxes"], m["slacks"], m["one_src"],
+            m["zero_src"], m["zero_slots"], low, upp, row, sign, m["AB0"].reshape(-1), m["rval0"], Hz, He, gz, ge, AB,
+            c, s0, cval, cf, A, B)
+        if status == 3:  # other one-sided rows: the general path sets them up
+            return None
+        _raise_for(status)
+        args = (Hz.reshape(N + 1, NZ, NZ), gz.reshape(N + 1, NZ), He, ge, m["estage"], m["sup"], m["nsup"], A, B,
+                c.reshape(N, NX), s0, cidx, cval, cnnz, cstage, cvpos, cslack, cf)
+        return args, {"P": self._P.with_data(P_data), "q": qv, "c": const, "b": b}
+
     def solve(self, zbar):
         """Solve the QP about the plan ``zbar``; the result's solution is Δ."""
         ip, o = self._ip, self.options
-        qp = self.assemble(zbar)
         try:
-            args = self.stage_problem(qp)
+            fast = self._stage_problem_compiled(zbar)
+            if fast is not None:
+                args, qp = fast
+            else:
+                qp = self.assemble(zbar)
+                args = self.stage_problem(qp)
         except ValueError:  # a QP this backend cannot take: a failed solve, not a crash
-            self._maps = None
+            self._maps = self._fast = None
             return SolverResult(SolutionResult.kSolverSpecificError, float("nan"), np.zeros(self.n))
         N, m = self.program.N, self._maps
         yz, ye = np.empty((N + 1, ip.NZ)), np.empty(m["ne"])

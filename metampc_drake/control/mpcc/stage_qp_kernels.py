@@ -68,3 +68,47 @@ def write_stage_problem(Pd, Ad, Gd, q, b, hl, hu, xl, xu, hz_src, hz_dst, hz_sig
         r = upp[i]
         cf[n + i] = -(hu[r] if r < nG else xu[boxes[r - nG]])
     return 0
+
+
+@nb.njit(cache=True)
+def _same_finite(v, mask, start):
+    for i in range(v.shape[0]):
+        if np.isfinite(v[i]) != mask[start + i]:
+            return False
+    return True
+
+
+@nb.njit(cache=True)
+def stage_arrays(Pd, Ad, Gd, q, b, hl, hu, xl, xu, lo_mask, hi_mask, hz_src, hz_dst, hz_sign, he_src, he_dst, core,
+                 core_dst, a_src, a_dst, c_rows, c_dst, s0_rows, s0_loc, g_src, g_dst, boxes, slacks, one_src, zero_src,
+                 zero_slots, low, upp, row, sign, AB0, rval0, Hz, He, gz, ge, AB, c, s0, cval, cf, A_out, B_out):
+    """:func:`write_stage_problem` for a QP whose finite bounds are those of the rows it was given
+    (``lo_mask``, ``hi_mask``: which of [h_l, x_l[boxes]] and [h_u, x_u[boxes]] are finite),
+    zeroing its outputs first and splitting the transitions into A_out (N, NX, NX) and B_out
+    (N, NX, NW); 3 if the finite bounds differ (other one-sided rows: the caller sets them up)."""
+    nG = hl.shape[0]
+    if not (_same_finite(hl, lo_mask, 0) and _same_finite(hu, hi_mask, 0)):
+        return 3
+    for i in range(boxes.shape[0]):
+        if np.isfinite(xl[boxes[i]]) != lo_mask[nG + i] or np.isfinite(xu[boxes[i]]) != hi_mask[nG + i]:
+            return 3
+    Hz[:] = 0.0
+    He[:] = 0.0
+    gz[:] = 0.0
+    c[:] = 0.0
+    s0[:] = 0.0
+    status = write_stage_problem(Pd, Ad, Gd, q, b, hl, hu, xl, xu, hz_src, hz_dst, hz_sign, he_src, he_dst, core,
+                                 core_dst, a_src, a_dst, c_rows, c_dst, s0_rows, s0_loc, g_src, g_dst, boxes, slacks,
+                                 one_src, zero_src, zero_slots, low, upp, row, sign, AB0, rval0, Hz, He, gz, ge, AB,
+                                 c, s0, cval, cf)
+    if status != 0:
+        return status
+    N, NX, NW = A_out.shape[0], A_out.shape[1], B_out.shape[2]
+    NZ = NX + NW
+    for k in range(N):
+        for i in range(NX):
+            for j in range(NX):
+                A_out[k, i, j] = AB[(k * NX + i) * NZ + j]
+            for j in range(NW):
+                B_out[k, i, j] = AB[(k * NX + i) * NZ + NX + j]
+    return 0
