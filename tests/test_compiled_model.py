@@ -143,7 +143,7 @@ def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monke
     included) gives the Python loop's plan to the byte, and the fused substep ratio
     (``substep_ratio``) the same substep count as the Jacobian path, over random guesses and
     states from racing speed to stiff near-standstill, with non-finite stages."""
-    from metampc_drake.control.mpcc import guesses
+    from metampc_drake.control.mpcc import compiled, guesses
     from metampc_drake.control.mpcc.compiled import CompiledStage
     track = Track.paper()
     mpcc, alpha = ground_truth_mpcc(track, tr.base_tire_pair(), settings=MpccSettings(solver="rti"))
@@ -151,7 +151,7 @@ def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monke
     x0 = np.array([0.0, -1.05, 0.0, 1.0, 0.0, 0.0])
     z = mpcc.cold_start(x0, alpha)
     rng = np.random.default_rng(2)
-    kernels = guesses._kernels()
+    kernels = compiled.kernels()
     assert kernels is not None
     for t in range(400):
         zz = z.copy()
@@ -161,7 +161,7 @@ def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monke
         x, u_prev = zz[p.ix[:6]] + rng.normal(0, 0.05, 6), rng.normal(0, 0.3, 2)
         plans = []
         for k in (lambda: kernels, lambda: None):
-            monkeypatch.setattr(guesses, "_kernels", k)
+            monkeypatch.setattr(compiled, "kernels", k)
             plan = zz.copy()
             prep = guesses.prepare_guess(p, track, plan, x, float(zz[p.ith[0]]), u_prev, alpha)
             plans.append((plan.tobytes(), prep.substeps))

@@ -89,6 +89,11 @@ class SoRFeatures(FeatureMap):
         self.num_features, self.input_dim = self.Z.shape
         self._c = -0.5 / self.lengthscale**2
 
+    @property
+    def exponent(self) -> float:
+        """c = −1/(2ℓ²) of φ_i(x) = s²·exp(c‖x − z_i‖²), the value the features use."""
+        return self._c
+
     def _eval(self, x):
         # sum over input dims of (x_j - z_ij)^2, written elementwise so object dtypes work
         sq = sum((x[j] - self.Z[:, j]) ** 2 for j in range(self.input_dim))

@@ -62,8 +62,7 @@ def _compiled_sor_update(model: FeatureModel):
         from .. import blr_kernels
     except ImportError:
         return None
-    c = -0.5 / fm.lengthscale**2  # as SoRFeatures computes it
-    return (blr_kernels.sor_info_update, np.ascontiguousarray(fm.Z[:, 0], dtype=float), float(c),
+    return (blr_kernels.sor_info_update, np.ascontiguousarray(fm.Z[:, 0], dtype=float), float(fm.exponent),
             float(fm.outputscale), noise_var)
 
 

@@ -10,6 +10,8 @@ arithmetic.  The answers agree with numpy's to round-off (~1e-13), not to the bi
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ...features.featuremap import NeuralFeatures, SoRFeatures
@@ -29,12 +31,20 @@ def available() -> bool:
     return True
 
 
+@functools.cache
+def kernels():
+    """The module :mod:`.numba_kernels` (numba imported there, on first use), or None without numba."""
+    if not available():
+        return None
+    from . import numba_kernels
+    return numba_kernels
+
+
 def pack_features(fm):
     """(kind, floats, ints) of a feature map for the kernel: SoR [c, s², Z...]; Pacejka [B, C];
     tanh network [every layer's W (row-major) then b], ints [layers, then each layer's out, in]."""
     if isinstance(fm, SoRFeatures) and fm.input_dim == 1:
-        c = -0.5 / fm.lengthscale ** 2  # as SoRFeatures computes it
-        return SOR, np.r_[c, fm.outputscale, fm.Z[:, 0]].astype(float), np.zeros(1, dtype=np.int64)
+        return SOR, np.r_[fm.exponent, fm.outputscale, fm.Z[:, 0]].astype(float), np.zeros(1, dtype=np.int64)
     if isinstance(fm, PacejkaFeatures):
         return PACEJKA, np.array([fm.B, fm.C], dtype=float), np.zeros(1, dtype=np.int64)
     if isinstance(fm, NeuralFeatures) and fm.input_dim == 1:
@@ -45,7 +55,7 @@ def pack_features(fm):
 
 
 def _build():
-    from . import numba_kernels  # numba is imported here, by the numba backend only
+    numba_kernels = kernels()
     return (numba_kernels.rk4, numba_kernels.rk4_values, numba_kernels.state_jacobians, numba_kernels.spectral_radii,
             numba_kernels.substep_ratio)
 

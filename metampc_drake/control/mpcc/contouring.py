@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...models.track import Track
+from . import compiled
 from .settings import MpccWeights
 
 __all__ = ["TrackLinearization", "linearize_track"]
@@ -33,11 +34,8 @@ class TrackLinearization:
 @functools.cache
 def _kernel():
     """numba's :func:`~.numba_kernels.track_linearization`, or None without numba."""
-    try:
-        from .numba_kernels import track_linearization
-    except ImportError:
-        return None
-    return track_linearization
+    module = compiled.kernels()
+    return None if module is None else module.track_linearization
 
 
 def linearize_track(track: Track, weights: MpccWeights, band_margin: float, theta_bar) -> TrackLinearization:

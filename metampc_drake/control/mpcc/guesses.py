@@ -7,7 +7,6 @@ linearization about its θ).  The preparation is a value, so that two programs o
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,7 +14,7 @@ import numpy as np
 from ...models.race_car import CarParams
 from ...models.track import Track
 from . import cautious
-from .compiled import available as numba_available
+from . import compiled
 from .contouring import TrackLinearization, linearize_track
 from .program import MpccProgram
 from .settings import MpccBounds
@@ -37,15 +36,6 @@ class Preparation:
     linearization: TrackLinearization
     band_margin: float | np.ndarray  #: the band's distance from each edge (per stage: cautious)
     slip_bound: np.ndarray | None  #: the slip bound per tire (front, rear), None: no bound
-
-
-@functools.cache
-def _kernels():
-    """:mod:`.numba_kernels` where numba is installed (the guess's clipping there: the same floats), else None."""
-    if not numba_available():
-        return None
-    from . import numba_kernels
-    return numba_kernels
 
 
 def wrap_diff(d: float, length: float) -> float:
@@ -96,7 +86,7 @@ def prepare_guess(program: MpccProgram, track: Track, z, x0, theta0, u_prev, alp
     du = np.array([b.dT_max, b.ddelta_max]) * Ts
     pT, pd = (float(v) for v in np.asarray(u_prev, dtype=float))
     dT, dd = float(du[0]), float(du[1])
-    kernels = _kernels()
+    kernels = compiled.kernels()  # the clipping compiled where numba is installed: the same floats
     if kernels is not None:
         Uc = np.empty((N, 2))
         kernels.clip_guess_inputs(U, np.ascontiguousarray(lim, dtype=float), pT, pd, dT, dd, float(b.T_min),
