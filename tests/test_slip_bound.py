@@ -47,6 +47,30 @@ def test_slip_angle_gradients_are_those_of_autodiff():
             assert ExtractValue(np.array([a]))[0, 0] == pytest.approx((sf if J is Jf else sr)[k], abs=1e-15)
 
 
+def test_slip_jacobians_vanish_outside_their_declared_support(track):
+    """``SLIP_JACOBIAN_SUPPORT`` (the columns the RTI's stage form keeps): outside it the slip
+    angles' AutoDiffXd gradient is exactly zero at every stage (both sides of the v_x clamp), and
+    so are the program's compiled Jacobians; inside it every column is nonzero somewhere."""
+    X, U = _random_stages(60, seed=5)
+    seen = np.zeros((2, 8), dtype=bool)
+    for k in range(len(X)):
+        v = InitializeAutoDiff(np.concatenate([X[k], U[k]]))[:, 0]
+        for t, a in enumerate(rc.slip_angles(v[:6], v[6:])):
+            g = ExtractGradient(np.array([a]))[0]
+            outside = np.setdiff1d(np.arange(8), rc.SLIP_JACOBIAN_SUPPORT[t])
+            assert np.all(g[outside] == 0.0), (k, t, g)
+            seen[t] |= g != 0.0
+    for t, cols in enumerate(rc.SLIP_JACOBIAN_SUPPORT):
+        assert seen[t, list(cols)].all() and seen[t].sum() == len(cols)
+    mpcc, _ = ground_truth_mpcc(track, TIRES, horizon=len(X), solver="rti", slip_max=0.4)
+    _, J = mpcc.program.slip_values(X, U, jacobian=True)
+    mask = np.zeros((2, 8), dtype=bool)
+    for t, cols in enumerate(rc.SLIP_JACOBIAN_SUPPORT):
+        mask[t, list(cols)] = True
+    assert np.all(J[:, ~mask] == 0.0)
+    np.testing.assert_array_equal(mpcc.program.slip_row_support[:, :8], mask.repeat(2, axis=0))
+
+
 def _corner_state(track, speed):
     """A car heading into the first corner fast: the unbounded plan slides beyond 0.3 rad."""
     s0 = 0.6

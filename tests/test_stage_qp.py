@@ -251,6 +251,33 @@ def test_controllers_of_one_structure_share_the_stage_maps(paper_track):
     assert c.strategy.direct._maps["ne"] == a.strategy.direct._maps["ne"] - 2 * a.program.N
 
 
+def test_the_slip_rows_keep_only_their_jacobians_support(paper_track):
+    """The stage form drops a slip row's structural zeros (the columns outside the program's
+    ``slip_row_support``): each stage's slip rows hold only v_x, v_y, ω (and δ at the front) and
+    their own slack; a QP in which such an entry is not zero is refused (a failed solve), not
+    solved without it."""
+    from pydrake.solvers import SolutionResult
+    mpcc, alpha, z = prepared(paper_track, **RICCATI)
+    p, stage = mpcc.program, mpcc.strategy.direct
+    zbar = p.embed(z)
+    args = stage.stage_problem(stage.assemble(zbar))
+    cidx, cnnz = args[11], args[13]
+    slip_slacks = {e for e, v in enumerate(stage._maps["slacks"]) if v in set(p.islip.tolist())}
+    soft = [j for j in range(len(cnnz)) if cnnz[j] > 1 and cidx[j, cnnz[j] - 1] - ip.NZ in slip_slacks]
+    assert len(soft) == 4 * p.N  # both sides of the front and rear rows of every stage
+    kept = {tuple(sorted(cidx[j, :cnnz[j] - 1].tolist())) for j in soft}
+    assert kept == {(3, 4, 5, 11), (3, 4, 5)}  # [v_x, v_y, ω] and δ_k (stage input 1) at the front
+    assert stage.solve(zbar).is_success()
+    A, lb, ub = p.slip_data
+    A[3, 0, 0] = 1e-3  # X_3 in stage 3's front slip row: outside the support
+    with pytest.raises(ValueError, match="rows are not those"):
+        stage._stage_problem_compiled(zbar)
+    assert stage.solve(zbar).get_solution_result() == SolutionResult.kSolverSpecificError
+    assert stage._maps is None  # and by the general path, from new maps:
+    with pytest.raises(ValueError, match="rows are not those"):
+        stage.stage_problem(stage.assemble(zbar))
+
+
 def test_a_row_whose_slack_is_not_last_is_refused_not_misread():
     """The interior point addresses a row's slack as its last entry: the same problem with one
     soft row's entries reordered (slack first) stops with a breakdown instead of a wrong answer,

@@ -70,6 +70,7 @@ __all__ = [
     "drivetrain_force",
     "slip_angles",
     "slip_angle_jacobians",
+    "SLIP_JACOBIAN_SUPPORT",
     "tire_forces",
     "bicycle_dynamics",
     "continuous_dynamics",
@@ -265,6 +266,12 @@ def slips_and_forces(x, u, tires, params: CarParams = PAPER_PARAMS, vx_min: floa
                                    math.nan if vx_min is None else float(vx_min))
     s_f, s_r = slip_angles(x, u, params, vx_min)
     return s_f, s_r, front(s_f), rear(s_r)
+
+
+#: the columns of ``∂s_f/∂[x, u]`` and ``∂s_r/∂[x, u]`` that are not identically zero (the slip
+#: angles depend on v_x, v_y, ω and, at the front, δ only): the rest are structural zeros the RTI
+#: QP's stage form drops
+SLIP_JACOBIAN_SUPPORT = ((3, 4, 5, 7), (3, 4, 5))
 
 
 def slip_angle_jacobians(x, u, params: CarParams = PAPER_PARAMS, vx_min: float | None = VX_MIN):

@@ -16,7 +16,7 @@ from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoD
 from pydrake.solvers import BoundingBoxConstraint, LinearEqualityConstraint, MathematicalProgram
 
 from ...models import compiled_kernels
-from ...models.race_car import slip_angle_jacobians
+from ...models.race_car import SLIP_JACOBIAN_SUPPORT, slip_angle_jacobians
 from .contouring import TrackLinearization
 from .model import FeatureBicycle
 from .settings import MpccSettings
@@ -230,6 +230,16 @@ class MpccProgram:
         """(N, 10) indices of [x_k, u_k, ε_f,k, ε_r,k], k = 0..N−1: the RTI slip rows' variables
         (no rows without the bound)."""
         return self._slip_idx
+
+    @property
+    def slip_row_support(self) -> np.ndarray:
+        """(4, 10) which entries of a stage's slip rows over :attr:`slip_index` can be nonzero (the
+        slip Jacobians' support and each row's own slack); the others are zero in every QP."""
+        mask = np.zeros((4, 10), dtype=bool)
+        for t, cols in enumerate(SLIP_JACOBIAN_SUPPORT):
+            mask[2 * t:2 * t + 2, list(cols)] = True
+            mask[2 * t:2 * t + 2, 8 + t] = True
+        return mask
 
     @property
     def dynamics_index(self) -> np.ndarray:

@@ -140,6 +140,8 @@ class DeviationQp:
         self._eq_const = [ent[i][2] for i in self._eq_groups]
         self._in_const = [ent[i][2] for i in self._in_groups]
         self._eq_size, self._in_size = sum(eq_sizes), sum(in_sizes)
+        #: the first of G's 4N slip rows (None without them)
+        self.slip_row0 = sum(in_sizes[:len(self._in_groups)]) if slip else None
         idx = self._box_idx
         seen, layer = {}, np.empty(idx.size, dtype=np.int64)
         for j, v in enumerate(idx.tolist()):  # how many entries of the same variable come before

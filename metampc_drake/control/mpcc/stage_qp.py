@@ -33,8 +33,6 @@ from .sparse_qp import DeviationQp
 
 __all__ = ["StageQp"]
 
-#: the most entries of one row (the slip rows: 8 stage variables and a slack)
-_MAX_ROW = 12
 #: the maps of the patterns seen in this process (by :meth:`StageQp._pattern_key`), at most _MAPS_KEPT
 _MAPS: dict = {}
 _MAPS_KEPT = 16
@@ -139,12 +137,20 @@ class StageQp(DeviationQp):
         pinned_vars = {v for _, v, _ in pinned}
         slack = ~lay.core
         slack[list(lay.alpha)] = False
-        # G rows: a slack entry that is structurally zero (the slip rows' other slack) is dropped
+        # G rows: structural zeros are dropped (a slip row's entries outside the program's
+        # slip_row_support, another row's zero slack entry) and checked zero in every QP
+        zero_vars = {}
+        if self.slip_row0 is not None:
+            support = p.slip_row_support
+            for k, vs in enumerate(p.slip_index):
+                for i in range(4):
+                    zero_vars[self.slip_row0 + 4 * k + i] = {int(v) for v in vs[~support[i]]}
         rows, zero_slots = [], []
         for r in range(Gr.shape[0]):
             lo, hi = Gr.indptr[r], Gr.indptr[r + 1]
             entries = [(int(v), g_slot[(r, int(v))]) for v in Gr.indices[lo:hi]]
-            keep = [(v, s) for v, s in entries if not (slack[v] and G.data[s] == 0.0)]
+            drop = zero_vars.get(r, ())
+            keep = [(v, s) for v, s in entries if not (v in drop or slack[v] and G.data[s] == 0.0)]
             zero_slots += [s for v, s in entries if (v, s) not in keep]
             if sum(slack[v] for v, _ in keep) > 1:
                 raise ValueError(f"QP row {r} holds two slacks")
@@ -166,10 +172,11 @@ class StageQp(DeviationQp):
         # two-sided rows: the G rows, then one box row per free variable
         boxes = [v for v in range(n) if v not in pinned_vars and (lay.core[v] or slack[v])]
         mr = len(rows) + len(boxes)
-        ridx = np.zeros((mr, _MAX_ROW), dtype=np.int64)
+        width = max([1] + [len(keep) for keep in rows])  # the most entries of one row
+        ridx = np.zeros((mr, width), dtype=np.int64)
         rnnz = np.zeros(mr, dtype=np.int64)
         rstage = np.zeros(mr, dtype=np.int64)
-        rval0 = np.zeros((mr, _MAX_ROW))
+        rval0 = np.zeros((mr, width))
         g_src, g_dst = [], []
         for r, keep in enumerate(rows):
             core = [v for v, _ in keep if lay.core[v]]
@@ -178,7 +185,7 @@ class StageQp(DeviationQp):
             for a, (v, s) in enumerate(keep):
                 ridx[r, a] = lay.member[v][k] if lay.core[v] else NZ + eidx[v]
                 g_src.append(s)
-                g_dst.append(r * _MAX_ROW + a)
+                g_dst.append(r * width + a)
         for i, v in enumerate(boxes):
             r = len(rows) + i
             k, loc = (lay.canon[v] if lay.core[v] else (slack_stage[v], NZ + eidx[v]))
@@ -186,7 +193,7 @@ class StageQp(DeviationQp):
         # each slack's stage variables and each entry's place among them
         support = [[] for _ in range(ne)]
         rslack = np.zeros(mr, dtype=np.int64)
-        rvpos = np.full((mr, _MAX_ROW), -1, dtype=np.int64)
+        rvpos = np.full((mr, width), -1, dtype=np.int64)
         for r in range(mr):
             ids = ridx[r, :rnnz[r]]
             es = [c - NZ for c in ids if c >= NZ]
