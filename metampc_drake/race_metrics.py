@@ -1,8 +1,8 @@
 """Figures of a logged race run (paper §4.2): laps, boundary violation, solve times, the RMSE
 to the ground truth, the recovery after a grip change.  Plain numpy on the logged arrays of
 :func:`metampc_drake.experiments.race.simulate_race` (``state``, ``progress``, ``tire``,
-``solve_stats``, ``alpha_mean``, with their times ``t``, ``t_alpha``); ``track`` is a
-:class:`~metampc_drake.models.track.Track`.
+``solve_stats``, ``alpha_mean``, ``plan``, with their times ``t``, ``t_alpha``,
+``t_control``); ``track`` is a :class:`~metampc_drake.models.track.Track`.
 
 Figures of one race (``metampc race`` JSON, :func:`figures`):
 
@@ -138,15 +138,14 @@ def tire_prediction_error(run: dict, model, window: float = 0.25) -> np.ndarray:
 def planned_force_error(run: dict, program, model, tires, t_from: float) -> dict:
     """The learned tire model's force error where the MPCC plans: at the slips of every stage of
     every plan logged from ``t_from`` on (``plan`` log; ``program``: the MPCC's program, for its
-    index maps and slip angles), ``Φ(s)ᵀμ_α`` at the estimate logged with the plan against the
-    true Pacejka ``tires`` (N; no grip change).  RMS and max over stages, plans and both tires,
-    and the largest planned slip."""
+    index maps and slip angles), ``Φ(s)ᵀα`` at the weights α the plan was computed with (its
+    own α entries, ``program.ia``) against the true Pacejka ``tires`` (N; no grip change).  RMS
+    and max over stages, plans and both tires, and the largest planned slip."""
     t_plan, plans = run["t_control"], run["plan"]
     keep = t_plan >= t_from
-    mu = run["alpha_mean"].reshape(len(run["t_alpha"]), model.output_dim, -1)
-    j = np.clip(np.searchsorted(run["t_alpha"], t_plan[keep], side="right") - 1, 0, len(run["t_alpha"]) - 1)
     errors, slips = [], []
-    for z, m in zip(plans[keep], mu[j]):
+    for z in plans[keep]:
+        m = z[program.ia].reshape(model.output_dim, -1)
         s = program.slip_values(program.states_of(z), program.inputs_of(z))  # (N, 2)
         for i, true in enumerate((tires.front, tires.rear)):
             pred = model.features.batch(s[:, i:i + 1]) @ m[i]

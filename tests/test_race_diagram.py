@@ -486,6 +486,47 @@ def test_mmpc_completes_a_lap_on_an_unseen_tire():
     assert err_learned < err_prior
 
 
+def test_planned_force_error_evaluates_each_plan_with_its_own_weights(track):
+    """``planned_force_error`` scores a plan with the tire weights it was computed with (the
+    plan's α entries), not with an estimate logged later: on plans whose α is the least-squares
+    fit of the true tires plus a known δ on the rear, the error is Φ(s)ᵀδ at the plan's slips to
+    the fit's 0.1 mN (a garbage α log beside them changes nothing), and plans before ``t_from``
+    are left out."""
+    from metampc_drake.cli import SHIPPED, data_path
+    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+    model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
+    rear = PacejkaTire(3.9846, 1.2740, 0.2466)
+    tires = TirePair(front_from_rear(rear), rear)
+    mpcc, _ = exp.make_controller("mmpc", track, tires, settings=RaceConfig().mpcc_settings(), model=model)
+    p, E = mpcc.program, model.num_features
+    grid = np.linspace(-0.5, 0.5, 201)
+    Phi = model.features.batch(grid[:, None])
+    fit = np.concatenate([np.linalg.lstsq(Phi, t(grid), rcond=None)[0] for t in (tires.front, tires.rear)])
+    rng = np.random.default_rng(2)
+    delta = np.zeros(2 * E)
+    delta[E:] = 1e-3 * rng.normal(size=E)
+    plans, expected = [], []
+    for i in range(3):
+        z = np.zeros(p.num_vars)
+        X = np.zeros((p.N + 1, 6))
+        X[:, 3], X[:, 4], X[:, 5] = rng.uniform(1.5, 3.0, p.N + 1), rng.normal(0, 0.1, p.N + 1), rng.normal(0, 1.0, p.N + 1)
+        U = np.column_stack([rng.uniform(0, 1, p.N), rng.uniform(-0.2, 0.2, p.N)])
+        z[p.ix], z[p.iu] = X.ravel(), U.ravel()
+        z[p.ia] = fit + (i + 1) * delta
+        plans.append(z)
+        if i:  # the plans from t_from on
+            s = p.slip_values(X, U)
+            expected += [np.zeros(p.N), model.features.batch(s[:, 1:2]) @ ((i + 1) * delta[E:])]
+    run = {"t_control": np.array([0.0, 1 / 30, 2 / 30]), "plan": np.array(plans),
+           "t_alpha": np.array([0.0, 1 / 30, 2 / 30]), "alpha_mean": np.full((3, 2 * E), 7.0)}
+    got = metrics.planned_force_error(run, p, model, tires, t_from=0.5 / 30)
+    e = np.concatenate(expected)
+    assert got["plans"] == 2
+    assert got["rms_N"] == pytest.approx(np.sqrt(np.mean(e ** 2)), abs=1e-4)
+    assert got["max_N"] == pytest.approx(np.max(np.abs(e)), abs=1e-4)
+    assert got["max_N"] > 1e-3  # δ is visible above the fit's error
+
+
 def test_a_car_that_leaves_the_track_stops_the_race_as_crashed():
     """The nominal MPCC (base-tire grip) on a plant with 30 % of it slides off the track: the race
     stops at the first check with the car beyond CRASH_DISTANCE_M, not after the 30 s lap limit."""
