@@ -157,13 +157,14 @@ def test_the_plants_tire_output_is_the_python_one_bit_for_bit(monkeypatch):
     the v_x clamp."""
     from metampc_drake.systems import race_car as plant_module
     track = Track.paper()
-    plant = plant_module.RaceCarPlant(track, PAPER_PARAMS, tires=TIRES)
-    context = plant.CreateDefaultContext()
-    port = plant.GetOutputPort("tire")
     outputs = []
     for compiled in (True, False):
         if not compiled:
             monkeypatch.setattr(rc, "compiled_kernels", lambda: None)
+        # a plant of its own: a plant packs its tires for the kernels once
+        plant = plant_module.RaceCarPlant(track, PAPER_PARAMS, tires=TIRES)
+        context = plant.CreateDefaultContext()
+        port = plant.GetOutputPort("tire")
         values = []
         for x, u in _states(2000, 11):
             context.SetDiscreteState(plant.state_index, x)
@@ -172,3 +173,27 @@ def test_the_plants_tire_output_is_the_python_one_bit_for_bit(monkeypatch):
         outputs.append(np.array(values))
     assert outputs[0].tobytes() == outputs[1].tobytes()
     assert np.isfinite(outputs[0]).all() and (outputs[0][:, 2] != 0).any()
+
+
+def test_the_plants_update_is_the_python_float_step_bit_for_bit(monkeypatch):
+    """The plant's discrete update calls the compiled RK4 step with its tires packed once: the same
+    floats as rk4_step's Python float path, across the v_x clamp and with the grip factor applied
+    (a plant built after numba is switched off takes the Python path throughout)."""
+    from metampc_drake.models.tires import GripSchedule
+    from metampc_drake.systems import race_car as plant_module
+    track = Track.paper()
+    updates = []
+    for compiled in (True, False):
+        if not compiled:
+            monkeypatch.setattr(rc, "compiled_kernels", lambda: None)
+        plant = plant_module.RaceCarPlant(track, PAPER_PARAMS, tires=TIRES, grip=GripSchedule(0.64, 0.0, 0.5))
+        context = plant.CreateDefaultContext()
+        assert (plant._current_tires(context)[2] is None) == (not compiled)
+        values = []
+        for x, u in _states(1000, 12):
+            plant.set_state(context, x)
+            plant.get_input_port(0).FixValue(context, u)
+            values.append(plant.EvalUniquePeriodicDiscreteUpdate(context).get_vector(plant.state_index).CopyToVector())
+        updates.append(np.array(values))
+    assert updates[0].tobytes() == updates[1].tobytes()
+    assert np.isfinite(updates[0]).all()

@@ -75,6 +75,7 @@ __all__ = [
     "bicycle_dynamics",
     "continuous_dynamics",
     "rk4_step",
+    "compiled_pacejka",
     "lateral_forces_from_derivatives",
     "lateral_forces_from_states",
     "quiet_on_objects",
@@ -450,6 +451,18 @@ def _pacejka_kernels(x, u, front, rear):
             and math.isfinite(u[0]) and math.isfinite(u[1])):
         return kernels
     return None
+
+
+def compiled_pacejka(tires, params: CarParams = PAPER_PARAMS):
+    """``(kernels, tire array, car array)`` of the compiled plant paths for Pacejka ``tires`` where
+    numba is installed, else None: a caller that steps one parameter set many times (the plant)
+    packs them once and calls the kernels :func:`rk4_step` and :func:`slips_and_forces` call for
+    finite float values (the same floats)."""
+    kernels = compiled_kernels()
+    front, rear = _split_tires(tires)
+    if kernels is None or type(front) is not _pacejka_tire() or type(rear) is not _pacejka_tire():
+        return None
+    return kernels, pacejka_array(front, rear), car_array(params)
 
 
 def is_float_vector(a, n: int) -> bool:

@@ -65,6 +65,8 @@ reverse.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
 
@@ -249,22 +251,33 @@ class RaceCarPlant(LeafSystem):
         _, tires, grip, scaled = self._tire_memo
         factor = 1.0 if grip.factor == 1.0 else float(grip.factor_at(s, self.lap_length))  # no change: 1 anywhere
         if factor not in scaled:
-            scaled[factor] = tires.scaled(factor)
-        return scaled[factor], factor
+            pair = tires.scaled(factor)
+            scaled[factor] = (pair, rc.compiled_pacejka(pair, self.params))
+        pair, compiled = scaled[factor]
+        return pair, factor, compiled
 
     def _calc_tire(self, context, output):
         x = context.get_discrete_state(self.state_index).get_value()
         u = self.u_port.Eval(context)
-        tires, factor = self._current_tires(context)
-        s_f, s_r, F_f, F_r = rc.slips_and_forces(x, u, tires, self.params)
+        tires, factor, compiled = self._current_tires(context)
+        if compiled is not None and _finite(x, u):  # rc.slips_and_forces' compiled path, packed once
+            kernels, tire, car = compiled
+            s_f, s_r, F_f, F_r = kernels.tire_forces(x, float(u[1]), tire, car, float(VX_MIN))
+        else:
+            s_f, s_r, F_f, F_r = rc.slips_and_forces(x, u, tires, self.params)
         output.SetFromVector([s_f, s_r, F_f, F_r, factor])
 
     def _update(self, context, discrete_state):
         x = context.get_discrete_state(self.state_index).get_value()
         s_prev, s_cum = context.get_discrete_state(self.progress_index).get_value()
         u = self.u_port.Eval(context)
-        tires, _ = self._current_tires(context)
-        x_next = rc.rk4_step(x, u, self.time_step, tires, self.params, self.n_substeps)
+        tires, _, compiled = self._current_tires(context)
+        if compiled is not None and _finite(x, u):  # rc.rk4_step's compiled path, packed once
+            kernels, tire, car = compiled
+            x_next = kernels.rk4_step(x, float(u[0]), float(u[1]), tire, car, self.time_step, self.n_substeps,
+                                      float(VX_MIN))
+        else:
+            x_next = rc.rk4_step(x, u, self.time_step, tires, self.params, self.n_substeps)
         if self.noise_port.HasValue(context):
             sigma = context.get_numeric_parameter(self.noise_std_index).get_value()
             x_next[3:6] += sigma * self.noise_port.Eval(context)
@@ -276,6 +289,12 @@ class RaceCarPlant(LeafSystem):
         discrete_state.get_mutable_vector(self.state_index).SetFromVector(x_next)
         discrete_state.get_mutable_vector(self.progress_index).SetFromVector(
             [s_next, s_cum + ds])
+
+
+def _finite(x, u) -> bool:
+    """Are ``x`` and ``u`` a finite float state (6,) and input (2,) (the compiled paths' condition)?"""
+    return (rc.is_float_vector(x, 6) and rc.is_float_vector(u, 2) and all(map(math.isfinite, x.tolist()))
+            and math.isfinite(u[0]) and math.isfinite(u[1]))
 
 
 class GripScaledWeights(LeafSystem):

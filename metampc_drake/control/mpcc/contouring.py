@@ -49,7 +49,8 @@ def linearize_track(track: Track, weights: MpccWeights, band_margin: float, thet
     c, t, wl, wr = track.frames(tb)
     kernel = _kernel()
     if kernel is not None:
-        margin = np.broadcast_to(np.asarray(band_margin, dtype=float), tb.shape).copy()
+        margin = np.asarray(band_margin, dtype=float)  # (np.broadcast_to costs ~10x np.full for a scalar)
+        margin = np.full(tb.shape, margin) if margin.ndim == 0 else np.broadcast_to(margin, tb.shape).copy()
         arrays = kernel(c, t, wl, wr, np.ascontiguousarray(tb), float(w.q_c), float(w.q_l),
                         float(w.terminal_factor), margin)
         return TrackLinearization(theta_bar.copy(), *arrays)

@@ -83,9 +83,9 @@ def prepare_guess(program: MpccProgram, track: Track, z, x0, theta0, u_prev, alp
     X = z[p.ix].reshape(N + 1, 6)
     lim = steer_limit(b, X[:-1, 3])
     U = z[p.iu].reshape(N, 2).copy()
-    du = np.array([b.dT_max, b.ddelta_max]) * Ts
-    pT, pd = (float(v) for v in np.asarray(u_prev, dtype=float))
-    dT, dd = float(du[0]), float(du[1])
+    u_prev = np.asarray(u_prev, dtype=float)
+    pT, pd = float(u_prev[0]), float(u_prev[1])
+    dT, dd = float(b.dT_max) * Ts, float(b.ddelta_max) * Ts
     kernels = compiled.kernels()  # the clipping compiled where numba is installed: the same floats
     if kernels is not None:
         Uc = np.empty((N, 2))
@@ -100,7 +100,7 @@ def prepare_guess(program: MpccProgram, track: Track, z, x0, theta0, u_prev, alp
             pd = min(max(min(max(d, pd - dd), pd + dd), -lk), lk)
             Ul[k] = (pT, pd)
         z[p.iu] = np.asarray(Ul).ravel()
-    z[p.ivs] = np.clip(z[p.ivs], 0.0, b.v_max)
+    z[p.ivs] = np.minimum(np.maximum(z[p.ivs], 0.0), b.v_max)  # np.clip's values, at a third of its cost
     # substeps from the clipped guess: the RTI then linearizes at the same points
     substeps = p.model.stable_substeps(X[:-1], z[p.iu].reshape(N, 2), alpha)
     bound = None if p.slip_max is None else np.full(2, p.slip_max)
@@ -198,16 +198,24 @@ def shift(program: MpccProgram, z) -> np.ndarray:
     th = z[p.ith]
     U = z[p.iu].reshape(N, 2)
     vs, sl, a = z[p.ivs], z[p.isl], z[p.ia]
-    with np.errstate(all="ignore"):
+    with p.model.quiet():
         x_ext = p.model.step(X[-1], U[-1], a)
     if not np.isfinite(x_ext).all():
         x_ext = X[-1].copy()
-    out[p.ix] = np.vstack([X[1:], x_ext]).ravel()
-    out[p.ith] = np.r_[th[1:], th[-1] + p.Ts * vs[-1]]
-    out[p.iu] = np.vstack([U[1:], U[-1:]]).ravel()
-    out[p.ivs] = np.r_[vs[1:], vs[-1]]
-    out[p.isl] = np.r_[sl[1:], sl[-1]]
+    out[p.ix] = _shifted(X, x_ext).ravel()
+    out[p.ith] = _shifted(th, th[-1] + p.Ts * vs[-1])
+    out[p.iu] = _shifted(U, U[-1]).ravel()
+    out[p.ivs] = _shifted(vs, vs[-1])
+    out[p.isl] = _shifted(sl, sl[-1])
     out[p.iup] = U[0]
+    return out
+
+
+def _shifted(a, last):
+    """``a`` one entry (row) forward, ``last`` appended."""
+    out = np.empty_like(a)
+    out[:-1] = a[1:]
+    out[-1] = last
     return out
 
 

@@ -7,6 +7,7 @@ discretized by RK4 with the sensitivities propagated through its stages (docs/mp
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -50,6 +51,11 @@ class FeatureBicycle:
             self._compiled = CompiledStage(self)
         elif backend != "numpy":
             raise ValueError(f"unknown model backend {backend!r}; choose numpy or numba")
+
+    def quiet(self):
+        """A context for evaluating a guess that may have diverged: numpy's floating-point warnings
+        silenced on the numpy backend (the compiled one raises none, and skips the cost)."""
+        return contextlib.nullcontext() if self._compiled is not None else np.errstate(all="ignore")
 
     def clear_memo(self):
         """Forget the memo of :meth:`continuous` (the values are recomputed, the same)."""

@@ -256,6 +256,8 @@ class MpccProgram:
         self._build_dynamics_pattern()
         self.dynamics_binding = None
         self.dynamics_rows = None  #: (A, b) of the linearized dynamics (plan variables), RTI
+        self._dynamics_A0 = np.zeros((N, 6, 14))  #: their A with the x_{k+1} block (I) in place
+        self._dynamics_A0[:, :, 8:] = np.eye(6)
         self._dyn_lin = []
         self._step_slack_boxes, self._step_costs = [], []
         if self.linearized:
@@ -421,7 +423,7 @@ class MpccProgram:
     def set_slip_bound(self, bound):
         """The slip bound per tire (2,) (rad) from the next solve on (RTI: the next linearization)."""
         bound = np.asarray(bound, dtype=float)
-        if self.slip_bound is None or np.array_equal(bound, self.slip_bound):
+        if self.slip_bound is None or (bound.shape == self.slip_bound.shape and bool((bound == self.slip_bound).all())):
             return
         self.slip_bound = bound.copy()
         if self.slip_binding is not None:
@@ -499,7 +501,9 @@ class MpccProgram:
         lb, ub = np.empty(2 * n), np.empty(2 * n)
         lb[:n], lb[n:] = -np.inf, centre - half_width
         ub[:n], ub[n:] = centre + half_width, np.inf
-        self.set(rows, lb, ub)
+        rows.lb, rows.ub = lb, ub  # new arrays of the rows' shapes: no copy needed
+        if not self.deviation:
+            rows.write()
 
     def soften_step_boxes(self, soft: bool):
         """The RTI step bounds soft (slack ε ≥ 0) or hard (ε = 0)."""
@@ -551,15 +555,14 @@ class MpccProgram:
         X = z[self.ix].reshape(N + 1, 6)
         U = z[self.iu].reshape(N, 2)
         a = z[self.ia]
-        with np.errstate(all="ignore"):  # α is pinned at ᾱ: its term vanishes, ∂/∂α is not needed
+        with self.model.quiet():  # α is pinned at ᾱ: its term vanishes, ∂/∂α is not needed
             F, S = self.model.discrete(X[:-1].T, U.T, a, jacobian=True, wrt_alpha=False)
         if not (np.isfinite(F).all() and np.isfinite(S).all()):
             return False
         zbar = np.concatenate([X[:-1], U], axis=1)  # (N, 8)
         b = F.T - np.einsum("kij,kj->ki", S, zbar)
-        A = np.zeros((N, 6, 14))
-        A[:, :, :8] = -S
-        A[:, :, 8:14] = np.eye(6)
+        A = self._dynamics_A0.copy()  # [−S_k, I] over [x_k, u_k, x_{k+1}]
+        np.negative(S, out=A[:, :, :8])
         self.dynamics_rows = (A, b)
         if not self.deviation:
             for k in range(N):

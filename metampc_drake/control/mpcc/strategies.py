@@ -111,6 +111,7 @@ class RtiStrategy(SolveStrategy):
             raise ValueError("the RTI strategy solves the linearized program")
         super().__init__(program, track, safe_input)
         self.rti = rti = self.settings.rti
+        self._state_input_index = None  #: the plan's state and input entries (for the step test)
         #: the backend on the program's own arrays (qp_solver "piqp" or "riccati")
         self.direct = None
         if rti.qp_solver in DIRECT_QP:
@@ -144,6 +145,14 @@ class RtiStrategy(SolveStrategy):
         result = self.solver.Solve(p.prog, np.zeros(p.num_vars), self.options)
         return result, z + result.GetSolution()
 
+    def _largest_step(self, z_old, z) -> float:
+        """The largest change of a state or input from ``z_old`` to ``z``."""
+        p = self.program
+        if self._state_input_index is None:
+            self._state_input_index = np.concatenate([p.ix, p.iu])
+        idx = self._state_input_index
+        return float(np.max(np.abs(z[idx] - z_old[idx])))
+
     def run(self, z, cold: bool, prep: Preparation | None = None):
         sol, z = self._run(z, cold)
         if cold and self.direct is not None:
@@ -156,7 +165,6 @@ class RtiStrategy(SolveStrategy):
         p, rti = self.program, self.rti
         n_iter = max(1, rti.cold_iterations if cold else rti.iterations)
         result = None
-        idx = np.concatenate([p.ix, p.iu])
         residual, best = np.inf, None
         for it in range(n_iter + rti.extra_iterations):
             if it > 0 and rti.relinearize_track:
@@ -176,8 +184,7 @@ class RtiStrategy(SolveStrategy):
                 p.soften_step_boxes(False)
             if not (result.is_success() and np.isfinite(z_new).all()):
                 return self.solution(result, z_new, cold, it + 1, max_residual=rti.max_residual)
-            step = float(np.max(np.abs(z_new[idx] - z[idx])))
-            z = z_new
+            z, z_old = z_new, z
             if it + 1 >= n_iter:
                 # done unless the plan breaks the nonlinear dynamics: then re-linearize about
                 # it (an extra SQP iteration), at most extra_iterations times
@@ -188,7 +195,7 @@ class RtiStrategy(SolveStrategy):
                 best = (result, z, residual)
                 if residual <= rti.max_residual:
                     break
-            elif step < rti.step_tol:
+            elif self._largest_step(z_old, z) < rti.step_tol:
                 residual = None
                 break
         return self.solution(result, z, cold, it + 1, residual, max_residual=rti.max_residual)
