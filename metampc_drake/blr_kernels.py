@@ -1,8 +1,9 @@
-"""The numba twin of the tire estimator's hot path (wherever numba is installed): one exact BLR
+"""The numba twins of the tire estimator's hot path (wherever numba is installed): one exact BLR
 step per output (:func:`metampc_drake.blr.info_update`, λ = 1) on subset-of-regressors features
 of a scalar input (:class:`~metampc_drake.features.featuremap.SoRFeatures`), with the numpy
 code's operations in its order (``np.dot`` for its BLAS ``phi @ phi``; numpy's float64 ``exp`` is
-libm's here, as numba's), so the estimate is the same to the bit (tested)."""
+libm's here, as numba's), so the estimate is the same to the bit (tested); and the posterior means
+of the information states (:func:`info_means`), equal to LAPACK's to round-off."""
 
 from __future__ import annotations
 
@@ -45,4 +46,43 @@ def sor_info_update(info, z, y, Z, c, scale, noise_var, out):
         s = y[d] * inv[d]
         for i in range(E):
             out[o + i] += w[i] * s
+    return True
+
+
+@nb.njit(cache=True)
+def info_means(info, D, E, out):
+    """``out[d·E:(d+1)·E]`` = the posterior mean ``Λ_d⁻¹ b_d`` of each of the D information states in
+    ``info`` (:func:`metampc_drake.blr.info_to_mean`): a Cholesky factor of Λ_d (its lower triangle,
+    row by row) and two triangular solves, equal to LAPACK's to round-off (not to the bit).  False
+    (``out`` meaningless) if a Λ_d is not positive definite or a mean is not finite: the numpy path
+    then raises its error."""
+    n = E + E * E
+    L = np.empty((E, E))
+    w = np.empty(E)
+    for d in range(D):
+        o = d * n
+        for i in range(E):
+            for j in range(i + 1):
+                s = info[o + E + i * E + j]
+                for k in range(j):
+                    s -= L[i, k] * L[j, k]
+                if i == j:
+                    if not s > 0.0:
+                        return False
+                    L[i, i] = np.sqrt(s)
+                else:
+                    L[i, j] = s / L[j, j]
+        for i in range(E):  # L w = b
+            s = info[o + i]
+            for k in range(i):
+                s -= L[i, k] * w[k]
+            w[i] = s / L[i, i]
+        for i in range(E - 1, -1, -1):  # Lᵀ μ = w
+            s = w[i]
+            for k in range(i + 1, E):
+                s -= L[k, i] * out[d * E + k]
+            out[d * E + i] = s / L[i, i]
+    for v in out:
+        if not np.isfinite(v):
+            return False
     return True

@@ -172,6 +172,11 @@ def _unpack(yz, ye):
     return np.concatenate([yz.ravel(), ye])
 
 
+def _cold(args):
+    """The interior point's cold start (no multipliers) and the buffer for its multipliers."""
+    return np.empty(0), np.empty(len(args[17]))
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_riccati_step_is_the_kkt_solution(seed):
     """Without rows the problem is an equality-constrained QP: one Riccati step from the start gives
@@ -183,7 +188,7 @@ def test_riccati_step_is_the_kkt_solution(seed):
     y_ref = np.linalg.solve(K, np.concatenate([-g, beq]))[:n]
     N = len(args[7])
     yz, ye = np.empty((N + 1, ip.NZ)), np.empty(0)
-    it, status = ip.solve(*args, 1e-10, 1e-10, 10, yz, ye)
+    it, status = ip.solve(*args, 1e-10, 1e-10, 10, yz, ye, *_cold(args))
     assert status == 0 and it == 1
     np.testing.assert_allclose(_unpack(yz, ye), y_ref, rtol=0, atol=1e-9)
 
@@ -203,12 +208,39 @@ def test_interior_point_reaches_clarabels_optimum(seed):
     assert ref.is_success()
     N, ne = len(args[7]), len(args[2])
     yz, ye = np.empty((N + 1, ip.NZ)), np.empty(ne)
-    it, status = ip.solve(*args, 1e-10, 1e-10, 60, yz, ye)
+    it, status = ip.solve(*args, 1e-10, 1e-10, 60, yz, ye, *_cold(args))
     assert status == 0
     sol = _unpack(yz, ye)
     np.testing.assert_allclose(sol, ref.GetSolution(y), rtol=0, atol=1e-6)
     assert np.min(D @ sol - f) > -1e-9
     assert 0.5 * sol @ H @ sol + g @ sol == pytest.approx(ref.get_optimal_cost(), rel=1e-9, abs=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_warm_start_from_the_multipliers_reaches_the_cold_starts_optimum(seed):
+    """The multipliers the interior point returns are complementary to its rows (λ ≥ 0, λ_j·(Dy − f)_j
+    ≈ 0); started from them on a perturbed problem (the next QP of an RTI step), it reaches the
+    optimum its cold start reaches."""
+    rng = np.random.default_rng(seed)
+    args = _random_ocp(rng)
+    H, g, Aeq, beq, D, f = _dense(args)
+    N, ne = len(args[7]), len(args[2])
+    yz, ye = np.empty((N + 1, ip.NZ)), np.empty(ne)
+    lam = np.empty(len(f))
+    assert ip.solve(*args, 1e-10, 1e-10, 60, yz, ye, np.empty(0), lam)[1] == 0
+    y = _unpack(yz, ye)
+    assert lam.min() >= 0.0 and np.abs(lam * (D @ y - f)).max() < 1e-8
+    assert (lam > 1e-3).any()  # some rows are active
+    moved = list(args)
+    moved[1] = args[1] + 0.05 * rng.standard_normal(args[1].shape)  # the stage gradients gz
+    answers, iterations = [], []
+    for start in (np.empty(0), lam):
+        yz2, ye2 = np.empty_like(yz), np.empty_like(ye)
+        it, status = ip.solve(*moved, 1e-10, 1e-10, 60, yz2, ye2, start, np.empty(len(f)))
+        assert status == 0
+        answers.append(_unpack(yz2, ye2))
+    np.testing.assert_allclose(answers[1], answers[0], rtol=0, atol=1e-7)
+    assert np.abs(answers[0] - y).max() > 1e-4  # the problem did move
 
 
 def test_riccati_solves_the_mpcc_qp_to_clarabels_optimum(paper_track):
@@ -287,13 +319,13 @@ def test_a_row_whose_slack_is_not_last_is_refused_not_misread():
     N, ne = len(args[7]), len(args[2])
     j = int(np.flatnonzero(cnnz == 3)[0])  # a soft row: two stage entries, then its slack
     yz, ye = np.empty((N + 1, ip.NZ)), np.empty(ne)
-    assert ip.solve(*args, 1e-10, 1e-10, 60, yz, ye)[1] == 0
+    assert ip.solve(*args, 1e-10, 1e-10, 60, yz, ye, *_cold(args))[1] == 0
     ref = _unpack(yz, ye)
     for order, status in (([2, 0, 1], 2), ([1, 0, 2], 0)):
         a = list(args)
         a[11], a[12], a[15] = cidx.copy(), cval.copy(), cvpos.copy()
         a[11][j, :3], a[12][j, :3], a[15][j, :3] = cidx[j, order], cval[j, order], cvpos[j, order]
-        it, st = ip.solve(*a, 1e-10, 1e-10, 60, yz, ye)
+        it, st = ip.solve(*a, 1e-10, 1e-10, 60, yz, ye, *_cold(a))
         assert st == status
         if status == 0:
             np.testing.assert_allclose(_unpack(yz, ye), ref, rtol=0, atol=1e-9)

@@ -428,3 +428,39 @@ def test_compiled_update_is_the_numpy_one_bit_for_bit():
             assert sa["updates"] == 0
         else:
             assert sa["updates"] > 500
+
+
+def test_compiled_means_are_lapacks_to_round_off():
+    """Where numba is installed the ``alpha_mean`` output takes ``blr_kernels.info_means`` (Cholesky
+    and two triangular solves): along a driven trajectory (the shipped MMPC basis) the tire curve of
+    every mean is that of LAPACK's (``blr.info_to_mean``) to 1e-7 of its peak.  (The information
+    matrices of 14 SoR features are ill-conditioned: two exact solvers' α differ by ~1e-5 of their
+    size along the directions the features hardly see, their curves by ~3e-9.)  An information
+    matrix that is not positive definite raises the numpy path's error, not a mean."""
+    pytest.importorskip("numba")
+    from metampc_drake.defaults import SHIPPED, data_path
+    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+    model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
+    est = TireForceEstimator(model)
+    assert est._means is not None
+    X, U = trajectory(base_tire_pair(), 400, seed=5)
+    ctx = start(est, X[0])
+    port = est.GetOutputPort("alpha_mean")
+    E, n = model.num_features, blr.state_size(model.num_features)
+    phi = np.array([model.features(np.array([s])) for s in np.linspace(-0.6, 0.6, 121)])  # (121, E)
+    worst = 0.0
+    for k in range(1, len(X)):
+        step(est, ctx, X[k], U[k - 1])
+        if k % 20 == 0:
+            info = ctx.get_discrete_state(0).get_value()
+            want = np.concatenate([blr.info_to_mean(info[d * n:(d + 1) * n], E) for d in range(2)])
+            got = port.Eval(ctx)
+            for d in range(2):  # the tire curves of the two means
+                a, b = phi @ got[d * E:(d + 1) * E], phi @ want[d * E:(d + 1) * E]
+                worst = max(worst, float(np.max(np.abs(a - b)) / np.max(np.abs(b))))
+    assert 0.0 < worst < 1e-7
+    info = ctx.get_discrete_state(0).CopyToVector()
+    info[E] = -1.0  # Λ_0[0, 0] < 0: not positive definite
+    ctx.SetDiscreteState(0, info)
+    with pytest.raises(ValueError, match="not positive definite"):
+        port.Eval(ctx)

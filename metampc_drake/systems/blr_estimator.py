@@ -66,6 +66,15 @@ def _compiled_sor_update(model: FeatureModel):
             float(fm.outputscale), noise_var)
 
 
+def _compiled_means():
+    """:func:`metampc_drake.blr_kernels.info_means`, or None without numba."""
+    try:
+        from .. import blr_kernels
+    except ImportError:
+        return None
+    return blr_kernels.info_means
+
+
 def _is_float_array(a, shape) -> bool:
     return isinstance(a, np.ndarray) and a.dtype == np.float64 and a.shape == shape
 
@@ -115,6 +124,9 @@ class BlrEstimator(LeafSystem):
         self._sor = None
         if sequential is None and change_test is None and self.forgetting == 1.0:
             self._sor = _compiled_sor_update(model)
+        #: the posterior means compiled (:func:`metampc_drake.blr_kernels.info_means`) where numba is
+        #: installed, else None
+        self._means = _compiled_means() if sequential is None else None
         self.DeclareVectorInputPort("state", nx)
         self.DeclareVectorInputPort("control", nu)
         # exact: [b_d, vec(Λ_d)] per output; sequential: [μ_d] per output
@@ -150,6 +162,11 @@ class BlrEstimator(LeafSystem):
         if self.sequential is not None:
             output.SetFromVector(info)
             return
+        if self._means is not None:  # compiled (equal to round-off); a failure takes the numpy path's error
+            mean = np.empty(self._D * self._E)
+            if self._means(info, self._D, self._E, mean):
+                output.SetFromVector(mean)
+                return
         n = blr.state_size(self._E)
         output.SetFromVector(np.concatenate([blr.info_to_mean(info[d * n:(d + 1) * n], self._E)
                                              for d in range(self._D)]))

@@ -36,6 +36,9 @@ NA = 7  #: A_k[:, NA:] = 0 and A_k[NA:, :] = 0: the dynamics act on the first NA
 #: the rows' slacks and multipliers at the start: t = max(Dy − f, T0), λ = L0 (t·λ = 1; the
 #: choice is measured in benchmarks/README.md, "eighth measurement")
 T0, L0 = 0.1, 10.0
+#: a warm start from the multipliers λ' of a QP of the same rows (the RTI's next QP of one control
+#: step): t = max(Dy − f, T_WARM), λ = max(λ', L_WARM) (benchmarks/README.md, "fourteenth measurement")
+T_WARM, L_WARM = 1e-4, 1e-2
 
 
 @nb.njit(cache=True)
@@ -381,11 +384,12 @@ def _recover(dz, gre, estage, sup, nsup, V, hes, cflat, cval, cnnz, dflat, t, la
 
 @nb.njit(cache=True)
 def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, cstage, cvpos, cslack, cf,
-          tol, gap_tol, max_iter, yz, ye):
+          tol, gap_tol, max_iter, yz, ye, lam0, lam_out):
     """The problem of the module docstring (stage Hessians Hz, gradients gz, slack curvatures He and
     gradients ge, transitions A, B, c, s_0 = s0, rows d_j ≥ f_j): its solution in yz (N+1, NZ) and
-    ye, and (iterations, status: 0 solved, 1 iteration limit, 2 breakdown, non-finite data or a
-    row whose slack is not its last entry)."""
+    ye, the rows' multipliers in lam_out, and (iterations, status: 0 solved, 1 iteration limit, 2
+    breakdown, non-finite data or a row whose slack is not its last entry).  Started from the
+    multipliers lam0 of a QP of the same rows (T_WARM, L_WARM), or with an empty lam0 from T0, L0."""
     N = A.shape[0]
     ne = He.shape[0]
     m = cf.shape[0]
@@ -403,8 +407,12 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
         yzi[0, i] = s0[i]
     t = np.empty(m)
     lam = np.full(m, L0)
+    warm = lam0.shape[0] == m and m > 0
+    t_floor = T_WARM if warm else T0
     for j in range(m):
-        t[j] = max(_row_dot(j, cflat, cval, cnnz, yflat) - cf[j], T0)
+        t[j] = max(_row_dot(j, cflat, cval, cnnz, yflat) - cf[j], t_floor)
+        if warm:
+            lam[j] = max(lam0[j], L_WARM)
     nu = np.zeros((N + 1, NX))
     nu_new = np.zeros((N + 1, NX))
     Ls = np.zeros((N, NW, NW))
@@ -481,4 +489,5 @@ def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, csta
                 nu[k, i] += ad * (nu_new[k, i] - nu[k, i])
     yz[:, :] = yzi
     ye[:] = yei
+    lam_out[:m] = lam
     return it, status

@@ -158,7 +158,9 @@ class RtiOptions(_Replace):
     soft step bounds ``step_u`` = (|ΔT|, |Δδ|), ``step_x`` = (|Δv_x|, |Δv_y|, |Δω|)
     (``soft_steps=False``: hard, softened only to re-solve an infeasible QP), the track
     re-linearized about each iterate (``relinearize_track``), the QP in deviation variables
-    (``deviation``), the band narrowed by ``tightening`` (m) on each side."""
+    (``deviation``), the band narrowed by ``tightening`` (m) on each side; with the Riccati
+    backend a warm step's QPs after its first start from the multipliers of the one before
+    (``warm_multipliers``)."""
 
     qp_solver: str = "clarabel"
     iterations: int = 1
@@ -172,6 +174,7 @@ class RtiOptions(_Replace):
     relinearize_track: bool = True
     deviation: bool = True
     tightening: float = 0.0
+    warm_multipliers: bool = True
 
     def __post_init__(self):
         if self.qp_solver not in QP_SOLVERS:
@@ -181,7 +184,8 @@ class RtiOptions(_Replace):
             raise ValueError(f"rti_tightening must be a finite distance ≥ 0 m, got {self.tightening!r}")
         for name, kind in (("iterations", int), ("cold_iterations", int), ("step_tol", float),
                            ("max_residual", float), ("extra_iterations", int), ("soft_steps", bool),
-                           ("relinearize_track", bool), ("deviation", bool), ("tightening", float)):
+                           ("relinearize_track", bool), ("deviation", bool), ("tightening", float),
+                           ("warm_multipliers", bool)):
             object.__setattr__(self, name, kind(getattr(self, name)))
         object.__setattr__(self, "step_u", tuple(float(v) for v in self.step_u))
         object.__setattr__(self, "step_x", tuple(float(v) for v in self.step_x))
@@ -214,7 +218,7 @@ _GROUPS = {
             "rti_max_residual": "max_residual", "rti_extra_iterations": "extra_iterations",
             "rti_soft_steps": "soft_steps", "rti_step_u": "step_u", "rti_step_x": "step_x",
             "rti_relinearize_track": "relinearize_track", "rti_deviation": "deviation",
-            "rti_tightening": "tightening"},
+            "rti_tightening": "tightening", "rti_warm_multipliers": "warm_multipliers"},
     "bounds": {"slip_max": "slip_max", "v_max": "v_max"},
     "cold": {"cold_iterations": "iterations", "cold_speed": "speed",
              "cold_restart_after": "restart_after", "reproject_lag": "reproject_lag",

@@ -323,8 +323,9 @@ class DeviationQp:
         pattern computed on that QP), so what follows does not depend on the QPs before."""
         self._solver = None
 
-    def solve(self, zbar):
-        """Solve the QP about the plan ``zbar``; the result's solution is Δ."""
+    def solve(self, zbar, warm: bool = False):
+        """Solve the QP about the plan ``zbar``; the result's solution is Δ (``warm``: ignored, PIQP
+        keeps its own state between QPs)."""
         import piqp
         qp = self.assemble(zbar)
         args = dict(P=qp["P"], c=qp["q"], A=qp["A"], b=qp["b"], G=qp["G"], h_l=qp["h_l"], h_u=qp["h_u"],

@@ -69,6 +69,9 @@ class _Layout:
         return k, [self.member[v][k] for v in variables]
 
 
+_NO_MULTIPLIERS = np.empty(0)  #: the interior point's cold start
+
+
 def _raise_for(status):
     """The ValueError of a stage kernel's status (0: none)."""
     if status == 1:
@@ -89,6 +92,7 @@ class StageQp(DeviationQp):
         self._layout = _Layout(program, riccati_ip.NX, riccati_ip.NW)
         self._maps = None
         self._fast = None  #: what :meth:`_stage_problem_compiled` reuses (set by :meth:`stage_problem`)
+        self._multipliers = None  #: (rows, λ) of the last QP: a warm QP's start
 
     # ------------------------------------------------------------------ the maps, once per pattern
     def _pattern_key(self, qp):
@@ -355,8 +359,9 @@ class StageQp(DeviationQp):
                 c.reshape(N, NX), s0, cidx, cval, cnnz, cstage, cvpos, cslack, cf)
         return args, {"P": self._P.with_data(P_data), "q": qv, "c": const, "b": b}
 
-    def solve(self, zbar):
-        """Solve the QP about the plan ``zbar``; the result's solution is Δ."""
+    def solve(self, zbar, warm: bool = False):
+        """Solve the QP about the plan ``zbar``; the result's solution is Δ.  ``warm``: start from the
+        multipliers of the last QP if it had the same rows (the next QP of one RTI step)."""
         ip, o = self._ip, self.options
         try:
             fast = self._stage_problem_compiled(zbar)
@@ -370,8 +375,13 @@ class StageQp(DeviationQp):
             return SolverResult(SolutionResult.kSolverSpecificError, float("nan"), np.zeros(self.n))
         N, m = self.program.N, self._maps
         yz, ye = np.empty((N + 1, ip.NZ)), np.empty(m["ne"])
+        rows = args[11]  # the one-sided rows' entries: the same array object for the same rows
+        last = self._multipliers
+        lam0 = last[1] if warm and last is not None and last[0] is rows else _NO_MULTIPLIERS
+        lam = np.empty(args[-1].size)
         it, status = ip.solve(*args, float(o.get("tol", 1e-6)), float(o.get("gap_tol", 1e-5)),
-                              int(o.get("max_iter", 50)), yz, ye)
+                              int(o.get("max_iter", 50)), yz, ye, lam0, lam)
+        self._multipliers = (rows, lam)
         self.iterations = int(it)
         x = np.zeros(self.n)
         x[m["core"]] = yz.reshape(-1)[m["core_dst"]]

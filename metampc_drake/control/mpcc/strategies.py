@@ -132,11 +132,12 @@ class RtiStrategy(SolveStrategy):
         self.options_dict[name] = value
         self.direct = type(self.direct)(self.program, self.options_dict)
 
-    def solve_qp(self, z):
-        """One QP about the iterate ``z`` (dynamics linearized there): its result and plan."""
+    def solve_qp(self, z, warm: bool = False):
+        """One QP about the iterate ``z`` (dynamics linearized there): its result and plan;
+        ``warm``: the step's QP after another (a backend may start from that one's multipliers)."""
         p = self.program
         if self.direct is not None:
-            result = self.direct.solve(z)
+            result = self.direct.solve(z, warm and self.rti.warm_multipliers)
             return result, z + result.GetSolution()
         if not p.deviation:
             result = self.solver.Solve(p.prog, z, self.options)
@@ -174,7 +175,7 @@ class RtiStrategy(SolveStrategy):
                     x0 = z[p.ix[:6]]
                     return MpccSolution.failure(self.safe_input(x0), p.N, 0.0, "non-finite linearization"), z
                 break  # keep the last QP's plan (judged by solution())
-            result, z_new = self.solve_qp(z)
+            result, z_new = self.solve_qp(z, warm=it > 0 and not cold)
             if (not rti.soft_steps
                     and result.get_solution_result() == SolutionResult.kInfeasibleConstraints):
                 # the measured state is off the plan by more than a step: solve again with the
