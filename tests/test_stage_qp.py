@@ -243,6 +243,30 @@ def test_a_warm_start_from_the_multipliers_reaches_the_cold_starts_optimum(seed)
     assert np.abs(answers[0] - y).max() > 1e-4  # the problem did move
 
 
+def test_a_warm_mpcc_qp_is_the_cold_one_to_its_tolerance(paper_track):
+    """On the MPCC's QP about a perturbed plan, a QP warm-started from the multipliers of the QP
+    before (about the first QP's plan, as an RTI step's second QP) has the cold start's answer to the
+    solver's tolerance, in fewer iterations here; after a failed QP there is nothing to start from,
+    and the answer is the cold start's to the bit."""
+    mpcc, alpha, z = prepared(paper_track, **RICCATI)
+    p, stage = mpcc.program, mpcc.strategy.direct
+    zbar = perturbed(p, z, np.random.default_rng(3))
+    first = stage.solve(zbar)
+    assert first.is_success()
+    z1 = zbar + first.GetSolution()
+    p.linearize_dynamics(z1)
+    answers, iterations = {}, {}
+    for warm in (False, True):
+        stage.solve(zbar) if warm else None  # the QP before: its multipliers
+        r = stage.solve(z1, warm=warm)
+        assert r.is_success()
+        answers[warm], iterations[warm] = r.GetSolution(), stage.iterations
+    np.testing.assert_allclose(answers[True], answers[False], rtol=0, atol=1e-4)
+    assert iterations[True] < iterations[False]
+    stage._multipliers = None  # as after a failed QP
+    assert stage.solve(z1, warm=True).GetSolution().tobytes() == answers[False].tobytes()
+
+
 def test_riccati_solves_the_mpcc_qp_to_clarabels_optimum(paper_track):
     """On the MPCC's QP about perturbed plans, the Riccati answer satisfies every constraint of the
     Drake program and has Clarabel's optimal value (tight tolerances, the QP Drake holds)."""

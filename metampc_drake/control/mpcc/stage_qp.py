@@ -371,7 +371,7 @@ class StageQp(DeviationQp):
                 qp = self.assemble(zbar)
                 args = self.stage_problem(qp)
         except ValueError:  # a QP this backend cannot take: a failed solve, not a crash
-            self._maps = self._fast = None
+            self._maps = self._fast = self._multipliers = None
             return SolverResult(SolutionResult.kSolverSpecificError, float("nan"), np.zeros(self.n))
         N, m = self.program.N, self._maps
         yz, ye = np.empty((N + 1, ip.NZ)), np.empty(m["ne"])
@@ -381,7 +381,7 @@ class StageQp(DeviationQp):
         lam = np.empty(args[-1].size)
         it, status = ip.solve(*args, float(o.get("tol", 1e-6)), float(o.get("gap_tol", 1e-5)),
                               int(o.get("max_iter", 50)), yz, ye, lam0, lam)
-        self._multipliers = (rows, lam)
+        self._multipliers = (rows, lam) if status == 0 else None  # a solved QP's only
         self.iterations = int(it)
         x = np.zeros(self.n)
         x[m["core"]] = yz.reshape(-1)[m["core_dst"]]
