@@ -76,6 +76,7 @@ __all__ = [
     "continuous_dynamics",
     "rk4_step",
     "compiled_pacejka",
+    "compiled_inputs",
     "lateral_forces_from_derivatives",
     "lateral_forces_from_states",
     "quiet_on_objects",
@@ -447,17 +448,23 @@ def _pacejka_kernels(x, u, front, rear):
     numba's gives NaN)."""
     kernels = compiled_kernels()
     if (kernels is not None and type(front) is _pacejka_tire() and type(rear) is _pacejka_tire()
-            and is_float_vector(x, 6) and is_float_vector(u, 2) and all(map(math.isfinite, x))
-            and math.isfinite(u[0]) and math.isfinite(u[1])):
+            and compiled_inputs(x, u)):
         return kernels
     return None
+
+
+def compiled_inputs(x, u) -> bool:
+    """Are ``x`` and ``u`` a finite float state (6,) and input (2,), what the compiled plant paths
+    take (non-finite values keep the Python paths)?"""
+    return (is_float_vector(x, 6) and is_float_vector(u, 2) and all(map(math.isfinite, x.tolist()))
+            and math.isfinite(u[0]) and math.isfinite(u[1]))
 
 
 def compiled_pacejka(tires, params: CarParams = PAPER_PARAMS):
     """``(kernels, tire array, car array)`` of the compiled plant paths for Pacejka ``tires`` where
     numba is installed, else None: a caller that steps one parameter set many times (the plant)
-    packs them once and calls the kernels :func:`rk4_step` and :func:`slips_and_forces` call for
-    finite float values (the same floats)."""
+    packs them once and calls the kernels :func:`rk4_step` and :func:`slips_and_forces` call where
+    :func:`compiled_inputs` holds (the same floats)."""
     kernels = compiled_kernels()
     front, rear = _split_tires(tires)
     if kernels is None or type(front) is not _pacejka_tire() or type(rear) is not _pacejka_tire():

@@ -65,8 +65,6 @@ reverse.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
 
@@ -260,7 +258,7 @@ class RaceCarPlant(LeafSystem):
         x = context.get_discrete_state(self.state_index).get_value()
         u = self.u_port.Eval(context)
         tires, factor, compiled = self._current_tires(context)
-        if compiled is not None and _finite(x, u):  # rc.slips_and_forces' compiled path, packed once
+        if compiled is not None and rc.compiled_inputs(x, u):  # rc.slips_and_forces' compiled path, packed once
             kernels, tire, car = compiled
             s_f, s_r, F_f, F_r = kernels.tire_forces(x, float(u[1]), tire, car, float(VX_MIN))
         else:
@@ -272,7 +270,7 @@ class RaceCarPlant(LeafSystem):
         s_prev, s_cum = context.get_discrete_state(self.progress_index).get_value()
         u = self.u_port.Eval(context)
         tires, _, compiled = self._current_tires(context)
-        if compiled is not None and _finite(x, u):  # rc.rk4_step's compiled path, packed once
+        if compiled is not None and rc.compiled_inputs(x, u):  # rc.rk4_step's compiled path, packed once
             kernels, tire, car = compiled
             x_next = kernels.rk4_step(x, float(u[0]), float(u[1]), tire, car, self.time_step, self.n_substeps,
                                       float(VX_MIN))
@@ -289,12 +287,6 @@ class RaceCarPlant(LeafSystem):
         discrete_state.get_mutable_vector(self.state_index).SetFromVector(x_next)
         discrete_state.get_mutable_vector(self.progress_index).SetFromVector(
             [s_next, s_cum + ds])
-
-
-def _finite(x, u) -> bool:
-    """Are ``x`` and ``u`` a finite float state (6,) and input (2,) (the compiled paths' condition)?"""
-    return (rc.is_float_vector(x, 6) and rc.is_float_vector(u, 2) and all(map(math.isfinite, x.tolist()))
-            and math.isfinite(u[0]) and math.isfinite(u[1]))
 
 
 class GripScaledWeights(LeafSystem):
