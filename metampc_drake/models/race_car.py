@@ -262,10 +262,10 @@ def slips_and_forces(x, u, tires, params: CarParams = PAPER_PARAMS, vx_min: floa
     output). Finite float states with Pacejka tires take the compiled twin where numba is
     installed (``compiled_plant.tire_forces``: the same floats)."""
     front, rear = _split_tires(tires)
-    kernels = _pacejka_kernels(x, u, front, rear)
-    if kernels is not None:
-        return kernels.tire_forces(x, float(u[1]), pacejka_array(front, rear), car_array(params),
-                                   math.nan if vx_min is None else float(vx_min))
+    packed = compiled_pacejka(tires, params) if compiled_inputs(x, u) else None
+    if packed is not None:
+        kernels, tire, car = packed
+        return kernels.tire_forces(x, float(u[1]), tire, car, math.nan if vx_min is None else float(vx_min))
     s_f, s_r = slip_angles(x, u, params, vx_min)
     return s_f, s_r, front(s_f), rear(s_r)
 
@@ -414,11 +414,11 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
     if n_substeps < 1:
         raise ValueError("n_substeps must be >= 1")
     if is_float_vector(x, 6) and is_float_vector(u, 2):
-        front, rear = _split_tires(tires)
-        kernels = _pacejka_kernels(x, u, front, rear)
-        if kernels is not None:
-            return kernels.rk4_step(x, u[0], u[1], pacejka_array(front, rear), car_array(params), float(dt),
-                                    int(n_substeps), math.nan if vx_min is None else float(vx_min))
+        packed = compiled_pacejka(tires, params) if compiled_inputs(x, u) else None
+        if packed is not None:
+            kernels, tire, car = packed
+            return kernels.rk4_step(x, u[0], u[1], tire, car, float(dt), int(n_substeps),
+                                    math.nan if vx_min is None else float(vx_min))
         return _rk4_step_floats(x, u, dt, tires, params, n_substeps, vx_min)
     h = dt / n_substeps
     x = _as_array(x)
@@ -442,20 +442,9 @@ def _pacejka_tire():
     return PacejkaTire
 
 
-def _pacejka_kernels(x, u, front, rear):
-    """:mod:`.compiled_plant` for finite float ``x`` (6,), ``u`` (2,) with Pacejka tires where numba
-    is installed, else None (non-finite values keep the Python paths: ``math.sin`` raises where
-    numba's gives NaN)."""
-    kernels = compiled_kernels()
-    if (kernels is not None and type(front) is _pacejka_tire() and type(rear) is _pacejka_tire()
-            and compiled_inputs(x, u)):
-        return kernels
-    return None
-
-
 def compiled_inputs(x, u) -> bool:
     """Are ``x`` and ``u`` a finite float state (6,) and input (2,), what the compiled plant paths
-    take (non-finite values keep the Python paths)?"""
+    take?  Non-finite values keep the Python paths: ``math.sin`` raises where numba's gives NaN."""
     return (is_float_vector(x, 6) and is_float_vector(u, 2) and all(map(math.isfinite, x.tolist()))
             and math.isfinite(u[0]) and math.isfinite(u[1]))
 

@@ -58,21 +58,20 @@ def _compiled_sor_update(model: FeatureModel):
     if not (isinstance(fm, SoRFeatures) and fm.input_dim == 1 and noise_var.size == model.output_dim
             and np.isfinite(noise_var).all() and (noise_var > 0.0).all()):
         return None
-    try:
-        from .. import blr_kernels
-    except ImportError:
+    kernels = _blr_kernels()
+    if kernels is None:
         return None
-    return (blr_kernels.sor_info_update, np.ascontiguousarray(fm.Z[:, 0], dtype=float), float(fm.exponent),
+    return (kernels.sor_info_update, np.ascontiguousarray(fm.Z[:, 0], dtype=float), float(fm.exponent),
             float(fm.outputscale), noise_var)
 
 
-def _compiled_means():
-    """:func:`metampc_drake.blr_kernels.info_means`, or None without numba."""
+def _blr_kernels():
+    """The module :mod:`metampc_drake.blr_kernels`, or None without numba."""
     try:
         from .. import blr_kernels
     except ImportError:
         return None
-    return blr_kernels.info_means
+    return blr_kernels
 
 
 def _is_float_array(a, shape) -> bool:
@@ -126,7 +125,8 @@ class BlrEstimator(LeafSystem):
             self._sor = _compiled_sor_update(model)
         #: the posterior means compiled (:func:`metampc_drake.blr_kernels.info_means`) where numba is
         #: installed, else None
-        self._means = _compiled_means() if sequential is None else None
+        kernels = _blr_kernels() if sequential is None else None
+        self._means = None if kernels is None else kernels.info_means
         self.DeclareVectorInputPort("state", nx)
         self.DeclareVectorInputPort("control", nu)
         # exact: [b_d, vec(Λ_d)] per output; sequential: [μ_d] per output
