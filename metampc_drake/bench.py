@@ -50,7 +50,9 @@ controller's cold start); ``real_time_factor_after_initialize``: the same over t
 ``AdvanceTo`` calls only (the warm closed loop).  ``blr_update_us``:
 :func:`time_update_us` (E = 14).
 ``meta_train_s``: wall seconds of :func:`~metampc_drake.experiments.tires.meta_train_tires`
-(E = 14, the shipped 7 × 200-point tire dataset, seed 0) per method.
+(E = 14, the shipped 7 × 200-point tire dataset, seed 0) per method.  Each variant first races
+:data:`WARM_UP_STEPS` control steps untimed (``warm_up_wall_s``): numba compiles its kernels on their
+first call after an install, which would otherwise fall into the first variants' timed steps.
 
 Call :func:`run_bench` after the thread limits are set (``metampc bench`` does:
 OMP/OpenBLAS/MKL = 1 before numpy loads, ``torch.set_num_threads(1)``).
@@ -79,6 +81,8 @@ from .models.track import Track
 from .race_metrics import figures
 
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
+#: control steps of the untimed race before each variant's timed one
+WARM_UP_STEPS = 2
 
 
 class _Timed:
@@ -274,7 +278,11 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int | None = None, st
                 out["mpcc"][s] = {"skipped": "piqp or numba is not installed (pip install metampc_drake[fast])"}
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
                 continue
+        t0 = time.perf_counter()
+        closed_loop(s, horizon=horizon, laps=laps, steps=WARM_UP_STEPS, seed=seed)
+        warm_up_wall_s = time.perf_counter() - t0
         r = closed_loop(s, horizon=horizon, laps=laps, steps=steps, seed=seed)
+        r["warm_up_wall_s"] = warm_up_wall_s
         out["mpcc"][s] = r
         out["real_time_factor"][s] = r["simulated_s"] / r["wall_s"]
         out["real_time_factor_after_initialize"][s] = r["simulated_s"] / r["advance_wall_s"]

@@ -229,6 +229,7 @@ def test_bench_cli_smoke(tmp_path):
         # the warm closed loop alone runs faster than the whole run with the cold start
         assert d["real_time_factor_after_initialize"][s] > d["real_time_factor"][s]
         assert r["initialize_wall_s"] + r["advance_wall_s"] <= r["wall_s"]
+        assert r["warm_up_wall_s"] > 0  # the untimed race before the timed one
     try:
         import casadi  # noqa: F401
         assert d["mpcc"]["casadi_ipopt"]["median_ms"] > 0
