@@ -14,6 +14,7 @@ from metampc_drake.models import race_car as rc  # noqa: E402
 from metampc_drake.models.race_car import PAPER_PARAMS  # noqa: E402
 from metampc_drake.models.tires import PacejkaTire, TirePair  # noqa: E402
 from metampc_drake.models.track import Track  # noqa: E402
+from float_paths import assert_same_floats  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 TIRES = TirePair(PacejkaTire(3.1, 1.2, 0.31), PacejkaTire(3.3204, 1.0617, 0.2055))
@@ -122,8 +123,9 @@ def test_compiled_errors_of_one_point_are_the_vectorized_errors_bit_for_bit(whic
 
 def test_compiled_tire_observation_is_the_python_one_bit_for_bit(monkeypatch):
     """The tire estimator's measurement (slips and forces at the step midpoint) takes the compiled
-    twin for float states: the same floats and the same rejections (low v_x, slips beyond the
-    bound, non-finite values) as the numpy path, on consecutive plant steps and on random pairs."""
+    twin for float states: the same floats (``float_paths``: to round-off where numpy's atan2 is not
+    the C library's) and the same rejections (low v_x, slips beyond the bound, non-finite values) as
+    the numpy path, on consecutive plant steps and on random pairs."""
     from metampc_drake.systems import tire_estimator as te
     fast = te.tire_observation(PAPER_PARAMS)
     monkeypatch.setattr(te, "compiled_kernels", lambda: None)
@@ -146,15 +148,16 @@ def test_compiled_tire_observation_is_the_python_one_bit_for_bit(monkeypatch):
             kinds["rejected"] += 1
             continue
         kinds["accepted"] += 1
-        assert a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes()
+        assert_same_floats(a[0], b[0])
+        assert_same_floats(a[1], b[1])
         assert a[0].shape == b[0].shape == (2, 1) and a[1].shape == b[1].shape == (2,)
     assert kinds["accepted"] > 1000 and kinds["rejected"] > 1000
 
 
 def test_the_plants_tire_output_is_the_python_one_bit_for_bit(monkeypatch):
     """The plant's ``tire`` output (slips, Pacejka forces, grip factor: ``slips_and_forces``) takes
-    the compiled twin for Pacejka tires: the same floats as slip_angles and the tire curves, across
-    the v_x clamp."""
+    the compiled twin for Pacejka tires: the same floats as slip_angles and the tire curves
+    (``float_paths``), across the v_x clamp."""
     from metampc_drake.systems import race_car as plant_module
     track = Track.paper()
     outputs = []
@@ -171,7 +174,7 @@ def test_the_plants_tire_output_is_the_python_one_bit_for_bit(monkeypatch):
             plant.get_input_port(0).FixValue(context, u)
             values.append(port.Eval(context).copy())
         outputs.append(np.array(values))
-    assert outputs[0].tobytes() == outputs[1].tobytes()
+    assert_same_floats(outputs[0], outputs[1])
     assert np.isfinite(outputs[0]).all() and (outputs[0][:, 2] != 0).any()
 
 

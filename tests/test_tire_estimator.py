@@ -17,6 +17,7 @@ from metampc_drake.models.race_car import PAPER_PARAMS as P
 from metampc_drake.models.tires import base_tire_pair
 from metampc_drake.systems.blr_estimator import STATS, BlrEstimator
 from metampc_drake.systems.tire_estimator import TireForceEstimator, tire_observation
+from float_paths import assert_same_floats
 
 DT = 1.0 / 120.0
 E = 6
@@ -401,8 +402,9 @@ def test_in_diagram_with_plant_matches_batch_on_logged_pairs():
 def test_compiled_update_is_the_numpy_one_bit_for_bit():
     """Where numba is installed, SoR features of the slip take ``blr_kernels.sor_info_update``:
     along a driven trajectory (the shipped MMPC basis and this file's), with non-finite and
-    overflowing samples mixed in, every estimate equals the numpy path's to the byte, and the
-    same samples are rejected."""
+    overflowing samples mixed in, every estimate equals the numpy path's to the byte (to
+    round-off where numpy's exp is not the C library's: ``float_paths``), and the same samples are
+    rejected."""
     pytest.importorskip("numba")
     from metampc_drake.defaults import SHIPPED, data_path
     from metampc_drake.features.checkpoint import feature_model_from_checkpoint
@@ -421,7 +423,7 @@ def test_compiled_update_is_the_numpy_one_bit_for_bit():
             for est, ctx in zip((fast, slow), contexts):
                 step(est, ctx, x, U[k - 1])
             a, b = (ctx.get_discrete_state(0).get_value() for ctx in contexts)
-            assert a.tobytes() == b.tobytes(), k
+            assert_same_floats(a, b)
         sa, sb = stats(fast, contexts[0]), stats(slow, contexts[1])
         assert sa == sb and sa["rejected"] >= 6
         if model is huge:  # |φ|²/σ² overflows: every sample rejected, the prior kept
