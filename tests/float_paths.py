@@ -2,9 +2,9 @@
 
 The kernels call the C library's exp, sin, cos, atan and atan2 (as Python's ``math`` does). numpy
 calls them too for float64 arrays, except where it dispatches them to its own SIMD code (exp and
-atan on AVX-512 hosts: those differ from the C library in the last bit for some arguments). So a kernel and its
-numpy twin are the same to the bit where numpy's functions are the C library's, and to round-off
-elsewhere: :func:`assert_same_floats` asserts whichever holds on this host.
+atan on AVX-512 hosts: those differ from the C library in the last bit for some arguments). So a
+kernel and its numpy twin are the same to the bit where numpy's functions are the C library's, and
+to round-off elsewhere: :func:`assert_same_floats` asserts whichever holds on this host.
 """
 
 from __future__ import annotations
@@ -27,14 +27,16 @@ def _numpy_is_libm() -> bool:
 NUMPY_IS_LIBM = _numpy_is_libm()
 
 
-def assert_same_floats(a, b, rtol: float = 1e-12):
-    """``a`` equals ``b`` to the bit where :data:`NUMPY_IS_LIBM`; else each entry to ``rtol`` of the
-    larger magnitude in ``b`` (round-off of last-bit differences, far below any error of logic)."""
+def assert_same_floats(a, b, rtol: float = 1e-12, what: str = ""):
+    """``a`` equals ``b`` to the bit where :data:`NUMPY_IS_LIBM`; else the same entries are finite
+    and each finite one is within ``rtol`` of the largest finite magnitude in ``b`` (round-off of
+    last-bit differences, far below any error of logic).  ``what`` names the case on failure."""
     a, b = np.asarray(a), np.asarray(b)
-    assert a.shape == b.shape and a.dtype == b.dtype
+    assert a.shape == b.shape and a.dtype == b.dtype, what
     if NUMPY_IS_LIBM:
-        assert a.tobytes() == b.tobytes()
-    else:
-        assert np.array_equal(np.isfinite(a), np.isfinite(b))
-        scale = max(float(np.max(np.abs(b[np.isfinite(b)]), initial=0.0)), np.finfo(float).tiny)
-        assert np.all(np.abs(a[np.isfinite(a)] - b[np.isfinite(b)]) <= rtol * scale)
+        assert a.tobytes() == b.tobytes(), what
+        return
+    finite = np.isfinite(b)
+    assert np.array_equal(np.isfinite(a), finite), what
+    scale = max(float(np.max(np.abs(b[finite]), initial=0.0)), np.finfo(float).tiny)
+    assert np.all(np.abs(a[finite] - b[finite]) <= rtol * scale), what

@@ -423,7 +423,7 @@ def test_compiled_update_is_the_numpy_one_bit_for_bit():
             for est, ctx in zip((fast, slow), contexts):
                 step(est, ctx, x, U[k - 1])
             a, b = (ctx.get_discrete_state(0).get_value() for ctx in contexts)
-            assert_same_floats(a, b)
+            assert_same_floats(a, b, what=f"step {k}")
         sa, sb = stats(fast, contexts[0]), stats(slow, contexts[1])
         assert sa == sb and sa["rejected"] >= 6
         if model is huge:  # |φ|²/σ² overflows: every sample rejected, the prior kept
