@@ -84,7 +84,7 @@ def record_qps(every: int):
         cfg = RaceConfig(solver="rti", laps=1, seed=0)
         track, tires = cfg.load_track(), cfg.plant_tires()
         model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
-        mpcc, alpha0 = exp.make_controller("mmpc", track, tires, settings=cfg.mpcc_settings(), model=model)
+        mpcc, alpha0 = exp.make_controller("mmpc", track, tires, settings=cfg.mpcc_settings(track), model=model)
         exp.simulate_race(track, tires, mpcc, alpha0, laps=1, seed=0)
     finally:
         strategies.RtiStrategy.solve_qp = solve_qp

@@ -140,7 +140,7 @@ def main_job(solver: str):
                         model_backend="numba" if solver in NUMBA_SOLVERS else "numpy")
     track, tires = config.load_track(), config.plant_tires()
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
-    mpcc, alpha = make_controller("mmpc", track, tires, settings=config.mpcc_settings(), model=model)
+    mpcc, alpha = make_controller("mmpc", track, tires, settings=config.mpcc_settings(track), model=model)
     return config, track, tires, mpcc, alpha, model
 
 

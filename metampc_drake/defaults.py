@@ -33,12 +33,23 @@ RTI_QP_SOLVERS = ("clarabel", "piqp", "riccati")
 #: ``--model-backend`` choices: how the RTI linearization evaluates the prediction model, numpy or
 #: numba (compiled; ``pip install numba``; docs/mpcc.md)
 MODEL_BACKENDS = ("numpy", "numba")
+#: m, the races' band: every controller's MPCC and the reference's keep the car's centre within
+#: RACE_BAND of the centre line (at the track's narrowest; at least the MPCC's 0.03 m margin from
+#: each edge), as Liniger's ORCA MPCC does (R_in = R_out = 0.14 m); the paper's ground-truth lap
+#: peaks at 0.138–0.148 m (docs/results.md, "The paper's set-up, inferred")
+RACE_BAND = 0.14
+#: m/s, the races' speed bound on v_x and v_θ: Liniger's ORCA MPCC's bound on v_x
+RACE_V_MAX = 3.5
 #: rad, the races' slip-angle bound |s_f|, |s_r| ≤ SLIP_MAX in the MPCC (soft): the slips the
 #: meta-training data cover and the tire model is trusted on (docs/results.md, "Fidelity")
 SLIP_MAX = 0.4
 #: QPs per control step of the races' real-time iteration (the second re-linearizes about the first's
 #: plan: one QP cannot follow the jump of the tire weights at a grip change; docs/results.md)
 RTI_ITERATIONS = 2
+#: extra QPs of the races' real-time iteration while a step's plan breaks the nonlinear dynamics by
+#: more than ``RtiOptions.max_residual`` (the SQP continued instead of a failed step; after a
+#: reset of the tire estimate at a grip change: docs/results.md, "The paper's set-up, inferred")
+RTI_EXTRA_ITERATIONS = 2
 
 
 def data_path(name: str) -> Path:

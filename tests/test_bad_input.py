@@ -96,6 +96,11 @@ BAD_ARGUMENTS = [
     (["race", "--tire", "1,2"], "expected three positive numbers B,C,D"),
     (["race", "--tire=-1,1,1"], "expected three positive numbers B,C,D"),
     (["race", "--rti-tightening", "-1", "--solver", "rti"], "must be ≥ 0"),
+    (["race", "--band", "0"], "argument --band: must be positive"),
+    (["evaluate", "--out", "ev", "--band", "nan"], "argument --band"),
+    (["race", "--v-max", "0.1"], "argument --v-max: must be in [0.5, 20] m/s"),
+    (["race", "--rti-extra-iterations", "11"], "argument --rti-extra-iterations: must be in 0..10"),
+    (["evaluate", "--out", "ev", "--v-max", "inf"], "argument --v-max"),
     (["race", "--controller", "drunk"], "invalid choice: 'drunk'"),
 ]
 
@@ -121,6 +126,7 @@ IMPLAUSIBLE_OR_CONFLICTING = [
     (["race", "--rti-qp", "plan", "--solver", "ipopt"], "--rti-qp plan is for --solver rti"),
     (["evaluate", "--out", "ev", "--rti-qp", "plan", "--solver", "snopt"], "--rti-qp plan is for --solver rti"),
     (["race", "--qp-solver", "piqp", "--solver", "snopt"], "--qp-solver piqp is for --solver rti"),
+    (["race", "--rti-extra-iterations", "0", "--solver", "snopt"], "--rti-extra-iterations is for --solver rti"),
     (["evaluate", "--out", "ev", "--qp-solver", "piqp", "--rti-qp", "plan"], "--qp-solver piqp solves the deviation QP"),
     (["race", "--controller", "nominal", "--checkpoint", "x.pt"], "--checkpoint is for the learning controllers"),
     (["evaluate", "--out", "ev", "--checkpoint", "mmpc"], "--checkpoint takes METHOD=PATH"),
@@ -151,17 +157,21 @@ def test_implausible_value_or_conflict_exits_2_with_one_line(tmp_path, monkeypat
 
 def test_rti_tightening_wider_than_the_track_exits_2(tmp_path, capsys, no_work):
     """The tightened band must leave room: the paper track's narrowest half width is about 0.227 m, the
-    margin 0.03 m; a tightening of 0.19 m still leaves a band (and reaches the race, here forbidden)."""
-    code, err = run(["race", "--solver", "rti", "--rti-tightening", "0.2"], capsys)
-    assert code == 2 and "--rti-tightening 0.2 leaves no band" in err and "0.03 m margin is 0.19" in err
+    margin the width less the 0.14 m band (0.087 m), or 0.03 m with ``--band none``; a tightening of
+    0.13 m, or 0.19 m without the band, still leaves a band (and reaches the race, here forbidden)."""
+    code, err = run(["race", "--solver", "rti", "--rti-tightening", "0.15"], capsys)
+    assert code == 2 and "--rti-tightening 0.15 leaves no band" in err and "0.08714 m margin is 0.1400" in err, err
+    code, err = run(["race", "--solver", "rti", "--band", "none", "--rti-tightening", "0.2"], capsys)
+    assert code == 2 and "0.03 m margin is 0.19" in err, err
     track = tmp_path / "narrow.json"
     track.write_text(json.dumps(_orca_circle(half_width=0.05)))
     for cmd in (["race"], ["evaluate", "--out", tmp_path / "ev"]):
         code, err = run([*cmd, "--track", track, "--solver", "rti", "--rti-tightening", "0.03"], capsys)
         assert code == 2 and "leaves no band" in err and "is 0.0200 m" in err, err
     assert not (tmp_path / "ev").exists()
-    with pytest.raises(Forbidden):  # a tightening that leaves a band is accepted
-        main(["race", "--solver", "rti", "--rti-tightening", "0.19", "--controller", "ground-truth"])
+    for argv in (["--rti-tightening", "0.13"], ["--band", "none", "--rti-tightening", "0.19"]):
+        with pytest.raises(Forbidden):  # a tightening that leaves a band is accepted
+            main(["race", "--solver", "rti", *argv, "--controller", "ground-truth"])
 
 
 def _orca_circle(radius=1.5, half_width=0.15, n=200):

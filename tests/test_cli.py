@@ -288,3 +288,39 @@ def test_rti_races_take_the_fast_backends_where_installed(monkeypatch):
     assert (RaceConfig(solver="snopt").qp_solver, RaceConfig(solver="snopt").model_backend) == ("clarabel", "numpy")
     assert RaceConfig(rti_qp="plan").qp_solver == "clarabel"
     assert RaceConfig(qp_solver="clarabel", model_backend="numpy").model_backend == "numpy"
+
+
+def test_the_band_sets_the_margin_from_the_narrowest_half_width(tmp_path):
+    """``RaceConfig.band`` B keeps the car's centre within B of the centre line: margin = the
+    track's narrowest half width − B, at least the MPCC's 0.03 m. On concentric circles of half
+    width w the margin is w − B in closed form; on the paper track it matches a brute-force minimum
+    of the half widths; the race's MPCC takes it with the speed bound, and the command line passes both."""
+    import numpy as np
+
+    from metampc_drake.cli import build_parser
+    from metampc_drake.control.mpcc import MpccSettings
+    from metampc_drake.experiments.race_config import RaceConfig
+    from metampc_drake.models.track import Track
+    th = np.linspace(0.0, 2 * np.pi, 400, endpoint=False)
+    c, s = np.cos(th), np.sin(th)
+    circle = {"X": 1.5 * c, "Y": 1.5 * s, "X_i": 1.3 * c, "Y_i": 1.3 * s, "X_o": 1.7 * c, "Y_o": 1.7 * s}
+    path = tmp_path / "circle.json"
+    path.write_text(json.dumps({k: v.tolist() for k, v in circle.items()}))
+    track = Track.from_orca_json(path)
+    assert RaceConfig(band=0.14).margin(track) == pytest.approx(0.2 - 0.14, abs=1e-6)
+    assert RaceConfig(band=0.19).margin(track) == MpccSettings().margin  # at least the nominal margin
+    assert RaceConfig(band=None).margin(track) == MpccSettings().margin
+    assert RaceConfig(track=str(path), band=0.1).mpcc_settings().margin == pytest.approx(0.1, abs=1e-6)
+    paper = Track.paper()
+    grid = np.linspace(0.0, paper.length, 200_000, endpoint=False)
+    narrowest = min(float(w.min()) for w in paper.half_widths(grid))
+    config = RaceConfig()
+    assert config.margin(paper) == pytest.approx(narrowest - config.band, abs=1e-5)
+    settings = config.mpcc_settings(paper)
+    assert settings.margin == config.margin(paper) and settings.bounds.v_max == config.v_max == 3.5
+    assert (config.band, config.describe_mpcc(paper)["band_m"]) == (0.14, 0.14)
+    args = build_parser().parse_args(["race", "--band", "none", "--v-max", "4"])
+    assert (args.band, args.v_max) == (None, 4.0)
+    for bad in ({"band": 0.0}, {"band": float("nan")}, {"v_max": -1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            RaceConfig(**bad)

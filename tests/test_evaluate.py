@@ -223,7 +223,8 @@ def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
     monkeypatch.setattr(exp, "simulate_race", stop)
     with pytest.raises(_Stop):
         main(["race", "--controller", "ground-truth", "--solver", "rti", "--rti-tightening", "0.0015"])
-    assert built == [(0.0015, 0.03)]
+    from metampc_drake.experiments.race_config import RaceConfig
+    assert built == [(0.0015, RaceConfig().margin())]  # the race's margin, not narrowed by the tightening
     assert main(["race", "--rti-tightening", "0.002", "--solver", "snopt"]) == 2
     assert "--rti-tightening is for --solver rti" in capsys.readouterr().err
     with pytest.raises(SystemExit):

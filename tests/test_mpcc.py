@@ -272,6 +272,34 @@ def test_rti_step(track):
     assert np.all(np.abs(sol1.U[:, 1]) <= mpcc.bounds.delta_max + 1e-6)
 
 
+def test_rti_extra_iterations_continue_the_sqp_until_the_plan_keeps_the_dynamics(track):
+    """A warm RTI step whose one QP leaves the nonlinear dynamics broken by more than
+    ``max_residual`` fails without extra iterations; with them the same step re-linearizes about its
+    plan (the SQP continued) until the residual is below the bound, and succeeds. The residual is
+    checked against the car model's own RK4 of the plan's inputs."""
+    base, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti")
+    x0 = straight_state(track)
+    sol, z = base.solve(x0, alpha)
+    x1 = rc.rk4_step(x0, sol.u, base.Ts, TIRES, n_substeps=4)
+    guess = base.shift(z)
+    one, _ = base.solve(x1, 0.6 * alpha, guess)  # the grip drops: the one QP's plan is off the dynamics
+    assert one.success and one.iterations == 1 and one.dynamics_residual > 0
+    bound = one.dynamics_residual / 4
+    for extra, ok in ((0, False), (3, True)):
+        mpcc, _ = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti_max_residual=bound,
+                                    rti_extra_iterations=extra)
+        mpcc.solve(x0, alpha)  # the same cold start
+        step, zs = mpcc.solve(x1, 0.6 * alpha, guess)
+        assert step.success is ok, (extra, step.status, step.dynamics_residual, bound)
+        if ok:
+            assert 1 < step.iterations <= 1 + extra and step.dynamics_residual <= bound
+            X, U = mpcc.states_of(zs), mpcc.inputs_of(zs)
+            low = tr.TirePair(*(tr.PacejkaTire(t.B, t.C, 0.6 * t.D) for t in (TIRES.front, TIRES.rear)))
+            fine = max(np.max(np.abs(X[k + 1] - rc.rk4_step(X[k], U[k], mpcc.Ts, low, n_substeps=64)))
+                       for k in range(len(U)))
+            assert fine <= bound
+
+
 EXACT_QP = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "tol_ktratio": 1e-7,
             "iterative_refinement_enable": True}
 

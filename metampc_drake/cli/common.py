@@ -15,7 +15,8 @@ import os
 from pathlib import Path
 
 from ..bench_variants import RTI_TIGHTENING
-from ..defaults import MODEL_BACKENDS, RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX
+from ..defaults import (MODEL_BACKENDS, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_FORMS,
+                        RTI_QP_SOLVERS, SLIP_MAX)
 
 
 #: exit statuses of every command (the README's table)
@@ -203,6 +204,34 @@ def add_slip_max(p):
                         f"reference's (rad, or none; default {SLIP_MAX}: the slips the meta-training data cover)")
 
 
+def band_arg(text):
+    """``--band``: a positive distance (m), or ``none``."""
+    return None if text.strip().lower() == "none" else positive_float(text)
+
+
+#: m/s, the range of ``--v-max`` (the 1:43 car: below 0.5 it barely leaves the start's low-speed
+#: region, above 20 no bound is active)
+V_MAX_RANGE = (0.5, 20.0)
+
+
+def v_max_arg(text):
+    value = finite_float(text)
+    lo, hi = V_MAX_RANGE
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"must be in [{lo:g}, {hi:g}] m/s, got {value:g}")
+    return value
+
+
+def add_band_and_speed(p):
+    p.add_argument("--band", type=band_arg, default=RACE_BAND, metavar="M",
+                   help=f"every controller's MPCC and the reference's keep the car's centre within M of the "
+                        f"centre line (m, at the track's narrowest; at least 0.03 m from each edge), or none: the "
+                        f"whole track less 0.03 m (default {RACE_BAND:g}: Liniger's ORCA MPCC)")
+    p.add_argument("--v-max", type=v_max_arg, default=RACE_V_MAX, metavar="MPS",
+                   help=f"the MPCC's bound on the speed v_x and the progress speed (m/s, default {RACE_V_MAX:g}: "
+                        f"Liniger's ORCA MPCC)")
+
+
 def add_qp_solver(p):
     p.add_argument("--qp-solver", choices=RTI_QP_SOLVERS, default=None,
                    help="with --solver rti, the QP solver of every controller and of the reference: clarabel "
@@ -222,6 +251,9 @@ def add_model_backend(p):
 def add_rti_iterations(p):
     p.add_argument("--rti-iterations", type=int_range(1, 10), default=RTI_ITERATIONS, metavar="K",
                    help=f"with --solver rti, QPs per control step, 1..10 (default {RTI_ITERATIONS})")
+    p.add_argument("--rti-extra-iterations", type=int_range(0, 10), default=RTI_EXTRA_ITERATIONS, metavar="K",
+                   help=f"with --solver rti, QPs added while a step's plan breaks the model's dynamics (the SQP "
+                        f"continued instead of a failed step), 0..10 (default {RTI_EXTRA_ITERATIONS})")
 
 
 def add_cautious(p):
@@ -232,13 +264,14 @@ def add_cautious(p):
 
 def add_mpcc_configuration(p):
     """The options of the MPCC configuration that every controller of a race and its reference share:
-    ``--json``, ``--solver`` and the RTI, slip-bound and cautious options."""
+    ``--json``, ``--solver`` and the RTI, slip-bound, band, speed and cautious options."""
     add_rti_qp(p)
     add_rti_tightening(p)
     add_rti_iterations(p)
     add_qp_solver(p)
     add_model_backend(p)
     add_slip_max(p)
+    add_band_and_speed(p)
     add_cautious(p)
     add_common(p, solvers=("snopt", "ipopt", "rti"), default=RACE_SOLVER)
 
@@ -248,6 +281,8 @@ def check_rti_options(args):
         raise UsageError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
     if args.rti_iterations != RTI_ITERATIONS and args.solver != "rti":
         raise UsageError(f"--rti-iterations is for --solver rti (got --solver {args.solver})")
+    if args.rti_extra_iterations != RTI_EXTRA_ITERATIONS and args.solver != "rti":
+        raise UsageError(f"--rti-extra-iterations is for --solver rti (got --solver {args.solver})")
     if args.rti_tightening and args.solver != "rti":
         raise UsageError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")
     if args.qp_solver not in (None, "clarabel"):
@@ -267,19 +302,16 @@ def check_rti_options(args):
             raise UsageError("--model-backend numba needs the numba package: pip install numba")
 
 
-def check_rti_tightening(args, track):
-    """The tightened band must leave room: M < the track's narrowest half width − the MPCC's margin."""
+def check_rti_tightening(args, track, config):
+    """The tightened band must leave room: M < the track's narrowest half width − the MPCC's margin
+    (``config``: the race's :class:`~metampc_drake.experiments.race_config.RaceConfig`)."""
     if not args.rti_tightening:
         return
-    import numpy as np
-
-    from ..control.mpcc import MpccSettings
-    s = np.linspace(0.0, track.length, max(4 * track.n_points, 2000), endpoint=False)
-    left, right = track.half_widths(s)
-    room = float(min(left.min(), right.min())) - MpccSettings().margin
+    margin = config.margin(track)
+    room = track.narrowest_half_width() - margin
     if args.rti_tightening >= room:
         raise UsageError(f"--rti-tightening {args.rti_tightening:g} leaves no band: the track's narrowest half width "
-                         f"minus the {MpccSettings().margin:g} m margin is {room:.4f} m")
+                         f"minus the {margin:.4g} m margin is {room:.4f} m")
 
 
 #: plausible tires: each of B, C, D within this factor of the paper's base rear tire

@@ -20,8 +20,9 @@ def race_config(args, **fields):
     from ..experiments.race_config import RaceConfig
     return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
                       solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
-                      rti_iterations=args.rti_iterations, qp_solver=args.qp_solver,
-                      model_backend=args.model_backend, slip_max=args.slip_max,
+                      rti_iterations=args.rti_iterations, rti_extra_iterations=args.rti_extra_iterations,
+                      qp_solver=args.qp_solver,
+                      model_backend=args.model_backend, slip_max=args.slip_max, band=args.band, v_max=args.v_max,
                       cautious=args.cautious, change_alarm=args.change_alarm, **fields)
 
 
@@ -104,8 +105,8 @@ def cmd_race(args):
     check_plot(args.plot)
     check_output_file(args.meshcat_html, "--meshcat-html")
     track = load_track(args.track)
-    check_rti_tightening(args, track)
     config = race_config(args, laps=args.laps, seed=args.seed)
+    check_rti_tightening(args, track, config)
     model = None
     if args.controller in exp.LEARNED:
         ckpt = args.checkpoint or data_path(SHIPPED["race-car"][args.controller])
@@ -137,13 +138,18 @@ def mpcc_configuration(result) -> str:
     """One line of a race result's MPCC configuration."""
     parts = [result["solver"], f"N = {result['horizon']}"]
     if result["solver"] == "rti":
-        parts.append(f"{result['rti_qp']} QP × {result['rti_iterations']} ({result.get('qp_solver', 'clarabel')})")
+        parts.append(f"{result['rti_qp']} QP × {result['rti_iterations']}"
+                     + (f" (+{result['rti_extra_iterations']} while the dynamics break)" if result.get("rti_extra_iterations") else "")
+                     + f" ({result.get('qp_solver', 'clarabel')})")
         parts.append(f"{result.get('model_backend', 'numpy')} model")
         if result["rti_tightening_m"]:
             parts.append(f"tightening {result['rti_tightening_m']:g} m")
     elif result.get("model_backend", "numpy") != "numpy":
         parts.append(f"{result['model_backend']} model")
     parts.append("no slip bound" if result["slip_max_rad"] is None else f"slip ≤ {result['slip_max_rad']:g} rad")
+    parts.append(f"band ±{result['margin_m']:.3g} m from the edges" if result.get("band_m") is None
+                 else f"band ±{result['band_m']:g} m")
+    parts.append(f"v ≤ {result['v_max']:g} m/s")
     if result.get("cautious"):
         parts.append(f"cautious κ = {result['cautious']:g}")
     return ", ".join(parts)
@@ -199,7 +205,8 @@ def cmd_evaluate(args):
             raise UsageError(f"--checkpoint {item}: {name!r} is not one of the learning methods evaluated "
                              f"({', '.join(m for m in args.methods if m in LEARNED) or 'none'})")
         ckpts[name] = path
-    check_rti_tightening(args, load_track(args.track))  # a clear error before any worker starts
+    # a clear error before any worker starts
+    check_rti_tightening(args, load_track(args.track), race_config(args, laps=1, seed=args.seed))
     for path in ckpts.values():
         load_model(path)
     try:

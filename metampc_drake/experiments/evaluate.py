@@ -58,7 +58,7 @@ from tqdm import tqdm
 from .. import race_metrics as metrics
 from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
 from ..control.mpcc.cold_starts import ColdStartMemo
-from ..defaults import RACE_SOLVER, RTI_ITERATIONS, SHIPPED, SLIP_MAX, data_path
+from ..defaults import RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, SHIPPED, SLIP_MAX, data_path
 from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from . import race as exp
 from .race import CONTROLLERS, LEARNED
@@ -84,7 +84,8 @@ def _sha256(path) -> str:
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver=RACE_SOLVER, horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
                 rti_qp="deviation", rti_tightening=0.0, rti_iterations=RTI_ITERATIONS, slip_max=SLIP_MAX,
-                cautious=0.0, qp_solver=None, model_backend=None, change_alarm=None) -> dict:
+                cautious=0.0, qp_solver=None, model_backend=None, change_alarm=None, band=RACE_BAND,
+                v_max=RACE_V_MAX, rti_extra_iterations=RTI_EXTRA_ITERATIONS) -> dict:
     """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
     is taken as given, 1 by default; ``qp_solver``, ``model_backend``: None takes
     :func:`~metampc_drake.defaults.race_backends`; ``change_alarm``: as
@@ -92,8 +93,9 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver=RACE_
     race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
                       change_alarm=change_alarm,
                       horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, rti_iterations=rti_iterations,
+                      rti_extra_iterations=rti_extra_iterations,
                       qp_solver=qp_solver, model_backend=model_backend, slip_max=slip_max, cautious=cautious,
-                      laps=1, seed=seed0, time_limit=time_limit)
+                      band=band, v_max=v_max, laps=1, seed=seed0, time_limit=time_limit)
     return evaluation_config(methods, race, checkpoints)
 
 
@@ -130,8 +132,10 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
               "rti_qp": race.rti_qp if solver == "rti" else None,
               "rti_tightening": float(race.rti_tightening) if solver == "rti" else None,
               "rti_iterations": int(race.rti_iterations) if solver == "rti" else None,
+              "rti_extra_iterations": int(race.rti_extra_iterations) if solver == "rti" else None,
               "slip_max": None if race.slip_max is None else float(race.slip_max),
               "cautious": float(race.cautious),
+              "band": None if race.band is None else float(race.band), "v_max": float(race.v_max),
               "horizon": None if race.horizon is None else int(race.horizon),
               "track": None if track is None else str(Path(track).resolve()),
               "track_sha256": None if track is None else _sha256(track),
@@ -157,10 +161,14 @@ def race_config_of(config: dict, seed: int) -> RaceConfig:
                       forgetting=config["forgetting"], solver=config["solver"], horizon=config["horizon"],
                       rti_qp=config["rti_qp"] or "deviation", rti_tightening=config["rti_tightening"] or 0.0,
                       rti_iterations=config["rti_iterations"] or RTI_ITERATIONS,
+                      # (absent: none, as in directories made before the option)
+                      rti_extra_iterations=config.get("rti_extra_iterations") or 0,
                       qp_solver=config["solver_options"].get("qp_solver", "clarabel") if config["solver"] == "rti" else "clarabel",
                       model_backend=config.get("model_backend", "numpy"),
                       change_alarm=config.get("change_alarm", 0.0),
-                      slip_max=config["slip_max"], cautious=config["cautious"], laps=config["laps"], seed=seed,
+                      slip_max=config["slip_max"], cautious=config["cautious"],
+                      # (absent: the whole track and 5 m/s, as in directories made before the options)
+                      band=config.get("band"), v_max=config.get("v_max", 5.0), laps=config["laps"], seed=seed,
                       time_limit=config["time_limit"])
 
 

@@ -107,13 +107,13 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
 
 def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, *, model=None,
                    params=PAPER_PARAMS, meshcat=None, cold_start_memo=None, full_logs: bool = True):
-    """Build ``controller``'s MPCC (:func:`make_controller`, ``config.mpcc_settings()``) and race
+    """Build ``controller``'s MPCC (:func:`make_controller`, ``config.mpcc_settings(track)``) and race
     it under ``config``.  ``model``: the tire FeatureModel of a learning controller;
     ``cold_start_memo``: a :class:`~metampc_drake.control.mpcc.cold_starts.ColdStartMemo` for the
     MPCC's first cold start; ``full_logs``: as :func:`~metampc_drake.builders.build_race_diagram`
     takes it.  Returns (logged run, the MPCC)."""
     learned = controller in LEARNED
-    mpcc, alpha = make_controller(controller, track, tires, settings=config.mpcc_settings(), params=params,
+    mpcc, alpha = make_controller(controller, track, tires, settings=config.mpcc_settings(track), params=params,
                                   model=model)
     mpcc.cold_start_memo = cold_start_memo
     run = simulate_race(track, tires, mpcc, alpha, laps=config.laps, seed=config.seed, grip=config.grip_schedule(),
@@ -169,7 +169,7 @@ def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: 
         if learned:
             run["tire_error"] = tire_prediction_error(run, model)
         result["grip"] = grip_change_figures(run, track, grip, run.get("tire_error"))
-    result.update({"controller": controller, "seed": int(config.seed), **config.describe_mpcc(),
+    result.update({"controller": controller, "seed": int(config.seed), **config.describe_mpcc(track),
                    "reference": None if controller == "ground-truth" else
                    "ground-truth MPCC, the same configuration and noise seed, 1 lap",
                    "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,

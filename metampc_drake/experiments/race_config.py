@@ -1,17 +1,18 @@
 """The set-up of a race (paper §4.2), one frozen object shared by ``metampc race``, ``evaluate``
 and ``figures``: the track, the plant's tires and grip change, the tire BLR's forgetting and change test, the
-MPCC configuration (solver, horizon, RTI QP form and tightening, slip bound), laps, noise seed and
+MPCC configuration (solver, horizon, RTI QP form and tightening, slip bound, band, speed bound), laps, noise seed and
 time limit.  Every controller of a race and its ground-truth reference use the same MPCC
 configuration (:meth:`RaceConfig.mpcc_settings`): a difference between them is the model's."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from ..change_test import ChangeTest
 from ..control.mpcc import MpccSettings
-from ..defaults import (CHANGE_ALARM, CHANGE_WINDOW, RACE_SOLVER, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX,
-                        UNSEEN_TIRE, race_backends)
+from ..defaults import (CHANGE_ALARM, CHANGE_WINDOW, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS,
+                        RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX, UNSEEN_TIRE, race_backends)
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
 from ..models.track import Track
@@ -36,9 +37,15 @@ class RaceConfig:
     rti_qp: str = "deviation"  #: RTI QP form (defaults.RTI_QP_FORMS)
     rti_tightening: float = 0.0  #: RTI only: the track band narrowed by this (m) each side
     rti_iterations: int = RTI_ITERATIONS  #: RTI only: QPs per control step
+    #: RTI only: QPs added while a plan breaks the dynamics by more than the RTI's max_residual
+    rti_extra_iterations: int = RTI_EXTRA_ITERATIONS
     qp_solver: str | None = None  #: RTI only: the QP solver (defaults.RTI_QP_SOLVERS); None: race_backends
     model_backend: str | None = None  #: how the RTI evaluates the model, numpy or numba; None: race_backends
     slip_max: float | None = SLIP_MAX  #: rad, the MPCC's soft slip-angle bound; None: none
+    #: m, the MPCC keeps the car's centre within this of the centre line (:meth:`margin`); None: the
+    #: whole track less the MPCC's margin
+    band: float | None = RACE_BAND
+    v_max: float = RACE_V_MAX  #: m/s, the MPCC's bound on v_x and v_θ
     cautious: float = 0.0  #: the cautious mode's κ (a learning controller's; 0: off)
     laps: int = 2
     seed: int = 0  #: process-noise seed
@@ -54,6 +61,10 @@ class RaceConfig:
             raise ValueError(f"unknown RTI QP form {self.rti_qp!r}; choose one of {', '.join(RTI_QP_FORMS)}")
         if self.qp_solver not in RTI_QP_SOLVERS:
             raise ValueError(f"unknown QP solver {self.qp_solver!r}; choose one of {', '.join(RTI_QP_SOLVERS)}")
+        for name in ("band", "v_max"):
+            value = getattr(self, name)
+            if not (value is None and name == "band") and not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         if self.change_alarm is not None and not 0.0 <= self.change_alarm < 1.0:
             raise ValueError(f"change_alarm must be in [0, 1), got {self.change_alarm!r}")
         if self.qp_solver != "clarabel" and self.solver != "rti":
@@ -81,24 +92,37 @@ class RaceConfig:
             p = CHANGE_ALARM if self.grip_change is not None else 0.0
         return ChangeTest(CHANGE_WINDOW, float(p)) if p > 0.0 else None
 
-    def mpcc_settings(self) -> MpccSettings:
-        """The MPCC settings of every controller of the race and of its reference."""
+    def margin(self, track: Track | None = None) -> float:
+        """The MPCC's distance of the car's centre from each edge (m): the track's narrowest half
+        width less ``band``, and at least :class:`MpccSettings`' margin (``track``: the race's, by
+        default :meth:`load_track`)."""
+        nominal = MpccSettings().margin
+        if self.band is None:
+            return nominal
+        track = self.load_track() if track is None else track
+        return max(nominal, track.narrowest_half_width() - self.band)
+
+    def mpcc_settings(self, track: Track | None = None) -> MpccSettings:
+        """The MPCC settings of every controller of the race and of its reference (``track``: the
+        race's, by default :meth:`load_track`, for the band)."""
         changes = {"solver": self.solver, "slip_max": self.slip_max, "cautious": float(self.cautious),
-                   "model_backend": self.model_backend}
+                   "model_backend": self.model_backend, "margin": self.margin(track), "v_max": float(self.v_max)}
         if self.solver == "rti":
             changes.update(rti_deviation=self.rti_qp == "deviation", rti_tightening=float(self.rti_tightening),
-                           rti_iterations=int(self.rti_iterations), qp_solver=self.qp_solver)
+                           rti_iterations=int(self.rti_iterations), rti_extra_iterations=int(self.rti_extra_iterations),
+                           qp_solver=self.qp_solver)
         if self.horizon is not None:
             changes["horizon"] = self.horizon
         return MpccSettings.make(**changes)
 
-    def describe_mpcc(self) -> dict:
+    def describe_mpcc(self, track: Track | None = None) -> dict:
         """The MPCC configuration as recorded in results (JSON-able)."""
         rti = self.solver == "rti"
-        s = self.mpcc_settings()
+        s = self.mpcc_settings(track)
         return {"solver": self.solver, "horizon": int(s.horizon), "rti_qp": self.rti_qp if rti else None,
                 "rti_tightening_m": float(self.rti_tightening) if rti else None,
                 "rti_iterations": int(self.rti_iterations) if rti else None,
+                "rti_extra_iterations": int(self.rti_extra_iterations) if rti else None,
                 "qp_solver": self.qp_solver if rti else None, "model_backend": self.model_backend,
-                "slip_max_rad": self.slip_max, "cautious": float(self.cautious), "margin_m": float(s.margin),
-                "v_max": float(s.bounds.v_max)}
+                "slip_max_rad": self.slip_max, "cautious": float(self.cautious), "band_m": self.band,
+                "margin_m": float(s.margin), "v_max": float(s.bounds.v_max)}

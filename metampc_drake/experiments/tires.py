@@ -4,7 +4,7 @@ Data collection (:func:`collect_tire_data`)
 --------------------------------------------
 For each of the 7 meta-training tasks (:func:`~metampc_drake.models.tires.all_task_tire_pairs`, front
 rule ``D_f = D_r l_r / l_f``) that task's own GROUND-TRUTH MPCC (it knows the task's tires; RTI in
-deviation variables, no slip bound) races one lap of the paper track (``Track.paper()``) in the
+deviation variables, no slip bound, the races' band and speed bound) races one lap of the paper track (``Track.paper()``) in the
 race diagram (``experiments.race.simulate_race``) with the plant's tires set to that task, process
 noise on (the plant's default level), noise seed ``seed0 + i`` for task ``i``: the slips of a
 racing line (``controller="nominal"``, the base tire's MPCC on every task, gives the slips of a
@@ -66,12 +66,15 @@ import torch
 
 from .. import blr
 from ..builders import RACE_PLANT_DT
+from ..control.mpcc import MpccSettings
+from ..defaults import RACE_BAND, RACE_V_MAX
 from ..features.checkpoint import features_from_spec, make_checkpoint
 from ..features.training import TASK_MOMENTS_RULE, meta_train, task_moments
 from ..models.race_car import PAPER_PARAMS, lateral_forces_from_states, slip_angles
 from ..models.tires import all_task_tire_pairs
 from ..models.track import Track
 from . import race
+from .race_config import RaceConfig
 
 DATASET_FORMAT = "metampc_drake.tire_tasks"
 DATASET_VERSION = 1
@@ -118,16 +121,18 @@ def pick_evenly(valid_idx: np.ndarray, points: int, seed: int) -> np.ndarray:
 
 
 def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = "rti", *, laps: int = 1,
-                      noise: bool = True, progress: bool = False, controller: str = "ground-truth") -> dict:
+                      noise: bool = True, progress: bool = False, controller: str = "ground-truth",
+                      band: float | None = RACE_BAND, v_max: float = RACE_V_MAX) -> dict:
     """Race ``controller`` (each task's ground truth, or the nominal MPCC) on each of the 7 tasks
-    and form (slip, force) samples (module doc)."""
+    and form (slip, force) samples (module doc); ``band``, ``v_max``: the races' (:class:`RaceConfig`)."""
     if controller not in COLLECTORS:
         raise ValueError(f"unknown collecting controller {controller!r}; choose one of {', '.join(COLLECTORS)}")
     track = Track.paper()
+    settings = MpccSettings.make(solver=solver, margin=RaceConfig(band=band, v_max=v_max).margin(track), v_max=v_max)
     tasks = []
     for i, tires in enumerate(all_task_tire_pairs(PAPER_PARAMS)):
         seed = seed0 + i
-        mpcc, alpha = race.make_controller(controller, track, tires, solver=solver)
+        mpcc, alpha = race.make_controller(controller, track, tires, settings=settings)
         run = race.simulate_race(track, tires, mpcc, alpha, laps=laps, seed=seed, noise=noise)
         s, F, valid = tire_samples(run["state"], run["u"], RACE_PLANT_DT, PAPER_PARAMS)
         idx = pick_evenly(np.flatnonzero(valid), points_per_task, seed)
@@ -140,7 +145,8 @@ def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = 
     info = {"controller": ("each task's own ground-truth MPCC (it knows the task's tires), no slip bound"
                            if controller == "ground-truth" else "nominal (base tire model, no learning)"),
             "track": "Track.paper()",
-            "laps": laps, "solver": solver, "process_noise": bool(noise), "dt": RACE_PLANT_DT,
+            "laps": laps, "solver": solver, "band_m": band, "margin_m": settings.margin, "v_max": float(v_max),
+            "process_noise": bool(noise), "dt": RACE_PLANT_DT,
             "seed0": seed0, "points_per_task": points_per_task, "vx_reject_mps": VX_REJECT,
             "max_abs_slip_rad": float(max(np.max(np.abs(t["s"])) for t in tasks)),
             "slip": "slip_angles((x_k + x_{k+1})/2, u_k) (step midpoint)",

@@ -302,6 +302,11 @@ class Track:
         """Smallest radius of curvature of the centre line (dense sampling)."""
         return float(1.0 / np.max(np.abs(self.curvature(self._dense_s))))
 
+    def narrowest_half_width(self) -> float:
+        """Smallest half width, left or right, of the track (dense sampling)."""
+        left, right = self.half_widths(self._dense_s)
+        return float(min(left.min(), right.min()))
+
     def summary(self) -> dict:
         w = self.widths
         return {"name": self.name, "length_m": self.length, "n_points": self.n_points,
