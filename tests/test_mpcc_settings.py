@@ -48,6 +48,9 @@ def test_validation_messages():
     for bad in (-0.001, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="rti_tightening must be a finite distance"):
             MpccSettings.make(solver="rti", rti_tightening=bad)
+    for bad in ({"rti_iterations": 0}, {"rti_cold_iterations": 0}, {"rti_extra_iterations": -1}):
+        with pytest.raises(ValueError, match="RTI iterations must be ≥ 1 and extra iterations ≥ 0"):
+            MpccSettings.make(solver="rti", **bad)
 
 
 def test_qp_settings_are_the_same_problem_as_the_nlp():

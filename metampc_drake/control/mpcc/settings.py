@@ -187,6 +187,9 @@ class RtiOptions(_Replace):
                            ("relinearize_track", bool), ("deviation", bool), ("tightening", float),
                            ("warm_multipliers", bool)):
             object.__setattr__(self, name, kind(getattr(self, name)))
+        if self.iterations < 1 or self.cold_iterations < 1 or self.extra_iterations < 0:
+            raise ValueError(f"RTI iterations must be ≥ 1 and extra iterations ≥ 0, got {self.iterations}, "
+                             f"{self.cold_iterations} (cold), {self.extra_iterations} (extra)")
         object.__setattr__(self, "step_u", tuple(float(v) for v in self.step_u))
         object.__setattr__(self, "step_x", tuple(float(v) for v in self.step_x))
 
