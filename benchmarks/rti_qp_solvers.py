@@ -29,10 +29,10 @@ import numpy as np  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
 from metampc_drake.control.mpcc import strategies  # noqa: E402
-from metampc_drake.defaults import SHIPPED, data_path  # noqa: E402
+from metampc_drake.data import SHIPPED, data_path  # noqa: E402
 from metampc_drake.experiments import race as exp  # noqa: E402
 from metampc_drake.experiments.race_config import RaceConfig  # noqa: E402
-from metampc_drake.features.checkpoint import feature_model_from_checkpoint  # noqa: E402
+from metampc_drake.learning.checkpoint import feature_model_from_checkpoint  # noqa: E402
 
 QPS = []
 

@@ -28,7 +28,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-from metampc_drake import bench  # noqa: E402
+from metampc_drake.bench import runner as bench  # noqa: E402
 from metampc_drake.models import race_car as race_car_model  # noqa: E402
 from metampc_drake.models.track import Track  # noqa: E402
 from metampc_drake.systems import mpc_controller, race_car  # noqa: E402

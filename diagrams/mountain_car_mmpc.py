@@ -10,8 +10,8 @@ import argparse
 
 import numpy as np
 from metampc_drake.builders import build_mountain_car_diagram, make_simulator
-from metampc_drake.defaults import SHIPPED, data_path
-from metampc_drake.features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from metampc_drake.data import SHIPPED, data_path
+from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from metampc_drake.models import mountain_car as mc
 
 

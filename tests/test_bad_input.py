@@ -35,7 +35,8 @@ def no_work(monkeypatch):
     """Any race, evaluation, mountain-car run, collection or benchmark fails the test: refusals come
     first (``figures`` checks its inputs before its runs itself).  The modules are imported before
     patching, so that none binds a patched name for good."""
-    from metampc_drake import bench, figures
+    from metampc_drake.analysis import figures
+    from metampc_drake.bench import runner as bench
     from metampc_drake.experiments import evaluate as ev
     from metampc_drake.experiments import mountain_car as mc_exp
     from metampc_drake.experiments import race as race_exp
@@ -292,7 +293,7 @@ def _fake_race(completed, calls=None):
 @pytest.fixture
 def fake_race(monkeypatch):
     """``metampc race`` without the race: a result that did or did not complete; no plot drawn."""
-    from metampc_drake import plotting
+    from metampc_drake.analysis import plotting
     from metampc_drake.experiments import race as race_exp
     calls, plots = [], []
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc
-from metampc_drake.features.pacejka import PacejkaFeatures, pacejka_alpha
+from metampc_drake.learning.pacejka import PacejkaFeatures, pacejka_alpha
 from metampc_drake.models import tires as tr
 from metampc_drake.models.track import Track
 
@@ -73,7 +73,7 @@ def test_casadi_mpcc_has_the_drake_nlp_optimum(track):
     """The CasADi + IPOPT (exact Hessian) twin converges to the optimum SNOPT finds on the
     Drake program, from the same guess."""
     pytest.importorskip("casadi")
-    from metampc_drake.control.mpcc.casadi import CasadiMpcc
+    from metampc_drake.bench.casadi import CasadiMpcc
     snopt, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt",
                                      solver_options={"Major optimality tolerance": 1e-7},
                                      warm_major_iterations=())  # converge: no capped passes
@@ -96,7 +96,7 @@ def test_casadi_backend_takes_the_lean_paths_qp_warm_start(track):
     lean path's warm-start QPs (qp_warm_start=2) a warm solve starts IPOPT from the QP plan and
     reaches the optimum that it finds from the shifted plan."""
     pytest.importorskip("casadi")
-    from metampc_drake.control.mpcc.casadi import CasadiMpcc
+    from metampc_drake.bench.casadi import CasadiMpcc
     ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
     plain = CasadiMpcc(track, ff, fr, settings=MpccSettings.make(horizon=8, qp_warm_start=0))
     lean = CasadiMpcc(track, ff, fr, settings=MpccSettings.make(horizon=8, qp_warm_start=2))
@@ -119,7 +119,7 @@ def test_casadi_transcription_is_the_prediction_model(track):
     """The CasADi twin's symbolic dynamics evaluate to the MPCC's prediction model (models.race_car.
     bicycle_dynamics) to round-off, also below the slip clamp."""
     ca = pytest.importorskip("casadi")
-    from metampc_drake.control.mpcc.casadi import casadi_continuous
+    from metampc_drake.bench.casadi import casadi_continuous
     mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=4, solver="rti")
     xs, us, a = ca.SX.sym("x", 6), ca.SX.sym("u", 2), ca.SX.sym("a", 2)
     fun = ca.Function("f", [xs, us, a], [casadi_continuous(ca, mpcc.model, xs, us, a)])
@@ -151,7 +151,7 @@ def test_casadi_ipopt_warm_start_reaches_the_default_optimum(track, shift):
     """IPOPT's warm start (the previous solve's multipliers, shifted or as they were, a small
     initial barrier parameter) reaches the optimum of CasADi's default IPOPT on a warm solve."""
     pytest.importorskip("casadi")
-    from metampc_drake.control.mpcc.casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
+    from metampc_drake.bench.casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
     ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
     settings = MpccSettings.make(horizon=8, qp_warm_start=0)
     plain = CasadiMpcc(track, ff, fr, settings=settings)
@@ -186,8 +186,8 @@ def test_casadi_rti_step_from_converged_plan_stays_near_the_nlp(track):
     """The CasADi SQP-RTI: from the shifted converged plan, one QP (OSQP) lands near IPOPT's next
     optimum, as the Drake RTI does (test_rti_step_from_converged_plan_stays_near_the_nlp)."""
     pytest.importorskip("casadi")
-    from metampc_drake.control.mpcc.casadi import CasadiMpcc
-    from metampc_drake.control.mpcc.casadi_rti import CasadiRtiMpcc
+    from metampc_drake.bench.casadi import CasadiMpcc
+    from metampc_drake.bench.casadi_rti import CasadiRtiMpcc
     ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
     settings = MpccSettings.make(horizon=10, qp_warm_start=0)
     nlp = CasadiMpcc(track, ff, fr, settings=settings)
@@ -245,7 +245,7 @@ def test_bench_races_the_main_jobs_controller_and_the_warm_casadi_peer(tmp_path)
     """``mmpc_snopt``/``mmpc_rti`` (the main job's MMPC on the unseen tire) and ``casadi_ipopt_warm``
     carry every figure of a ground-truth entry."""
     from metampc_drake.cli import main
-    from metampc_drake.defaults import UNSEEN_TIRE
+    from metampc_drake.config.defaults import UNSEEN_TIRE
     out = tmp_path / "bench.json"
     solvers = ["rti", "mmpc_snopt", "mmpc_rti", "casadi_ipopt_warm", "casadi_rti"]
     assert main(["bench", "--steps", "3", "--horizon", "8", "--solvers", ",".join(solvers),
@@ -277,6 +277,6 @@ def test_bench_rejects_unknown_solver(tmp_path, capsys):
 
 
 def test_blr_update_timing_helper_runs():
-    from metampc_drake.bench import time_update_us
+    from metampc_drake.bench.runner import time_update_us
     t = time_update_us(E=4, n=200, batches=4)
     assert t > 0 and math.isfinite(t)

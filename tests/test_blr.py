@@ -1,11 +1,11 @@
-"""Tests of metampc_drake.blr against independently computed truths (seeded)."""
+"""Tests of metampc_drake.learning.blr against independently computed truths (seeded)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from metampc_drake.blr import (
+from metampc_drake.learning.blr import (
     RecursiveBLR,
     SequentialMeanBLR,
     batch_posterior,

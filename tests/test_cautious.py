@@ -9,9 +9,9 @@ import pytest
 
 from metampc_drake.control.mpcc import MpccSettings, cautious
 from metampc_drake.control.mpcc.guesses import caution
-from metampc_drake.defaults import SHIPPED, data_path
+from metampc_drake.data import SHIPPED, data_path
 from metampc_drake.experiments.race import make_controller
-from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
 from metampc_drake.models import tires as tr
 from metampc_drake.models.race_car import PAPER_PARAMS
 from metampc_drake.models.track import Track

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.stats import binom
 
-from metampc_drake import blr
-from metampc_drake.change_test import ChangeTest
+from metampc_drake.learning import blr
+from metampc_drake.learning.change_test import ChangeTest
 from metampc_drake.experiments.race_config import RaceConfig
-from metampc_drake.features.featuremap import FeatureModel, SoRFeatures
+from metampc_drake.learning.featuremap import FeatureModel, SoRFeatures
 from metampc_drake.models import race_car as rc
 from metampc_drake.models.race_car import PAPER_PARAMS as P
 from metampc_drake.systems.blr_estimator import STATS

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from metampc_drake.features.bases import CosineBasis, NeuralBasis, SoRBasis
-from metampc_drake.features.checkpoint import (
+from metampc_drake.learning.bases import CosineBasis, NeuralBasis, SoRBasis
+from metampc_drake.learning.checkpoint import (
     FORMAT, VERSION, CheckpointError, feature_model_from_checkpoint, load_checkpoint, make_checkpoint,
     save_checkpoint, validate_checkpoint)
 

@@ -17,7 +17,7 @@ import torch
 from scipy.stats import multivariate_normal
 
 from metampc_drake.cli import data_path, main
-from metampc_drake.features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
 
 SHIPPED_CKPT = data_path("mountain_car_mmpc.pt")
 SHIPPED_DATA = data_path("mountain_car_tasks.npz")
@@ -273,7 +273,7 @@ def test_rti_races_take_the_fast_backends_where_installed(monkeypatch):
     fast extra is optional); the NLP and the plan-variable QP keep Clarabel; a named choice is kept."""
     from importlib import util
 
-    from metampc_drake import defaults
+    from metampc_drake.config import defaults
     from metampc_drake.experiments.race_config import RaceConfig
     pytest.importorskip("piqp")
     pytest.importorskip("numba")

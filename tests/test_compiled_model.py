@@ -9,10 +9,10 @@ import pytest
 
 from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc
 from metampc_drake.control.mpcc.model import FeatureBicycle
-from metampc_drake.defaults import SHIPPED, data_path
+from metampc_drake.data import SHIPPED, data_path
 from metampc_drake.experiments import race as exp
-from metampc_drake.features.checkpoint import feature_model_from_checkpoint
-from metampc_drake.features.pacejka import PacejkaFeatures
+from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
+from metampc_drake.learning.pacejka import PacejkaFeatures
 from metampc_drake.models import tires as tr
 from metampc_drake.models.race_car import PAPER_PARAMS, VX_MIN
 from metampc_drake.models.track import Track
@@ -85,7 +85,7 @@ def test_an_rti_race_with_the_compiled_model_follows_numpys():
 def test_an_evaluation_records_the_backend_only_when_compiled():
     """Directories made before the option keep their configuration (no key: numpy); a compiled one
     is another configuration, and its races take the backend back."""
-    from metampc_drake.defaults import UNSEEN_TIRE
+    from metampc_drake.config.defaults import UNSEEN_TIRE
     from metampc_drake.experiments import evaluate as ev
     plain = ev.make_config(["ground-truth"], tire=UNSEEN_TIRE, model_backend="numpy", qp_solver="clarabel")
     fast = ev.make_config(["ground-truth"], tire=UNSEEN_TIRE, model_backend="numba", qp_solver="piqp")
@@ -102,7 +102,7 @@ def test_closed_form_spectral_radii_are_lapacks():
     to 1e-7 relative over six decades of scale, and to 1e-4 at triple roots (the cubic's worst
     case, inside the 1e-3 margin within which the choice falls back to LAPACK)."""
     pytest.importorskip("numba")
-    from metampc_drake.control.mpcc import numba_kernels
+    from metampc_drake.compiled import mpcc as numba_kernels
     rng = np.random.default_rng(3)
     A = rng.normal(size=(20000, 3, 3)) * np.exp(rng.uniform(-7, 7, size=(20000, 1, 1)))
     ref = np.abs(np.linalg.eigvals(A)).max(axis=1)

@@ -1,4 +1,4 @@
-"""Diagram pictures (metampc_drake.diagram_pictures, ``metampc diagrams``): the Graphviz source of
+"""Diagram pictures (metampc_drake.analysis.diagram_pictures, ``metampc diagrams``): the Graphviz source of
 each diagram names every leaf system and port connection we expect (no ``dot`` needed), an SVG
 renders when ``dot`` is installed, the committed pictures are there and linked, and a missing
 ``dot`` is a one-line error.
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from metampc_drake import diagram_pictures as pics
+from metampc_drake.analysis import diagram_pictures as pics
 from metampc_drake.cli import main
 
 # numpy flags "invalid value" when the mountain-car MPC multiplies pydrake symbolic Variables

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from metampc_drake.features.bases import CosineBasis, MetaModel, NeuralBasis, SoRBasis, neural_param_count
-from metampc_drake.features.checkpoint import feature_model_from_checkpoint, make_checkpoint
-from metampc_drake.features.objectives import TaskBatch, elbo_from_features, mmpc_elbo
-from metampc_drake.features.posterior import Gaussian, blr_posterior, predict_f, predict_y
+from metampc_drake.learning.bases import CosineBasis, MetaModel, NeuralBasis, SoRBasis, neural_param_count
+from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, make_checkpoint
+from metampc_drake.learning.objectives import TaskBatch, elbo_from_features, mmpc_elbo
+from metampc_drake.learning.posterior import Gaussian, blr_posterior, predict_f, predict_y
 
 D64 = torch.float64
 
@@ -187,7 +187,7 @@ def test_bases_handle_batched_inputs(kind):
 
 def test_featuremap_batch_derivative_matches_torch_autograd():
     """dΦ/dx of the numpy maps (used by the numeric MPC constraints) against torch autograd."""
-    from metampc_drake.features.featuremap import CosineFeatures, NeuralFeatures, SoRFeatures
+    from metampc_drake.learning.featuremap import CosineFeatures, NeuralFeatures, SoRFeatures
     rng = np.random.default_rng(5)
     Z = rng.normal(size=(4, 1))
     Ws = [rng.normal(size=(6, 1)), rng.normal(size=(6, 6)), rng.normal(size=(3, 6))]

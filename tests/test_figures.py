@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from metampc_drake.cli import main
-from metampc_drake.figures import FIGURES, FigureInputError, load_evaluation_summary
+from metampc_drake.analysis.figures import FIGURES, FigureInputError, load_evaluation_summary
 
 
 def run_cli(*args, cwd=None, timeout=120):

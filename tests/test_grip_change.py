@@ -6,8 +6,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from metampc_drake import race_metrics as metrics
-from metampc_drake.features.pacejka import PacejkaFeatures
+from metampc_drake.analysis import metrics
+from metampc_drake.learning.pacejka import PacejkaFeatures
 from metampc_drake.models.tires import GripSchedule, PacejkaTire
 from metampc_drake.systems.race_car import GripScaledWeights
 

@@ -13,16 +13,26 @@ import pytest
 import metampc_drake
 
 ROOT = Path(metampc_drake.__file__).parent
-#: layer of each top-level module or subpackage; a module may import its own layer and those below
+#: layer of each subpackage or module (dotted below the package; the longest prefix applies); a
+#: module may import its own layer and those below
 LAYERS = {
-    "defaults": 0, "bench_variants": 0, "blr": 0, "blr_kernels": 0, "change_test": 0, "models": 0, "features": 0, "control": 0,
-    "race_metrics": 0,  # numpy on logged runs
+    "data": 0, "config": 0, "models": 0, "learning": 0, "compiled": 0, "control": 0,
+    "analysis": 0, "analysis.metrics": 0,  # numpy on logged runs
     "systems": 1, "builders": 2,
-    "plotting": 3,  # drawing, used by experiments.evaluate
+    "analysis.plotting": 3,  # drawing, used by experiments.evaluate
     "experiments": 4,
-    "figures": 5, "bench": 5, "diagram_pictures": 5,
+    "analysis.figures": 5, "analysis.diagram_pictures": 5, "bench": 5, "bench.variants": 0,
     "cli": 6, "__main__": 7,
 }
+
+
+def layer(parts) -> int:
+    """The layer of a module or package given by its parts below the package (longest prefix of LAYERS)."""
+    for n in range(len(parts), 0, -1):
+        key = ".".join(parts[:n])
+        if key in LAYERS:
+            return LAYERS[key]
+    raise KeyError(".".join(parts))
 
 
 def _modules():
@@ -50,7 +60,9 @@ def _is_module(parts):
 
 
 def test_every_module_has_a_layer():
-    assert {parts[0] for parts, _ in _modules() if parts[0] != "__init__"} <= set(LAYERS)
+    for parts, _ in _modules():
+        if parts[0] != "__init__":
+            layer(parts)  # raises KeyError for a module without a layer
 
 
 def test_no_upward_imports():
@@ -60,7 +72,7 @@ def test_no_upward_imports():
             continue
         for target, name, _ in _imports(parts, path):
             dest = target + [name] if _is_module(target + [name]) else target
-            if dest and LAYERS[dest[0]] > LAYERS[parts[0]]:
+            if dest and layer(dest) > layer(parts):
                 upward.append(f"{'.'.join(parts)} imports {'.'.join(dest)}")
     assert upward == []
 

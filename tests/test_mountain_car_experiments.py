@@ -7,8 +7,8 @@ import torch
 from metampc_drake.builders import perfect_model
 from metampc_drake.control.mountain_car_mpc import MountainCarMpc
 from metampc_drake.experiments import mountain_car as exp
-from metampc_drake.features.featuremap import FeatureModel, SoRFeatures
-from metampc_drake.features.training import meta_train
+from metampc_drake.learning.featuremap import FeatureModel, SoRFeatures
+from metampc_drake.learning.training import meta_train
 
 pytestmark = pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
 

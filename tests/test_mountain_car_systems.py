@@ -10,13 +10,13 @@ import pytest
 import torch
 from pydrake.systems.analysis import Simulator
 
-from metampc_drake import blr
+from metampc_drake.learning import blr
 from metampc_drake.builders import build_mountain_car_diagram, mountain_car_observation, perfect_model
 from metampc_drake.cli import data_path
 from metampc_drake.control.mountain_car_mpc import MountainCarMpc, MpcSolution
 from metampc_drake.experiments import mountain_car as exp
-from metampc_drake.features.checkpoint import feature_model_from_checkpoint
-from metampc_drake.features.featuremap import CosineFeatures
+from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
+from metampc_drake.learning.featuremap import CosineFeatures
 from metampc_drake.models import mountain_car as mc
 from metampc_drake.systems.blr_estimator import STATS as EST_STATS
 from metampc_drake.systems.blr_estimator import BlrEstimator
@@ -34,7 +34,7 @@ PLAN_TOL = 1e-6
 # numpy flags "invalid value" when it broadcasts a pydrake symbolic Variable against a float array
 # (it happens while MountainCarMpc builds its constraints); the results are checked explicitly here
 pytestmark = [
-    pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning:metampc_drake.features.featuremap"),
+    pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning:metampc_drake.learning.featuremap"),
     pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning:metampc_drake.control.mountain_car_mpc"),
 ]
 
@@ -253,7 +253,7 @@ def test_estimator_sequence_equals_batch_blr(shipped_model):
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
 def test_estimator_rejects_overflowing_features():
-    from metampc_drake.features.featuremap import FeatureModel
+    from metampc_drake.learning.featuremap import FeatureModel
     model = FeatureModel(CosineFeatures(3.0, 1e200), [[0.5]], [[[1.0]]], [1e-6])  # |φ| ~ 1e200: finite
     est = make_estimator(model)
     ctx = est.CreateDefaultContext()

@@ -10,8 +10,8 @@ from pydrake.symbolic import Variable
 from metampc_drake.control.mpcc import (Mpcc, MpccSettings, MpccSolution, ground_truth_mpcc,
                                         linearize_track)
 from metampc_drake.control.mpcc.guesses import prepare_guess
-from metampc_drake.features.pacejka import PacejkaFeatures, feature_tire, pacejka_alpha
-from metampc_drake.features.featuremap import SoRFeatures
+from metampc_drake.learning.pacejka import PacejkaFeatures, feature_tire, pacejka_alpha
+from metampc_drake.learning.featuremap import SoRFeatures
 from metampc_drake.models import race_car as rc
 from metampc_drake.models import tires as tr
 from metampc_drake.models.track import Track

@@ -84,7 +84,7 @@ def test_mountain_car_notebook(tmp_path):
     # independent path: the experiments module simulates the same diagram with the same seed
     from metampc_drake.cli import data_path
     from metampc_drake.experiments import mountain_car as exp
-    from metampc_drake.features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+    from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
     model = feature_model_from_checkpoint(load_checkpoint(data_path("mountain_car_mmpc.pt")))
     run = exp.simulate(1.3, model, learn=True, seed=3, max_steps=40)
     assert summary["reached_goal"] and summary["steps"] == run["steps"]
@@ -113,9 +113,9 @@ def test_race_car_notebook(tmp_path):
     assert summary["laps_completed"] == 0 and summary["rmse_vs_ground_truth_first_lap"] is None
     # independent path: experiments.race simulates the same diagram (same seed, same time limit)
     from metampc_drake.cli import UNSEEN_TIRE, data_path
-    from metampc_drake import race_metrics as metrics
+    from metampc_drake.analysis import metrics
     from metampc_drake.experiments import race as exp
-    from metampc_drake.features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+    from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
     from metampc_drake.models.race_car import PAPER_PARAMS
     from metampc_drake.models.tires import PacejkaTire, TirePair, front_from_rear
     from metampc_drake.models.track import Track

@@ -7,11 +7,11 @@ import pytest
 import torch
 from torch.distributions import MultivariateNormal, Normal, kl_divergence
 
-from metampc_drake.features.bases import CosineBasis, NeuralBasis, SoRBasis
-from metampc_drake.features.objectives import (
+from metampc_drake.learning.bases import CosineBasis, NeuralBasis, SoRBasis
+from metampc_drake.learning.objectives import (
     TaskBatch, alpaca_loss, elbo_from_features, exact_gp_lml, expected_loglik, mmpc_elbo,
     neg_elbo_cosine_landscape)
-from metampc_drake.features.posterior import Gaussian, blr_posterior, gaussian_kl, predict_y
+from metampc_drake.learning.posterior import Gaussian, blr_posterior, gaussian_kl, predict_y
 
 D64 = torch.float64
 

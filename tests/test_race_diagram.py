@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from metampc_drake import race_metrics as metrics
+from metampc_drake.analysis import metrics
 from metampc_drake.builders import RACE_CONTROL_DT, RACE_PLANT_DT, build_race_diagram
 from metampc_drake.control.mpcc import ground_truth_mpcc
 from metampc_drake.experiments import race as exp
@@ -192,8 +192,8 @@ def test_same_seed_is_bit_identical_other_seed_differs(paper_runs):
 def test_monte_carlo_logs_are_the_full_logs_of_the_same_race(track, tires):
     """``full_logs=False`` (evaluate) leaves out the tire, estimate and plan logs and changes no
     logged signal of the race: a learning controller, 1 s."""
-    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
-    from metampc_drake.defaults import SHIPPED, data_path
+    from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
+    from metampc_drake.data import SHIPPED, data_path
     model = feature_model_from_checkpoint(data_path(SHIPPED["race-car"]["mmpc"]))
     runs = []
     for full in (True, False):
@@ -462,7 +462,7 @@ def test_mmpc_completes_a_lap_on_an_unseen_tire():
     """Algorithm 1 in the race diagram: the shipped MMPC tire features, adapted online by the
     TireForceEstimator, drive a tire that is none of the 7 meta-training tasks around the track."""
     from metampc_drake.cli import SHIPPED, data_path
-    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+    from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
     from metampc_drake.models.tires import PacejkaTire, TirePair, all_task_tire_pairs, front_from_rear
 
     rear = PacejkaTire(3.9846, 1.2740, 0.2466)  # the base tire with B, C, D each × 1.2
@@ -493,7 +493,7 @@ def test_planned_force_error_evaluates_each_plan_with_its_own_weights(track):
     the fit's 0.1 mN (a garbage α log beside them changes nothing), and plans before ``t_from``
     are left out."""
     from metampc_drake.cli import SHIPPED, data_path
-    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+    from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
     rear = PacejkaTire(3.9846, 1.2740, 0.2466)
     tires = TirePair(front_from_rear(rear), rear)

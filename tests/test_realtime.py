@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from metampc_drake.race_metrics import over_budget
+from metampc_drake.analysis.metrics import over_budget
 
 
 def _log(ms, repeat):

@@ -165,8 +165,8 @@ def test_slip_max_is_checked_and_optional(track):
 def test_the_casadi_transcription_refuses_a_slip_bound(track):
     pytest.importorskip("casadi")
     from metampc_drake.control.mpcc import MpccSettings
-    from metampc_drake.control.mpcc.casadi import CasadiMpcc
-    from metampc_drake.features.pacejka import PacejkaFeatures
+    from metampc_drake.bench.casadi import CasadiMpcc
+    from metampc_drake.learning.pacejka import PacejkaFeatures
     with pytest.raises(ValueError, match="slip-angle bound"):
         CasadiMpcc(track, PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear),
                    settings=MpccSettings.make(horizon=8, qp_warm_start=0, slip_max=0.4))
@@ -202,7 +202,7 @@ def test_nlp_slip_constraint_gradient_matches_finite_differences(track):
 
 def test_compiled_slip_rows_are_the_numpy_rows_bit_for_bit(track, monkeypatch):
     """Where numba is installed the program's slips, gradients and linearized slip rows come from
-    :mod:`metampc_drake.models.compiled_plant`: the same floats as the numpy path, on random
+    :mod:`metampc_drake.compiled.plant`: the same floats as the numpy path, on random
     stages on both sides of the v_x clamp (v_x below zero included)."""
     pytest.importorskip("numba")
     import metampc_drake.control.mpcc.program as program_module

@@ -70,7 +70,7 @@ def test_compiled_assembly_is_the_numpy_assembly_bit_for_bit(track):
     perturbed points; and the box intersection is ``np.maximum.at`` / ``np.minimum.at``'s for
     variables in several boxes, with NaN and ±0 bounds."""
     pytest.importorskip("numba")
-    from metampc_drake.control.mpcc import sparse_qp_kernels
+    from metampc_drake.compiled import sparse_qp as sparse_qp_kernels
     mpcc, alpha, z = prepared(track)
     qp = sparse_qp.DeviationQp(mpcc.program)
     assert qp._qp_kernels is sparse_qp_kernels

@@ -14,7 +14,7 @@ pytest.importorskip("numba")
 from pydrake.solvers import ClarabelSolver, MathematicalProgram  # noqa: E402
 
 from metampc_drake.control.mpcc import MpccSettings  # noqa: E402
-from metampc_drake.control.mpcc import riccati_ip as ip  # noqa: E402
+from metampc_drake.compiled import riccati_ip as ip  # noqa: E402
 from metampc_drake.models.track import Track  # noqa: E402
 from qp_cases import perturbed, prepared, tight_clarabel  # noqa: E402
 

@@ -15,7 +15,7 @@ from metampc_drake.builders import RACE_PLANT_DT
 from metampc_drake.cli import data_path
 from metampc_drake.experiments import race
 from metampc_drake.experiments import tires as T
-from metampc_drake.features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from metampc_drake.models import race_car as rc
 from metampc_drake.models.tires import all_task_tire_pairs
 from metampc_drake.models.track import Track
@@ -86,7 +86,7 @@ def test_racing_data_cover_the_slip_bound_and_hold_no_spin(data):
     MPCC may plan in is the range the basis and the prior are trained on), and every task's come
     within 10 % of it (at v ≤ 3.5 m/s the grippiest task's front slips stop at 0.37 rad: its racing
     line needs no more); the recorded maximum is the data's."""
-    from metampc_drake.defaults import SLIP_MAX
+    from metampc_drake.config.defaults import SLIP_MAX
     assert data["info"]["controller"].startswith("each task's own ground-truth MPCC")
     per_task = np.array([np.abs(t["s"]).max(axis=0) for t in data["tasks"]])  # (tasks, [front, rear])
     assert per_task.max() <= T.RACING_SLIP_RANGE

@@ -10,8 +10,8 @@ information-form recursion).
 import numpy as np
 import pytest
 
-from metampc_drake import blr
-from metampc_drake.features.featuremap import FeatureModel, SoRFeatures
+from metampc_drake.learning import blr
+from metampc_drake.learning.featuremap import FeatureModel, SoRFeatures
 from metampc_drake.models import race_car as rc
 from metampc_drake.models.race_car import PAPER_PARAMS as P
 from metampc_drake.models.tires import base_tire_pair
@@ -406,8 +406,8 @@ def test_compiled_update_is_the_numpy_one_bit_for_bit():
     round-off where numpy's exp is not the C library's: ``float_paths``), and the same samples are
     rejected."""
     pytest.importorskip("numba")
-    from metampc_drake.defaults import SHIPPED, data_path
-    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+    from metampc_drake.data import SHIPPED, data_path
+    from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
     X, U = trajectory(base_tire_pair(), 600, seed=3)
     huge = FeatureModel(SoRFeatures(Z, ELL, 1e160), np.zeros((2, E)), np.stack([np.eye(E)] * 2), [1e-4, 1e-4])
     shipped = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
@@ -440,8 +440,8 @@ def test_compiled_means_are_lapacks_to_round_off():
     size along the directions the features hardly see, their curves by ~3e-9.)  An information
     matrix that is not positive definite raises the numpy path's error, not a mean."""
     pytest.importorskip("numba")
-    from metampc_drake.defaults import SHIPPED, data_path
-    from metampc_drake.features.checkpoint import feature_model_from_checkpoint
+    from metampc_drake.data import SHIPPED, data_path
+    from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
     est = TireForceEstimator(model)
     assert est._means is not None

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from metampc_drake.features.checkpoint import feature_model_from_checkpoint, load_checkpoint, save_checkpoint
-from metampc_drake.features.training import meta_train
+from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, load_checkpoint, save_checkpoint
+from metampc_drake.learning.training import meta_train
 
 TS = 0.2
 THETAS = (0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)

@@ -18,7 +18,8 @@ import argparse
 import os
 import sys
 
-from ..defaults import SHIPPED, SHIPPED_DATASET, UNSEEN_TIRE, data_path
+from ..data import SHIPPED, SHIPPED_DATASET, data_path
+from ..config.defaults import UNSEEN_TIRE
 from . import mountain_car, race, tools, training
 from .common import (EXIT_BAD_FILE, EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, UsageError, UserError,
                      single_thread)

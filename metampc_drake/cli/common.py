@@ -14,9 +14,8 @@ import json
 import os
 from pathlib import Path
 
-from ..bench_variants import RTI_TIGHTENING
-from ..defaults import (MODEL_BACKENDS, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_FORMS,
-                        RTI_QP_SOLVERS, SLIP_MAX)
+from ..bench.variants import RTI_TIGHTENING
+from ..config.defaults import MODEL_BACKENDS, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX
 
 
 #: exit statuses of every command (the README's table)
@@ -407,7 +406,7 @@ def check_npz(path):
 
 
 def load_model(path):
-    from ..features.checkpoint import CheckpointError, feature_model_from_checkpoint, load_checkpoint
+    from ..learning.checkpoint import CheckpointError, feature_model_from_checkpoint, load_checkpoint
     try:
         return feature_model_from_checkpoint(load_checkpoint(path))
     except CheckpointError as e:

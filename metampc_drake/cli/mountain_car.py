@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-from ..defaults import SHIPPED, SHIPPED_DATASET, data_path
+from ..data import SHIPPED, SHIPPED_DATASET, data_path
 from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, check_npz, check_output_file, check_plot,
                      check_seed_range, finite_float, horizon_arg, int_range, load_model, positive_float,
                      realizations_arg, seed_arg, write_json)
@@ -67,7 +67,7 @@ def cmd_elbo_landscape(args):
     print(f"-ELBO minima at sigma = {payload['argmin_negative']}, {payload['argmin_positive']} (two lowest: {minima})")
     write_json(args.json, payload)
     if args.plot:
-        from ..plotting import plot_elbo_landscape
+        from ..analysis.plotting import plot_elbo_landscape
         plot_elbo_landscape(payload, args.plot)
         print(f"wrote {args.plot}")
 
@@ -100,7 +100,7 @@ def cmd_mountain_car(args):
           f"steps MMPC/perfect model: {steps} (worst ratio {cl['max_step_ratio']})")
     write_json(args.json, result)
     if args.plot:
-        from ..plotting import plot_mountain_car
+        from ..analysis.plotting import plot_mountain_car
         plot_mountain_car(result, args.plot)
         print(f"wrote {args.plot}")
     if not cl["reached_goal"]:

@@ -6,7 +6,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..defaults import CHANGE_ALARM, CHANGE_WINDOW, SHIPPED, UNSEEN_TIRE, data_path
+from ..data import SHIPPED, data_path
+from ..config.defaults import CHANGE_ALARM, CHANGE_WINDOW, UNSEEN_TIRE
 from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_mpcc_configuration,
                      check_output_dir, check_output_file, check_plot, check_rti_options, check_rti_tightening,
                      check_seed_range, check_tire, change_alarm_arg, forgetting_arg, grip_change_arg, horizon_arg, int_range, laps_arg,
@@ -119,7 +120,7 @@ def cmd_race(args):
     print_race(result, track, args.laps)
     write_json(args.json, result)
     if args.plot:
-        from ..plotting import plot_grip_change, plot_race
+        from ..analysis.plotting import plot_grip_change, plot_race
         try:
             (plot_grip_change if config.grip_change is not None else plot_race)(track, run, result, args.plot)
         except OSError as e:
@@ -245,9 +246,9 @@ def cmd_figures(args):
     single_thread()  # numpy/torch are not loaded yet at this point
     check_output_dir(args.out, "--out")
     check_output_file(args.json, "--json")
-    from ..figures import FigureConfig, FigureInputError, make_figures
+    from ..analysis.figures import FigureConfig, FigureInputError, make_figures
     only = None if args.only is None else [n.strip() for n in args.only.split(",")]
-    from ..figures import FIGURES
+    from ..analysis.figures import FIGURES
     unknown = [n for n in only or [] if n not in FIGURES]
     if unknown or only == []:
         raise UsageError(f"--only: unknown figure {', '.join(map(repr, unknown)) or '(none given)'}; "

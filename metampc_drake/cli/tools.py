@@ -3,7 +3,7 @@ diagrams).  Library modules are imported inside the commands (see :mod:`.common`
 
 from __future__ import annotations
 
-from ..bench_variants import RTI_TIGHTENING, SOLVERS
+from ..bench.variants import RTI_TIGHTENING, SOLVERS
 from .common import (UsageError, UserError, check_output_dir, check_output_file, horizon_arg, int_range, laps_arg,
                      positive_int, seed_arg, single_thread, write_json)
 
@@ -11,7 +11,7 @@ from .common import (UsageError, UserError, check_output_dir, check_output_file,
 def cmd_bench(args):
     single_thread()  # BLAS/OpenMP/torch threads = 1 before numpy loads
     check_output_file(args.json, "--json")
-    from .. import bench
+    from ..bench import runner as bench
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
     bad = [s for s in solvers if s not in bench.SOLVERS]
     if bad or not solvers:
@@ -24,7 +24,7 @@ def cmd_bench(args):
 def cmd_diagrams(args):
     check_output_dir(args.out, "--out")
     check_output_file(args.json, "--json")
-    from .. import diagram_pictures as pics
+    from ..analysis import diagram_pictures as pics
     try:
         paths = pics.write_svgs(args.out, max_depth=args.max_depth)
     except pics.DotNotFound as e:

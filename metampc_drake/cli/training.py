@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 
-from ..defaults import data_path
+from ..data import data_path
 from .common import (UsageError, UserError, add_common, check_npz, check_output_file, int_range, positive_float, seed_arg,
                      write_json)
 from .mountain_car import check_data_source, collected_or_shipped
@@ -29,8 +29,8 @@ def _tire_data(args):
 
 def cmd_meta_train(args):
     from ..experiments import mountain_car as exp
-    from ..features.checkpoint import save_checkpoint
-    from ..features.training import meta_train
+    from ..learning.checkpoint import save_checkpoint
+    from ..learning.training import meta_train
     check_data_source(args)
     check_output_file(args.out, "--out")
     check_output_file(args.json, "--json")

@@ -25,7 +25,7 @@ import numpy as np
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.solvers import MathematicalProgram, SnoptSolver, SolverOptions
 
-from ..features.featuremap import FeatureMap
+from ..learning.featuremap import FeatureMap
 from ..models import mountain_car as mc
 from .solution import NLP_SOLVERS, MpcSolution, make_solver
 

@@ -2,7 +2,7 @@
 
 One *realization* is one noise seed: the ground-truth MPCC and every requested method race lap 1
 on the same track, tire and process-noise sequence, and each method's first-lap figures are
-computed against that ground truth (:func:`metampc_drake.race_metrics.rmse_equal_progress`).
+computed against that ground truth (:func:`metampc_drake.analysis.metrics.rmse_equal_progress`).
 Realization ``i`` of a run uses seed ``seed0 + i``.
 
 Output directory
@@ -55,11 +55,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .. import race_metrics as metrics
+from ..analysis import metrics
 from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
 from ..control.mpcc.cold_starts import ColdStartMemo
-from ..defaults import RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, SHIPPED, SLIP_MAX, data_path
-from ..features.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from ..data import SHIPPED, data_path
+from ..config.defaults import RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, SLIP_MAX
+from ..learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from . import race as exp
 from .race import CONTROLLERS, LEARNED
 from .race_config import RaceConfig
@@ -474,7 +475,7 @@ def evaluate(config: dict, realizations: int, out, *, workers: int = 1, schedule
                     "engine": engine_of(workers, scheduler, len(todo))})
     _write_atomic(out / "summary.json", summary)
     if plot:
-        from ..plotting import plot_rmse_box  # here: plotting selects matplotlib's Agg backend
+        from ..analysis.plotting import plot_rmse_box  # here: plotting selects matplotlib's Agg backend
         plot_rmse_box(summary, out / "rmse_box.png")
     return summary
 

@@ -12,10 +12,10 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.stats import multivariate_normal
 
-from .. import blr
+from ..learning import blr
 from ..builders import build_mountain_car_diagram, make_simulator, perfect_model
-from ..features.featuremap import FeatureModel
-from ..features.objectives import neg_elbo_cosine_landscape
+from ..learning.featuremap import FeatureModel
+from ..learning.objectives import neg_elbo_cosine_landscape
 from ..models import mountain_car as mc
 
 MAX_STEPS = 100  #: 20 s; every slope here is climbed in < 40 steps

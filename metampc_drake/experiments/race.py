@@ -1,7 +1,7 @@
 """Race-car experiments (paper §4.2): a closed-loop race of the MPCC diagram.
 
 The figures of a race (lap times, boundary violation, RMSE to the ground truth, grip-change
-recovery) are computed by :mod:`metampc_drake.race_metrics` from the logged run.
+recovery) are computed by :mod:`metampc_drake.analysis.metrics` from the logged run.
 
 The ground truth of a grip-change race knows the changing grip: its Pacejka weights
 ``[D_f, D_r]`` are scaled by the grip factor at the car's current progress
@@ -17,10 +17,10 @@ import numpy as np
 
 from ..builders import RACE_PLANT_DT, build_race_diagram, make_simulator
 from ..control.mpcc import Mpcc, MpccSettings
-from ..features.pacejka import PacejkaFeatures, pacejka_alpha
+from ..learning.pacejka import PacejkaFeatures, pacejka_alpha
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
-from ..race_metrics import (LAP_TIME_LIMIT_S, boundary_violation, first_lap_end, figures, grip_change_figures,
+from ..analysis.metrics import (LAP_TIME_LIMIT_S, boundary_violation, first_lap_end, figures, grip_change_figures,
                             over_budget, planned_force_error, rmse_equal_progress, rmse_equal_time,
                             tire_prediction_error)
 from .race_config import RaceConfig
@@ -135,8 +135,8 @@ def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_P
 
 def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: TirePair | None = None,
          meshcat=None) -> tuple[dict, dict]:
-    """One ``metampc race``: returns (figures (:func:`~metampc_drake.race_metrics.figures` and
-    :func:`~metampc_drake.race_metrics.over_budget`), logged run).
+    """One ``metampc race``: returns (figures (:func:`~metampc_drake.analysis.metrics.figures` and
+    :func:`~metampc_drake.analysis.metrics.over_budget`), logged run).
 
     ``track``, ``tires``: already built (default: ``config.load_track()``, ``config.plant_tires()``).
     A learning controller's run is compared with the ground-truth reference race

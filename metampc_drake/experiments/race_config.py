@@ -9,10 +9,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..change_test import ChangeTest
+from ..learning.change_test import ChangeTest
 from ..control.mpcc import MpccSettings
-from ..defaults import (CHANGE_ALARM, CHANGE_WINDOW, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS,
-                        RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX, UNSEEN_TIRE, race_backends)
+from ..config.defaults import CHANGE_ALARM, CHANGE_WINDOW, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX, UNSEEN_TIRE, race_backends
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
 from ..models.track import Track

@@ -43,9 +43,9 @@ assembled here:
 
 * basis: the meta-trained one, unchanged;  noise_var: ``[σ², σ²]`` (one σ² was learned for all 14 tasks);
 * MMPC / MMPC-GP prior, per output: recompute each task's BLR posterior in original units
-  (:func:`metampc_drake.blr.batch_posterior` with the meta-trained basis prior and σ² — identical to
+  (:func:`metampc_drake.learning.blr.batch_posterior` with the meta-trained basis prior and σ² — identical to
   the posteriors inside ``meta_train``, BLR being scale-equivariant), then the task-moments rule
-  (:func:`~metampc_drake.features.training.task_moments`, spread = ``prior_spread``, default
+  (:func:`~metampc_drake.learning.training.task_moments`, spread = ``prior_spread``, default
   :data:`PRIOR_SPREAD` = 1: a wider prior lets the curve beyond the slips seen so far swing by
   about the force itself, docs/results.md)
   over the 7 FRONT posteriors for output 0 and over the 7 REAR posteriors for output 1;
@@ -64,12 +64,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .. import blr
+from ..learning import blr
 from ..builders import RACE_PLANT_DT
 from ..control.mpcc import MpccSettings
-from ..defaults import RACE_BAND, RACE_V_MAX
-from ..features.checkpoint import features_from_spec, make_checkpoint
-from ..features.training import TASK_MOMENTS_RULE, meta_train, task_moments
+from ..config.defaults import RACE_BAND, RACE_V_MAX
+from ..learning.checkpoint import features_from_spec, make_checkpoint
+from ..learning.training import TASK_MOMENTS_RULE, meta_train, task_moments
 from ..models.race_car import PAPER_PARAMS, lateral_forces_from_states, slip_angles
 from ..models.tires import all_task_tire_pairs
 from ..models.track import Track
@@ -261,7 +261,7 @@ def meta_train_tires(data: dict, method: str, num_features: int = 14, seed: int 
         mean, cov = torch.stack(means), torch.stack(covs)
         rule = (TASK_MOMENTS_RULE.format(spread=prior_spread) + ". Race car: basis meta-trained on 14 "
                 "single-output tasks (7 front (s_f, F_f) + 7 rear (s_r, F_r)); task posteriors recomputed with "
-                "metampc_drake.blr.batch_posterior from the meta-trained basis prior and sigma^2; output 0 "
+                "metampc_drake.learning.blr.batch_posterior from the meta-trained basis prior and sigma^2; output 0 "
                 "(front) from the 7 front-task posteriors, output 1 (rear) from the 7 rear-task posteriors")
     training = dict(ck1["training"])
     training["tire_assembly"] = {

@@ -10,7 +10,7 @@ def compiled_kernels():
     """The module :mod:`.compiled_plant` (the plant's float paths compiled with numba, the same
     floats as the Python paths), or None where numba is not installed."""
     try:
-        from . import compiled_plant as module
+        from ..compiled import plant as module
     except ImportError:
         return None
     return module

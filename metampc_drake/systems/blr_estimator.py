@@ -24,7 +24,7 @@ Update rules
   covariance, NOT updated (as ``blr.SequentialMeanBLR.cov``).  Forgetting does not apply
   (``forgetting`` must be 1).
 
-With ``change_test`` (a :class:`~metampc_drake.change_test.ChangeTest`, exact BLR only) each
+With ``change_test`` (a :class:`~metampc_drake.learning.change_test.ChangeTest`, exact BLR only) each
 output's normalized innovations are tested over a window before every update. When any output's
 test fires, the task has changed: every output's data are dropped (the estimates are back at the
 prior) before the sample is assimilated, and ``resets`` counts it. This follows a changing task
@@ -42,16 +42,16 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from .. import blr
-from ..change_test import ChangeTest
-from ..features.featuremap import FeatureModel, SoRFeatures
+from ..learning import blr
+from ..learning.change_test import ChangeTest
+from ..learning.featuremap import FeatureModel, SoRFeatures
 
 #: layout of the ``estimator_stats`` output
 STATS = ("updates", "rejected", "resets")
 
 
 def _compiled_sor_update(model: FeatureModel):
-    """(kernel, Z, c, scale, noise variances) of :func:`metampc_drake.blr_kernels.sor_info_update`
+    """(kernel, Z, c, scale, noise variances) of :func:`metampc_drake.compiled.blr.sor_info_update`
     for ``model``, or None: numba missing, another basis, or a noise variance the numpy path rejects."""
     fm = model.features
     noise_var = np.asarray(model.noise_var, dtype=float).reshape(-1)
@@ -66,9 +66,9 @@ def _compiled_sor_update(model: FeatureModel):
 
 
 def _blr_kernels():
-    """The module :mod:`metampc_drake.blr_kernels`, or None without numba."""
+    """The module :mod:`metampc_drake.compiled.blr`, or None without numba."""
     try:
-        from .. import blr_kernels
+        from ..compiled import blr as blr_kernels
     except ImportError:
         return None
     return blr_kernels
@@ -118,12 +118,12 @@ class BlrEstimator(LeafSystem):
             self._prior_info = None
             self._prior_cov_flat = np.concatenate([model.prior_cov[d].ravel() for d in range(D)])
             initial = np.asarray(model.prior_mean, dtype=float).reshape(-1).copy()
-        #: the compiled update (:mod:`metampc_drake.blr_kernels`, the same floats) where it applies:
+        #: the compiled update (:mod:`metampc_drake.compiled.blr`, the same floats) where it applies:
         #: exact BLR, no forgetting or change test, SoR features of a scalar input; else None
         self._sor = None
         if sequential is None and change_test is None and self.forgetting == 1.0:
             self._sor = _compiled_sor_update(model)
-        #: the posterior means compiled (:func:`metampc_drake.blr_kernels.info_means`) where numba is
+        #: the posterior means compiled (:func:`metampc_drake.compiled.blr.info_means`) where numba is
         #: installed, else None
         kernels = _blr_kernels() if sequential is None else None
         self._means = None if kernels is None else kernels.info_means

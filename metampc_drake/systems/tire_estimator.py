@@ -1,6 +1,6 @@
 """Online learning of the race car's lateral tire forces (paper §4.2, Algorithm 1; docs/race_car.md).
 
-Front and rear tire are two outputs of one :class:`~metampc_drake.features.featuremap.FeatureModel`
+Front and rear tire are two outputs of one :class:`~metampc_drake.learning.featuremap.FeatureModel`
 (shared basis Φ over the slip angle, input dimension 1, one BLR per tire), fed by
 :class:`~metampc_drake.systems.blr_estimator.BlrEstimator` with per-output feature inputs
 ``z = [[s_f], [s_r]]``.
@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..features.featuremap import FeatureModel
+from ..learning.featuremap import FeatureModel
 from ..models import compiled_kernels
 from ..models import race_car as rc
 from ..models.race_car import PAPER_PARAMS, CarParams, is_float_vector

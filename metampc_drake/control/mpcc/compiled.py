@@ -14,8 +14,8 @@ import functools
 
 import numpy as np
 
-from ...features.featuremap import NeuralFeatures, SoRFeatures
-from ...features.pacejka import PacejkaFeatures
+from ...learning.featuremap import NeuralFeatures, SoRFeatures
+from ...learning.pacejka import PacejkaFeatures
 
 __all__ = ["available", "pack_features", "CompiledStage"]
 
@@ -36,7 +36,7 @@ def kernels():
     """The module :mod:`.numba_kernels` (numba imported there, on first use), or None without numba."""
     if not available():
         return None
-    from . import numba_kernels
+    from ...compiled import mpcc as numba_kernels
     return numba_kernels
 
 

@@ -14,8 +14,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ...features.featuremap import FeatureMap
-from ...features.pacejka import PacejkaFeatures, pacejka_alpha
+from ...learning.featuremap import FeatureMap
+from ...learning.pacejka import PacejkaFeatures, pacejka_alpha
 from ...models.race_car import PAPER_PARAMS, CarParams
 from ...models.tires import TirePair
 from ...models.track import Track

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from ...features.featuremap import FeatureMap
+from ...learning.featuremap import FeatureMap
 from ...models.race_car import CarParams, bicycle_dynamics
 
 __all__ = ["FeatureBicycle"]

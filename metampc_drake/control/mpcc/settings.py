@@ -12,7 +12,7 @@ from typing import Mapping, Optional
 
 import numpy as np
 
-from ...defaults import MODEL_BACKENDS
+from ...config.defaults import MODEL_BACKENDS
 from ...models.race_car import VX_MIN
 
 __all__ = [

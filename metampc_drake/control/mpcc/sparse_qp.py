@@ -108,7 +108,7 @@ class DeviationQp:
         self._qp_kernels = None  #: :mod:`.sparse_qp_kernels` where numba is installed (the same floats)
         self._compiled = None  #: what its assembly needs for the pattern set up last
         if numba_available():
-            from . import sparse_qp_kernels
+            from ...compiled import sparse_qp as sparse_qp_kernels
             self._qp_kernels = sparse_qp_kernels
         self.iterations = 0  #: the solver's iterations of the last solve
 

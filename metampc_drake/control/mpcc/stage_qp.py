@@ -87,7 +87,7 @@ class StageQp(DeviationQp):
     def _check_backend(self, program):
         if not numba_available():
             raise RuntimeError("qp_solver='riccati' needs the numba package: pip install numba")
-        from . import riccati_ip, stage_qp_kernels
+        from ...compiled import riccati_ip, stage_qp as stage_qp_kernels
         self._ip, self._kernels = riccati_ip, stage_qp_kernels
         self._layout = _Layout(program, riccati_ip.NX, riccati_ip.NW)
         self._maps = None

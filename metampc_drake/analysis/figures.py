@@ -46,17 +46,18 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from . import race_metrics as metrics
-from .builders import perfect_model
-from .defaults import SHIPPED, SHIPPED_DATASET, SLIP_MAX, data_path
-from .experiments import mountain_car as mc_exp
-from .experiments import race as race_exp
-from .experiments import tires as tire_exp
-from .experiments.race_config import RaceConfig
-from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
-from .features.objectives import neg_elbo_cosine_landscape
-from .models import mountain_car as mc
-from .models.tires import GripSchedule, rear_task_tires
+from . import metrics
+from ..builders import perfect_model
+from ..data import SHIPPED, SHIPPED_DATASET, data_path
+from ..config.defaults import SLIP_MAX
+from ..experiments import mountain_car as mc_exp
+from ..experiments import race as race_exp
+from ..experiments import tires as tire_exp
+from ..experiments.race_config import RaceConfig
+from ..learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from ..learning.objectives import neg_elbo_cosine_landscape
+from ..models import mountain_car as mc
+from ..models.tires import GripSchedule, rear_task_tires
 from .plotting import METHOD_COLORS, draw_track, plot_rmse_box, save_figure
 
 FIGURES = {

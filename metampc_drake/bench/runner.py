@@ -17,13 +17,13 @@ steps).  Solvers:
   (``Mpcc(rti_tightening=...)``; its boundary violation is still measured against the nominal
   ``margin``: see :mod:`metampc_drake.control.mpcc`, "RTI constraint tightening");
 * ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
-  (:mod:`metampc_drake.control.mpcc.casadi`; skipped when casadi is not installed).  Its
+  (:mod:`metampc_drake.bench.casadi`; skipped when casadi is not installed).  Its
   IPOPT converges to ``tol`` = 1e-8, so its lap is the converged-NLP reference of
   ``lap_time_vs_converged``; ``casadi_ipopt_warm``: the same with IPOPT's warm start
   (``casadi.WARM_START_IPOPT_OPTIONS``: the previous solve's multipliers, shifted, a small
   initial barrier parameter, ``tol`` = 1e-6), the strongest CasADi peer a user would write;
   ``casadi_rti``: an SQP real-time iteration written in CasADi, one QP of the same NLP per step
-  (OSQP through CasADi's ``conic``; :mod:`metampc_drake.control.mpcc.casadi_rti`);
+  (OSQP through CasADi's ``conic``; :mod:`metampc_drake.bench.casadi_rti`);
 * ``rti_piqp``: ``rti`` with its QP solved by PIQP on the program's own sparse arrays
   (:mod:`metampc_drake.control.mpcc.sparse_qp`; skipped when piqp is not installed); ``rti_fast``:
   that, and the linearization compiled (``model_backend="numba"``, :mod:`metampc_drake.control.mpcc.compiled`).
@@ -68,17 +68,17 @@ from importlib.metadata import PackageNotFoundError, version
 import numpy as np
 import torch
 
-from .bench_variants import (CASADI_SOLVERS, MAIN_JOB_SOLVERS, NUMBA_SOLVERS, PIQP_SOLVERS, RICCATI_SOLVERS, RTI_TIGHTENING,
+from .variants import (CASADI_SOLVERS, MAIN_JOB_SOLVERS, NUMBA_SOLVERS, PIQP_SOLVERS, RICCATI_SOLVERS, RTI_TIGHTENING,
                              SOLVERS)
-from .blr import RecursiveBLR
-from .control.mpcc import MpccSettings, ground_truth_mpcc
-from .defaults import SHIPPED, data_path
-from .experiments import tires
-from .experiments.race import simulate_race
-from .features.pacejka import PacejkaFeatures, pacejka_alpha
-from .models.tires import base_tire_pair
-from .models.track import Track
-from .race_metrics import figures
+from ..learning.blr import RecursiveBLR
+from ..control.mpcc import MpccSettings, ground_truth_mpcc
+from ..data import SHIPPED, data_path
+from ..experiments import tires
+from ..experiments.race import simulate_race
+from ..learning.pacejka import PacejkaFeatures, pacejka_alpha
+from ..models.tires import base_tire_pair
+from ..models.track import Track
+from ..analysis.metrics import figures
 
 META_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 #: control steps of the untimed race before each variant's timed one
@@ -104,12 +104,12 @@ class _Timed:
 def make_mpcc(solver: str, track, tires, horizon: int):
     """The ground-truth MPCC of ``tires`` with ``solver`` (one of :data:`SOLVERS`) and its α."""
     if solver == "casadi_rti":
-        from .control.mpcc.casadi_rti import CasadiRtiMpcc
+        from .casadi_rti import CasadiRtiMpcc
         mpcc = CasadiRtiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
                              settings=MpccSettings.make(horizon=horizon, qp_warm_start=0))
         return mpcc, pacejka_alpha(tires)
     if solver in CASADI_SOLVERS:
-        from .control.mpcc.casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
+        from .casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
         mpcc = CasadiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
                           settings=MpccSettings.make(horizon=horizon, qp_warm_start=0),
                           casadi_options=WARM_START_IPOPT_OPTIONS if solver == "casadi_ipopt_warm" else None)
@@ -132,9 +132,9 @@ def make_mpcc(solver: str, track, tires, horizon: int):
 def main_job(solver: str):
     """The main job's race (``metampc race`` defaults) with ``solver`` (a key of
     :data:`MAIN_JOB_SOLVERS`): (config, track, plant tires, MMPC, its initial α, tire model)."""
-    from .experiments.race import make_controller
-    from .experiments.race_config import RaceConfig
-    from .features.checkpoint import feature_model_from_checkpoint
+    from ..experiments.race import make_controller
+    from ..experiments.race_config import RaceConfig
+    from ..learning.checkpoint import feature_model_from_checkpoint
     qp_solver = "riccati" if solver in RICCATI_SOLVERS else "piqp" if solver in PIQP_SOLVERS else "clarabel"
     config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver], qp_solver=qp_solver,
                         model_backend="numba" if solver in NUMBA_SOLVERS else "numpy")
@@ -184,7 +184,7 @@ def closed_loop(solver: str, *, horizon: int = 30, laps: int | None = None, step
         "advance_wall_s": run["advance_wall_s"],
     }
     if solver in CASADI_SOLVERS:
-        from .control.mpcc.casadi import casadi_version
+        from .casadi import casadi_version
         out["casadi"] = casadi_version()
         out["solver_build_s"] = float(mpcc.strategy.build_s)  # excluded from the solve times
     if solver in MAIN_JOB_SOLVERS:
@@ -228,7 +228,7 @@ def machine() -> dict:
     info["torch"] = torch.__version__
     info["torch_threads"] = torch.get_num_threads()
     try:
-        from .control.mpcc.casadi import casadi_version
+        from .casadi import casadi_version
         info["casadi"] = casadi_version()
     except ImportError:
         info["casadi"] = None
@@ -272,8 +272,8 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int | None = None, st
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
                 continue
         if s in PIQP_SOLVERS or s in NUMBA_SOLVERS:
-            from .control.mpcc.compiled import available as numba_available
-            from .control.mpcc.sparse_qp import piqp_available
+            from ..control.mpcc.compiled import available as numba_available
+            from ..control.mpcc.sparse_qp import piqp_available
             if (s in PIQP_SOLVERS and not piqp_available()) or (s in NUMBA_SOLVERS and not numba_available()):
                 out["mpcc"][s] = {"skipped": "piqp or numba is not installed (pip install metampc_drake[fast])"}
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None

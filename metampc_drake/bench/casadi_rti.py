@@ -20,11 +20,11 @@ from functools import partial
 import numpy as np
 from pydrake.solvers import SolutionResult
 
-from ...models.race_car import PAPER_PARAMS
-from ..solution import SolverResult
+from ..models.race_car import PAPER_PARAMS
+from ..control.solution import SolverResult
 from .casadi import CasadiStrategy
-from .controller import Mpcc
-from .settings import MpccSettings
+from ..control.mpcc.controller import Mpcc
+from ..control.mpcc.settings import MpccSettings
 
 __all__ = ["CasadiRtiStrategy", "CasadiRtiMpcc", "OSQP_OPTIONS"]
 

@@ -312,7 +312,7 @@ def normalized_innovation(state_vec, phi, y, noise_var) -> float:
     predictive variance: ``ν² = (y − φᵀμ)² / (σ² + φᵀΣφ)`` (μ, Σ: the posterior of ``state_vec``).
 
     Under the BLR's own model ν² is χ²₁, independent of the earlier samples' (the prediction-error
-    decomposition of the marginal likelihood); :mod:`metampc_drake.change_test` sums it over a
+    decomposition of the marginal likelihood); :mod:`metampc_drake.learning.change_test` sums it over a
     window.  One Cholesky of Λ: ``φᵀΣφ = |L⁻¹φ|²``, ``φᵀμ = (L⁻¹φ)ᵀ(L⁻¹b)``.
     """
     v = np.asarray(state_vec, dtype=float).reshape(-1)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .compiled import PACEJKA, SOR  # the feature kinds of compiled.pack_features (else: tanh network)
+from ..control.mpcc.compiled import PACEJKA, SOR  # the feature kinds of compiled.pack_features (else: tanh network)
 
 
 @nb.njit(cache=True)

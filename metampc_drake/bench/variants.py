@@ -1,4 +1,4 @@
-"""The MPCC variants that ``metampc bench`` compares (:mod:`metampc_drake.bench`), without
+"""The MPCC variants that ``metampc bench`` compares (:mod:`metampc_drake.bench.runner`), without
 imports: the command line's help lists them before numpy is loaded (its thread limits come
 first)."""
 

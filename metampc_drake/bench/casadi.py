@@ -20,12 +20,12 @@ from functools import partial
 import numpy as np
 from pydrake.solvers import SolutionResult
 
-from ...features.pacejka import PacejkaFeatures
-from ...models.race_car import PAPER_PARAMS
-from ..solution import SolverResult
-from .controller import Mpcc
-from .settings import MpccSettings
-from .strategies import NlpStrategy
+from ..learning.pacejka import PacejkaFeatures
+from ..models.race_car import PAPER_PARAMS
+from ..control.solution import SolverResult
+from ..control.mpcc.controller import Mpcc
+from ..control.mpcc.settings import MpccSettings
+from ..control.mpcc.strategies import NlpStrategy
 
 __all__ = ["CasadiStrategy", "CasadiMpcc", "casadi_version", "DEFAULT_CASADI_IPOPT_OPTIONS",
            "WARM_START_IPOPT_OPTIONS"]

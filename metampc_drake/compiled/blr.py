@@ -1,6 +1,6 @@
 """The numba twins of the tire estimator's hot path (wherever numba is installed): one exact BLR
-step per output (:func:`metampc_drake.blr.info_update`, λ = 1) on subset-of-regressors features
-of a scalar input (:class:`~metampc_drake.features.featuremap.SoRFeatures`), with the numpy
+step per output (:func:`metampc_drake.learning.blr.info_update`, λ = 1) on subset-of-regressors features
+of a scalar input (:class:`~metampc_drake.learning.featuremap.SoRFeatures`), with the numpy
 code's operations in its order (``np.dot`` for its BLAS ``phi @ phi``; numpy's float64 ``exp`` is
 libm's here, as numba's), so the estimate is the same to the bit (tested); and the posterior means
 of the information states (:func:`info_means`), equal to LAPACK's to round-off."""
@@ -52,7 +52,7 @@ def sor_info_update(info, z, y, Z, c, scale, noise_var, out):
 @nb.njit(cache=True)
 def info_means(info, D, E, out):
     """``out[d·E:(d+1)·E]`` = the posterior mean ``Λ_d⁻¹ b_d`` of each of the D information states in
-    ``info`` (:func:`metampc_drake.blr.info_to_mean`): a Cholesky factor of Λ_d (its lower triangle,
+    ``info`` (:func:`metampc_drake.learning.blr.info_to_mean`): a Cholesky factor of Λ_d (its lower triangle,
     row by row) and two triangular solves, equal to LAPACK's to round-off (not to the bit).  False
     (``out`` meaningless) if a Λ_d is not positive definite or a mean is not finite: the numpy path
     then raises its error."""

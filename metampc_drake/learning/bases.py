@@ -4,7 +4,7 @@ Every basis is an ``nn.Module`` with
 
 - ``phi(X)``: (N, d) -> (N, E), the feature rows φ(x_i)ᵀ;
 - ``prior_gaussian(noise_var)`` / ``prior(noise_var)``: the *basis prior* p(α) used in the ELBO, as a
-  :class:`~metampc_drake.features.posterior.Gaussian` in information form, or as (mean, cov);
+  :class:`~metampc_drake.learning.posterior.Gaussian` in information form, or as (mean, cov);
 - ``kernel(X1, X2)``: the GP kernel k whose E-dimensional approximation the basis is (trace term);
 - ``trace_gap(X)``: tr(K_XX − Φ Σ_p Φᵀ) of the Titsias bound (0 when the kernel *is* φᵀΣ_pφ);
 - ``spec()``: the checkpoint ``basis`` entry, in the original input units.

@@ -10,8 +10,8 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 
-from .models.tires import GripSchedule  # noqa: E402
-from .race_metrics import contouring_error  # noqa: E402
+from ..models.tires import GripSchedule  # noqa: E402
+from .metrics import contouring_error  # noqa: E402
 
 
 def save_figure(fig, path):

@@ -1,17 +1,10 @@
-"""The shipped data (checkpoints, datasets) and the defaults of the main job, shared by the
-library and the command line (:mod:`metampc_drake.cli` re-exports them).  No imports beyond
+"""The defaults of the main job, shared by the library and the command line.  No imports beyond
 the standard library: the command line reads them before numpy loads."""
 
 from __future__ import annotations
 
-from importlib import resources, util
-from pathlib import Path
+from importlib import util
 
-#: shipped checkpoints, per system and method (files in ``metampc_drake/data``)
-SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
-           "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
-#: the shipped mountain-car meta-training dataset
-SHIPPED_DATASET = "mountain_car_tasks.npz"
 #: the tire BLR's change test under a grip change (``change_test.ChangeTest``): the window of
 #: normalized innovations (samples at 120 Hz) and the false-alarm probability per test (how they
 #: were chosen: docs/results.md, "Grip change")
@@ -50,11 +43,6 @@ RTI_ITERATIONS = 2
 #: more than ``RtiOptions.max_residual`` (the SQP continued instead of a failed step; after a
 #: reset of the tire estimate at a grip change: docs/results.md, "The paper's set-up, inferred")
 RTI_EXTRA_ITERATIONS = 2
-
-
-def data_path(name: str) -> Path:
-    """The path of the shipped data file ``name``."""
-    return Path(str(resources.files("metampc_drake") / "data" / name))
 
 
 def race_backends(solver: str, rti_qp: str = "deviation") -> tuple[str, str]:

@@ -2,7 +2,7 @@
 tasks").
 
 Before each sample is assimilated its normalized innovation ``ν_k² = (y_k − φ_kᵀμ)² / (σ² +
-φ_kᵀΣφ_k)`` (:func:`metampc_drake.blr.normalized_innovation`) is χ²₁ under the BLR's own model
+φ_kᵀΣφ_k)`` (:func:`metampc_drake.learning.blr.normalized_innovation`) is χ²₁ under the BLR's own model
 and independent of the earlier ones, so the sum over the last W samples is χ²_W. A sum above its
 (1 − p) quantile says the recent samples are not the task the data so far describe: the estimator
 then drops its data (back to the meta-learned prior) and learns the new task from the next

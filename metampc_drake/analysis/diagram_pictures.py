@@ -13,12 +13,12 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from .builders import build_mountain_car_diagram, build_race_diagram
-from .defaults import SHIPPED, data_path
-from .experiments.race import make_controller
-from .features.checkpoint import feature_model_from_checkpoint, load_checkpoint
-from .models.tires import base_tire_pair
-from .models.track import Track
+from ..builders import build_mountain_car_diagram, build_race_diagram
+from ..data import SHIPPED, data_path
+from ..experiments.race import make_controller
+from ..learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from ..models.tires import base_tire_pair
+from ..models.track import Track
 
 __all__ = ["DIAGRAMS", "DotNotFound", "build", "graphviz_string", "find_dot", "render_svg", "write_svgs"]
 

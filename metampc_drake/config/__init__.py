@@ -1,0 +1,1 @@
+"""The configuration of the main job: its defaults (:mod:`.defaults`)."""

@@ -1,1 +1,0 @@
-"""Feature maps Φ (torch for meta-training, numpy for run time), objectives, trainer, checkpoints."""
