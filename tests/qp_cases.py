@@ -1,4 +1,4 @@
-"""Shared cases of the RTI QP backend tests (``test_sparse_qp.py``, ``test_stage_qp.py``): the base
+"""Shared cases of the QP tests (``test_qp.py``, ``test_riccati_ip.py``): the base
 tires, Clarabel at tight tolerances, an MPCC in the races' form after a cold start, and
 linearization points perturbed from its plan."""
 
@@ -24,8 +24,8 @@ def tight_clarabel() -> SolverOptions:
 
 
 def prepared(track, horizon=10, **settings):
-    """An RTI MPCC in the races' form (deviation QP, slip bound; ``settings`` to ground_truth_mpcc)
-    after a cold start: its program holds a linearization; and the plan it was linearized about."""
+    """An RTI MPCC in the races' form (slip bound; ``settings`` to ground_truth_mpcc) after a cold
+    start, and the plan of that cold start."""
     mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=horizon, solver="rti", **{"slip_max": 0.4, **settings})
     p0 = track.position(0.3)
     x0 = np.array([p0[0], p0[1], float(track.heading(0.3)), 1.5, 0.0, 0.0])
@@ -35,8 +35,8 @@ def prepared(track, horizon=10, **settings):
 
 
 def perturbed(p, z, rng):
-    """A linearization point near the plan ``z`` of program ``p``: half the variables moved by
+    """A linearization point near the plan ``z`` of layout ``p``: half the variables moved by
     N(0, 1e-3²), the pinned ones (x_0, θ_0, u_prev, α) kept."""
-    zbar = p.embed(z) + 1e-3 * rng.normal(size=p.num_vars) * (rng.random(p.num_vars) < 0.5)
+    zbar = z + 1e-3 * rng.normal(size=p.num_vars) * (rng.random(p.num_vars) < 0.5)
     zbar[p.ix[:6]], zbar[p.ith[0]], zbar[p.iup], zbar[p.ia] = z[p.ix[:6]], z[p.ith[0]], z[p.iup], z[p.ia]
     return zbar

@@ -124,11 +124,8 @@ IMPLAUSIBLE_OR_CONFLICTING = [
     (["evaluate", "--out", "ev", "--tire", "3.32,40,0.2"], "--tire: C = 40"),
     # option conflicts
     (["race", "--rti-tightening", "0.002", "--solver", "snopt"], "--rti-tightening is for --solver rti"),
-    (["race", "--rti-qp", "plan", "--solver", "ipopt"], "--rti-qp plan is for --solver rti"),
-    (["evaluate", "--out", "ev", "--rti-qp", "plan", "--solver", "snopt"], "--rti-qp plan is for --solver rti"),
     (["race", "--qp-solver", "piqp", "--solver", "snopt"], "--qp-solver piqp is for --solver rti"),
     (["race", "--rti-extra-iterations", "0", "--solver", "snopt"], "--rti-extra-iterations is for --solver rti"),
-    (["evaluate", "--out", "ev", "--qp-solver", "piqp", "--rti-qp", "plan"], "--qp-solver piqp solves the deviation QP"),
     (["race", "--controller", "nominal", "--checkpoint", "x.pt"], "--checkpoint is for the learning controllers"),
     (["evaluate", "--out", "ev", "--checkpoint", "mmpc"], "--checkpoint takes METHOD=PATH"),
     (["evaluate", "--out", "ev", "--methods", "ground-truth,nominal", "--checkpoint", "mmpc=x.pt"],

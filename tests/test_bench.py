@@ -33,20 +33,16 @@ def test_rti_linearization_matches_finite_differences(track):
     mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=4, solver="rti")
     x0 = _moving_state(track)
     z = mpcc.cold_start(x0, alpha)
-    mpcc.prepare(z, x0, float(z[mpcc.program.ith[0]]), np.zeros(2), alpha)
-    mpcc.program.linearize_dynamics(z)
+    prep = mpcc.prepare(z, x0, float(z[mpcc.layout.ith[0]]), np.zeros(2), alpha)
+    F_all, S_all, _ = mpcc.strategy.linearize(z, prep.substeps)
     X, U = mpcc.states_of(z), mpcc.inputs_of(z)
     h = 1e-6
-    A_all, b_all = mpcc.program.dynamics_rows  # the rows in the plan's variables (deviation form: shifted in the program)
     for k in range(mpcc.N):
-        A, b = A_all[k], b_all[k]
-        np.testing.assert_allclose(A[:, 8:14], np.eye(6))
         zbar = np.r_[X[k], U[k]]
-        F = lambda v: mpcc.step(v[:6], v[6:], alpha)  # noqa: E731
+        F = lambda v: mpcc.model.step(v[:6], v[6:], alpha, prep.substeps)  # noqa: E731
         J = np.column_stack([(F(zbar + h * e) - F(zbar - h * e)) / (2 * h) for e in np.eye(8)])
-        np.testing.assert_allclose(-A[:, :8], J, rtol=1e-5, atol=1e-6)
-        # the row holds at (x̄, ū, F(x̄, ū))
-        np.testing.assert_allclose(A @ np.r_[zbar, F(zbar)], b, atol=1e-9)
+        np.testing.assert_allclose(S_all[k], J, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(F_all[:, k], F(zbar), atol=1e-12)
 
 
 def test_rti_step_from_converged_plan_stays_near_the_nlp(track):
@@ -169,7 +165,7 @@ def test_casadi_ipopt_warm_start_reaches_the_default_optimum(track, shift):
     np.testing.assert_array_equal(sx[warm.program.iu[:-2]], lam_x[warm.program.iu[2:]])
     np.testing.assert_array_equal(sg[:6 * (N - 1)], lam_g[6:6 * N])  # the dynamics rows
     np.testing.assert_array_equal(sg[-2:], lam_g[-2:])  # the last band row repeated
-    M = int(warm.program.model.substeps)
+    M = int(warm.program.substeps)
     spy = warm.strategy.casadi_solvers[M] = _Recording(warm.strategy.casadi_solvers[M])
     a, _ = plain.solve(sol.X[1], alpha, plain.shift(z))
     b, zb = warm.solve(sol.X[1], alpha, warm.shift(zw))

@@ -64,8 +64,8 @@ def test_slip_tightening_is_the_force_uncertainty_on_the_initial_slope(model):
 
 
 def test_a_cautious_mpcc_is_prepared_with_the_tightened_slip_bound_and_band(model):
-    """With the covariance set, a solve prepares the program with :func:`caution`'s slip bound
-    and per-stage band; without it (or with κ = 0) the program is that of the plain MPCC."""
+    """With the covariance set, a solve is prepared with :func:`caution`'s slip bound and per-stage
+    band; without it (or with κ = 0) the preparation is that of the plain MPCC."""
     track = Track.paper()
     tires = tr.base_tire_pair()
     settings = MpccSettings.make(solver="rti", horizon=12, slip_max=0.4, cautious=1.0)
@@ -77,15 +77,14 @@ def test_a_cautious_mpcc_is_prepared_with_the_tightened_slip_bound_and_band(mode
     x0 = np.array([p[0], p[1], float(track.heading(0.3)), 1.5, 0.0, 0.0])
     z = mpcc.cold_start(x0, alpha)
     z_plain = z.copy()
-    prep_plain = plain.prepare(z_plain, x0, float(z[mpcc.program.ith[0]]), np.zeros(2), alpha)
-    prep_none = mpcc.prepare(z.copy(), x0, float(z[mpcc.program.ith[0]]), np.zeros(2), alpha)
+    prep_plain = plain.prepare(z_plain, x0, float(z[mpcc.layout.ith[0]]), np.zeros(2), alpha)
+    prep_none = mpcc.prepare(z.copy(), x0, float(z[mpcc.layout.ith[0]]), np.zeros(2), alpha)
     np.testing.assert_array_equal(prep_none.linearization.ub, prep_plain.linearization.ub)
     mpcc.set_alpha_cov(cov)
     zz = z.copy()
-    prep = mpcc.prepare(zz, x0, float(z[mpcc.program.ith[0]]), np.zeros(2), alpha)
-    bound, margin = caution(mpcc.program, mpcc.states_of(zz), mpcc.inputs_of(zz), alpha, mpcc.alpha_cov)
+    prep = mpcc.prepare(zz, x0, float(z[mpcc.layout.ith[0]]), np.zeros(2), alpha)
+    bound, margin = caution(mpcc.settings, mpcc.model, mpcc.states_of(zz), mpcc.inputs_of(zz), alpha, mpcc.alpha_cov)
     np.testing.assert_array_equal(prep.slip_bound, bound)
-    np.testing.assert_array_equal(mpcc.program.slip_bound, bound)
     assert np.all(bound < 0.4) and np.all(bound >= 0.2)
     np.testing.assert_array_equal(prep.band_margin, margin)
     extra = margin - settings.band_margin

@@ -286,7 +286,6 @@ def test_rti_races_take_the_fast_backends_where_installed(monkeypatch):
         assert (config.mpcc_settings().rti.qp_solver, config.mpcc_settings().model_backend) == expected
     monkeypatch.setattr(defaults.util, "find_spec", real)
     assert (RaceConfig(solver="snopt").qp_solver, RaceConfig(solver="snopt").model_backend) == ("clarabel", "numpy")
-    assert RaceConfig(rti_qp="plan").qp_solver == "clarabel"
     assert RaceConfig(qp_solver="clarabel", model_backend="numpy").model_backend == "numpy"
 
 

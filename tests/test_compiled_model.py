@@ -41,17 +41,18 @@ def test_the_compiled_stage_is_numpys(substeps):
     for name, front, rear, alpha in _feature_models():
         plain = FeatureBicycle(PAPER_PARAMS, front, rear, 1 / 30, VX_MIN, substeps, 16)
         fast = FeatureBicycle(PAPER_PARAMS, front, rear, 1 / 30, VX_MIN, substeps, 16, backend="numba")
-        x_ref, S_ref = plain.discrete(X, U, alpha, jacobian=True, wrt_alpha=False)
-        x, S = fast.discrete(X, U, alpha, jacobian=True, wrt_alpha=False)
+        M = substeps
+        x_ref, S_ref = plain.discrete(X, U, alpha, M, jacobian=True, wrt_alpha=False)
+        x, S = fast.discrete(X, U, alpha, M, jacobian=True, wrt_alpha=False)
         assert S.shape == S_ref.shape == (X.shape[1], 6, 8), name
         np.testing.assert_allclose(x, x_ref, rtol=1e-12, atol=1e-12, err_msg=name)
         np.testing.assert_allclose(S, S_ref, rtol=1e-10, atol=1e-10 * np.abs(S_ref).max(), err_msg=name)
         # the states alone (residuals, shifts) come from the same compiled arithmetic, to the bit
-        np.testing.assert_array_equal(fast.discrete(X, U, alpha), x)
-        np.testing.assert_allclose(plain.discrete(X, U, alpha), x, rtol=1e-12, atol=1e-12, err_msg=name)
+        np.testing.assert_array_equal(fast.discrete(X, U, alpha, M), x)
+        np.testing.assert_allclose(plain.discrete(X, U, alpha, M), x, rtol=1e-12, atol=1e-12, err_msg=name)
         # with ∂/∂α the model stays numpy's, to the bit
-        np.testing.assert_array_equal(fast.discrete(X, U, alpha, jacobian=True)[1],
-                                      plain.discrete(X, U, alpha, jacobian=True)[1])
+        np.testing.assert_array_equal(fast.discrete(X, U, alpha, M, jacobian=True)[1],
+                                      plain.discrete(X, U, alpha, M, jacobian=True)[1])
         # the continuous ∂f/∂x of the substep choice, and the choice itself
         A_ref = plain.continuous(X, U, alpha, True)[1]
         np.testing.assert_allclose(fast._compiled.state_jacobians(X, U, alpha), A_ref, rtol=1e-12,
@@ -147,7 +148,7 @@ def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monke
     from metampc_drake.control.mpcc.compiled import CompiledStage
     track = Track.paper()
     mpcc, alpha = ground_truth_mpcc(track, tr.base_tire_pair(), settings=MpccSettings(solver="rti"))
-    p = mpcc.program
+    p = mpcc.layout
     x0 = np.array([0.0, -1.05, 0.0, 1.0, 0.0, 0.0])
     z = mpcc.cold_start(x0, alpha)
     rng = np.random.default_rng(2)
@@ -163,10 +164,11 @@ def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monke
         for k in (lambda: kernels, lambda: None):
             monkeypatch.setattr(compiled, "kernels", k)
             plan = zz.copy()
-            prep = guesses.prepare_guess(p, track, plan, x, float(zz[p.ith[0]]), u_prev, alpha)
+            prep = guesses.prepare_guess(mpcc.settings, p, mpcc.model, track, plan, x, float(zz[p.ith[0]]), u_prev,
+                                         alpha)
             plans.append((plan.tobytes(), prep.substeps))
         assert plans[0] == plans[1], t
-    model = p.model
+    model = mpcc.model
     if model._compiled is None:
         model._compiled = CompiledStage(model)
     fused = model._compiled.substep_ratio

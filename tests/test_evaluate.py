@@ -161,23 +161,25 @@ def test_shipped_checkpoints_are_named_and_a_changed_checkpoint_is_refused(tmp_p
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("changes", [{}, {"rti_qp": "plan"}, {"rti_tightening": 0.0015}, {"slip_max": None},
-                                     {"slip_max": 0.3, "rti_qp": "plan", "rti_iterations": 1}])
+@pytest.mark.parametrize("changes", [{}, {"qp_solver": "clarabel"}, {"rti_tightening": 0.0015}, {"slip_max": None},
+                                     {"slip_max": 0.3, "qp_solver": "piqp", "rti_iterations": 1}])
 def test_every_controller_and_the_reference_share_one_mpcc_configuration(monkeypatch, changes):
     """Like for like: the reference race and every compared controller get the same MPCC settings
-    (QP form, tightening, QPs per step, slip bound), which the configuration records; ``metampc race`` too."""
+    (QP solver, tightening, QPs per step, slip bound), which the configuration records; ``metampc race`` too."""
     from metampc_drake.experiments import race as exp
     from metampc_drake.experiments.race_config import RaceConfig
     from metampc_drake.models.tires import base_tire_pair
     from metampc_drake.models.track import Track
     config = ev.make_config(["ground-truth", "nominal"], **QUICK, **changes)
-    expected = {"rti_qp": "deviation", "rti_tightening": 0.0, "rti_iterations": 2, "slip_max": 0.4, **changes}
-    assert {k: config[k] for k in expected} == expected
+    qp = RaceConfig(solver="rti").qp_solver
+    expected = {"rti_tightening": 0.0, "rti_iterations": 2, "slip_max": 0.4, **changes}
+    assert {k: config[k] for k in expected if k != "qp_solver"} == {k: v for k, v in expected.items() if k != "qp_solver"}
+    assert RaceConfig(**{k: v for k, v in changes.items() if k == "qp_solver"}).qp_solver == expected.get("qp_solver", qp)
     built = []
 
     def record(track, tires, mpcc, alpha, **kwargs):
         s = mpcc.settings
-        built.append((s.rti.deviation, s.rti.tightening, s.rti.iterations, s.bounds.slip_max))
+        built.append((s.rti.qp_solver, s.rti.tightening, s.rti.iterations, s.bounds.slip_max))
         if len(built) in (2, 4):
             raise _Stop
         return real(track, tires, mpcc, alpha, **kwargs)
@@ -186,7 +188,7 @@ def test_every_controller_and_the_reference_share_one_mpcc_configuration(monkeyp
     monkeypatch.setattr(exp, "simulate_race", record)
     with pytest.raises(_Stop):
         ev.realization(config, 0)  # the reference race, then the nominal controller's
-    want = (expected["rti_qp"] == "deviation", expected["rti_tightening"], expected["rti_iterations"],
+    want = (expected.get("qp_solver", qp), expected["rti_tightening"], expected["rti_iterations"],
             expected["slip_max"])
     assert built == [want, want]
     race = RaceConfig(solver="rti", time_limit=0.2, **changes)
@@ -199,10 +201,10 @@ class _Stop(Exception):
     pass
 
 
-def test_rti_qp_needs_the_rti_solver(capsys):
+def test_a_qp_solver_needs_the_rti_solver(capsys):
     for command in (["race"], ["evaluate", "--out", "x"]):
-        assert main([*command, "--rti-qp", "plan", "--solver", "snopt"]) == 2  # a conflict: a usage error
-        assert "--rti-qp plan is for --solver rti" in capsys.readouterr().err
+        assert main([*command, "--qp-solver", "piqp", "--solver", "snopt"]) == 2  # a conflict: a usage error
+        assert "--qp-solver piqp is for --solver rti" in capsys.readouterr().err
 
 
 def test_rti_tightening_is_refused_for_an_nlp_solver():

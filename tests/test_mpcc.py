@@ -83,8 +83,7 @@ def test_model_and_jacobians_match_race_car(track):
         np.testing.assert_allclose(B[k], J[:, 6:], rtol=1e-10, atol=1e-9)
     # one stage of the discretization is race_car.rk4_step; its Jacobian that of rk4_step
     for M in (1, 3):
-        mpcc.model.substeps = M
-        xn, S = mpcc.model.discrete(X.T, U.T, alpha, jacobian=True)
+        xn, S = mpcc.model.discrete(X.T, U.T, alpha, M, jacobian=True)
         np.testing.assert_allclose(xn.T, rc.rk4_step(X.T, U.T, mpcc.Ts, TIRES, n_substeps=M).T,
                                    rtol=1e-12, atol=1e-12)
         z = InitializeAutoDiff(np.r_[X[0], U[0]])
@@ -154,13 +153,13 @@ def test_dynamics_memo_returns_the_values_of_a_fresh_evaluation(solved):
     w[3] += 1e-3
     r4, _ = program.dynamics_values(w, True)
     assert np.max(np.abs(r4 - r1)) > 1e-6
-    substeps = mpcc.model.substeps
+    substeps = program.substeps
     try:
-        mpcc.model.substeps = substeps + 1
+        program.substeps = substeps + 1
         r5, _ = program.dynamics_values(w, True)
         assert r5 is not r4 and np.max(np.abs(r5 - r4)) > 0
     finally:
-        mpcc.model.substeps = substeps
+        program.substeps = substeps
 
 
 # ------------------------------------------------------------------ the program
@@ -197,7 +196,7 @@ def test_plan_satisfies_the_discretized_dynamics(solved):
     mpcc, alpha, x0, sol, z = solved
     assert np.max(np.abs(mpcc.dynamics_residual(z))) < 1e-5
     # and that discretization is race_car.rk4_step with the true tires
-    X = rc.rk4_step(sol.X[:-1].T, sol.U.T, mpcc.Ts, TIRES, n_substeps=mpcc.model.substeps).T
+    X = rc.rk4_step(sol.X[:-1].T, sol.U.T, mpcc.Ts, TIRES, n_substeps=mpcc.substeps).T
     np.testing.assert_allclose(sol.X[1:], X, atol=1e-5)
 
 
@@ -213,7 +212,7 @@ def test_program_is_built_once_and_reused(solved, track):
     assert mpcc.prog is prog and mpcc.num_vars == prog.num_vars()
     assert (len(prog.GetAllCosts()), len(prog.GetAllConstraints())) == (n_cost, n_con)
     assert sol_a.success and sol_b.success and sol_c.success
-    np.testing.assert_allclose(z_b[mpcc.program.ia], 0.7 * alpha)
+    np.testing.assert_allclose(z_b[mpcc.layout.ia], 0.7 * alpha)
     assert np.max(np.abs(z_b - z_a)) > 1e-3 and np.max(np.abs(z_c - z_a)) > 1e-3
     np.testing.assert_allclose(sol_c.X[0], x1 + np.array([0, 0, 0, 0.3, 0, 0]))
 
@@ -225,7 +224,7 @@ def test_shift_is_a_valid_warm_start(solved, track):
     np.testing.assert_allclose(Xg[:-1], X[1:])
     np.testing.assert_allclose(Xg[-1], mpcc.step(X[-1], sol.U[-1], alpha))
     np.testing.assert_allclose(mpcc.inputs_of(g)[:-1], sol.U[1:])
-    np.testing.assert_allclose(g[mpcc.program.iup], sol.U[0])  # the applied input → rate penalty
+    np.testing.assert_allclose(g[mpcc.layout.iup], sol.U[0])  # the applied input → rate penalty
     th = mpcc.theta_of(g)
     np.testing.assert_allclose(th[:-1], sol.theta[1:])
     assert th[-1] == pytest.approx(sol.theta[-1] + mpcc.Ts * sol.vs[-1])
@@ -237,7 +236,7 @@ def test_shift_is_a_valid_warm_start(solved, track):
     sol1, z1 = mpcc.solve(x1, alpha, g)
     assert sol1.success and not sol1.cold and sol1.solves == 1
     assert sol1.theta[0] == pytest.approx(sol.theta[1])
-    np.testing.assert_allclose(z1[mpcc.program.iup], sol.U[0])
+    np.testing.assert_allclose(z1[mpcc.layout.iup], sol.U[0])
     assert sol1.theta[-1] > sol.theta[-1]
 
 
@@ -325,50 +324,36 @@ def _launch_inputs(track, problems, steps=45):
     return [np.array(o) for o in out]
 
 
-def test_rti_qp_in_deviation_variables_is_solved_to_its_tolerance(track):
-    """The RTI QP in the deviation variables Δ = z − z̄ (an O(1) objective) with the default
-    tolerances gives the input of the same QP solved to 1e-9 (either form; independent truth)
-    within 1e-3; the QP in the plan's variables stops early: Clarabel's relative duality gap is
-    relative to its objective without the constants of the linearized contouring costs, ≈ −1e5,
-    and RTI_TIGHT_QP_OPTIONS only narrows that (module note)."""
-    from metampc_drake.control.mpcc import RTI_TIGHT_QP_OPTIONS
-    ref = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=False,
-                            solver_options=EXACT_QP)
-    dev = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=True)
-    absolute = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=False)
-    tight = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=False,
-                              solver_options=RTI_TIGHT_QP_OPTIONS)
-    u_ref, u_dev, u_abs, u_tight = _launch_inputs(track, [ref, dev, absolute, tight])
-    e = lambda u: np.max(np.abs(u - u_ref), axis=1)  # noqa: E731
-    assert np.max(e(u_dev)) < 1e-3, np.max(e(u_dev))
-    assert np.median(e(u_tight)) < 0.01 < np.median(e(u_abs)), (np.median(e(u_tight)), np.median(e(u_abs)))
+def test_rti_qp_is_solved_to_its_tolerance(track):
+    """The RTI's QPs at the default tolerances give the inputs of the same QPs solved to 1e-9
+    (Clarabel; independent truth) within 1e-3 along a launch."""
+    ref = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", qp_solver="clarabel", solver_options=EXACT_QP)
+    dev = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti")
+    u_ref, u_dev = _launch_inputs(track, [ref, dev])
+    assert np.max(np.abs(u_dev - u_ref)) < 1e-3, np.max(np.abs(u_dev - u_ref))
 
 
-def test_rti_deviation_form_does_not_depend_on_where_the_track_lies(track):
-    """The same race on the paper track moved by (100, 100) m: in deviation variables the RTI plans
-    (and so the applied inputs) are the same to round-off; the QP in the plan's variables is not
-    (its objective's constants, and with them Clarabel's stopping point, grow with the offset)."""
+def test_the_rti_does_not_depend_on_where_the_track_lies(track):
+    """The same race on the paper track moved by (100, 100) m: the QPs are in the deviation
+    Δ = z − z̄, so the RTI plans (and the applied inputs) are the same to round-off."""
     d = track.to_dict()
     for k in ("X", "X_i", "X_o", "Y", "Y_i", "Y_o"):
         d[k] = list(np.asarray(d[k]) + 100.0)
     moved = Track.from_dict(d, name="paper+100")
     shift = np.array([100.0, 100.0, 0, 0, 0, 0])
-    diffs = {}
-    for dev in (True, False):
-        a, alpha = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", rti_deviation=dev)
-        b, _ = ground_truth_mpcc(moved, TIRES, horizon=30, solver="rti", rti_deviation=dev)
-        x = straight_state(track, vx=0.0)
-        sa, za = a.solve(x, alpha)
-        sb, zb = b.solve(x + shift, alpha)
-        worst = 0.0
-        for _ in range(20):
-            worst = max(worst, float(np.max(np.abs(sa.u - sb.u))))
-            x = rc.rk4_step(x, sa.u, a.Ts, TIRES, n_substeps=4)
-            sa, za = a.solve(x, alpha, a.shift(za))
-            sb, zb = b.solve(x + shift, alpha, b.shift(zb))
-            assert sa.success and sb.success
-        diffs[dev] = worst
-    assert diffs[True] < 1e-4 and diffs[False] > 1e-2, diffs
+    a, alpha = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti")
+    b, _ = ground_truth_mpcc(moved, TIRES, horizon=30, solver="rti")
+    x = straight_state(track, vx=0.0)
+    sa, za = a.solve(x, alpha)
+    sb, zb = b.solve(x + shift, alpha)
+    worst = 0.0
+    for _ in range(20):
+        worst = max(worst, float(np.max(np.abs(sa.u - sb.u))))
+        x = rc.rk4_step(x, sa.u, a.Ts, TIRES, n_substeps=4)
+        sa, za = a.solve(x, alpha, a.shift(za))
+        sb, zb = b.solve(x + shift, alpha, b.shift(zb))
+        assert sa.success and sb.success
+    assert worst < 1e-4, worst
 
 
 def test_wrapped_by_mpc_controller(track):
@@ -461,26 +446,24 @@ def test_lean_snopt_is_feasible_near_optimal_and_deterministic(track):
 
 
 def test_lean_path_qp_taking_over_the_nlps_preparation_equals_its_own(track):
-    """The lean path's QP program prepared with the NLP's Preparation (clipped guess, steering
-    limits, substeps and track linearization computed once) is the program it prepares by itself:
-    the same data and the same QP plan, to the bit."""
+    """The lean path's QPs run from the NLP's Preparation (clipped guess, steering limits, substeps
+    and track linearization computed once) give the plan of the same QPs from a preparation of
+    their own: the same data and the same QP plan, to the bit."""
     lean, alpha = ground_truth_mpcc(track, TIRES, horizon=12)
     x1, guess = _warm_problem(track, lean, alpha)
-    p, qp = lean.program, lean.strategy.qp
-    theta0, u_prev = float(guess[p.ith[0]]), guess[p.iup]
+    L, qp = lean.layout, lean.strategy.qp
+    theta0, u_prev = float(guess[L.ith[0]]), guess[L.iup]
     z = guess.copy()
-    z[p.ith[0]] = theta0
+    z[L.ith[0]] = theta0
     shared = lean.prepare(z, x1, theta0, u_prev, alpha)
     plans = []
     for own in (False, True):
-        zq = np.zeros(qp.program.num_vars)
-        zq[:p.num_core_vars] = z[:p.num_core_vars]
+        zq = z.copy()
         lean.model.clear_memo()
-        prep = prepare_guess(qp.program, track, zq, x1, theta0, u_prev, alpha) if own else shared
-        qp.program.prepare(zq, prep)
-        lin = qp.program.linearization
-        data = (lean.model.substeps, qp.program.steer_limit.copy(), lin.Q, lin.b, lin.c, lin.A, lin.lb, lin.ub)
-        sol, zq = qp.run(zq, cold=False)
+        prep = prepare_guess(qp.settings, qp.layout, qp.model, track, zq, x1, theta0, u_prev, alpha) if own else shared
+        lin = prep.linearization
+        data = (prep.substeps, prep.steer_limit.copy(), lin.Q, lin.b, lin.c, lin.A, lin.lb, lin.ub)
+        sol, zq = qp.run(zq, cold=False, prep=prep)
         assert sol.success, sol.status
         plans.append((data, zq))
     (d1, z1), (d2, z2) = plans
@@ -550,33 +533,6 @@ def test_diverged_guess_is_a_counted_failure_not_an_exception(track):
     assert not sol.success and np.all(np.isfinite(sol.u))
 
 
-def test_rti_deviation_program_has_the_cost_and_constraints_of_the_plan_program(track):
-    """Written about any z̄, the deviation-form program evaluated at Δ = z − z̄ has the cost and
-    the constraint values of the plan-variable program at z (the shift of every binding)."""
-    dev, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti_deviation=True)
-    ref, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti_deviation=False)
-    x0 = straight_state(track)
-    rng = np.random.default_rng(3)
-    for m in (dev, ref):
-        z = m.cold_start(x0, alpha)
-        m.prepare(z, x0, float(z[m.program.ith[0]]), np.array([0.2, 0.01]), alpha)
-        m.program.linearize_dynamics(z)
-    zbar = z + 0.01 * rng.standard_normal(z.size)
-    dev.program.write_deviation(zbar)
-    for _ in range(3):
-        zt = z + 0.05 * rng.standard_normal(z.size)
-        d = zt - zbar
-        assert dev.prog.EvalBindings(dev.prog.GetAllCosts(), d).sum() == pytest.approx(
-            ref.prog.EvalBindings(ref.prog.GetAllCosts(), zt).sum(), rel=1e-9, abs=1e-9)
-        for bd, br in zip(dev.prog.GetAllConstraints(), ref.prog.GetAllConstraints()):
-            vd = dev.prog.EvalBinding(bd, d) - bd.evaluator().lower_bound()
-            vr = ref.prog.EvalBinding(br, zt) - br.evaluator().lower_bound()
-            finite = np.isfinite(vr)
-            np.testing.assert_allclose(vd[finite], vr[finite], atol=1e-9)
-    assert dev.cost(zt) == pytest.approx(ref.cost(zt), rel=1e-9)
-    assert dev.is_feasible(z, 1e-6) == ref.is_feasible(z, 1e-6)
-
-
 def test_rti_tightening_narrows_the_band_by_exactly_its_width(track):
     """``rti_tightening`` t moves both edges of every stage's linearized band inwards by t (the
     bounds of the track constraint against those of the untightened program, about the same
@@ -585,10 +541,8 @@ def test_rti_tightening_narrows_the_band_by_exactly_its_width(track):
     plain, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti")
     tight, _ = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti_tightening=t)
     theta_bar = np.linspace(S0, S0 + 1.5, 21)
-    for m in (plain, tight):
-        m.program.set_linearization(linearize_track(track, m.weights, m.settings.band_margin, theta_bar))
-    (A0, lb0, ub0), (A1, lb1, ub1) = ((m.program.linearization.A, m.program.linearization.lb,
-                                       m.program.linearization.ub) for m in (plain, tight))
+    lins = [linearize_track(track, m.weights, m.settings.band_margin, theta_bar) for m in (plain, tight)]
+    (A0, lb0, ub0), (A1, lb1, ub1) = ((lin.A, lin.lb, lin.ub) for lin in lins)
     np.testing.assert_array_equal(A0, A1)
     np.testing.assert_allclose(ub1[:, 0], ub0[:, 0] - t, rtol=0, atol=1e-15)
     np.testing.assert_allclose(lb1[:, 1], lb0[:, 1] + t, rtol=0, atol=1e-15)

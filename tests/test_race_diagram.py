@@ -219,7 +219,10 @@ def test_ground_truth_lap_on_orca_track(tires):
 
 @pytest.mark.slow
 def test_injected_failures_are_counted_and_fall_back_on_the_plan(track, tires):
-    mpcc, alpha = exp.make_controller("ground-truth", track, tires, solver="rti")
+    # the races' RTI (2 QPs, 2 more while a plan breaks the dynamics): with one QP a plan shifted
+    # twice after an injected failure can fail for real late in the lap (its dynamics residual)
+    mpcc, alpha = exp.make_controller("ground-truth", track, tires, solver="rti", rti_iterations=2,
+                                      rti_extra_iterations=2)
     original = mpcc.solve
     calls = []  # (injected, returned z, returned u)
 
@@ -498,7 +501,7 @@ def test_planned_force_error_evaluates_each_plan_with_its_own_weights(track):
     rear = PacejkaTire(3.9846, 1.2740, 0.2466)
     tires = TirePair(front_from_rear(rear), rear)
     mpcc, _ = exp.make_controller("mmpc", track, tires, settings=RaceConfig().mpcc_settings(), model=model)
-    p, E = mpcc.program, model.num_features
+    p, E = mpcc.layout, model.num_features
     grid = np.linspace(-0.5, 0.5, 201)
     Phi = model.features.batch(grid[:, None])
     fit = np.concatenate([np.linalg.lstsq(Phi, t(grid), rcond=None)[0] for t in (tires.front, tires.rear)])
@@ -515,11 +518,11 @@ def test_planned_force_error_evaluates_each_plan_with_its_own_weights(track):
         z[p.ia] = fit + (i + 1) * delta
         plans.append(z)
         if i:  # the plans from t_from on
-            s = p.slip_values(X, U)
+            s = mpcc.model.slip_angles(X[:p.N], U)
             expected += [np.zeros(p.N), model.features.batch(s[:, 1:2]) @ ((i + 1) * delta[E:])]
     run = {"t_control": np.array([0.0, 1 / 30, 2 / 30]), "plan": np.array(plans),
            "t_alpha": np.array([0.0, 1 / 30, 2 / 30]), "alpha_mean": np.full((3, 2 * E), 7.0)}
-    got = metrics.planned_force_error(run, p, model, tires, t_from=0.5 / 30)
+    got = metrics.planned_force_error(run, mpcc, model, tires, t_from=0.5 / 30)
     e = np.concatenate(expected)
     assert got["plans"] == 2
     assert got["rms_N"] == pytest.approx(np.sqrt(np.mean(e ** 2)), abs=1e-4)
@@ -547,7 +550,7 @@ def test_a_car_that_leaves_the_track_stops_the_race_as_crashed():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("changes", [{"solver": "snopt"}, {"solver": "rti"}, {"solver": "rti", "rti_qp": "plan"}])
+@pytest.mark.parametrize("changes", [{"solver": "snopt"}, {"solver": "rti"}, {"solver": "rti", "qp_solver": "clarabel"}])
 def test_a_perfect_model_scores_zero_in_the_compared_configuration(changes):
     """Like for like: the nominal controller on a plant whose tire IS the base tire (a perfect model)
     drives its reference's lap exactly, in every configuration the races offer (the reference takes

@@ -101,7 +101,7 @@ def test_visualizing_leaves_the_race_unchanged_and_draws_the_scene(track, meshca
 def screenshot(html_path, png_path, profile, attempts=2):
     """Render ``html_path`` in headless Chromium, network blocked; returns the RGB image (H, W, 3).
 
-    ``--timeout`` caps the page load (5 s) before the screenshot; ``--virtual-time-budget``
+    ``--timeout`` caps the page load (15 s: a loaded 2-core machine needs more than 5) before the screenshot; ``--virtual-time-budget``
     hung about one run in six here (the viewer draws on every animation frame).  A run that
     hangs anyway is killed and retried once.
     """
@@ -109,7 +109,7 @@ def screenshot(html_path, png_path, profile, attempts=2):
     cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
            "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run", "--disable-background-networking",
            "--disable-component-update", "--disable-sync", "--host-resolver-rules=MAP * ~NOTFOUND",
-           "--window-size=1024,768", "--timeout=5000", f"--screenshot={png_path}"]
+           "--window-size=1024,768", "--timeout=15000", f"--screenshot={png_path}"]
     stderr = ""
     for _ in range(attempts):
         shutil.rmtree(profile, ignore_errors=True)

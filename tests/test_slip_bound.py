@@ -63,12 +63,16 @@ def test_slip_jacobians_vanish_outside_their_declared_support(track):
     for t, cols in enumerate(rc.SLIP_JACOBIAN_SUPPORT):
         assert seen[t, list(cols)].all() and seen[t].sum() == len(cols)
     mpcc, _ = ground_truth_mpcc(track, TIRES, horizon=len(X), solver="rti", slip_max=0.4)
-    _, J = mpcc.program.slip_values(X, U, jacobian=True)
+    _, J = mpcc.model.slip_angles(X, U, jacobian=True)
     mask = np.zeros((2, 8), dtype=bool)
     for t, cols in enumerate(rc.SLIP_JACOBIAN_SUPPORT):
         mask[t, list(cols)] = True
     assert np.all(J[:, ~mask] == 0.0)
-    np.testing.assert_array_equal(mpcc.program.slip_row_support[:, :8], mask.repeat(2, axis=0))
+    # the RTI QP's slip rows hold exactly these columns (and their slack)
+    st = mpcc.strategy.qp.structure
+    r = mpcc.strategy.qp.r_slip
+    for t, cols in enumerate(rc.SLIP_JACOBIAN_SUPPORT):
+        assert np.all(st.row_nnz[r[:, t].ravel()] == len(cols) + 1)
 
 
 def _corner_state(track, speed):
@@ -79,7 +83,8 @@ def _corner_state(track, speed):
 
 
 def _max_slip(mpcc, z):
-    s = mpcc.program.slip_values(mpcc.program.states_of(z), mpcc.program.inputs_of(z))
+    L = mpcc.layout
+    s = mpcc.model.slip_angles(L.states_of(z)[:-1], L.inputs_of(z))
     return float(np.max(np.abs(s[1:]))), s  # stage 0's rear slip is the measured state's
 
 
@@ -99,64 +104,19 @@ def test_plans_keep_the_slip_bound(track, solver):
     sol, z = bounded.solve(x0, alpha)
     assert sol.success, sol.status
     worst, s = _max_slip(bounded, z)
-    eps = z[bounded.program.islip].reshape(-1, 2)
+    eps = z[bounded.layout.islip].reshape(-1, 2)
     tol = 1e-5 if solver == "snopt" else 5e-3
     assert np.all(np.abs(s) <= 0.25 + eps + tol)
     assert worst <= 0.25 + tol
     assert np.all(eps[1:] <= tol)
 
 
-@pytest.mark.parametrize("slip_max", [None, 0.3])
-def test_deviation_form_keeps_the_slip_rows(track, slip_max):
-    """Written about any z̄, the deviation-form RTI program at Δ = z − z̄ has the constraint values
-    of the plan-variable program at z, slip rows included (the shift of a varying binding)."""
-    dev, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti_deviation=True, slip_max=slip_max)
-    ref, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti_deviation=False, slip_max=slip_max)
-    x0 = _corner_state(track, 2.5)
-    rng = np.random.default_rng(4)
-    for m in (dev, ref):
-        z = m.cold_start(x0, alpha)
-        m.prepare(z, x0, float(z[m.program.ith[0]]), np.array([0.2, 0.01]), alpha)
-        m.program.linearize_dynamics(z)
-    assert len(dev.program.slip_rows) == (0 if slip_max is None else dev.N)
-    zbar = z + 0.01 * rng.standard_normal(z.size)
-    dev.program.write_deviation(zbar)
-    zt = z + 0.05 * rng.standard_normal(z.size)
-    for bd, br in zip(dev.prog.GetAllConstraints(), ref.prog.GetAllConstraints()):
-        vd = dev.prog.EvalBinding(bd, zt - zbar) - bd.evaluator().upper_bound()
-        vr = ref.prog.EvalBinding(br, zt) - br.evaluator().upper_bound()
-        finite = np.isfinite(vr)
-        np.testing.assert_allclose(vd[finite], vr[finite], atol=1e-9)
-
-
-def test_slip_rows_are_the_linearized_slip_angles(track):
-    """Each stage's RTI slip rows are s̄ + J (v − v̄) of the nonlinear slips at the linearization
-    point: at v = v̄ (ε = 0) the row values are the slips themselves, and a small step moves
-    them as the slips move, to second order."""
-    m, alpha = ground_truth_mpcc(track, TIRES, horizon=10, solver="rti", rti_deviation=False, slip_max=0.3)
-    x0 = _corner_state(track, 2.5)
-    z = m.cold_start(x0, alpha)
-    m.prepare(z, x0, float(z[m.program.ith[0]]), np.array([0.2, 0.01]), alpha)
-    m.program.linearize_dynamics(z)
-    p = m.program
-
-
-    def linearized(zz):  # the rows J v − ε ≤ s_max − (s̄ − J v̄) read back as s̄ + J (v − v̄) (N, 2)
-        return np.stack([(r.A @ zz[r.idx])[[0, 2]] - (r.ub[[0, 2]] - 0.3) for r in p.slip_rows])
-
-    s = p.slip_values(p.states_of(z), p.inputs_of(z))
-    np.testing.assert_allclose(linearized(z), s, atol=1e-12)
-    dz = np.zeros_like(z)
-    dz[p.ix] = 1e-4 * np.random.default_rng(1).standard_normal(p.ix.size)
-    s2 = p.slip_values(p.states_of(z + dz), p.inputs_of(z))
-    assert np.max(np.abs(s2 - s)) > 1e-5
-    np.testing.assert_allclose(linearized(z + dz), s2, atol=1e-7)
-
-
 def test_slip_max_is_checked_and_optional(track):
     plain, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti")
-    assert plain.settings.bounds.slip_max is None and plain.program.islip.size == 0
-    assert plain.program.slip_binding is None and plain.program.slip_rows == []
+    assert plain.settings.bounds.slip_max is None and plain.layout.islip.size == 0
+    assert plain.strategy.qp.r_slip.size == 0 and plain.strategy.qp.e_slip.size == 0
+    nlp, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt")
+    assert nlp.program.slip_binding is None
     for bad in (0.0, -0.1, 2.0, float("nan")):
         with pytest.raises(ValueError, match="slip_max"):
             ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", slip_max=bad)
@@ -200,23 +160,18 @@ def test_nlp_slip_constraint_gradient_matches_finite_differences(track):
     np.testing.assert_allclose(G, fd, atol=1e-7)
 
 
-def test_compiled_slip_rows_are_the_numpy_rows_bit_for_bit(track, monkeypatch):
-    """Where numba is installed the program's slips, gradients and linearized slip rows come from
-    :mod:`metampc_drake.compiled.plant`: the same floats as the numpy path, on random
-    stages on both sides of the v_x clamp (v_x below zero included)."""
+def test_compiled_slips_are_the_numpy_slips_bit_for_bit(track):
+    """The numba model's slips and gradients (:func:`metampc_drake.compiled.plant.slip_jacobians`)
+    are the numpy model's, the same floats, on random stages on both sides of the v_x clamp (v_x
+    below zero included)."""
     pytest.importorskip("numba")
-    import metampc_drake.control.mpcc.program as program_module
-    mpcc, _ = ground_truth_mpcc(track, TIRES, solver="rti", slip_max=0.3)
-    p = mpcc.program
-    X, U = _random_stages(p.N + 1, seed=3)
-    X[::4, 3] = np.linspace(-0.3, p.model.vx_min, X[::4].shape[0])  # at and below the clamp
-    U = U[:p.N]
-    got = p.slip_values(X, U, jacobian=True)
-    p._slip_rows_about(X, U)
-    got_rows = p.slip_data
-    monkeypatch.setattr(program_module, "compiled_kernels", lambda: None)
-    want = p.slip_values(X, U, jacobian=True)
-    p._slip_rows_about(X, U)
-    for a, b in zip(got + got_rows, want + p.slip_data):
+    fast, _ = ground_truth_mpcc(track, TIRES, solver="rti", slip_max=0.3, model_backend="numba")
+    slow, _ = ground_truth_mpcc(track, TIRES, solver="rti", slip_max=0.3, model_backend="numpy")
+    N = fast.N
+    X, U = _random_stages(N + 1, seed=3)
+    X[::4, 3] = np.linspace(-0.3, fast.model.vx_min, X[::4].shape[0])  # at and below the clamp
+    got = fast.model.slip_angles(X[:N], U[:N], jacobian=True)
+    want = slow.model.slip_angles(X[:N], U[:N], jacobian=True)
+    for a, b in zip(got, want):
         assert a.shape == b.shape
         np.testing.assert_array_equal(a, b)

@@ -135,18 +135,20 @@ def tire_prediction_error(run: dict, model, window: float = 0.25) -> np.ndarray:
     return np.sqrt((csum[hi] - csum[lo]) / count)
 
 
-def planned_force_error(run: dict, program, model, tires, t_from: float) -> dict:
+def planned_force_error(run: dict, mpcc, model, tires, t_from: float) -> dict:
     """The learned tire model's force error where the MPCC plans: at the slips of every stage of
-    every plan logged from ``t_from`` on (``plan`` log; ``program``: the MPCC's program, for its
-    index maps and slip angles), ``Φ(s)ᵀα`` at the weights α the plan was computed with (its
-    own α entries, ``program.ia``) against the true Pacejka ``tires`` (N; no grip change).  RMS
-    and max over stages, plans and both tires, and the largest planned slip."""
+    every plan logged from ``t_from`` on (``plan`` log; ``mpcc``: the controller, for its plan's
+    layout and its model's slip angles), ``Φ(s)ᵀα`` at the weights α the plan was computed with
+    (its own α entries) against the true Pacejka ``tires`` (N; no grip change).  RMS and max over
+    stages, plans and both tires, and the largest planned slip."""
     t_plan, plans = run["t_control"], run["plan"]
     keep = t_plan >= t_from
     errors, slips = [], []
+    L = mpcc.layout
     for z in plans[keep]:
-        m = z[program.ia].reshape(model.output_dim, -1)
-        s = program.slip_values(program.states_of(z), program.inputs_of(z))  # (N, 2)
+        m = z[L.ia].reshape(model.output_dim, -1)
+        U = L.inputs_of(z)
+        s = mpcc.model.slip_angles(L.states_of(z)[:len(U)], U)  # (N, 2)
         for i, true in enumerate((tires.front, tires.rear)):
             pred = model.features.batch(s[:, i:i + 1]) @ m[i]
             errors.append(pred - true(s[:, i]))

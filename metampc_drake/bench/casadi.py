@@ -76,12 +76,13 @@ class CasadiStrategy(NlpStrategy):
     (:meth:`shift_multipliers`; ``shift_multipliers=False``: as they were); a cold solve, or one
     after a failure, starts from zero multipliers."""
 
-    def __init__(self, program, track, safe_input, casadi_options=None, shift_multipliers: bool = True):
+    def __init__(self, settings, layout, model, track, safe_input, casadi_options=None, shift_multipliers: bool = True):
         import casadi  # noqa: F401  (optional dependency: fail here, not mid-race)
-        for fm in (program.model.features_front, program.model.features_rear):
+        for fm in (model.features_front, model.features_rear):
             if not isinstance(fm, PacejkaFeatures):
                 raise ValueError("CasadiMpcc supports Pacejka tire features only")
-        super().__init__(program, track, safe_input)
+        super().__init__(settings, layout, model, track, safe_input)
+        self.setup_s = 0.0  #: set-up seconds of the current solve
         self.name = "casadi_ipopt"
         self.casadi_options = dict(DEFAULT_CASADI_IPOPT_OPTIONS)
         self.casadi_options.update(casadi_options or {})
@@ -246,7 +247,8 @@ class CasadiStrategy(NlpStrategy):
 
     def solve_nlp(self, guess, cold, start=None):
         """IPOPT (CasADi) from ``start`` (the lean path's QP plan) or the prepared ``guess``."""
-        M = int(self.program.model.substeps)
+        self.setup_s = 0.0
+        M = int(self.program.substeps)
         solver = self.built(self.casadi_solvers, M, self.build_solver)
         lbx, ubx, par, lbg, ubg = self.numbers()
         x0 = np.clip(guess if start is None else start, lbx, ubx)
@@ -271,6 +273,7 @@ class CasadiStrategy(NlpStrategy):
                   else SolutionResult.kSolverSpecificError)
         sol, z = self.solution(SolverResult(status, float(r["f"])), z, cold, 1)
         sol.iterations = int(stats.get("iter_count", 0))
+        sol.setup_s = self.setup_s
         if not ok:
             sol.status += f"({rs})"
         return sol, z

@@ -37,8 +37,9 @@ class CasadiRtiStrategy(CasadiStrategy):
     """:class:`~.casadi.CasadiStrategy` whose warm solves are one QP (module docstring);
     ``qp_solver``: a CasADi ``conic`` plugin (``casadi.has_conic``), ``qp_options`` its options."""
 
-    def __init__(self, program, track, safe_input, qp_solver: str = "osqp", qp_options=None, casadi_options=None):
-        super().__init__(program, track, safe_input, casadi_options=casadi_options)
+    def __init__(self, settings, layout, model, track, safe_input, qp_solver: str = "osqp", qp_options=None,
+                 casadi_options=None):
+        super().__init__(settings, layout, model, track, safe_input, casadi_options=casadi_options)
         import casadi as ca
         if not ca.has_conic(qp_solver):
             raise ValueError(f"CasADi has no QP plugin {qp_solver!r}")
@@ -66,7 +67,9 @@ class CasadiRtiStrategy(CasadiStrategy):
         return self.built(self.qp_functions, M, self.build_qp)
 
     def run(self, z, cold: bool, prep=None):
-        M = int(self.program.model.substeps)
+        self.program.prepare(z, prep)
+        self.setup_s = 0.0
+        M = int(self.program.substeps)
         if cold:
             self.qp_functions_of(M)  # built with the cold start, not in the first warm step
             return super().run(z, cold, prep)  # IPOPT's converged NLP
@@ -89,6 +92,7 @@ class CasadiRtiStrategy(CasadiStrategy):
         f = float(cost(z_new, par)) if ok and np.isfinite(z_new).all() else float("nan")
         sol, z_new = self.solution(SolverResult(status, f), z_new, cold, 1,
                                    max_residual=self.settings.rti.max_residual)
+        sol.setup_s = self.setup_s
         if not ok:
             sol.status += f"({qp.stats().get('return_status', '')})"
         return sol, z_new

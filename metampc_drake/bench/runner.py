@@ -10,10 +10,8 @@ steps).  Solvers:
   default options: the lean path, each warm solve started from 2 RTI QPs (SNOPT: passes capped
   at 3 major iterations), see :mod:`metampc_drake.control.mpcc`, "Lean NLP path";
   ``snopt_full``: SNOPT from the shifted plan (``qp_warm_start=0``), the baseline;
-* ``rti``: one linearization + one Clarabel QP per step, the QP in deviation variables (the
-  default: solved to its tolerance); ``rti_absolute``: the same QP in the plan's variables
-  (``rti_deviation=False``, whose interior point stops early: docs/mpcc.md, "RTI QP variables");
-  ``rti_tight``: ``rti`` with the band narrowed by ``bench_variants.RTI_TIGHTENING`` on each side
+* ``rti``: one linearization + one QP per step in stage form (docs/mpcc.md, "RTI"), solved by
+  Clarabel through Drake with the numpy model; ``rti_tight``: ``rti`` with the band narrowed by ``bench_variants.RTI_TIGHTENING`` on each side
   (``Mpcc(rti_tightening=...)``; its boundary violation is still measured against the nominal
   ``margin``: see :mod:`metampc_drake.control.mpcc`, "RTI constraint tightening");
 * ``casadi_ipopt``: the same NLP in CasADi with IPOPT's exact Hessian and defaults
@@ -24,15 +22,16 @@ steps).  Solvers:
   initial barrier parameter, ``tol`` = 1e-6), the strongest CasADi peer a user would write;
   ``casadi_rti``: an SQP real-time iteration written in CasADi, one QP of the same NLP per step
   (OSQP through CasADi's ``conic``; :mod:`metampc_drake.bench.casadi_rti`);
-* ``rti_piqp``: ``rti`` with its QP solved by PIQP on the program's own sparse arrays
-  (:mod:`metampc_drake.control.mpcc.sparse_qp`; skipped when piqp is not installed); ``rti_fast``:
-  that, and the linearization compiled (``model_backend="numba"``, :mod:`metampc_drake.control.mpcc.compiled`).
+* ``rti_piqp``: ``rti`` with its QP solved by PIQP (:mod:`metampc_drake.control.qp.piqp`; skipped
+  when piqp is not installed); ``rti_fast``: that, and the linearization compiled
+  (``model_backend="numba"``); ``rti_riccati``: the QP by the Riccati interior point
+  (:mod:`metampc_drake.control.qp.riccati`), the model compiled.
 
 The main job's controller (``mmpc_snopt``, ``mmpc_rti``, ``mmpc_rti_piqp``, ``mmpc_rti_fast``): ``metampc race``'s defaults, i.e. MMPC
 from the shipped checkpoint, its tire weights learned online by the BLR, on the unseen tire
 (``defaults.UNSEEN_TIRE``) with the MPCC's default horizon (not ``horizon``), solved by SNOPT
-(the lean path) or by RTI (``RaceConfig.mpcc_settings``: the QP in deviation variables, the
-races' slip bound; ``mmpc_rti``: by Clarabel with the numpy model, the fallback without the
+(the lean path) or by RTI (``RaceConfig.mpcc_settings``: the races' slip bound, band and speed
+bound; ``mmpc_rti``: by Clarabel with the numpy model, the fallback without the
 ``fast`` extra; ``mmpc_rti_piqp``: solved by PIQP; ``mmpc_rti_fast``: and the model compiled, the
 main job where the extra is installed); the same noise seed and standing start.  Their
 entries carry the same figures, and ``controller``, ``tire`` and ``N``;
@@ -114,8 +113,6 @@ def make_mpcc(solver: str, track, tires, horizon: int):
                           settings=MpccSettings.make(horizon=horizon, qp_warm_start=0),
                           casadi_options=WARM_START_IPOPT_OPTIONS if solver == "casadi_ipopt_warm" else None)
         return mpcc, pacejka_alpha(tires)
-    if solver == "rti_absolute":  # the RTI QP in the plan's variables
-        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_deviation=False)
     if solver == "rti_tight":  # RTI with the band narrowed by RTI_TIGHTENING on each side
         return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_tightening=RTI_TIGHTENING)
     if solver == "rti_piqp":  # RTI with its QP solved by PIQP on the program's arrays
@@ -272,9 +269,9 @@ def run_bench(*, solvers=SOLVERS, horizon: int = 30, laps: int | None = None, st
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
                 continue
         if s in PIQP_SOLVERS or s in NUMBA_SOLVERS:
-            from ..control.mpcc.compiled import available as numba_available
-            from ..control.mpcc.sparse_qp import piqp_available
-            if (s in PIQP_SOLVERS and not piqp_available()) or (s in NUMBA_SOLVERS and not numba_available()):
+            from ..compiled import available as numba_available
+            from ..control.qp import qp_solver_available
+            if (s in PIQP_SOLVERS and not qp_solver_available("piqp")) or (s in NUMBA_SOLVERS and not numba_available()):
                 out["mpcc"][s] = {"skipped": "piqp or numba is not installed (pip install metampc_drake[fast])"}
                 out["real_time_factor"][s] = out["real_time_factor_after_initialize"][s] = None
                 continue

@@ -4,7 +4,7 @@ first)."""
 
 #: the MPCC solver variants of ``metampc bench``: the ground truth's, then the main job's controller
 #: (``mmpc_*``: MMPC on the unseen tire)
-SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_absolute", "rti_tight", "rti_piqp", "rti_fast", "rti_riccati",
+SOLVERS = ("snopt", "snopt_full", "ipopt", "rti", "rti_tight", "rti_piqp", "rti_fast", "rti_riccati",
            "casadi_ipopt", "casadi_ipopt_warm", "casadi_rti", "mmpc_snopt", "mmpc_rti", "mmpc_rti_piqp", "mmpc_rti_fast",
            "mmpc_rti_riccati")
 #: the variants solved by CasADi (skipped when casadi is not installed)

@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 
 from ..bench.variants import RTI_TIGHTENING
-from ..config.defaults import MODEL_BACKENDS, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX
+from ..config.defaults import MODEL_BACKENDS, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_SOLVERS, SLIP_MAX
 
 
 #: exit statuses of every command (the README's table)
@@ -180,13 +180,6 @@ def add_rti_tightening(p):
                         "default 0)")
 
 
-def add_rti_qp(p):
-    p.add_argument("--rti-qp", choices=RTI_QP_FORMS, default="deviation",
-                   help="with --solver rti, the QP form of every controller and of the ground-truth "
-                        "reference: deviation (Δ = z − z̄, solved to its tolerance; default) or plan "
-                        "(the plan's variables: docs/mpcc.md)")
-
-
 def slip_max_arg(text):
     """``--slip-max``: an angle in (0, 1.5) rad, or ``none``."""
     if text.strip().lower() == "none":
@@ -264,7 +257,6 @@ def add_cautious(p):
 def add_mpcc_configuration(p):
     """The options of the MPCC configuration that every controller of a race and its reference share:
     ``--json``, ``--solver`` and the RTI, slip-bound, band, speed and cautious options."""
-    add_rti_qp(p)
     add_rti_tightening(p)
     add_rti_iterations(p)
     add_qp_solver(p)
@@ -276,8 +268,6 @@ def add_mpcc_configuration(p):
 
 
 def check_rti_options(args):
-    if args.rti_qp != "deviation" and args.solver != "rti":
-        raise UsageError(f"--rti-qp {args.rti_qp} is for --solver rti (got --solver {args.solver})")
     if args.rti_iterations != RTI_ITERATIONS and args.solver != "rti":
         raise UsageError(f"--rti-iterations is for --solver rti (got --solver {args.solver})")
     if args.rti_extra_iterations != RTI_EXTRA_ITERATIONS and args.solver != "rti":
@@ -287,16 +277,13 @@ def check_rti_options(args):
     if args.qp_solver not in (None, "clarabel"):
         if args.solver != "rti":
             raise UsageError(f"--qp-solver {args.qp_solver} is for --solver rti (got --solver {args.solver})")
-        if args.rti_qp != "deviation":
-            raise UsageError(f"--qp-solver {args.qp_solver} solves the deviation QP (got --rti-qp {args.rti_qp})")
-        from ..control.mpcc.compiled import available as numba_available
-        from ..control.mpcc.sparse_qp import piqp_available
-        if args.qp_solver == "piqp" and not piqp_available():
+        from ..control.qp import qp_solver_available
+        if args.qp_solver == "piqp" and not qp_solver_available("piqp"):
             raise UsageError("--qp-solver piqp needs the piqp package: pip install piqp")
-        if args.qp_solver == "riccati" and not numba_available():
+        if args.qp_solver == "riccati" and not qp_solver_available("riccati"):
             raise UsageError("--qp-solver riccati needs the numba package: pip install numba")
     if args.model_backend == "numba":
-        from ..control.mpcc.compiled import available
+        from ..compiled import available
         if not available():
             raise UsageError("--model-backend numba needs the numba package: pip install numba")
 

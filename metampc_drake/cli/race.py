@@ -20,7 +20,7 @@ def race_config(args, **fields):
     arguments (``fields``: the rest)."""
     from ..experiments.race_config import RaceConfig
     return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
-                      solver=args.solver, horizon=args.horizon, rti_qp=args.rti_qp, rti_tightening=args.rti_tightening,
+                      solver=args.solver, horizon=args.horizon, rti_tightening=args.rti_tightening,
                       rti_iterations=args.rti_iterations, rti_extra_iterations=args.rti_extra_iterations,
                       qp_solver=args.qp_solver,
                       model_backend=args.model_backend, slip_max=args.slip_max, band=args.band, v_max=args.v_max,
@@ -139,7 +139,7 @@ def mpcc_configuration(result) -> str:
     """One line of a race result's MPCC configuration."""
     parts = [result["solver"], f"N = {result['horizon']}"]
     if result["solver"] == "rti":
-        parts.append(f"{result['rti_qp']} QP × {result['rti_iterations']}"
+        parts.append(f"QP × {result['rti_iterations']}"
                      + (f" (+{result['rti_extra_iterations']} while the dynamics break)" if result.get("rti_extra_iterations") else "")
                      + f" ({result.get('qp_solver', 'clarabel')})")
         parts.append(f"{result.get('model_backend', 'numpy')} model")

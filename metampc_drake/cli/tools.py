@@ -44,8 +44,7 @@ def add_bench(sub):
     p.add_argument("--solvers", default=",".join(SOLVERS),
                    help=f"comma-separated subset of {','.join(SOLVERS)} "
                         "(default: all; snopt_full: SNOPT from the shifted plan, without the 2 RTI QPs "
-                        "that warm-start the default; rti_absolute: RTI with the QP in the plan's "
-                        "variables (for comparison: every race uses the deviation form); rti_tight: RTI with the track "
+                        "that warm-start the default; rti_tight: RTI with the track "
                         f"band narrowed by {1e3 * RTI_TIGHTENING:g} mm; casadi_ipopt_warm: CasADi's IPOPT "
                         "with its warm start; casadi_rti: an SQP-RTI in CasADi (one OSQP QP per step); "
                         "mmpc_*: the main job's controller, `metampc race`'s MMPC on the unseen tire at its "

@@ -1,7 +1,7 @@
 """A primal-dual interior point for the MPCC's RTI QP in stage form, its Newton steps by a Riccati
 recursion (numba; docs/mpcc.md, "QP solvers").
 
-The problem (:class:`~.stage_qp.StageQp` writes the program's QP in this form)::
+The problem (a :class:`~metampc_drake.control.qp.StageQp` of 10 states and 3 inputs, the MPCC's)::
 
     min  Σ_k ½ z_kᵀ H_k z_k + g_kᵀ z_k + Σ_e ½ h_e ε_e² + c_e ε_e
     s.t. s_{k+1} = A_k s_k + B_k w_k + c_k  (k < N),   s_0 fixed,

@@ -16,9 +16,6 @@ UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
 #: iteration, which keeps the 30 Hz period on the learned tire (SNOPT's warm solves do not:
 #: benchmarks/README.md, issue 16)
 RACE_SOLVER = "rti"
-#: ``--rti-qp`` choices, for every controller and its reference alike: ``deviation`` (the QP in
-#: Δ = z − z̄, solved to its tolerance; the default) or ``plan`` (the plan's variables)
-RTI_QP_FORMS = ("deviation", "plan")
 #: ``--qp-solver`` choices of the races' RTI: ``clarabel`` (through Drake), ``piqp`` (on the MPCC
 #: program's own sparse arrays, no Drake round trip; ``pip install piqp``) or ``riccati`` (the same
 #: arrays in stage form, a Riccati interior point; ``pip install numba``; docs/mpcc.md)
@@ -45,16 +42,13 @@ RTI_ITERATIONS = 2
 RTI_EXTRA_ITERATIONS = 2
 
 
-def race_backends(solver: str, rti_qp: str = "deviation") -> tuple[str, str]:
+def race_backends(solver: str) -> tuple[str, str]:
     """The (QP solver, model backend) of a race's MPCC that does not name them: for the RTI, the
     Riccati interior point and the compiled model where numba is installed (the ``fast`` extra; the
-    fastest pair: docs/mpcc.md, "QP solvers"), else PIQP where it is, else Clarabel (the plan-variable
-    QP: Clarabel), with numpy; for the NLP, Clarabel and numpy."""
+    fastest pair: docs/mpcc.md, "QP solvers"), else PIQP where it is, else Clarabel, with numpy; for
+    the NLP, Clarabel and numpy."""
     if solver != "rti":
         return "clarabel", "numpy"
     numba = bool(util.find_spec("numba"))
-    if rti_qp != "deviation":
-        qp = "clarabel"
-    else:
-        qp = "riccati" if numba else "piqp" if util.find_spec("piqp") else "clarabel"
+    qp = "riccati" if numba else "piqp" if util.find_spec("piqp") else "clarabel"
     return qp, "numba" if numba else "numpy"

@@ -73,6 +73,7 @@ class MpccSolution(MpcSolution):
     solves: int = 0  #: number of Solve calls made
     cold: bool = False  #: the answer came from a cold start
     dynamics_residual: float = float("nan")  #: max |x_{k+1} − RK4(x_k, u_k)| of the plan
+    setup_s: float = 0.0  #: one-off set-up inside the solve (a solver's first build), left out of solve_ms
 
     @classmethod
     def failure(cls, u_safe, N: int, solve_ms: float, status: str) -> "MpccSolution":

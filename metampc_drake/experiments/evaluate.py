@@ -84,7 +84,7 @@ def _sha256(path) -> str:
 
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver=RACE_SOLVER, horizon=None,
                 track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
-                rti_qp="deviation", rti_tightening=0.0, rti_iterations=RTI_ITERATIONS, slip_max=SLIP_MAX,
+                rti_tightening=0.0, rti_iterations=RTI_ITERATIONS, slip_max=SLIP_MAX,
                 cautious=0.0, qp_solver=None, model_backend=None, change_alarm=None, band=RACE_BAND,
                 v_max=RACE_V_MAX, rti_extra_iterations=RTI_EXTRA_ITERATIONS) -> dict:
     """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
@@ -93,7 +93,7 @@ def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver=RACE_
     :class:`~metampc_drake.experiments.race_config.RaceConfig` takes it)."""
     race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
                       change_alarm=change_alarm,
-                      horizon=horizon, rti_qp=rti_qp, rti_tightening=rti_tightening, rti_iterations=rti_iterations,
+                      horizon=horizon, rti_tightening=rti_tightening, rti_iterations=rti_iterations,
                       rti_extra_iterations=rti_extra_iterations,
                       qp_solver=qp_solver, model_backend=model_backend, slip_max=slip_max, cautious=cautious,
                       band=band, v_max=v_max, laps=1, seed=seed0, time_limit=time_limit)
@@ -130,7 +130,6 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
     config = {"methods": methods, "tire": [float(v) for v in race.tire],
               "grip_change": None if race.grip_change is None else float(race.grip_change), "solver": solver,
               "solver_options": _solver_options(solver, race.qp_solver),
-              "rti_qp": race.rti_qp if solver == "rti" else None,
               "rti_tightening": float(race.rti_tightening) if solver == "rti" else None,
               "rti_iterations": int(race.rti_iterations) if solver == "rti" else None,
               "rti_extra_iterations": int(race.rti_extra_iterations) if solver == "rti" else None,
@@ -160,7 +159,7 @@ def race_config_of(config: dict, seed: int) -> RaceConfig:
     """The :class:`RaceConfig` of an evaluation ``config``'s races on noise seed ``seed``."""
     return RaceConfig(track=config["track"], tire=tuple(config["tire"]), grip_change=config["grip_change"],
                       forgetting=config["forgetting"], solver=config["solver"], horizon=config["horizon"],
-                      rti_qp=config["rti_qp"] or "deviation", rti_tightening=config["rti_tightening"] or 0.0,
+                      rti_tightening=config["rti_tightening"] or 0.0,
                       rti_iterations=config["rti_iterations"] or RTI_ITERATIONS,
                       # (absent: none, as in directories made before the option)
                       rti_extra_iterations=config.get("rti_extra_iterations") or 0,

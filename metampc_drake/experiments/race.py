@@ -158,7 +158,7 @@ def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: 
     result["planned_force_error"] = None
     end = first_lap_end(run, track.length)
     if learned and grip is None and end is not None and end < len(run["t"]):  # where the plans go after lap 1
-        result["planned_force_error"] = planned_force_error(run, mpcc.program, model, tires, float(run["t"][end]))
+        result["planned_force_error"] = planned_force_error(run, mpcc, model, tires, float(run["t"][end]))
     test = config.blr_change_test() if learned else None
     result["change_test"] = None
     if test is not None:  # when the BLR's change test fired (to the 30 Hz log's resolution)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from ..learning.change_test import ChangeTest
 from ..control.mpcc import MpccSettings
-from ..config.defaults import CHANGE_ALARM, CHANGE_WINDOW, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX, UNSEEN_TIRE, race_backends
+from ..config.defaults import CHANGE_ALARM, CHANGE_WINDOW, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_SOLVERS, SLIP_MAX, UNSEEN_TIRE, race_backends
 from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, front_from_rear
 from ..models.track import Track
@@ -33,7 +33,6 @@ class RaceConfig:
     change_alarm: float | None = None
     solver: str = RACE_SOLVER  #: MPCC solver: rti (the default), or snopt, ipopt (the NLP)
     horizon: int | None = None  #: MPCC horizon N; None: the MPCC's default
-    rti_qp: str = "deviation"  #: RTI QP form (defaults.RTI_QP_FORMS)
     rti_tightening: float = 0.0  #: RTI only: the track band narrowed by this (m) each side
     rti_iterations: int = RTI_ITERATIONS  #: RTI only: QPs per control step
     #: RTI only: QPs added while a plan breaks the dynamics by more than the RTI's max_residual
@@ -51,13 +50,11 @@ class RaceConfig:
     time_limit: float | None = None  #: stop after this many simulated seconds; None: the lap limit
 
     def __post_init__(self):
-        qp_solver, model_backend = race_backends(self.solver, self.rti_qp)
+        qp_solver, model_backend = race_backends(self.solver)
         if self.qp_solver is None:
             object.__setattr__(self, "qp_solver", qp_solver)
         if self.model_backend is None:
             object.__setattr__(self, "model_backend", model_backend)
-        if self.rti_qp not in RTI_QP_FORMS:
-            raise ValueError(f"unknown RTI QP form {self.rti_qp!r}; choose one of {', '.join(RTI_QP_FORMS)}")
         if self.qp_solver not in RTI_QP_SOLVERS:
             raise ValueError(f"unknown QP solver {self.qp_solver!r}; choose one of {', '.join(RTI_QP_SOLVERS)}")
         for name in ("band", "v_max"):
@@ -107,7 +104,7 @@ class RaceConfig:
         changes = {"solver": self.solver, "slip_max": self.slip_max, "cautious": float(self.cautious),
                    "model_backend": self.model_backend, "margin": self.margin(track), "v_max": float(self.v_max)}
         if self.solver == "rti":
-            changes.update(rti_deviation=self.rti_qp == "deviation", rti_tightening=float(self.rti_tightening),
+            changes.update(rti_tightening=float(self.rti_tightening),
                            rti_iterations=int(self.rti_iterations), rti_extra_iterations=int(self.rti_extra_iterations),
                            qp_solver=self.qp_solver)
         if self.horizon is not None:
@@ -118,7 +115,7 @@ class RaceConfig:
         """The MPCC configuration as recorded in results (JSON-able)."""
         rti = self.solver == "rti"
         s = self.mpcc_settings(track)
-        return {"solver": self.solver, "horizon": int(s.horizon), "rti_qp": self.rti_qp if rti else None,
+        return {"solver": self.solver, "horizon": int(s.horizon),
                 "rti_tightening_m": float(self.rti_tightening) if rti else None,
                 "rti_iterations": int(self.rti_iterations) if rti else None,
                 "rti_extra_iterations": int(self.rti_extra_iterations) if rti else None,

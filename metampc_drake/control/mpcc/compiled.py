@@ -97,6 +97,13 @@ class CompiledStage:
         """∂f/∂x (n, 6, 6) of the continuous model at X (6, n), U (2, n)."""
         return self.jacobians_kernel(*self._args(X, U, alpha))
 
+    def slip_jacobians(self, X, U, vx_min: float):
+        """The slip angles (K, 2) and their gradients (K, 2, 8) at X (K, 6), U (K, 2)
+        (:func:`metampc_drake.compiled.plant.slip_jacobians`)."""
+        from ...compiled import plant
+        p = self.model.params
+        return plant.slip_jacobians(np.ascontiguousarray(X), np.ascontiguousarray(U), p.lf, p.lr, vx_min)
+
     def substep_ratio(self, X, U, alpha):
         """(max ρ(∂f/∂(v_x, v_y, ω))·Ts/2.5 over the finite stages, their number) at X (6, n), U (2, n)."""
         r, m = self._ratio(*self._args(X, U, alpha), float(self.model.Ts))

@@ -1,5 +1,5 @@
-"""The MPCC controller (paper §4.2; Liniger et al. 2015): the prediction model, the program and a
-solve strategy composed, behind the problem protocol of
+"""The MPCC controller (paper §4.2; Liniger et al. 2015): the prediction model, the plan's layout and
+a solve strategy composed, behind the problem protocol of
 :class:`~metampc_drake.systems.mpc_controller.MpcController` (``num_vars``, ``nx``, ``nu``,
 ``num_features``, ``N``, ``shift``, ``solve``, ``inputs_of``, ``states_of``, ``safe_input``).
 Each solve warm-starts from the shifted plan and falls back to a cold start after repeated
@@ -21,15 +21,15 @@ from ...models.tires import TirePair
 from ...models.track import Track
 from ..solution import MpccSolution
 from . import guesses
+from .layout import PlanLayout
 from .model import FeatureBicycle
-from .program import MpccProgram
 from .settings import MpccSettings
 from .strategies import NlpStrategy, RtiStrategy, SolveStrategy
 
 __all__ = ["Mpcc", "ground_truth_mpcc"]
 
-#: a solve strategy's constructor: ``(program, track, safe_input) -> SolveStrategy``
-Backend = Callable[[MpccProgram, Track, Callable], SolveStrategy]
+#: a solve strategy's constructor: ``(settings, layout, model, track, safe_input) -> SolveStrategy``
+Backend = Callable[[MpccSettings, PlanLayout, FeatureBicycle, Track, Callable], SolveStrategy]
 
 
 class Mpcc:
@@ -37,9 +37,10 @@ class Mpcc:
     α = [α_f, α_r] arrives in :meth:`solve`), the car ``params`` and ``settings``
     (:class:`MpccSettings`, e.g. ``MpccSettings.make(solver="rti", horizon=30)``).
 
-    ``model`` (:class:`FeatureBicycle`), ``program`` (:class:`MpccProgram`) and ``strategy``
-    (:class:`SolveStrategy`: RTI or NLP by ``settings.solver``, or ``backend(program, track,
-    safe_input)``) are public."""
+    ``model`` (:class:`FeatureBicycle`), ``layout`` (:class:`PlanLayout`: the plan's variables) and
+    ``strategy`` (:class:`SolveStrategy`: RTI or NLP by ``settings.solver``, or ``backend(settings,
+    layout, model, track, safe_input)``) are public; ``substeps`` are the RK4 substeps of the last
+    solve (the next :meth:`shift` propagates with them)."""
 
     nx = 6
     nu = 2
@@ -52,10 +53,11 @@ class Mpcc:
         self.params = params
         self.model = FeatureBicycle(params, front_features, rear_features, s.Ts, s.vx_min,
                                     s.substeps, s.max_substeps, backend=s.model_backend)
-        self.program = MpccProgram(s, self.model, linearized=s.is_rti)
+        self.layout = PlanLayout(s.horizon, self.model.num_features, s.bounds.slip_max is not None)
         if backend is None:
             backend = RtiStrategy if s.is_rti else NlpStrategy
-        self.strategy = backend(self.program, track, self.safe_input)
+        self.strategy = backend(s, self.layout, self.model, track, self.safe_input)
+        self.substeps = s.substeps
         self.consecutive_failures = 0  #: failed solves since the last success
         self.safe_stop_speed = 0.2  #: m/s, see safe_input
         #: the tire posterior's covariance (Σ_f, Σ_r) for the cautious mode (set_alpha_cov)
@@ -93,8 +95,7 @@ class Mpcc:
     bounds = property(lambda self: self.settings.bounds)
     weights = property(lambda self: self.settings.weights)
     num_features = property(lambda self: self.model.num_features)
-    num_vars = property(lambda self: self.program.num_vars)
-    prog = property(lambda self: self.program.prog)
+    num_vars = property(lambda self: self.layout.num_vars)
 
     # ------------------------------------------------------------------ solve
     def solve(self, x0, alpha, guess=None):
@@ -106,7 +107,6 @@ class Mpcc:
         strategy's one-off set-up).
         """
         t_start = time.perf_counter()
-        self.strategy.setup_s = 0.0
         x0 = np.asarray(x0, dtype=float).ravel()
         alpha = np.asarray(alpha, dtype=float).ravel()
         self.model.split_alpha(alpha)
@@ -115,11 +115,11 @@ class Mpcc:
             return self._failure(x0, t_start, "non-finite input"), z
         sol = z = None
         if guess is not None:
-            guess = self.program.embed(guess)  # an NLP plan in RTI, or back
+            guess = np.asarray(guess, dtype=float).ravel()
             if guess.shape == (self.num_vars,) and np.isfinite(guess).all():
-                z, theta0 = guesses.reproject(self.program, self.track, guess, x0,
+                z, theta0 = guesses.reproject(self.layout, self.track, guess, x0,
                                               self.settings.cold.reproject_lag)
-                prep = self.prepare(z, x0, theta0, guess[self.program.iup], alpha)
+                prep = self.prepare(z, x0, theta0, guess[self.layout.iup], alpha)
                 sol, z = self.strategy.run(z, cold=False, prep=prep)
                 restart_after = self.settings.cold.restart_after
                 restart = restart_after > 0 and self.consecutive_failures + 1 >= restart_after
@@ -129,8 +129,9 @@ class Mpcc:
         if sol is not None:
             sol2.solves += sol.solves
             sol2.iterations += sol.iterations
+            sol2.setup_s += sol.setup_s
             if not sol2.success:  # keep the warm attempt's answer
-                sol2, z2 = replace(sol, solves=sol2.solves, iterations=sol2.iterations), z
+                sol2, z2 = replace(sol, solves=sol2.solves, iterations=sol2.iterations, setup_s=sol2.setup_s), z
         return self._done(sol2, z2, t_start)
 
     def _cold_solve(self, x0, alpha):
@@ -140,11 +141,11 @@ class Mpcc:
             key = memo.key(self, x0, alpha)
             hit = memo.get(key)
             if hit is not None:  # the answer, and the RK4 substeps the next shift propagates with
-                sol, z, self.model.substeps = hit
+                sol, z, self.substeps = hit
                 return sol, z
         sol, z = self._cold_solve_from_scratch(x0, alpha)
         if memo is not None:
-            memo.put(key, sol, z, self.model.substeps)
+            memo.put(key, sol, z, self.substeps)
         return sol, z
 
     def _cold_solve_from_scratch(self, x0, alpha):
@@ -153,12 +154,12 @@ class Mpcc:
         solves = iterations = 0
         sol = z_new = None
         for _ in range(self.strategy.cold_solves):
-            self.prepare(z, x0, theta0, np.zeros(2), alpha)
-            sol, z_new = self.strategy.run(z, cold=True)
+            prep = self.prepare(z, x0, theta0, np.zeros(2), alpha)
+            sol, z_new = self.strategy.run(z, cold=True, prep=prep)
             solves += sol.solves
             iterations += sol.iterations
             if sol.success:
-                moved = float(np.max(np.abs(z_new[self.program.ith] - z[self.program.ith])))
+                moved = float(np.max(np.abs(z_new[self.layout.ith] - z[self.layout.ith])))
                 z = z_new
                 if moved < self.settings.cold.theta_tol:  # the track linearization is consistent
                     break
@@ -167,54 +168,70 @@ class Mpcc:
 
     def _done(self, sol, z, t_start):
         self.consecutive_failures = 0 if sol.success else self.consecutive_failures + 1
-        sol.solve_ms = 1e3 * (time.perf_counter() - t_start - self.strategy.setup_s)
+        sol.solve_ms = 1e3 * (time.perf_counter() - t_start - sol.setup_s)
         return sol, z
 
     def _failure(self, x0, t_start, status):
         return MpccSolution.failure(self.safe_input(x0), self.N, 1e3 * (time.perf_counter() - t_start), status)
 
     def prepare(self, z, x0, theta0, u_prev, alpha) -> guesses.Preparation:
-        """Prepare the program for a solve from the guess ``z`` (pinned and clipped in place): the
-        parameters, steering limits, substeps and track linearization; returns the preparation
-        (which the lean NLP path's QP program takes over)."""
-        prep = guesses.prepare_guess(self.program, self.track, z, x0, theta0, u_prev, alpha, self.alpha_cov)
-        self.program.prepare(z, prep)
+        """The preparation of a solve from the guess ``z`` (pinned and clipped in place): the
+        parameters, steering limits, substeps and track linearization (:func:`guesses.prepare_guess`)."""
+        prep = guesses.prepare_guess(self.settings, self.layout, self.model, self.track, z, x0, theta0, u_prev,
+                                     alpha, self.alpha_cov)
+        self.substeps = prep.substeps
         return prep
+
+    @property
+    def program(self):
+        """The NLP's :class:`~.program.MpccProgram` (SNOPT, IPOPT); the RTI has none (its QPs are in
+        stage form: ``strategy.qp``)."""
+        program = getattr(self.strategy, "program", None)
+        if program is None:
+            raise AttributeError("an RTI MPCC has no MathematicalProgram: its QPs are in stage form (strategy.qp)")
+        return program
+
+    @property
+    def prog(self):
+        """The NLP's MathematicalProgram (see :attr:`program`)."""
+        return self.program.prog
+
+    def is_feasible(self, z, tol: Optional[float] = None) -> bool:
+        """All constraints of the NLP hold at ``z`` within ``tol`` (default ``feasibility_tol``)."""
+        return self.program.is_feasible(z, tol)
+
+    def cost(self, z) -> float:
+        """The NLP's cost at ``z`` (its current track linearization)."""
+        return self.program.cost(z)
 
     # ------------------------------------------------------------------ protocol helpers
     def cold_start(self, x0, alpha, theta0: Optional[float] = None) -> np.ndarray:
         """A guess from scratch (:func:`guesses.cold_start`)."""
-        return guesses.cold_start(self.program, self.track, x0, alpha, theta0)
+        return guesses.cold_start(self.settings, self.layout, self.model, self.track, x0, alpha, theta0)
 
     def shift(self, z) -> np.ndarray:
         """The plan ``z`` shifted by one stage: the next warm start (:func:`guesses.shift`)."""
-        return guesses.shift(self.program, z)
+        return guesses.shift(self.layout, self.model, z, self.substeps)
 
     def inputs_of(self, z) -> np.ndarray:
         """The planned inputs (N, 2) inside a decision vector."""
-        return self.program.inputs_of(z)
+        return self.layout.inputs_of(z)
 
     def states_of(self, z) -> np.ndarray:
-        return self.program.states_of(z)
+        return self.layout.states_of(z)
 
     def theta_of(self, z) -> np.ndarray:
-        return self.program.theta_of(z)
+        return self.layout.theta_of(z)
 
     def step(self, x, u, alpha) -> np.ndarray:
-        """The discretized prediction model for one state (6,) and input (2,)."""
-        return self.model.step(x, u, alpha)
+        """The discretized prediction model for one state (6,) and input (2,) (the last solve's substeps)."""
+        return self.model.step(x, u, alpha, self.substeps)
 
     def dynamics_residual(self, z) -> np.ndarray:
-        """``x_{k+1} − RK4(x_k, u_k, α)`` (N, 6) of a decision vector ``z``."""
-        return self.program.dynamics_residual(z)
-
-    def is_feasible(self, z, tol: Optional[float] = None) -> bool:
-        """All constraints hold at ``z`` within ``tol`` (default ``feasibility_tol``)."""
-        return self.program.is_feasible(z, tol)
-
-    def cost(self, z) -> float:
-        """Total cost of the decision vector ``z`` (the current linearization)."""
-        return self.program.cost(z)
+        """``x_{k+1} − RK4(x_k, u_k, α)`` (N, 6) of a decision vector ``z`` (the last solve's substeps)."""
+        z = np.asarray(z, dtype=float)
+        X, U = self.layout.states_of(z), self.layout.inputs_of(z)
+        return X[1:] - self.model.discrete(X[:-1].T, U.T, z[self.layout.ia], self.substeps).T
 
     def safe_input(self, x0) -> np.ndarray:
         """Brake and steer straight; hold the car near standstill (:func:`guesses.safe_input`)."""

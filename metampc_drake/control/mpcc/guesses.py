@@ -16,8 +16,9 @@ from ...models.track import Track
 from . import cautious
 from . import compiled
 from .contouring import TrackLinearization, linearize_track
-from .program import MpccProgram
-from .settings import MpccBounds
+from .layout import PlanLayout
+from .model import FeatureBicycle
+from .settings import MpccBounds, MpccSettings
 
 __all__ = ["Preparation", "prepare_guess", "reproject", "cold_start", "shift", "steer_limit",
            "safe_input", "wrap_diff"]
@@ -53,33 +54,34 @@ def steer_limit(bounds: MpccBounds, vx) -> np.ndarray:
     return b.delta_max * np.clip(r, 0.0, 1.0)
 
 
-def caution(program: MpccProgram, X, U, alpha, alpha_cov):
+def caution(settings: MpccSettings, model: FeatureBicycle, X, U, alpha, alpha_cov):
     """The cautious mode's (slip bound per tire, band margin per stage) for a guess (X, U) and the
     tire posterior (``alpha``, ``alpha_cov`` = (Σ_f, Σ_r)) (:mod:`.cautious`)."""
-    s, model = program.settings, program.model
+    s = settings
     a_f, a_r = model.split_alpha(alpha)
     feats = (model.features_front, model.features_rear)
     bound = None
-    if program.slip_max is not None:
-        bound = np.array([cautious.slip_tightening(f, a, c, program.slip_max, s.cautious)
+    slip_max = s.bounds.slip_max
+    if slip_max is not None:
+        bound = np.array([cautious.slip_tightening(f, a, c, slip_max, s.cautious)
                           for f, a, c in zip(feats, (a_f, a_r), alpha_cov)])
-    slips = program.slip_values(X, U)
+    slips = model.slip_angles(np.asarray(X)[:len(U)], U)
     sigma = np.hypot(*(cautious.force_std(f, c, slips[:, t]) for t, (f, c) in enumerate(zip(feats, alpha_cov))))
     extra = cautious.band_tightening(sigma, s.Ts, model.params.m, s.cautious, s.cautious_cap)
     return bound, s.band_margin + extra
 
 
-def prepare_guess(program: MpccProgram, track: Track, z, x0, theta0, u_prev, alpha,
-                  alpha_cov=None) -> Preparation:
+def prepare_guess(settings: MpccSettings, layout: PlanLayout, model: FeatureBicycle, track: Track, z, x0, theta0,
+                  u_prev, alpha, alpha_cov=None) -> Preparation:
     """Pin x_0, α, u_prev in the guess ``z`` and clip its inputs to the bounds and rate bounds (in
     place); the steering limits and substeps from its speeds, the track linearized about its θ;
     with ``settings.cautious`` and the tire posterior's ``alpha_cov`` (Σ_f, Σ_r), the cautious
     slip bound and band (:func:`caution`)."""
-    p = program
+    p, s = layout, settings
     z[p.ix[:6]] = x0
     z[p.ia] = alpha
     z[p.iup] = u_prev
-    N, Ts, b = p.N, p.Ts, p.settings.bounds
+    N, Ts, b = p.N, s.Ts, s.bounds
     X = z[p.ix].reshape(N + 1, 6)
     lim = steer_limit(b, X[:-1, 3])
     U = z[p.iu].reshape(N, 2).copy()
@@ -102,19 +104,19 @@ def prepare_guess(program: MpccProgram, track: Track, z, x0, theta0, u_prev, alp
         z[p.iu] = np.asarray(Ul).ravel()
     z[p.ivs] = np.minimum(np.maximum(z[p.ivs], 0.0), b.v_max)  # np.clip's values, at a third of its cost
     # substeps from the clipped guess: the RTI then linearizes at the same points
-    substeps = p.model.stable_substeps(X[:-1], z[p.iu].reshape(N, 2), alpha)
-    bound = None if p.slip_max is None else np.full(2, p.slip_max)
-    margin = p.settings.band_margin
-    if p.settings.cautious > 0.0 and alpha_cov is not None:
-        bound, margin = caution(p, X, z[p.iu].reshape(N, 2), alpha, alpha_cov)
-    lin = linearize_track(track, p.settings.weights, margin, z[p.ith])
+    substeps = model.stable_substeps(X[:-1], z[p.iu].reshape(N, 2), alpha)
+    bound = None if s.bounds.slip_max is None else np.full(2, s.bounds.slip_max)
+    margin = s.band_margin
+    if s.cautious > 0.0 and alpha_cov is not None:
+        bound, margin = caution(s, model, X, z[p.iu].reshape(N, 2), alpha, alpha_cov)
+    lin = linearize_track(track, s.weights, margin, z[p.ith])
     return Preparation(x0, theta0, u_prev, alpha, lim, substeps, lin, margin, bound)
 
 
-def reproject(program: MpccProgram, track: Track, guess, x0, reproject_lag: float):
+def reproject(layout: PlanLayout, track: Track, guess, x0, reproject_lag: float):
     """The guess with θ_0 ← the guess's θ_0, re-projected locally (the whole θ shifted) if the lag
     error of ``x0`` there exceeds ``reproject_lag``; returns ``(z, θ_0)``."""
-    ith = program.ith
+    ith = layout.ith
     z = guess.copy()
     theta0 = float(guess[ith[0]])
     _, e_l = track.errors(x0[0], x0[1], theta0)
@@ -142,21 +144,22 @@ def _pure_pursuit(track: Track, x, theta, v_ref, wheelbase, bounds: MpccBounds,
     return np.array([T, d])
 
 
-def cold_start(program: MpccProgram, track: Track, x0, alpha, theta0=None) -> np.ndarray:
-    """A guess from scratch: a pure-pursuit rollout of the prediction model with a speed target
-    from the curvature ahead (``ColdStart.speed`` on the tightest corner, scaled by sqrt of the
-    radius), progress from projecting it, zero slack.  Sets the model's substeps."""
+def cold_start(settings: MpccSettings, layout: PlanLayout, model: FeatureBicycle, track: Track, x0, alpha,
+               theta0=None) -> np.ndarray:
+    """A guess from scratch: a pure-pursuit rollout of the prediction model (in the substeps that
+    x_0 needs) with a speed target from the curvature ahead (``ColdStart.speed`` on the tightest
+    corner, scaled by sqrt of the radius), progress from projecting it, zero slack."""
     x0 = np.asarray(x0, dtype=float)
     if theta0 is None:
         theta0 = float(track.project(x0[0], x0[1])[0])
-    s, model = program.settings, program.model
-    b, N, p, Ts = s.bounds, program.N, model.params, program.Ts
+    s = settings
+    b, N, p, Ts = s.bounds, layout.N, model.params, s.Ts
     X = np.zeros((N + 1, 6))
     U = np.zeros((N, 2))
     th = np.zeros(N + 1)
     X[0], th[0] = x0, theta0
     kmax = 1.0 / track.min_radius
-    model.substeps = model.stable_substeps(x0[None, :], np.zeros((1, 2)), alpha)
+    substeps = model.stable_substeps(x0[None, :], np.zeros((1, 2)), alpha)
     for k in range(N):
         ahead = th[k] + np.linspace(0.0, 0.5 + 0.3 * max(X[k, 3], 0.0), 8)
         kappa = float(np.max(np.abs(track.curvature(ahead))))
@@ -167,30 +170,28 @@ def cold_start(program: MpccProgram, track: Track, x0, alpha, theta0=None) -> np
         if k > 0:  # respect the rate bounds
             du = np.array([b.dT_max, b.ddelta_max]) * Ts
             U[k] = np.clip(U[k], U[k - 1] - du, U[k - 1] + du)
-        X[k + 1] = model.step(X[k], U[k], alpha)
+        X[k + 1] = model.step(X[k], U[k], alpha, substeps)
         X[k + 1, 3] = max(X[k + 1, 3], b.vx_min)
         sk, _, _ = track.project(X[k + 1, 0], X[k + 1, 1], s_guess=th[k], window=0.5)
         th[k + 1] = th[k] + max(wrap_diff(float(sk) - th[k], track.length), 0.0)
     vs = np.clip(np.diff(th) / Ts, 0.0, b.v_max)
     th = theta0 + np.concatenate([[0.0], np.cumsum(vs * Ts)])
-    z = np.zeros(program.num_vars)
-    prog = program.prog
-    prog.SetDecisionVariableValueInVector(program.x, X, z)
-    prog.SetDecisionVariableValueInVector(program.th, th, z)
-    prog.SetDecisionVariableValueInVector(program.u, U, z)
-    prog.SetDecisionVariableValueInVector(program.vs, vs, z)
-    prog.SetDecisionVariableValueInVector(program.alpha, np.asarray(alpha, float), z)
+    z = np.zeros(layout.num_vars)
+    L = layout
+    z[L.ix], z[L.ith], z[L.iu], z[L.ivs] = X.ravel(), th, U.ravel(), vs
+    z[L.ia] = np.asarray(alpha, float)
     return z
 
 
-def shift(program: MpccProgram, z) -> np.ndarray:
+def shift(layout: PlanLayout, model: FeatureBicycle, z, substeps: int) -> np.ndarray:
     """The plan ``z`` shifted by one stage: the next warm start.
 
     States, progress, inputs, v_θ and slacks move one stage forward; the last stage is extended by
-    propagating the prediction model with the last input (and θ with the last v_θ).  ``u_prev``
-    becomes the plan's first input (the one that was applied) and ``θ_0`` the plan's ``θ_1``.
+    propagating the prediction model (``substeps`` RK4 steps) with the last input (and θ with the
+    last v_θ).  ``u_prev`` becomes the plan's first input (the one that was applied) and ``θ_0`` the
+    plan's ``θ_1``.
     """
-    p = program
+    p = layout
     z = np.asarray(z, dtype=float)
     out = z.copy()
     N = p.N
@@ -198,12 +199,12 @@ def shift(program: MpccProgram, z) -> np.ndarray:
     th = z[p.ith]
     U = z[p.iu].reshape(N, 2)
     vs, sl, a = z[p.ivs], z[p.isl], z[p.ia]
-    with p.model.quiet():
-        x_ext = p.model.step(X[-1], U[-1], a)
+    with model.quiet():
+        x_ext = model.step(X[-1], U[-1], a, substeps)
     if not np.isfinite(x_ext).all():
         x_ext = X[-1].copy()
     out[p.ix] = _shifted(X, x_ext).ravel()
-    out[p.ith] = _shifted(th, th[-1] + p.Ts * vs[-1])
+    out[p.ith] = _shifted(th, th[-1] + model.Ts * vs[-1])
     out[p.iu] = _shifted(U, U[-1]).ravel()
     out[p.ivs] = _shifted(vs, vs[-1])
     out[p.isl] = _shifted(sl, sl[-1])

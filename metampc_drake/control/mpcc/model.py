@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from ...learning.featuremap import FeatureMap
-from ...models.race_car import CarParams, bicycle_dynamics
+from ...models.race_car import CarParams, bicycle_dynamics, slip_angle_jacobians
 
 __all__ = ["FeatureBicycle"]
 
@@ -25,11 +25,11 @@ def _features_with_derivative(features: FeatureMap, s: np.ndarray):
 
 class FeatureBicycle:
     """``ẋ = f(x, u; α)`` with tire features ``front``, ``rear`` (1-D slip) and its RK4 stage over
-    ``Ts`` with ``substeps`` steps; ``substeps`` is chosen per solve (:meth:`stable_substeps`) in
-    ``[min_substeps, max_substeps]``."""
+    ``Ts`` in a number of substeps that each solve chooses (:meth:`stable_substeps`) in
+    ``[min_substeps, max_substeps]`` and passes to :meth:`discrete`."""
 
     def __init__(self, params: CarParams, front: FeatureMap, rear: FeatureMap, Ts: float,
-                 vx_min, substeps: int = 1, max_substeps: int = 16, backend: str = "numpy"):
+                 vx_min, min_substeps: int = 1, max_substeps: int = 16, backend: str = "numpy"):
         for name, fm in (("front", front), ("rear", rear)):
             if getattr(fm, "input_dim", None) != 1:
                 raise ValueError(f"{name} tire features must take the 1-D slip, got input_dim="
@@ -38,7 +38,7 @@ class FeatureBicycle:
         self.features_front, self.features_rear = front, rear
         self.Ts = float(Ts)
         self.vx_min = vx_min
-        self.min_substeps = self.substeps = int(substeps)
+        self.min_substeps = int(min_substeps)
         self.max_substeps = max(int(max_substeps), self.min_substeps)
         self.E_f, self.E_r = front.num_features, rear.num_features
         self.num_features = self.E_f + self.E_r
@@ -107,7 +107,7 @@ class FeatureBicycle:
         G[:, 5, self.E_f:] = D[:, 5, 1, None] * Pr
         return f, A, Bu, G
 
-    def discrete(self, x, u, alpha, jacobian: bool = False, wrt_alpha: bool = True):
+    def discrete(self, x, u, alpha, substeps: int, jacobian: bool = False, wrt_alpha: bool = True):
         """One stage ``x⁺ = RK4(x, u)`` over ``Ts`` (``substeps`` RK4 steps) for x (6, B),
         u (2, B).  With ``jacobian`` also ``∂x⁺/∂[x, u, α]`` (B, 6, 8 + E), or only ``∂x⁺/∂[x, u]``
         (B, 6, 8) without ``wrt_alpha`` (the same values: each column is propagated alone).  The
@@ -115,13 +115,14 @@ class FeatureBicycle:
         ∂/∂α stays numpy's."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
+        substeps = int(substeps)
         if self._compiled is not None and not (jacobian and wrt_alpha):
             if jacobian:
-                return self._compiled(x, u, alpha, self.substeps)
-            return self._compiled.values(x, u, alpha, self.substeps)
-        h = self.Ts / self.substeps
+                return self._compiled(x, u, alpha, substeps)
+            return self._compiled.values(x, u, alpha, substeps)
+        h = self.Ts / substeps
         if not jacobian:
-            for _ in range(self.substeps):
+            for _ in range(substeps):
                 k1 = self.continuous(x, u, alpha, False)
                 k2 = self.continuous(x + 0.5 * h * k1, u, alpha, False)
                 k3 = self.continuous(x + 0.5 * h * k2, u, alpha, False)
@@ -141,7 +142,7 @@ class FeatureBicycle:
                 dk[:, :, 8:] += G
             return f, dk
 
-        for _ in range(self.substeps):
+        for _ in range(substeps):
             k1, d1 = stage(x, S)
             k2, d2 = stage(x + 0.5 * h * k1, S + 0.5 * h * d1)
             k3, d3 = stage(x + 0.5 * h * k2, S + 0.5 * h * d2)
@@ -185,7 +186,19 @@ class FeatureBicycle:
         M = math.ceil(rho * self.Ts / 2.5) if np.isfinite(rho) else self.max_substeps
         return min(max(M, self.min_substeps), self.max_substeps)
 
-    def step(self, x, u, alpha) -> np.ndarray:
+    def step(self, x, u, alpha, substeps: int) -> np.ndarray:
         """The discretized prediction model for one state (6,) and input (2,)."""
         return self.discrete(np.asarray(x, float).reshape(6, 1),
-                             np.asarray(u, float).reshape(2, 1), alpha)[:, 0]
+                             np.asarray(u, float).reshape(2, 1), alpha, substeps)[:, 0]
+
+    def slip_angles(self, X, U, jacobian: bool = False):
+        """The front and rear slip angles (K, 2) at states X (K, 6) and inputs U (K, 2) and, with
+        ``jacobian``, their gradients over [x, u] (K, 2, 8) (:func:`~metampc_drake.models.race_car.
+        slip_angle_jacobians`; compiled on the numba backend, the same floats)."""
+        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
+        if self._compiled is not None and self.vx_min is not None:
+            s, J = self._compiled.slip_jacobians(X, U, float(self.vx_min))
+            return (s, J) if jacobian else s
+        sf, sr, Jf, Jr = slip_angle_jacobians(X.T, U.T, self.params, self.vx_min)
+        s = np.stack([sf, sr], axis=1)
+        return (s, np.stack([Jf, Jr], axis=1)) if jacobian else s

@@ -13,12 +13,13 @@ from typing import Mapping, Optional
 import numpy as np
 
 from ...config.defaults import MODEL_BACKENDS
+from ..qp import QP_SOLVERS
 from ...models.race_car import VX_MIN
 
 __all__ = [
     "MpccWeights", "MpccBounds", "NlpOptions", "RtiOptions", "ColdStart", "MpccSettings",
     "SOLVERS", "QP_SOLVERS", "MODEL_BACKENDS", "DEFAULT_SNOPT_OPTIONS", "DEFAULT_IPOPT_OPTIONS", "DEFAULT_QP_OPTIONS",
-    "DEFAULT_QP_WARM_START", "RTI_TIGHT_QP_OPTIONS", "default_solver_options",
+    "DEFAULT_QP_WARM_START", "default_solver_options",
 ]
 
 #: SNOPT options (names as in the SNOPT manual) set unless ``solver_options`` overrides them.
@@ -52,17 +53,6 @@ DEFAULT_IPOPT_OPTIONS = {
 DEFAULT_QP_WARM_START = 2
 #: ``solver`` choices: the full NLP with SNOPT or IPOPT, or the real-time iteration (QP).
 SOLVERS = ("snopt", "ipopt", "rti")
-#: QP solvers of the RTI mode.
-#: the RTI's QP solvers: Clarabel or OSQP through Drake, PIQP on the program's own sparse arrays
-#: (:mod:`.sparse_qp`; ``pip install piqp``), or the Riccati interior point on the same arrays in
-#: stage form (:mod:`.stage_qp`; ``pip install numba``); the last two in deviation form only
-QP_SOLVERS = ("clarabel", "osqp", "piqp", "riccati")
-#: how the RTI's linearization evaluates the prediction model (:mod:`.compiled` for numba):
-#: ``defaults.MODEL_BACKENDS``
-#: Clarabel options (``solver_options``) of an RTI whose QP in the plan's variables
-#: (``RtiOptions.deviation=False``) stops at a duality gap of 1e-6 instead of 1e-5 (see
-#: docs/mpcc.md, "RTI QP variables").
-RTI_TIGHT_QP_OPTIONS = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6}
 #: QP solver options of the RTI mode: interior-point tolerances looser than Clarabel's defaults,
 #: no iterative refinement of the KKT solves; PIQP to the same residual and gap tolerances as
 #: Clarabel, its Ruiz scaling computed on the first QP and kept (the later QPs differ in values only);
@@ -70,7 +60,6 @@ RTI_TIGHT_QP_OPTIONS = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6}
 DEFAULT_QP_OPTIONS = {
     "clarabel": {"tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5, "tol_feas": 1e-6, "tol_ktratio": 1e-4,
                  "iterative_refinement_enable": False},
-    "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polishing": 1},
     "piqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "eps_duality_gap_abs": 1e-5, "eps_duality_gap_rel": 1e-5,
              "preconditioner_reuse_on_update": True},
     "riccati": {"tol": 1e-6, "gap_tol": 1e-5, "max_iter": 50},
@@ -153,13 +142,12 @@ class NlpOptions(_Replace):
 @dataclass(frozen=True)
 class RtiOptions(_Replace):
     """The real-time iteration (docs/mpcc.md, "RTI"): ``iterations`` QPs per step
-    (``cold_iterations`` on a cold start, stopping once a step is below ``step_tol``), failure
-    above a dynamics residual of ``max_residual`` (``extra_iterations`` QPs added while it is),
-    soft step bounds ``step_u`` = (|ΔT|, |Δδ|), ``step_x`` = (|Δv_x|, |Δv_y|, |Δω|)
-    (``soft_steps=False``: hard, softened only to re-solve an infeasible QP), the track
-    re-linearized about each iterate (``relinearize_track``), the QP in deviation variables
-    (``deviation``), the band narrowed by ``tightening`` (m) on each side; with the Riccati
-    backend a warm step's QPs after its first start from the multipliers of the one before
+    (``cold_iterations`` on a cold start, stopping once a step is below ``step_tol``), each solved by
+    ``qp_solver`` (:data:`QP_SOLVERS`), failure above a dynamics residual of ``max_residual``
+    (``extra_iterations`` QPs added while it is), soft step bounds ``step_u`` = (|ΔT|, |Δδ|),
+    ``step_x`` = (|Δv_x|, |Δv_y|, |Δω|), the track re-linearized about each iterate
+    (``relinearize_track``), the band narrowed by ``tightening`` (m) on each side; with the Riccati
+    solver a warm step's QPs after its first start from the multipliers of the one before
     (``warm_multipliers``)."""
 
     qp_solver: str = "clarabel"
@@ -168,11 +156,9 @@ class RtiOptions(_Replace):
     step_tol: float = 1e-4
     max_residual: float = 0.5
     extra_iterations: int = 0
-    soft_steps: bool = True
     step_u: tuple = (0.3, 0.05)
     step_x: tuple = (0.3, 0.1, 1.0)
     relinearize_track: bool = True
-    deviation: bool = True
     tightening: float = 0.0
     warm_multipliers: bool = True
 
@@ -183,8 +169,8 @@ class RtiOptions(_Replace):
         if not (np.isfinite(self.tightening) and self.tightening >= 0.0):
             raise ValueError(f"rti_tightening must be a finite distance ≥ 0 m, got {self.tightening!r}")
         for name, kind in (("iterations", int), ("cold_iterations", int), ("step_tol", float),
-                           ("max_residual", float), ("extra_iterations", int), ("soft_steps", bool),
-                           ("relinearize_track", bool), ("deviation", bool), ("tightening", float),
+                           ("max_residual", float), ("extra_iterations", int),
+                           ("relinearize_track", bool), ("tightening", float),
                            ("warm_multipliers", bool)):
             object.__setattr__(self, name, kind(getattr(self, name)))
         if self.iterations < 1 or self.cold_iterations < 1 or self.extra_iterations < 0:
@@ -219,8 +205,8 @@ _GROUPS = {
     "rti": {"qp_solver": "qp_solver", "rti_iterations": "iterations",
             "rti_cold_iterations": "cold_iterations", "rti_step_tol": "step_tol",
             "rti_max_residual": "max_residual", "rti_extra_iterations": "extra_iterations",
-            "rti_soft_steps": "soft_steps", "rti_step_u": "step_u", "rti_step_x": "step_x",
-            "rti_relinearize_track": "relinearize_track", "rti_deviation": "deviation",
+            "rti_step_u": "step_u", "rti_step_x": "step_x",
+            "rti_relinearize_track": "relinearize_track",
             "rti_tightening": "tightening", "rti_warm_multipliers": "warm_multipliers"},
     "bounds": {"slip_max": "slip_max", "v_max": "v_max"},
     "cold": {"cold_iterations": "iterations", "cold_speed": "speed",
@@ -240,7 +226,7 @@ class MpccSettings(_Replace):
     ``feasibility_tol`` counts as a success), the option groups ``nlp``, ``rti``, ``cold``, and the
     cautious mode's ``cautious`` κ and ``cautious_cap``.
 
-    ``MpccSettings.make(solver="rti", horizon=30, rti_deviation=False)`` builds one from the flat
+    ``MpccSettings.make(solver="rti", horizon=30, qp_solver="piqp")`` builds one from the flat
     names (``rti_*`` of :class:`RtiOptions`, ``cold_*`` of :class:`ColdStart`, ``qp_warm_start``
     and ``warm_major_iterations`` of :class:`NlpOptions`, ``slip_max`` and ``v_max`` of
     :class:`MpccBounds`); :meth:`replace` takes the same names.
@@ -279,11 +265,6 @@ class MpccSettings(_Replace):
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if self.model_backend not in MODEL_BACKENDS:
             raise ValueError(f"unknown model_backend {self.model_backend!r}; choose one of {', '.join(MODEL_BACKENDS)}")
-        if self.rti.qp_solver in ("piqp", "riccati") and not self.rti.deviation:
-            raise ValueError(f"qp_solver={self.rti.qp_solver!r} solves the RTI QP in deviation variables: it needs "
-                             "rti_deviation=True")
-        if self.rti.qp_solver == "riccati" and not self.rti.soft_steps:
-            raise ValueError("qp_solver='riccati' needs soft step bounds (rti_soft_steps=True)")
         if self.rti.tightening and self.solver != "rti":
             raise ValueError(f"rti_tightening is for solver='rti' (got solver={self.solver!r})")
         object.__setattr__(self, "horizon", int(self.horizon))
