@@ -142,14 +142,15 @@ def main(argv=None):
     ap.add_argument("--track", default="paper", help="paper | orca | path to an ORCA json")
     ap.add_argument("--laps", type=int, default=2)
     ap.add_argument("--solver", default="snopt", choices=["snopt", "ipopt", "rti"])
-    ap.add_argument("--qp-solver", default="clarabel", choices=["clarabel", "osqp"],
+    ap.add_argument("--qp-solver", default="clarabel", choices=["clarabel", "piqp", "riccati"],
                     help="QP solver of --solver rti")
     ap.add_argument("--horizon", type=int, default=25)
     ap.add_argument("--task", type=int, default=None, help="paper tire task 0..6 (default: base)")
     ap.add_argument("--plant-substeps", type=int, default=1)
     ap.add_argument("--max-time", type=float, default=None)
     ap.add_argument("--weights", default="{}", help="JSON dict of MpccWeights overrides")
-    ap.add_argument("--mpcc", default="{}", help="JSON dict of extra MpccSettings.make arguments")
+    ap.add_argument("--mpcc", default="{}", help="JSON dict of MpccSettings changes (groups as dicts: "
+                                                 "{\"rti\": {\"iterations\": 1}})")
     ap.add_argument("--json", default=None, help="write the summary here")
     ap.add_argument("--save-trajectory", default=None, help="write the plant trajectory (npy)")
     ap.add_argument("-v", "--verbose", action="count", default=0,
@@ -160,7 +161,7 @@ def main(argv=None):
     weights = MpccWeights(**json.loads(args.weights))
     mpcc_kwargs = json.loads(args.mpcc)
     if args.solver == "rti":
-        mpcc_kwargs.setdefault("qp_solver", args.qp_solver)
+        mpcc_kwargs.setdefault("rti", {}).setdefault("qp_solver", args.qp_solver)
     t0 = time.perf_counter()
     res = run_laps(track, tires, laps=args.laps, solver=args.solver, horizon=args.horizon,
                    weights=weights, plant_substeps=args.plant_substeps, max_time=args.max_time,

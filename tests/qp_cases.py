@@ -26,7 +26,7 @@ def tight_clarabel() -> SolverOptions:
 def prepared(track, horizon=10, **settings):
     """An RTI MPCC in the races' form (slip bound; ``settings`` to ground_truth_mpcc) after a cold
     start, and the plan of that cold start."""
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=horizon, solver="rti", **{"slip_max": 0.4, **settings})
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=horizon, solver="rti", **settings)
     p0 = track.position(0.3)
     x0 = np.array([p0[0], p0[1], float(track.heading(0.3)), 1.5, 0.0, 0.0])
     sol, z = mpcc.solve(x0, alpha)

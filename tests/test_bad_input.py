@@ -155,17 +155,18 @@ def test_implausible_value_or_conflict_exits_2_with_one_line(tmp_path, monkeypat
 
 def test_rti_tightening_wider_than_the_track_exits_2(tmp_path, capsys, no_work):
     """The tightened band must leave room: the paper track's narrowest half width is about 0.227 m, the
-    margin the width less the 0.14 m band (0.087 m), or 0.03 m with ``--band none``; a tightening of
-    0.13 m, or 0.19 m without the band, still leaves a band (and reaches the race, here forbidden)."""
+    band keeps the width less 0.14 m (0.087 m) from each edge, or 0.03 m with ``--band none``, plus
+    the tightening; a tightening of 0.13 m, or 0.19 m without the band, still leaves room (and
+    reaches the race, here forbidden)."""
     code, err = run(["race", "--solver", "rti", "--rti-tightening", "0.15"], capsys)
-    assert code == 2 and "--rti-tightening 0.15 leaves no band" in err and "0.08714 m margin is 0.1400" in err, err
+    assert code == 2 and "the band leaves no room" in err and "keeps 0.2371 m from each edge" in err, err
     code, err = run(["race", "--solver", "rti", "--band", "none", "--rti-tightening", "0.2"], capsys)
-    assert code == 2 and "0.03 m margin is 0.19" in err, err
+    assert code == 2 and "keeps 0.2300 m from each edge" in err, err
     track = tmp_path / "narrow.json"
     track.write_text(json.dumps(_orca_circle(half_width=0.05)))
     for cmd in (["race"], ["evaluate", "--out", tmp_path / "ev"]):
         code, err = run([*cmd, "--track", track, "--solver", "rti", "--rti-tightening", "0.03"], capsys)
-        assert code == 2 and "leaves no band" in err and "is 0.0200 m" in err, err
+        assert code == 2 and "leaves no room" in err and "keeps 0.0600 m" in err, err
     assert not (tmp_path / "ev").exists()
     for argv in (["--rti-tightening", "0.13"], ["--band", "none", "--rti-tightening", "0.19"]):
         with pytest.raises(Forbidden):  # a tightening that leaves a band is accepted
@@ -425,7 +426,7 @@ def test_every_subcommand_is_covered():
 @pytest.mark.parametrize("argv, code, needle", [
     (["race", "--seed", "-1"], 2, "argument --seed: must be in [0, 2**32)"),
     (["race", "--horizon", "100000"], 2, "argument --horizon: must be in 2..200"),
-    (["race", "--solver", "rti", "--rti-tightening", "0.5"], 2, "leaves no band"),
+    (["race", "--solver", "rti", "--rti-tightening", "0.5"], 2, "leaves no room"),
     (["race", "--track", "/dev/zero"], 1, "larger than"),
 ])
 def test_a_real_interpreter_gives_the_same_status_and_no_traceback(tmp_path, argv, code, needle):

@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc
+from metampc_drake.bench.runner import BENCH_SETTINGS
+from metampc_drake.control.mpcc import ground_truth_mpcc
 from metampc_drake.learning.pacejka import PacejkaFeatures, pacejka_alpha
 from metampc_drake.models import tires as tr
 from metampc_drake.models.track import Track
@@ -70,11 +71,10 @@ def test_casadi_mpcc_has_the_drake_nlp_optimum(track):
     Drake program, from the same guess."""
     pytest.importorskip("casadi")
     from metampc_drake.bench.casadi import CasadiMpcc
-    snopt, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt",
-                                     solver_options={"Major optimality tolerance": 1e-7},
-                                     warm_major_iterations=())  # converge: no capped passes
+    snopt, alpha = ground_truth_mpcc(track, TIRES, settings=BENCH_SETTINGS, horizon=8, solver="snopt",
+                                     solver_options={"Major optimality tolerance": 1e-7}, nlp={"warm_major_iterations": ()})  # converge: no capped passes
     cas = CasadiMpcc(track, PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear),
-                     settings=MpccSettings.make(horizon=8, qp_warm_start=0))
+                     settings=BENCH_SETTINGS.replace(solver="snopt", horizon=8, nlp={"qp_warm_start": 0}))
     x0 = _moving_state(track)
     guess = snopt.cold_start(x0, alpha)
     a, za = snopt.solve(x0, alpha, guess)
@@ -94,8 +94,8 @@ def test_casadi_backend_takes_the_lean_paths_qp_warm_start(track):
     pytest.importorskip("casadi")
     from metampc_drake.bench.casadi import CasadiMpcc
     ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
-    plain = CasadiMpcc(track, ff, fr, settings=MpccSettings.make(horizon=8, qp_warm_start=0))
-    lean = CasadiMpcc(track, ff, fr, settings=MpccSettings.make(horizon=8, qp_warm_start=2))
+    plain = CasadiMpcc(track, ff, fr, settings=BENCH_SETTINGS.replace(solver="snopt", horizon=8, nlp={"qp_warm_start": 0}))
+    lean = CasadiMpcc(track, ff, fr, settings=BENCH_SETTINGS.replace(solver="snopt", horizon=8, nlp={"qp_warm_start": 2}))
     assert plain.strategy.qp is None and lean.strategy.qp is not None
     alpha = pacejka_alpha(TIRES)
     x0 = _moving_state(track)
@@ -149,7 +149,7 @@ def test_casadi_ipopt_warm_start_reaches_the_default_optimum(track, shift):
     pytest.importorskip("casadi")
     from metampc_drake.bench.casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
     ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
-    settings = MpccSettings.make(horizon=8, qp_warm_start=0)
+    settings = BENCH_SETTINGS.replace(solver="snopt", horizon=8, nlp={"qp_warm_start": 0})
     plain = CasadiMpcc(track, ff, fr, settings=settings)
     warm = CasadiMpcc(track, ff, fr, settings=settings, casadi_options=WARM_START_IPOPT_OPTIONS,
                       shift_multipliers=shift)
@@ -185,7 +185,7 @@ def test_casadi_rti_step_from_converged_plan_stays_near_the_nlp(track):
     from metampc_drake.bench.casadi import CasadiMpcc
     from metampc_drake.bench.casadi_rti import CasadiRtiMpcc
     ff, fr = PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear)
-    settings = MpccSettings.make(horizon=10, qp_warm_start=0)
+    settings = BENCH_SETTINGS.replace(solver="snopt", horizon=10, nlp={"qp_warm_start": 0})
     nlp = CasadiMpcc(track, ff, fr, settings=settings)
     rti = CasadiRtiMpcc(track, ff, fr, settings=settings)
     alpha = pacejka_alpha(TIRES)

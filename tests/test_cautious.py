@@ -68,7 +68,7 @@ def test_a_cautious_mpcc_is_prepared_with_the_tightened_slip_bound_and_band(mode
     band; without it (or with κ = 0) the preparation is that of the plain MPCC."""
     track = Track.paper()
     tires = tr.base_tire_pair()
-    settings = MpccSettings.make(solver="rti", horizon=12, slip_max=0.4, cautious=1.0)
+    settings = MpccSettings().replace(solver="rti", horizon=12, cautious=1.0, bounds={"slip_max": 0.4})
     mpcc, alpha = make_controller("mmpc", track, tires, settings=settings, model=model)
     plain, _ = make_controller("mmpc", track, tires, settings=settings.replace(cautious=0.0), model=model)
     assert mpcc.uses_alpha_cov and not plain.uses_alpha_cov
@@ -83,11 +83,12 @@ def test_a_cautious_mpcc_is_prepared_with_the_tightened_slip_bound_and_band(mode
     mpcc.set_alpha_cov(cov)
     zz = z.copy()
     prep = mpcc.prepare(zz, x0, float(z[mpcc.layout.ith[0]]), np.zeros(2), alpha)
-    bound, margin = caution(mpcc.settings, mpcc.model, mpcc.states_of(zz), mpcc.inputs_of(zz), alpha, mpcc.alpha_cov)
+    bound, margin = caution(mpcc.settings, mpcc.model, mpcc.states_of(zz), mpcc.inputs_of(zz), alpha, mpcc.alpha_cov,
+                            mpcc.band_margin)
     np.testing.assert_array_equal(prep.slip_bound, bound)
     assert np.all(bound < 0.4) and np.all(bound >= 0.2)
     np.testing.assert_array_equal(prep.band_margin, margin)
-    extra = margin - settings.band_margin
+    extra = margin - mpcc.band_margin
     assert np.all(np.diff(extra) >= 0) and extra[-1] > 0 and np.all(extra <= settings.cautious_cap)
     np.testing.assert_allclose(prep.linearization.ub[:, 0], prep_plain.linearization.ub[:, 0] - extra, atol=1e-12)
     sol, _ = mpcc.solve(x0, alpha)
@@ -95,4 +96,4 @@ def test_a_cautious_mpcc_is_prepared_with_the_tightened_slip_bound_and_band(mode
     with pytest.raises(ValueError, match="alpha_cov"):
         mpcc.set_alpha_cov(cov[:-1])
     with pytest.raises(ValueError, match="cautious"):
-        MpccSettings.make(cautious=-1.0)
+        MpccSettings(cautious=-1.0)

@@ -141,6 +141,6 @@ def test_race_config_turns_the_test_on_under_a_grip_change_only():
     assert RaceConfig(grip_change=0.64).blr_change_test() == ChangeTest(6, 1e-3)
     assert RaceConfig(grip_change=0.64, change_alarm=0.0).blr_change_test() is None
     assert RaceConfig(change_alarm=0.01).blr_change_test() == ChangeTest(6, 0.01)
-    assert RaceConfig(grip_change=0.64).blr_forgetting() == 1.0
+    assert RaceConfig(grip_change=0.64).forgetting == 1.0
     with pytest.raises(ValueError, match="change_alarm"):
         RaceConfig(change_alarm=1.0)

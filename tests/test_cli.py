@@ -264,29 +264,31 @@ def test_races_default_to_the_real_time_iteration():
     assert parser.parse_args(["evaluate", "--out", "x"]).solver == "rti"
     assert parser.parse_args(["race", "--solver", "snopt"]).solver == "snopt"
     assert parser.parse_args(["mountain-car"]).solver == "snopt"
-    assert RaceConfig().solver == "rti" and RaceConfig().mpcc_settings().is_rti
+    assert RaceConfig().mpcc.solver == "rti" and RaceConfig().mpcc.is_rti
 
 
 def test_rti_races_take_the_fast_backends_where_installed(monkeypatch):
-    """An RTI race that names no QP solver or model backend takes the Riccati QP and the compiled
-    model where numba is importable, PIQP where only it is, and Clarabel/numpy without either (the
-    fast extra is optional); the NLP and the plan-variable QP keep Clarabel; a named choice is kept."""
-    from importlib import util
+    """The settings that name no QP solver or model backend take the Riccati QP and the compiled
+    model where numba is installed, PIQP where only it is, and Clarabel/numpy without either (the
+    fast extra is optional); a named choice is kept."""
+    import importlib.util
 
-    from metampc_drake.config import defaults
+    from metampc_drake import compiled
+    from metampc_drake.control.mpcc import MpccSettings
     from metampc_drake.experiments.race_config import RaceConfig
     pytest.importorskip("piqp")
     pytest.importorskip("numba")
-    real = util.find_spec
+    real = importlib.util.find_spec
     for missing, expected in ((set(), ("riccati", "numba")), ({"piqp"}, ("riccati", "numba")),
                               ({"numba"}, ("piqp", "numpy")), ({"piqp", "numba"}, ("clarabel", "numpy"))):
-        monkeypatch.setattr(defaults.util, "find_spec", lambda name: None if name in missing else real(name))
-        config = RaceConfig()
-        assert (config.qp_solver, config.model_backend) == expected, missing
-        assert (config.mpcc_settings().rti.qp_solver, config.mpcc_settings().model_backend) == expected
-    monkeypatch.setattr(defaults.util, "find_spec", real)
-    assert (RaceConfig(solver="snopt").qp_solver, RaceConfig(solver="snopt").model_backend) == ("clarabel", "numpy")
-    assert RaceConfig(qp_solver="clarabel", model_backend="numpy").model_backend == "numpy"
+        fake = (lambda name, *a: None if name in missing else real(name, *a))
+        monkeypatch.setattr(importlib.util, "find_spec", fake)
+        monkeypatch.setattr(compiled, "find_spec", fake)
+        s = RaceConfig().mpcc
+        assert (s.rti.qp_solver, s.model_backend) == expected, missing
+    monkeypatch.setattr(importlib.util, "find_spec", real)
+    monkeypatch.setattr(compiled, "find_spec", real)
+    assert MpccSettings(model_backend="numpy", rti={"qp_solver": "clarabel"}).model_backend == "numpy"
 
 
 def test_the_band_sets_the_margin_from_the_narrowest_half_width(tmp_path):
@@ -306,20 +308,18 @@ def test_the_band_sets_the_margin_from_the_narrowest_half_width(tmp_path):
     path = tmp_path / "circle.json"
     path.write_text(json.dumps({k: v.tolist() for k, v in circle.items()}))
     track = Track.from_orca_json(path)
-    assert RaceConfig(band=0.14).margin(track) == pytest.approx(0.2 - 0.14, abs=1e-6)
-    assert RaceConfig(band=0.19).margin(track) == MpccSettings().margin  # at least the nominal margin
-    assert RaceConfig(band=None).margin(track) == MpccSettings().margin
-    assert RaceConfig(track=str(path), band=0.1).mpcc_settings().margin == pytest.approx(0.1, abs=1e-6)
+    assert MpccSettings(band=0.14).edge_distance(track) == pytest.approx(0.2 - 0.14, abs=1e-6)
+    assert MpccSettings(band=0.19).edge_distance(track) == MpccSettings().edge_margin  # at least the edge margin
+    assert MpccSettings(band=None).edge_distance(track) == MpccSettings().edge_margin
     paper = Track.paper()
     grid = np.linspace(0.0, paper.length, 200_000, endpoint=False)
     narrowest = min(float(w.min()) for w in paper.half_widths(grid))
     config = RaceConfig()
-    assert config.margin(paper) == pytest.approx(narrowest - config.band, abs=1e-5)
-    settings = config.mpcc_settings(paper)
-    assert settings.margin == config.margin(paper) and settings.bounds.v_max == config.v_max == 3.5
-    assert (config.band, config.describe_mpcc(paper)["band_m"]) == (0.14, 0.14)
+    assert config.mpcc.edge_distance(paper) == pytest.approx(narrowest - config.mpcc.band, abs=1e-5)
+    assert config.mpcc.bounds.v_max == 3.5
+    assert (config.mpcc.band, config.describe_mpcc(paper)["band_m"]) == (0.14, 0.14)
     args = build_parser().parse_args(["race", "--band", "none", "--v-max", "4"])
     assert (args.band, args.v_max) == (None, 4.0)
-    for bad in ({"band": 0.0}, {"band": float("nan")}, {"v_max": -1.0}):
-        with pytest.raises(ValueError, match=next(iter(bad))):
-            RaceConfig(**bad)
+    for path, bad in (("band", 0.0), ("band", float("nan")), ("bounds.v_max", -1.0)):
+        with pytest.raises(ValueError, match=path):
+            MpccSettings().set(path, bad)

@@ -30,8 +30,8 @@ def test_a_memo_hit_is_the_computation(monkeypatch, backends):
     if qp_solver != "clarabel":
         pytest.importorskip(qp_solver if qp_solver == "piqp" else "numba")
         pytest.importorskip("numba")
-    config = ev.make_config(["ground-truth", "mmpc"], tire=UNSEEN_TIRE, solver="rti", time_limit=0.6,
-                            qp_solver=qp_solver, model_backend=model_backend)
+    config = ev.make_config(["ground-truth", "mmpc"], tire=UNSEEN_TIRE, time_limit=0.6,
+                            mpcc={"solver": "rti", "model_backend": model_backend, "rti": {"qp_solver": qp_solver}})
     monkeypatch.setattr(ev, "_COLD_STARTS", ColdStartMemo())
     computed = _without_timing(ev.realization(config, 1))
     assert ev._COLD_STARTS.hits == 0 and ev._COLD_STARTS.misses == 2

@@ -62,7 +62,7 @@ def test_the_compiled_stage_is_numpys(substeps):
 
 def test_unknown_backend_and_missing_numba(monkeypatch):
     with pytest.raises(ValueError, match="model_backend"):
-        MpccSettings.make(model_backend="jax")
+        MpccSettings(model_backend="jax")
     from metampc_drake.control.mpcc import compiled
     monkeypatch.setattr(compiled, "available", lambda: False)
     with pytest.raises(RuntimeError, match="pip install numba"):
@@ -75,7 +75,7 @@ def test_an_rti_race_with_the_compiled_model_follows_numpys():
     track, tires = Track.paper(), tr.base_tire_pair()
     states = []
     for backend in ("numpy", "numba"):
-        mpcc, alpha = ground_truth_mpcc(track, tires, horizon=20, solver="rti", slip_max=0.4, model_backend=backend)
+        mpcc, alpha = ground_truth_mpcc(track, tires, horizon=20, solver="rti", model_backend=backend, bounds={"slip_max": 0.4})
         run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=0, noise=False, time_limit=1.5)
         assert run["final_solve_stats"][2] == 0
         states.append(run["state"])
@@ -83,19 +83,17 @@ def test_an_rti_race_with_the_compiled_model_follows_numpys():
     assert np.max(np.hypot(*(states[0][:n, :2] - states[1][:n, :2]).T)) < 1e-4
 
 
-def test_an_evaluation_records_the_backend_only_when_compiled():
-    """Directories made before the option keep their configuration (no key: numpy); a compiled one
-    is another configuration, and its races take the backend back."""
-    from metampc_drake.config.defaults import UNSEEN_TIRE
+def test_an_evaluation_records_the_backends():
+    """The model backend and QP solver are part of an evaluation's configuration (another one is
+    another configuration), and its races take them back."""
     from metampc_drake.experiments import evaluate as ev
-    plain = ev.make_config(["ground-truth"], tire=UNSEEN_TIRE, model_backend="numpy", qp_solver="clarabel")
-    fast = ev.make_config(["ground-truth"], tire=UNSEEN_TIRE, model_backend="numba", qp_solver="piqp")
-    assert "model_backend" not in plain and fast["model_backend"] == "numba"
+    plain = ev.make_config(["ground-truth"], mpcc={"model_backend": "numpy", "rti": {"qp_solver": "clarabel"}})
+    fast = ev.make_config(["ground-truth"], mpcc={"model_backend": "numba", "rti": {"qp_solver": "piqp"}})
+    assert plain["race"]["mpcc"]["model_backend"] == "numpy" and fast["race"]["mpcc"]["model_backend"] == "numba"
     assert ev.config_sha256(plain) != ev.config_sha256(fast)
     race = ev.race_config_of(fast, 3)
-    assert (race.model_backend, race.qp_solver, race.seed) == ("numba", "piqp", 3)
-    assert ev.race_config_of(plain, 0).model_backend == "numpy"
-    assert race.mpcc_settings().model_backend == "numba"
+    assert (race.mpcc.model_backend, race.mpcc.rti.qp_solver, race.seed) == ("numba", "piqp", 3)
+    assert ev.race_config_of(plain, 0).mpcc.model_backend == "numpy"
 
 
 def test_closed_form_spectral_radii_are_lapacks():
@@ -165,7 +163,7 @@ def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monke
             monkeypatch.setattr(compiled, "kernels", k)
             plan = zz.copy()
             prep = guesses.prepare_guess(mpcc.settings, p, mpcc.model, track, plan, x, float(zz[p.ith[0]]), u_prev,
-                                         alpha)
+                                         alpha, mpcc.band_margin)
             plans.append((plan.tobytes(), prep.substeps))
         assert plans[0] == plans[1], t
     model = mpcc.model

@@ -12,7 +12,7 @@ from metampc_drake.experiments import evaluate as ev
 
 # a short configuration: RTI, a short horizon, 1.5 s races (lap 1 unfinished: no RMSE, but every
 # other figure and the path are computed from the simulated signals)
-QUICK = dict(tire=UNSEEN_TIRE, solver="rti", horizon=10, time_limit=1.5)
+QUICK = dict(tire=UNSEEN_TIRE, time_limit=1.5, mpcc={"solver": "rti", "horizon": 10})
 METHODS = ["ground-truth", "nominal", "mmpc"]
 
 
@@ -73,7 +73,7 @@ def test_a_different_configuration_is_refused_and_nothing_is_lost(tmp_path, conf
     out = tmp_path / "d"
     ev.evaluate(config, 1, out, progress=False, plot=False)
     before = _results(out)
-    other = ev.make_config(METHODS, **dict(QUICK, solver="snopt"))
+    other = ev.make_config(METHODS, **dict(QUICK, mpcc={"solver": "snopt", "horizon": 10}))
     with pytest.raises(ev.EvaluationError, match="solver"):
         ev.evaluate(other, 1, out, progress=False, plot=False)
     assert _results(out) == before
@@ -161,25 +161,25 @@ def test_shipped_checkpoints_are_named_and_a_changed_checkpoint_is_refused(tmp_p
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("changes", [{}, {"qp_solver": "clarabel"}, {"rti_tightening": 0.0015}, {"slip_max": None},
-                                     {"slip_max": 0.3, "qp_solver": "piqp", "rti_iterations": 1}])
+@pytest.mark.parametrize("changes", [{}, {"rti": {"qp_solver": "clarabel"}}, {"rti": {"band_tightening": 0.0015}},
+                                     {"bounds": {"slip_max": None}},
+                                     {"bounds": {"slip_max": 0.3}, "rti": {"qp_solver": "piqp", "iterations": 1}}])
 def test_every_controller_and_the_reference_share_one_mpcc_configuration(monkeypatch, changes):
     """Like for like: the reference race and every compared controller get the same MPCC settings
     (QP solver, tightening, QPs per step, slip bound), which the configuration records; ``metampc race`` too."""
+    from metampc_drake.control.mpcc import MpccSettings
     from metampc_drake.experiments import race as exp
     from metampc_drake.experiments.race_config import RaceConfig
     from metampc_drake.models.tires import base_tire_pair
     from metampc_drake.models.track import Track
-    config = ev.make_config(["ground-truth", "nominal"], **QUICK, **changes)
-    qp = RaceConfig(solver="rti").qp_solver
-    expected = {"rti_tightening": 0.0, "rti_iterations": 2, "slip_max": 0.4, **changes}
-    assert {k: config[k] for k in expected if k != "qp_solver"} == {k: v for k, v in expected.items() if k != "qp_solver"}
-    assert RaceConfig(**{k: v for k, v in changes.items() if k == "qp_solver"}).qp_solver == expected.get("qp_solver", qp)
+    settings = MpccSettings(solver="rti", horizon=10).replace(**changes)
+    config = ev.make_config(["ground-truth", "nominal"], **{**QUICK, "mpcc": settings})
+    assert config["race"]["mpcc"] == settings.to_dict()
     built = []
 
     def record(track, tires, mpcc, alpha, **kwargs):
         s = mpcc.settings
-        built.append((s.rti.qp_solver, s.rti.tightening, s.rti.iterations, s.bounds.slip_max))
+        built.append((s.rti.qp_solver, s.rti.band_tightening, s.rti.iterations, s.bounds.slip_max))
         if len(built) in (2, 4):
             raise _Stop
         return real(track, tires, mpcc, alpha, **kwargs)
@@ -188,10 +188,9 @@ def test_every_controller_and_the_reference_share_one_mpcc_configuration(monkeyp
     monkeypatch.setattr(exp, "simulate_race", record)
     with pytest.raises(_Stop):
         ev.realization(config, 0)  # the reference race, then the nominal controller's
-    want = (expected.get("qp_solver", qp), expected["rti_tightening"], expected["rti_iterations"],
-            expected["slip_max"])
+    want = (settings.rti.qp_solver, settings.rti.band_tightening, settings.rti.iterations, settings.bounds.slip_max)
     assert built == [want, want]
-    race = RaceConfig(solver="rti", time_limit=0.2, **changes)
+    race = RaceConfig(time_limit=0.2, mpcc=settings)
     with pytest.raises(_Stop):
         exp.race("nominal", race, track=Track.paper(), tires=base_tire_pair())  # the controller, then its reference
     assert built == [want] * 4
@@ -208,8 +207,8 @@ def test_a_qp_solver_needs_the_rti_solver(capsys):
 
 
 def test_rti_tightening_is_refused_for_an_nlp_solver():
-    with pytest.raises(ev.EvaluationError, match="rti solver"):
-        ev.make_config(["nominal"], **{**QUICK, "solver": "snopt"}, rti_tightening=0.001)
+    with pytest.raises(ValueError, match="rti.band_tightening is for solver rti"):
+        ev.make_config(["nominal"], **{**QUICK, "mpcc": {"solver": "snopt", "rti": {"band_tightening": 0.001}}})
 
 
 def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
@@ -219,14 +218,15 @@ def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
     built = []
 
     def stop(track, tires, mpcc, alpha, **kwargs):
-        built.append((mpcc.settings.rti.tightening, mpcc.margin))
+        built.append((mpcc.settings.rti.band_tightening, mpcc.margin))
         raise _Stop
 
     monkeypatch.setattr(exp, "simulate_race", stop)
     with pytest.raises(_Stop):
         main(["race", "--controller", "ground-truth", "--solver", "rti", "--rti-tightening", "0.0015"])
     from metampc_drake.experiments.race_config import RaceConfig
-    assert built == [(0.0015, RaceConfig().margin())]  # the race's margin, not narrowed by the tightening
+    from metampc_drake.models.track import Track
+    assert built == [(0.0015, RaceConfig().mpcc.edge_distance(Track.paper()))]  # not narrowed by the tightening
     assert main(["race", "--rti-tightening", "0.002", "--solver", "snopt"]) == 2
     assert "--rti-tightening is for --solver rti" in capsys.readouterr().err
     with pytest.raises(SystemExit):

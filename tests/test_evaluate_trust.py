@@ -22,7 +22,7 @@ import pytest
 from metampc_drake.cli import UNSEEN_TIRE, main
 from metampc_drake.experiments import evaluate as ev
 
-QUICK = dict(tire=UNSEEN_TIRE, solver="rti", horizon=10, time_limit=1.5)
+QUICK = dict(tire=UNSEEN_TIRE, time_limit=1.5, mpcc={"solver": "rti", "horizon": 10})
 METHODS = ["ground-truth", "nominal"]
 
 

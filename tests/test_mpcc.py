@@ -34,7 +34,7 @@ def straight_state(track, vx=1.5, s=S0, offset=0.0):
 @pytest.fixture(scope="module")
 def solved(track):
     """One SNOPT MPCC (built once for the module) and a cold solve on the straight."""
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=20)
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, solver="snopt", horizon=20)
     x0 = straight_state(track)
     sol, z = mpcc.solve(x0, alpha)
     return mpcc, alpha, x0, sol, z
@@ -100,7 +100,7 @@ def test_model_and_jacobians_match_race_car(track):
 def test_learned_features_give_the_jacobian_of_their_autodiff(track):
     """With learned (SoR) features the model's analytic Jacobian equals AutoDiff through the model."""
     sor = SoRFeatures(np.linspace(-0.4, 0.4, 5)[:, None], lengthscale=0.15, outputscale=1.0)
-    mpcc = Mpcc(track, sor, sor, settings=MpccSettings.make(horizon=3, solver="rti"))
+    mpcc = Mpcc(track, sor, sor, settings=MpccSettings(horizon=3, solver="rti"))
     alpha = np.r_[np.linspace(-0.2, 0.2, 5), np.linspace(-0.15, 0.15, 5)]
     x, u = np.array([0.1, -0.2, 0.3, 1.2, 0.1, 1.5]), np.array([0.4, 0.12])
     tires = (feature_tire(sor, alpha[:5]), feature_tire(sor, alpha[5:]))
@@ -242,15 +242,13 @@ def test_shift_is_a_valid_warm_start(solved, track):
 
 def test_failure_is_reported_not_raised(track):
     # an iteration limit that stops SNOPT before it converges
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, cold_iterations=1,
-                                    accept_feasible_iterate=False,
-                                    solver_options={"Major iterations limit": 1,
-                                                    "Major optimality tolerance": 1e-9})
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, solver="snopt", horizon=10, accept_feasible_iterate=False, solver_options={"Major iterations limit": 1,
+                                                    "Major optimality tolerance": 1e-9}, cold={"iterations": 1})
     sol, z = mpcc.solve(straight_state(track), alpha)
     assert not sol.success and "IterationLimit" in sol.status
     assert z.shape == (mpcc.num_vars,)
     # an infeasible problem: far too fast to stay within v_max = 5 m/s
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, cold_iterations=1)
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, solver="snopt", horizon=10, cold={"iterations": 1})
     sol, z = mpcc.solve(straight_state(track, vx=8.0), alpha)
     assert not sol.success
     sol, z = mpcc.solve(np.full(6, np.nan), alpha)
@@ -276,7 +274,7 @@ def test_rti_extra_iterations_continue_the_sqp_until_the_plan_keeps_the_dynamics
     ``max_residual`` fails without extra iterations; with them the same step re-linearizes about its
     plan (the SQP continued) until the residual is below the bound, and succeeds. The residual is
     checked against the car model's own RK4 of the plan's inputs."""
-    base, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti")
+    base, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti={"iterations": 1, "extra_iterations": 0})
     x0 = straight_state(track)
     sol, z = base.solve(x0, alpha)
     x1 = rc.rk4_step(x0, sol.u, base.Ts, TIRES, n_substeps=4)
@@ -285,8 +283,7 @@ def test_rti_extra_iterations_continue_the_sqp_until_the_plan_keeps_the_dynamics
     assert one.success and one.iterations == 1 and one.dynamics_residual > 0
     bound = one.dynamics_residual / 4
     for extra, ok in ((0, False), (3, True)):
-        mpcc, _ = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti_max_residual=bound,
-                                    rti_extra_iterations=extra)
+        mpcc, _ = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti={"iterations": 1, "max_residual": bound, "extra_iterations": extra})
         mpcc.solve(x0, alpha)  # the same cold start
         step, zs = mpcc.solve(x1, 0.6 * alpha, guess)
         assert step.success is ok, (extra, step.status, step.dynamics_residual, bound)
@@ -327,7 +324,7 @@ def _launch_inputs(track, problems, steps=45):
 def test_rti_qp_is_solved_to_its_tolerance(track):
     """The RTI's QPs at the default tolerances give the inputs of the same QPs solved to 1e-9
     (Clarabel; independent truth) within 1e-3 along a launch."""
-    ref = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", qp_solver="clarabel", solver_options=EXACT_QP)
+    ref = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti", solver_options=EXACT_QP, rti={"qp_solver": "clarabel"})
     dev = ground_truth_mpcc(track, TIRES, horizon=30, solver="rti")
     u_ref, u_dev = _launch_inputs(track, [ref, dev])
     assert np.max(np.abs(u_dev - u_ref)) < 1e-3, np.max(np.abs(u_dev - u_ref))
@@ -403,9 +400,8 @@ def test_sqp_warm_start_reaches_the_old_paths_optimum(track):
     """SNOPT from the SQP warm start (uncapped, tight tolerance) converges to the optimum that
     SNOPT from the shifted plan finds: the warm start changes the start point, not the problem."""
     opts = {"Major optimality tolerance": 1e-7}
-    old, alpha = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=0, solver_options=opts)
-    new, _ = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=2,
-                               warm_major_iterations=(), solver_options=opts)
+    old, alpha = ground_truth_mpcc(track, TIRES, solver="snopt", horizon=12, solver_options=opts, nlp={"qp_warm_start": 0})
+    new, _ = ground_truth_mpcc(track, TIRES, solver="snopt", horizon=12, solver_options=opts, nlp={"qp_warm_start": 2, "warm_major_iterations": ()})
     assert old.strategy.qp is None and new.strategy.qp is not None
     assert not new.strategy.qp.settings.rti.relinearize_track
     x1, guess = _warm_problem(track, old, alpha)
@@ -423,9 +419,8 @@ def test_lean_snopt_is_feasible_near_optimal_and_deterministic(track):
     """Lean path (2 QPs, then SNOPT passes capped at 3 major iterations; the NLP's default, off
     with qp_warm_start=0 and in RTI mode): a feasible plan whose cost is within 1 % of the
     converged optimum, identical run to run."""
-    conv, alpha = ground_truth_mpcc(track, TIRES, horizon=12, qp_warm_start=0,
-                                    solver_options={"Major optimality tolerance": 1e-7})
-    lean, _ = ground_truth_mpcc(track, TIRES, horizon=12)
+    conv, alpha = ground_truth_mpcc(track, TIRES, solver="snopt", horizon=12, solver_options={"Major optimality tolerance": 1e-7}, nlp={"qp_warm_start": 0})
+    lean, _ = ground_truth_mpcc(track, TIRES, solver="snopt", horizon=12)
     assert lean.settings.qp_warm_start == 2 and lean.strategy.qp is not None
     assert lean.settings.nlp.warm_major_iterations == (3, 3, 3, 3)
     assert conv.strategy.qp is None
@@ -449,7 +444,7 @@ def test_lean_path_qp_taking_over_the_nlps_preparation_equals_its_own(track):
     """The lean path's QPs run from the NLP's Preparation (clipped guess, steering limits, substeps
     and track linearization computed once) give the plan of the same QPs from a preparation of
     their own: the same data and the same QP plan, to the bit."""
-    lean, alpha = ground_truth_mpcc(track, TIRES, horizon=12)
+    lean, alpha = ground_truth_mpcc(track, TIRES, solver="snopt", horizon=12)
     x1, guess = _warm_problem(track, lean, alpha)
     L, qp = lean.layout, lean.strategy.qp
     theta0, u_prev = float(guess[L.ith[0]]), guess[L.iup]
@@ -460,7 +455,8 @@ def test_lean_path_qp_taking_over_the_nlps_preparation_equals_its_own(track):
     for own in (False, True):
         zq = z.copy()
         lean.model.clear_memo()
-        prep = prepare_guess(qp.settings, qp.layout, qp.model, track, zq, x1, theta0, u_prev, alpha) if own else shared
+        prep = (prepare_guess(qp.settings, qp.layout, qp.model, track, zq, x1, theta0, u_prev, alpha, lean.band_margin)
+                if own else shared)
         lin = prep.linearization
         data = (prep.substeps, prep.steer_limit.copy(), lin.Q, lin.b, lin.c, lin.A, lin.lb, lin.ub)
         sol, zq = qp.run(zq, cold=False, prep=prep)
@@ -477,7 +473,7 @@ def test_lean_snopt_with_learned_features(track):
     """The warm start's QP program takes the same feature maps (numpy, batch_derivative)."""
     feats = SoRFeatures(np.linspace(-0.6, 0.6, 9)[:, None], lengthscale=0.15, outputscale=1.0)
     rng = np.random.default_rng(0)
-    mpcc = Mpcc(track, feats, feats, settings=MpccSettings.make(horizon=10, qp_warm_start=2))
+    mpcc = Mpcc(track, feats, feats, settings=MpccSettings().replace(solver="snopt", horizon=10, nlp={"qp_warm_start": 2}))
     # α: the least-squares fit of the true tires on the features
     s = np.linspace(-0.5, 0.5, 101)
     Phi = feats.batch(s[:, None])
@@ -534,14 +530,15 @@ def test_diverged_guess_is_a_counted_failure_not_an_exception(track):
 
 
 def test_rti_tightening_narrows_the_band_by_exactly_its_width(track):
-    """``rti_tightening`` t moves both edges of every stage's linearized band inwards by t (the
+    """``rti.band_tightening`` t moves both edges of every stage's linearized band inwards by t (the
     bounds of the track constraint against those of the untightened program, about the same
     θ̄), the plan keeps the narrower band; refused for the NLP solvers and for bad widths."""
     t = 0.002
     plain, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti")
-    tight, _ = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti_tightening=t)
+    tight, _ = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", rti={"band_tightening": t})
     theta_bar = np.linspace(S0, S0 + 1.5, 21)
-    lins = [linearize_track(track, m.weights, m.settings.band_margin, theta_bar) for m in (plain, tight)]
+    assert tight.band_margin == pytest.approx(plain.band_margin + t)
+    lins = [linearize_track(track, m.weights, m.band_margin, theta_bar) for m in (plain, tight)]
     (A0, lb0, ub0), (A1, lb1, ub1) = ((lin.A, lin.lb, lin.ub) for lin in lins)
     np.testing.assert_array_equal(A0, A1)
     np.testing.assert_allclose(ub1[:, 0], ub0[:, 0] - t, rtol=0, atol=1e-15)
@@ -554,8 +551,8 @@ def test_rti_tightening_narrows_the_band_by_exactly_its_width(track):
     e_c, _ = track.errors(sol.X[1:, 0], sol.X[1:, 1], sol.theta[1:])
     wl, wr = track.half_widths(sol.theta[1:])
     assert np.all(e_c <= wl - tight.margin - t + 1e-4) and np.all(-e_c <= wr - tight.margin - t + 1e-4)
-    with pytest.raises(ValueError, match="rti_tightening is for solver='rti'"):
-        ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt", rti_tightening=t)
+    with pytest.raises(ValueError, match="rti.band_tightening is for solver rti"):
+        ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt", rti={"band_tightening": t})
     for bad in (-0.001, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="rti_tightening"):
-            ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti_tightening=bad)
+        with pytest.raises(ValueError, match="band_tightening"):
+            ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti={"band_tightening": bad})

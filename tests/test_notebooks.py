@@ -142,7 +142,7 @@ def test_monte_carlo_notebook_reads_an_evaluation_and_agrees_with_its_summary(tm
     from metampc_drake.cli import UNSEEN_TIRE
     from metampc_drake.experiments import evaluate as ev
     methods = ["ground-truth", "nominal", "mmpc"]
-    config = ev.make_config(methods, tire=UNSEEN_TIRE, solver="rti", horizon=12)
+    config = ev.make_config(methods, tire=UNSEEN_TIRE, mpcc={"solver": "rti", "horizon": 12})
     summary = ev.evaluate(config, 2, tmp_path / "eval", progress=False, plot=False)
     nb = execute_notebook("monte_carlo.ipynb", {"EVAL_DIR": str(tmp_path / "eval"),
                                                 "OUT_DIR": str(tmp_path / "nb")}, tmp_path)

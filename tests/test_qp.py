@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from metampc_drake.control.mpcc import ground_truth_mpcc
+from metampc_drake.control.mpcc import MpccSettings, ground_truth_mpcc
 from metampc_drake.control.mpcc.program import MpccProgram
 from metampc_drake.control.qp import (FAILED, QP_SOLVERS, SOLVED, StageQp, StageStructure, make_qp_solver,
                                       qp_solver_available)
@@ -257,7 +257,7 @@ def test_a_warm_riccati_qp_is_the_cold_one_to_its_tolerance(track):
 def test_a_qp_with_non_finite_data_is_a_failed_solve_not_a_crash(track, name, monkeypatch):
     """A QP the solver cannot take (here a NaN gradient) is a failed solve, reported (the controller
     then falls back on its plan), and the next QP is solved again."""
-    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", qp_solver=name)
+    mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", rti={"qp_solver": name})
     x0 = np.array([0.15, -1.05, 0.0, 0.05, 0.0, 0.0])
     sol, z = mpcc.solve(x0, alpha)
     assert sol.success
@@ -294,7 +294,7 @@ def test_each_solvers_race_follows_the_clarabel_race(track, name):
         pytest.skip(f"{name} not installed")
     runs = {}
     for qp_solver in ("clarabel", name):
-        mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", slip_max=0.4, qp_solver=qp_solver)
+        mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=20, solver="rti", bounds={"slip_max": 0.4}, rti={"qp_solver": qp_solver})
         run = exp.simulate_race(track, TIRES, mpcc, alpha, laps=1, seed=0, noise=False, time_limit=1.5)
         assert run["final_solve_stats"][2] == 0
         runs[qp_solver] = run
@@ -306,11 +306,14 @@ def test_each_solvers_race_follows_the_clarabel_race(track, name):
 
 
 def test_unknown_or_missing_qp_solvers_are_refused(track, monkeypatch):
-    with pytest.raises(ValueError, match="rti solver"):
-        RaceConfig(solver="snopt", qp_solver="piqp")
-    with pytest.raises(ValueError, match="unknown QP solver"):
-        RaceConfig(solver="rti", qp_solver="qpoases")
+    with pytest.raises(ValueError, match="qp_solver must be one of clarabel, piqp, riccati"):
+        RaceConfig(mpcc={"solver": "rti", "rti": {"qp_solver": "qpoases"}})
+    import metampc_drake.control.mpcc.settings as settings_module
     import metampc_drake.control.qp as qp_module
+    monkeypatch.setattr(settings_module, "qp_solver_available", lambda name: name == "clarabel")
+    with pytest.raises(ValueError, match="rti.qp_solver piqp needs the piqp package: pip install piqp"):
+        ground_truth_mpcc(track, TIRES, horizon=5, solver="rti", rti={"qp_solver": "piqp"})
+    assert MpccSettings().rti.qp_solver == "clarabel"  # the fastest installed
     monkeypatch.setattr(qp_module, "qp_solver_available", lambda name: name == "clarabel")
     with pytest.raises(RuntimeError, match="pip install piqp"):
-        ground_truth_mpcc(track, TIRES, horizon=5, solver="rti", qp_solver="piqp")
+        make_qp_solver("piqp")

@@ -221,8 +221,7 @@ def test_ground_truth_lap_on_orca_track(tires):
 def test_injected_failures_are_counted_and_fall_back_on_the_plan(track, tires):
     # the races' RTI (2 QPs, 2 more while a plan breaks the dynamics): with one QP a plan shifted
     # twice after an injected failure can fail for real late in the lap (its dynamics residual)
-    mpcc, alpha = exp.make_controller("ground-truth", track, tires, solver="rti", rti_iterations=2,
-                                      rti_extra_iterations=2)
+    mpcc, alpha = exp.make_controller("ground-truth", track, tires, solver="rti", rti={"iterations": 2, "extra_iterations": 2})
     original = mpcc.solve
     calls = []  # (injected, returned z, returned u)
 
@@ -473,7 +472,7 @@ def test_mmpc_completes_a_lap_on_an_unseen_tire():
     tires = TirePair(front_from_rear(rear), rear)
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
     track = Track.paper()
-    result, run = exp.race("mmpc", RaceConfig(laps=1, seed=0, solver="rti"), model=model, track=track, tires=tires)
+    result, run = exp.race("mmpc", RaceConfig(laps=1, seed=0, mpcc={"solver": "rti"}), model=model, track=track, tires=tires)
     assert result["completed"] and result["max_boundary_violation_m"] <= 0.01
     # the estimator learned: its weights moved from the prior and it accepted most 120 Hz steps
     alpha = run["alpha_mean"]
@@ -500,7 +499,7 @@ def test_planned_force_error_evaluates_each_plan_with_its_own_weights(track):
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
     rear = PacejkaTire(3.9846, 1.2740, 0.2466)
     tires = TirePair(front_from_rear(rear), rear)
-    mpcc, _ = exp.make_controller("mmpc", track, tires, settings=RaceConfig().mpcc_settings(), model=model)
+    mpcc, _ = exp.make_controller("mmpc", track, tires, settings=RaceConfig().mpcc, model=model)
     p, E = mpcc.layout, model.num_features
     grid = np.linspace(-0.5, 0.5, 201)
     Phi = model.features.batch(grid[:, None])
@@ -550,13 +549,13 @@ def test_a_car_that_leaves_the_track_stops_the_race_as_crashed():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("changes", [{"solver": "snopt"}, {"solver": "rti"}, {"solver": "rti", "qp_solver": "clarabel"}])
+@pytest.mark.parametrize("changes", [{"solver": "snopt"}, {"solver": "rti"}, {"solver": "rti", "rti": {"qp_solver": "clarabel"}}])
 def test_a_perfect_model_scores_zero_in_the_compared_configuration(changes):
     """Like for like: the nominal controller on a plant whose tire IS the base tire (a perfect model)
     drives its reference's lap exactly, in every configuration the races offer (the reference takes
     the same MPCC settings); the floor of every learned figure is 0."""
     base = base_tire_pair().rear
-    config = RaceConfig(tire=(base.B, base.C, base.D), laps=1, **changes)
+    config = RaceConfig(tire=(base.B, base.C, base.D), laps=1, mpcc=changes)
     result, run = exp.race("nominal", config, track=Track.paper())
     assert result["completed"] and result["reference"]
     assert result["rmse_vs_ground_truth"] == 0.0 and result["rmse_vs_ground_truth_time"] == 0.0

@@ -41,7 +41,8 @@ def meshcat():
 
 def short_race(track, meshcat=None, seconds=1.0, horizon=None):
     tires = base_tire_pair(PAPER_PARAMS)
-    mpcc, alpha = exp.make_controller("ground-truth", track, tires, solver="rti", horizon=horizon)
+    mpcc, alpha = exp.make_controller("ground-truth", track, tires, solver="rti",
+                                      **({} if horizon is None else {"horizon": horizon}))
     run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=3, time_limit=seconds, meshcat=meshcat)
     return mpcc, run
 

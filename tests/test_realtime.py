@@ -30,7 +30,7 @@ def test_race_reports_the_over_budget_share_and_evaluate_does_not(capsys):
     from metampc_drake.experiments import race as exp
     from metampc_drake.experiments.evaluate import race_figures
     from metampc_drake.experiments.race_config import RaceConfig
-    config = RaceConfig(laps=1, solver="rti", horizon=8, time_limit=0.5)
+    config = RaceConfig(laps=1, time_limit=0.5, mpcc={"solver": "rti", "horizon": 8})
     result, run = exp.race("ground-truth", config)
     ms = run["solve_stats"][run["solve_stats"][:, 3] > 0, 0]  # one sample per solve at 30 Hz
     assert result["over_budget_steps"] == int(np.sum(ms > 1e3 / 30))

@@ -62,7 +62,7 @@ def test_slip_jacobians_vanish_outside_their_declared_support(track):
             seen[t] |= g != 0.0
     for t, cols in enumerate(rc.SLIP_JACOBIAN_SUPPORT):
         assert seen[t, list(cols)].all() and seen[t].sum() == len(cols)
-    mpcc, _ = ground_truth_mpcc(track, TIRES, horizon=len(X), solver="rti", slip_max=0.4)
+    mpcc, _ = ground_truth_mpcc(track, TIRES, horizon=len(X), solver="rti", bounds={"slip_max": 0.4})
     _, J = mpcc.model.slip_angles(X, U, jacobian=True)
     mask = np.zeros((2, 8), dtype=bool)
     for t, cols in enumerate(rc.SLIP_JACOBIAN_SUPPORT):
@@ -95,11 +95,11 @@ def test_plans_keep_the_slip_bound(track, solver):
     ε (NLP: to the feasibility tolerance; RTI after its cold iterations: to the linearization),
     and the slacks are zero once the state allows (k ≥ 1)."""
     x0 = _corner_state(track, 3.0)
-    free, alpha = ground_truth_mpcc(track, TIRES, solver=solver)
+    free, alpha = ground_truth_mpcc(track, TIRES, solver=solver, bounds={"slip_max": None})
     sol, z = free.solve(x0, alpha)
     assert sol.success, sol.status
     assert _max_slip(free, z)[0] > 0.3
-    bounded, _ = ground_truth_mpcc(track, TIRES, solver=solver, slip_max=0.25)
+    bounded, _ = ground_truth_mpcc(track, TIRES, solver=solver, bounds={"slip_max": 0.25})
     assert bounded.num_vars == free.num_vars + 2 * bounded.N  # the slacks ε_f,k, ε_r,k
     sol, z = bounded.solve(x0, alpha)
     assert sol.success, sol.status
@@ -112,14 +112,14 @@ def test_plans_keep_the_slip_bound(track, solver):
 
 
 def test_slip_max_is_checked_and_optional(track):
-    plain, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti")
+    plain, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", bounds={"slip_max": None})
     assert plain.settings.bounds.slip_max is None and plain.layout.islip.size == 0
     assert plain.strategy.qp.r_slip.size == 0 and plain.strategy.qp.e_slip.size == 0
-    nlp, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt")
+    nlp, _ = ground_truth_mpcc(track, TIRES, horizon=8, solver="snopt", bounds={"slip_max": None})
     assert nlp.program.slip_binding is None
     for bad in (0.0, -0.1, 2.0, float("nan")):
         with pytest.raises(ValueError, match="slip_max"):
-            ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", slip_max=bad)
+            ground_truth_mpcc(track, TIRES, horizon=8, solver="rti", bounds={"slip_max": bad})
 
 
 def test_the_casadi_transcription_refuses_a_slip_bound(track):
@@ -129,7 +129,7 @@ def test_the_casadi_transcription_refuses_a_slip_bound(track):
     from metampc_drake.learning.pacejka import PacejkaFeatures
     with pytest.raises(ValueError, match="slip-angle bound"):
         CasadiMpcc(track, PacejkaFeatures.of(TIRES.front), PacejkaFeatures.of(TIRES.rear),
-                   settings=MpccSettings.make(horizon=8, qp_warm_start=0, slip_max=0.4))
+                   settings=MpccSettings().replace(solver="snopt", horizon=8, nlp={"qp_warm_start": 0}, bounds={"slip_max": 0.4}))
 
 
 def test_mirrored_dataset_is_odd_and_doubled():
@@ -148,7 +148,7 @@ def test_mirrored_dataset_is_odd_and_doubled():
 def test_nlp_slip_constraint_gradient_matches_finite_differences(track):
     """The NLP's slip-bound evaluator: its AutoDiff gradient against central differences of its
     values, over the states, inputs and slacks of every stage."""
-    m, _ = ground_truth_mpcc(track, TIRES, horizon=6, slip_max=0.3)
+    m, _ = ground_truth_mpcc(track, TIRES, solver="snopt", horizon=6, bounds={"slip_max": 0.3})
     ev = m.program.slip_binding.evaluator()
     X, U = _random_stages(6, seed=2)
     X[:, 3] = np.abs(X[:, 3]) + 0.2
@@ -165,8 +165,8 @@ def test_compiled_slips_are_the_numpy_slips_bit_for_bit(track):
     are the numpy model's, the same floats, on random stages on both sides of the v_x clamp (v_x
     below zero included)."""
     pytest.importorskip("numba")
-    fast, _ = ground_truth_mpcc(track, TIRES, solver="rti", slip_max=0.3, model_backend="numba")
-    slow, _ = ground_truth_mpcc(track, TIRES, solver="rti", slip_max=0.3, model_backend="numpy")
+    fast, _ = ground_truth_mpcc(track, TIRES, solver="rti", model_backend="numba", bounds={"slip_max": 0.3})
+    slow, _ = ground_truth_mpcc(track, TIRES, solver="rti", model_backend="numpy", bounds={"slip_max": 0.3})
     N = fast.N
     X, U = _random_stages(N + 1, seed=3)
     X[::4, 3] = np.linspace(-0.3, fast.model.vx_min, X[::4].shape[0])  # at and below the clamp

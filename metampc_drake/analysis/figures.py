@@ -53,6 +53,7 @@ from ..config.defaults import SLIP_MAX
 from ..experiments import mountain_car as mc_exp
 from ..experiments import race as race_exp
 from ..experiments import tires as tire_exp
+from ..control.mpcc import MpccSettings
 from ..experiments.race_config import RaceConfig
 from ..learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from ..learning.objectives import neg_elbo_cosine_landscape
@@ -99,8 +100,9 @@ class FigureConfig:
 
     def race_config(self, grip_change: float | None = None) -> RaceConfig:
         """The race runs' set-up: the paper track, the unseen tire of ``metampc race``."""
-        return RaceConfig(solver=self.solver, horizon=self.horizon, laps=self.laps, seed=self.seed,
-                          grip_change=grip_change)
+        changes = {"solver": self.solver} if self.horizon is None else {"solver": self.solver, "horizon": self.horizon}
+        return RaceConfig(laps=self.laps, seed=self.seed, grip_change=grip_change,
+                          mpcc=MpccSettings().replace(**changes))
 
 
 # ----------------------------------------------------------------------------- inputs

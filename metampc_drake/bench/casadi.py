@@ -283,7 +283,7 @@ def CasadiMpcc(track, front_features, rear_features, params=PAPER_PARAMS, settin
                casadi_options=None, shift_multipliers: bool = True) -> Mpcc:
     """The :class:`Mpcc` of these arguments solved by :class:`CasadiStrategy` (default settings:
     the NLP without the lean path's warm-start QPs, i.e. CasADi's IPOPT from the shifted plan)."""
-    settings = settings if settings is not None else MpccSettings.make(qp_warm_start=0)
+    settings = settings if settings is not None else MpccSettings(solver="snopt").replace(nlp={"qp_warm_start": 0})
     if settings.is_rti:
         raise ValueError("CasadiMpcc solves the NLP: settings.solver must be 'snopt' or 'ipopt'")
     return Mpcc(track, front_features, rear_features, params=params, settings=settings,

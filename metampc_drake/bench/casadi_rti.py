@@ -102,7 +102,7 @@ def CasadiRtiMpcc(track, front_features, rear_features, params=PAPER_PARAMS, set
                   qp_options=None) -> Mpcc:
     """The :class:`Mpcc` of these arguments solved by :class:`CasadiRtiStrategy` (default settings:
     the NLP settings without the lean path's warm-start QPs)."""
-    settings = settings if settings is not None else MpccSettings.make(qp_warm_start=0)
+    settings = settings if settings is not None else MpccSettings(solver="snopt").replace(nlp={"qp_warm_start": 0})
     if settings.is_rti:
         raise ValueError("CasadiRtiMpcc runs on the NLP program: settings.solver must be 'snopt' or 'ipopt'")
     return Mpcc(track, front_features, rear_features, params=params, settings=settings,

@@ -30,7 +30,7 @@ steps).  Solvers:
 The main job's controller (``mmpc_snopt``, ``mmpc_rti``, ``mmpc_rti_piqp``, ``mmpc_rti_fast``): ``metampc race``'s defaults, i.e. MMPC
 from the shipped checkpoint, its tire weights learned online by the BLR, on the unseen tire
 (``defaults.UNSEEN_TIRE``) with the MPCC's default horizon (not ``horizon``), solved by SNOPT
-(the lean path) or by RTI (``RaceConfig.mpcc_settings``: the races' slip bound, band and speed
+(the lean path) or by RTI (``RaceConfig.mpcc``: the races' slip bound, band and speed
 bound; ``mmpc_rti``: by Clarabel with the numpy model, the fallback without the
 ``fast`` extra; ``mmpc_rti_piqp``: solved by PIQP; ``mmpc_rti_fast``: and the model compiled, the
 main job where the extra is installed); the same noise seed and standing start.  Their
@@ -100,30 +100,36 @@ class _Timed:
         return sol, z
 
 
+#: the ground-truth variants' MPCC: the set-up the bench has always compared the solvers in (the
+#: whole track less 0.03 m, 5 m/s, no slip bound, one QP a step with numpy and Clarabel for the RTI)
+BENCH_SETTINGS = MpccSettings().replace(band=None, model_backend="numpy", bounds={"v_max": 5.0, "slip_max": None},
+                                        rti={"iterations": 1, "extra_iterations": 0, "qp_solver": "clarabel"})
+
+
 def make_mpcc(solver: str, track, tires, horizon: int):
-    """The ground-truth MPCC of ``tires`` with ``solver`` (one of :data:`SOLVERS`) and its α."""
+    """The ground-truth MPCC of ``tires`` with ``solver`` (one of :data:`SOLVERS`) and its α
+    (:data:`BENCH_SETTINGS`)."""
+    s = BENCH_SETTINGS.replace(horizon=horizon)
     if solver == "casadi_rti":
         from .casadi_rti import CasadiRtiMpcc
         mpcc = CasadiRtiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
-                             settings=MpccSettings.make(horizon=horizon, qp_warm_start=0))
+                             settings=s.replace(solver="snopt", nlp={"qp_warm_start": 0}))
         return mpcc, pacejka_alpha(tires)
     if solver in CASADI_SOLVERS:
         from .casadi import WARM_START_IPOPT_OPTIONS, CasadiMpcc
         mpcc = CasadiMpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
-                          settings=MpccSettings.make(horizon=horizon, qp_warm_start=0),
+                          settings=s.replace(solver="snopt", nlp={"qp_warm_start": 0}),
                           casadi_options=WARM_START_IPOPT_OPTIONS if solver == "casadi_ipopt_warm" else None)
         return mpcc, pacejka_alpha(tires)
-    if solver == "rti_tight":  # RTI with the band narrowed by RTI_TIGHTENING on each side
-        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", rti_tightening=RTI_TIGHTENING)
-    if solver == "rti_piqp":  # RTI with its QP solved by PIQP on the program's arrays
-        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", qp_solver="piqp")
-    if solver == "rti_fast":  # and its linearization compiled
-        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", qp_solver="piqp", model_backend="numba")
-    if solver == "rti_riccati":  # the same with the QP in stage form, the Riccati interior point
-        return ground_truth_mpcc(track, tires, horizon=horizon, solver="rti", qp_solver="riccati", model_backend="numba")
-    if solver == "snopt_full":  # SNOPT from the shifted plan, no SQP warm start
-        return ground_truth_mpcc(track, tires, horizon=horizon, solver="snopt", qp_warm_start=0)
-    return ground_truth_mpcc(track, tires, horizon=horizon, solver=solver)
+    changes = {
+        "rti": {"solver": "rti"},
+        "rti_tight": {"solver": "rti", "rti": {"band_tightening": RTI_TIGHTENING}},  # the band narrowed each side
+        "rti_piqp": {"solver": "rti", "rti": {"qp_solver": "piqp"}},  # the QP by PIQP
+        "rti_fast": {"solver": "rti", "rti": {"qp_solver": "piqp"}, "model_backend": "numba"},  # and the model compiled
+        "rti_riccati": {"solver": "rti", "rti": {"qp_solver": "riccati"}, "model_backend": "numba"},
+        "snopt_full": {"solver": "snopt", "nlp": {"qp_warm_start": 0}},  # SNOPT from the shifted plan
+    }.get(solver, {"solver": solver})
+    return ground_truth_mpcc(track, tires, settings=s, **changes)
 
 
 def main_job(solver: str):
@@ -133,11 +139,11 @@ def main_job(solver: str):
     from ..experiments.race_config import RaceConfig
     from ..learning.checkpoint import feature_model_from_checkpoint
     qp_solver = "riccati" if solver in RICCATI_SOLVERS else "piqp" if solver in PIQP_SOLVERS else "clarabel"
-    config = RaceConfig(solver=MAIN_JOB_SOLVERS[solver], qp_solver=qp_solver,
-                        model_backend="numba" if solver in NUMBA_SOLVERS else "numpy")
+    config = RaceConfig(mpcc=MpccSettings().replace(solver=MAIN_JOB_SOLVERS[solver], rti={"qp_solver": qp_solver},
+                                                    model_backend="numba" if solver in NUMBA_SOLVERS else "numpy"))
     track, tires = config.load_track(), config.plant_tires()
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
-    mpcc, alpha = make_controller("mmpc", track, tires, settings=config.mpcc_settings(track), model=model)
+    mpcc, alpha = make_controller("mmpc", track, tires, settings=config.mpcc, model=model)
     return config, track, tires, mpcc, alpha, model
 
 
@@ -152,7 +158,7 @@ def closed_loop(solver: str, *, horizon: int = 30, laps: int | None = None, step
         timed = _Timed(mpcc)
         t0 = time.perf_counter()
         run = simulate_race(track, tires, timed, alpha, laps=laps, seed=seed, time_limit=limit,
-                            tire_model=model, forgetting=config.blr_forgetting())
+                            tire_model=model, forgetting=config.forgetting)
     else:
         laps = 1 if laps is None else laps
         track, tires = Track.paper(), base_tire_pair()

@@ -289,15 +289,12 @@ def check_rti_options(args):
 
 
 def check_rti_tightening(args, track, config):
-    """The tightened band must leave room: M < the track's narrowest half width − the MPCC's margin
-    (``config``: the race's :class:`~metampc_drake.experiments.race_config.RaceConfig`)."""
-    if not args.rti_tightening:
-        return
-    margin = config.margin(track)
-    room = track.narrowest_half_width() - margin
-    if args.rti_tightening >= room:
-        raise UsageError(f"--rti-tightening {args.rti_tightening:g} leaves no band: the track's narrowest half width "
-                         f"minus the {margin:.4g} m margin is {room:.4f} m")
+    """The band must leave room on the track (``config``: the race's
+    :class:`~metampc_drake.experiments.race_config.RaceConfig`; exit 2 otherwise)."""
+    try:
+        config.check_track(track)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 #: plausible tires: each of B, C, D within this factor of the paper's base rear tire

@@ -18,13 +18,24 @@ from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_mpcc_configu
 def race_config(args, **fields):
     """The :class:`~metampc_drake.experiments.race_config.RaceConfig` of ``race``/``evaluate``
     arguments (``fields``: the rest)."""
+    from ..control.mpcc import MpccSettings
     from ..experiments.race_config import RaceConfig
-    return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change, forgetting=args.forgetting,
-                      solver=args.solver, horizon=args.horizon, rti_tightening=args.rti_tightening,
-                      rti_iterations=args.rti_iterations, rti_extra_iterations=args.rti_extra_iterations,
-                      qp_solver=args.qp_solver,
-                      model_backend=args.model_backend, slip_max=args.slip_max, band=args.band, v_max=args.v_max,
-                      cautious=args.cautious, change_alarm=args.change_alarm, **fields)
+    rti = {"band_tightening": args.rti_tightening, "iterations": args.rti_iterations,
+           "extra_iterations": args.rti_extra_iterations}
+    if args.qp_solver is not None:
+        rti["qp_solver"] = args.qp_solver
+    changes = {"solver": args.solver, "band": args.band, "cautious": args.cautious, "rti": rti,
+               "bounds": {"slip_max": args.slip_max, "v_max": args.v_max}}
+    if args.horizon is not None:
+        changes["horizon"] = args.horizon
+    if args.model_backend is not None:
+        changes["model_backend"] = args.model_backend
+    try:
+        return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change,
+                          forgetting=1.0 if args.forgetting is None else args.forgetting, change_alarm=args.change_alarm,
+                          mpcc=MpccSettings().replace(**changes), **fields)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def cmd_collect_tires(args):
@@ -143,8 +154,8 @@ def mpcc_configuration(result) -> str:
                      + (f" (+{result['rti_extra_iterations']} while the dynamics break)" if result.get("rti_extra_iterations") else "")
                      + f" ({result.get('qp_solver', 'clarabel')})")
         parts.append(f"{result.get('model_backend', 'numpy')} model")
-        if result["rti_tightening_m"]:
-            parts.append(f"tightening {result['rti_tightening_m']:g} m")
+        if result.get("band_tightening_m"):
+            parts.append(f"band tightened by {result['band_tightening_m']:g} m")
     elif result.get("model_backend", "numpy") != "numpy":
         parts.append(f"{result['model_backend']} model")
     parts.append("no slip bound" if result["slip_max_rad"] is None else f"slip ≤ {result['slip_max_rad']:g} rad")

@@ -56,10 +56,9 @@ import torch
 from tqdm import tqdm
 
 from ..analysis import metrics
-from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
+from ..control.mpcc import DEFAULT_QP_WARM_START, MpccSettings, default_solver_options
 from ..control.mpcc.cold_starts import ColdStartMemo
 from ..data import SHIPPED, data_path
-from ..config.defaults import RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, SLIP_MAX
 from ..learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from . import race as exp
 from .race import CONTROLLERS, LEARNED
@@ -82,41 +81,32 @@ def _sha256(path) -> str:
     return h.hexdigest()
 
 
-def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver=RACE_SOLVER, horizon=None,
-                track=None, checkpoints=None, forgetting=1.0, seed0=0, time_limit=None,
-                rti_tightening=0.0, rti_iterations=RTI_ITERATIONS, slip_max=SLIP_MAX,
-                cautious=0.0, qp_solver=None, model_backend=None, change_alarm=None, band=RACE_BAND,
-                v_max=RACE_V_MAX, rti_extra_iterations=RTI_EXTRA_ITERATIONS) -> dict:
-    """:func:`evaluation_config` from keywords (``seed0``: the first noise seed; ``forgetting``
-    is taken as given, 1 by default; ``qp_solver``, ``model_backend``: None takes
-    :func:`~metampc_drake.defaults.race_backends`; ``change_alarm``: as
-    :class:`~metampc_drake.experiments.race_config.RaceConfig` takes it)."""
-    race = RaceConfig(track=track, tire=tuple(tire), grip_change=grip_change, forgetting=forgetting, solver=solver,
-                      change_alarm=change_alarm,
-                      horizon=horizon, rti_tightening=rti_tightening, rti_iterations=rti_iterations,
-                      rti_extra_iterations=rti_extra_iterations,
-                      qp_solver=qp_solver, model_backend=model_backend, slip_max=slip_max, cautious=cautious,
-                      band=band, v_max=v_max, laps=1, seed=seed0, time_limit=time_limit)
-    return evaluation_config(methods, race, checkpoints)
+def make_config(methods=DEFAULT_METHODS, *, checkpoints=None, seed0: int = 0, mpcc=None, **race) -> dict:
+    """:func:`evaluation_config` of a :class:`RaceConfig` built from ``race`` (its fields; ``mpcc``
+    the MPCC's settings, a :class:`MpccSettings` or a dict of changes to the defaults) with laps 1
+    and ``seed0`` the first noise seed."""
+    settings = mpcc if isinstance(mpcc, MpccSettings) else MpccSettings().replace(**(mpcc or {}))
+    return evaluation_config(methods, RaceConfig(laps=1, seed=seed0, mpcc=settings, **race), checkpoints)
+
+
+#: the format of an evaluation's configuration (a directory of another format is refused)
+CONFIG_FORMAT = 2
 
 
 def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
     """The JSON-able configuration of an evaluation (everything that changes a result).
 
-    ``race``: the races' set-up, its ``seed`` the first noise seed and ``laps`` 1 (the RMSE is of
-    lap 1); its ``track`` an ORCA JSON path or None (the paper's track).  ``checkpoints``:
-    method -> path for the learned methods (default: the shipped ones).  A ``time_limit`` (s)
-    stops every race early (quick checks; a lap not finished has no RMSE).  The MPCC
-    configuration (solver, horizon, RTI QP form and tightening, slip bound) is every method's and
-    the reference's.
+    ``race``: the races' set-up (:class:`RaceConfig`, its ``seed`` the first noise seed and
+    ``laps`` 1: the RMSE is of lap 1; its ``mpcc`` every method's and the reference's);
+    ``checkpoints``: method -> path for the learned methods (default: the shipped ones).  A
+    ``time_limit`` (s) stops every race early (quick checks; a lap not finished has no RMSE).  The
+    configuration holds the race's settings as :meth:`RaceConfig.to_dict` gives them (the track's
+    path resolved), the solver's resolved options and the track's and checkpoints' SHA-256.
     """
     methods = list(dict.fromkeys(methods))
     bad = [m for m in methods if m not in CONTROLLERS]
     if bad or not methods:
         raise EvaluationError(f"unknown method(s) {', '.join(bad) or '(none)'}; choose from {', '.join(CONTROLLERS)}")
-    solver, track = race.solver, race.track
-    if race.rti_tightening and solver != "rti":
-        raise EvaluationError(f"an RTI tightening is for the rti solver (got {solver})")
     ckpts = {}
     for m in methods:
         if m in LEARNED:
@@ -127,26 +117,12 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
             # a shipped checkpoint by name, so that workers on other machines find their own copy
             ckpts[m] = {"path": str(path)} if given else {"shipped": SHIPPED["race-car"][m]}
             ckpts[m]["sha256"] = _sha256(path)
-    config = {"methods": methods, "tire": [float(v) for v in race.tire],
-              "grip_change": None if race.grip_change is None else float(race.grip_change), "solver": solver,
-              "solver_options": _solver_options(solver, race.qp_solver),
-              "rti_tightening": float(race.rti_tightening) if solver == "rti" else None,
-              "rti_iterations": int(race.rti_iterations) if solver == "rti" else None,
-              "rti_extra_iterations": int(race.rti_extra_iterations) if solver == "rti" else None,
-              "slip_max": None if race.slip_max is None else float(race.slip_max),
-              "cautious": float(race.cautious),
-              "band": None if race.band is None else float(race.band), "v_max": float(race.v_max),
-              "horizon": None if race.horizon is None else int(race.horizon),
-              "track": None if track is None else str(Path(track).resolve()),
-              "track_sha256": None if track is None else _sha256(track),
-              "checkpoints": ckpts, "forgetting": float(race.blr_forgetting()), "seed0": int(race.seed),
-              "laps": int(race.laps),
-              "time_limit": None if race.time_limit is None else float(race.time_limit)}
-    if race.model_backend != "numpy":  # (absent: numpy, as in directories made before the option)
-        config["model_backend"] = race.model_backend
-    if race.blr_change_test() is not None:  # (absent: none, as in directories made before the option)
-        config["change_alarm"] = race.blr_change_test().false_alarm
-    return config
+    track = race.track
+    settings = race.replace(track=None if track is None else str(Path(track).resolve())).to_dict()
+    s = race.mpcc
+    return {"format": CONFIG_FORMAT, "methods": methods, "race": settings,
+            "solver_options": _solver_options(s.solver, s.rti.qp_solver),
+            "track_sha256": None if track is None else _sha256(track), "checkpoints": ckpts}
 
 
 def config_sha256(config: dict) -> str:
@@ -157,19 +133,7 @@ def config_sha256(config: dict) -> str:
 
 def race_config_of(config: dict, seed: int) -> RaceConfig:
     """The :class:`RaceConfig` of an evaluation ``config``'s races on noise seed ``seed``."""
-    return RaceConfig(track=config["track"], tire=tuple(config["tire"]), grip_change=config["grip_change"],
-                      forgetting=config["forgetting"], solver=config["solver"], horizon=config["horizon"],
-                      rti_tightening=config["rti_tightening"] or 0.0,
-                      rti_iterations=config["rti_iterations"] or RTI_ITERATIONS,
-                      # (absent: none, as in directories made before the option)
-                      rti_extra_iterations=config.get("rti_extra_iterations") or 0,
-                      qp_solver=config["solver_options"].get("qp_solver", "clarabel") if config["solver"] == "rti" else "clarabel",
-                      model_backend=config.get("model_backend", "numpy"),
-                      change_alarm=config.get("change_alarm", 0.0),
-                      slip_max=config["slip_max"], cautious=config["cautious"],
-                      # (absent: the whole track and 5 m/s, as in directories made before the options)
-                      band=config.get("band"), v_max=config.get("v_max", 5.0), laps=config["laps"], seed=seed,
-                      time_limit=config["time_limit"])
+    return RaceConfig.from_dict({**config["race"], "seed": seed})
 
 
 def _solver_options(solver: str, qp_solver: str = "clarabel") -> dict:
@@ -349,7 +313,7 @@ def audit_results(out: Path, config: dict, realizations: int) -> tuple[list, dic
     """(seeds to compute, {seed: why its file was refused}) of seeds ``seed0 .. seed0+N−1``."""
     digest = config_sha256(config)
     todo, refused = [], {}
-    for seed in range(config["seed0"], config["seed0"] + realizations):
+    for seed in range(config["race"]["seed"], config["race"]["seed"] + realizations):
         payload, problem = _read_result(_result_path(out, seed), config, seed, digest)
         if payload is None:
             todo.append(seed)
@@ -524,7 +488,7 @@ def noise_floor(per_seed: dict) -> list:
 def summarize(out, config: dict, realizations: int) -> dict:
     """``summary.json`` contents from the result files of seeds ``seed0 .. seed0+N−1``."""
     out = Path(out)
-    seeds = list(range(config["seed0"], config["seed0"] + realizations))
+    seeds = list(range(config["race"]["seed"], config["race"]["seed"] + realizations))
     per = {m: [] for m in config["methods"]}
     gt_by_seed = {}
     digest = config_sha256(config)

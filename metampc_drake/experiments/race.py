@@ -35,9 +35,9 @@ def make_controller(name: str, track, tires: TirePair, *, settings: MpccSettings
                     params=PAPER_PARAMS, model=None, **changes):
     """The MPCC problem and its tire weights α (for a learned controller: the initial α).
 
-    ``settings``: the MPCC's (default: ``MpccSettings.make(**changes)``, e.g. ``solver="rti"``;
-    ``horizon=None`` keeps the default); every controller takes the same settings, only the tire
-    model differs.
+    ``settings``: the MPCC's (default: :class:`MpccSettings`, the product's), with ``changes`` as
+    :meth:`MpccSettings.replace` takes them (``solver="snopt"``, ``rti={"iterations": 1}``);
+    every controller takes the same settings, only the tire model differs.
 
     ``ground-truth`` knows the plant's tires exactly (Pacejka features of the true B, C and
     α = [D_f, D_r]); ``nominal`` uses the base tire of the meta-training set, no learning;
@@ -46,12 +46,7 @@ def make_controller(name: str, track, tires: TirePair, *, settings: MpccSettings
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
-    if changes.get("horizon", 0) is None:
-        del changes["horizon"]
-    if settings is None:
-        settings = MpccSettings.make(**changes)
-    elif changes:
-        settings = settings.replace(**changes)
+    settings = (settings if settings is not None else MpccSettings()).replace(**changes)
     kwargs = {"params": params, "settings": settings}
     if name in LEARNED:
         if model is None or model.output_dim != 2 or model.features.input_dim != 1:
@@ -107,17 +102,16 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
 
 def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, *, model=None,
                    params=PAPER_PARAMS, meshcat=None, cold_start_memo=None, full_logs: bool = True):
-    """Build ``controller``'s MPCC (:func:`make_controller`, ``config.mpcc_settings(track)``) and race
+    """Build ``controller``'s MPCC (:func:`make_controller`, ``config.mpcc``) and race
     it under ``config``.  ``model``: the tire FeatureModel of a learning controller;
     ``cold_start_memo``: a :class:`~metampc_drake.control.mpcc.cold_starts.ColdStartMemo` for the
     MPCC's first cold start; ``full_logs``: as :func:`~metampc_drake.builders.build_race_diagram`
     takes it.  Returns (logged run, the MPCC)."""
     learned = controller in LEARNED
-    mpcc, alpha = make_controller(controller, track, tires, settings=config.mpcc_settings(track), params=params,
-                                  model=model)
+    mpcc, alpha = make_controller(controller, track, tires, settings=config.mpcc, params=params, model=model)
     mpcc.cold_start_memo = cold_start_memo
     run = simulate_race(track, tires, mpcc, alpha, laps=config.laps, seed=config.seed, grip=config.grip_schedule(),
-                        params=params, tire_model=model if learned else None, forgetting=config.blr_forgetting(),
+                        params=params, tire_model=model if learned else None, forgetting=config.forgetting,
                         change_test=config.blr_change_test(),
                         grip_aware=controller == "ground-truth", time_limit=config.time_limit, meshcat=meshcat,
                         full_logs=full_logs)
@@ -175,7 +169,7 @@ def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: 
                    "control_period_s": float(mpcc.Ts), "plant_period_s": RACE_PLANT_DT,
                    "track": {"name": track.name, "length_m": float(track.length)},
                    "tires": {"front": tires.front.as_dict(), "rear": tires.rear.as_dict()},
-                   "forgetting": float(config.blr_forgetting()) if learned else None,
+                   "forgetting": float(config.forgetting) if learned else None,
                    "grip_change": None if grip is None else {"factor": grip.factor, "start": grip.start,
                                                              "end": grip.end}})
     return result, run

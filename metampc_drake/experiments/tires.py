@@ -67,14 +67,12 @@ import torch
 from ..learning import blr
 from ..builders import RACE_PLANT_DT
 from ..control.mpcc import MpccSettings
-from ..config.defaults import RACE_BAND, RACE_V_MAX
 from ..learning.checkpoint import features_from_spec, make_checkpoint
 from ..learning.training import TASK_MOMENTS_RULE, meta_train, task_moments
 from ..models.race_car import PAPER_PARAMS, lateral_forces_from_states, slip_angles
 from ..models.tires import all_task_tire_pairs
 from ..models.track import Track
 from . import race
-from .race_config import RaceConfig
 
 DATASET_FORMAT = "metampc_drake.tire_tasks"
 DATASET_VERSION = 1
@@ -122,13 +120,15 @@ def pick_evenly(valid_idx: np.ndarray, points: int, seed: int) -> np.ndarray:
 
 def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = "rti", *, laps: int = 1,
                       noise: bool = True, progress: bool = False, controller: str = "ground-truth",
-                      band: float | None = RACE_BAND, v_max: float = RACE_V_MAX) -> dict:
+                      settings: MpccSettings | None = None) -> dict:
     """Race ``controller`` (each task's ground truth, or the nominal MPCC) on each of the 7 tasks
-    and form (slip, force) samples (module doc); ``band``, ``v_max``: the races' (:class:`RaceConfig`)."""
+    and form (slip, force) samples (module doc); ``settings``: the MPCC's (default: the races', with
+    ``solver`` and no slip bound)."""
     if controller not in COLLECTORS:
         raise ValueError(f"unknown collecting controller {controller!r}; choose one of {', '.join(COLLECTORS)}")
     track = Track.paper()
-    settings = MpccSettings.make(solver=solver, margin=RaceConfig(band=band, v_max=v_max).margin(track), v_max=v_max)
+    if settings is None:
+        settings = MpccSettings().replace(solver=solver, bounds={"slip_max": None})
     tasks = []
     for i, tires in enumerate(all_task_tire_pairs(PAPER_PARAMS)):
         seed = seed0 + i
@@ -145,7 +145,8 @@ def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = 
     info = {"controller": ("each task's own ground-truth MPCC (it knows the task's tires), no slip bound"
                            if controller == "ground-truth" else "nominal (base tire model, no learning)"),
             "track": "Track.paper()",
-            "laps": laps, "solver": solver, "band_m": band, "margin_m": settings.margin, "v_max": float(v_max),
+            "laps": laps, "solver": settings.solver, "band_m": settings.band, "margin_m": settings.edge_distance(track),
+            "v_max": float(settings.bounds.v_max),
             "process_noise": bool(noise), "dt": RACE_PLANT_DT,
             "seed0": seed0, "points_per_task": points_per_task, "vx_reject_mps": VX_REJECT,
             "max_abs_slip_rad": float(max(np.max(np.abs(t["s"])) for t in tasks)),

@@ -35,7 +35,10 @@ Backend = Callable[[MpccSettings, PlanLayout, FeatureBicycle, Track, Callable], 
 class Mpcc:
     """MPCC of ``track`` with the tire features ``front_features``, ``rear_features`` (1-D slip;
     α = [α_f, α_r] arrives in :meth:`solve`), the car ``params`` and ``settings``
-    (:class:`MpccSettings`, e.g. ``MpccSettings.make(solver="rti", horizon=30)``).
+    (:class:`MpccSettings`; its defaults are the product's: ``MpccSettings(horizon=30)``,
+    ``MpccSettings().replace(rti={"qp_solver": "piqp"})``).  The band keeps :attr:`margin` from
+    each edge of ``track`` (:meth:`MpccSettings.edge_distance`), the program ``band_margin`` (the
+    RTI's ``band_tightening`` added)
 
     ``model`` (:class:`FeatureBicycle`), ``layout`` (:class:`PlanLayout`: the plan's variables) and
     ``strategy`` (:class:`SolveStrategy`: RTI or NLP by ``settings.solver``, or ``backend(settings,
@@ -58,6 +61,10 @@ class Mpcc:
             backend = RtiStrategy if s.is_rti else NlpStrategy
         self.strategy = backend(s, self.layout, self.model, track, self.safe_input)
         self.substeps = s.substeps
+        #: the distance of the car's centre from each edge that the band keeps (the measure of a
+        #: race's boundary violation), and the program's (with the RTI's band tightening)
+        self.margin = s.edge_distance(track)
+        self.band_margin = self.margin + s.rti.band_tightening
         self.consecutive_failures = 0  #: failed solves since the last success
         self.safe_stop_speed = 0.2  #: m/s, see safe_input
         #: the tire posterior's covariance (Σ_f, Σ_r) for the cautious mode (set_alpha_cov)
@@ -91,7 +98,6 @@ class Mpcc:
     # ------------------------------------------------------------------ shortcuts
     N = property(lambda self: self.settings.horizon)
     Ts = property(lambda self: self.settings.Ts)
-    margin = property(lambda self: self.settings.margin)  #: nominal distance from each edge (m)
     bounds = property(lambda self: self.settings.bounds)
     weights = property(lambda self: self.settings.weights)
     num_features = property(lambda self: self.model.num_features)
@@ -178,7 +184,7 @@ class Mpcc:
         """The preparation of a solve from the guess ``z`` (pinned and clipped in place): the
         parameters, steering limits, substeps and track linearization (:func:`guesses.prepare_guess`)."""
         prep = guesses.prepare_guess(self.settings, self.layout, self.model, self.track, z, x0, theta0, u_prev,
-                                     alpha, self.alpha_cov)
+                                     alpha, self.band_margin, self.alpha_cov)
         self.substeps = prep.substeps
         return prep
 
@@ -241,8 +247,8 @@ class Mpcc:
 def ground_truth_mpcc(track: Track, tires: TirePair, params: CarParams = PAPER_PARAMS,
                       settings: Optional[MpccSettings] = None, **changes):
     """The perfect-model MPCC for ``tires``: Pacejka features of the true (B, C) and
-    α = [D_f, D_r].  Returns ``(mpcc, alpha)``; ``changes`` (the names of
-    :meth:`MpccSettings.make`) modify ``settings`` (default: :class:`MpccSettings`)."""
+    α = [D_f, D_r].  Returns ``(mpcc, alpha)``; ``changes`` (as :meth:`MpccSettings.replace` takes
+    them) modify ``settings`` (default: :class:`MpccSettings`, the product's)."""
     settings = (settings if settings is not None else MpccSettings()).replace(**changes)
     mpcc = Mpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
                 params=params, settings=settings)

@@ -54,9 +54,10 @@ def steer_limit(bounds: MpccBounds, vx) -> np.ndarray:
     return b.delta_max * np.clip(r, 0.0, 1.0)
 
 
-def caution(settings: MpccSettings, model: FeatureBicycle, X, U, alpha, alpha_cov):
+def caution(settings: MpccSettings, model: FeatureBicycle, X, U, alpha, alpha_cov, band_margin: float):
     """The cautious mode's (slip bound per tire, band margin per stage) for a guess (X, U) and the
-    tire posterior (``alpha``, ``alpha_cov`` = (Σ_f, Σ_r)) (:mod:`.cautious`)."""
+    tire posterior (``alpha``, ``alpha_cov`` = (Σ_f, Σ_r)) (:mod:`.cautious`), about the controller's
+    ``band_margin``."""
     s = settings
     a_f, a_r = model.split_alpha(alpha)
     feats = (model.features_front, model.features_rear)
@@ -68,15 +69,15 @@ def caution(settings: MpccSettings, model: FeatureBicycle, X, U, alpha, alpha_co
     slips = model.slip_angles(np.asarray(X)[:len(U)], U)
     sigma = np.hypot(*(cautious.force_std(f, c, slips[:, t]) for t, (f, c) in enumerate(zip(feats, alpha_cov))))
     extra = cautious.band_tightening(sigma, s.Ts, model.params.m, s.cautious, s.cautious_cap)
-    return bound, s.band_margin + extra
+    return bound, band_margin + extra
 
 
 def prepare_guess(settings: MpccSettings, layout: PlanLayout, model: FeatureBicycle, track: Track, z, x0, theta0,
-                  u_prev, alpha, alpha_cov=None) -> Preparation:
+                  u_prev, alpha, band_margin: float, alpha_cov=None) -> Preparation:
     """Pin x_0, α, u_prev in the guess ``z`` and clip its inputs to the bounds and rate bounds (in
-    place); the steering limits and substeps from its speeds, the track linearized about its θ;
-    with ``settings.cautious`` and the tire posterior's ``alpha_cov`` (Σ_f, Σ_r), the cautious
-    slip bound and band (:func:`caution`)."""
+    place); the steering limits and substeps from its speeds, the track linearized about its θ with
+    the band ``band_margin`` from each edge; with ``settings.cautious`` and the tire posterior's
+    ``alpha_cov`` (Σ_f, Σ_r), the cautious slip bound and band (:func:`caution`)."""
     p, s = layout, settings
     z[p.ix[:6]] = x0
     z[p.ia] = alpha
@@ -106,9 +107,9 @@ def prepare_guess(settings: MpccSettings, layout: PlanLayout, model: FeatureBicy
     # substeps from the clipped guess: the RTI then linearizes at the same points
     substeps = model.stable_substeps(X[:-1], z[p.iu].reshape(N, 2), alpha)
     bound = None if s.bounds.slip_max is None else np.full(2, s.bounds.slip_max)
-    margin = s.band_margin
+    margin = float(band_margin)
     if s.cautious > 0.0 and alpha_cov is not None:
-        bound, margin = caution(s, model, X, z[p.iu].reshape(N, 2), alpha, alpha_cov)
+        bound, margin = caution(s, model, X, z[p.iu].reshape(N, 2), alpha, alpha_cov, margin)
     lin = linearize_track(track, s.weights, margin, z[p.ith])
     return Preparation(x0, theta0, u_prev, alpha, lim, substeps, lin, margin, bound)
 
@@ -171,7 +172,7 @@ def cold_start(settings: MpccSettings, layout: PlanLayout, model: FeatureBicycle
             du = np.array([b.dT_max, b.ddelta_max]) * Ts
             U[k] = np.clip(U[k], U[k - 1] - du, U[k - 1] + du)
         X[k + 1] = model.step(X[k], U[k], alpha, substeps)
-        X[k + 1, 3] = max(X[k + 1, 3], b.vx_min)
+        X[k + 1, 3] = max(X[k + 1, 3], b.v_min)
         sk, _, _ = track.project(X[k + 1, 0], X[k + 1, 1], s_guess=th[k], window=0.5)
         th[k + 1] = th[k] + max(wrap_diff(float(sk) - th[k], track.length), 0.0)
     vs = np.clip(np.diff(th) / Ts, 0.0, b.v_max)

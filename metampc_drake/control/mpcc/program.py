@@ -120,7 +120,7 @@ class MpccProgram:
         self.delta_box = prog.AddBoundingBoxConstraint(-b.delta_max * np.ones(N), b.delta_max * np.ones(N),
                                                        self.u[:, 1]).evaluator()
         prog.AddBoundingBoxConstraint(0.0, b.v_max, self.vs)
-        prog.AddBoundingBoxConstraint(b.vx_min, b.v_max, self.x[1:, 3])
+        prog.AddBoundingBoxConstraint(b.v_min, b.v_max, self.x[1:, 3])
         prog.AddBoundingBoxConstraint(0.0, np.inf, self.sl)
         # trust region of the track linearization: |θ_k − θ̄_k| ≤ trust_region (k = 1..N)
         self.th_box = prog.AddBoundingBoxConstraint(-np.inf * np.ones(N), np.inf * np.ones(N), self.th[1:]).evaluator()

@@ -54,7 +54,7 @@ class RtiQp:
             raise ValueError(f"the layout has {L.N} stages, the settings {N}")
         self.N, self.Ts = N, s.Ts
         self.slip = L.slip
-        k_all, k_in, k_st = np.arange(N + 1), np.arange(N), np.arange(1, N + 1)
+        k_in, k_st = np.arange(N), np.arange(1, N + 1)
         # slacks, in blocks: band (stages 1..N), slip (0..N−1, front then rear), u-step (0..N−1), x-step (1..N)
         ne_slip = 2 * N if self.slip else 0
         self.e_band = np.arange(N)
@@ -218,7 +218,7 @@ class RtiQp:
         lim = np.asarray(prep.steer_limit, dtype=float)
         zlo[:N, _D], zhi[:N, _D] = -lim - zs[:N, _D], lim - zs[:N, _D]
         zlo[:N, _VS], zhi[:N, _VS] = -zs[:N, _VS], b.v_max - zs[:N, _VS]
-        zlo[1:, _VX], zhi[1:, _VX] = b.vx_min - zs[1:, _VX], b.v_max - zs[1:, _VX]
+        zlo[1:, _VX], zhi[1:, _VX] = b.v_min - zs[1:, _VX], b.v_max - zs[1:, _VX]
         tb, tr = lin.theta_bar[1:], self.settings.trust_region
         zlo[1:, _TH], zhi[1:, _TH] = tb - tr - zs[1:, _TH], tb + tr - zs[1:, _TH]
         return StageQp(self.structure, H, g, A, B, c, np.zeros(NX), self._h, q, val, lo, hi, zlo, zhi, -eb)

@@ -1,25 +1,27 @@
 """The MPCC's settings: cost weights, bounds and frozen option groups (paper §4.2; Liniger et al.
 2015).  One :class:`MpccSettings` value describes a controller completely, so that two programs
 built from the same settings (the lean NLP path's NLP and its warm-start QP) solve the same
-problem.  The formulation the numbers refer to is in docs/mpcc.md.
+problem.  Its defaults are the product's: ``MpccSettings()`` is the controller ``metampc race``
+runs (the real-time iteration, two QPs a step, the races' band, slip and speed bounds, the fastest
+QP solver and model backend installed).  Every field says what it accepts
+(:mod:`metampc_drake.config.fields`: one place validates each value); docs/mpcc.md, "Settings",
+lists them and the formulation the numbers refer to.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
-from typing import Mapping, Optional
+from dataclasses import dataclass
 
-import numpy as np
-
-from ...config.defaults import MODEL_BACKENDS
-from ..qp import QP_SOLVERS
+from ...compiled import BACKENDS as MODEL_BACKENDS
+from ...compiled import default_backend
+from ...config.fields import Settings, setting
 from ...models.race_car import VX_MIN
+from ..qp import QP_SOLVERS, qp_solver_available
 
 __all__ = [
     "MpccWeights", "MpccBounds", "NlpOptions", "RtiOptions", "ColdStart", "MpccSettings",
     "SOLVERS", "QP_SOLVERS", "MODEL_BACKENDS", "DEFAULT_SNOPT_OPTIONS", "DEFAULT_IPOPT_OPTIONS", "DEFAULT_QP_OPTIONS",
-    "DEFAULT_QP_WARM_START", "default_solver_options",
+    "DEFAULT_QP_WARM_START", "default_solver_options", "default_qp_solver",
 ]
 
 #: SNOPT options (names as in the SNOPT manual) set unless ``solver_options`` overrides them.
@@ -74,216 +76,171 @@ def default_solver_options(solver: str, qp_solver: str = "clarabel") -> dict:
     return dict(DEFAULT_SNOPT_OPTIONS if solver == "snopt" else DEFAULT_IPOPT_OPTIONS)
 
 
-class _Replace:
-    def replace(self, **changes):
-        return dataclasses.replace(self, **changes)
+def default_qp_solver() -> str:
+    """The fastest QP solver installed: the Riccati interior point (numba), else PIQP, else Clarabel
+    (docs/mpcc.md, "QP solvers")."""
+    return next(name for name in ("riccati", "piqp", "clarabel") if qp_solver_available(name))
 
 
 @dataclass(frozen=True)
-class MpccWeights(_Replace):
+class MpccWeights(Settings):
     """Cost weights (docs/mpcc.md, "Cost"); errors in m, θ in m, v_θ in m/s, T unitless, δ in
     rad, rates per control step."""
 
-    q_c: float = 0.3  #: contouring error² (1/m²)
-    q_l: float = 100.0  #: lag error²
-    q_v: float = 1.0  #: progress reward per metre
-    terminal_factor: float = 1.0  #: multiplies q_c, q_l at stage N
-    r_T: float = 1e-3
-    r_delta: float = 1e-2
-    r_vs: float = 1e-4
-    r_dT: float = 1e-2
-    r_ddelta: float = 1.0
-    r_dvs: float = 1e-3
-    slack_l1: float = 100.0  #: ρ_1, exact-penalty weight of the track slack
-    slack_l2: float = 1e4  #: ρ_2
+    q_c: float = setting(0.3, lo=0.0, doc="weight of the contouring error²", unit="1/m²")
+    q_l: float = setting(100.0, lo=0.0, doc="weight of the lag error²", unit="1/m²")
+    q_v: float = setting(1.0, lo=0.0, doc="progress reward per metre", unit="1/m")
+    terminal_factor: float = setting(1.0, lo=0.0, doc="multiplies q_c and q_l at stage N")
+    r_T: float = setting(1e-3, lo=0.0, lo_open=True, doc="weight of the throttle T²")
+    r_delta: float = setting(1e-2, lo=0.0, lo_open=True, doc="weight of the steering δ²", unit="1/rad²")
+    r_vs: float = setting(1e-4, lo=0.0, lo_open=True, doc="weight of the virtual speed v_θ²", unit="s²/m²")
+    r_dT: float = setting(1e-2, lo=0.0, doc="weight of the throttle's change per step²")
+    r_ddelta: float = setting(1.0, lo=0.0, doc="weight of the steering's change per step²", unit="1/rad²")
+    r_dvs: float = setting(1e-3, lo=0.0, doc="weight of v_θ's change per step²", unit="s²/m²")
+    slack_l1: float = setting(100.0, lo=0.0, doc="ρ_1, linear exact-penalty weight of every slack (band, slip, steps)")
+    slack_l2: float = setting(1e4, lo=0.0, lo_open=True, doc="ρ_2, quadratic penalty weight of every slack")
 
 
 @dataclass(frozen=True)
-class MpccBounds(_Replace):
-    """Input, rate and speed bounds (Liniger's ORCA ``bounds.json`` for T, δ and the rates)."""
+class MpccBounds(Settings):
+    """Input, rate and speed bounds (Liniger's ORCA ``bounds.json`` for T, δ, the rates and v_x)."""
 
-    T_min: float = -0.1
-    T_max: float = 1.0
-    delta_max: float = 0.35  #: rad
-    dT_max: float = 15.0  #: 1/s  (× Ts per step)
-    ddelta_max: float = 15.0  #: rad/s
-    vx_min: float = 0.05  #: m/s, k = 1..N
-    #: low-speed steering limit: |δ_k| ≤ delta_max · clip((v̄_k − lo)/(hi − lo), 0, 1) with v̄_k
-    #: the guess's speed at stage k (off when hi ≤ lo)
-    steer_speed_lo: float = 0.0
-    steer_speed_hi: float = 0.0
-    v_max: float = 5.0  #: m/s, bounds v_x (k = 1..N) and v_θ
-    #: rad, soft bound |s_f,k|, |s_r,k| ≤ slip_max on the slip angles of stages k = 0..N−1, at the
-    #: track slack's exact-penalty weights: the range the tire model is trusted on (None: no bound)
-    slip_max: Optional[float] = None
+    T_min: float = setting(-0.1, lo=-1.0, hi=1.0, doc="least throttle")
+    T_max: float = setting(1.0, lo=-1.0, hi=1.0, doc="largest throttle")
+    delta_max: float = setting(0.35, lo=0.0, hi=1.5, lo_open=True, doc="largest steering angle |δ|", unit="rad")
+    dT_max: float = setting(15.0, lo=0.0, lo_open=True, doc="largest throttle rate (× Ts per step)", unit="1/s")
+    ddelta_max: float = setting(15.0, lo=0.0, lo_open=True, doc="largest steering rate (× Ts per step)", unit="rad/s")
+    v_min: float = setting(0.05, lo=0.0, doc="least speed v_x at stages 1..N", unit="m/s")
+    steer_speed_lo: float = setting(0.0, lo=0.0, doc="low-speed steering limit: |δ_k| ≤ delta_max · clip((v̄_k − lo)/"
+                                    "(hi − lo), 0, 1) at the guess's speed v̄_k (off when hi ≤ lo)", unit="m/s")
+    steer_speed_hi: float = setting(0.0, lo=0.0, doc="the low-speed steering limit's upper speed", unit="m/s")
+    v_max: float = setting(3.5, lo=0.5, hi=20.0, doc="largest speed v_x (stages 1..N) and v_θ (Liniger's ORCA MPCC's "
+                           "bound on v_x)", unit="m/s")
+    slip_max: float | None = setting(0.4, lo=0.0, hi=1.5, lo_open=True, hi_open=True, optional=True,
+                                     doc="soft bound |s_f|, |s_r| ≤ slip_max on the slip angles of stages 0..N−1 "
+                                         "(the slips the meta-training data cover; none: no bound)", unit="rad")
 
-    def __post_init__(self):
-        if self.slip_max is not None:
-            if not (np.isfinite(self.slip_max) and 0.0 < self.slip_max < np.pi / 2):
-                raise ValueError(f"slip_max must be an angle in (0, π/2) rad or None, got {self.slip_max!r}")
-            object.__setattr__(self, "slip_max", float(self.slip_max))
+    def check(self):
+        if self.T_min >= self.T_max:
+            raise ValueError(f"T_min ({self.T_min:g}) must be below T_max ({self.T_max:g})")
+        if self.v_min >= self.v_max:
+            raise ValueError(f"v_min ({self.v_min:g}) must be below v_max ({self.v_max:g})")
 
 
 @dataclass(frozen=True)
-class NlpOptions(_Replace):
+class NlpOptions(Settings):
     """The lean NLP path of SNOPT / IPOPT: ``qp_warm_start`` RTI QPs of the same problem before a
     warm solve (0: the NLP from the shifted plan), then SNOPT passes capped at
     ``warm_major_iterations`` major iterations (each continued from the last), then an uncapped one."""
 
-    qp_warm_start: int = DEFAULT_QP_WARM_START
-    warm_major_iterations: tuple = (3, 3, 3, 3)
+    qp_warm_start: int = setting(DEFAULT_QP_WARM_START, kind=int, lo=0, hi=10,
+                                 doc="RTI QPs that warm-start each warm NLP solve (0: from the shifted plan)")
+    warm_major_iterations: tuple = setting((3.0, 3.0, 3.0, 3.0), kind=tuple, lo=1.0, hi=1000.0,
+                                           doc="SNOPT's capped passes: their major-iteration limits")
 
-    def __post_init__(self):
-        caps = np.atleast_1d(self.warm_major_iterations if self.warm_major_iterations is not None else [])
-        object.__setattr__(self, "qp_warm_start", int(self.qp_warm_start))
-        object.__setattr__(self, "warm_major_iterations", tuple(int(c) for c in caps if int(c) > 0))
+    def check(self):
+        object.__setattr__(self, "warm_major_iterations", tuple(int(c) for c in self.warm_major_iterations))
 
 
 @dataclass(frozen=True)
-class RtiOptions(_Replace):
+class RtiOptions(Settings):
     """The real-time iteration (docs/mpcc.md, "RTI"): ``iterations`` QPs per step
     (``cold_iterations`` on a cold start, stopping once a step is below ``step_tol``), each solved by
-    ``qp_solver`` (:data:`QP_SOLVERS`), failure above a dynamics residual of ``max_residual``
-    (``extra_iterations`` QPs added while it is), soft step bounds ``step_u`` = (|ΔT|, |Δδ|),
-    ``step_x`` = (|Δv_x|, |Δv_y|, |Δω|), the track re-linearized about each iterate
-    (``relinearize_track``), the band narrowed by ``tightening`` (m) on each side; with the Riccati
-    solver a warm step's QPs after its first start from the multipliers of the one before
-    (``warm_multipliers``)."""
+    ``qp_solver``, failure above a dynamics residual of ``max_residual`` (``extra_iterations`` QPs
+    added while it is), soft step bounds, the track re-linearized about each iterate, the band
+    narrowed by ``band_tightening`` on each side, warm multipliers for the Riccati solver."""
 
-    qp_solver: str = "clarabel"
-    iterations: int = 1
-    cold_iterations: int = 30
-    step_tol: float = 1e-4
-    max_residual: float = 0.5
-    extra_iterations: int = 0
-    step_u: tuple = (0.3, 0.05)
-    step_x: tuple = (0.3, 0.1, 1.0)
-    relinearize_track: bool = True
-    tightening: float = 0.0
-    warm_multipliers: bool = True
-
-    def __post_init__(self):
-        if self.qp_solver not in QP_SOLVERS:
-            raise ValueError(f"unknown qp_solver {self.qp_solver!r}; choose one of "
-                             f"{', '.join(QP_SOLVERS)}")
-        if not (np.isfinite(self.tightening) and self.tightening >= 0.0):
-            raise ValueError(f"rti_tightening must be a finite distance ≥ 0 m, got {self.tightening!r}")
-        for name, kind in (("iterations", int), ("cold_iterations", int), ("step_tol", float),
-                           ("max_residual", float), ("extra_iterations", int),
-                           ("relinearize_track", bool), ("tightening", float),
-                           ("warm_multipliers", bool)):
-            object.__setattr__(self, name, kind(getattr(self, name)))
-        if self.iterations < 1 or self.cold_iterations < 1 or self.extra_iterations < 0:
-            raise ValueError(f"RTI iterations must be ≥ 1 and extra iterations ≥ 0, got {self.iterations}, "
-                             f"{self.cold_iterations} (cold), {self.extra_iterations} (extra)")
-        object.__setattr__(self, "step_u", tuple(float(v) for v in self.step_u))
-        object.__setattr__(self, "step_x", tuple(float(v) for v in self.step_x))
+    qp_solver: str = setting(kind=str, choices=QP_SOLVERS, default_factory=default_qp_solver,
+                             default_text="riccati, else piqp, else clarabel",
+                             doc="the QP solver: clarabel (through Drake), piqp or riccati (numba); default: the "
+                                 "fastest installed")
+    iterations: int = setting(2, kind=int, lo=1, hi=10, doc="QPs per control step (the second re-linearizes about "
+                              "the first's plan)")
+    cold_iterations: int = setting(30, kind=int, lo=1, hi=200, doc="QPs of a cold start")
+    step_tol: float = setting(1e-4, lo=0.0, doc="stop a step's QPs once no state or input moves more than this")
+    max_residual: float = setting(0.5, lo=0.0, lo_open=True, doc="a plan whose dynamics residual exceeds this fails")
+    extra_iterations: int = setting(2, kind=int, lo=0, hi=10, doc="QPs added while a plan breaks the dynamics by more "
+                                    "than max_residual (the SQP continued instead of a failed step)")
+    step_u: tuple = setting((0.3, 0.05), kind=tuple, length=2, lo=0.0, lo_open=True,
+                            doc="soft step bounds (|ΔT|, |Δδ|) of one QP")
+    step_x: tuple = setting((0.3, 0.1, 1.0), kind=tuple, length=3, lo=0.0, lo_open=True,
+                            doc="soft step bounds (|Δv_x|, |Δv_y|, |Δω|) of one QP")
+    relinearize_track: bool = setting(True, kind=bool, doc="re-linearize the track about each QP's plan")
+    band_tightening: float = setting(0.0, lo=0.0, hi=1.0, doc="narrow the band by this on each side (the violation is "
+                                     "still measured against the untightened band)", unit="m")
+    warm_multipliers: bool = setting(True, kind=bool, doc="a step's later QPs start the Riccati interior point from "
+                                     "the multipliers of the one before")
 
 
 @dataclass(frozen=True)
-class ColdStart(_Replace):
+class ColdStart(Settings):
     """The cold start: up to ``iterations`` NLP solves re-linearizing the track about the last
-    answer (stop once θ moves less than ``theta_tol`` m), a pure-pursuit guess at ``speed`` (m/s
-    on the tightest corner), a cold retry after ``restart_after`` consecutive failures (0: never),
-    a local re-projection of θ_0 when its lag error exceeds ``reproject_lag`` (m)."""
+    answer (stop once θ moves less than ``theta_tol``), a pure-pursuit guess at ``speed`` on the
+    tightest corner, a cold retry after ``restart_after`` consecutive failures (0: never), a local
+    re-projection of θ_0 when its lag error exceeds ``reproject_lag``."""
 
-    iterations: int = 5
-    speed: float = 1.0
-    restart_after: int = 3
-    reproject_lag: float = 0.05
-    theta_tol: float = 0.01
-
-    def __post_init__(self):
-        for name, kind in (("iterations", int), ("speed", float), ("restart_after", int),
-                           ("reproject_lag", float), ("theta_tol", float)):
-            object.__setattr__(self, name, kind(getattr(self, name)))
-
-
-#: the flat names of :meth:`MpccSettings.make`: field of an option group
-_GROUPS = {
-    "nlp": {"qp_warm_start": "qp_warm_start", "warm_major_iterations": "warm_major_iterations"},
-    "rti": {"qp_solver": "qp_solver", "rti_iterations": "iterations",
-            "rti_cold_iterations": "cold_iterations", "rti_step_tol": "step_tol",
-            "rti_max_residual": "max_residual", "rti_extra_iterations": "extra_iterations",
-            "rti_step_u": "step_u", "rti_step_x": "step_x",
-            "rti_relinearize_track": "relinearize_track",
-            "rti_tightening": "tightening", "rti_warm_multipliers": "warm_multipliers"},
-    "bounds": {"slip_max": "slip_max", "v_max": "v_max"},
-    "cold": {"cold_iterations": "iterations", "cold_speed": "speed",
-             "cold_restart_after": "restart_after", "reproject_lag": "reproject_lag",
-             "cold_theta_tol": "theta_tol"},
-}
+    iterations: int = setting(5, kind=int, lo=1, hi=50, doc="NLP solves of a cold start, each re-linearizing the track")
+    speed: float = setting(1.0, lo=0.0, lo_open=True, doc="the pure-pursuit guess's speed on the tightest corner",
+                           unit="m/s")
+    restart_after: int = setting(3, kind=int, lo=0, hi=1000, doc="cold retry after this many consecutive failures "
+                                 "(0: never)")
+    reproject_lag: float = setting(0.05, lo=0.0, lo_open=True, doc="re-project θ_0 when its lag error exceeds this",
+                                   unit="m")
+    theta_tol: float = setting(0.01, lo=0.0, lo_open=True, doc="a cold start stops once θ moves less than this",
+                               unit="m")
 
 
 @dataclass(frozen=True)
-class MpccSettings(_Replace):
-    """Everything that defines an MPCC besides the track, the tire features and the car: ``horizon``
-    N stages of ``Ts`` s, the band ``margin`` (m), the RK4 substep range per stage
-    (``substeps`` .. ``max_substeps``, chosen per solve), the ``trust_region`` |θ − θ̄| (m), the slip
-    clamp ``vx_min``, ``weights``, ``bounds``, the ``solver`` ("snopt" | "ipopt": the NLP, "rti":
-    one QP per iteration) with ``solver_options`` over its defaults, the failure rules
-    (``accept_feasible_iterate``: an NLP stopped by its iteration limit at a point feasible to
-    ``feasibility_tol`` counts as a success), the option groups ``nlp``, ``rti``, ``cold``, and the
-    cautious mode's ``cautious`` κ and ``cautious_cap``.
+class MpccSettings(Settings):
+    """Everything that defines an MPCC besides the track, the tire features and the car (field by
+    field in docs/mpcc.md, "Settings"; the defaults are the product's: module docstring).
 
-    ``MpccSettings.make(solver="rti", horizon=30, qp_solver="piqp")`` builds one from the flat
-    names (``rti_*`` of :class:`RtiOptions`, ``cold_*`` of :class:`ColdStart`, ``qp_warm_start``
-    and ``warm_major_iterations`` of :class:`NlpOptions`, ``slip_max`` and ``v_max`` of
-    :class:`MpccBounds`); :meth:`replace` takes the same names.
-    """
+    The band: the car's centre stays within ``band`` of the centre line (at the track's narrowest)
+    and at least ``edge_margin`` from each edge (:meth:`edge_distance`).  ``replace`` takes fields
+    and groups (``rti={"qp_solver": "piqp"}``), ``set`` one dotted path (``"rti.iterations"``)."""
 
-    horizon: int = 25
-    Ts: float = 1.0 / 30.0
-    margin: float = 0.03  #: nominal distance of the car's centre from each edge (m)
-    substeps: int = 1
-    max_substeps: int = 16
-    trust_region: float = 0.2
-    vx_min: Optional[float] = VX_MIN
-    weights: MpccWeights = field(default_factory=MpccWeights)
-    bounds: MpccBounds = field(default_factory=MpccBounds)
-    solver: str = "snopt"
-    solver_options: Optional[Mapping] = None
-    accept_feasible_iterate: bool = True
-    feasibility_tol: float = 1e-5
-    nlp: NlpOptions = field(default_factory=NlpOptions)
-    rti: RtiOptions = field(default_factory=RtiOptions)
-    cold: ColdStart = field(default_factory=ColdStart)
-    #: the cautious mode's κ: slip bound and band tightened by κ standard deviations of the
-    #: predicted tire force (:mod:`.cautious`; 0: off), the band by at most ``cautious_cap`` (m)
-    cautious: float = 0.0
-    cautious_cap: float = 0.05
-    #: how the RTI linearization evaluates the model: "numpy", or "numba" (compiled; ``pip install
-    #: numba``; equal to round-off)
-    model_backend: str = "numpy"
+    horizon: int = setting(25, kind=int, lo=2, hi=200, doc="N stages of the horizon")
+    Ts: float = setting(1.0 / 30.0, lo=0.0, hi=1.0, lo_open=True, doc="the stage's time step (the control period)",
+                        unit="s")
+    band: float | None = setting(0.14, lo=0.0, lo_open=True, optional=True,
+                                 doc="keep the car's centre within this of the centre line at the track's narrowest "
+                                     "(Liniger's ORCA MPCC: 0.14 m); none: the whole track less edge_margin", unit="m")
+    edge_margin: float = setting(0.03, lo=0.0, doc="the least distance of the car's centre from each edge", unit="m")
+    substeps: int = setting(1, kind=int, lo=1, hi=64, doc="the least RK4 substeps per stage (chosen per solve)")
+    max_substeps: int = setting(16, kind=int, lo=1, hi=64, doc="the most RK4 substeps per stage")
+    trust_region: float = setting(0.2, lo=0.0, lo_open=True, doc="the bound on |θ − θ̄| about the track "
+                                  "linearization", unit="m")
+    vx_min: float | None = setting(VX_MIN, lo=0.0, lo_open=True, optional=True,
+                                   doc="the model's slip-angle clamp max(v_x, vx_min) (none: no clamp)", unit="m/s")
+    weights: MpccWeights = setting(kind=MpccWeights, doc="cost weights")
+    bounds: MpccBounds = setting(kind=MpccBounds, doc="input, rate, speed and slip bounds")
+    solver: str = setting("rti", kind=str, choices=SOLVERS, doc="rti (the real-time iteration), or the NLP by snopt "
+                          "or ipopt")
+    solver_options: dict | None = setting(None, kind=dict, optional=True,
+                                          doc="options of the solver (of the QP solver with rti) over its defaults")
+    accept_feasible_iterate: bool = setting(True, kind=bool, doc="an NLP or QP stopped by its iteration limit at a "
+                                            "feasible point counts as a success")
+    feasibility_tol: float = setting(1e-5, lo=0.0, lo_open=True, doc="the tolerance of that feasibility")
+    nlp: NlpOptions = setting(kind=NlpOptions, doc="the lean NLP path")
+    rti: RtiOptions = setting(kind=RtiOptions, doc="the real-time iteration")
+    cold: ColdStart = setting(kind=ColdStart, doc="the cold start")
+    cautious: float = setting(0.0, lo=0.0, doc="the cautious mode's κ: slip bound and band tightened by κ standard "
+                              "deviations of the predicted tire force (0: off)")
+    cautious_cap: float = setting(0.05, lo=0.0, doc="the most the cautious mode narrows the band", unit="m")
+    model_backend: str = setting(kind=str, choices=MODEL_BACKENDS, default_factory=default_backend,
+                                 default_text="numba where installed, else numpy",
+                                 doc="numpy, or numba (compiled, equal to round-off); default: numba where installed")
 
-    def __post_init__(self):
-        if self.horizon < 2:
-            raise ValueError(f"horizon must be ≥ 2, got {self.horizon}")
-        if self.substeps < 1:
-            raise ValueError("substeps must be ≥ 1")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
-        if self.model_backend not in MODEL_BACKENDS:
-            raise ValueError(f"unknown model_backend {self.model_backend!r}; choose one of {', '.join(MODEL_BACKENDS)}")
-        if self.rti.tightening and self.solver != "rti":
-            raise ValueError(f"rti_tightening is for solver='rti' (got solver={self.solver!r})")
-        object.__setattr__(self, "horizon", int(self.horizon))
-        object.__setattr__(self, "Ts", float(self.Ts))
-        object.__setattr__(self, "margin", float(self.margin))
-        object.__setattr__(self, "substeps", int(self.substeps))
-        object.__setattr__(self, "max_substeps", max(int(self.max_substeps), int(self.substeps)))
-        object.__setattr__(self, "trust_region", float(self.trust_region))
-        object.__setattr__(self, "accept_feasible_iterate", bool(self.accept_feasible_iterate))
-        object.__setattr__(self, "feasibility_tol", float(self.feasibility_tol))
-        for name in ("cautious", "cautious_cap"):
-            value = float(getattr(self, name))
-            if not (np.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite number ≥ 0, got {getattr(self, name)!r}")
-            object.__setattr__(self, name, value)
-        object.__setattr__(self, "weights", self.weights or MpccWeights())
-        object.__setattr__(self, "bounds", self.bounds or MpccBounds())
-        if self.solver_options is not None:
-            object.__setattr__(self, "solver_options", dict(self.solver_options))
+    def check(self):
+        if self.max_substeps < self.substeps:
+            raise ValueError(f"max_substeps ({self.max_substeps}) must be at least substeps ({self.substeps})")
+        if self.rti.band_tightening and self.solver != "rti":
+            raise ValueError(f"rti.band_tightening is for solver rti (got solver {self.solver})")
+        if self.model_backend == "numba" and not default_backend() == "numba":
+            raise ValueError("model_backend numba needs the numba package: pip install numba")
+        if not qp_solver_available(self.rti.qp_solver):
+            package = {"piqp": "piqp", "riccati": "numba"}[self.rti.qp_solver]
+            raise ValueError(f"rti.qp_solver {self.rti.qp_solver} needs the {package} package: pip install {package}")
 
     @property
     def is_rti(self) -> bool:
@@ -294,32 +251,18 @@ class MpccSettings(_Replace):
         """QPs of the lean NLP path's warm start (always 0 in RTI mode)."""
         return 0 if self.is_rti else self.nlp.qp_warm_start
 
-    @property
-    def band_margin(self) -> float:
-        """The distance from each edge that the program keeps: ``margin`` plus the RTI tightening."""
-        return self.margin + self.rti.tightening
-
-    def replace(self, **changes) -> "MpccSettings":
-        """A copy with ``changes``: fields, whole groups, or the flat names of :meth:`make`."""
-        if "qp_warm_start" in changes and changes["qp_warm_start"] is None:  # None: the default
-            changes["qp_warm_start"] = DEFAULT_QP_WARM_START
-        groups = {}
-        for group, names in _GROUPS.items():
-            picked = {names[k]: changes.pop(k) for k in list(changes) if k in names}
-            if picked:
-                groups[group] = (changes.pop(group, None) or getattr(self, group)).replace(**picked)
-        return dataclasses.replace(self, **changes, **groups)
-
-    @classmethod
-    def make(cls, **changes) -> "MpccSettings":
-        """The default settings with ``changes`` (see :meth:`replace`)."""
-        return cls().replace(**changes)
+    def edge_distance(self, track) -> float:
+        """The distance (m) of the car's centre from each edge that the band keeps on ``track``: the
+        track's narrowest half width less ``band``, and at least ``edge_margin`` (the measure of a
+        race's boundary violation)."""
+        if self.band is None:
+            return float(self.edge_margin)
+        return float(max(self.edge_margin, track.narrowest_half_width() - self.band))
 
     def qp_settings(self) -> "MpccSettings":
-        """The settings of the lean NLP path's warm-start QP program: the same problem (model,
-        track, weights, bounds, band, trust region), solved by ``nlp.qp_warm_start`` RTI QPs about
-        the guess's track linearization, with the QP solver's default options."""
-        return dataclasses.replace(
-            self, solver="rti", solver_options=None,
-            rti=self.rti.replace(iterations=self.nlp.qp_warm_start, relinearize_track=False,
-                                 extra_iterations=0, tightening=0.0))
+        """The settings of the lean NLP path's warm-start QPs: the same problem (model, track,
+        weights, bounds, band, trust region), solved by ``nlp.qp_warm_start`` RTI QPs about the
+        guess's track linearization, with the QP solver's default options."""
+        return self.replace(solver="rti", solver_options=None,
+                            rti={"iterations": self.nlp.qp_warm_start, "relinearize_track": False,
+                                 "extra_iterations": 0, "band_tightening": 0.0})

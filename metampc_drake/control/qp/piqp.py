@@ -47,7 +47,7 @@ class _Layout:
     """The sparse patterns of one structure and the maps from the stage arrays to their entries."""
 
     def __init__(self, st):
-        N, nx, nw, nz, ne, m = st.N, st.nx, st.nw, st.nz, st.ne, st.m
+        N, nx, nz, ne, m = st.N, st.nx, st.nz, st.ne, st.m
         self.n = n = N * nz + nx + ne
         self.e0 = N * nz + nx
         stage_off = np.arange(N + 1) * nz
