@@ -9,6 +9,9 @@ Model: ``y = φᵀα + w``, ``w ~ N(0, σ²)``, prior ``α ~ N(μ_p, Σ_p)``, ``
   with optional exponential forgetting of the data part.  The pure functions
   :func:`info_update` / :func:`info_to_moments` carry the same math on a flat state vector
   ``[b (E), Λ (E·E, row-major)]`` so that a Drake LeafSystem can keep it as discrete state.
+* :class:`MultiOutputBLR` — D outputs over one Φ (one weight vector and σ² each), stepped by
+  :func:`multi_info_update` (the Drake estimator's update); :func:`replay` — each task's online
+  regression in time order, every prediction made before its sample updates the estimate.
 * :class:`SequentialMeanBLR` — the paper's sequential mean (SGD) update, with the sign of
   the regularizer corrected (see the class docstring).
 
@@ -37,6 +40,10 @@ __all__ = [
     "RecursiveBLR",
     "SequentialMeanBLR",
     "sequential_mean_update",
+    "multi_info_update",
+    "MultiOutputBLR",
+    "ReplayResult",
+    "replay",
 ]
 
 
@@ -580,3 +587,177 @@ class SequentialMeanBLR:
     def predict_y(self, phi):
         m, v = self.predict(phi)
         return m, v + self.noise_var
+
+
+# --------------------------------------------------------------------------------------------
+# several outputs over one feature map, and the predict-then-update replay
+# --------------------------------------------------------------------------------------------
+
+def multi_info_update(state_vec, phis, y, noise_var, forgetting=1.0, prior_infos=None):
+    """One sample of D outputs: :func:`info_update` of each output's ``[b_d, vec(Λ_d)]`` block.
+
+    ``state_vec`` concatenates the D blocks (D·(E + E²)); ``phis`` (D, E) holds output d's
+    features in row d (a shared Φ(x) repeated); ``y`` (D,); ``noise_var`` (D,); ``prior_infos``
+    the D packed priors (needed when ``forgetting < 1``). Returns a new vector; raises ValueError
+    (nothing changed) if any output's sample is not finite. This is the update the Drake
+    :class:`~metampc_drake.systems.blr_estimator.BlrEstimator` runs.
+    """
+    v = np.asarray(state_vec, dtype=float).reshape(-1)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    D = y.size
+    nv = np.asarray(noise_var, dtype=float).reshape(-1)
+    if nv.size != D or v.size % D:
+        raise ValueError(f"state of {v.size} entries, {nv.size} noise variances and {D} outputs disagree")
+    n = v.size // D
+    if len(phis) != D:
+        raise ValueError(f"phis must have one row per output ({D}), got {len(phis)}")
+    parts = [info_update(v[d * n:(d + 1) * n], phis[d], y[d], nv[d], forgetting,
+                         None if prior_infos is None else prior_infos[d]) for d in range(D)]
+    return np.concatenate(parts)
+
+
+class MultiOutputBLR:
+    """D exact recursive BLRs over one feature map Φ (paper eq. model_qm per output): output d has
+    its own weights α_d ~ N(μ_p,d, Σ_p,d) and noise σ²_d, and every sample updates all D.
+
+    The state is the concatenation of the D information blocks ``[b_d, vec(Λ_d)]`` that
+    :func:`multi_info_update` (the Drake estimator's update) steps; ``update`` runs exactly that
+    math in place. ``prior_mean`` (D, E), ``prior_cov`` (D, E, E), ``noise_var`` (D,).
+    :meth:`from_model` takes a :class:`~metampc_drake.learning.featuremap.FeatureModel`.
+    """
+
+    def __init__(self, prior_mean, prior_cov, noise_var, forgetting=1.0):
+        mean = np.atleast_2d(np.asarray(prior_mean, dtype=float))
+        D, E = mean.shape
+        cov = np.asarray(prior_cov, dtype=float).reshape(D, E, E)
+        nv = np.asarray(noise_var, dtype=float).reshape(-1)
+        if nv.size != D:
+            raise ValueError(f"noise_var must have {D} entries, got {nv.size}")
+        self.D, self.E = D, E
+        self.outputs = [RecursiveBLR(mean[d], cov[d], nv[d], forgetting) for d in range(D)]
+        self.noise_var = np.array([b.noise_var for b in self.outputs])
+        self.forgetting = self.outputs[0].forgetting
+
+    @classmethod
+    def from_model(cls, model, forgetting=1.0) -> "MultiOutputBLR":
+        """The estimator of a FeatureModel's online prior and noise."""
+        return cls(model.prior_mean, model.prior_cov, model.noise_var, forgetting)
+
+    def reset(self):
+        for b in self.outputs:
+            b.reset()
+
+    @property
+    def num_updates(self) -> int:
+        return self.outputs[0].num_updates
+
+    def prior_infos(self) -> list:
+        return [b.prior_info() for b in self.outputs]
+
+    def state_vector(self) -> np.ndarray:
+        """``[b_0, vec(Λ_0), ..., b_{D-1}, vec(Λ_{D-1})]`` (copy), :func:`multi_info_update`'s state."""
+        return np.concatenate([b.state_vector() for b in self.outputs])
+
+    def set_state(self, state_vec):
+        v = np.asarray(state_vec, dtype=float).reshape(-1)
+        n = state_size(self.E)
+        if v.size != self.D * n:
+            raise ValueError(f"state vector must have {self.D * n} entries, got {v.size}")
+        for d, b in enumerate(self.outputs):
+            b.set_state(v[d * n:(d + 1) * n])
+
+    def _rows(self, phi):
+        phi = np.asarray(phi, dtype=float)
+        if phi.shape == (self.D, self.E):
+            return phi
+        return np.broadcast_to(_as_phi(phi, self.E), (self.D, self.E))
+
+    def update(self, phi, y):
+        """One sample: ``phi`` (E,) shared by the outputs or (D, E) one row each, ``y`` (D,).
+        Raises ValueError with nothing changed if any part is not finite."""
+        rows = self._rows(phi)
+        y = np.asarray(y, dtype=float).reshape(-1)
+        if y.size != self.D:
+            raise ValueError(f"y must have {self.D} entries, got {y.size}")
+        if not (np.isfinite(y).all() and np.isfinite(rows).all()):
+            raise ValueError("sample is not finite")
+        for d, b in enumerate(self.outputs):
+            b.update(rows[d], float(y[d]))
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Posterior means (D, E)."""
+        return np.stack([b.mean for b in self.outputs])
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Posterior covariances (D, E, E)."""
+        return np.stack([b.cov for b in self.outputs])
+
+    def predict(self, phi):
+        """Latent f_d = φ_dᵀα_d: (means (D,), variances (D,)) from the information form (one
+        Cholesky of each Λ_d; no moments formed)."""
+        rows = self._rows(phi)
+        m, v = np.empty(self.D), np.empty(self.D)
+        for d, b in enumerate(self.outputs):
+            L = _chol_lower(b._Lam)
+            w = solve_triangular(L, rows[d], lower=True, check_finite=False)
+            m[d] = float(w @ solve_triangular(L, b._b, lower=True, check_finite=False))
+            v[d] = float(w @ w)
+        return m, v
+
+    def predict_y(self, phi):
+        """Observation y_d = f_d + w_d: (means (D,), variances + σ²_d)."""
+        m, v = self.predict(phi)
+        return m, v + self.noise_var
+
+
+class ReplayResult:
+    """One task's replay: ``mean``, ``var`` (n, D) the predictive of y made before each sample
+    updated the estimate; ``y`` (n, D); ``rmse`` (all outputs pooled), ``coverage_2sigma`` (the
+    fraction of the n·D samples with |y − mean| ≤ 2√var), ``rmse_per_output`` (D,), ``log_score``
+    (Σ log N(y | mean, var), the prequential log evidence)."""
+
+    def __init__(self, label, y, mean, var):
+        self.label = label
+        self.y, self.mean, self.var = y, mean, var
+        err = y - mean
+        self.n = int(y.shape[0])
+        self.rmse = float(np.sqrt(np.mean(err ** 2)))
+        self.rmse_per_output = np.sqrt(np.mean(err ** 2, axis=0))
+        self.coverage_2sigma = float(np.mean(np.abs(err) <= 2.0 * np.sqrt(var)))
+        self.log_score = float(np.sum(-0.5 * (math.log(2 * math.pi) + np.log(var) + err ** 2 / var)))
+
+    def as_dict(self) -> dict:
+        return {"task": self.label, "n": self.n, "rmse": self.rmse, "coverage_2sigma": self.coverage_2sigma,
+                "rmse_per_output": [float(v) for v in self.rmse_per_output], "log_score": self.log_score}
+
+
+def replay(model, tasks, forgetting=1.0) -> list:
+    """The online regression of each task in time order (paper Algorithm 1 lines 8–12, without
+    the MPC): from ``model``'s prior, for k = 1..n predict y_k from the estimate of samples < k,
+    then update with (Φ(x_k), y_k) by :class:`MultiOutputBLR` (the Drake estimator's update).
+
+    ``model``: a :class:`~metampc_drake.learning.featuremap.FeatureModel` (its feature map, online
+    prior and σ²). ``tasks``: ``[(X (n, d), Y (n, D)[, label])]`` or a
+    :class:`~metampc_drake.learning.datasets.TaskDataset`. Returns one :class:`ReplayResult` each.
+    """
+    if hasattr(tasks, "tasks") and callable(tasks.tasks):
+        tasks = tasks.tasks()
+    out = []
+    for i, task in enumerate(tasks):
+        X = np.asarray(task[0], dtype=float)
+        Y = np.asarray(task[1], dtype=float)
+        X = X[:, None] if X.ndim == 1 else X
+        Y = Y[:, None] if Y.ndim == 1 else Y
+        if Y.shape[1] != model.output_dim or X.shape[0] != Y.shape[0]:
+            raise ValueError(f"task {i}: X {X.shape} and Y {Y.shape} do not fit a model of "
+                             f"{model.features.input_dim} inputs and {model.output_dim} outputs")
+        Phi = model.features.batch(X)
+        est = MultiOutputBLR.from_model(model, forgetting)
+        mean, var = np.empty_like(Y), np.empty_like(Y)
+        for k in range(Y.shape[0]):
+            mean[k], var[k] = est.predict_y(Phi[k])
+            est.update(Phi[k], Y[k])
+        out.append(ReplayResult(task[2] if len(task) > 2 else str(i), Y, mean, var))
+    return out

@@ -78,34 +78,82 @@ class CosineFeatures(FeatureMap):
 
 
 class SoRFeatures(FeatureMap):
-    """Subset of regressors φ_i(x) = s²·exp(−|x − z_i|²/(2ℓ²)), i = 1..E (paper §4; docs/method.md)."""
+    """Subset of regressors φ_i(x) = s²·exp(−½ Σ_j (x_j − z_ij)²/ℓ_j²), i = 1..E (paper §4; docs/method.md).
+
+    ``lengthscale``: one ℓ (isotropic, ``exponent`` c = −1/(2ℓ²)) or one per input dimension
+    (ℓ_j = the trained lengthscale times input j's scale: the per-dimension input scaling folded
+    into the basis, docs/method.md "Scaling"); the isotropic case computes exactly as before.
+    """
 
     kind = "sor"
 
-    def __init__(self, Z, lengthscale: float, outputscale: float):
+    def __init__(self, Z, lengthscale, outputscale: float):
         self.Z = np.atleast_2d(np.asarray(Z, dtype=float))
-        self.lengthscale = float(lengthscale)
         self.outputscale = float(outputscale)
         self.num_features, self.input_dim = self.Z.shape
-        self._c = -0.5 / self.lengthscale**2
+        ell = np.asarray(lengthscale, dtype=float)
+        self.ard = ell.ndim > 0 and ell.size > 1
+        if self.ard:
+            if ell.shape != (self.input_dim,):
+                raise ValueError(f"lengthscale must be a number or have shape ({self.input_dim},), got {ell.shape}")
+            self.lengthscale = ell.copy()
+            self._inv = 1.0 / ell
+            self._Zs = self.Z * self._inv
+            self._c = -0.5
+        else:
+            self.lengthscale = float(ell.reshape(()))
+            self._c = -0.5 / self.lengthscale**2
 
     @property
     def exponent(self) -> float:
-        """c = −1/(2ℓ²) of φ_i(x) = s²·exp(c‖x − z_i‖²), the value the features use."""
+        """c = −1/(2ℓ²) of φ_i(x) = s²·exp(c‖x − z_i‖²), the value the isotropic features use."""
+        if self.ard:
+            raise ValueError("a per-dimension lengthscale has no single exponent")
         return self._c
 
     def _eval(self, x):
-        # sum over input dims of (x_j - z_ij)^2, written elementwise so object dtypes work
-        sq = sum((x[j] - self.Z[:, j]) ** 2 for j in range(self.input_dim))
+        # sum over input dims of (x_j - z_ij)^2 (/ℓ_j^2), written elementwise so object dtypes work
+        if self.ard:
+            sq = sum((x[j] * self._inv[j] - self._Zs[:, j]) ** 2 for j in range(self.input_dim))
+        else:
+            sq = sum((x[j] - self.Z[:, j]) ** 2 for j in range(self.input_dim))
         return self.outputscale * np.exp(self._c * sq)
 
     def _batch(self, X):
-        sq = ((X[:, None, :] - self.Z[None, :, :]) ** 2).sum(-1)
+        if self.ard:
+            sq = ((X[:, None, :] * self._inv - self._Zs[None, :, :]) ** 2).sum(-1)
+        else:
+            sq = ((X[:, None, :] - self.Z[None, :, :]) ** 2).sum(-1)
         return self.outputscale * np.exp(self._c * sq)
 
     def _batch_derivative(self, X):
         diff = X - self.Z[:, 0][None, :]  # (N, E)
-        return self._batch(X) * (2.0 * self._c) * diff
+        c = self._c * self._inv[0] ** 2 if self.ard else self._c
+        return self._batch(X) * (2.0 * c) * diff
+
+
+class LinearFeatures(FeatureMap):
+    """Linear features φ(x) = [(x − shift)/scale, 1], E = d + 1: the linear-BLR baseline of
+    meta-test (docs/method.md "Baselines of meta-test"); the scaling only conditions the numbers."""
+
+    kind = "linear"
+
+    def __init__(self, shift, scale):
+        self.shift = np.asarray(shift, dtype=float).reshape(-1)
+        self.scale = np.asarray(scale, dtype=float).reshape(-1)
+        if self.shift.shape != self.scale.shape or not (self.scale > 0).all():
+            raise ValueError("linear features need shift and positive scale of one shape (d,)")
+        self.input_dim = self.shift.size
+        self.num_features = self.input_dim + 1
+
+    def _eval(self, x):
+        return np.concatenate([(x - self.shift) / self.scale, np.ones(1)])
+
+    def _batch(self, X):
+        return np.hstack([(X - self.shift) / self.scale, np.ones((X.shape[0], 1))])
+
+    def _batch_derivative(self, X):
+        return np.hstack([np.full_like(X, 1.0 / self.scale[0]), np.zeros_like(X)])
 
 
 class NeuralFeatures(FeatureMap):

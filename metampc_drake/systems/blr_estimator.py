@@ -15,8 +15,9 @@ A 2-D ``z`` is always read as per-output rows (its first dimension must be D).
 
 Update rules
 ------------
-* default, exact recursive BLR (``blr.info_update``, optional exponential forgetting
-  λ = ``forgetting``): the discrete state holds one information state ``[b, vec(Λ)]`` per
+* default, exact recursive BLR (``blr.multi_info_update``, the update of
+  :class:`~metampc_drake.learning.blr.MultiOutputBLR` and :func:`~metampc_drake.learning.blr.replay`;
+  optional exponential forgetting λ = ``forgetting``): the discrete state holds one information state ``[b, vec(Λ)]`` per
   output; ``alpha_mean``/``alpha_cov`` are the exact posterior moments (``blr.info_to_moments``).
 * ``sequential=(eta, sigma_w)``: the paper's sequential mean update
   ``μ ← μ + η((y − μᵀφ)φ − σ_w²μ)`` (``blr.sequential_mean_update``; MINUS sign, docs/method.md);
@@ -271,8 +272,8 @@ class BlrEstimator(LeafSystem):
                     parts = list(self._prior_info)
                     windows = [self.change_test.initial_state()] * self._D
                     resets = 1
-            parts = [blr.info_update(parts[d], phis[d], y[d], self.model.noise_var[d], self.forgetting,
-                                     self._prior_info[d]) for d in range(self._D)]
-            return np.concatenate(parts), (np.concatenate(windows) if windows else None), resets
+            new = blr.multi_info_update(np.concatenate(parts), phis, y, self.model.noise_var, self.forgetting,
+                                        self._prior_info)
+            return new, (np.concatenate(windows) if windows else None), resets
         except ValueError:  # e.g. |φ|²/σ² overflows: reject, as for any meaningless measurement
             return None
