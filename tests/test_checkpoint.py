@@ -127,8 +127,8 @@ def test_wrong_format_name(tmp_path):
 
 def test_wrong_version(tmp_path):
     ck = _ckpt()
-    ck["version"] = 2
-    with pytest.raises(CheckpointError, match="version 2"):
+    ck["version"] = 3
+    with pytest.raises(CheckpointError, match="version 3"):
         load_checkpoint(_save_raw(ck, tmp_path / "v.pt"))
 
 

@@ -194,3 +194,27 @@ def draw_track(ax, track, *, highlight=None, highlight_color="tab:orange", centr
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
+
+
+def plot_meta_test(payload: dict, trace: dict, path):
+    """``metampc meta-test``: per-task RMSE of the meta-learned model and both baselines, and the
+    first task's first output predicted online (±2σ) against the samples."""
+    tasks = payload["tasks"]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.6))
+    idx = np.arange(len(tasks))
+    for j, (key, label) in enumerate((("rmse", payload.get("method", "meta-learned")),
+                                      ("baseline_linear_rmse", "linear BLR"), ("baseline_zero_rmse", "zero"))):
+        vals = [np.nan if t[key] is None else t[key] for t in tasks]
+        a1.bar(idx + (j - 1) * 0.27, vals, width=0.27, label=label)
+    a1.set_xticks(idx, [str(t["task"]) for t in tasks], rotation=30)
+    a1.set_ylabel("online RMSE (outputs pooled)")
+    a1.legend(fontsize=8)
+    k = np.arange(len(trace["y"]))
+    m, s = np.asarray(trace["mean"]), np.sqrt(np.asarray(trace["var"]))
+    a2.fill_between(k, m - 2 * s, m + 2 * s, alpha=0.35, label="±2σ")
+    a2.plot(k, trace["y"], ".", ms=1.5, color="k", label="sample")
+    a2.plot(k, m, lw=0.8, label="prediction before the update")
+    a2.set_xlabel(f"sample of {tasks[0]['task']}")
+    a2.set_ylabel(trace["output"])
+    a2.legend(fontsize=8)
+    save_figure(fig, path)

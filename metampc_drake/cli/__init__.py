@@ -26,13 +26,13 @@ from .common import (EXIT_BAD_FILE, EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, UsageErr
 
 __all__ = ["SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
 #: commands that run MPCs in this process: one BLAS/OpenMP/torch thread, set before numpy loads
-SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate")
+SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate", "meta-test")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="metampc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (mountain_car.add_collect, race.add_collect_tires, training.add_meta_train,
+    for add in (mountain_car.add_collect, race.add_collect_tires, training.add_meta_train, training.add_meta_test,
                 mountain_car.add_elbo_landscape, mountain_car.add_mountain_car, race.add_race, race.add_evaluate,
                 tools.add_bench, tools.add_diagrams, race.add_figures):
         add(sub)

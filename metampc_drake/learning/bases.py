@@ -130,7 +130,9 @@ class SoRBasis(Basis):
     Z (E, d) are the inducing inputs, ℓ the lengthscale, s² the outputscale (both positive through
     their logs).  The prior precision is K_ZZ + jitter·I (``jitter`` absolute, stored in the
     checkpoint), used only through its Cholesky factor.  Parameters live in normalized input units
-    u = (x − shift)/scale with a *scalar* scale, so that the kernel stays isotropic in original units.
+    u = (x − shift)/scale: ``input_scale`` a scalar (the kernel stays isotropic in original units,
+    the shipped checkpoints) or one per input dimension (docs/method.md "Scaling": inputs whose
+    spreads differ 200-fold count alike); ``ard`` learns one lengthscale per input dimension.
     """
 
     kind = "sor"
@@ -138,19 +140,24 @@ class SoRBasis(Basis):
 
     def __init__(self, Z, lengthscale: float = 1.0, outputscale: float = 1.0, jitter: float = 1e-8,
                  learn_inducing: bool = True, learn_kernel: bool = True,
-                 input_shift=None, input_scale: float = 1.0):
+                 input_shift=None, input_scale=1.0, ard: bool = False):
         super().__init__()
         Z = _t(Z)
         if Z.dim() == 1:
             Z = Z.unsqueeze(-1)
         self.num_features, self.input_dim = Z.shape
         self.jitter = float(jitter)
+        self.ard = bool(ard)
         self.Z = nn.Parameter(Z, requires_grad=learn_inducing)
-        self.log_lengthscale = nn.Parameter(_t(math.log(lengthscale)), requires_grad=learn_kernel)
+        ell = _t(math.log(lengthscale))
+        self.log_lengthscale = nn.Parameter(ell.expand(self.input_dim).clone() if self.ard else ell,
+                                            requires_grad=learn_kernel)
         self.log_outputscale = nn.Parameter(_t(math.log(outputscale)), requires_grad=learn_kernel)
         shift = torch.zeros(self.input_dim, dtype=DTYPE) if input_shift is None else _t(input_shift, (self.input_dim,))
         self.register_buffer("input_shift", shift)
-        self.register_buffer("input_scale", _t(float(input_scale)))
+        scale = torch.as_tensor(input_scale, dtype=DTYPE)
+        self.register_buffer("input_scale", _t(float(scale)) if scale.numel() == 1 and scale.dim() == 0
+                             else _t(scale, (self.input_dim,)))
 
     @property
     def lengthscale(self) -> Tensor:
@@ -161,8 +168,19 @@ class SoRBasis(Basis):
         return self.log_outputscale.exp()
 
     def _k(self, U1: Tensor, U2: Tensor) -> Tensor:
-        sq = (U1.unsqueeze(-2) - U2.unsqueeze(-3)).pow(2).sum(-1)
-        return self.outputscale * torch.exp(-0.5 * sq / self.lengthscale**2)
+        if self.ard:
+            ell = self.lengthscale
+            return self.outputscale * torch.exp(-0.5 * self._sqdist(U1 / ell, U2 / ell))
+        return self.outputscale * torch.exp(-0.5 * self._sqdist(U1, U2) / self.lengthscale**2)
+
+    @staticmethod
+    def _sqdist(U1: Tensor, U2: Tensor) -> Tensor:
+        """‖u1 − u2‖²: by differences (small or 1-D inputs, the shipped checkpoints' floats), else by
+        |u1|² − 2u1ᵀu2 + |u2|² clamped at 0 (no (N, E, d) array for large inputs)."""
+        if U1.shape[-1] == 1 or U1.shape[-2] * U2.shape[-2] * U1.shape[-1] <= 4_000_000:
+            return (U1.unsqueeze(-2) - U2.unsqueeze(-3)).pow(2).sum(-1)
+        sq = U1.pow(2).sum(-1, keepdim=True) - 2.0 * U1 @ U2.transpose(-1, -2) + U2.pow(2).sum(-1).unsqueeze(-2)
+        return sq.clamp_min(0.0)
 
     def kernel(self, X1, X2, noise_var=None):
         """Squared-exponential k(X1, X2) (N1, N2)."""
@@ -188,9 +206,12 @@ class SoRBasis(Basis):
         return kd.sum(-1) - prior.quad(Phi).sum(-1)
 
     def spec(self):
+        """Original units: Z·scale + shift, ℓ·scale (one number, or (d,) per input dimension)."""
         s = self.input_scale.detach()
         Z = self.Z.detach() * s + self.input_shift
-        return {"kind": "sor", "Z": Z.clone(), "lengthscale": float(self.lengthscale.detach() * s),
+        ell = self.lengthscale.detach() * s
+        ell = float(ell) if ell.numel() == 1 else ell.expand(self.input_dim).clone()
+        return {"kind": "sor", "Z": Z.clone(), "lengthscale": ell,
                 "outputscale": float(self.outputscale.detach()), "jitter": self.jitter}
 
 

@@ -44,7 +44,9 @@ import torch
 from .featuremap import CosineFeatures, FeatureMap, FeatureModel, NeuralFeatures, SoRFeatures
 
 FORMAT = "metampc_drake.features"
-VERSION = 1
+#: the version written; :data:`VERSIONS` are read (version 1 files load as they are: same floats)
+VERSION = 2
+VERSIONS = (1, 2)
 BASIS_KINDS = ("cosine", "sor", "neural")
 TOP_KEYS = ("format", "version", "method", "system", "basis", "input_dim", "output_dim", "num_features",
             "prior", "noise_var", "training")
@@ -81,7 +83,7 @@ def _plain(obj):
 
 
 def make_checkpoint(*, method: str, system: str, basis: dict, prior_mean, prior_cov, noise_var,
-                    prior_rule: str, training: dict | None = None) -> dict:
+                    prior_rule: str, training: dict | None = None, baselines: dict | None = None) -> dict:
     """Assemble and validate a checkpoint dict (missing ``training`` entries get neutral defaults)."""
     basis = _plain(basis)
     mean = torch.as_tensor(_plain(prior_mean), dtype=torch.float64)
@@ -102,6 +104,8 @@ def make_checkpoint(*, method: str, system: str, basis: dict, prior_mean, prior_
     ckpt = {"format": FORMAT, "version": VERSION, "method": str(method), "system": str(system), "basis": basis,
             "input_dim": int(d), "output_dim": int(D), "num_features": int(E),
             "prior": {"mean": mean, "cov": cov, "rule": str(prior_rule)}, "noise_var": nv, "training": train}
+    if baselines is not None:
+        ckpt["baselines"] = _plain(baselines)
     return validate_checkpoint(ckpt)
 
 
@@ -207,8 +211,9 @@ def validate_checkpoint(ckpt) -> dict:
         raise CheckpointError(f"wrong format name {ckpt['format']!r} (expected {FORMAT!r})")
     if "version" not in ckpt:
         raise CheckpointError("missing key 'version'")
-    if isinstance(ckpt["version"], bool) or ckpt["version"] != VERSION:
-        raise CheckpointError(f"unsupported checkpoint version {ckpt['version']!r} (expected {VERSION})")
+    if isinstance(ckpt["version"], bool) or ckpt["version"] not in VERSIONS:
+        raise CheckpointError(f"unsupported checkpoint version {ckpt['version']!r} (expected one of "
+                              f"{', '.join(map(str, VERSIONS))})")
     _require(ckpt, TOP_KEYS, "")
     _check_plain(ckpt, "")
     _check_finite(ckpt, "")
@@ -232,7 +237,12 @@ def validate_checkpoint(ckpt) -> dict:
             raise CheckpointError(f"cosine basis needs num_features = input_dim = 1, got num_features={E}, input_dim={d}")
     elif kind == "sor":
         _tensor(basis["Z"], "basis.Z", (E, d))
-        _num(basis["lengthscale"], "basis.lengthscale", positive=True)
+        if torch.is_tensor(basis["lengthscale"]) and ckpt["version"] >= 2:
+            ell = _tensor(basis["lengthscale"], "basis.lengthscale", (d,))
+            if not bool((ell > 0).all()):
+                raise CheckpointError("'basis.lengthscale' must be positive")
+        else:
+            _num(basis["lengthscale"], "basis.lengthscale", positive=True)
         _num(basis["outputscale"], "basis.outputscale", positive=True)
         _num(basis["jitter"], "basis.jitter", nonneg=True)
     else:
@@ -274,8 +284,31 @@ def validate_checkpoint(ckpt) -> dict:
     _num(training["final_loss"], "training.final_loss")
     _num(training["seconds"], "training.seconds", nonneg=True)
     _int(training["param_count"], "training.param_count", 0)
+    if "baselines" in ckpt:
+        _check_baselines(ckpt["baselines"], d, D)
     check_plausible(ckpt)
     return ckpt
+
+
+def _check_baselines(entry, d: int, D: int):
+    """``baselines.linear`` (version 2): shift, scale (d,), prior mean (D, d+1), cov (D, d+1, d+1)
+    positive definite, noise_var (D,) positive."""
+    entry = _dict(entry, "baselines")
+    if "linear" not in entry:
+        return
+    lin = _dict(entry["linear"], "baselines.linear")
+    _require(lin, ("shift", "scale", "prior", "noise_var"), "baselines.linear")
+    _tensor(lin["shift"], "baselines.linear.shift", (d,))
+    if not bool((_tensor(lin["scale"], "baselines.linear.scale", (d,)) > 0).all()):
+        raise CheckpointError("'baselines.linear.scale' must be positive")
+    prior = _dict(lin["prior"], "baselines.linear.prior")
+    _require(prior, ("mean", "cov", "rule"), "baselines.linear.prior")
+    _tensor(prior["mean"], "baselines.linear.prior.mean", (D, d + 1))
+    cov = _tensor(prior["cov"], "baselines.linear.prior.cov", (D, d + 1, d + 1)).to(torch.float64)
+    if bool((torch.linalg.cholesky_ex(cov)[1] != 0).any()):
+        raise CheckpointError("'baselines.linear.prior.cov' is not positive definite")
+    if not bool((_tensor(lin["noise_var"], "baselines.linear.noise_var", (D,)) > 0).all()):
+        raise CheckpointError("'baselines.linear.noise_var' must be positive")
 
 
 def _reference_scale(ckpt):
@@ -315,7 +348,7 @@ def _input_points(ckpt) -> np.ndarray:
                                   "(and the scale positive)")
         lo, hi = shift - 4.0 * scale, shift + 4.0 * scale
     elif basis["kind"] == "sor":
-        Z, ell = _np(basis["Z"]).reshape(-1, d), float(basis["lengthscale"])
+        Z, ell = _np(basis["Z"]).reshape(-1, d), _np(basis["lengthscale"])
         lo, hi = Z.min(axis=0) - 3.0 * ell, Z.max(axis=0) + 3.0 * ell
     else:
         lo, hi = -np.ones(d), np.ones(d)
@@ -461,7 +494,9 @@ def features_from_spec(basis: dict) -> FeatureMap:
     if kind == "cosine":
         return CosineFeatures(float(basis["omega"]), float(basis["Ts"]))
     if kind == "sor":
-        return SoRFeatures(_np(basis["Z"]), float(basis["lengthscale"]), float(basis["outputscale"]))
+        ell = basis["lengthscale"]
+        ell = _np(ell) if torch.is_tensor(ell) else float(ell)
+        return SoRFeatures(_np(basis["Z"]), ell, float(basis["outputscale"]))
     if kind == "neural":
         return NeuralFeatures([_np(W) for W in basis["weights"]], [_np(b) for b in basis["biases"]])
     raise CheckpointError(f"unknown basis kind {kind!r}")

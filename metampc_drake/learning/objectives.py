@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from .bases import DTYPE, Basis, CosineBasis, NeuralBasis
-from .posterior import LOG_2PI, Gaussian, blr_posterior, gaussian_kl
+from .posterior import LOG_2PI, Gaussian, blr_posterior, gaussian_kl, predict_y
 
 Tensor = torch.Tensor
 
@@ -231,3 +231,117 @@ def neg_elbo_cosine_landscape(tasks, omegas, Ts, prior_var: float = 1.0, noise_v
     Phi = -float(Ts) * torch.cos(w * tb.X[..., :1]) * tb.mask.unsqueeze(-1)  # (W, M, N, 1)
     terms = _elbo_terms(Phi, tb.Y.unsqueeze(0), prior, nv, None, "analytic", 0, None, tb.counts)  # (W, M, 1)
     return (-terms.sum((-2, -1))).numpy()
+
+
+# ----------------------------------------------------------------------------- real-log sizes
+
+def _rows(N: int, size: int | None, generator, indices=None):
+    """(row indices, N/B): ``indices`` if given, all rows if ``size`` ≥ N or None, else a uniform
+    draw of ``size`` rows without replacement (torch.randperm with ``generator``), sorted."""
+    if indices is not None:
+        idx = torch.as_tensor(indices, dtype=torch.long)
+        return idx, N / idx.numel()
+    if size is None or size >= N:
+        return None, 1.0
+    idx = torch.randperm(N, generator=generator)[:size].sort().values
+    return idx, N / size
+
+
+def mmpc_elbo_minibatch(basis: Basis, noise_var: Tensor, tasks, batch_size: int | None,
+                        generator: torch.Generator | None = None, *, trace_term: bool = True,
+                        indices=None) -> Tensor:
+    """An unbiased estimate of Σ_m ELBO_m (:func:`mmpc_elbo`) from B rows of each task (docs/method.md,
+    "Minibatch objective").
+
+    The ELBO is a sum over samples once q_m is fixed:
+    ELBO_m(θ, q) = Σ_i ℓ_i(θ, q) − KL(q ‖ p_θ) with ℓ_i the expected log-likelihood and trace term of
+    sample i. Here q_m is the exact task posterior at the current θ, computed from all rows without a
+    gradient, and Σ_i ℓ_i is estimated by (N_m/B)·Σ_{i∈batch}: the expectation over the uniform draw
+    of the batch is the full ELBO, exactly. Since q_m maximizes ELBO_m(θ, ·), ∂ELBO_m/∂q = 0 there and
+    the gradient with q held fixed is the full objective's gradient (the envelope theorem): its
+    expectation is the full gradient too. ``tasks``: [(X (N, d), Y (N, D))] tensors (normalized);
+    ``indices``: one row-index list per task instead of the draws (tests enumerate them).
+    """
+    D = noise_var.shape[0]
+    with torch.no_grad():
+        prior0 = basis.prior_gaussian(noise_var)
+        nv0 = noise_var.detach()
+        qs = [blr_posterior(basis.phi(X), Y, Gaussian(prior0.mean.detach(), prior0.prec_chol.detach()), nv0)
+              for X, Y in tasks]
+    prior = basis.prior_gaussian(noise_var)
+    total = torch.zeros((), dtype=DTYPE)
+    for m, ((X, Y), q) in enumerate(zip(tasks, qs)):
+        idx, scale = _rows(X.shape[0], batch_size, generator, None if indices is None else indices[m])
+        Xb, Yb = (X, Y) if idx is None else (X[idx], Y[idx])
+        Phi = basis.phi(Xb)
+        ll = expected_loglik(Phi, Yb, q, noise_var)
+        if trace_term and not basis.degenerate:
+            ll = ll - basis.trace_gap(Xb, Phi, prior).reshape(1) / (2 * noise_var.reshape(D))
+        total = total + scale * ll.sum() - gaussian_kl(q, prior).sum()
+    return total
+
+
+def exact_gp_lml_subsets(kernel, noise_var: Tensor, tasks, points: int, generator: torch.Generator | None = None
+                         ) -> Tensor:
+    """MMPC-GP at real-log sizes: Σ_m log N(y_S | 0, K_SS + σ²I) on a seeded uniform draw S of
+    ``points`` rows of each task (all rows of a shorter task), drawn afresh at every call; the
+    expected value of this objective (over S) is what Adam maximizes (docs/method.md)."""
+    total = torch.zeros((), dtype=DTYPE)
+    for X, Y in tasks:
+        idx, _ = _rows(X.shape[0], points, generator)
+        Xs, Ys = (X, Y) if idx is None else (X[idx], Y[idx])
+        total = total + gp_lml(kernel(Xs, Xs), Ys, noise_var)
+    return total
+
+
+def alpaca_minibatch_loss(basis: NeuralBasis, noise_var: Tensor, tasks, generator: torch.Generator | None = None,
+                          *, context_max: int = 1000, test_points: int = 128, p_empty: float = 0.25) -> Tensor:
+    """ALPaCA's loss (:func:`alpaca_loss`) on a draw of rows per task, so its prior alone is trained too.
+
+    Per task: a context size n = 0 with probability ``p_empty``, else log-uniform on 1..H
+    (n = ⌊exp(u·log(H + 1))⌋ clamped to 1..H, H = min(context_max, N − T)); a uniform draw of n + T
+    rows without replacement, T = min(test_points, N − 1): the first n condition the last layer,
+    the last T are scored by the posterior predictive. Mean over scored points, then over tasks.
+    """
+    L0 = basis.lam_chol()
+    lam0 = L0 @ L0.T
+    a0 = basis.alpha0
+    losses = []
+    for X, Y in tasks:
+        N = X.shape[0]
+        T = min(int(test_points), N - 1)
+        H = max(0, min(int(context_max), N - T))
+        u = torch.rand(2, generator=generator, dtype=DTYPE)
+        if H == 0 or float(u[0]) < p_empty:
+            n = 0
+        else:
+            n = int(min(max(math.floor(math.exp(float(u[1]) * math.log(H + 1))), 1), H))
+        perm = torch.randperm(N, generator=generator)[:n + T]
+        ctx, test = perm[:n], perm[n:]
+        Phi = basis.phi(X[perm])
+        Pc, Pt = Phi[:n], Phi[n:]
+        lam_n = lam0 + Pc.T @ Pc
+        Ln = torch.linalg.cholesky(lam_n)
+        abar = torch.cholesky_solve(lam0 @ a0.T + Pc.T @ Y[ctx], Ln)  # (E, D)
+        mean = Pt @ abar
+        w = torch.linalg.solve_triangular(Ln, Pt.T, upper=False).pow(2).sum(0)  # (T,)
+        var = noise_var.reshape(1, -1) * (1 + w).unsqueeze(-1)
+        ll = (-0.5 * (LOG_2PI + torch.log(var) + (Y[test] - mean).pow(2) / var)).sum(-1)
+        losses.append(-ll.mean())
+    return torch.stack(losses).mean()
+
+
+@torch.no_grad()
+def holdout_log_density(basis: Basis, noise_var: Tensor, train, held_out) -> float:
+    """Mean log predictive density of the held-out rows of every task (all outputs pooled): the
+    task's BLR posterior from its training rows, under the basis prior (MMPC, MMPC-GP) or the learned
+    prior (ALPaCA), predicting y = φᵀα + w (docs/method.md, "Held-out stopping")."""
+    prior = basis.prior_gaussian(noise_var)
+    total, count = 0.0, 0
+    for (X, Y), (Xv, Yv) in zip(train, held_out):
+        q = blr_posterior(basis.phi(X), Y, prior, noise_var)
+        mean, var = predict_y(q, basis.phi(Xv), noise_var)  # (D, Nv)
+        ll = -0.5 * (LOG_2PI + torch.log(var) + (Yv.T - mean).pow(2) / var)
+        total += float(ll.sum())
+        count += ll.numel()
+    return total / max(count, 1)

@@ -26,8 +26,11 @@ from tqdm.auto import tqdm
 
 from .bases import DTYPE, CosineBasis, MetaModel, NeuralBasis, SoRBasis, neural_param_count
 from .checkpoint import make_checkpoint
-from .objectives import TaskBatch, alpaca_loss, as_task_tensors, exact_gp_lml, mmpc_elbo
+from .baselines import fit_linear_baseline
+from .objectives import (TaskBatch, alpaca_loss, alpaca_minibatch_loss, as_task_tensors, exact_gp_lml,
+                         exact_gp_lml_subsets, holdout_log_density, mmpc_elbo, mmpc_elbo_minibatch)
 from .posterior import blr_posterior
+from .priors import choose_prior, rule_text, sufficient_stats, task_moments
 
 METHODS = ("mmpc", "mmpc-gp", "alpaca", "cosine")
 TASK_MOMENTS_RULE = (
@@ -35,6 +38,20 @@ TASK_MOMENTS_RULE = (
     "covariance (ddof=1; 0 for one task) of the mu_m + average task posterior covariance Sigma_m "
     "+ 1e-9*(trace/E)*I, with spread = {spread:g}; per output dim, in original units")
 ALPACA_RULE = "learned: N(alpha0, sigma^2 Lambda0^-1) (ALPaCA prior), per output dim, in original units"
+HOLDOUT_RULE = ("each task's rows, in time order, cut into min({blocks}, N_m) contiguous blocks; round({fraction:g} x "
+                "blocks) of them (at least 1) held out, chosen by numpy default_rng([{seed}, m]); every "
+                "eval_every steps the held-out rows' mean log predictive density (BLR from the task's other rows) "
+                "is scored; training stops after holdout_patience evaluations without a rise of holdout_tol "
+                "and keeps the parameters of the best score")
+MINIBATCH_RULE = ("per step and task a uniform draw of B rows without replacement (torch.randperm, the training "
+                  "seed's generator); q_m the exact posterior of all rows, held fixed; (N_m/B) x the batch's "
+                  "expected log-likelihood and trace terms minus KL(q_m || p): an unbiased estimate of the ELBO and "
+                  "of its gradient")
+GP_SUBSAMPLE_RULE = ("per step and task a uniform draw of {points} rows without replacement (torch.randperm, "
+                     "seed {seed}'s generator), sorted in time; the exact GP log marginal likelihood of those rows")
+ALPACA_DRAW_RULE = ("per step and task: context size 0 with probability p_empty, else log-uniform on 1..H "
+                    "(H = min(context_max, N - T)); a uniform draw of n + T rows, the first n the context, the "
+                    "last T (test_points) scored")
 
 
 def _split_tasks(tasks, task_labels):
@@ -72,23 +89,6 @@ def alpaca_hidden(input_dim: int, num_features: int, output_dim: int, target: in
     return [best] * layers
 
 
-def task_moments(means: torch.Tensor, covs: torch.Tensor, spread: float = 1.0):
-    """Task-moments online prior from task posteriors means (M, D, E), covs (M, D, E, E).
-
-    The between-task covariance is widened by ``spread²``: seven task means underestimate the
-    spread of the task distribution, and meta-test tasks may lie outside the training range.
-    """
-    M, D, E = means.shape
-    mean = means.mean(0)
-    dev = means - mean
-    scov = torch.einsum("mdi,mdj->dij", dev, dev) / (M - 1) if M > 1 else torch.zeros(D, E, E, dtype=DTYPE)
-    cov = spread**2 * scov + covs.mean(0)
-    cov = 0.5 * (cov + cov.transpose(-1, -2))
-    tr = torch.diagonal(cov, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)
-    cov = cov + 1e-9 * tr.reshape(D, 1, 1) * torch.eye(E, dtype=DTYPE)
-    return mean, cov
-
-
 @dataclass(frozen=True)
 class TrainingSettings:
     """How a basis is meta-trained; the defaults are those of the shipped checkpoints.
@@ -123,7 +123,29 @@ class TrainingSettings:
     alpaca_layers: int = 2
     alpaca_param_ratio: float = 100.0
     standardize: bool = True  #: normalize inputs and outputs (module docstring)
-    prior_spread: float = 4.0
+    prior_spread: float | None = 4.0  #: None: chosen by the leave-one-task-out evidence (priors.py)
+    prior_floor: float | None = 0.0  #: κ of the isotropic floor (priors.py); None: chosen likewise
+    input_scaling: str = "scalar"  #: SoR input scale: "scalar" (one, isotropic) or "per-dim"
+    ard: bool = False  #: SoR: one learned lengthscale per input dimension
+    batch_size: int | None = None  #: MMPC: rows per task per step (None: all; the minibatch ELBO)
+    gp_points: int | None = None  #: MMPC-GP: rows per task per step (None: all; a fresh seeded draw)
+    alpaca_minibatch: bool = False  #: ALPaCA: a draw of rows per task (objectives.alpaca_minibatch_loss)
+    alpaca_test_points: int = 128
+    alpaca_p_empty: float = 0.25  #: probability of an empty context (the prior alone is scored)
+    holdout: float = 0.0  #: fraction of each task's blocks held out for stopping (0: the plateau rule)
+    holdout_blocks: int = 10
+    eval_every: int = 20  #: steps between held-out evaluations
+    holdout_patience: int = 10  #: evaluations without improvement before stopping
+    holdout_tol: float = 1e-3  #: an improvement: the held-out mean log density rises by this (nats per value)
+    linear_baseline: bool = False  #: fit the linear meta-test baseline into the checkpoint
+
+
+#: the settings of ``metampc meta-train --data`` (a user's task dataset; docs/method.md): per-dimension
+#: input scaling with one lengthscale per input, minibatches at real-log sizes, held-out stopping, the
+#: prior's spread and floor chosen by the leave-one-task-out evidence, the linear baseline stored
+DATA_SETTINGS = TrainingSettings(system="user", input_scaling="per-dim", ard=True, batch_size=1000,
+                                 gp_points=400, alpaca_minibatch=True, context_max=1000, holdout=0.2,
+                                 prior_spread=None, prior_floor=None, linear_baseline=True)
 
 
 @dataclass
@@ -155,8 +177,14 @@ def meta_train(tasks, method: str, settings: TrainingSettings | None = None, *, 
     Bit-for-bit reproducible for a seed.
     """
     s = replace(settings or TrainingSettings(), **overrides)
-    if not s.prior_spread > 0:
+    if s.prior_spread is not None and not s.prior_spread > 0:
         raise ValueError(f"prior_spread must be positive, got {s.prior_spread}")
+    if s.prior_floor is not None and not s.prior_floor >= 0:
+        raise ValueError(f"prior_floor must be non-negative, got {s.prior_floor}")
+    if s.input_scaling not in ("scalar", "per-dim"):
+        raise ValueError(f"input_scaling must be 'scalar' or 'per-dim', got {s.input_scaling!r}")
+    if not 0.0 <= s.holdout < 1.0:
+        raise ValueError(f"holdout must be in [0, 1), got {s.holdout}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     data, labels = _split_tasks(tasks, task_labels)
@@ -191,8 +219,13 @@ def _meta_train(data, labels, method: str, E: int, s: TrainingSettings, progress
     d, D = data[0][0].shape[1], data[0][1].shape[1]
     scaling = _scaling(data, d, D, s.standardize)
     norm_data = [(X, Y / scaling.c) for X, Y in data]
-    mmpc_count = E * d + 2 + D  # Z, ℓ, s², σ² of the MMPC model for the same E, d, D
-    obj = _objective(method, data, norm_data, scaling, E, d, D, mmpc_count, s)
+    splits = [holdout_split(X.shape[0], s.holdout, s.holdout_blocks, s.seed, m) for m, (X, _) in enumerate(data)]
+    train = [(X[tr], Y[tr]) for (X, Y), (tr, _) in zip(norm_data, splits)]
+    held_out = [(X[va], Y[va]) for (X, Y), (_, va) in zip(norm_data, splits)]
+    use_holdout = s.holdout > 0 and all(len(va) for _, va in splits)
+    mmpc_count = E * d + (1 + (d - 1) * bool(s.ard)) + 1 + D  # Z, ℓ, s², σ² of the MMPC model for the same E, d, D
+    obj = _objective(method, [(data[m][0][tr], data[m][1][tr]) for m, (tr, _) in enumerate(splits)], train,
+                     scaling, E, d, D, mmpc_count, s)
     params = [p for p in obj.model.parameters() if p.requires_grad]
     param_count = sum(p.numel() for p in params)
     eval_seed = s.seed + 1_000_003
@@ -202,9 +235,14 @@ def _meta_train(data, labels, method: str, E: int, s: TrainingSettings, progress
             return float(obj.loss_fn(torch.Generator().manual_seed(eval_seed)))
 
     initial_loss = evaluate()
-    history, steps, stopped = _adam(obj, params, gen, s, progress, method)
+    if use_holdout:
+        history, steps, stopped, holdout_info = _adam_holdout(obj, params, gen, s, progress, method, train, held_out)
+        holdout_info["rule"] = HOLDOUT_RULE.format(blocks=s.holdout_blocks, fraction=s.holdout, seed=s.seed)
+        obj.info["holdout"] = holdout_info
+    else:
+        history, steps, stopped = _adam(obj, params, gen, s, progress, method)
     final_norm = evaluate()
-    prior = _online_prior(obj, norm_data, scaling.c, E, D, method, s.prior_spread)
+    prior = _online_prior(obj, norm_data, scaling.c, E, D, method, s)
     training = {
         "objective": obj.name,
         "tasks": {"count": len(data), "labels": labels, "sizes": [int(X.shape[0]) for X, _ in data]},
@@ -230,9 +268,14 @@ def _meta_train(data, labels, method: str, E: int, s: TrainingSettings, progress
         "task_posterior_means": prior["means"].clone(),
         **obj.info,
     }
+    baselines = None
+    if s.linear_baseline:
+        baselines = {"linear": fit_linear_baseline([(X.numpy(), Y.numpy()) for X, Y in data],
+                                                   spread=s.prior_spread, floor=s.prior_floor)}
+    training["seconds"] = time.perf_counter() - t0
     return make_checkpoint(method=method, system=s.system, basis=prior["spec"], prior_mean=prior["mean"],
                            prior_cov=prior["cov"], noise_var=prior["noise_var"], prior_rule=prior["rule"],
-                           training=training)
+                           training=training, baselines=baselines)
 
 
 def _scaling(data, d: int, D: int, standardize: bool) -> _Scaling:
@@ -258,12 +301,34 @@ def _objective(method, data, norm_data, scaling: _Scaling, E, d, D, mmpc_count, 
     info: dict = {}
     if method in ("mmpc", "mmpc-gp"):
         Xall = torch.cat([X for X, _ in data])
-        U = (Xall - scaling.shift) / scaling.scalar_scale
+        in_scale = scaling.dim_std if (s.input_scaling == "per-dim" and d > 1) else scaling.scalar_scale
+        U = (Xall - scaling.shift) / in_scale
         Z0 = inducing_quantiles(U, E, s.seed)
         basis = SoRBasis(Z0, lengthscale=s.lengthscale_init, outputscale=s.outputscale_init, jitter=s.jitter,
-                         learn_inducing=(method == "mmpc"), input_shift=scaling.shift, input_scale=scaling.scalar_scale)
+                         learn_inducing=(method == "mmpc"), input_shift=scaling.shift, input_scale=in_scale,
+                         ard=s.ard)
         model = MetaModel(basis, D, s.noise_var_init)
-        if method == "mmpc":
+        info["input_scaling"] = s.input_scaling if d > 1 else "scalar"
+        info["ard"] = bool(s.ard)
+        if method == "mmpc" and s.batch_size is not None:
+            name = (f"-ELBO (MMPC, SoR, minibatch of {s.batch_size} rows per task and step: the unbiased estimate "
+                    f"of objectives.mmpc_elbo_minibatch, trace term {'on' if s.trace_term else 'off'})")
+            info["minibatch"] = {"rows_per_task": int(s.batch_size), "rule": MINIBATCH_RULE}
+            tensors = [(X, Y) for X, Y in norm_data]
+
+            def loss_fn(g):
+                return -mmpc_elbo_minibatch(basis, model.noise_var, tensors, s.batch_size, g,
+                                            trace_term=s.trace_term)
+        elif method == "mmpc-gp" and s.gp_points is not None and any(X.shape[0] > s.gp_points for X, _ in norm_data):
+            name = (f"-sum_m exact GP log marginal likelihood (MMPC-GP) on {s.gp_points} rows of each task, "
+                    "drawn afresh every step")
+            info["subsample"] = {"points_per_task": int(s.gp_points), "rule": GP_SUBSAMPLE_RULE.format(
+                points=s.gp_points, seed=s.seed)}
+            tensors = [(X, Y) for X, Y in norm_data]
+
+            def loss_fn(g):
+                return -exact_gp_lml_subsets(basis.kernel, model.noise_var, tensors, s.gp_points, g)
+        elif method == "mmpc":
             name = f"-ELBO (MMPC, SoR, {s.expectation} expectation, trace term {'on' if s.trace_term else 'off'})"
 
             def loss_fn(g):
@@ -291,6 +356,17 @@ def _objective(method, data, norm_data, scaling: _Scaling, E, d, D, mmpc_count, 
     model = MetaModel(basis, D, s.noise_var_init)
     info["hidden"] = [int(h) for h in hidden]
     info["context_max"] = -1 if s.context_max is None else int(s.context_max)
+    if s.alpaca_minibatch:
+        tensors = [(X, Y) for X, Y in norm_data]
+        cmax = 1000 if s.context_max is None else int(s.context_max)
+        info["minibatch"] = {"context_max": cmax, "test_points": int(s.alpaca_test_points),
+                             "p_empty": float(s.alpaca_p_empty), "rule": ALPACA_DRAW_RULE}
+
+        def loss_fn(g):
+            return alpaca_minibatch_loss(basis, model.noise_var, tensors, g, context_max=cmax,
+                                         test_points=s.alpaca_test_points, p_empty=s.alpaca_p_empty)
+        return _Objective(basis, model, loss_fn, "ALPaCA negative mean posterior-predictive log-likelihood "
+                          "(context sizes: empty or log-uniform)", log_c, info)
 
     def loss_fn(g):
         return alpaca_loss(basis, model.noise_var, batch, generator=g, context_max=s.context_max,
@@ -341,7 +417,7 @@ def _adam(obj: _Objective, params, gen, s: TrainingSettings, progress: bool, met
     return history, steps, stopped
 
 
-def _online_prior(obj: _Objective, norm_data, c, E: int, D: int, method: str, prior_spread: float) -> dict:
+def _online_prior(obj: _Objective, norm_data, c, E: int, D: int, method: str, s: TrainingSettings) -> dict:
     """Task posteriors and the online prior in original units; the basis spec and σ²."""
     basis, model, info = obj.basis, obj.model, obj.info
     with torch.no_grad():
@@ -350,24 +426,115 @@ def _online_prior(obj: _Objective, norm_data, c, E: int, D: int, method: str, pr
         c2 = c.pow(2)
         bp_mean = prior.mean.expand(D, E) * c.reshape(D, 1)
         bp_cov = prior.cov().expand(D, E, E) * c2.reshape(D, 1, 1)
-        means, covs = [], []
+        means, covs, means_n, covs_n, stats = [], [], [], [], []
         for X, Y in norm_data:
-            q = blr_posterior(basis.phi(X), Y, prior, nv)
+            Phi = basis.phi(X)
+            q = blr_posterior(Phi, Y, prior, nv)
+            means_n.append(q.mean)
+            covs_n.append(q.cov())
             means.append(q.mean * c.reshape(D, 1))
             covs.append(q.cov() * c2.reshape(D, 1, 1))
+            if method != "alpaca" and (s.prior_spread is None or s.prior_floor is None):
+                stats.append(sufficient_stats(Phi.numpy(), Y.numpy()))
         means, covs = torch.stack(means), torch.stack(covs)
         if method == "alpaca":
             prior_mean, prior_cov, rule = bp_mean.clone(), 0.5 * (bp_cov + bp_cov.transpose(-1, -2)), ALPACA_RULE
         else:
-            prior_mean, prior_cov = task_moments(means, covs, prior_spread)
-            rule = TASK_MOMENTS_RULE.format(spread=prior_spread)
+            spread, floor = s.prior_spread, s.prior_floor
+            chosen = spread is None or floor is None
+            if chosen:
+                spread, floor, table = choose_prior(
+                    torch.stack(means_n), torch.stack(covs_n), stats, nv.numpy(),
+                    **({"spreads": [spread]} if spread is not None else {}),
+                    **({"floors": [floor]} if floor is not None else {}))
+                info["prior_choice"] = table
+            prior_mean, prior_cov = task_moments(means, covs, spread, floor)
+            rule = (TASK_MOMENTS_RULE.format(spread=spread) if not chosen and not floor
+                    else rule_text(spread, floor, chosen))
         noise_orig = nv * c2
         spec = basis.spec()
         if method in ("mmpc", "mmpc-gp"):
-            info["hyperparameters_normalized"] = {"lengthscale": float(basis.lengthscale),
+            ell = basis.lengthscale.detach()
+            info["hyperparameters_normalized"] = {"lengthscale": float(ell) if ell.numel() == 1 else ell.clone(),
                                                   "outputscale": float(basis.outputscale)}
         if method == "cosine":
             info["hyperparameters_normalized"] = {"prior_var": float(basis.prior_var)}
             info["prior_var"] = (basis.prior_var.detach() * c2).clone()  # λ in original units, per output
     return {"mean": prior_mean, "cov": prior_cov, "rule": rule, "noise_var": noise_orig, "spec": spec,
             "bp_mean": bp_mean, "bp_cov": bp_cov, "means": means}
+
+
+def holdout_split(n: int, fraction: float, blocks: int, seed: int, task_index: int):
+    """(training rows, held-out rows) of a task of n rows (``HOLDOUT_RULE``; no held-out rows when
+    ``fraction`` is 0 or the task is too short to keep two training rows)."""
+    rows = np.arange(n)
+    if fraction <= 0:
+        return torch.as_tensor(rows), torch.as_tensor(rows[:0])
+    B = max(1, min(int(blocks), n))
+    k = max(1, int(round(fraction * B)))
+    parts = np.array_split(rows, B)
+    chosen = np.random.default_rng([int(seed), int(task_index)]).choice(B, size=k, replace=False)
+    val = np.sort(np.concatenate([parts[i] for i in chosen]))
+    train = np.setdiff1d(rows, val)
+    if train.size < 2:
+        return torch.as_tensor(rows), torch.as_tensor(rows[:0])
+    return torch.as_tensor(train), torch.as_tensor(val)
+
+
+def _adam_holdout(obj: _Objective, params, gen, s: TrainingSettings, progress: bool, method: str, train, held_out):
+    """Adam stopped on the held-out score (``HOLDOUT_RULE``); keeps the best parameters.
+    (loss history, steps, why it stopped, the held-out record)."""
+    model, loss_fn = obj.model, obj.loss_fn
+    opt = torch.optim.Adam(params, lr=s.lr)
+    history, scores = [], []
+    best_score, best_step, best_state, since = -math.inf, 0, None, 0
+    stopped, steps = "max_steps", 0
+
+    def score():
+        return holdout_log_density(obj.basis, model.noise_var.detach(), train, held_out)
+
+    bar = tqdm(total=s.max_steps, disable=not progress, desc=f"meta-train {method}", leave=False)
+    try:
+        for step in range(s.max_steps + 1):
+            if step % s.eval_every == 0 or step == s.max_steps:
+                try:
+                    sc = score()
+                except torch.linalg.LinAlgError:
+                    sc = -math.inf
+                scores.append([step, sc])
+                if sc > best_score:
+                    since = 0 if sc > best_score + s.holdout_tol else since + 1
+                    best_score, best_step = sc, step
+                    best_state = {k: v.clone() for k, v in model.state_dict().items()}
+                else:
+                    since += 1
+                if since >= s.holdout_patience:
+                    stopped = "held-out score"
+                    break
+            if step == s.max_steps:
+                break
+            opt.zero_grad(set_to_none=True)
+            try:
+                loss = loss_fn(gen)
+                ok = bool(torch.isfinite(loss))
+                if ok:
+                    loss.backward()
+                    ok = all(bool(torch.isfinite(p.grad).all()) for p in params if p.grad is not None)
+            except torch.linalg.LinAlgError:
+                ok = False
+            if not ok:
+                stopped = "numerical failure (kept the best held-out step)"
+                break
+            history.append(float(loss.detach()))
+            opt.step()
+            steps = step + 1
+            bar.update(1)
+            if step % 10 == 0:
+                bar.set_postfix(loss=f"{history[-1]:.5g}", held_out=f"{best_score:.4g}")
+    finally:
+        bar.close()
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    return history, steps, stopped, {"best_step": int(best_step), "best_score": float(best_score),
+                                     "scores": scores, "fraction": float(s.holdout),
+                                     "blocks": int(s.holdout_blocks)}
