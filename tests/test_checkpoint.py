@@ -59,7 +59,7 @@ def test_round_trip(tmp_path, kind):
     assert [p.name for p in path.parent.iterdir()] == ["model.pt"]  # no temp file left behind
     back = load_checkpoint(path)
     _assert_same(ck, back)
-    assert back["format"] == FORMAT and back["version"] == VERSION
+    assert back["format"] == FORMAT and back["version"] == 1  # no version-2 feature: version 1 is written
     fm = feature_model_from_checkpoint(path)
     assert fm.meta["method"] == ck["method"] and fm.prior_cov.shape == tuple(ck["prior"]["cov"].shape)
     np.testing.assert_array_equal(fm.noise_var, ck["noise_var"].numpy())
@@ -367,3 +367,32 @@ def test_plausibility_threshold_on_a_known_prior(amplitude, ok):
         else:
             with pytest.raises(CheckpointError, match=f"reaches {amplitude:.3g} over inputs"):
                 make_checkpoint(**kwargs)
+
+
+def test_version_2_per_dimension_lengthscale_and_baselines(tmp_path):
+    """Version 2 (docs/method.md "Checkpoint format"): a (d,) SoR lengthscale and ``baselines.linear``;
+    written as version 2, read back to the bit, features by the per-dimension formula; a version-1
+    dict may not carry a tensor lengthscale."""
+    from metampc_drake.learning.baselines import fit_linear_baseline
+    rng = np.random.default_rng(0)
+    E, d, D = 3, 2, 2
+    Z = torch.tensor(rng.normal(size=(E, d)))
+    ell = torch.tensor([0.01, 3.0])
+    tasks = [(rng.normal(size=(20, d)), rng.normal(size=(20, D))) for _ in range(3)]
+    ck = make_checkpoint(method="mmpc", system="user", basis={"kind": "sor", "Z": Z, "lengthscale": ell,
+                                                              "outputscale": 1.5, "jitter": 1e-8},
+                         prior_mean=np.zeros((D, E)), prior_cov=np.stack([np.eye(E)] * D), noise_var=[0.1, 0.2],
+                         prior_rule="test", baselines={"linear": fit_linear_baseline(tasks, 1.0, 0.0)})
+    assert ck["version"] == VERSION == 2
+    back = load_checkpoint(save_checkpoint(ck, tmp_path / "v2.pt"))
+    _assert_same(ck, back)
+    x = np.array([0.02, -1.0])
+    phi = feature_model_from_checkpoint(back).features(x)
+    by_hand = 1.5 * np.exp(-0.5 * (((x - Z.numpy()) / ell.numpy()) ** 2).sum(1))
+    np.testing.assert_allclose(phi, by_hand, rtol=1e-13)
+    old = dict(back, version=1)
+    with pytest.raises(CheckpointError, match="basis.lengthscale"):
+        validate_checkpoint(old)
+    bad = dict(back, baselines={"linear": dict(back["baselines"]["linear"], shift=torch.zeros(3))})
+    with pytest.raises(CheckpointError, match="baselines.linear.shift"):
+        validate_checkpoint(bad)

@@ -21,7 +21,7 @@ from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, loa
 
 SHIPPED_CKPT = data_path("mountain_car_mmpc.pt")
 SHIPPED_DATA = data_path("mountain_car_tasks.npz")
-SUBCOMMANDS = ("collect", "meta-train", "elbo-landscape", "mountain-car")
+SUBCOMMANDS = ("collect", "meta-train", "meta-test", "elbo-landscape", "mountain-car")
 
 
 def run_cli(*args, cwd=None, timeout=120):

@@ -46,14 +46,16 @@ def fit_linear_baseline(tasks, spread=None, floor=None) -> dict:
         rss, dof = rss + (r ** 2).sum(0), dof + n_dof
     noise_var = np.maximum(rss / dof, 1e-12 * np.mean([(Y ** 2).mean(0) for _, Y in data], axis=0) + 1e-300)
     means_t, covs_t = torch.as_tensor(np.stack(means)), torch.as_tensor(np.stack(covs))
+    gram = sum(st["A"] for st in stats) / sum(st["n"] for st in stats)
+    shape = (np.eye(E), gram)  # the floor: isotropic in the standardized inputs
     chosen = spread is None or floor is None
     if chosen:
         spread, floor, table = choose_prior(means_t, covs_t, stats, noise_var,
                                             **({"spreads": [spread]} if spread is not None else {}),
-                                            **({"floors": [floor]} if floor is not None else {}))
+                                            **({"floors": [floor]} if floor is not None else {}), shape=shape)
     else:
         table = []
-    mean, cov = task_moments(means_t, covs_t, spread, floor)
+    mean, cov = task_moments(means_t, covs_t, spread, floor, shape)
     return {"features": "linear [(x - shift)/scale, 1]", "shift": torch.as_tensor(shift),
             "scale": torch.as_tensor(scale), "prior": {"mean": mean, "cov": cov, "rule": rule_text(spread, floor, chosen)},
             "noise_var": torch.as_tensor(noise_var), "prior_choice": table}

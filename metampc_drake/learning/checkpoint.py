@@ -44,7 +44,7 @@ import torch
 from .featuremap import CosineFeatures, FeatureMap, FeatureModel, NeuralFeatures, SoRFeatures
 
 FORMAT = "metampc_drake.features"
-#: the version written; :data:`VERSIONS` are read (version 1 files load as they are: same floats)
+#: the newest version (written where its features are used, else 1); :data:`VERSIONS` are read
 VERSION = 2
 VERSIONS = (1, 2)
 BASIS_KINDS = ("cosine", "sor", "neural")
@@ -101,7 +101,10 @@ def make_checkpoint(*, method: str, system: str, basis: dict, prior_mean, prior_
     train = {"objective": "none", "tasks": {"count": 0, "labels": [], "sizes": []}, "steps": 0, "seed": 0,
              "final_loss": 0.0, "seconds": 0.0, "param_count": 0}
     train.update(_plain(training or {}))
-    ckpt = {"format": FORMAT, "version": VERSION, "method": str(method), "system": str(system), "basis": basis,
+    # version 2 only where a version-2 feature is used (docs/method.md "Checkpoint format"): the
+    # package's own systems keep writing files that version-1 readers take
+    v2 = baselines is not None or (basis.get("kind") == "sor" and torch.is_tensor(basis.get("lengthscale")))
+    ckpt = {"format": FORMAT, "version": VERSION if v2 else 1, "method": str(method), "system": str(system), "basis": basis,
             "input_dim": int(d), "output_dim": int(D), "num_features": int(E),
             "prior": {"mean": mean, "cov": cov, "rule": str(prior_rule)}, "noise_var": nv, "training": train}
     if baselines is not None:

@@ -4,12 +4,15 @@ Task moments (paper Algorithm 1 line 7, made precise): with the M task posterior
 output,
 
     μ_p = (1/M) Σ_m μ_m,
-    Σ_p = spread²·S + Σ̄ + κ·(tr S / E)·I + 1e-9·(tr/E)·I,
+    Σ_p = spread²·S + Σ̄ + κ·F + 1e-9·(tr/E)·I,      F = (tr(S G) / tr(B G))·B,
 
 S the sample covariance of the μ_m (ddof 1; 0 for one task), Σ̄ the average Σ_m. With few tasks S
 has rank M − 1 (2 at M = 3): online BLR could then move the weights only within the span of the
-training tasks' differences. The isotropic floor κ·(tr S / E)·I (κ = 0: the rule of the shipped
-checkpoints) lets it leave that span, at the scale of the between-task spread.
+training tasks' differences. The floor κ·F (κ = 0: the rule of the shipped checkpoints) lets it
+leave that span: B is the basis' own prior covariance (SoR: K_ZZ⁻¹, the GP prior of its kernel, so
+φ(x)ᵀBφ(x) ≤ s² at every x; linear features: I), scaled so that its prior variance averaged over the
+training inputs (G = the pooled ΦᵀΦ/N) equals that of the between-task part S. Without B and G the
+floor is (tr S / E)·I.
 
 :func:`choose_prior` picks spread and κ on a grid by the leave-one-task-out criterion: for each task
 m, the prior built from the other tasks' posteriors, scored by the log evidence of task m's data,
@@ -31,21 +34,36 @@ SPREADS = (0.25, 0.5, 1.0, 2.0, 4.0)
 FLOORS = (0.0, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
 RULE = ("task-moments: mean = average of the meta-training task posterior means mu_m; cov = spread^2 * sample "
         "covariance S (ddof=1; 0 for one task) of the mu_m + average task posterior covariance Sigma_m "
-        "+ floor * (tr S / E) * I + 1e-9*(trace/E)*I, with spread = {spread:g}, floor = {floor:g}{how}; per output "
+        "+ floor * F + 1e-9*(trace/E)*I, F = (tr(S G)/tr(B G)) B with B the basis prior covariance and G the pooled "
+        "Phi^T Phi / N (priors.py), with spread = {spread:g}, floor = {floor:g}{how}; per output "
         "dim, in original units")
 
 
-def task_moments(means: torch.Tensor, covs: torch.Tensor, spread: float = 1.0, floor: float = 0.0):
+def floor_shape(ref: torch.Tensor, shape=None) -> torch.Tensor:
+    """F = (tr(R G)/tr(B G))·B per output for the reference covariance R (D, E, E) (module
+    docstring); ``shape`` = (B (E, E) or (D, E, E), G (E, E)), or None for B = G = I."""
+    D, E = ref.shape[0], ref.shape[-1]
+    if shape is None:
+        B, G = torch.eye(E, dtype=DTYPE), torch.eye(E, dtype=DTYPE)
+    else:
+        B, G = (torch.as_tensor(a, dtype=DTYPE) for a in shape)
+    B = B.expand(D, E, E)
+    num = torch.einsum("dij,ji->d", ref, G)
+    den = torch.einsum("dij,ji->d", B, G).clamp_min(1e-300)
+    return (num / den).reshape(D, 1, 1) * B
+
+
+def task_moments(means: torch.Tensor, covs: torch.Tensor, spread: float = 1.0, floor: float = 0.0, shape=None):
     """The task-moments prior (module docstring) from means (M, D, E) and covs (M, D, E, E):
-    (mean (D, E), cov (D, E, E)). ``floor`` = 0 is the rule of the shipped checkpoints."""
+    (mean (D, E), cov (D, E, E)). ``floor`` = 0 is the rule of the shipped checkpoints; ``shape``
+    the (B, G) of the floor (:func:`floor_shape`). With one task S = 0 and the floor scales with Σ̄."""
     M, D, E = means.shape
     mean = means.mean(0)
     dev = means - mean
     scov = torch.einsum("mdi,mdj->dij", dev, dev) / (M - 1) if M > 1 else torch.zeros(D, E, E, dtype=DTYPE)
     cov = spread**2 * scov + covs.mean(0)
     if floor:
-        trs = torch.diagonal(scov, dim1=-2, dim2=-1).mean(-1)
-        cov = cov + floor * trs.reshape(D, 1, 1) * torch.eye(E, dtype=DTYPE)
+        cov = cov + floor * floor_shape(scov if M > 1 else covs.mean(0), shape)
     cov = 0.5 * (cov + cov.transpose(-1, -2))
     tr = torch.diagonal(cov, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)
     cov = cov + 1e-9 * tr.reshape(D, 1, 1) * torch.eye(E, dtype=DTYPE)
@@ -78,13 +96,12 @@ def log_evidence(stats: dict, mean: np.ndarray, cov: np.ndarray, noise_var: np.n
     return float(total)
 
 
-def choose_prior(means, covs, stats, noise_var, spreads=SPREADS, floors=FLOORS):
+def choose_prior(means, covs, stats, noise_var, spreads=SPREADS, floors=FLOORS, shape=None):
     """(spread, floor, table) maximizing the leave-one-task-out log evidence (module docstring).
 
     ``means`` (M, D, E), ``covs`` (M, D, E, E) the task posteriors, ``stats`` M
     :func:`sufficient_stats`, ``noise_var`` (D,). ``spreads``/``floors``: the candidates (a
-    one-element list fixes that one). With M = 2 a left-out task's prior comes from one task, whose
-    S is 0: the floor then scales with tr Σ̄ instead. Ties keep the first candidate."""
+    one-element list fixes that one); ``shape`` the floor's (B, G). Ties keep the first candidate."""
     means = torch.as_tensor(means, dtype=DTYPE)
     covs = torch.as_tensor(covs, dtype=DTYPE)
     M = means.shape[0]
@@ -96,10 +113,7 @@ def choose_prior(means, covs, stats, noise_var, spreads=SPREADS, floors=FLOORS):
             try:
                 for m in range(M):
                     keep = [i for i in range(M) if i != m]
-                    mean, cov = task_moments(means[keep], covs[keep], spread, floor)
-                    if M == 2 and floor:  # one task left: no S, floor on the posterior covariance's scale
-                        tr = torch.diagonal(covs[keep].mean(0), dim1=-2, dim2=-1).mean(-1)
-                        cov = cov + floor * tr.reshape(-1, 1, 1) * torch.eye(cov.shape[-1], dtype=DTYPE)
+                    mean, cov = task_moments(means[keep], covs[keep], spread, floor, shape)
                     score += log_evidence(stats[m], mean.numpy(), cov.numpy(), nv)
             except np.linalg.LinAlgError:
                 score = -math.inf

@@ -308,8 +308,9 @@ def _objective(method, data, norm_data, scaling: _Scaling, E, d, D, mmpc_count, 
                          learn_inducing=(method == "mmpc"), input_shift=scaling.shift, input_scale=in_scale,
                          ard=s.ard)
         model = MetaModel(basis, D, s.noise_var_init)
-        info["input_scaling"] = s.input_scaling if d > 1 else "scalar"
-        info["ard"] = bool(s.ard)
+        if s.input_scaling != "scalar" or s.ard:
+            info["input_scaling"] = s.input_scaling if d > 1 else "scalar"
+            info["ard"] = bool(s.ard)
         if method == "mmpc" and s.batch_size is not None:
             name = (f"-ELBO (MMPC, SoR, minibatch of {s.batch_size} rows per task and step: the unbiased estimate "
                     f"of objectives.mmpc_elbo_minibatch, trace term {'on' if s.trace_term else 'off'})")
@@ -442,13 +443,18 @@ def _online_prior(obj: _Objective, norm_data, c, E: int, D: int, method: str, s:
         else:
             spread, floor = s.prior_spread, s.prior_floor
             chosen = spread is None or floor is None
+            shape = None
+            if chosen or floor:
+                Phis = [basis.phi(X) for X, _ in norm_data]
+                gram = sum(P.T @ P for P in Phis) / sum(P.shape[0] for P in Phis)
+                shape = (prior.cov(), gram)  # the floor: the basis' own prior (K_ZZ^-1 for SoR)
             if chosen:
                 spread, floor, table = choose_prior(
                     torch.stack(means_n), torch.stack(covs_n), stats, nv.numpy(),
                     **({"spreads": [spread]} if spread is not None else {}),
-                    **({"floors": [floor]} if floor is not None else {}))
+                    **({"floors": [floor]} if floor is not None else {}), shape=shape)
                 info["prior_choice"] = table
-            prior_mean, prior_cov = task_moments(means, covs, spread, floor)
+            prior_mean, prior_cov = task_moments(means, covs, spread, floor, shape)
             rule = (TASK_MOMENTS_RULE.format(spread=spread) if not chosen and not floor
                     else rule_text(spread, floor, chosen))
         noise_orig = nv * c2
