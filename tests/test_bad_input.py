@@ -57,6 +57,8 @@ SEED_TOO_BIG = str(2 ** 32)
 BAD_ARGUMENTS = [
     # seeds: Drake's RandomGenerator is 32-bit (2**32 would repeat seed 0); negative seeds are no seed
     (["collect", "--out", "d.npz", "--seed", "-1"], "argument --seed: must be in [0, 2**32)"),
+    (["meta-test", "--checkpoint", "c.pt"], "the following arguments are required: --data"),
+    (["meta-train", "--out", "c.pt", "--holdout", "0.9"], "argument --holdout: must be in [0, 0.5]"),
     (["collect-tires", "--out", "d.npz", "--seed", SEED_TOO_BIG], "argument --seed: must be in [0, 2**32)"),
     (["meta-train", "--out", "c.pt", "--seed", "-1"], "argument --seed"),
     (["mountain-car", "--seed", "-5"], "argument --seed"),
@@ -212,6 +214,8 @@ BAD_OUTPUTS = [
     (["collect", "--out", "{dir}"], "--out {dir}: is a directory"),
     (["collect-tires", "--out", "{file}/d.npz"], "is not a directory"),
     (["meta-train", "--out", "{dir}"], "--out {dir}: is a directory"),
+    (["meta-test", "--checkpoint", "c.pt", "--data", "d.npz", "--json", "{dir}"], "--json {dir}: is a directory"),
+    (["meta-test", "--checkpoint", "c.pt", "--data", "d.npz", "--plot", "{dir}/m.docx"], "cannot write .docx"),
     (["mountain-car", "--plot", "{dir}/m.docx"], "cannot write .docx"),
     (["mountain-car", "--json", "{dir}"], "is a directory"),
     (["elbo-landscape", "--plot", "{dir}/e.unknown"], "cannot write .unknown"),
@@ -260,6 +264,8 @@ BAD_FILES = [
     (["meta-train", "--out", "{tmp}/c.pt", "--data", "{garbage}"], "cannot load dataset {garbage}: not an .npz archive"),
     (["meta-train", "--out", "{tmp}/c.pt", "--system", "race-car", "--data", "{json}"], "not an .npz archive"),
     (["elbo-landscape", "--data", "{json}"], "cannot load dataset {json}: not an .npz archive"),
+    (["meta-test", "--checkpoint", "{json}", "--data", "{garbage}"], "checkpoint file {json} is not a torch checkpoint"),
+    (["meta-test", "--checkpoint", "{json}", "--data", "{missing}"], "cannot load dataset {missing}: no such file"),
     (["race", "--track", "{tmp}"], "cannot read track file"),
     (["elbo-landscape", "--data", "{missing}"], "cannot load dataset"),
     (["figures", "--out", "{tmp}/f", "--evaluate-dir", "{missing}"], "no such directory"),
@@ -415,7 +421,7 @@ def test_every_subcommand_is_covered():
     """Every subcommand has cases of a bad argument and of an output it cannot write; every one that
     reads an input file has a bad-file case (a new command must join the rule)."""
     commands = set(cli.build_parser()._subparsers._group_actions[0].choices)
-    assert commands == {"collect", "meta-train", "elbo-landscape", "mountain-car", "collect-tires", "race",
+    assert commands == {"collect", "meta-train", "meta-test", "elbo-landscape", "mountain-car", "collect-tires", "race",
                         "evaluate", "figures", "bench", "diagrams"}
     usage = {argv[0] for argv, _ in BAD_ARGUMENTS + IMPLAUSIBLE_OR_CONFLICTING}
     outputs = {argv[0] for argv, _ in BAD_OUTPUTS}

@@ -240,3 +240,25 @@ def test_cli_bad_data_exits_1_before_training(tmp_path, capsys):
     csv = tmp_path / "d.csv"
     csv.write_text("task,a,b\n0,1,2\n0,2,3\n1,1,1\n1,3,3\n")
     assert main(["meta-train", "--data", str(csv), "--out", str(out)]) == 2  # no --inputs/--outputs
+
+
+def test_per_dimension_features_take_autodiff_and_symbolic_inputs():
+    """The MPC evaluates the features on AutoDiffXd and symbolic scalars: the per-dimension map gives
+    the float values and the analytic derivative dφ_i/dx_j = −φ_i (x_j − z_ij)/ℓ_j²."""
+    from pydrake.autodiffutils import AutoDiffXd
+    from pydrake.symbolic import Variable
+    from metampc_drake.learning.featuremap import SoRFeatures
+    Z = np.array([[0.0, 1.0], [0.5, -2.0], [-0.3, 4.0]])
+    ell = np.array([0.02, 3.0])
+    fm = SoRFeatures(Z, ell, 1.7)
+    x = np.array([0.01, 0.5])
+    ad = np.array([AutoDiffXd(x[0], [1.0, 0.0]), AutoDiffXd(x[1], [0.0, 1.0])], dtype=object)
+    out = fm(ad)
+    phi = fm(x)
+    np.testing.assert_allclose([v.value() for v in out], phi, rtol=1e-14)
+    grad = np.array([v.derivatives() for v in out])
+    np.testing.assert_allclose(grad, -phi[:, None] * (x - Z) / ell**2, rtol=1e-12)
+    v = [Variable("a"), Variable("b")]
+    sym = fm(np.array(v, dtype=object))
+    env = {v[0]: x[0], v[1]: x[1]}
+    np.testing.assert_allclose([e.Evaluate(env) for e in sym], phi, rtol=1e-13)

@@ -139,7 +139,7 @@ def _meta_train_data(args):
                "held_out": None if hold is None else {"best_step": hold["best_step"],
                                                       "best_score": hold["best_score"], "rule": hold["rule"]},
                "subsample": sub, "minibatch": None if mb is None else {k: v for k, v in mb.items()}}
-    stop = f"stopped on the held-out score, best at step {hold['best_step']}" if hold else info["stopped"]
+    stop = info["stopped"] + (f"; the held-out score's best step {hold['best_step']} kept" if hold else "")
     print(f"{args.method}: {summary['steps']} steps ({stop}), {summary['param_count']} parameters, "
           f"{summary['seconds']:.1f} s -> {args.out}")
     if sub:
@@ -270,7 +270,7 @@ def add_meta_train(sub):
                    help="race car: train on the samples only, not also on their mirror images (-s, -F)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_csv_options(p)
-    p.add_argument("--max-steps", type=positive_int, metavar="K", help="task dataset: Adam steps at most (default 2000)")
+    p.add_argument("--max-steps", type=positive_int, metavar="K", help="task dataset: Adam steps at most (default 3000)")
     p.add_argument("--batch-size", type=positive_int, metavar="B",
                    help="task dataset, mmpc: rows per task and step of the minibatch ELBO (default 1000)")
     p.add_argument("--gp-points", type=int_range(2, 5000), metavar="P",

@@ -33,7 +33,6 @@ import os
 import pickle
 import struct
 import re
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
@@ -41,6 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .files import write_atomically
 from .featuremap import CosineFeatures, FeatureMap, FeatureModel, NeuralFeatures, SoRFeatures
 
 FORMAT = "metampc_drake.features"
@@ -397,20 +397,7 @@ def check_plausible(ckpt) -> None:
 def save_checkpoint(ckpt: dict, path) -> Path:
     """Validate, then write atomically: ``torch.save`` to a temp file in the same folder, then ``os.replace``."""
     validate_checkpoint(ckpt)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(ckpt, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_atomically(path, lambda f: torch.save(ckpt, f))
 
 
 def _not_torch(head: bytes):

@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .files import write_atomically
 
 __all__ = ["MAX_INPUTS", "MAX_OUTPUTS", "FORMAT", "DatasetError", "TaskDataset", "make_dataset", "save_dataset",
            "load_dataset", "read_csv", "is_task_dataset"]
@@ -180,24 +180,11 @@ def make_dataset(x, y, task, t=None, input_names=None, output_names=None, *, sou
 
 def save_dataset(ds: TaskDataset, path) -> Path:
     """Write ``ds`` as ``.npz`` atomically (a temporary file in the target folder, then a rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"format": np.array(FORMAT), "x": ds.x, "y": ds.y, "task": ds.task,
               "input_names": np.array(ds.input_names), "output_names": np.array(ds.output_names)}
     if ds.t is not None:
         arrays["t"] = ds.t
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_atomically(path, lambda f: np.savez(f, **arrays))
 
 
 def is_task_dataset(path) -> bool:

@@ -247,9 +247,16 @@ def _rows(N: int, size: int | None, generator, indices=None):
     return idx, N / size
 
 
+def task_posteriors(basis: Basis, noise_var: Tensor, tasks) -> list:
+    """The exact task posteriors q_m of all rows at the current θ, without a gradient."""
+    with torch.no_grad():
+        prior = basis.prior_gaussian(noise_var)
+        return [blr_posterior(basis.phi(X), Y, prior, noise_var.detach()) for X, Y in tasks]
+
+
 def mmpc_elbo_minibatch(basis: Basis, noise_var: Tensor, tasks, batch_size: int | None,
                         generator: torch.Generator | None = None, *, trace_term: bool = True,
-                        indices=None) -> Tensor:
+                        indices=None, posteriors=None) -> Tensor:
     """An unbiased estimate of Σ_m ELBO_m (:func:`mmpc_elbo`) from B rows of each task (docs/method.md,
     "Minibatch objective").
 
@@ -260,14 +267,12 @@ def mmpc_elbo_minibatch(basis: Basis, noise_var: Tensor, tasks, batch_size: int 
     of the batch is the full ELBO, exactly. Since q_m maximizes ELBO_m(θ, ·), ∂ELBO_m/∂q = 0 there and
     the gradient with q held fixed is the full objective's gradient (the envelope theorem): its
     expectation is the full gradient too. ``tasks``: [(X (N, d), Y (N, D))] tensors (normalized);
-    ``indices``: one row-index list per task instead of the draws (tests enumerate them).
+    ``indices``: one row-index list per task instead of the draws (tests enumerate them);
+    ``posteriors``: q_m computed earlier (:func:`task_posteriors`; then the estimate is unbiased for
+    ELBO(θ, q_m) ≤ ELBO(θ), the training loop's refresh every few steps).
     """
     D = noise_var.shape[0]
-    with torch.no_grad():
-        prior0 = basis.prior_gaussian(noise_var)
-        nv0 = noise_var.detach()
-        qs = [blr_posterior(basis.phi(X), Y, Gaussian(prior0.mean.detach(), prior0.prec_chol.detach()), nv0)
-              for X, Y in tasks]
+    qs = task_posteriors(basis, noise_var, tasks) if posteriors is None else posteriors
     prior = basis.prior_gaussian(noise_var)
     total = torch.zeros((), dtype=DTYPE)
     for m, ((X, Y), q) in enumerate(zip(tasks, qs)):

@@ -31,7 +31,7 @@ import torch
 DTYPE = torch.float64
 #: the grid of :func:`choose_prior`
 SPREADS = (0.25, 0.5, 1.0, 2.0, 4.0)
-FLOORS = (0.0, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
+FLOORS = (0.0, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 RULE = ("task-moments: mean = average of the meta-training task posterior means mu_m; cov = spread^2 * sample "
         "covariance S (ddof=1; 0 for one task) of the mu_m + average task posterior covariance Sigma_m "
         "+ floor * F + 1e-9*(trace/E)*I, F = (tr(S G)/tr(B G)) B with B the basis prior covariance and G the pooled "

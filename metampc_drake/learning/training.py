@@ -2,14 +2,21 @@
 
 Methods:
 
-- ``"mmpc"``: SoR basis; maximize Σ_m ELBO_m over θ = {Z, ℓ, s², σ²} (Z initialized at quantiles).
-- ``"mmpc-gp"``: maximize Σ_m exact GP LML over {ℓ, s², σ²}; SoR basis with Z fixed at E quantiles.
+- ``"mmpc"``: SoR basis; maximize Σ_m ELBO_m over θ = {Z, ℓ, s², σ²} (Z initialized at quantiles, or
+  with ``inducing_init="farthest"`` at farthest-point rows of the inputs).
+- ``"mmpc-gp"``: maximize Σ_m exact GP LML over {ℓ, s², σ²}; SoR basis with Z fixed at those points.
 - ``"alpaca"``: neural basis (tanh MLP, ≈100× the MMPC parameter count), ALPaCA loss.
 - ``"cosine"``: known basis −Ts·cos(ω p); maximize Σ_m ELBO_m over {ω, λ, σ²}.
 
-Internally inputs are normalized (u = (x − mean)/scale; scalar scale for SoR, per-dim for neural,
-none for cosine) and outputs divided by their RMS c_d, so one set of initial values and one Adam step
-size fit badly scaled data.  The checkpoint describes everything in original units (the bases fold
+Internally inputs are normalized (u = (x − mean)/scale; for SoR one scalar scale or, with
+``input_scaling="per-dim"``, one per input; per-dim for neural, none for cosine) and outputs divided
+by their RMS c_d, so one set of initial values and one Adam step size fit badly scaled data.
+
+:data:`DATA_SETTINGS` (``metampc meta-train --data``) trains at real-log sizes: the minibatch ELBO
+(:func:`~.objectives.mmpc_elbo_minibatch`), MMPC-GP on fresh row draws, ALPaCA on empty and
+log-uniform contexts, stopping on held-out blocks of each task (:func:`holdout_split`), the prior's
+spread and floor chosen by the leave-one-task-out evidence (:mod:`.priors`) and the linear meta-test
+baseline (:mod:`.baselines`); docs/method.md.  The checkpoint describes everything in original units (the bases fold
 their normalization into ``spec()``; α moments scale by c_d, σ² by c_d²); losses are reported in
 original units too (−log p(y) shifts by N·Σ_d log c_d under y = c·y_norm).
 """
@@ -28,7 +35,8 @@ from .bases import DTYPE, CosineBasis, MetaModel, NeuralBasis, SoRBasis, neural_
 from .checkpoint import make_checkpoint
 from .baselines import fit_linear_baseline
 from .objectives import (TaskBatch, alpaca_loss, alpaca_minibatch_loss, as_task_tensors, exact_gp_lml,
-                         exact_gp_lml_subsets, holdout_log_density, mmpc_elbo, mmpc_elbo_minibatch)
+                         exact_gp_lml_subsets, holdout_log_density, mmpc_elbo, mmpc_elbo_minibatch,
+                         task_posteriors)
 from .posterior import blr_posterior
 from .priors import choose_prior, rule_text, sufficient_stats, task_moments
 
@@ -44,9 +52,10 @@ HOLDOUT_RULE = ("each task's rows, in time order, cut into min({blocks}, N_m) co
                 "is scored; training stops after holdout_patience evaluations without a rise of holdout_tol "
                 "and keeps the parameters of the best score")
 MINIBATCH_RULE = ("per step and task a uniform draw of B rows without replacement (torch.randperm, the training "
-                  "seed's generator); q_m the exact posterior of all rows, held fixed; (N_m/B) x the batch's "
-                  "expected log-likelihood and trace terms minus KL(q_m || p): an unbiased estimate of the ELBO and "
-                  "of its gradient")
+                  "seed's generator); q_m the exact posterior of all rows, recomputed every posterior_every steps "
+                  "and held fixed; (N_m/B) x the batch's expected log-likelihood and trace terms minus "
+                  "KL(q_m || p): at a recomputation an unbiased estimate of the ELBO and of its gradient, in "
+                  "between unbiased for ELBO(theta, q_m), a lower bound")
 GP_SUBSAMPLE_RULE = ("per step and task a uniform draw of {points} rows without replacement (torch.randperm, "
                      "seed {seed}'s generator), sorted in time; the exact GP log marginal likelihood of those rows")
 ALPACA_DRAW_RULE = ("per step and task: context size 0 with probability p_empty, else log-uniform on 1..H "
@@ -83,6 +92,20 @@ def inducing_quantiles(U: torch.Tensor, E: int, seed: int = 0) -> torch.Tensor:
     return torch.tensor(np.stack(cols, axis=1), dtype=DTYPE)
 
 
+def inducing_farthest(U: torch.Tensor, E: int, seed: int = 0) -> torch.Tensor:
+    """E inducing inputs among the rows of U (N, d): a seeded random first row, then each next the row
+    farthest from those chosen (greedy farthest-point sampling). In many dimensions the inputs of a
+    log fill a thin set, which marginal quantiles miss; chosen rows lie on it and cover it."""
+    Un = U.detach().numpy()
+    rng = np.random.default_rng(seed)
+    idx = [int(rng.integers(Un.shape[0]))]
+    dist = ((Un - Un[idx[0]]) ** 2).sum(1)
+    for _ in range(1, min(E, Un.shape[0])):
+        idx.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, ((Un - Un[idx[-1]]) ** 2).sum(1))
+    return torch.tensor(Un[idx], dtype=DTYPE)
+
+
 def alpaca_hidden(input_dim: int, num_features: int, output_dim: int, target: int, layers: int = 2) -> list[int]:
     """Width h of ``layers`` equal tanh layers whose parameter count is closest to ``target``."""
     best = min(range(1, 4097), key=lambda h: abs(neural_param_count(input_dim, num_features, output_dim, [h] * layers) - target))
@@ -97,7 +120,9 @@ class TrainingSettings:
     ``prior_var_init`` are in the normalized units (data scaled to unit RMS output, unit-scale
     inputs); ``omega_init`` in original units.  Adam with step ``lr``; stops when the best loss
     has not improved by a relative ``tol`` for ``patience`` steps, or after ``max_steps``.
-    ``prior_spread`` widens the between-task part of the online task-moments prior (std factor).
+    ``prior_spread`` widens the between-task part of the online task-moments prior (std factor),
+    ``prior_floor`` adds its floor (:mod:`.priors`); None chooses them.  With ``holdout`` > 0 the
+    held-out score stops training instead (``HOLDOUT_RULE``).
     """
 
     num_features: int = 4  #: E (the cosine basis has 1)
@@ -126,8 +151,10 @@ class TrainingSettings:
     prior_spread: float | None = 4.0  #: None: chosen by the leave-one-task-out evidence (priors.py)
     prior_floor: float | None = 0.0  #: κ of the isotropic floor (priors.py); None: chosen likewise
     input_scaling: str = "scalar"  #: SoR input scale: "scalar" (one, isotropic) or "per-dim"
+    inducing_init: str = "quantiles"  #: SoR Z: "quantiles" (inducing_quantiles) or "farthest" (inducing_farthest)
     ard: bool = False  #: SoR: one learned lengthscale per input dimension
     batch_size: int | None = None  #: MMPC: rows per task per step (None: all; the minibatch ELBO)
+    posterior_every: int = 1  #: MMPC minibatch: steps between recomputations of the exact q_m
     gp_points: int | None = None  #: MMPC-GP: rows per task per step (None: all; a fresh seeded draw)
     alpaca_minibatch: bool = False  #: ALPaCA: a draw of rows per task (objectives.alpaca_minibatch_loss)
     alpaca_test_points: int = 128
@@ -143,9 +170,10 @@ class TrainingSettings:
 #: the settings of ``metampc meta-train --data`` (a user's task dataset; docs/method.md): per-dimension
 #: input scaling with one lengthscale per input, minibatches at real-log sizes, held-out stopping, the
 #: prior's spread and floor chosen by the leave-one-task-out evidence, the linear baseline stored
-DATA_SETTINGS = TrainingSettings(system="user", input_scaling="per-dim", ard=True, batch_size=1000,
+DATA_SETTINGS = TrainingSettings(system="user", input_scaling="per-dim", ard=True, inducing_init="farthest",
+                                 batch_size=1000, posterior_every=4,
                                  gp_points=400, alpaca_minibatch=True, context_max=1000, holdout=0.2,
-                                 prior_spread=None, prior_floor=None, linear_baseline=True)
+                                 prior_spread=None, prior_floor=None, linear_baseline=True, lr=0.03, max_steps=3000)
 
 
 @dataclass
@@ -166,6 +194,7 @@ class _Objective:
     name: str
     orig_shift: float  #: add to a normalized loss for the loss in original units
     info: dict
+    report_fn: object = None  #: generator -> the reported loss (None: loss_fn)
 
 
 def meta_train(tasks, method: str, settings: TrainingSettings | None = None, *, progress: bool = True,
@@ -232,7 +261,7 @@ def _meta_train(data, labels, method: str, E: int, s: TrainingSettings, progress
 
     def evaluate():
         with torch.no_grad():
-            return float(obj.loss_fn(torch.Generator().manual_seed(eval_seed)))
+            return float((obj.report_fn or obj.loss_fn)(torch.Generator().manual_seed(eval_seed)))
 
     initial_loss = evaluate()
     if use_holdout:
@@ -303,7 +332,7 @@ def _objective(method, data, norm_data, scaling: _Scaling, E, d, D, mmpc_count, 
         Xall = torch.cat([X for X, _ in data])
         in_scale = scaling.dim_std if (s.input_scaling == "per-dim" and d > 1) else scaling.scalar_scale
         U = (Xall - scaling.shift) / in_scale
-        Z0 = inducing_quantiles(U, E, s.seed)
+        Z0 = inducing_farthest(U, E, s.seed) if s.inducing_init == "farthest" else inducing_quantiles(U, E, s.seed)
         basis = SoRBasis(Z0, lengthscale=s.lengthscale_init, outputscale=s.outputscale_init, jitter=s.jitter,
                          learn_inducing=(method == "mmpc"), input_shift=scaling.shift, input_scale=in_scale,
                          ard=s.ard)
@@ -314,12 +343,21 @@ def _objective(method, data, norm_data, scaling: _Scaling, E, d, D, mmpc_count, 
         if method == "mmpc" and s.batch_size is not None:
             name = (f"-ELBO (MMPC, SoR, minibatch of {s.batch_size} rows per task and step: the unbiased estimate "
                     f"of objectives.mmpc_elbo_minibatch, trace term {'on' if s.trace_term else 'off'})")
-            info["minibatch"] = {"rows_per_task": int(s.batch_size), "rule": MINIBATCH_RULE}
+            info["minibatch"] = {"rows_per_task": int(s.batch_size), "posterior_every": int(s.posterior_every),
+                                 "rule": MINIBATCH_RULE}
             tensors = [(X, Y) for X, Y in norm_data]
+            cache = {"calls": 0, "q": None}
+
+            def report_fn(g):  # the reported losses: q_m exact at the parameters reported
+                return -mmpc_elbo_minibatch(basis, model.noise_var, tensors, s.batch_size, g, trace_term=s.trace_term)
 
             def loss_fn(g):
+                if cache["calls"] % max(1, s.posterior_every) == 0:
+                    cache["q"] = task_posteriors(basis, model.noise_var, tensors)
+                cache["calls"] += 1
                 return -mmpc_elbo_minibatch(basis, model.noise_var, tensors, s.batch_size, g,
-                                            trace_term=s.trace_term)
+                                            trace_term=s.trace_term, posteriors=cache["q"])
+            return _Objective(basis, model, loss_fn, name, n_total * log_c, info, report_fn)
         elif method == "mmpc-gp" and s.gp_points is not None and any(X.shape[0] > s.gp_points for X, _ in norm_data):
             name = (f"-sum_m exact GP log marginal likelihood (MMPC-GP) on {s.gp_points} rows of each task, "
                     "drawn afresh every step")
@@ -375,6 +413,20 @@ def _objective(method, data, norm_data, scaling: _Scaling, E, d, D, mmpc_count, 
     return _Objective(basis, model, loss_fn, "ALPaCA negative mean posterior-predictive log-likelihood", log_c, info)
 
 
+def _gradient(opt, loss_fn, gen, params):
+    """Zero the gradients, evaluate the loss and back-propagate; the loss, or None when the loss or
+    a gradient is not finite (or a Cholesky failed)."""
+    opt.zero_grad(set_to_none=True)
+    try:
+        loss = loss_fn(gen)
+        if not bool(torch.isfinite(loss)):
+            return None
+        loss.backward()
+    except torch.linalg.LinAlgError:
+        return None
+    return loss if all(bool(torch.isfinite(p.grad).all()) for p in params if p.grad is not None) else None
+
+
 def _adam(obj: _Objective, params, gen, s: TrainingSettings, progress: bool, method: str):
     """Adam with plateau stopping; (loss history, steps, why it stopped).  A step whose loss or
     gradient is not finite reverts the model to the previous step and stops."""
@@ -387,15 +439,8 @@ def _adam(obj: _Objective, params, gen, s: TrainingSettings, progress: bool, met
     bar = tqdm(total=s.max_steps, disable=not progress, desc=f"meta-train {method}", leave=False)
     try:
         for step in range(s.max_steps):
-            opt.zero_grad(set_to_none=True)
-            try:
-                loss = loss_fn(gen)
-                ok = bool(torch.isfinite(loss))
-                if ok:
-                    loss.backward()
-                    ok = all(bool(torch.isfinite(p.grad).all()) for p in params if p.grad is not None)
-            except torch.linalg.LinAlgError:
-                ok = False
+            loss = _gradient(opt, loss_fn, gen, params)
+            ok = loss is not None
             if not ok:
                 model.load_state_dict(prev_state)
                 stopped = "numerical failure (reverted to the previous step)"
@@ -519,15 +564,8 @@ def _adam_holdout(obj: _Objective, params, gen, s: TrainingSettings, progress: b
                     break
             if step == s.max_steps:
                 break
-            opt.zero_grad(set_to_none=True)
-            try:
-                loss = loss_fn(gen)
-                ok = bool(torch.isfinite(loss))
-                if ok:
-                    loss.backward()
-                    ok = all(bool(torch.isfinite(p.grad).all()) for p in params if p.grad is not None)
-            except torch.linalg.LinAlgError:
-                ok = False
+            loss = _gradient(opt, loss_fn, gen, params)
+            ok = loss is not None
             if not ok:
                 stopped = "numerical failure (kept the best held-out step)"
                 break
