@@ -3,7 +3,7 @@
 Methods:
 
 - ``"mmpc"``: SoR basis; maximize Σ_m ELBO_m over θ = {Z, ℓ, s², σ²} (Z initialized at quantiles, or
-  with ``inducing_init="farthest"`` at farthest-point rows of the inputs).
+  with ``inducing_init="kmeans"`` at k-means centres of the inputs).
 - ``"mmpc-gp"``: maximize Σ_m exact GP LML over {ℓ, s², σ²}; SoR basis with Z fixed at those points.
 - ``"alpaca"``: neural basis (tanh MLP, ≈100× the MMPC parameter count), ALPaCA loss.
 - ``"cosine"``: known basis −Ts·cos(ω p); maximize Σ_m ELBO_m over {ω, λ, σ²}.
@@ -92,18 +92,30 @@ def inducing_quantiles(U: torch.Tensor, E: int, seed: int = 0) -> torch.Tensor:
     return torch.tensor(np.stack(cols, axis=1), dtype=DTYPE)
 
 
-def inducing_farthest(U: torch.Tensor, E: int, seed: int = 0) -> torch.Tensor:
-    """E inducing inputs among the rows of U (N, d): a seeded random first row, then each next the row
-    farthest from those chosen (greedy farthest-point sampling). In many dimensions the inputs of a
-    log fill a thin set, which marginal quantiles miss; chosen rows lie on it and cover it."""
+def inducing_kmeans(U: torch.Tensor, E: int, seed: int = 0, rows: int = 5000, iterations: int = 20) -> torch.Tensor:
+    """E inducing inputs at k-means centres of the rows of U (N, d): k-means++ seeding and
+    ``iterations`` Lloyd steps on a seeded draw of at most ``rows`` rows (numpy default_rng(seed)).
+    In many dimensions the inputs of a log fill a thin set, which marginal quantiles miss; the
+    centres lie on it, where the data are dense."""
     Un = U.detach().numpy()
     rng = np.random.default_rng(seed)
-    idx = [int(rng.integers(Un.shape[0]))]
-    dist = ((Un - Un[idx[0]]) ** 2).sum(1)
-    for _ in range(1, min(E, Un.shape[0])):
-        idx.append(int(np.argmax(dist)))
-        dist = np.minimum(dist, ((Un - Un[idx[-1]]) ** 2).sum(1))
-    return torch.tensor(Un[idx], dtype=DTYPE)
+    if Un.shape[0] > rows:
+        Un = Un[np.sort(rng.choice(Un.shape[0], rows, replace=False))]
+    E = min(E, Un.shape[0])
+    centres = [Un[int(rng.integers(Un.shape[0]))]]
+    dist = ((Un - centres[0]) ** 2).sum(1)
+    for _ in range(1, E):
+        p = dist / dist.sum() if dist.sum() > 0 else None
+        centres.append(Un[int(rng.choice(Un.shape[0], p=p))])
+        dist = np.minimum(dist, ((Un - centres[-1]) ** 2).sum(1))
+    C = np.array(centres)
+    for _ in range(iterations):
+        label = (((Un[:, None, :] - C[None]) ** 2).sum(-1)).argmin(1)
+        for k in range(E):
+            members = Un[label == k]
+            if len(members):
+                C[k] = members.mean(0)
+    return torch.tensor(C, dtype=DTYPE)
 
 
 def alpaca_hidden(input_dim: int, num_features: int, output_dim: int, target: int, layers: int = 2) -> list[int]:
@@ -151,7 +163,7 @@ class TrainingSettings:
     prior_spread: float | None = 4.0  #: None: chosen by the leave-one-task-out evidence (priors.py)
     prior_floor: float | None = 0.0  #: κ of the isotropic floor (priors.py); None: chosen likewise
     input_scaling: str = "scalar"  #: SoR input scale: "scalar" (one, isotropic) or "per-dim"
-    inducing_init: str = "quantiles"  #: SoR Z: "quantiles" (inducing_quantiles) or "farthest" (inducing_farthest)
+    inducing_init: str = "quantiles"  #: SoR Z: "quantiles" (inducing_quantiles) or "kmeans" (inducing_kmeans)
     ard: bool = False  #: SoR: one learned lengthscale per input dimension
     batch_size: int | None = None  #: MMPC: rows per task per step (None: all; the minibatch ELBO)
     posterior_every: int = 1  #: MMPC minibatch: steps between recomputations of the exact q_m
@@ -170,7 +182,7 @@ class TrainingSettings:
 #: the settings of ``metampc meta-train --data`` (a user's task dataset; docs/method.md): per-dimension
 #: input scaling with one lengthscale per input, minibatches at real-log sizes, held-out stopping, the
 #: prior's spread and floor chosen by the leave-one-task-out evidence, the linear baseline stored
-DATA_SETTINGS = TrainingSettings(system="user", input_scaling="per-dim", ard=True, inducing_init="farthest",
+DATA_SETTINGS = TrainingSettings(system="user", input_scaling="per-dim", ard=True, inducing_init="kmeans",
                                  batch_size=1000, posterior_every=4,
                                  gp_points=400, alpaca_minibatch=True, context_max=1000, holdout=0.2,
                                  prior_spread=None, prior_floor=None, linear_baseline=True, lr=0.03, max_steps=3000)
@@ -332,7 +344,7 @@ def _objective(method, data, norm_data, scaling: _Scaling, E, d, D, mmpc_count, 
         Xall = torch.cat([X for X, _ in data])
         in_scale = scaling.dim_std if (s.input_scaling == "per-dim" and d > 1) else scaling.scalar_scale
         U = (Xall - scaling.shift) / in_scale
-        Z0 = inducing_farthest(U, E, s.seed) if s.inducing_init == "farthest" else inducing_quantiles(U, E, s.seed)
+        Z0 = inducing_kmeans(U, E, s.seed) if s.inducing_init == "kmeans" else inducing_quantiles(U, E, s.seed)
         basis = SoRBasis(Z0, lengthscale=s.lengthscale_init, outputscale=s.outputscale_init, jitter=s.jitter,
                          learn_inducing=(method == "mmpc"), input_shift=scaling.shift, input_scale=in_scale,
                          ard=s.ard)
