@@ -21,7 +21,7 @@ from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, loa
 
 SHIPPED_CKPT = data_path("mountain_car_mmpc.pt")
 SHIPPED_DATA = data_path("mountain_car_tasks.npz")
-SUBCOMMANDS = ("collect", "meta-train", "elbo-landscape", "mountain-car")
+SUBCOMMANDS = ("collect", "meta-train", "meta-test", "elbo-landscape", "mountain-car")
 
 
 def run_cli(*args, cwd=None, timeout=120):
@@ -93,7 +93,7 @@ def make_bad(kind, path, marker):
     if kind == "format":
         ck["format"] = "someone_else.features"
     elif kind == "version":
-        ck["version"] = 2
+        ck["version"] = 99
     elif kind == "missing":
         del ck["noise_var"]
     elif kind == "shape":
@@ -109,7 +109,7 @@ def make_bad(kind, path, marker):
 @pytest.mark.parametrize("kind, needle", [
     ("truncated", "truncated"),
     ("format", "wrong format name 'someone_else.features'"),
-    ("version", "unsupported checkpoint version 2"),
+    ("version", "unsupported checkpoint version 99"),
     ("missing", "missing key 'noise_var'"),
     ("shape", "wrong shape for 'prior.mean': expected (1, 4), got (1, 3)"),
     ("nan", "'prior.mean' contains NaN"),

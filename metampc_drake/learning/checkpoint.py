@@ -33,7 +33,6 @@ import os
 import pickle
 import struct
 import re
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
@@ -41,10 +40,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .files import write_atomically
 from .featuremap import CosineFeatures, FeatureMap, FeatureModel, NeuralFeatures, SoRFeatures
 
 FORMAT = "metampc_drake.features"
-VERSION = 1
+#: the newest version (written where its features are used, else 1); :data:`VERSIONS` are read
+VERSION = 2
+VERSIONS = (1, 2)
 BASIS_KINDS = ("cosine", "sor", "neural")
 TOP_KEYS = ("format", "version", "method", "system", "basis", "input_dim", "output_dim", "num_features",
             "prior", "noise_var", "training")
@@ -81,7 +83,7 @@ def _plain(obj):
 
 
 def make_checkpoint(*, method: str, system: str, basis: dict, prior_mean, prior_cov, noise_var,
-                    prior_rule: str, training: dict | None = None) -> dict:
+                    prior_rule: str, training: dict | None = None, baselines: dict | None = None) -> dict:
     """Assemble and validate a checkpoint dict (missing ``training`` entries get neutral defaults)."""
     basis = _plain(basis)
     mean = torch.as_tensor(_plain(prior_mean), dtype=torch.float64)
@@ -99,9 +101,14 @@ def make_checkpoint(*, method: str, system: str, basis: dict, prior_mean, prior_
     train = {"objective": "none", "tasks": {"count": 0, "labels": [], "sizes": []}, "steps": 0, "seed": 0,
              "final_loss": 0.0, "seconds": 0.0, "param_count": 0}
     train.update(_plain(training or {}))
-    ckpt = {"format": FORMAT, "version": VERSION, "method": str(method), "system": str(system), "basis": basis,
+    # version 2 only where a version-2 feature is used (docs/method.md "Checkpoint format"): the
+    # package's own systems keep writing files that version-1 readers take
+    v2 = baselines is not None or (basis.get("kind") == "sor" and torch.is_tensor(basis.get("lengthscale")))
+    ckpt = {"format": FORMAT, "version": VERSION if v2 else 1, "method": str(method), "system": str(system), "basis": basis,
             "input_dim": int(d), "output_dim": int(D), "num_features": int(E),
             "prior": {"mean": mean, "cov": cov, "rule": str(prior_rule)}, "noise_var": nv, "training": train}
+    if baselines is not None:
+        ckpt["baselines"] = _plain(baselines)
     return validate_checkpoint(ckpt)
 
 
@@ -207,8 +214,9 @@ def validate_checkpoint(ckpt) -> dict:
         raise CheckpointError(f"wrong format name {ckpt['format']!r} (expected {FORMAT!r})")
     if "version" not in ckpt:
         raise CheckpointError("missing key 'version'")
-    if isinstance(ckpt["version"], bool) or ckpt["version"] != VERSION:
-        raise CheckpointError(f"unsupported checkpoint version {ckpt['version']!r} (expected {VERSION})")
+    if isinstance(ckpt["version"], bool) or ckpt["version"] not in VERSIONS:
+        raise CheckpointError(f"unsupported checkpoint version {ckpt['version']!r} (expected one of "
+                              f"{', '.join(map(str, VERSIONS))})")
     _require(ckpt, TOP_KEYS, "")
     _check_plain(ckpt, "")
     _check_finite(ckpt, "")
@@ -232,7 +240,12 @@ def validate_checkpoint(ckpt) -> dict:
             raise CheckpointError(f"cosine basis needs num_features = input_dim = 1, got num_features={E}, input_dim={d}")
     elif kind == "sor":
         _tensor(basis["Z"], "basis.Z", (E, d))
-        _num(basis["lengthscale"], "basis.lengthscale", positive=True)
+        if torch.is_tensor(basis["lengthscale"]) and ckpt["version"] >= 2:
+            ell = _tensor(basis["lengthscale"], "basis.lengthscale", (d,))
+            if not bool((ell > 0).all()):
+                raise CheckpointError("'basis.lengthscale' must be positive")
+        else:
+            _num(basis["lengthscale"], "basis.lengthscale", positive=True)
         _num(basis["outputscale"], "basis.outputscale", positive=True)
         _num(basis["jitter"], "basis.jitter", nonneg=True)
     else:
@@ -274,8 +287,31 @@ def validate_checkpoint(ckpt) -> dict:
     _num(training["final_loss"], "training.final_loss")
     _num(training["seconds"], "training.seconds", nonneg=True)
     _int(training["param_count"], "training.param_count", 0)
+    if "baselines" in ckpt:
+        _check_baselines(ckpt["baselines"], d, D)
     check_plausible(ckpt)
     return ckpt
+
+
+def _check_baselines(entry, d: int, D: int):
+    """``baselines.linear`` (version 2): shift, scale (d,), prior mean (D, d+1), cov (D, d+1, d+1)
+    positive definite, noise_var (D,) positive."""
+    entry = _dict(entry, "baselines")
+    if "linear" not in entry:
+        return
+    lin = _dict(entry["linear"], "baselines.linear")
+    _require(lin, ("shift", "scale", "prior", "noise_var"), "baselines.linear")
+    _tensor(lin["shift"], "baselines.linear.shift", (d,))
+    if not bool((_tensor(lin["scale"], "baselines.linear.scale", (d,)) > 0).all()):
+        raise CheckpointError("'baselines.linear.scale' must be positive")
+    prior = _dict(lin["prior"], "baselines.linear.prior")
+    _require(prior, ("mean", "cov", "rule"), "baselines.linear.prior")
+    _tensor(prior["mean"], "baselines.linear.prior.mean", (D, d + 1))
+    cov = _tensor(prior["cov"], "baselines.linear.prior.cov", (D, d + 1, d + 1)).to(torch.float64)
+    if bool((torch.linalg.cholesky_ex(cov)[1] != 0).any()):
+        raise CheckpointError("'baselines.linear.prior.cov' is not positive definite")
+    if not bool((_tensor(lin["noise_var"], "baselines.linear.noise_var", (D,)) > 0).all()):
+        raise CheckpointError("'baselines.linear.noise_var' must be positive")
 
 
 def _reference_scale(ckpt):
@@ -315,7 +351,7 @@ def _input_points(ckpt) -> np.ndarray:
                                   "(and the scale positive)")
         lo, hi = shift - 4.0 * scale, shift + 4.0 * scale
     elif basis["kind"] == "sor":
-        Z, ell = _np(basis["Z"]).reshape(-1, d), float(basis["lengthscale"])
+        Z, ell = _np(basis["Z"]).reshape(-1, d), _np(basis["lengthscale"])
         lo, hi = Z.min(axis=0) - 3.0 * ell, Z.max(axis=0) + 3.0 * ell
     else:
         lo, hi = -np.ones(d), np.ones(d)
@@ -361,20 +397,7 @@ def check_plausible(ckpt) -> None:
 def save_checkpoint(ckpt: dict, path) -> Path:
     """Validate, then write atomically: ``torch.save`` to a temp file in the same folder, then ``os.replace``."""
     validate_checkpoint(ckpt)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(ckpt, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_atomically(path, lambda f: torch.save(ckpt, f))
 
 
 def _not_torch(head: bytes):
@@ -461,7 +484,9 @@ def features_from_spec(basis: dict) -> FeatureMap:
     if kind == "cosine":
         return CosineFeatures(float(basis["omega"]), float(basis["Ts"]))
     if kind == "sor":
-        return SoRFeatures(_np(basis["Z"]), float(basis["lengthscale"]), float(basis["outputscale"]))
+        ell = basis["lengthscale"]
+        ell = _np(ell) if torch.is_tensor(ell) else float(ell)
+        return SoRFeatures(_np(basis["Z"]), ell, float(basis["outputscale"]))
     if kind == "neural":
         return NeuralFeatures([_np(W) for W in basis["weights"]], [_np(b) for b in basis["biases"]])
     raise CheckpointError(f"unknown basis kind {kind!r}")
