@@ -1,5 +1,6 @@
-"""The compiled RK4 stage (``control/mpcc/compiled.py``, ``model_backend="numba"``) against the numpy
-one it replaces, for every tire basis the race car ships (SoR, tanh network, Pacejka), across the
+"""The compiled twins of the MPCC's model, guess and track linearization (``compiled/model.py``,
+``compiled/guesses.py``, ``compiled/contouring.py``, ``model_backend="numba"``) against their numpy
+originals, for every tire basis the race car ships (SoR, tanh network, Pacejka), across the
 v_x clamp and the substep counts the MPCC uses; and an RTI race with it against numpy's."""
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ def test_the_compiled_stage_is_numpys(substeps):
                                       plain.discrete(X, U, alpha, M, jacobian=True)[1])
         # the continuous ∂f/∂x of the substep choice, and the choice itself
         A_ref = plain.continuous(X, U, alpha, True)[1]
-        np.testing.assert_allclose(fast._compiled.state_jacobians(X, U, alpha), A_ref, rtol=1e-12,
+        np.testing.assert_allclose(fast._compiled.state_jacobians(*fast._args(X, U, alpha)), A_ref, rtol=1e-12,
                                    atol=1e-12 * np.abs(A_ref).max(), err_msg=name)
         assert fast.stable_substeps(X.T, U.T, alpha) == plain.stable_substeps(X.T, U.T, alpha), name
 
@@ -63,9 +64,9 @@ def test_the_compiled_stage_is_numpys(substeps):
 def test_unknown_backend_and_missing_numba(monkeypatch):
     with pytest.raises(ValueError, match="model_backend"):
         MpccSettings(model_backend="jax")
-    from metampc_drake.control.mpcc import compiled
+    from metampc_drake import compiled
     monkeypatch.setattr(compiled, "available", lambda: False)
-    with pytest.raises(RuntimeError, match="pip install numba"):
+    with pytest.raises(ValueError, match="pip install numba"):
         ground_truth_mpcc(Track.paper(), tr.base_tire_pair(), horizon=5, solver="rti", model_backend="numba")
 
 
@@ -75,7 +76,8 @@ def test_an_rti_race_with_the_compiled_model_follows_numpys():
     track, tires = Track.paper(), tr.base_tire_pair()
     states = []
     for backend in ("numpy", "numba"):
-        mpcc, alpha = ground_truth_mpcc(track, tires, horizon=20, solver="rti", model_backend=backend, bounds={"slip_max": 0.4})
+        mpcc, alpha = ground_truth_mpcc(track, tires, horizon=20, solver="rti", model_backend=backend,
+                                        bounds={"slip_max": 0.4}, rti={"qp_solver": "piqp"})
         run = exp.simulate_race(track, tires, mpcc, alpha, laps=1, seed=0, noise=False, time_limit=1.5)
         assert run["final_solve_stats"][2] == 0
         states.append(run["state"])
@@ -101,7 +103,7 @@ def test_closed_form_spectral_radii_are_lapacks():
     to 1e-7 relative over six decades of scale, and to 1e-4 at triple roots (the cubic's worst
     case, inside the 1e-3 margin within which the choice falls back to LAPACK)."""
     pytest.importorskip("numba")
-    from metampc_drake.compiled import mpcc as numba_kernels
+    from metampc_drake.compiled import model as numba_kernels
     rng = np.random.default_rng(3)
     A = rng.normal(size=(20000, 3, 3)) * np.exp(rng.uniform(-7, 7, size=(20000, 1, 1)))
     ref = np.abs(np.linalg.eigvals(A)).max(axis=1)
@@ -129,29 +131,29 @@ def test_compiled_track_linearization_is_numpys_bit_for_bit(which, monkeypatch):
     for start in (0.0, track.length - 0.4, rng.uniform(0, track.length), -0.2):
         tb = start + np.cumsum(np.r_[0.0, rng.uniform(0.0, 0.12, 30)])
         cases += [(tb, 0.03), (tb, rng.uniform(0.0, 0.05, 30))]
-    compiled = [contouring.linearize_track(track, weights, m, tb) for tb, m in cases]
-    monkeypatch.setattr(contouring, "_kernel", lambda: None)
-    for got, (tb, m) in zip(compiled, cases):
+    from metampc_drake import compiled
+    fast = [contouring.linearize_track(track, weights, m, tb) for tb, m in cases]
+    monkeypatch.setattr(compiled, "_backend", "numpy")
+    for got, (tb, m) in zip(fast, cases):
         want = contouring.linearize_track(track, weights, m, tb)
         for name in ("theta_bar", "Q", "b", "c", "A", "lb", "ub"):
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
 
 
 def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monkeypatch):
-    """The guess's input clipping (``numba_kernels.clip_guess_inputs``: Python's min/max, NaN
-    included) gives the Python loop's plan to the byte, and the fused substep ratio
+    """The guess's input clipping (``compiled.guesses.clip_guess_inputs``: Python's min/max, NaN
+    included) gives the numpy twin's plan to the byte, and the fused substep ratio
     (``substep_ratio``) the same substep count as the Jacobian path, over random guesses and
     states from racing speed to stiff near-standstill, with non-finite stages."""
-    from metampc_drake.control.mpcc import compiled, guesses
-    from metampc_drake.control.mpcc.compiled import CompiledStage
+    from metampc_drake import compiled
+    from metampc_drake.compiled import model as model_twin
+    from metampc_drake.control.mpcc import guesses
     track = Track.paper()
     mpcc, alpha = ground_truth_mpcc(track, tr.base_tire_pair(), settings=MpccSettings(solver="rti"))
     p = mpcc.layout
     x0 = np.array([0.0, -1.05, 0.0, 1.0, 0.0, 0.0])
     z = mpcc.cold_start(x0, alpha)
     rng = np.random.default_rng(2)
-    kernels = compiled.kernels()
-    assert kernels is not None
     for t in range(400):
         zz = z.copy()
         zz[p.iu] += rng.normal(0, 0.3, p.iu.size)
@@ -159,17 +161,16 @@ def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monke
             zz[p.iu[5]] = np.nan
         x, u_prev = zz[p.ix[:6]] + rng.normal(0, 0.05, 6), rng.normal(0, 0.3, 2)
         plans = []
-        for k in (lambda: kernels, lambda: None):
-            monkeypatch.setattr(compiled, "kernels", k)
+        for backend in ("numba", "numpy"):
+            monkeypatch.setattr(compiled, "_backend", backend)
             plan = zz.copy()
             prep = guesses.prepare_guess(mpcc.settings, p, mpcc.model, track, plan, x, float(zz[p.ith[0]]), u_prev,
                                          alpha, mpcc.band_margin)
             plans.append((plan.tobytes(), prep.substeps))
         assert plans[0] == plans[1], t
+    monkeypatch.setattr(compiled, "_backend", "numba")
     model = mpcc.model
-    if model._compiled is None:
-        model._compiled = CompiledStage(model)
-    fused = model._compiled.substep_ratio
+    fused = model_twin.substep_ratio
     counts = set()
     for t in range(600):
         X = z[p.ix].reshape(-1, 6)[:-1].copy()
@@ -181,9 +182,9 @@ def test_compiled_guess_preparation_and_substep_choice_are_the_python_ones(monke
             X[:, 3] = np.nan
         U = z[p.iu].reshape(-1, 2)
         got = model.stable_substeps(X, U, alpha)
-        monkeypatch.setattr(model._compiled, "substep_ratio", lambda *a: (np.nan, 1))  # the Jacobian path
+        monkeypatch.setattr(model_twin, "substep_ratio", lambda *a: (np.nan, 1))  # the Jacobian path
         want = model.stable_substeps(X, U, alpha)
-        monkeypatch.setattr(model._compiled, "substep_ratio", fused)
+        monkeypatch.setattr(model_twin, "substep_ratio", fused)
         assert got == want, t
         counts.add(got)
     assert {1, model.max_substeps} <= counts and len(counts) > 5

@@ -1,5 +1,6 @@
-"""The plant's compiled float paths (models/compiled_plant.py, numba) against their Python twins:
-the same floats bit for bit, so a race does not depend on whether numba is installed."""
+"""The plant's and the track's compiled twins (compiled/race_car.py, compiled/track.py, numba)
+against their numpy originals: the same floats bit for bit, so a race does not depend on the
+backend (``compiled.using``)."""
 
 import math
 from pathlib import Path
@@ -9,7 +10,9 @@ import pytest
 
 pytest.importorskip("numba")
 
-from metampc_drake.models import compiled_kernels  # noqa: E402
+from metampc_drake import compiled  # noqa: E402
+from metampc_drake.compiled import race_car as race_car_twin  # noqa: E402
+from metampc_drake.compiled import track as track_twin  # noqa: E402
 from metampc_drake.models import race_car as rc  # noqa: E402
 from metampc_drake.models.race_car import PAPER_PARAMS  # noqa: E402
 from metampc_drake.models.tires import PacejkaTire, TirePair  # noqa: E402
@@ -33,7 +36,7 @@ def _states(n, seed):
 
 @pytest.mark.parametrize("vx_min,substeps", [(rc.VX_MIN, 4), (None, 1), (0.3, 3)])
 def test_compiled_rk4_step_is_the_python_float_step_bit_for_bit(vx_min, substeps):
-    k = compiled_kernels()
+    k = race_car_twin
     tire = np.array([TIRES.front.B, TIRES.front.C, TIRES.front.D, TIRES.rear.B, TIRES.rear.C, TIRES.rear.D])
     lo = math.nan if vx_min is None else vx_min
     for x, u in _states(3000, substeps):
@@ -44,7 +47,7 @@ def test_compiled_rk4_step_is_the_python_float_step_bit_for_bit(vx_min, substeps
 
 def test_rk4_step_takes_the_compiled_path_for_pacejka_tires_only(monkeypatch):
     """Pacejka tires: the kernel (its answer, counted); any other tire callable: Python."""
-    k = compiled_kernels()
+    k = race_car_twin
     calls = []
     real = k.rk4_step
     monkeypatch.setattr(k, "rk4_step", lambda *a: (calls.append(1), real(*a))[1])
@@ -79,7 +82,7 @@ def test_compiled_projection_is_the_python_float_projection_bit_for_bit(which):
     s = np.concatenate([[0.0, 1e-9, L - 1e-9, L - 1e-3], rng.uniform(-0.5, L + 0.5, 3000)])
     P = tr.position(s) + rng.uniform(-0.3, 0.3, (s.size, 1)) * tr.normal(s)
     guesses = s + rng.uniform(-0.05, 0.05, s.size)
-    k = compiled_kernels()
+    k = track_twin
     for i in range(s.size):
         window = (0.05, 0.3, 1.0)[i % 3]
         python = tr._project_point(float(P[i, 0]), float(P[i, 1]), float(guesses[i]), window)
@@ -127,9 +130,15 @@ def test_compiled_tire_observation_is_the_python_one_bit_for_bit(monkeypatch):
     the C library's) and the same rejections (low v_x, slips beyond the bound, non-finite values) as
     the numpy path, on consecutive plant steps and on random pairs."""
     from metampc_drake.systems import tire_estimator as te
-    fast = te.tire_observation(PAPER_PARAMS)
-    monkeypatch.setattr(te, "compiled_kernels", lambda: None)
-    slow = te.tire_observation(PAPER_PARAMS)
+    observe = te.tire_observation(PAPER_PARAMS)
+
+    def fast(*a):
+        with compiled.using("numba"):
+            return observe(*a)
+
+    def slow(*a):
+        with compiled.using("numpy"):
+            return observe(*a)
     rng = np.random.default_rng(5)
     pairs = []
     for x, u in _states(3000, 7):
@@ -161,10 +170,8 @@ def test_the_plants_tire_output_is_the_python_one_bit_for_bit(monkeypatch):
     from metampc_drake.systems import race_car as plant_module
     track = Track.paper()
     outputs = []
-    for compiled in (True, False):
-        if not compiled:
-            monkeypatch.setattr(rc, "compiled_kernels", lambda: None)
-        # a plant of its own: a plant packs its tires for the kernels once
+    for backend in ("numba", "numpy"):
+        monkeypatch.setattr(compiled, "_backend", backend)
         plant = plant_module.RaceCarPlant(track, PAPER_PARAMS, tires=TIRES)
         context = plant.CreateDefaultContext()
         port = plant.GetOutputPort("tire")
@@ -181,17 +188,16 @@ def test_the_plants_tire_output_is_the_python_one_bit_for_bit(monkeypatch):
 def test_the_plants_update_is_the_python_float_step_bit_for_bit(monkeypatch):
     """The plant's discrete update calls the compiled RK4 step with its tires packed once: the same
     floats as rk4_step's Python float path, across the v_x clamp and with the grip factor applied
-    (a plant built after numba is switched off takes the Python path throughout)."""
+    (on the numpy backend the plant takes the Python path throughout)."""
     from metampc_drake.models.tires import GripSchedule
     from metampc_drake.systems import race_car as plant_module
     track = Track.paper()
     updates = []
-    for compiled in (True, False):
-        if not compiled:
-            monkeypatch.setattr(rc, "compiled_kernels", lambda: None)
+    for backend in ("numba", "numpy"):
+        monkeypatch.setattr(compiled, "_backend", backend)
         plant = plant_module.RaceCarPlant(track, PAPER_PARAMS, tires=TIRES, grip=GripSchedule(0.64, 0.0, 0.5))
         context = plant.CreateDefaultContext()
-        assert (plant._current_tires(context)[2] is None) == (not compiled)
+        assert (plant._current_tires(context)[2] is None) == (backend == "numpy")
         values = []
         for x, u in _states(1000, 12):
             plant.set_state(context, x)

@@ -1,7 +1,8 @@
-"""The package's layers (docs: math -> systems -> builders -> experiments -> figures/bench -> cli),
-read from the source by ``ast``: no module imports from a higher layer, none imports or reads
-another module's private (``_``) names; and every module imports on its own, first (no import
-cycle that only a lucky order hides)."""
+"""The package's layers (docs: compiled -> math -> systems -> builders -> experiments ->
+figures/bench -> cli), read from the source by ``ast``: no module imports from a higher layer, none
+imports or reads another module's private (``_``) names, the modules' imports (at module level or
+inside functions) form no cycle, the compiled layer imports nothing of the package; and every
+module imports on its own, first (no import cycle that only a lucky order hides)."""
 
 import ast
 import subprocess
@@ -16,13 +17,13 @@ ROOT = Path(metampc_drake.__file__).parent
 #: layer of each subpackage or module (dotted below the package; the longest prefix applies); a
 #: module may import its own layer and those below
 LAYERS = {
-    "data": 0, "config": 0, "models": 0, "learning": 0, "compiled": 0, "control": 0,
-    "analysis": 0, "analysis.metrics": 0,  # numpy on logged runs
-    "systems": 1, "builders": 2,
-    "analysis.plotting": 3,  # drawing, used by experiments.evaluate
-    "experiments": 4,
-    "analysis.figures": 5, "analysis.diagram_pictures": 5, "bench": 5, "bench.variants": 0,
-    "cli": 6, "__main__": 7,
+    "data": 0, "config": 0, "compiled": 0, "bench.variants": 0,  # the standard library and numba only
+    "models": 1, "learning": 1, "control": 1, "analysis": 1, "analysis.metrics": 1,  # numpy on logged runs
+    "systems": 2, "builders": 3,
+    "analysis.plotting": 4,  # drawing, used by experiments.evaluate
+    "experiments": 5,
+    "analysis.figures": 6, "analysis.diagram_pictures": 6, "bench": 6,
+    "cli": 7, "__main__": 8,
 }
 
 
@@ -132,3 +133,65 @@ def test_every_module_imports_first():
                          timeout=600)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
     assert "FAILED []" in out.stdout and len(names) > 60
+
+
+def _module_name(parts):
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _import_graph():
+    """module -> the package modules it imports (anywhere in its source: lazy imports included)."""
+    graph = {}
+    for parts, path in _modules():
+        src = _module_name(parts)
+        deps = set()
+        for target, name, _ in _imports(parts, path):
+            dest = target + [name] if _is_module(target + [name]) else target
+            if dest:
+                deps.add(".".join(dest))
+        graph[src] = deps - {src}
+    return graph
+
+
+def test_no_import_cycles():
+    """Tarjan's strongly connected components of the import graph: every one is a single module."""
+    graph = _import_graph()
+    index, low, stack, on, cycles, counter = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in graph:
+                continue
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    import sys
+    sys.setrecursionlimit(10000)
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    assert cycles == []
+
+
+def test_the_compiled_layer_imports_nothing_of_the_package():
+    graph = _import_graph()
+    leaks = {m: sorted(d for d in deps if not d.startswith("compiled")) for m, deps in graph.items()
+             if m.startswith("compiled")}
+    assert all(not d for d in leaks.values()), leaks

@@ -489,10 +489,11 @@ def test_substep_choice_is_the_smallest_stable_count(track):
     """The RK4 substeps are the smallest M in [min, max] with ρ(∂f/∂(v_x, v_y, ω)) · Ts / M ≤ 2.5
     over every stage, from each stage's eigenvalues here, on plans from a crawl (stiff: many
     substeps) to racing speed (one), with the numpy and the numba model."""
-    from metampc_drake.control.mpcc import compiled
+    from metampc_drake import compiled
     rng = np.random.default_rng(7)
     for backend in ("numpy", "numba") if compiled.available() else ("numpy",):
-        mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, solver="rti", model_backend=backend)
+        mpcc, alpha = ground_truth_mpcc(track, TIRES, horizon=10, solver="rti", model_backend=backend,
+                                        rti={"qp_solver": "piqp"})
         model = mpcc.model
         seen = set()
         for vx_top in (0.05, 0.1, 0.2, 0.4, 1.0, 2.0, 4.0):

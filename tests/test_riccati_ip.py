@@ -101,6 +101,13 @@ def _dense(args):
     return H, g, np.array(eq), np.array(beq), D, np.asarray(cf)
 
 
+def _ip_solve(args, tol, gap_tol, max_iter, yz, ye, lam0, lam_out):
+    """:func:`riccati_ip.solve` of the flat stage problem ``args`` (its arguments bundled)."""
+    Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, cstage, cvpos, cslack, cf = args
+    return ip.solve((Hz, gz, A, B, c, s0), (He, ge, estage, sup, nsup), (cidx, cval, cnnz, cstage, cvpos, cslack, cf),
+                    (float(tol), float(gap_tol), int(max_iter)), (yz, ye, lam0, lam_out))
+
+
 def _unpack(yz, ye):
     return np.concatenate([yz.ravel(), ye])
 
@@ -121,7 +128,7 @@ def test_riccati_step_is_the_kkt_solution(seed):
     y_ref = np.linalg.solve(K, np.concatenate([-g, beq]))[:n]
     N = len(args[7])
     yz, ye = np.empty((N + 1, ip.NZ)), np.empty(0)
-    it, status = ip.solve(*args, 1e-10, 1e-10, 10, yz, ye, *_cold(args))
+    it, status = _ip_solve(args, 1e-10, 1e-10, 10, yz, ye, *_cold(args))
     assert status == 0 and it == 1
     np.testing.assert_allclose(_unpack(yz, ye), y_ref, rtol=0, atol=1e-9)
 
@@ -141,7 +148,7 @@ def test_interior_point_reaches_clarabels_optimum(seed):
     assert ref.is_success()
     N, ne = len(args[7]), len(args[2])
     yz, ye = np.empty((N + 1, ip.NZ)), np.empty(ne)
-    it, status = ip.solve(*args, 1e-10, 1e-10, 60, yz, ye, *_cold(args))
+    it, status = _ip_solve(args, 1e-10, 1e-10, 60, yz, ye, *_cold(args))
     assert status == 0
     sol = _unpack(yz, ye)
     np.testing.assert_allclose(sol, ref.GetSolution(y), rtol=0, atol=1e-6)
@@ -160,7 +167,7 @@ def test_a_warm_start_from_the_multipliers_reaches_the_cold_starts_optimum(seed)
     N, ne = len(args[7]), len(args[2])
     yz, ye = np.empty((N + 1, ip.NZ)), np.empty(ne)
     lam = np.empty(len(f))
-    assert ip.solve(*args, 1e-10, 1e-10, 60, yz, ye, np.empty(0), lam)[1] == 0
+    assert _ip_solve(args, 1e-10, 1e-10, 60, yz, ye, np.empty(0), lam)[1] == 0
     y = _unpack(yz, ye)
     assert lam.min() >= 0.0 and np.abs(lam * (D @ y - f)).max() < 1e-8
     assert (lam > 1e-3).any()  # some rows are active
@@ -169,7 +176,7 @@ def test_a_warm_start_from_the_multipliers_reaches_the_cold_starts_optimum(seed)
     answers = []
     for start in (np.empty(0), lam):
         yz2, ye2 = np.empty_like(yz), np.empty_like(ye)
-        it, status = ip.solve(*moved, 1e-10, 1e-10, 60, yz2, ye2, start, np.empty(len(f)))
+        it, status = _ip_solve(moved, 1e-10, 1e-10, 60, yz2, ye2, start, np.empty(len(f)))
         assert status == 0
         answers.append(_unpack(yz2, ye2))
     np.testing.assert_allclose(answers[1], answers[0], rtol=0, atol=1e-7)

@@ -161,12 +161,13 @@ def test_nlp_slip_constraint_gradient_matches_finite_differences(track):
 
 
 def test_compiled_slips_are_the_numpy_slips_bit_for_bit(track):
-    """The numba model's slips and gradients (:func:`metampc_drake.compiled.plant.slip_jacobians`)
+    """The numba model's slips and gradients (:func:`metampc_drake.compiled.race_car.slip_angle_jacobians`)
     are the numpy model's, the same floats, on random stages on both sides of the v_x clamp (v_x
     below zero included)."""
     pytest.importorskip("numba")
     fast, _ = ground_truth_mpcc(track, TIRES, solver="rti", model_backend="numba", bounds={"slip_max": 0.3})
-    slow, _ = ground_truth_mpcc(track, TIRES, solver="rti", model_backend="numpy", bounds={"slip_max": 0.3})
+    slow, _ = ground_truth_mpcc(track, TIRES, solver="rti", model_backend="numpy", bounds={"slip_max": 0.3},
+                                rti={"qp_solver": "piqp"})
     N = fast.N
     X, U = _random_stages(N + 1, seed=3)
     X[::4, 3] = np.linspace(-0.3, fast.model.vx_min, X[::4].shape[0])  # at and below the clamp

@@ -8,6 +8,8 @@ information-form recursion).
 """
 
 import numpy as np
+
+from metampc_drake import compiled
 import pytest
 
 from metampc_drake.learning import blr
@@ -400,7 +402,7 @@ def test_in_diagram_with_plant_matches_batch_on_logged_pairs():
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
 def test_compiled_update_is_the_numpy_one_bit_for_bit():
-    """Where numba is installed, SoR features of the slip take ``blr_kernels.sor_info_update``:
+    """On the numba backend, SoR features of the slip take ``compiled.blr.multi_info_update``:
     along a driven trajectory (the shipped MMPC basis and this file's), with non-finite and
     overflowing samples mixed in, every estimate equals the numpy path's to the byte (to
     round-off where numpy's exp is not the C library's: ``float_paths``), and the same samples are
@@ -413,15 +415,15 @@ def test_compiled_update_is_the_numpy_one_bit_for_bit():
     shipped = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
     for model in (make_model(), shipped, huge):
         fast, slow = TireForceEstimator(model), TireForceEstimator(model)
-        slow._sor = None
         assert fast._sor is not None
         contexts = [start(est, X[0]) for est in (fast, slow)]
         for k in range(1, len(X)):
             x = X[k].copy()
             if k % 97 == 0:
                 x[4] = np.nan
-            for est, ctx in zip((fast, slow), contexts):
-                step(est, ctx, x, U[k - 1])
+            for est, ctx, backend in zip((fast, slow), contexts, ("numba", "numpy")):
+                with compiled.using(backend):
+                    step(est, ctx, x, U[k - 1])
             a, b = (ctx.get_discrete_state(0).get_value() for ctx in contexts)
             assert_same_floats(a, b, what=f"step {k}")
         sa, sb = stats(fast, contexts[0]), stats(slow, contexts[1])
@@ -433,7 +435,7 @@ def test_compiled_update_is_the_numpy_one_bit_for_bit():
 
 
 def test_compiled_means_are_lapacks_to_round_off():
-    """Where numba is installed the ``alpha_mean`` output takes ``blr_kernels.info_means`` (Cholesky
+    """On the numba backend the ``alpha_mean`` output takes ``compiled.blr.info_to_mean`` (Cholesky
     and two triangular solves): along a driven trajectory (the shipped MMPC basis) the tire curve of
     every mean is that of LAPACK's (``blr.info_to_mean``) to 1e-7 of its peak.  (The information
     matrices of 14 SoR features are ill-conditioned: two exact solvers' α differ by ~1e-5 of their
@@ -444,7 +446,6 @@ def test_compiled_means_are_lapacks_to_round_off():
     from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
     model = feature_model_from_checkpoint(str(data_path(SHIPPED["race-car"]["mmpc"])))
     est = TireForceEstimator(model)
-    assert est._means is not None
     X, U = trajectory(base_tire_pair(), 400, seed=5)
     ctx = start(est, X[0])
     port = est.GetOutputPort("alpha_mean")

@@ -24,6 +24,9 @@ def race_config(args, **fields):
            "extra_iterations": args.rti_extra_iterations}
     if args.qp_solver is not None:
         rti["qp_solver"] = args.qp_solver
+    elif args.model_backend == "numpy":  # the numpy backend runs no compiled code: not the Riccati QP
+        from ..control.qp import qp_solver_available
+        rti["qp_solver"] = "piqp" if qp_solver_available("piqp") else "clarabel"
     changes = {"solver": args.solver, "band": args.band, "cautious": args.cautious, "rti": rti,
                "bounds": {"slip_max": args.slip_max, "v_max": args.v_max}}
     if args.horizon is not None:

@@ -1,9 +1,11 @@
-"""The numba twins of the tire estimator's hot path (wherever numba is installed): one exact BLR
-step per output (:func:`metampc_drake.learning.blr.info_update`, λ = 1) on subset-of-regressors features
-of a scalar input (:class:`~metampc_drake.learning.featuremap.SoRFeatures`), with the numpy
-code's operations in its order (``np.dot`` for its BLAS ``phi @ phi``; numpy's float64 ``exp`` is
-libm's here, as numba's), so the estimate is the same to the bit (tested); and the posterior means
-of the information states (:func:`info_means`), equal to LAPACK's to round-off."""
+"""The compiled twins of :mod:`metampc_drake.learning.blr` on the tire estimator's hot path (numba):
+one exact BLR step per output (:func:`multi_info_update`, twin of
+:func:`metampc_drake.learning.blr.multi_info_update` with λ = 1) on subset-of-regressors features of
+a scalar input (:class:`~metampc_drake.learning.featuremap.SoRFeatures`), with the numpy code's
+operations in its order (``np.dot`` for its BLAS ``phi @ phi``; numpy's float64 ``exp`` is libm's
+here, as numba's), so the estimate is the same to the bit (tested); and the posterior means of the
+D information states (:func:`info_to_mean`, twin of :func:`metampc_drake.learning.blr.info_to_mean`
+per output), equal to LAPACK's to round-off."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ import numpy as np
 
 
 @nb.njit(cache=True)
-def sor_info_update(info, z, y, Z, c, scale, noise_var, out):
+def multi_info_update(info, z, y, Z, c, scale, noise_var, out):
     """``out`` = the D information states ``info`` (each ``[b, vec(Λ)]``, E + E² entries) after one
     sample per output d: ``φ_d = scale·exp(c(z_d − Z)²)``, ``Λ_d += φ_dφ_dᵀ/σ_d²``,
     ``b_d += φ_d y_d/σ_d²``.  False (``out`` meaningless) if a z or y is not finite or ``|φ|²/σ²``
@@ -50,7 +52,7 @@ def sor_info_update(info, z, y, Z, c, scale, noise_var, out):
 
 
 @nb.njit(cache=True)
-def info_means(info, D, E, out):
+def info_to_mean(info, D, E, out):
     """``out[d·E:(d+1)·E]`` = the posterior mean ``Λ_d⁻¹ b_d`` of each of the D information states in
     ``info`` (:func:`metampc_drake.learning.blr.info_to_mean`): a Cholesky factor of Λ_d (its lower triangle,
     row by row) and two triangular solves, equal to LAPACK's to round-off (not to the bit).  False

@@ -383,13 +383,20 @@ def _recover(dz, gre, estage, sup, nsup, V, hes, cflat, cval, cnnz, dflat, t, la
 
 
 @nb.njit(cache=True)
-def solve(Hz, gz, He, ge, estage, sup, nsup, A, B, c, s0, cidx, cval, cnnz, cstage, cvpos, cslack, cf,
-          tol, gap_tol, max_iter, yz, ye, lam0, lam_out):
-    """The problem of the module docstring (stage Hessians Hz, gradients gz, slack curvatures He and
-    gradients ge, transitions A, B, c, s_0 = s0, rows d_j ≥ f_j): its solution in yz (N+1, NZ) and
-    ye, the rows' multipliers in lam_out, and (iterations, status: 0 solved, 1 iteration limit, 2
-    breakdown, non-finite data or a row whose slack is not its last entry).  Started from the
-    multipliers lam0 of a QP of the same rows (T_WARM, L_WARM), or with an empty lam0 from T0, L0."""
+def solve(stages, slacks, rows, options, out):
+    """The problem of the module docstring, its arguments bundled: ``stages`` = (Hz, gz, A, B, c,
+    s0) the stage Hessians, gradients, transitions and s_0; ``slacks`` = (He, ge, estage, sup, nsup)
+    their curvatures, gradients, stages and supports; ``rows`` = (cidx, cval, cnnz, cstage, cvpos,
+    cslack, cf) the rows d_j ≥ f_j; ``options`` = (tol, gap_tol, max_iter); ``out`` = (yz, ye, lam0,
+    lam_out).  Its solution in yz (N+1, NZ) and ye, the rows' multipliers in lam_out, and
+    (iterations, status: 0 solved, 1 iteration limit, 2 breakdown, non-finite data or a row whose
+    slack is not its last entry).  Started from the multipliers lam0 of a QP of the same rows
+    (T_WARM, L_WARM), or with an empty lam0 from T0, L0."""
+    Hz, gz, A, B, c, s0 = stages
+    He, ge, estage, sup, nsup = slacks
+    cidx, cval, cnnz, cstage, cvpos, cslack, cf = rows
+    tol, gap_tol, max_iter = options
+    yz, ye, lam0, lam_out = out
     N = A.shape[0]
     ne = He.shape[0]
     m = cf.shape[0]

@@ -15,6 +15,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from .. import compiled
 from ..builders import RACE_PLANT_DT, build_race_diagram, make_simulator
 from ..control.mpcc import Mpcc, MpccSettings
 from ..learning.pacejka import PacejkaFeatures, pacejka_alpha
@@ -67,34 +68,37 @@ def simulate_race(track, tires: TirePair, mpcc, alpha, *, laps: int = 2, seed: i
     car's centre more than :data:`CRASH_DISTANCE_M` beyond an edge, checked every ``chunk``
     seconds; ``run["crashed"]``); logged arrays, and the wall seconds of the simulator's
     initialization (``run["initialize_wall_s"]``: the controller's cold start) and of the
-    ``AdvanceTo`` calls (``run["advance_wall_s"]``)."""
-    bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
-                                tire_model=tire_model, forgetting=forgetting, change_test=change_test,
-                                grip_aware=grip_aware, meshcat=meshcat, full_logs=full_logs)
-    wall0 = time.perf_counter()
-    simulator, context = make_simulator(bundle.diagram, seed)
-    wall1 = time.perf_counter()
-    plant_context = bundle.plant.GetMyContextFromRoot(context)
-    limit = time_limit if time_limit is not None else LAP_TIME_LIMIT_S * laps
-    t, crashed = 0.0, False
-    while t < limit:
-        t = min(t + chunk, limit)
-        simulator.AdvanceTo(t)
-        if bundle.plant.get_progress(plant_context)[1] >= laps * track.length:
-            break
-        x, s = bundle.plant.get_state(plant_context), bundle.plant.get_progress(plant_context)[0]
-        if boundary_violation(track, x[None, :], np.array([s]), 0.0)[0] > CRASH_DISTANCE_M:
-            crashed = True
-            break
-    wall2 = time.perf_counter()
-    logs = {name: logger.FindLog(context) for name, logger in bundle.loggers.items()}
-    out = {name: log.data().T.copy() for name, log in logs.items()}
-    out["t"] = logs["state"].sample_times().copy()
-    out["t_control"] = logs["solve_stats"].sample_times().copy()
-    out["crashed"] = crashed
-    out["initialize_wall_s"], out["advance_wall_s"] = wall1 - wall0, wall2 - wall1
-    if "alpha_mean" in logs:
-        out["t_alpha"] = logs["alpha_mean"].sample_times().copy()
+    ``AdvanceTo`` calls (``run["advance_wall_s"]``).  Every kernel of the race (plant, estimator,
+    track, MPCC) runs on the MPCC's ``model_backend`` (:func:`metampc_drake.compiled.using`)."""
+    settings = getattr(mpcc, "settings", None)
+    with compiled.using(getattr(settings, "model_backend", None)):  # the plant and estimator on the MPCC's backend
+        bundle = build_race_diagram(track, tires, mpcc, alpha, grip=grip, params=params, noise=noise,
+                                    tire_model=tire_model, forgetting=forgetting, change_test=change_test,
+                                    grip_aware=grip_aware, meshcat=meshcat, full_logs=full_logs)
+        wall0 = time.perf_counter()
+        simulator, context = make_simulator(bundle.diagram, seed)
+        wall1 = time.perf_counter()
+        plant_context = bundle.plant.GetMyContextFromRoot(context)
+        limit = time_limit if time_limit is not None else LAP_TIME_LIMIT_S * laps
+        t, crashed = 0.0, False
+        while t < limit:
+            t = min(t + chunk, limit)
+            simulator.AdvanceTo(t)
+            if bundle.plant.get_progress(plant_context)[1] >= laps * track.length:
+                break
+            x, s = bundle.plant.get_state(plant_context), bundle.plant.get_progress(plant_context)[0]
+            if boundary_violation(track, x[None, :], np.array([s]), 0.0)[0] > CRASH_DISTANCE_M:
+                crashed = True
+                break
+        wall2 = time.perf_counter()
+        logs = {name: logger.FindLog(context) for name, logger in bundle.loggers.items()}
+        out = {name: log.data().T.copy() for name, log in logs.items()}
+        out["t"] = logs["state"].sample_times().copy()
+        out["t_control"] = logs["solve_stats"].sample_times().copy()
+        out["crashed"] = crashed
+        out["initialize_wall_s"], out["advance_wall_s"] = wall1 - wall0, wall2 - wall1
+        if "alpha_mean" in logs:
+            out["t_alpha"] = logs["alpha_mean"].sample_times().copy()
     controller_context = bundle.controller.GetMyContextFromRoot(context)
     out["final_solve_stats"] = bundle.controller.GetOutputPort("solve_stats").Eval(controller_context).copy()
     return out

@@ -58,7 +58,7 @@ from typing import Callable, Tuple
 
 import numpy as np
 
-from . import compiled_kernels
+from .. import compiled
 
 __all__ = [
     "CarParams",
@@ -76,6 +76,7 @@ __all__ = [
     "continuous_dynamics",
     "rk4_step",
     "compiled_pacejka",
+    "pacejka_arrays",
     "compiled_inputs",
     "lateral_forces_from_derivatives",
     "lateral_forces_from_states",
@@ -260,12 +261,12 @@ def slip_angles(x, u, params: CarParams = PAPER_PARAMS, vx_min: float | None = V
 def slips_and_forces(x, u, tires, params: CarParams = PAPER_PARAMS, vx_min: float | None = VX_MIN):
     """``(s_f, s_r, F_f, F_r)``: :func:`slip_angles` and the tire forces there (the plant's ``tire``
     output). Finite float states with Pacejka tires take the compiled twin where numba is
-    installed (``compiled_plant.tire_forces``: the same floats)."""
+    installed (``compiled.race_car.slips_and_forces``: the same floats)."""
     front, rear = _split_tires(tires)
     packed = compiled_pacejka(tires, params) if compiled_inputs(x, u) else None
     if packed is not None:
         kernels, tire, car = packed
-        return kernels.tire_forces(x, float(u[1]), tire, car, math.nan if vx_min is None else float(vx_min))
+        return kernels.slips_and_forces(x, float(u[1]), tire, car, math.nan if vx_min is None else float(vx_min))
     s_f, s_r = slip_angles(x, u, params, vx_min)
     return s_f, s_r, front(s_f), rear(s_r)
 
@@ -435,13 +436,6 @@ def rk4_step(x, u, dt: float, tires, params: CarParams = PAPER_PARAMS, n_substep
     return x
 
 
-@functools.cache
-def _pacejka_tire():
-    """:class:`.tires.PacejkaTire`, imported on first use: :mod:`.tires` imports this module."""
-    from .tires import PacejkaTire
-    return PacejkaTire
-
-
 def compiled_inputs(x, u) -> bool:
     """Are ``x`` and ``u`` a finite float state (6,) and input (2,), what the compiled plant paths
     take?  Non-finite values keep the Python paths: ``math.sin`` raises where numba's gives NaN."""
@@ -449,16 +443,27 @@ def compiled_inputs(x, u) -> bool:
             and math.isfinite(u[0]) and math.isfinite(u[1]))
 
 
+def _is_pacejka(tire) -> bool:
+    """Is ``tire`` exactly a Pacejka curve (its class declares ``PACEJKA``: :class:`.tires.PacejkaTire`)?"""
+    return type(tire).__dict__.get("PACEJKA") is True
+
+
 def compiled_pacejka(tires, params: CarParams = PAPER_PARAMS):
-    """``(kernels, tire array, car array)`` of the compiled plant paths for Pacejka ``tires`` where
-    numba is installed, else None: a caller that steps one parameter set many times (the plant)
-    packs them once and calls the kernels :func:`rk4_step` and :func:`slips_and_forces` call where
+    """``(kernels, tire array, car array)`` of the compiled plant paths for Pacejka ``tires`` on the
+    numba backend, else None: a caller that steps one parameter set many times (the plant) packs
+    them once and calls the kernels :func:`rk4_step` and :func:`slips_and_forces` call where
     :func:`compiled_inputs` holds (the same floats)."""
-    kernels = compiled_kernels()
+    kernels = compiled.twin("race_car")
+    arrays = pacejka_arrays(tires, params) if kernels is not None else None
+    return None if arrays is None else (kernels, *arrays)
+
+
+def pacejka_arrays(tires, params: CarParams = PAPER_PARAMS):
+    """``(tire array, car array)`` of Pacejka ``tires`` for the compiled plant paths, else None."""
     front, rear = _split_tires(tires)
-    if kernels is None or type(front) is not _pacejka_tire() or type(rear) is not _pacejka_tire():
+    if not (_is_pacejka(front) and _is_pacejka(rear)):
         return None
-    return kernels, pacejka_array(front, rear), car_array(params)
+    return pacejka_array(front, rear), car_array(params)
 
 
 def is_float_vector(a, n: int) -> bool:

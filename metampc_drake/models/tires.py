@@ -30,7 +30,7 @@ import json
 import math
 from dataclasses import dataclass
 from importlib import resources
-from typing import List
+from typing import ClassVar, List
 
 import numpy as np
 
@@ -57,6 +57,8 @@ class PacejkaTire:
     B: float
     C: float
     D: float
+    #: this class's curves are the compiled plant's (:func:`metampc_drake.models.race_car.compiled_pacejka`)
+    PACEJKA: ClassVar[bool] = True
 
     def __call__(self, s):
         if type(s) is float:  # the plant's one slip at a time, without numpy's scalar overhead

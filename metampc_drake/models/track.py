@@ -40,7 +40,7 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
-from . import compiled_kernels
+from .. import compiled
 from .polyline import (PolylineError, closed_segments, cross, crossing_pairs, drop_repeats,
                        first_loop, ray_hits, resample_closed_polyline, signed_area, turn_angles)
 from .track_file import (CLOSURE_FACTOR, MAX_EXTENT_M, MAX_FILE_BYTES, MAX_LENGTH_M, MAX_POINTS,
@@ -223,7 +223,7 @@ class Track:
         coef = [p.c for p in (self._cs, self._d1, self._d2)]  # (order, pieces, 2) each
         self._pieces = list(map(tuple, np.concatenate(
             [c.transpose(1, 2, 0).reshape(c.shape[1], -1) for c in coef], axis=1).tolist()))
-        # the same, as arrays, for the compiled twins of _project_point and frames (models.compiled_plant)
+        # the same, as arrays, for the compiled twins of _project_point and frames (compiled.track)
         breaks, pieces = np.array(self._breaks), np.array(self._pieces)
         self._kernel_data = (self._dense_s, np.ascontiguousarray(self._dense_xy), self._dense_h, breaks, pieces)
         self._frame_data = (breaks, pieces, self._s_ext, self._w_left_ext, self._w_right_ext)
@@ -360,7 +360,7 @@ class Track:
         the four methods give them: what the MPCC's track linearization reads at its stages (one
         compiled pass where numba is installed, the same floats)."""
         s = np.asarray(s, dtype=float)
-        kernels = compiled_kernels()
+        kernels = compiled.twin("track")
         if kernels is not None and s.ndim == 1 and np.isfinite(s).all():
             return kernels.frames(s, self.length, *self._frame_data)
         wl, wr = self.half_widths(s)
@@ -370,9 +370,9 @@ class Track:
         """``(e_contour, e_lag)`` of point(s) ``(X, Y)`` w.r.t. the reference ``c(s)`` (one point
         given as scalars: compiled where numba is installed, the same floats)."""
         if np.ndim(X) == 0 and np.ndim(Y) == 0 and np.ndim(s) == 0:
-            kernels = compiled_kernels()
+            kernels = compiled.twin("track")
             if kernels is not None and math.isfinite(X) and math.isfinite(Y) and math.isfinite(s):
-                e_c, e_l = kernels.errors_point(float(X), float(Y), float(s), self.length, *self._frame_data[:2])
+                e_c, e_l = kernels.errors(float(X), float(Y), float(s), self.length, *self._frame_data[:2])
                 return np.float64(e_c), np.float64(e_l)
         X, Y, s = np.broadcast_arrays(np.asarray(X, float), np.asarray(Y, float),
                                       np.asarray(s, float))
@@ -393,10 +393,10 @@ class Track:
         ``[0, length)``; robust across the start/finish line.  Vectorized over points
         (``s_guess`` broadcast to them); one point given as scalars takes a float path with
         the same result (:meth:`_project_point`; with a guess and numba installed, its compiled
-        twin in :mod:`.compiled_plant`, the same floats again).
+        twin in :mod:`metampc_drake.compiled.track`, the same floats again).
         """
         if np.ndim(X) == 0 and np.ndim(Y) == 0 and np.ndim(s_guess) == 0:
-            kernels = compiled_kernels()
+            kernels = compiled.twin("track")
             if (kernels is not None and s_guess is not None and math.isfinite(X) and math.isfinite(Y)
                     and math.isfinite(s_guess) and math.isfinite(window) and window >= 0.0):
                 s, e_c, e_l = kernels.project_point(float(X), float(Y), float(s_guess), float(window), self.length,

@@ -43,6 +43,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from .. import compiled
 from ..learning import blr
 from ..learning.change_test import ChangeTest
 from ..learning.featuremap import FeatureModel, SoRFeatures
@@ -51,28 +52,16 @@ from ..learning.featuremap import FeatureModel, SoRFeatures
 STATS = ("updates", "rejected", "resets")
 
 
-def _compiled_sor_update(model: FeatureModel):
-    """(kernel, Z, c, scale, noise variances) of :func:`metampc_drake.compiled.blr.sor_info_update`
-    for ``model``, or None: numba missing, another basis, or a noise variance the numpy path rejects."""
+def _sor_arguments(model: FeatureModel):
+    """(Z, c, scale, noise variances) of the compiled update
+    (:func:`metampc_drake.compiled.blr.multi_info_update`) for ``model``, or None: another basis, or
+    a noise variance the numpy path rejects."""
     fm = model.features
     noise_var = np.asarray(model.noise_var, dtype=float).reshape(-1)
-    if not (isinstance(fm, SoRFeatures) and fm.input_dim == 1 and noise_var.size == model.output_dim
-            and np.isfinite(noise_var).all() and (noise_var > 0.0).all()):
+    if not (isinstance(fm, SoRFeatures) and fm.input_dim == 1 and np.ndim(fm.lengthscale) == 0
+            and noise_var.size == model.output_dim and np.isfinite(noise_var).all() and (noise_var > 0.0).all()):
         return None
-    kernels = _blr_kernels()
-    if kernels is None:
-        return None
-    return (kernels.sor_info_update, np.ascontiguousarray(fm.Z[:, 0], dtype=float), float(fm.exponent),
-            float(fm.outputscale), noise_var)
-
-
-def _blr_kernels():
-    """The module :mod:`metampc_drake.compiled.blr`, or None without numba."""
-    try:
-        from ..compiled import blr as blr_kernels
-    except ImportError:
-        return None
-    return blr_kernels
+    return np.ascontiguousarray(fm.Z[:, 0], dtype=float), float(fm.exponent), float(fm.outputscale), noise_var
 
 
 def _is_float_array(a, shape) -> bool:
@@ -119,15 +108,12 @@ class BlrEstimator(LeafSystem):
             self._prior_info = None
             self._prior_cov_flat = np.concatenate([model.prior_cov[d].ravel() for d in range(D)])
             initial = np.asarray(model.prior_mean, dtype=float).reshape(-1).copy()
-        #: the compiled update (:mod:`metampc_drake.compiled.blr`, the same floats) where it applies:
-        #: exact BLR, no forgetting or change test, SoR features of a scalar input; else None
+        #: the compiled update's arguments (:mod:`metampc_drake.compiled.blr`, the same floats, on the
+        #: numba backend) where it applies: exact BLR, no forgetting or change test, SoR features of a
+        #: scalar input; else None
         self._sor = None
         if sequential is None and change_test is None and self.forgetting == 1.0:
-            self._sor = _compiled_sor_update(model)
-        #: the posterior means compiled (:func:`metampc_drake.compiled.blr.info_means`) where numba is
-        #: installed, else None
-        kernels = _blr_kernels() if sequential is None else None
-        self._means = None if kernels is None else kernels.info_means
+            self._sor = _sor_arguments(model)
         self.DeclareVectorInputPort("state", nx)
         self.DeclareVectorInputPort("control", nu)
         # exact: [b_d, vec(Λ_d)] per output; sequential: [μ_d] per output
@@ -163,9 +149,10 @@ class BlrEstimator(LeafSystem):
         if self.sequential is not None:
             output.SetFromVector(info)
             return
-        if self._means is not None:  # compiled (equal to round-off); a failure takes the numpy path's error
+        kernels = compiled.twin("blr")
+        if kernels is not None:  # compiled (equal to round-off); a failure takes the numpy path's error
             mean = np.empty(self._D * self._E)
-            if self._means(info, self._D, self._E, mean):
+            if kernels.info_to_mean(info, self._D, self._E, mean):
                 output.SetFromVector(mean)
                 return
         n = blr.state_size(self._E)
@@ -241,10 +228,11 @@ class BlrEstimator(LeafSystem):
         if measurement is None:
             return None
         z, y = measurement
-        if self._sor is not None and _is_float_array(z, (self._D, 1)) and _is_float_array(y, (self._D,)):
+        kernels = compiled.twin("blr") if self._sor is not None else None
+        if kernels is not None and _is_float_array(z, (self._D, 1)) and _is_float_array(y, (self._D,)):
             out = np.empty(info.size)
-            kernel, Z, c, scale, noise_var = self._sor
-            return (out, None, 0) if kernel(info, z.reshape(-1), y, Z, c, scale, noise_var, out) else None
+            ok = kernels.multi_info_update(info, z.reshape(-1), y, *self._sor, out)
+            return (out, None, 0) if ok else None
         y = np.atleast_1d(np.asarray(y, dtype=float))
         if y.shape != (self._D,) or not np.isfinite(y).all():
             return None

@@ -68,6 +68,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
 
+from .. import compiled
 from ..models import race_car as rc
 from ..models.race_car import PAPER_PARAMS, VX_MIN, CarParams
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, base_tire_pair
@@ -250,17 +251,18 @@ class RaceCarPlant(LeafSystem):
         factor = 1.0 if grip.factor == 1.0 else float(grip.factor_at(s, self.lap_length))  # no change: 1 anywhere
         if factor not in scaled:
             pair = tires.scaled(factor)
-            scaled[factor] = (pair, rc.compiled_pacejka(pair, self.params))
-        pair, compiled = scaled[factor]
-        return pair, factor, compiled
+            scaled[factor] = (pair, rc.pacejka_arrays(pair, self.params))
+        pair, arrays = scaled[factor]
+        kernels = compiled.twin("race_car") if arrays is not None else None  # the backend now
+        return pair, factor, None if kernels is None else (kernels, *arrays)
 
     def _calc_tire(self, context, output):
         x = context.get_discrete_state(self.state_index).get_value()
         u = self.u_port.Eval(context)
-        tires, factor, compiled = self._current_tires(context)
-        if compiled is not None and rc.compiled_inputs(x, u):  # rc.slips_and_forces' compiled path, packed once
-            kernels, tire, car = compiled
-            s_f, s_r, F_f, F_r = kernels.tire_forces(x, float(u[1]), tire, car, float(VX_MIN))
+        tires, factor, packed = self._current_tires(context)
+        if packed is not None and rc.compiled_inputs(x, u):  # rc.slips_and_forces' compiled path, packed once
+            kernels, tire, car = packed
+            s_f, s_r, F_f, F_r = kernels.slips_and_forces(x, float(u[1]), tire, car, float(VX_MIN))
         else:
             s_f, s_r, F_f, F_r = rc.slips_and_forces(x, u, tires, self.params)
         output.SetFromVector([s_f, s_r, F_f, F_r, factor])
@@ -269,9 +271,9 @@ class RaceCarPlant(LeafSystem):
         x = context.get_discrete_state(self.state_index).get_value()
         s_prev, s_cum = context.get_discrete_state(self.progress_index).get_value()
         u = self.u_port.Eval(context)
-        tires, _, compiled = self._current_tires(context)
-        if compiled is not None and rc.compiled_inputs(x, u):  # rc.rk4_step's compiled path, packed once
-            kernels, tire, car = compiled
+        tires, _, packed = self._current_tires(context)
+        if packed is not None and rc.compiled_inputs(x, u):  # rc.rk4_step's compiled path, packed once
+            kernels, tire, car = packed
             x_next = kernels.rk4_step(x, float(u[0]), float(u[1]), tire, car, self.time_step, self.n_substeps,
                                       float(VX_MIN))
         else:

@@ -23,7 +23,7 @@ are meaningless at low speed and the force noise, ∝ 1/dt, dominates), any non-
 input, force or slip, or ``|s_f|`` or ``|s_r|`` above ``max_slip`` (rad).
 
 Where numba is installed, float states and inputs take the compiled twin
-(``compiled_plant.tire_observation``: the same floats and rejections, tested).
+(``compiled.race_car.tire_observation``, on the numba backend: the same floats and rejections, tested).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..learning.featuremap import FeatureModel
-from ..models import compiled_kernels
+from .. import compiled
 from ..models import race_car as rc
 from ..models.race_car import PAPER_PARAMS, CarParams, is_float_vector
 from .blr_estimator import BlrEstimator
@@ -52,10 +52,10 @@ def tire_observation(params: CarParams = PAPER_PARAMS, dt: float = TIRE_DT, vx_m
     dt, vx_min, max_slip = float(dt), float(vx_min), float(max_slip)
     if not dt > 0.0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
-    kernels = compiled_kernels()
     car = rc.car_array(params)
 
     def observe(x_prev, u_prev, x):
+        kernels = compiled.twin("race_car")
         if kernels is not None and is_float_vector(x_prev, 6) and is_float_vector(x, 6) and is_float_vector(u_prev, 2):
             ok, s_f, s_r, F_f, F_r = kernels.tire_observation(x_prev, x, u_prev, dt, vx_min, max_slip, car)
             return (np.array([[s_f], [s_r]]), np.array([F_f, F_r])) if ok else None

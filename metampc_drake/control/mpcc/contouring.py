@@ -5,13 +5,12 @@
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
 
 from ...models.track import Track
-from . import compiled
+from ... import compiled
 from .settings import MpccWeights
 
 __all__ = ["TrackLinearization", "linearize_track"]
@@ -31,28 +30,21 @@ class TrackLinearization:
     ub: np.ndarray
 
 
-@functools.cache
-def _kernel():
-    """numba's :func:`~.numba_kernels.track_linearization`, or None without numba."""
-    module = compiled.kernels()
-    return None if module is None else module.track_linearization
-
-
 def linearize_track(track: Track, weights: MpccWeights, band_margin: float, theta_bar) -> TrackLinearization:
     """The stage costs and band rows about θ̄_1..θ̄_N; the band keeps ``band_margin`` (m) from each
     edge.  With the centre line ``c̄``, tangent ``t̄``, left normal ``n̄`` at θ̄:
-    ``e_c = n̄ᵀ(p − c̄)``, ``e_l = −t̄ᵀ(p − c̄) + (θ − θ̄)``.  Compiled where numba is installed
-    (the same floats)."""
+    ``e_c = n̄ᵀ(p − c̄)``, ``e_l = −t̄ᵀ(p − c̄) + (θ − θ̄)``.  On the numba backend its compiled twin
+    (:func:`metampc_drake.compiled.contouring.linearize_track`, the same floats)."""
     w = weights
     theta_bar = np.asarray(theta_bar, dtype=float)
     tb = theta_bar[1:]
     c, t, wl, wr = track.frames(tb)
-    kernel = _kernel()
-    if kernel is not None:
+    kernels = compiled.twin("contouring")
+    if kernels is not None:
         margin = np.asarray(band_margin, dtype=float)  # (np.broadcast_to costs ~10x np.full for a scalar)
         margin = np.full(tb.shape, margin) if margin.ndim == 0 else np.broadcast_to(margin, tb.shape).copy()
-        arrays = kernel(c, t, wl, wr, np.ascontiguousarray(tb), float(w.q_c), float(w.q_l),
-                        float(w.terminal_factor), margin)
+        arrays = kernels.linearize_track(c, t, wl, wr, np.ascontiguousarray(tb), float(w.q_c), float(w.q_l),
+                                         float(w.terminal_factor), margin)
         return TrackLinearization(theta_bar.copy(), *arrays)
     n = np.stack([-t[:, 1], t[:, 0]], axis=1)
     nc = np.sum(n * c, axis=1)

@@ -14,6 +14,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from ... import compiled
 from ...learning.featuremap import FeatureMap
 from ...learning.pacejka import PacejkaFeatures, pacejka_alpha
 from ...models.race_car import PAPER_PARAMS, CarParams
@@ -112,7 +113,10 @@ class Mpcc:
         the wall time of this call (all Solve calls and the in-place updates, without a
         strategy's one-off set-up).
         """
-        t_start = time.perf_counter()
+        with compiled.using(self.settings.model_backend):  # every kernel of the solve on its backend
+            return self._solve(x0, alpha, guess, time.perf_counter())
+
+    def _solve(self, x0, alpha, guess, t_start):
         x0 = np.asarray(x0, dtype=float).ravel()
         alpha = np.asarray(alpha, dtype=float).ravel()
         self.model.split_alpha(alpha)

@@ -13,8 +13,8 @@ import numpy as np
 
 from ...models.race_car import CarParams
 from ...models.track import Track
+from ... import compiled
 from . import cautious
-from . import compiled
 from .contouring import TrackLinearization, linearize_track
 from .layout import PlanLayout
 from .model import FeatureBicycle
@@ -72,6 +72,18 @@ def caution(settings: MpccSettings, model: FeatureBicycle, X, U, alpha, alpha_co
     return bound, band_margin + extra
 
 
+def clip_guess_inputs(U, lim, pT, pd, dT, dd, T_min, T_max, out):
+    """The planned inputs U (N, 2) clipped into ``out`` (N, 2), stage after stage: each within its
+    rate bound (``dT``, ``dd`` per stage) of the one before (``pT``, ``pd`` before the first), the
+    torque within [T_min, T_max] and the steering within ±lim[k] (plain floats, Python's min/max:
+    N small numpy calls cost more; twin: :func:`metampc_drake.compiled.guesses.clip_guess_inputs`)."""
+    for k, (T, d) in enumerate(U.tolist()):
+        lk = float(lim[k])
+        pT = min(max(min(max(T, pT - dT), pT + dT), T_min), T_max)
+        pd = min(max(min(max(d, pd - dd), pd + dd), -lk), lk)
+        out[k, 0], out[k, 1] = pT, pd
+
+
 def prepare_guess(settings: MpccSettings, layout: PlanLayout, model: FeatureBicycle, track: Track, z, x0, theta0,
                   u_prev, alpha, band_margin: float, alpha_cov=None) -> Preparation:
     """Pin x_0, α, u_prev in the guess ``z`` and clip its inputs to the bounds and rate bounds (in
@@ -89,20 +101,11 @@ def prepare_guess(settings: MpccSettings, layout: PlanLayout, model: FeatureBicy
     u_prev = np.asarray(u_prev, dtype=float)
     pT, pd = float(u_prev[0]), float(u_prev[1])
     dT, dd = float(b.dT_max) * Ts, float(b.ddelta_max) * Ts
-    kernels = compiled.kernels()  # the clipping compiled where numba is installed: the same floats
-    if kernels is not None:
-        Uc = np.empty((N, 2))
-        kernels.clip_guess_inputs(U, np.ascontiguousarray(lim, dtype=float), pT, pd, dT, dd, float(b.T_min),
-                                  float(b.T_max), Uc)
-        z[p.iu] = Uc.ravel()
-    else:
-        Ul = U.tolist()
-        for k, (T, d) in enumerate(Ul):  # sequential clipping, plain floats (N small numpy calls cost more)
-            lk = float(lim[k])
-            pT = min(max(min(max(T, pT - dT), pT + dT), b.T_min), b.T_max)
-            pd = min(max(min(max(d, pd - dd), pd + dd), -lk), lk)
-            Ul[k] = (pT, pd)
-        z[p.iu] = np.asarray(Ul).ravel()
+    kernels = compiled.twin("guesses")
+    clip = clip_guess_inputs if kernels is None else kernels.clip_guess_inputs
+    Uc = np.empty((N, 2))
+    clip(U, np.ascontiguousarray(lim, dtype=float), pT, pd, dT, dd, float(b.T_min), float(b.T_max), Uc)
+    z[p.iu] = Uc.ravel()
     z[p.ivs] = np.minimum(np.maximum(z[p.ivs], 0.0), b.v_max)  # np.clip's values, at a third of its cost
     # substeps from the clipped guess: the RTI then linearizes at the same points
     substeps = model.stable_substeps(X[:-1], z[p.iu].reshape(N, 2), alpha)

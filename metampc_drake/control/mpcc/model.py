@@ -12,10 +12,30 @@ import math
 
 import numpy as np
 
-from ...learning.featuremap import FeatureMap
+from ... import compiled
+from ...learning.featuremap import FeatureMap, NeuralFeatures, SoRFeatures
+from ...learning.pacejka import PacejkaFeatures
 from ...models.race_car import CarParams, bicycle_dynamics, slip_angle_jacobians
 
-__all__ = ["FeatureBicycle"]
+__all__ = ["FeatureBicycle", "pack_features"]
+
+#: the feature kinds of a packed tire (:data:`metampc_drake.compiled.model.SOR` and its neighbours)
+SOR, NEURAL, PACEJKA = 0, 1, 2
+
+
+def pack_features(fm):
+    """(kind, floats, ints) of a feature map for the compiled model: SoR [c, s², Z...]; Pacejka
+    [B, C]; tanh network [every layer's W (row-major) then b], ints [layers, then each layer's out,
+    in]; None for a map the compiled model does not cover."""
+    if isinstance(fm, SoRFeatures) and fm.input_dim == 1 and np.ndim(fm.lengthscale) == 0:
+        return SOR, np.r_[fm.exponent, fm.outputscale, fm.Z[:, 0]].astype(float), np.zeros(1, dtype=np.int64)
+    if isinstance(fm, PacejkaFeatures):
+        return PACEJKA, np.array([fm.B, fm.C], dtype=float), np.zeros(1, dtype=np.int64)
+    if isinstance(fm, NeuralFeatures) and fm.input_dim == 1:
+        floats = np.concatenate([np.r_[W.ravel(), b] for W, b in zip(fm.weights, fm.biases)]).astype(float)
+        ints = np.array([len(fm.weights)] + [d for W in fm.weights for d in W.shape], dtype=np.int64)
+        return NEURAL, floats, ints
+    return None
 
 
 def _features_with_derivative(features: FeatureMap, s: np.ndarray):
@@ -43,14 +63,36 @@ class FeatureBicycle:
         self.E_f, self.E_r = front.num_features, rear.num_features
         self.num_features = self.E_f + self.E_r
         self._memo_key, self._memo_value = None, None  #: last continuous(..., jacobian=True)
-        #: "numpy", or "numba": the RK4 stage with ∂x⁺/∂[x, u] compiled (:mod:`.compiled`)
-        self.backend = backend
-        self._compiled = None
-        if backend == "numba":
-            from .compiled import CompiledStage
-            self._compiled = CompiledStage(self)
-        elif backend != "numpy":
+        #: "numpy", or "numba": the RK4 stage with ∂x⁺/∂[x, u] compiled (:mod:`metampc_drake.compiled.model`),
+        #: on the numba backend of :mod:`metampc_drake.compiled` (``compiled.using``)
+        if backend not in compiled.BACKENDS:
             raise ValueError(f"unknown model backend {backend!r}; choose numpy or numba")
+        self.backend = backend
+        self._packed = None  #: (front, rear) packed for the compiled model
+        if backend == "numba":
+            if not compiled.available():
+                raise RuntimeError("model_backend numba needs the numba package: pip install numba")
+            packed = (pack_features(front), pack_features(rear))
+            if None in packed:
+                raise ValueError(f"model_backend numba supports SoR, tanh-network and Pacejka features, not "
+                                 f"{type(front).__name__ if packed[0] is None else type(rear).__name__}")
+            self._packed = packed
+        p = params
+        self._P = np.array([p.m, p.Iz, p.lf, p.lr, p.Cm1, p.Cm2, p.Cr0, p.Cr2], dtype=float)
+
+    @property
+    def _compiled(self):
+        """The compiled model (:mod:`metampc_drake.compiled.model`) when this model and the backend
+        switch both say numba, else None."""
+        return compiled.twin("model") if self._packed is not None else None
+
+    def _args(self, X, U, alpha):
+        """The compiled model's arguments of stages X (6, n), U (2, n) and weights ``alpha``."""
+        a_f, a_r = self.split_alpha(alpha)
+        (kf, ff, jf), (kr, fr, jr) = self._packed
+        vx_min = -np.inf if self.vx_min is None else float(self.vx_min)
+        return (np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(U, dtype=float),
+                (kf, ff, jf, np.ascontiguousarray(a_f)), (kr, fr, jr, np.ascontiguousarray(a_r)), self._P, vx_min)
 
     def quiet(self):
         """A context for evaluating a guess that may have diverged: numpy's floating-point warnings
@@ -116,10 +158,10 @@ class FeatureBicycle:
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         substeps = int(substeps)
-        if self._compiled is not None and not (jacobian and wrt_alpha):
-            if jacobian:
-                return self._compiled(x, u, alpha, substeps)
-            return self._compiled.values(x, u, alpha, substeps)
+        kernels = self._compiled
+        if kernels is not None and not (jacobian and wrt_alpha):
+            args = (*self._args(x, u, alpha), self.Ts, substeps)
+            return kernels.discrete(*args) if jacobian else kernels.discrete_values(*args)
         h = self.Ts / substeps
         if not jacobian:
             for _ in range(substeps):
@@ -159,15 +201,16 @@ class FeatureBicycle:
         ρ(∂f/∂(v_x, v_y, ω)) · Ts / M ≤ 2.5 over the given stages (1 at racing speed)."""
         X = np.asarray(X, dtype=float)
         U = np.asarray(U, dtype=float)
-        if self._compiled is not None:  # ρ in closed form: the same M unless ρ Ts / 2.5 is near an integer
-            r, finite = self._compiled.substep_ratio(X.T, U.T, alpha)
+        kernels = self._compiled
+        if kernels is not None:  # ρ in closed form: the same M unless ρ Ts / 2.5 is near an integer
+            r, finite = kernels.substep_ratio(*self._args(X.T, U.T, alpha), self.Ts)
             if not finite:  # a diverged guess must not raise here
                 return self.max_substeps
             if np.isfinite(r) and abs(r - round(r)) > 1e-3 * max(r, 1.0):
                 return min(max(math.ceil(r), self.min_substeps), self.max_substeps)
         with np.errstate(all="ignore"):
-            if self._compiled is not None:
-                A = self._compiled.state_jacobians(X.T, U.T, alpha)
+            if kernels is not None:
+                A = kernels.state_jacobians(*self._args(X.T, U.T, alpha))
             else:
                 _, A, _, _ = self.continuous(X.T, U.T, alpha, True)
         A = A[:, 3:, 3:]
@@ -196,8 +239,10 @@ class FeatureBicycle:
         ``jacobian``, their gradients over [x, u] (K, 2, 8) (:func:`~metampc_drake.models.race_car.
         slip_angle_jacobians`; compiled on the numba backend, the same floats)."""
         X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
-        if self._compiled is not None and self.vx_min is not None:
-            s, J = self._compiled.slip_jacobians(X, U, float(self.vx_min))
+        kernels = compiled.twin("race_car") if self._packed is not None else None
+        if kernels is not None and self.vx_min is not None:
+            s, J = kernels.slip_angle_jacobians(np.ascontiguousarray(X), np.ascontiguousarray(U), self.params.lf,
+                                                self.params.lr, float(self.vx_min))
             return (s, J) if jacobian else s
         sf, sr, Jf, Jr = slip_angle_jacobians(X.T, U.T, self.params, self.vx_min)
         s = np.stack([sf, sr], axis=1)

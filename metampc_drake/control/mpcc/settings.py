@@ -238,6 +238,8 @@ class MpccSettings(Settings):
             raise ValueError(f"rti.band_tightening is for solver rti (got solver {self.solver})")
         if self.model_backend == "numba" and not default_backend() == "numba":
             raise ValueError("model_backend numba needs the numba package: pip install numba")
+        if self.model_backend == "numpy" and self.rti.qp_solver == "riccati":
+            raise ValueError("rti.qp_solver riccati is compiled (numba): with model_backend numpy take clarabel or piqp")
         if not qp_solver_available(self.rti.qp_solver):
             package = {"piqp": "piqp", "riccati": "numba"}[self.rti.qp_solver]
             raise ValueError(f"rti.qp_solver {self.rti.qp_solver} needs the {package} package: pip install {package}")

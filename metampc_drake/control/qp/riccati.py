@@ -131,10 +131,10 @@ class RiccatiSolver:
         lam0 = self._last[1] if warm and self._last is not None and self._last[0] is pat else _NO_MULTIPLIERS
         lam = np.empty(pat.m)
         H = np.ascontiguousarray(qp.H)
-        it, status = self._ip.solve(H, np.ascontiguousarray(qp.g), np.ascontiguousarray(qp.h),
-                                    np.ascontiguousarray(qp.q), st.slack_stage, pat.sup, pat.nsup,
-                                    np.ascontiguousarray(qp.A), np.ascontiguousarray(qp.B), np.ascontiguousarray(qp.c),
-                                    np.ascontiguousarray(qp.s0), pat.cidx, cval, pat.cnnz, pat.cstage, pat.cvpos,
-                                    pat.cslack, cf, self.tol, self.gap_tol, self.max_iter, z, e, lam0, lam)
+        c = np.ascontiguousarray
+        stages = (H, c(qp.g), c(qp.A), c(qp.B), c(qp.c), c(qp.s0))
+        slacks = (c(qp.h), c(qp.q), st.slack_stage, pat.sup, pat.nsup)
+        rows = (pat.cidx, cval, pat.cnnz, pat.cstage, pat.cvpos, pat.cslack, cf)
+        it, status = self._ip.solve(stages, slacks, rows, (self.tol, self.gap_tol, self.max_iter), (z, e, lam0, lam))
         self._last = (pat, lam) if status == 0 else None
         return QpResult({0: SOLVED, 1: ITERATION_LIMIT}.get(int(status), FAILED), z, e, int(it), qp)

@@ -1,18 +1,21 @@
-"""The numba kernels of :mod:`.compiled` (imported by the ``numba`` model backend): the
-bicycle's continuous dynamics and Jacobians at one point, the RK4 stage with its sensitivities
-∂x⁺/∂[x, u], the stage's states alone, ∂f/∂x at points and the spectral radii of the substep
-choice; and, wherever numba is installed, the track linearization's arrays (the same floats as
-:mod:`.contouring`'s numpy).  Module-level functions, so that
-numba's on-disk cache holds them across processes (kernels made inside a function are compiled
-again by every process).
+"""The compiled twins of the MPCC's prediction model (:class:`metampc_drake.control.mpcc.model.FeatureBicycle`,
+numba): the bicycle with lateral forces ``F = Φ(s)ᵀα`` of subset-of-regressors, tanh-network or
+Pacejka features (:func:`continuous`), its RK4 stage with the sensitivities ∂x⁺/∂[x, u]
+(:func:`discrete`) or the states alone (:func:`discrete_values`), the continuous ∂f/∂x of the substep
+choice (:func:`state_jacobians`, :func:`substep_ratio`, :func:`spectral_radii`), written as loops over
+the stages; equal to the numpy twins to round-off (~1e-13; tested).  A tire is passed as one tuple
+``(kind, floats, ints, α)`` (:data:`SOR`, :data:`NEURAL`, :data:`PACEJKA`; packed by
+:func:`metampc_drake.control.mpcc.model.pack_features`), the car as its packed parameters ``P``.
 """
 
 from __future__ import annotations
 
+
 import numba as nb
 import numpy as np
 
-from ..control.mpcc.compiled import PACEJKA, SOR  # the feature kinds of compiled.pack_features (else: tanh network)
+
+SOR, NEURAL, PACEJKA = 0, 1, 2  #: the feature kinds of a packed tire
 
 
 @nb.njit(cache=True)
@@ -63,8 +66,10 @@ def force(kind, fv, iv, a, s):
     return F, dF
 
 @nb.njit(cache=True)
-def continuous(x, u, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, f, A, B):
+def continuous(x, u, front, rear, P, vx_min, f, A, B):
     """f, ∂f/∂x, ∂f/∂u at one point (bicycle_dynamics' equations and Jacobian)."""
+    kf, ff, jf, af = front
+    kr, fr, jr, ar = rear
     m, Iz, lf, lr, Cm1, Cm2, Cr0, Cr2 = P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7]
     psi, vx, vy, om = x[2], x[3], x[4], x[5]
     T, delta = u[0], u[1]
@@ -108,7 +113,7 @@ def continuous(x, u, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, f, A, B):
     B[5, 1] = lf * dd / Iz
 
 @nb.njit(cache=True)
-def rk4(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, Ts, M):
+def discrete(X, U, front, rear, P, vx_min, Ts, M):
     """x⁺ (6, n) and ∂x⁺/∂[x, u] (n, 6, 8) of M RK4 steps over Ts per stage."""
     n = X.shape[1]
     Xn = np.empty((6, n))
@@ -138,7 +143,7 @@ def rk4(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, Ts, M):
                     xs[i] = x[i] + c * k[st - 1, i] if st > 0 else x[i]
                     for j in range(8):
                         Ss[i, j] = S[i, j] + c * dk[st - 1, i, j] if st > 0 else S[i, j]
-                continuous(xs, u, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, f, A, B)
+                continuous(xs, u, front, rear, P, vx_min, f, A, B)
                 for i in range(6):
                     k[st, i] = f[i]
                     for j in range(8):
@@ -160,7 +165,7 @@ def rk4(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, Ts, M):
     return Xn, S_out
 
 @nb.njit(cache=True)
-def rk4_values(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, Ts, M):
+def discrete_values(X, U, front, rear, P, vx_min, Ts, M):
     """x⁺ (6, n) of M RK4 steps over Ts per stage (rk4's states, without the sensitivities)."""
     n = X.shape[1]
     Xn = np.empty((6, n))
@@ -181,7 +186,7 @@ def rk4_values(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, Ts, M):
                 c = 0.0 if st == 0 else (0.5 * h if st < 3 else h)
                 for i in range(6):
                     xs[i] = x[i] + c * k[st - 1, i] if st > 0 else x[i]
-                continuous(xs, u, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, f, A, B)
+                continuous(xs, u, front, rear, P, vx_min, f, A, B)
                 for i in range(6):
                     k[st, i] = f[i]
             for i in range(6):
@@ -191,7 +196,7 @@ def rk4_values(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, Ts, M):
     return Xn
 
 @nb.njit(cache=True)
-def state_jacobians(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min):
+def state_jacobians(X, U, front, rear, P, vx_min):
     """∂f/∂x (n, 6, 6) of the continuous dynamics at the points X (6, n), U (2, n)."""
     n = X.shape[1]
     out = np.empty((n, 6, 6))
@@ -204,7 +209,7 @@ def state_jacobians(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min):
         for i in range(6):
             x[i] = X[i, b]
         u[0], u[1] = U[0, b], U[1, b]
-        continuous(x, u, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, f, A, B)
+        continuous(x, u, front, rear, P, vx_min, f, A, B)
         out[b] = A
     return out
 
@@ -246,70 +251,11 @@ def spectral_radii(A):
     return out
 
 @nb.njit(cache=True)
-def track_linearization(c, t, wl, wr, tb, q_c, q_l, terminal_factor, margin):
-    """:func:`.contouring.linearize_track`'s arrays from the frames (c, t, wl, wr) at θ̄ (n,) and
-    the per-stage band margin (n,): the same operations in the same order, so the same floats."""
-    n = tb.shape[0]
-    Q = np.empty((n, 3, 3))
-    bvec = np.empty((n, 3))
-    const = np.empty(n)
-    A = np.empty((n, 2, 3))
-    lb = np.empty((n, 2))
-    ub = np.empty((n, 2))
-    ac = np.empty(3)
-    al = np.empty(3)
-    for k in range(n):
-        n0, n1 = -t[k, 1], t[k, 0]
-        nc = n0 * c[k, 0] + n1 * c[k, 1]
-        tc = t[k, 0] * c[k, 0] + t[k, 1] * c[k, 1]
-        qc, ql = q_c, q_l
-        if k == n - 1:
-            qc *= terminal_factor
-            ql *= terminal_factor
-        ac[0], ac[1], ac[2] = n0, n1, 0.0
-        al[0], al[1], al[2] = -t[k, 0], -t[k, 1], 1.0
-        b_c, b_l = -nc, tc - tb[k]
-        for i in range(3):
-            for j in range(3):
-                Q[k, i, j] = 2.0 * (qc * ac[i] * ac[j] + ql * al[i] * al[j])
-            bvec[k, i] = 2.0 * ((qc * b_c) * ac[i] + (ql * b_l) * al[i])
-        const[k] = qc * (b_c * b_c) + ql * (b_l * b_l)
-        A[k, 0, 0], A[k, 0, 1], A[k, 0, 2] = n0, n1, -1.0
-        A[k, 1, 0], A[k, 1, 1], A[k, 1, 2] = n0, n1, 1.0
-        lb[k, 0], lb[k, 1] = -np.inf, nc - (wr[k] - margin[k])
-        ub[k, 0], ub[k, 1] = nc + (wl[k] - margin[k]), np.inf
-    return Q, bvec, const, A, lb, ub
-
-
-@nb.njit(cache=True)
-def _pymax(a, b):
-    return b if b > a else a  # Python's max(a, b), NaN included
-
-
-@nb.njit(cache=True)
-def _pymin(a, b):
-    return b if b < a else a  # Python's min(a, b)
-
-
-@nb.njit(cache=True)
-def clip_guess_inputs(U, lim, pT, pd, dT, dd, T_min, T_max, out):
-    """:func:`.guesses.prepare_guess`'s sequential clipping of the planned inputs U (N, 2) into
-    out (N, 2): each input within its rate bound of the previous one (``pT``, ``pd`` before the
-    first), the torque within [T_min, T_max] and the steering within ±lim[k]; Python's min/max."""
-    for k in range(U.shape[0]):
-        lk = lim[k]
-        pT = _pymin(_pymax(_pymin(_pymax(U[k, 0], pT - dT), pT + dT), T_min), T_max)
-        pd = _pymin(_pymax(_pymin(_pymax(U[k, 1], pd - dd), pd + dd), -lk), lk)
-        out[k, 0] = pT
-        out[k, 1] = pd
-
-
-@nb.njit(cache=True)
-def substep_ratio(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min, Ts):
+def substep_ratio(X, U, front, rear, P, vx_min, Ts):
     """``max ρ(∂f/∂(v_x, v_y, ω)) · Ts / 2.5`` over the stages X (6, n), U (2, n) whose Jacobian
     block is finite (:func:`spectral_radii`), and how many were finite: the stiffness that
     :meth:`~.model.FeatureBicycle.stable_substeps` reads, in its order of operations."""
-    J = state_jacobians(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min)
+    J = state_jacobians(X, U, front, rear, P, vx_min)
     n = J.shape[0]
     blocks = np.empty((n, 3, 3))
     m = 0
