@@ -4,12 +4,14 @@ import builtins
 import copy
 import os
 import pickle
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from metampc_drake.data import data_path
 from metampc_drake.learning.bases import CosineBasis, NeuralBasis, SoRBasis
 from metampc_drake.learning.checkpoint import (
     FORMAT, VERSION, CheckpointError, feature_model_from_checkpoint, load_checkpoint, make_checkpoint,
@@ -295,7 +297,8 @@ def test_non_torch_files_diagnosed(tmp_path):
 
 # ----------------------------------------------------------------------------- plausibility
 
-SHIPPED = sorted((Path(__file__).parent.parent / "metampc_drake" / "data").glob("*.pt"))
+# the imported package's files (importlib.resources), not the source tree's
+SHIPPED = sorted(Path(str(p)) for p in resources.files("metampc_drake.data").iterdir() if p.name.endswith(".pt"))
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
@@ -308,7 +311,7 @@ def test_shipped_checkpoints_are_plausible(path):
 
 
 def _race_car():
-    return load_checkpoint(Path(__file__).parent.parent / "metampc_drake" / "data" / "race_car_mmpc.pt")
+    return load_checkpoint(data_path("race_car_mmpc.pt"))
 
 
 def _set(ck, key, fn):

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from metampc_drake.data import data_path
 from metampc_drake.models.track import Track, TrackError, build_paper_track
 
 DATA = Path(__file__).parent / "data"
@@ -230,8 +231,7 @@ def test_paper_track(paper):
 
 def test_paper_ground_truth_lap_stays_on_track(paper):
     """The paper's ground-truth MPCC lap (from its figure) lies inside the built track."""
-    rt = json.loads((Path(__file__).parent.parent / "metampc_drake" / "data" /
-                     "paper_figures.json").read_text())["race_track"]
+    rt = json.loads(data_path("paper_figures.json").read_text())["race_track"]
     lap = np.asarray(rt["ground_truth_lap"])
     s, ec, _ = paper.project(lap[:, 0], lap[:, 1])
     wl, wr = paper.half_widths(s)
