@@ -1,4 +1,4 @@
-"""Diagram builders, one module per diagram: :mod:`.mountain_car` (paper §4.1) and :mod:`.race`
+"""Diagram builders, one module per diagram: :mod:`~metampc_drake.builders.mountain_car` (paper §4.1) and :mod:`~metampc_drake.builders.race`
 (§4.2); :func:`.simulator.make_simulator` seeds and initializes a Simulator of either."""
 
 from .mountain_car import MountainCarDiagram, build_mountain_car_diagram, mountain_car_observation, perfect_model

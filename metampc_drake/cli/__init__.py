@@ -8,7 +8,7 @@ evaluation directory); 3 the run finished but its result is not what was asked f
 did not complete its laps, a mountain car that did not always reach the goal, an evaluation with
 races that did not complete); 4 an unexpected error (a bug: ``METAMPC_DEBUG=1`` shows its
 traceback); 130 interrupted.  Every error is one line on stderr, never a traceback.  One module
-per command family: :mod:`.mountain_car`, :mod:`.training`, :mod:`.race`, :mod:`.tools`; shared
+per command family: :mod:`~metampc_drake.cli.mountain_car`, :mod:`~metampc_drake.cli.training`, :mod:`~metampc_drake.cli.race`, :mod:`.tools`; shared
 argument types, checks and loaders in :mod:`.common`.
 """
 

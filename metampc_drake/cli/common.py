@@ -69,7 +69,7 @@ def seed_arg(text):
 
 
 def check_seed_range(seed, count, what):
-    """``seed .. seed + count - 1`` must all be seeds (the commands use consecutive seeds)."""
+    """``seed`` to ``seed + count - 1`` must all be seeds (the commands use consecutive seeds)."""
     if seed + count > SEED_LIMIT:
         raise UsageError(f"--seed {seed} with {count} {what} uses seeds up to {seed + count - 1}, beyond 2**32 - 1")
 

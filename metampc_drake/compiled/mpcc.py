@@ -1,4 +1,4 @@
-"""The numba kernels of :mod:`.compiled` (imported by the ``numba`` model backend): the
+"""The numba kernels of :mod:`~metampc_drake.control.mpcc.compiled` (imported by the ``numba`` model backend): the
 bicycle's continuous dynamics and Jacobians at one point, the RK4 stage with its sensitivities
 ∂x⁺/∂[x, u], the stage's states alone, ∂f/∂x at points and the spectral radii of the substep
 choice; and, wherever numba is installed, the track linearization's arrays (the same floats as
@@ -210,7 +210,7 @@ def state_jacobians(X, U, kf, ff, jf, af, kr, fr, jr, ar, P, vx_min):
 
 @nb.njit(cache=True)
 def spectral_radii(A):
-    """max |λ| of each 3×3 matrix of A (n, 3, 3), from the roots of its characteristic polynomial
+    """max ``|λ|`` of each 3×3 matrix of A (n, 3, 3), from the roots of its characteristic polynomial
     λ³ − tr λ² + m λ − det (Cardano; the trigonometric form for three real roots): the substep
     choice's stiffness, to ~1e-8 relative (LAPACK's eigenvalues differ in the last digits)."""
     n = A.shape[0]

@@ -1,4 +1,4 @@
-"""The numba half of :mod:`.sparse_qp` (wherever numba is installed): the box intersection and the
+"""The numba half of :mod:`~metampc_drake.control.mpcc.sparse_qp` (wherever numba is installed): the box intersection and the
 sparse matrices' values of :meth:`~.sparse_qp.DeviationQp.assemble`, with the operations of the
 numpy code they replace in its order (``np.maximum`` / ``np.minimum`` layer by layer,
 ``np.bincount``'s sequential sums), so the QP is the same to the bit (tested)."""

@@ -1,4 +1,4 @@
-"""The numba half of :mod:`.stage_qp`: the stage problem's arrays written from the sparse QP's
+"""The numba half of :mod:`~metampc_drake.control.mpcc.stage_qp`: the stage problem's arrays written from the sparse QP's
 values through the maps built once per pattern (the same operations, in the same order, as the
 numpy scatter they replace: ``np.bincount`` for the Hessian, assignments elsewhere)."""
 

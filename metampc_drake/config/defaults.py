@@ -33,7 +33,7 @@ MODEL_BACKENDS = ("numpy", "numba")
 RACE_BAND = 0.14
 #: m/s, the races' speed bound on v_x and v_θ: Liniger's ORCA MPCC's bound on v_x
 RACE_V_MAX = 3.5
-#: rad, the races' slip-angle bound |s_f|, |s_r| ≤ SLIP_MAX in the MPCC (soft): the slips the
+#: rad, the races' slip-angle bound ``|s_f|, |s_r| ≤ SLIP_MAX`` in the MPCC (soft): the slips the
 #: meta-training data cover and the tire model is trusted on (docs/results.md, "Fidelity")
 SLIP_MAX = 0.4
 #: QPs per control step of the races' real-time iteration (the second re-linearizes about the first's

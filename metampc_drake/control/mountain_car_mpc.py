@@ -1,10 +1,14 @@
 """Mountain-car MPC as a Drake MathematicalProgram, built once and updated in place.
 
-Prediction model (paper §4.1 with the residual replaced by the feature model, Algorithm 1 line 9):
+Prediction model (paper §4.1 with the residual replaced by the feature model, Algorithm 1 line 9)::
+
     p_{k+1} = p_k + Ts·v_k
     v_{k+1} = v_k + Ts·θ2·u_k + Φ(p_k)ᵀα
-Cost  q·Σ_{k=1..N} max(0, p_goal − p_k) + r·Σ u_k²,  |u_0| ≤ u_max,  |u_k| ≤ (1 − ε)·u_max for
-k ≥ 1,  p_k ≥ p_min.
+
+Cost and constraints::
+
+    q·Σ_{k=1..N} max(0, p_goal − p_k) + r·Σ u_k²,  |u_0| ≤ u_max,  |u_k| ≤ (1 − ε)·u_max for
+    k ≥ 1,  p_k ≥ p_min.
 
 The input bound is tightened along the horizon (ε = ``tighten``, 0.1): the plan keeps 10 % of the
 actuator in reserve for model error while the applied input u_0 may use all of it (constraint

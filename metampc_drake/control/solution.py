@@ -72,7 +72,7 @@ class MpccSolution(MpcSolution):
     status: str = ""  #: solver result ("SolutionFound", ...) of the last Solve
     solves: int = 0  #: number of Solve calls made
     cold: bool = False  #: the answer came from a cold start
-    dynamics_residual: float = float("nan")  #: max |x_{k+1} − RK4(x_k, u_k)| of the plan
+    dynamics_residual: float = float("nan")  #: max ``|x_{k+1} − RK4(x_k, u_k)|`` of the plan
 
     @classmethod
     def failure(cls, u_safe, N: int, solve_ms: float, status: str) -> "MpccSolution":

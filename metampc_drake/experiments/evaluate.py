@@ -347,7 +347,7 @@ def prepare_directory(out, config: dict) -> Path:
 
 
 def audit_results(out: Path, config: dict, realizations: int) -> tuple[list, dict]:
-    """(seeds to compute, {seed: why its file was refused}) of seeds ``seed0 .. seed0+N−1``."""
+    """(seeds to compute, {seed: why its file was refused}) of seeds ``seed0`` to ``seed0+N−1``."""
     digest = config_sha256(config)
     todo, refused = [], {}
     for seed in range(config["seed0"], config["seed0"] + realizations):
@@ -523,7 +523,7 @@ def noise_floor(per_seed: dict) -> list:
 
 
 def summarize(out, config: dict, realizations: int) -> dict:
-    """``summary.json`` contents from the result files of seeds ``seed0 .. seed0+N−1``."""
+    """``summary.json`` contents from the result files of seeds ``seed0`` to ``seed0+N−1``."""
     out = Path(out)
     seeds = list(range(config["seed0"], config["seed0"] + realizations))
     per = {m: [] for m in config["methods"]}

@@ -76,7 +76,7 @@ class Basis(nn.Module):
                   mask: Tensor | None = None) -> Tensor:
         """tr(K_XX − Φ Σ_p Φᵀ) (the ELBO's trace term, docs/method.md) per task; exactly 0 for degenerate bases.
 
-        X (*B, N, d); ``mask`` (*B, N) marks real (1) vs padded (0) points, whose Phi rows are 0.
+        X ``(*B, N, d)``; ``mask`` ``(*B, N)`` marks real (1) vs padded (0) points, whose Phi rows are 0.
         """
         return torch.zeros((), dtype=DTYPE)
 
@@ -125,7 +125,7 @@ class CosineBasis(Basis):
 
 
 class SoRBasis(Basis):
-    """Subset of regressors φ_i(x) = k(z_i, x), k = s²·exp(−|x − x'|²/2ℓ²), prior α ~ N(0, K_ZZ⁻¹).
+    """Subset of regressors φ_i(x) = k(z_i, x), k = s²·exp(−‖x − x'‖²/2ℓ²), prior α ~ N(0, K_ZZ⁻¹).
 
     Z (E, d) are the inducing inputs, ℓ the lengthscale, s² the outputscale (both positive through
     their logs).  The prior precision is K_ZZ + jitter·I (``jitter`` absolute, stored in the

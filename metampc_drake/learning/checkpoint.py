@@ -17,7 +17,7 @@ numbers, strings, None and lists/dicts of those are allowed, so ``torch.load(wei
 reads it without executing anything.
 
 Plausibility (:func:`check_plausible`, part of validation): over the input range the prior
-predictive mean |Φ(x)ᵀμ| and standard deviation √(Φ(x)ᵀΣΦ(x)), and the noise standard deviation
+predictive mean ``|Φ(x)ᵀμ|`` and standard deviation √(Φ(x)ᵀΣΦ(x)), and the noise standard deviation
 σ, must stay within :data:`PLAUSIBLE_FACTOR` (100) times a reference output scale: the RMS of the
 training outputs (``training.normalization.output_scale``) when stored, else the physical bound of
 the system (:data:`PHYSICAL_OUTPUT_BOUND`: the 1:43 race car's tire forces stay below ~1 N).  The

@@ -19,7 +19,7 @@ Tensor = torch.Tensor
 
 
 def as_task_tensors(tasks) -> list[tuple[Tensor, Tensor]]:
-    """Convert [(X, Y, *label)] (numpy or torch) to float64 [(X (N, d), Y (N, D))]."""
+    """Convert ``[(X, Y, *label)]`` (numpy or torch) to float64 ``[(X (N, d), Y (N, D))]``."""
     out = []
     for t in tasks:
         X = torch.as_tensor(np.asarray(t[0], dtype=float) if not torch.is_tensor(t[0]) else t[0], dtype=DTYPE)
@@ -72,11 +72,11 @@ class TaskBatch:
 def expected_loglik(Phi: Tensor, Y: Tensor, q: Gaussian, noise_var: Tensor, expectation: str = "analytic",
                     num_samples: int = 16, generator: torch.Generator | None = None,
                     counts: Tensor | None = None) -> Tensor:
-    """Σ_i E_q[log N(y_i | φ_iᵀα, σ²)] per task and output dim, (*B, D).
+    """Σ_i E_q[log N(y_i | φ_iᵀα, σ²)] per task and output dim, ``(*B, D)``.
 
     analytic: −½log(2πσ²) − ((y_i − φ_iᵀμ)² + φ_iᵀΣφ_i)/(2σ²) (docs/method.md);
     mc: the paper's Monte Carlo estimate with S reparameterized draws α ~ q (seeded ``generator``).
-    Phi (*B, N, E), Y (*B, N, D), q with mean (*B, D, E); ``counts`` (*B,) = number of real points
+    Phi ``(*B, N, E)``, Y ``(*B, N, D)``, q with mean ``(*B, D, E)``; ``counts`` ``(*B,)`` = number of real points
     (padded rows must be zero in Phi and Y).
     """
     D = Y.shape[-1]
@@ -95,7 +95,7 @@ def expected_loglik(Phi: Tensor, Y: Tensor, q: Gaussian, noise_var: Tensor, expe
 
 
 def _elbo_terms(Phi, Y, prior, noise_var, gap, expectation, num_samples, generator, counts):
-    """ELBO_m per task and output dim (*B, D) (see :func:`elbo_from_features`)."""
+    """ELBO_m per task and output dim ``(*B, D)`` (see :func:`elbo_from_features`)."""
     q = blr_posterior(Phi, Y, prior, noise_var)
     val = expected_loglik(Phi, Y, q, noise_var, expectation, num_samples, generator, counts)
     val = val - gaussian_kl(q, prior)
@@ -138,9 +138,9 @@ def mmpc_elbo(basis: Basis, noise_var: Tensor, tasks, *, expectation: str = "ana
 
 
 def gp_lml(K: Tensor, Y: Tensor, noise_var: Tensor, mask: Tensor | None = None) -> Tensor:
-    """Σ_d log N(y_d | 0, K + σ²_d I) by Cholesky; K (*B, N, N), Y (*B, N) or (*B, N, D).
+    """Σ_d log N(y_d | 0, K + σ²_d I) by Cholesky; K ``(*B, N, N)``, Y ``(*B, N)`` or ``(*B, N, D)``.
 
-    With ``mask`` (*B, N), padded points are replaced by an identity block (and y = 0) so they add 0.
+    With ``mask`` ``(*B, N)``, padded points are replaced by an identity block (and y = 0) so they add 0.
     """
     if Y.dim() == K.dim() - 1:
         Y = Y.unsqueeze(-1)

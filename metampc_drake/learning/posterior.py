@@ -58,8 +58,8 @@ class Gaussian:
     def whiten(self, Phi: Tensor) -> Tensor:
         """A = L⁻¹Φᵀ, so that Φ Σ Φᵀ = AᵀA.
 
-        Phi (*B, N, E).  If this Gaussian has a per-output axis (factor (*B', D, E, E)), a D axis
-        is inserted into Phi, giving (*B, D, E, N); otherwise (*B, E, N).
+        Phi ``(*B, N, E)``.  If this Gaussian has a per-output axis (factor ``(*B', D, E, E)``), a D
+        axis is inserted into Phi, giving ``(*B, D, E, N)``; otherwise ``(*B, E, N)``.
         """
         PhiT = Phi.transpose(-1, -2)
         if self.prec_chol.dim() >= 3:
@@ -67,11 +67,11 @@ class Gaussian:
         return torch.linalg.solve_triangular(self.prec_chol, PhiT, upper=False)
 
     def quad(self, Phi: Tensor) -> Tensor:
-        """φ_iᵀ Σ φ_i for each row of Phi (*B, N, E) -> (*B, [D,] N)."""
+        """φ_iᵀ Σ φ_i for each row of Phi ``(*B, N, E)`` -> ``(*B, [D,] N)``."""
         return self.whiten(Phi).pow(2).sum(-2)
 
     def logdet_cov(self) -> Tensor:
-        """log|Σ| = −2 Σ log diag L."""
+        """``log|Σ|`` = −2 Σ log diag L."""
         return -2.0 * torch.log(torch.diagonal(self.prec_chol, dim1=-2, dim2=-1)).sum(-1)
 
     def sample(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
@@ -86,10 +86,10 @@ class Gaussian:
 def blr_posterior(Phi: Tensor, Y: Tensor, prior: Gaussian, noise_var: Tensor) -> Gaussian:
     """Task posterior q_m(α) = N(μ_m, Σ_m) (paper eq. model_qm), one per output dim.
 
-    Phi (*B, N, E), Y (*B, N) or (*B, N, D), prior mean (E,) or (D, E) with factor (E, E) or
-    (D, E, E), noise_var (D,); *B are optional task axes (rows of zeros in Phi and Y are inert,
+    Phi ``(*B, N, E)``, Y ``(*B, N)`` or ``(*B, N, D)``, prior mean (E,) or (D, E) with factor (E, E) or
+    (D, E, E), noise_var (D,); ``*B`` are optional task axes (rows of zeros in Phi and Y are inert,
     which is how padded tasks are handled).  Information form:
-    Λ_m = Λ_p + ΦᵀΦ/σ², Λ_m μ_m = Λ_p μ_p + Φᵀy/σ².  Returns mean (*B, D, E), factor (*B, D, E, E).
+    Λ_m = Λ_p + ΦᵀΦ/σ², Λ_m μ_m = Λ_p μ_p + Φᵀy/σ².  Returns mean ``(*B, D, E)``, factor ``(*B, D, E, E)``.
     """
     if Y.dim() == Phi.dim() - 1:
         Y = Y.unsqueeze(-1)
@@ -106,8 +106,8 @@ def blr_posterior(Phi: Tensor, Y: Tensor, prior: Gaussian, noise_var: Tensor) ->
 
 
 def predict_f(post: Gaussian, Phi_star: Tensor, full_cov: bool = False):
-    """Predictive of f = Φ*α at new inputs Phi_star (N*, E): mean Φ*μ (D, N*) and variance
-    diag(Φ*ΣΦ*ᵀ) (D, N*), or the full covariance (D, N*, N*)."""
+    """Predictive of f = Φ₊α at new inputs Phi_star (N₊, E): mean Φ₊μ (D, N₊) and variance
+    diag(Φ₊ΣΦ₊ᵀ) (D, N₊), or the full covariance (D, N₊, N₊) (Φ₊: the features at the new inputs)."""
     mean = post.mean @ Phi_star.transpose(-1, -2)
     A = post.whiten(Phi_star)
     if full_cov:

@@ -1,10 +1,12 @@
-"""Mountain-car dynamics (paper §4.1), plain numpy; evaluates on float, AutoDiffXd or Expression.
+"""Mountain-car dynamics (paper §4.1), plain numpy; evaluates on float, AutoDiffXd or Expression::
 
     p⁺ = p + Ts·v
     v⁺ = v − Ts·cos(3p)·θ1 + Ts·u·θ2 + w,      w ~ N(0, σ_w²)
 
-θ1 is the slope (the task), θ2 the actuator gain.  The residual the method learns is
+θ1 is the slope (the task), θ2 the actuator gain.  The residual the method learns is ::
+
     y = v⁺ − v − Ts·u·θ2 = −Ts·cos(3p)·θ1 + w,
+
 linear in θ1 with the known basis φ(p) = −Ts·cos(3p).
 """
 
@@ -18,7 +20,7 @@ NOISE_STD = 0.001  #: process-noise standard deviation σ_w on v
 P0, V0 = -0.5, 0.0  #: start state
 P_GOAL = np.pi / 6  #: the hill's crest (height ∝ sin(3p)); "past the top" means p ≥ P_GOAL
 P_MIN = -1.2  #: left wall of the classic mountain car, a state bound of the MPC
-U_MAX = 1.0  #: |u| ≤ U_MAX
+U_MAX = 1.0  #: ``|u| ≤ U_MAX``
 TRAIN_THETA1 = (0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
 TEST_THETA1 = (0.65, 0.9, 1.3)
 

@@ -173,7 +173,7 @@ def capsule_levels(poly: np.ndarray):
 
 def ray_hits(origins: np.ndarray, dirs: np.ndarray, poly: np.ndarray,
               chunk: int = 20_000) -> np.ndarray:
-    """Signed distance t (along ``dirs``) to the closed polyline ``poly``, smallest |t|.
+    """Signed distance t (along ``dirs``) to the closed polyline ``poly``, smallest ``|t|``.
 
     ``nan`` where the line through the origin misses the polyline.  Every segment the line
     meets is found by descending :func:`capsule_levels` (a run of segments is skipped when

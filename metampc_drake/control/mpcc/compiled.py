@@ -63,7 +63,7 @@ def _build():
 class CompiledStage:
     """``(x⁺, ∂x⁺/∂[x, u])`` of a :class:`~.model.FeatureBicycle`'s RK4 stage, compiled (the first
     call compiles, or loads numba's cache); :meth:`values` the states alone, :meth:`state_jacobians`
-    the continuous ∂f/∂x that the substep choice reads; :attr:`spectral_radii` max |λ| of (n, 3, 3)
+    the continuous ∂f/∂x that the substep choice reads; :attr:`spectral_radii` max ``|λ|`` of (n, 3, 3)
     matrices in closed form."""
 
     def __init__(self, model):

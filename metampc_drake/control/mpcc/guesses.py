@@ -31,7 +31,7 @@ class Preparation:
     theta0: float
     u_prev: np.ndarray
     alpha: np.ndarray
-    steer_limit: np.ndarray  #: |δ_k| bounds, k = 0..N−1
+    steer_limit: np.ndarray  #: ``|δ_k|`` bounds, k = 0..N−1
     substeps: int  #: RK4 substeps per stage
     linearization: TrackLinearization
     band_margin: float | np.ndarray  #: the band's distance from each edge (per stage: cautious)
@@ -44,7 +44,7 @@ def wrap_diff(d: float, length: float) -> float:
 
 
 def steer_limit(bounds: MpccBounds, vx) -> np.ndarray:
-    """Low-speed steering limit |δ| ≤ δ_max·clip((v − lo)/(hi − lo), 0, 1) (MpccBounds)."""
+    """Low-speed steering limit ``|δ| ≤ δ_max·clip((v − lo)/(hi − lo), 0, 1)`` (MpccBounds)."""
     b = bounds
     vx = np.asarray(vx, dtype=float)
     if b.steer_speed_hi <= b.steer_speed_lo:

@@ -43,7 +43,7 @@ class FeatureBicycle:
         self.E_f, self.E_r = front.num_features, rear.num_features
         self.num_features = self.E_f + self.E_r
         self._memo_key, self._memo_value = None, None  #: last continuous(..., jacobian=True)
-        #: "numpy", or "numba": the RK4 stage with ∂x⁺/∂[x, u] compiled (:mod:`.compiled`)
+        #: "numpy", or "numba": the RK4 stage with ∂x⁺/∂[x, u] compiled (:mod:`~metampc_drake.control.mpcc.compiled`)
         self.backend = backend
         self._compiled = None
         if backend == "numba":
@@ -154,7 +154,7 @@ class FeatureBicycle:
         """RK4 substeps per stage for stability along the states X (K, 6), inputs U (K, 2).
 
         The lateral/yaw modes of the bicycle are stiff at low speed and explicit RK4 is stable for
-        |λ| h ≤ 2.78: the smallest M in [min_substeps, max_substeps] with
+        ``|λ| h ≤ 2.78``: the smallest M in [min_substeps, max_substeps] with
         ρ(∂f/∂(v_x, v_y, ω)) · Ts / M ≤ 2.5 over the given stages (1 at racing speed)."""
         X = np.asarray(X, dtype=float)
         U = np.asarray(U, dtype=float)

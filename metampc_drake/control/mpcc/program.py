@@ -141,8 +141,8 @@ class MpccProgram:
         self.gradient_evaluations = 0  #: of the dynamics constraint since the last reset
         #: last dynamics_values(v, jacobian=True): SNOPT evaluates some points twice
         self._dyn_memo_key, self._dyn_memo_value = None, None
-        self.step_u = np.asarray(s.rti.step_u, dtype=float)  #: |ΔT|, |Δδ| per RTI step
-        self.step_x = np.asarray(s.rti.step_x, dtype=float)  #: |Δv_x|, |Δv_y|, |Δω|
+        self.step_u = np.asarray(s.rti.step_u, dtype=float)  #: ``|ΔT|, |Δδ|`` per RTI step
+        self.step_x = np.asarray(s.rti.step_x, dtype=float)  #: ``|Δv_x|, |Δv_y|, |Δω|``
         self._step_u_stages, self._step_x_stages = np.tile(self.step_u, N), np.tile(self.step_x, N)
 
         prog = MathematicalProgram()
@@ -200,7 +200,7 @@ class MpccProgram:
         self._track_idx = np.stack([idx([self.x[k, 0], self.x[k, 1], self.sl[k - 1]]) for k in range(1, N + 1)])
         self._dyn_idx = np.stack([idx(np.concatenate([self.x[k], self.u[k], self.x[k + 1]])) for k in range(N)])
         self.linearization = None  #: the TrackLinearization the program holds
-        self.steer_limit = None  #: the |δ_k| bounds the program holds
+        self.steer_limit = None  #: the ``|δ_k|`` bounds the program holds
         #: the band's distance from each edge: the settings' (a float) or per stage k = 1..N (cautious mode)
         self.band_margin = s.band_margin
 

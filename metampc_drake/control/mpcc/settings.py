@@ -54,10 +54,10 @@ DEFAULT_QP_WARM_START = 2
 SOLVERS = ("snopt", "ipopt", "rti")
 #: QP solvers of the RTI mode.
 #: the RTI's QP solvers: Clarabel or OSQP through Drake, PIQP on the program's own sparse arrays
-#: (:mod:`.sparse_qp`; ``pip install piqp``), or the Riccati interior point on the same arrays in
-#: stage form (:mod:`.stage_qp`; ``pip install numba``); the last two in deviation form only
+#: (:mod:`~metampc_drake.control.mpcc.sparse_qp`; ``pip install piqp``), or the Riccati interior point on the same arrays in
+#: stage form (:mod:`~metampc_drake.control.mpcc.stage_qp`; ``pip install numba``); the last two in deviation form only
 QP_SOLVERS = ("clarabel", "osqp", "piqp", "riccati")
-#: how the RTI's linearization evaluates the prediction model (:mod:`.compiled` for numba):
+#: how the RTI's linearization evaluates the prediction model (:mod:`~metampc_drake.control.mpcc.compiled` for numba):
 #: ``defaults.MODEL_BACKENDS``
 #: Clarabel options (``solver_options``) of an RTI whose QP in the plan's variables
 #: (``RtiOptions.deviation=False``) stops at a duality gap of 1e-6 instead of 1e-5 (see
@@ -119,12 +119,12 @@ class MpccBounds(_Replace):
     dT_max: float = 15.0  #: 1/s  (× Ts per step)
     ddelta_max: float = 15.0  #: rad/s
     vx_min: float = 0.05  #: m/s, k = 1..N
-    #: low-speed steering limit: |δ_k| ≤ delta_max · clip((v̄_k − lo)/(hi − lo), 0, 1) with v̄_k
+    #: low-speed steering limit: ``|δ_k| ≤ delta_max · clip((v̄_k − lo)/(hi − lo), 0, 1)`` with v̄_k
     #: the guess's speed at stage k (off when hi ≤ lo)
     steer_speed_lo: float = 0.0
     steer_speed_hi: float = 0.0
     v_max: float = 5.0  #: m/s, bounds v_x (k = 1..N) and v_θ
-    #: rad, soft bound |s_f,k|, |s_r,k| ≤ slip_max on the slip angles of stages k = 0..N−1, at the
+    #: rad, soft bound ``|s_f,k|, |s_r,k| ≤ slip_max`` on the slip angles of stages k = 0..N−1, at the
     #: track slack's exact-penalty weights: the range the tire model is trusted on (None: no bound)
     slip_max: Optional[float] = None
 
@@ -155,7 +155,7 @@ class RtiOptions(_Replace):
     """The real-time iteration (docs/mpcc.md, "RTI"): ``iterations`` QPs per step
     (``cold_iterations`` on a cold start, stopping once a step is below ``step_tol``), failure
     above a dynamics residual of ``max_residual`` (``extra_iterations`` QPs added while it is),
-    soft step bounds ``step_u`` = (|ΔT|, |Δδ|), ``step_x`` = (|Δv_x|, |Δv_y|, |Δω|)
+    soft step bounds ``step_u`` = ``(|ΔT|, |Δδ|)``, ``step_x`` = ``(|Δv_x|, |Δv_y|, |Δω|)``
     (``soft_steps=False``: hard, softened only to re-solve an infeasible QP), the track
     re-linearized about each iterate (``relinearize_track``), the QP in deviation variables
     (``deviation``), the band narrowed by ``tightening`` (m) on each side; with the Riccati
@@ -233,7 +233,7 @@ _GROUPS = {
 class MpccSettings(_Replace):
     """Everything that defines an MPCC besides the track, the tire features and the car: ``horizon``
     N stages of ``Ts`` s, the band ``margin`` (m), the RK4 substep range per stage
-    (``substeps`` .. ``max_substeps``, chosen per solve), the ``trust_region`` |θ − θ̄| (m), the slip
+    (``substeps`` .. ``max_substeps``, chosen per solve), the ``trust_region`` ``|θ − θ̄|`` (m), the slip
     clamp ``vx_min``, ``weights``, ``bounds``, the ``solver`` ("snopt" | "ipopt": the NLP, "rti":
     one QP per iteration) with ``solver_options`` over its defaults, the failure rules
     (``accept_feasible_iterate``: an NLP stopped by its iteration limit at a point feasible to
