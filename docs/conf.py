@@ -13,10 +13,15 @@ from __future__ import annotations
 import json
 import os
 import pkgutil
+import re
 from pathlib import Path
 
+from docutils import nodes
 from sphinx import addnodes
 from sphinx.ext import autosummary
+from sphinx.util import logging
+
+LOGGER = logging.getLogger(__name__)
 
 import metampc_drake
 
@@ -96,6 +101,11 @@ def _built_notebook(name: str, overrides: dict) -> dict:
                   if c["cell_type"] == "code" and "parameters" in c.get("metadata", {}).get("tags", [])), None)
     if index is None:
         raise ValueError(f"notebooks/{name} has no code cell tagged 'parameters'")
+    assigned = set(re.findall(r"^([A-Za-z_]\w*)\s*=", "".join(cells[index]["source"]), re.MULTILINE))
+    unknown = sorted(set(overrides) - assigned)
+    if unknown:
+        raise ValueError(f"docs/conf.py sets {unknown} for notebooks/{name}, whose parameters cell "
+                         f"assigns only {sorted(assigned)}")
     if overrides:
         setting = ", ".join(f"`{k} = {v!r}`" for k, v in overrides.items())
         note = {"cell_type": "markdown", "id": "docs-site-note", "metadata": {},
@@ -146,9 +156,6 @@ def _write_if_changed(target: Path, text: str) -> None:
         tmp.replace(target)
 
 
-_write_notebooks()
-_write_api_list()
-
 
 def _links_to_included_pages(app, doctree):
     """A Markdown link to a file outside docs/ that the site includes as a page (``OUTSIDE``) goes to
@@ -158,5 +165,27 @@ def _links_to_included_pages(app, doctree):
             node["reftarget"] = OUTSIDE[node["reftarget"]]
 
 
+def _notebook_figures_shown(app, doctree):
+    """A warning (an error with ``-W``) when an executed notebook's page has fewer figures than cells
+    that call ``plt.show()``: a kernel drawing on a non-inline backend shows nothing."""
+    docname = app.env.docname
+    if app.config.nb_execution_mode == "off" or not docname.startswith("notebooks/"):
+        return
+    cells = json.loads((DOCS / f"{docname}.ipynb").read_text(encoding="utf-8"))["cells"]
+    shows = sum("plt.show()" in "".join(c["source"]) for c in cells if c["cell_type"] == "code")
+    figures = sum(1 for _ in doctree.findall(nodes.image))
+    if figures < shows:
+        LOGGER.warning(f"{shows} cells of {docname} call plt.show(), its page has {figures} figures "
+                       "(matplotlib's backend is not inline?)", location=docname)
+
+
+def _write_generated_sources(app, config):
+    """Before the sources are found: the site's notebooks and the API reference's module list."""
+    _write_notebooks()
+    _write_api_list()
+
+
 def setup(app):
+    app.connect("config-inited", _write_generated_sources)
     app.connect("doctree-read", _links_to_included_pages)
+    app.connect("doctree-read", _notebook_figures_shown)
