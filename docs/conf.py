@@ -14,6 +14,7 @@ import json
 import os
 import pkgutil
 import re
+import shutil
 from pathlib import Path
 
 from docutils import nodes
@@ -180,7 +181,9 @@ def _notebook_figures_shown(app, doctree):
 
 
 def _write_generated_sources(app, config):
-    """Before the sources are found: the site's notebooks and the API reference's module list."""
+    """Before the sources are found: the site's notebooks and the API reference's module list; the
+    module pages of an earlier build removed (autosummary keeps a page whose module is gone)."""
+    shutil.rmtree(DOCS / "api" / "generated", ignore_errors=True)
     _write_notebooks()
     _write_api_list()
 
