@@ -1,7 +1,7 @@
 """The compiled layer: numba twins of the package's numpy float paths, one module per numpy module
-it mirrors (:mod:`.race_car`, :mod:`.track`, :mod:`.model`, :mod:`.contouring`, :mod:`.guesses`,
-:mod:`.blr`) with the same function names, and the Riccati interior point of the RTI's QP
-(:mod:`.riccati_ip`, which has no numpy twin: Clarabel and PIQP are its references).  Twin
+it mirrors (``race_car``, ``track``, ``model``, ``contouring``, ``guesses``,
+``blr``) with the same function names, and the Riccati interior point of the RTI's QP
+(``riccati_ip``, which has no numpy twin: Clarabel and PIQP are its references).  Twin
 modules import numba and nothing of the package.
 
 One probe, :func:`available`, says whether numba is installed (without importing it); one switch,

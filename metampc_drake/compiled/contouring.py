@@ -10,7 +10,7 @@ import numpy as np
 
 @nb.njit(cache=True)
 def linearize_track(c, t, wl, wr, tb, q_c, q_l, terminal_factor, margin):
-    """:func:`.contouring.linearize_track`'s arrays from the frames (c, t, wl, wr) at θ̄ (n,) and
+    """:func:`metampc_drake.control.mpcc.contouring.linearize_track`'s arrays from the frames (c, t, wl, wr) at θ̄ (n,) and
     the per-stage band margin (n,): the same operations in the same order, so the same floats."""
     n = tb.shape[0]
     Q = np.empty((n, 3, 3))

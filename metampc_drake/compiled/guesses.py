@@ -20,7 +20,7 @@ def _pymin(a, b):
 
 @nb.njit(cache=True)
 def clip_guess_inputs(U, lim, pT, pd, dT, dd, T_min, T_max, out):
-    """:func:`.guesses.prepare_guess`'s sequential clipping of the planned inputs U (N, 2) into
+    """:func:`metampc_drake.control.mpcc.guesses.prepare_guess`'s sequential clipping of the planned inputs U (N, 2) into
     out (N, 2): each input within its rate bound of the previous one (``pT``, ``pd`` before the
     first), the torque within [T_min, T_max] and the steering within ±lim[k]; Python's min/max."""
     for k in range(U.shape[0]):

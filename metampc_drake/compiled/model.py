@@ -215,7 +215,7 @@ def state_jacobians(X, U, front, rear, P, vx_min):
 
 @nb.njit(cache=True)
 def spectral_radii(A):
-    """max |λ| of each 3×3 matrix of A (n, 3, 3), from the roots of its characteristic polynomial
+    """max ``|λ|`` of each 3×3 matrix of A (n, 3, 3), from the roots of its characteristic polynomial
     λ³ − tr λ² + m λ − det (Cardano; the trigonometric form for three real roots): the substep
     choice's stiffness, to ~1e-8 relative (LAPACK's eigenvalues differ in the last digits)."""
     n = A.shape[0]
@@ -254,7 +254,7 @@ def spectral_radii(A):
 def substep_ratio(X, U, front, rear, P, vx_min, Ts):
     """``max ρ(∂f/∂(v_x, v_y, ω)) · Ts / 2.5`` over the stages X (6, n), U (2, n) whose Jacobian
     block is finite (:func:`spectral_radii`), and how many were finite: the stiffness that
-    :meth:`~.model.FeatureBicycle.stable_substeps` reads, in its order of operations."""
+    :meth:`metampc_drake.control.mpcc.model.FeatureBicycle.stable_substeps` reads, in its order of operations."""
     J = state_jacobians(X, U, front, rear, P, vx_min)
     n = J.shape[0]
     blocks = np.empty((n, 3, 3))

@@ -715,7 +715,7 @@ class MultiOutputBLR:
 class ReplayResult:
     """One task's replay: ``mean``, ``var`` (n, D) the predictive of y made before each sample
     updated the estimate; ``y`` (n, D); ``rmse`` (all outputs pooled), ``coverage_2sigma`` (the
-    fraction of the n·D samples with |y − mean| ≤ 2√var), ``rmse_per_output`` (D,), ``log_score``
+    fraction of the n·D samples with ``|y − mean| ≤ 2√var``), ``rmse_per_output`` (D,), ``log_score``
     (Σ log N(y | mean, var), the prequential log evidence)."""
 
     def __init__(self, label, y, mean, var):

@@ -197,7 +197,7 @@ class FeatureBicycle:
         """RK4 substeps per stage for stability along the states X (K, 6), inputs U (K, 2).
 
         The lateral/yaw modes of the bicycle are stiff at low speed and explicit RK4 is stable for
-        |λ| h ≤ 2.78: the smallest M in [min_substeps, max_substeps] with
+        ``|λ| h ≤ 2.78``: the smallest M in [min_substeps, max_substeps] with
         ρ(∂f/∂(v_x, v_y, ω)) · Ts / M ≤ 2.5 over the given stages (1 at racing speed)."""
         X = np.asarray(X, dtype=float)
         U = np.asarray(U, dtype=float)
