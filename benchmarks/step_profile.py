@@ -79,7 +79,7 @@ def profile(solver: str, laps: int) -> dict:
     per_step["controller_rest"] = per_step["controller_update"] - sum(per_step[k] for k in parts[:7])
     qps = CALLS["qp_solve"] - COLD.get("qp_solve", (0, 0))[1]
     return {"solver": solver, "warm_steps": steps, "qps_per_warm_step": qps / steps,
-            "cpu_ms_per_control_step": per_step, "real_time_factor": out["real_time_factor"],
+            "cpu_ms_per_control_step": per_step, "real_time_factor": out["simulated_s"] / out["advance_wall_s"],
             "solve_ms_median": out["median_ms"], "budget_ms_for_factor_12": 1e3 / 30 / 12}
 
 

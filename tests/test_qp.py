@@ -317,3 +317,22 @@ def test_unknown_or_missing_qp_solvers_are_refused(track, monkeypatch):
     monkeypatch.setattr(qp_module, "qp_solver_available", lambda name: name == "clarabel")
     with pytest.raises(RuntimeError, match="pip install piqp"):
         make_qp_solver("piqp")
+
+
+@pytest.mark.parametrize("slip_max", [0.4, None])
+def test_the_compiled_build_is_the_numpy_build(track, slip_max):
+    """The RTI QP written by the compiled twin (``compiled.rti_qp.build``) is the numpy build's: every
+    array the same floats but the gradient, whose H·z̄ sums agree to round-off."""
+    pytest.importorskip("numba")
+    from metampc_drake import compiled
+    mpcc, alpha, z = prepared(track, horizon=12, bounds={"slip_max": slip_max})
+    for seed in range(3):
+        qp, prep, zbar = _qp_about(mpcc, perturbed(mpcc.layout, z, np.random.default_rng(seed)))
+        F, S, slip = mpcc.strategy.linearize(zbar, prep.substeps)
+        with compiled.using("numba"):
+            fast = mpcc.strategy.qp.build(zbar, prep, prep.linearization, F, S, slip)
+        with compiled.using("numpy"):
+            slow = mpcc.strategy.qp.build(zbar, prep, prep.linearization, F, S, slip)
+        for name in ("H", "A", "B", "c", "s0", "h", "q", "row_val", "row_lo", "row_hi", "zlo", "zhi", "slack_lo"):
+            assert getattr(fast, name).tobytes() == getattr(slow, name).tobytes(), name
+        np.testing.assert_allclose(fast.g, slow.g, rtol=1e-13, atol=1e-13 * np.abs(slow.g).max())

@@ -1,6 +1,6 @@
 """The compiled layer: numba twins of the package's numpy float paths, one module per numpy module
 it mirrors (``race_car``, ``track``, ``model``, ``contouring``, ``guesses``,
-``blr``) with the same function names, and the Riccati interior point of the RTI's QP
+``blr``, ``rti_qp``) with the same function names, and the Riccati interior point of the RTI's QP
 (``riccati_ip``, which has no numpy twin: Clarabel and PIQP are its references).  Twin
 modules import numba and nothing of the package.
 
@@ -23,9 +23,11 @@ __all__ = ["available", "BACKENDS", "default_backend", "backend", "set_backend",
 #: the backends of the numeric paths: numpy everywhere, or the compiled twins of this package
 BACKENDS = ("numpy", "numba")
 #: the compiled twin modules (by the name :func:`twin` takes)
-TWINS = ("race_car", "track", "model", "contouring", "guesses", "blr", "riccati_ip")
+TWINS = ("race_car", "track", "model", "contouring", "guesses", "blr", "rti_qp", "riccati_ip")
 
 _backend = None  #: the backend set (None: :func:`default_backend`)
+_default = None  #: :func:`default_backend`, probed once
+_twins = {}  #: the twin modules imported so far
 
 
 def available() -> bool:
@@ -43,7 +45,12 @@ def default_backend() -> str:
 
 def backend() -> str:
     """The backend every twin-dispatching path follows now."""
-    return _backend if _backend is not None else default_backend()
+    global _default
+    if _backend is not None:
+        return _backend
+    if _default is None:
+        _default = default_backend()
+    return _default
 
 
 def set_backend(name: str | None) -> None:
@@ -68,7 +75,11 @@ def using(name: str | None):
 
 
 def twin(name: str):
-    """The compiled twin module ``name`` (one of :data:`TWINS`) on the numba backend, else None."""
-    if backend() != "numba":
+    """The compiled twin module ``name`` (one of :data:`TWINS`) on the numba backend, else None
+    (called on every step of every dispatching path: a dict lookup once imported)."""
+    if (_backend if _backend is not None else backend()) != "numba":
         return None
-    return importlib.import_module(f"{__name__}.{name}")
+    module = _twins.get(name)
+    if module is None:
+        module = _twins[name] = importlib.import_module(f"{__name__}.{name}")
+    return module

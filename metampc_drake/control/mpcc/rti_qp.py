@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ... import compiled
 from ...models.race_car import SLIP_JACOBIAN_SUPPORT
 from ..qp import StageQp, StageStructure
 from .layout import PlanLayout
@@ -39,6 +40,7 @@ _SLIP_SUPPORT = SLIP_JACOBIAN_SUPPORT
 _SLIP_STAGE = tuple(tuple(_D if c == 7 else c for c in cols) for cols in SLIP_JACOBIAN_SUPPORT)
 _CONTOUR = np.array([_X, _Y, _TH])  #: the contouring/lag cost's variables (X_k, Y_k, θ_k)
 WIDTH = 5  #: the most entries of one row (a front slip row: 4 variables and its slack)
+_NO_SLIP, _NO_JACOBIAN = np.zeros((1, 2)), np.zeros((1, 2, 8))  #: the compiled build's placeholders without a slip bound
 
 
 class RtiQp:
@@ -159,6 +161,16 @@ class RtiQp:
         self._slack_own = np.concatenate([self.e_band, self.e_slip.ravel()])
         self._slack_plan = np.concatenate([L.isl, L.islip])
         self._zlo0, self._zhi0 = np.full((N + 1, NZ), -np.inf), np.full((N + 1, NZ), np.inf)
+        # the compiled build's constants (metampc_drake.compiled.rti_qp)
+        ints = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+        r_slip = self.r_slip if self.slip else np.zeros((N, 2, 2), dtype=np.int64)
+        e_slip = self.e_slip if self.slip else np.zeros((N, 2), dtype=np.int64)
+        self._compiled_consts = (self._H0, self._g0, self._A0, self._B0, self._row_val0, self._row_lo0, self._row_hi0,
+                                 self._zlo0, self._zhi0, ints(_CONTOUR), ints(self.r_band), ints(self.e_band),
+                                 ints(r_slip), ints(e_slip), ints(_SLIP_SUPPORT[0]), ints(_SLIP_SUPPORT[1]),
+                                 ints(self.r_rate), np.asarray(self.rate, dtype=float), self._h)
+        self._compiled_scalars = (float(s.Ts), float(w.slack_l1), float(w.slack_l2), float(b.T_min), float(b.T_max),
+                                  float(b.v_min), float(b.v_max), float(s.trust_region))
 
     # ------------------------------------------------------------------ one QP
     def stage_vectors(self, zbar) -> np.ndarray:
@@ -179,6 +191,15 @@ class RtiQp:
         N, Ts, b = self.N, self.Ts, self.settings.bounds
         zs = self.stage_vectors(zbar)
         eb = self.slacks_of(zbar)
+        kernels = compiled.twin("rti_qp")
+        if kernels is not None:  # one compiled pass (the same operations, the H·z̄ sums to round-off)
+            s_bar, J = slip if self.slip else (_NO_SLIP, _NO_JACOBIAN)
+            bound = np.asarray(prep.slip_bound if self.slip else (0.0, 0.0), dtype=float)
+            out = kernels.build((zs, eb), (lin.Q, lin.b, lin.A, lin.lb, lin.ub, lin.theta_bar), (F, S),
+                                (s_bar, J, bound, self.slip), np.ascontiguousarray(prep.steer_limit, dtype=float),
+                                self._compiled_consts, self._compiled_scalars)
+            H, g, A, B, c, q, val, lo, hi, zlo, zhi, slack_lo = out
+            return StageQp(self.structure, H, g, A, B, c, np.zeros(NX), self._h, q, val, lo, hi, zlo, zhi, slack_lo)
         H = self._H0.copy()
         H[1:, self._cr, self._cc] += lin.Q.reshape(N, 9)
         g = self._g0.copy()
@@ -230,10 +251,10 @@ class RtiQp:
         z[self._slack_plan] += de[self._slack_own]
         return z
 
-    def cost(self, qp: StageQp, zbar, lin) -> float:
-        """The plan ``zbar``'s cost under ``qp``'s model (the QP's objective at Δ = 0 in the plan's
-        terms): ½ z̄ᵀHz̄ + ĝᵀz̄ + the contouring constants + the slacks' penalty."""
-        zs, eb = self.stage_vectors(zbar), self.slacks_of(zbar)
+    def cost(self, qp: StageQp, z, lin) -> float:
+        """The plan ``z``'s cost under the QP's model (its Hessian does not depend on the iterate):
+        ½ zᵀHz + ĝᵀz + the contouring constants + the band and slip slacks' penalty."""
+        zs, eb = self.stage_vectors(z), self.slacks_of(z)
         g = self._g0.copy()
         g[1:, _CONTOUR] += lin.b
         return float(0.5 * np.einsum("ki,kij,kj->", zs, qp.H, zs) + np.sum(g * zs) + np.sum(lin.c)

@@ -167,7 +167,7 @@ class RtiStrategy(SolveStrategy):
                 and np.isfinite(z).all() and residual <= self.settings.feasibility_tol
                 and result.qp.violation(result.z, result.e) <= self.settings.feasibility_tol):
             ok, status = True, status + "(feasible iterate)"
-        cost = self.qp.cost(result.qp, zbar, lin) + result.objective() if ok else float("nan")
+        cost = self.qp.cost(result.qp, z, lin) if ok else float("nan")
         return self.plan_solution(z, ok, status, cold, solves, residual, cost)
 
 

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 __all__ = ["StageStructure", "StageQp", "QpResult", "SOLVED", "ITERATION_LIMIT", "INFEASIBLE", "FAILED"]
@@ -104,10 +106,15 @@ class StageQp:
     slack_lo: np.ndarray
 
     def is_finite(self) -> bool:
-        """Whether the QP's data are finite (its bounds may be infinite): a solver refuses it otherwise."""
-        return all(np.isfinite(a).all() for a in (self.H, self.g, self.A, self.B, self.c, self.s0, self.h, self.q,
-                                                  self.row_val)) and not any(
-            np.isnan(a).any() for a in (self.row_lo, self.row_hi, self.zlo, self.zhi, self.slack_lo))
+        """Whether the QP's data are finite (its bounds may be infinite, not NaN): a solver refuses it
+        otherwise.  The sum of finite arrays is finite unless it overflows, then each is checked."""
+        data = (self.H, self.g, self.A, self.B, self.c, self.s0, self.h, self.q, self.row_val)
+        with np.errstate(all="ignore"):
+            total = sum(float(np.sum(a)) for a in data)
+            if not math.isfinite(total) and not all(np.isfinite(a).all() for a in data):
+                return False
+            bounds = (self.row_lo, self.row_hi, self.zlo, self.zhi, self.slack_lo)
+            return not any(math.isnan(float(np.sum(a))) and np.isnan(a).any() for a in bounds)
 
     def objective(self, z, e) -> float:
         """The cost at the stage variables ``z`` (N+1, nz) and slacks ``e`` (ne,)."""
