@@ -171,8 +171,8 @@ def test_rti_tightening_wider_than_the_track_exits_2(tmp_path, capsys, no_work):
         assert code == 2 and "leaves no band" in err and "is 0.0200 m" in err, err
     assert not (tmp_path / "ev").exists()
     for argv in (["--rti-tightening", "0.13"], ["--band", "none", "--rti-tightening", "0.19"]):
-        with pytest.raises(Forbidden):  # a tightening that leaves a band is accepted
-            main(["race", "--solver", "rti", *argv, "--controller", "ground-truth"])
+        code, err = run(["race", "--solver", "rti", *argv, "--controller", "ground-truth"], capsys)
+        assert code == 4 and "Forbidden: work started" in err  # a tightening that leaves a band is accepted
 
 
 def _orca_circle(radius=1.5, half_width=0.15, n=200):
@@ -231,11 +231,12 @@ def test_output_that_cannot_be_written_exits_2_before_any_work(tmp_path, capsys,
 
 
 def test_write_json_that_fails_leaves_no_temporary_file(tmp_path):
-    """A write that fails after the check (here: the target became a directory) is a one-line error
-    (exit 1) and leaves no ``.tmp`` beside it."""
+    """A write that fails after the check (here: the target became a directory) is an OutputError
+    (exit 5) naming the option and leaves no temporary file beside it."""
+    from metampc_drake.files import OutputError
     target = tmp_path / "r.json"
     target.mkdir()
-    with pytest.raises(common.UserError, match="cannot write --json"):
+    with pytest.raises(OutputError, match="cannot write --json"):
         common.write_json(target, {"a": 1})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]
 
@@ -407,8 +408,9 @@ def test_unexpected_error_is_one_line_exit_4_and_debug_shows_it(monkeypatch, cap
     assert code == 4 and err.count("\n") == 1 and "unexpected error RuntimeError: Drake said something long" in err
     assert "METAMPC_DEBUG=1" in err
     monkeypatch.setenv("METAMPC_DEBUG", "1")
-    with pytest.raises(RuntimeError, match="Drake said"):
-        main(["race", "--controller", "nominal"])
+    code, err = run(["race", "--controller", "nominal"], capsys)
+    assert code == 4 and "Traceback (most recent call last)" in err and "RuntimeError: Drake said" in err
+    assert err.splitlines()[-1].startswith("metampc race: unexpected error RuntimeError: Drake said something long")
 
 
 def test_every_subcommand_is_covered():
@@ -429,7 +431,7 @@ def test_every_subcommand_is_covered():
     (["race", "--seed", "-1"], 2, "argument --seed: must be in [0, 2**32)"),
     (["race", "--horizon", "100000"], 2, "argument --horizon: must be in 2..200"),
     (["race", "--solver", "rti", "--rti-tightening", "0.5"], 2, "leaves no band"),
-    (["race", "--track", "/dev/zero"], 1, "larger than"),
+    (["race", "--track", "/dev/zero"], 1, "a character device, not a regular file"),
 ])
 def test_a_real_interpreter_gives_the_same_status_and_no_traceback(tmp_path, argv, code, needle):
     import subprocess

@@ -56,16 +56,16 @@ def test_bad_arguments_exit_2(tmp_path, args, message):
     r = run_cli(*args, "--json", "out.json", cwd=tmp_path)
     assert r.returncode == 2
     assert message in r.stderr
-    assert r.stderr.lstrip().startswith("usage: metampc")
+    assert r.stderr.startswith(f"metampc {args[0]}: error: ") and r.stderr.count("\n") == 1  # one line, no usage
     assert "Traceback" not in r.stderr
     assert list(tmp_path.iterdir()) == []  # nothing written (no checkpoint, no JSON)
 
 
 def test_bad_arguments_in_process(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["meta-train", "--features", "-3", "--out", "x.pt"])
-    assert e.value.code == 2
-    assert "must be in 1..256, got -3" in capsys.readouterr().err
+    assert main(["meta-train", "--features", "-3", "--out", "x.pt"]) == 2
+    err = capsys.readouterr().err
+    assert err == ("metampc meta-train: error: argument --features: must be in 1..256, got -3 "
+                   "(see metampc meta-train --help)\n")
 
 
 # ----------------------------------------------------------------------------- bad checkpoints

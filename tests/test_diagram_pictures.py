@@ -126,11 +126,13 @@ def test_committed_pictures_are_current_and_linked():
         assert {t[len("name="):] for t in texts if t.startswith("name=")} >= set(systems), name
 
 
-def test_cli_without_dot_exits_1(tmp_path, monkeypatch, capsys):
+def test_cli_without_dot_exits_5(tmp_path, monkeypatch, capsys):
+    """Graphviz missing is the environment's failure (exit 5), one line."""
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
-    assert main(["diagrams", "--out", str(tmp_path / "out")]) == 1
+    assert main(["diagrams", "--out", str(tmp_path / "out")]) == 5
     err = capsys.readouterr().err
-    assert err.startswith("metampc: error: Graphviz's `dot` is not on PATH") and "apt-get install -y graphviz" in err
+    assert err.startswith("metampc diagrams: error: Graphviz's `dot` is not on PATH") and "apt-get install -y graphviz" in err
+    assert err.count("\n") == 1
     assert not (tmp_path / "out").exists()
 
 

@@ -139,10 +139,9 @@ def test_box_stats_against_numpy_and_tukey_whiskers():
 
 
 def test_cli_rejects_unknown_methods(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["evaluate", "--out", "x", "--methods", "mmpc,foo"])
-    assert e.value.code == 2
-    assert "foo" in capsys.readouterr().err
+    assert main(["evaluate", "--out", "x", "--methods", "mmpc,foo"]) == 2
+    err = capsys.readouterr().err
+    assert "foo" in err and err.count("\n") == 1
 
 
 def test_shipped_checkpoints_are_named_and_a_changed_checkpoint_is_refused(tmp_path):
@@ -221,14 +220,13 @@ def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
         raise _Stop
 
     monkeypatch.setattr(exp, "simulate_race", stop)
-    with pytest.raises(_Stop):
-        main(["race", "--controller", "ground-truth", "--solver", "rti", "--rti-tightening", "0.0015"])
+    assert main(["race", "--controller", "ground-truth", "--solver", "rti", "--rti-tightening", "0.0015"]) == 4
+    assert "unexpected error _Stop" in capsys.readouterr().err  # (the race replaced: a "bug")
     from metampc_drake.experiments.race_config import RaceConfig
     assert built == [(0.0015, RaceConfig().margin())]  # the race's margin, not narrowed by the tightening
     assert main(["race", "--rti-tightening", "0.002", "--solver", "snopt"]) == 2
     assert "--rti-tightening is for --solver rti" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["race", "--solver", "rti", "--rti-tightening", "-1"])
+    assert main(["race", "--solver", "rti", "--rti-tightening", "-1"]) == 2
     assert "must be ≥ 0" in capsys.readouterr().err
 
 

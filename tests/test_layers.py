@@ -16,7 +16,7 @@ ROOT = Path(metampc_drake.__file__).parent
 #: layer of each subpackage or module (dotted below the package; the longest prefix applies); a
 #: module may import its own layer and those below
 LAYERS = {
-    "data": 0, "config": 0, "models": 0, "learning": 0, "compiled": 0, "control": 0,
+    "data": 0, "files": 0, "config": 0, "models": 0, "learning": 0, "compiled": 0, "control": 0,
     "analysis": 0, "analysis.metrics": 0,  # numpy on logged runs
     "systems": 1, "builders": 2,
     "analysis.plotting": 3,  # drawing, used by experiments.evaluate

@@ -277,7 +277,7 @@ def _bad_cases():
     cases["inf"] = (d, "NaN/inf")
     d = tolists(good)
     d["X"][5] = "a"
-    cases["non_numeric"] = (d, "not a list of numbers")
+    cases["non_numeric"] = (d, "holds a string \\('a'\\) at index 5: coordinates are numbers")
     th = np.linspace(0, 1.6 * np.pi, 100)
     arc = {"X": np.cos(th), "Y": np.sin(th), "X_i": 0.8 * np.cos(th), "Y_i": 0.8 * np.sin(th),
            "X_o": 1.2 * np.cos(th), "Y_o": 1.2 * np.sin(th)}

@@ -103,8 +103,8 @@ def test_oversized_file_refused_unread(tmp_path):
 
 @pytest.mark.skipif(not Path("/dev/zero").exists(), reason="no /dev/zero")
 def test_endless_device_refused():
-    """/dev/zero has no size: at most the cap plus one byte is read, then refused."""
-    with pytest.raises(TrackError, match=f"/dev/zero is larger than {MAX_FILE_BYTES // 2 ** 20} MB"):
+    """/dev/zero is a character device, not a file: refused unread (a FIFO the same: tests/test_hostile.py)."""
+    with pytest.raises(TrackError, match="/dev/zero: it is a character device, not a regular file"):
         Track.from_orca_json("/dev/zero")
 
 

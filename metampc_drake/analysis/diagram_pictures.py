@@ -15,6 +15,7 @@ from pathlib import Path
 
 from ..builders import build_mountain_car_diagram, build_race_diagram
 from ..data import SHIPPED, data_path
+from ..files import write_text_atomic
 from ..experiments.race import make_controller
 from ..learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from ..models.tires import base_tire_pair
@@ -70,9 +71,7 @@ def render_svg(source: str, path) -> Path:
     r = subprocess.run([dot, "-Tsvg"], input=source, capture_output=True, text=True)
     if r.returncode != 0 or "<svg" not in r.stdout:
         raise RuntimeError(f"dot failed (exit {r.returncode}): {r.stderr.strip()[:500]}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(r.stdout)
-    return path
+    return write_text_atomic(path, r.stdout)
 
 
 def write_svgs(out_dir, names=None, max_depth: int = 1) -> list[Path]:

@@ -54,6 +54,7 @@ from ..experiments import mountain_car as mc_exp
 from ..experiments import race as race_exp
 from ..experiments import tires as tire_exp
 from ..experiments.race_config import RaceConfig
+from ..files import NotARegularFile, open_regular, write_text_atomic
 from ..learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
 from ..learning.objectives import neg_elbo_cosine_landscape
 from ..models import mountain_car as mc
@@ -115,12 +116,21 @@ def load_evaluation_summary(directory) -> dict:
     if not directory.is_dir():
         raise FigureInputError(f"--evaluate-dir {directory}: no such directory")
     path = directory / "summary.json"
-    if not path.is_file():
+    if not path.exists():
         raise FigureInputError(f"--evaluate-dir {directory}: no summary.json in it "
                                "(write one with `metampc evaluate --out DIR`)")
     try:
-        summary = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        with open_regular(path) as f:
+            text = f.read().decode("utf-8")
+    except NotARegularFile as e:
+        raise FigureInputError(f"--evaluate-dir {directory}: its summary.json is {e.strerror}") from None
+    except OSError as e:
+        raise FigureInputError(f"cannot read {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise FigureInputError(f"{path}: not valid JSON ({e})") from None
+    try:
+        summary = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as e:
         raise FigureInputError(f"{path}: not valid JSON ({e})") from None
     methods = summary.get("methods") if isinstance(summary, dict) else None
     if not isinstance(methods, dict) or not methods:
@@ -478,7 +488,7 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
         done("grip_change", fig_grip_change(mmpc, gt, track, gripped.grip_schedule(), out_dir / FIGURES["grip_change"]))
 
     manifest["seconds"] = time.perf_counter() - t0
-    (out_dir / "figures.json").write_text(json.dumps(manifest, indent=2, default=_json_default) + "\n")
+    write_text_atomic(out_dir / "figures.json", json.dumps(manifest, indent=2, default=_json_default) + "\n")
     return manifest
 
 

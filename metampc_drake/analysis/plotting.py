@@ -10,16 +10,19 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 
+from ..files import write_atomic  # noqa: E402
 from ..models.tires import GripSchedule  # noqa: E402
 from .metrics import contouring_error  # noqa: E402
 
 
 def save_figure(fig, path):
-    """Write the figure (creating its folder) and close it."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    """Write the figure atomically (creating its folder; the format from the extension) and close it."""
+    try:
+        fig.tight_layout()
+        fmt = Path(path).suffix.lstrip(".").lower() or None
+        write_atomic(path, lambda f: fig.savefig(f, dpi=120, format=fmt))
+    finally:
+        plt.close(fig)
 
 
 def plot_elbo_landscape(payload: dict, path):

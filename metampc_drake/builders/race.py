@@ -10,7 +10,9 @@ from pydrake.common import RandomDistribution
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput, RandomSource
 
-from ..models.race_car import PAPER_PARAMS
+from ..models.race_car import PAPER_PARAMS, CarParams
+from ..models.tires import GripSchedule, TirePair
+from ..models.track import Track
 from ..systems.mpc_controller import MpcController
 from ..systems.race_car import GripScaledWeights, RaceCarPlant
 from ..systems.race_visualizer import RaceVisualizer
@@ -30,6 +32,26 @@ class RaceDiagram:
     estimator: object = None  #: TireForceEstimator of a learning controller, else None
 
 
+def _check_race_arguments(track, tires, mpcc, alpha, grip, params, forgetting):
+    """TypeError/ValueError naming the argument of :func:`build_race_diagram` that cannot be used."""
+    for name, value, kind in (("track", track, Track), ("tires", tires, TirePair)):
+        if not isinstance(value, kind):
+            raise TypeError(f"build_race_diagram: {name} must be a {kind.__name__}, got {type(value).__name__}")
+    for name, value, kind in (("grip", grip, GripSchedule), ("params", params, CarParams)):
+        if value is not None and not isinstance(value, kind):
+            raise TypeError(f"build_race_diagram: {name} must be a {kind.__name__} or None, got {type(value).__name__}")
+    missing = [a for a in ("num_vars", "nx", "nu", "num_features", "N", "solve", "shift") if not hasattr(mpcc, a)]
+    if missing:
+        raise TypeError(f"build_race_diagram: mpcc must be an MPCC problem (control.mpcc.Mpcc), got "
+                        f"{type(mpcc).__name__} without {', '.join(missing)}")
+    a = np.asarray(alpha)
+    if a.dtype.kind not in "iuf" or a.size != mpcc.num_features or not np.isfinite(a).all():
+        raise ValueError(f"build_race_diagram: alpha must hold the MPCC's {mpcc.num_features} finite tire weights, "
+                         f"got {a.size} of dtype {a.dtype}")
+    if not (isinstance(forgetting, (int, float)) and 0.0 < forgetting <= 1.0):
+        raise ValueError(f"build_race_diagram: forgetting must be in (0, 1], got {forgetting!r}")
+
+
 def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noise: bool = True,
                        noise_std=None, tire_model=None, forgetting: float = 1.0, change_test=None,
                        grip_aware: bool = False, meshcat=None, full_logs: bool = True) -> RaceDiagram:
@@ -47,6 +69,7 @@ def build_race_diagram(track, tires, mpcc, alpha, *, grip=None, params=None, noi
     ``full_logs=False`` leaves out the loggers of the true tire signals, the tire estimate and the
     plans, which only plots and the grip and planned-force figures read (Monte Carlo scores do not).
     """
+    _check_race_arguments(track, tires, mpcc, alpha, grip, params, forgetting)
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("plant", RaceCarPlant(
         track, params or PAPER_PARAMS, tires=tires, grip=grip, time_step=RACE_PLANT_DT, offset=0.0,

@@ -1,7 +1,7 @@
-"""What every command shares: argument types (argparse exits 2 on a bad value), the one-line
-errors (:class:`UsageError`: a bad argument, exit 2; :class:`UserError`: a bad file, exit 1), the
-thread limits, the checks of output paths (before any work), the JSON output and the loaders of
-input files that turn a bad file into a :class:`UserError`.
+"""What every command shares: argument types (argparse exits 2 on a bad value), the thread limits,
+the shared options and their checks.  The one-line errors and exit statuses are in :mod:`.errors`,
+the checks of output paths, the JSON output and the loaders of input files in :mod:`.io` (both
+re-exported here).
 
 Library modules are imported inside the functions of the CLI: numpy and torch must not load
 before :func:`single_thread` has set the thread limits, and ``--help`` stays quick.
@@ -10,16 +10,15 @@ before :func:`single_thread` has set the thread limits, and ``--help`` stays qui
 from __future__ import annotations
 
 import argparse
-import json
 import os
-from pathlib import Path
 
 from ..bench.variants import RTI_TIGHTENING
 from ..config.defaults import MODEL_BACKENDS, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_FORMS, RTI_QP_SOLVERS, SLIP_MAX
+from .errors import (EXIT_BAD_FILE, EXIT_ENVIRONMENT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_COMPLETED,  # noqa: F401
+                     EXIT_OK, EXIT_USAGE, UsageError, UserError)
+from .io import (PathRoles, check_output_dir, check_output_file, check_plot, check_track_band,  # noqa: F401
+                 file_record, load_model, load_track, plot_extensions, write_json)
 
-
-#: exit statuses of every command (the README's table)
-EXIT_OK, EXIT_BAD_FILE, EXIT_USAGE, EXIT_NOT_COMPLETED, EXIT_INTERNAL = 0, 1, 2, 3, 4
 #: seeds: Drake's RandomGenerator is a 32-bit Mersenne twister (a larger seed wraps round to a
 #: smaller one), so every seed a command uses (seed + i included) is in [0, 2**32)
 SEED_LIMIT = 2 ** 32
@@ -27,15 +26,6 @@ SEED_LIMIT = 2 ** 32
 #: past what a laptop has
 HORIZON_RANGE = (2, 200)
 MAX_LAPS, MAX_REALIZATIONS = 20, 100_000
-
-
-class UserError(Exception):
-    """A problem with an input file (track, checkpoint, dataset, directory): one line, exit 1."""
-
-
-class UsageError(Exception):
-    """A bad argument (a value out of range, options that conflict, an output path that cannot be
-    written): one line, exit 2, like argparse's own errors."""
 
 
 def single_thread():
@@ -329,95 +319,4 @@ def check_tire(tire):
 
 
 # ----------------------------------------------------------------------------- input and output
-
-def _writable_ancestor(path: Path, option: str):
-    """The nearest existing ancestor of ``path`` must be a writable directory (the missing ones are
-    created when the output is written)."""
-    for parent in path.absolute().parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise UsageError(f"{option} {path}: {parent} is not a directory")
-            if not os.access(parent, os.W_OK | os.X_OK):
-                raise UsageError(f"{option} {path}: directory {parent} is not writable")
-            return
-
-
-def check_output_file(path, option, extensions=None):
-    """Refuse (exit 2) an output file that could not be written, before any work: a directory, a
-    read-only file, a parent that is a file or not writable; ``extensions``: the allowed suffixes."""
-    if path is None:
-        return
-    path = Path(path)
-    if path.is_dir():
-        raise UsageError(f"{option} {path}: is a directory")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise UsageError(f"{option} {path}: file is not writable")
-    if extensions is not None and path.suffix.lower().lstrip(".") not in extensions:
-        raise UsageError(f"{option} {path}: {'no file extension' if not path.suffix else 'cannot write ' + path.suffix} "
-                         f"(choose one of {', '.join('.' + e for e in sorted(extensions))})")
-    _writable_ancestor(path, option)
-
-
-def plot_extensions():
-    """The file types matplotlib can write (its canvas says which)."""
-    from matplotlib.backend_bases import FigureCanvasBase
-    return set(FigureCanvasBase.get_supported_filetypes())
-
-
-def check_plot(path, option="--plot"):
-    if path is not None:
-        check_output_file(path, option, plot_extensions())
-
-
-def check_output_dir(path, option):
-    """Refuse (exit 2) an output directory that is a file or cannot be written, before any work."""
-    path = Path(path)
-    if path.exists():
-        if not path.is_dir():
-            raise UsageError(f"{option} {path}: exists and is not a directory")
-        if not os.access(path, os.W_OK | os.X_OK):
-            raise UsageError(f"{option} {path}: directory is not writable")
-        return
-    _writable_ancestor(path, option)
-
-
-def write_json(path, payload):
-    """Write ``payload`` atomically (temporary file + rename; no temporary file is left on failure)."""
-    if path is None:
-        return
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps(payload, indent=2) + "\n")
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise UserError(f"cannot write --json {path}: {e.strerror or e}") from None
-    print(f"wrote {path}")
-
-
-def check_npz(path):
-    """A dataset must be an ``.npz`` archive (numpy's own message for another file speaks of pickles)."""
-    import zipfile
-    path = Path(path)
-    if path.is_file() and not zipfile.is_zipfile(path):
-        raise UserError(f"cannot load dataset {path}: not an .npz archive (the format `metampc collect` writes)")
-
-
-def load_model(path):
-    from ..learning.checkpoint import CheckpointError, feature_model_from_checkpoint, load_checkpoint
-    try:
-        return feature_model_from_checkpoint(load_checkpoint(path))
-    except CheckpointError as e:
-        raise UserError(str(e)) from None
-
-
-def load_track(path):
-    from ..models.track import Track, TrackError
-    if path is None:
-        return Track.paper()
-    try:
-        return Track.from_orca_json(path)
-    except (TrackError, ValueError, FloatingPointError) as e:  # geometry failures too, named
-        raise UserError(str(e) if isinstance(e, TrackError) else f"track {path}: degenerate geometry: {e}") from None
+# (in .io; re-exported here for the commands)

@@ -3,12 +3,14 @@ Library modules are imported inside the commands (see :mod:`.common`)."""
 
 from __future__ import annotations
 
+import math
 import sys
 
 from ..data import SHIPPED, SHIPPED_DATASET, data_path
-from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, check_npz, check_output_file, check_plot,
+from .common import (EXIT_NOT_COMPLETED, PathRoles, UsageError, UserError, add_common, check_output_file, check_plot,
                      check_seed_range, finite_float, horizon_arg, int_range, load_model, positive_float,
                      realizations_arg, seed_arg, write_json)
+from .io import print_wrote
 
 #: ``--theta1``: at most this factor times the steepest training slope (paper §4.1: θ1 of the
 #: training tasks 0.3..0.6; far beyond, the car is not the one the features were learned for)
@@ -17,11 +19,11 @@ THETA1_FACTOR = 10.0
 
 def load_dataset(path):
     from ..experiments import mountain_car as exp
-    check_npz(path)
+    from ..experiments.dataset_file import DatasetError
     try:
         return exp.load_dataset(path)
-    except (OSError, ValueError, KeyError) as e:
-        raise UserError(f"cannot load dataset {path}: {e}") from None
+    except DatasetError as e:  # it names the file itself
+        raise UserError(f"cannot load dataset {e}") from None
 
 
 def check_data_source(args):
@@ -29,15 +31,18 @@ def check_data_source(args):
         raise UsageError("--data and --collect exclude each other (load a dataset or simulate one)")
 
 
+def data_input(args):
+    """The dataset file a command reads: ``--data``, else the shipped one (None with ``--collect``)."""
+    return None if args.collect else (args.data or data_path(SHIPPED_DATASET))
+
+
 def collected_or_shipped(args):
     """``--data``, else ``--collect`` (simulated afresh), else the shipped dataset."""
     from ..experiments import mountain_car as exp
     from ..models import mountain_car as mc
-    if args.data:
-        return load_dataset(args.data)
     if args.collect:
         return exp.collect(mc.TRAIN_THETA1, solver=args.solver)
-    return load_dataset(data_path(SHIPPED_DATASET))
+    return load_dataset(data_input(args))
 
 
 def cmd_collect(args):
@@ -46,30 +51,62 @@ def cmd_collect(args):
     check_seed_range(args.seed, len(mc.TRAIN_THETA1), "tasks")
     check_output_file(args.out, "--out")
     check_output_file(args.json, "--json")
+    PathRoles().output("--out", args.out).output("--json", args.json).check()
     data = exp.collect(mc.TRAIN_THETA1, seed0=args.seed, solver=args.solver)
     exp.save_dataset(data, args.out)
     summary = {"tasks": [{"theta1": t["theta1"], "seed": t["seed"], "points": len(t["y"]), "steps": t["steps"]}
                          for t in data["tasks"]], "out": str(args.out)}
+    wrote = write_json(args.json, summary)
     print(f"collected {len(data['tasks'])} tasks -> {args.out}")
-    write_json(args.json, summary)
+    print_wrote(wrote)
+
+
+#: the float range in which the −ELBO's terms (σ_w², λ, their logarithms and reciprocals) are finite
+#: and not denormal: a noise or prior variance outside it makes every value NaN or ±inf
+ELBO_VARIANCE_RANGE = (1e-150, 1e150)
+
+
+def check_elbo_arguments(args):
+    """Refuse (exit 2) ELBO arguments whose −ELBO could not be finite: σ_w² = noise_std² and the
+    prior variance λ outside :data:`ELBO_VARIANCE_RANGE`, a σ range whose width or grid step is
+    not a finite number."""
+    lo, hi = ELBO_VARIANCE_RANGE
+    for option, value in (("--noise-std", args.noise_std ** 2), ("--prior-var", args.prior_var)):
+        if not lo <= value <= hi:
+            shown = args.noise_std if option == "--noise-std" else args.prior_var
+            what = "its square, the noise variance σ_w²," if option == "--noise-std" else "the prior variance λ"
+            raise UsageError(f"{option} {shown:g}: {what} is outside [{lo:g}, {hi:g}], where the −ELBO is a "
+                             "finite number")
+    if args.sigma_max <= args.sigma_min:
+        raise UsageError("--sigma-max must be greater than --sigma-min")
+    width = args.sigma_max - args.sigma_min
+    if not (math.isfinite(width) and math.isfinite(width / (args.num - 1))):
+        raise UsageError(f"--sigma-min {args.sigma_min:g} .. --sigma-max {args.sigma_max:g}: the range's width is "
+                         "not a finite number")
 
 
 def cmd_elbo_landscape(args):
     from ..experiments import mountain_car as exp
-    if args.sigma_max <= args.sigma_min:
-        raise UsageError("--sigma-max must be greater than --sigma-min")
+    check_elbo_arguments(args)
     check_data_source(args)
     check_output_file(args.json, "--json")
     check_plot(args.plot)
+    (PathRoles().input("--data", data_input(args)).output("--json", args.json).output("--plot", args.plot)
+     .check())
     data = collected_or_shipped(args)
     payload, minima = exp.elbo_landscape(data, args.sigma_min, args.sigma_max, args.num, prior_var=args.prior_var,
                                          noise_std=args.noise_std)
-    print(f"-ELBO minima at sigma = {payload['argmin_negative']}, {payload['argmin_positive']} (two lowest: {minima})")
-    write_json(args.json, payload)
+    bad = sum(not math.isfinite(v) for v in payload["neg_elbo"])
+    if bad:
+        raise UsageError(f"the −ELBO is not a finite number at {bad} of the {args.num} σ (--noise-std "
+                         f"{args.noise_std:g}, --prior-var {args.prior_var:g}): nothing written")
+    wrote = [write_json(args.json, payload)]
     if args.plot:
         from ..analysis.plotting import plot_elbo_landscape
         plot_elbo_landscape(payload, args.plot)
-        print(f"wrote {args.plot}")
+        wrote.append(args.plot)
+    print(f"-ELBO minima at sigma = {payload['argmin_negative']}, {payload['argmin_positive']} (two lowest: {minima})")
+    print_wrote(*wrote)
 
 
 def cmd_mountain_car(args):
@@ -84,25 +121,24 @@ def cmd_mountain_car(args):
     check_output_file(args.json, "--json")
     check_plot(args.plot)
     ckpt = args.checkpoint or data_path(SHIPPED["mountain-car"]["mmpc"])
-    model = load_model(ckpt)
-    if model.features.input_dim != 1 or model.output_dim != 1:
-        raise UserError(f"{ckpt}: not a mountain-car checkpoint (input_dim {model.features.input_dim}, "
-                        f"output_dim {model.output_dim}; expected 1 and 1)")
+    PathRoles().input("--checkpoint", ckpt).output("--json", args.json).output("--plot", args.plot).check()
+    model, record = load_model(ckpt, system="mountain-car", output_dim=1)
     result = exp.evaluate(model, args.theta1, seed=args.seed, realizations=args.realizations,
                           solver=args.solver, horizon=args.horizon, noise=args.noise)
-    result["checkpoint"] = str(ckpt)
+    result["checkpoint"] = record  # its path, method, system and SHA-256
     cl = result["closed_loop"]
+    wrote = [write_json(args.json, result)]
+    if args.plot:
+        from ..analysis.plotting import plot_mountain_car
+        plot_mountain_car(result, args.plot)
+        wrote.append(args.plot)
     steps = ", ".join(f"{r['steps']}/{r['steps_perfect_model']}" for r in result["realizations"])
     print(f"theta1 = {args.theta1} ({args.realizations} noise realizations): residual RMSE "
           f"{result['residual_rmse']:.5f} ({100 * result['residual_rmse'] / result['residual_peak']:.2f} % of peak "
           f"{result['residual_peak']:.4f}), ±2σ coverage {100 * result['coverage_2sigma']:.1f} %; closed loop "
           f"{'reached the goal every time' if cl['reached_goal'] else 'did NOT always reach the goal'}, "
           f"steps MMPC/perfect model: {steps} (worst ratio {cl['max_step_ratio']})")
-    write_json(args.json, result)
-    if args.plot:
-        from ..analysis.plotting import plot_mountain_car
-        plot_mountain_car(result, args.plot)
-        print(f"wrote {args.plot}")
+    print_wrote(*wrote)
     if not cl["reached_goal"]:
         print(f"metampc mountain-car: the closed loop did not always reach the goal (exit {EXIT_NOT_COMPLETED})",
               file=sys.stderr)

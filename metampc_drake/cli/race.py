@@ -8,11 +8,13 @@ from pathlib import Path
 
 from ..data import SHIPPED, data_path
 from ..config.defaults import CHANGE_ALARM, CHANGE_WINDOW, UNSEEN_TIRE
-from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_mpcc_configuration,
+from .common import (EXIT_NOT_COMPLETED, PathRoles, UsageError, UserError, add_mpcc_configuration,
                      check_output_dir, check_output_file, check_plot, check_rti_options, check_rti_tightening,
-                     check_seed_range, check_tire, change_alarm_arg, forgetting_arg, grip_change_arg, horizon_arg, int_range, laps_arg,
-                     load_model, load_track, methods_arg, positive_float, realizations_arg, seed_arg, single_thread,
-                     tire_arg, workers_arg, write_json)
+                     check_seed_range, check_tire, check_track_band, change_alarm_arg, forgetting_arg, grip_change_arg,
+                     horizon_arg, int_range, laps_arg, load_model, load_track, methods_arg, positive_float,
+                     realizations_arg, seed_arg, single_thread, tire_arg, workers_arg, write_json)
+from .io import print_wrote
+from .errors import EnvironmentFailure
 
 
 def race_config(args, **fields):
@@ -32,6 +34,7 @@ def cmd_collect_tires(args):
     check_seed_range(args.seed, 7, "tire tasks")
     check_output_file(args.out, "--out")
     check_output_file(args.json, "--json")
+    PathRoles().output("--out", args.out).output("--json", args.json).check()
     from ..experiments import tires
     data = tires.collect_tire_data(seed0=args.seed, points_per_task=args.points, solver=args.solver,
                                    progress=not args.quiet, controller=args.controller)
@@ -39,8 +42,9 @@ def cmd_collect_tires(args):
     summary = {"tasks": [{"tires": t["tires"].tolist(), "seed": t["seed"], "points": int(len(t["s"])),
                           "steps": int(len(t["t"])), "valid_steps": t["valid"], "progress_m": t["lap_progress_m"]}
                          for t in data["tasks"]], "info": data["info"], "out": str(args.out)}
+    wrote = write_json(args.json, summary)
     print(f"collected {len(data['tasks'])} tire tasks x {args.points} points -> {args.out}")
-    write_json(args.json, summary)
+    print_wrote(wrote)
 
 
 def race_meshcat(args):
@@ -65,7 +69,7 @@ def race_meshcat(args):
             drake_log.setLevel(logging.WARNING)  # Drake announces the URL at INFO
             meshcat = Meshcat(MeshcatParams(host="localhost"))
     except RuntimeError as e:
-        raise UserError(f"cannot start Meshcat: {e}") from None
+        raise EnvironmentFailure(f"cannot start Meshcat: {e}") from None
     finally:
         drake_log.setLevel(level)
     if args.meshcat:
@@ -75,18 +79,12 @@ def race_meshcat(args):
 
 
 def finish_meshcat(meshcat, args):
-    """Publish the replay; write ``--meshcat-html``; with ``--meshcat`` on a terminal, wait for Enter."""
+    """Publish the replay and write ``--meshcat-html`` (atomically); returns the file written or None."""
     from ..systems.race_visualizer import publish_recording, save_html
     if args.meshcat_html:
-        try:
-            save_html(meshcat, args.meshcat_html)
-        except OSError as e:
-            raise UserError(f"cannot write --meshcat-html {args.meshcat_html}: {e.strerror or e}") from None
-        print(f"wrote {args.meshcat_html}")
-    else:
-        publish_recording(meshcat)
-    if args.meshcat and sys.stdin.isatty():
-        input(f"Meshcat replay at {meshcat.web_url()}; press Enter to quit ")
+        return save_html(meshcat, args.meshcat_html)
+    publish_recording(meshcat)
+    return None
 
 
 def check_race_arguments(args, learned):
@@ -98,36 +96,43 @@ def check_race_arguments(args, learned):
         raise UsageError(f"--checkpoint is for the learning controllers ({', '.join(learned)})")
 
 
+def track_input(args):
+    """The track file a race reads (the shipped paper track by default)."""
+    return args.track if args.track is not None else data_path("paper_track.json")
+
+
 def cmd_race(args):
-    """Race; writes only the outputs asked for (``--json``, ``--plot``, ``--meshcat-html``).
-    Exit 3 when the car did not complete its laps."""
+    """Race; writes only the outputs asked for (``--json``, ``--plot``, ``--meshcat-html``), then
+    prints its summary.  Exit 3 when the car did not complete its laps."""
     from ..experiments import race as exp
     check_race_arguments(args, exp.LEARNED)
     check_plot(args.plot)
     check_output_file(args.meshcat_html, "--meshcat-html")
+    learned = args.controller in exp.LEARNED
+    ckpt = (args.checkpoint or data_path(SHIPPED["race-car"][args.controller])) if learned else None
+    (PathRoles().input("--track", track_input(args)).input("--checkpoint", ckpt).output("--json", args.json)
+     .output("--plot", args.plot).output("--meshcat-html", args.meshcat_html).check())
     track = load_track(args.track)
     config = race_config(args, laps=args.laps, seed=args.seed)
+    check_track_band(track, config)
     check_rti_tightening(args, track, config)
-    model = None
-    if args.controller in exp.LEARNED:
-        ckpt = args.checkpoint or data_path(SHIPPED["race-car"][args.controller])
-        model = load_model(ckpt)
-        if model.output_dim != 2 or model.features.input_dim != 1:
-            raise UserError(f"{ckpt}: not a race-car tire checkpoint (input_dim {model.features.input_dim}, "
-                            f"output_dim {model.output_dim}; expected 1 and 2)")
+    model = record = None
+    if learned:
+        model, record = load_model(ckpt, system="race-car", method=args.controller, output_dim=2)
     meshcat = race_meshcat(args)
     result, run = exp.race(args.controller, config, model=model, track=track, meshcat=meshcat)
-    print_race(result, track, args.laps)
-    write_json(args.json, result)
+    result["checkpoint"] = record  # path, method, system and SHA-256 of a learning controller's checkpoint
+    wrote = [write_json(args.json, result)]
     if args.plot:
         from ..analysis.plotting import plot_grip_change, plot_race
-        try:
-            (plot_grip_change if config.grip_change is not None else plot_race)(track, run, result, args.plot)
-        except OSError as e:
-            raise UserError(f"cannot write --plot {args.plot}: {e.strerror or e}") from None
-        print(f"wrote {args.plot}")
+        (plot_grip_change if config.grip_change is not None else plot_race)(track, run, result, args.plot)
+        wrote.append(args.plot)
     if meshcat is not None:
-        finish_meshcat(meshcat, args)
+        wrote.append(finish_meshcat(meshcat, args))
+    print_race(result, track, args.laps)
+    print_wrote(*wrote)
+    if args.meshcat and sys.stdin.isatty():
+        input(f"Meshcat replay at {meshcat.web_url()}; press Enter to quit ")
     if not result["completed"]:
         print(f"metampc race: the race did not complete: {result['laps_completed']}/{args.laps} laps "
               f"(exit {EXIT_NOT_COMPLETED})", file=sys.stderr)
@@ -196,7 +201,7 @@ def cmd_evaluate(args):
     from ..experiments.race import LEARNED
     check_race_arguments(args, LEARNED)
     check_seed_range(args.seed, args.realizations, "realizations")
-    check_output_dir(args.out, "--out")
+    check_output_dir(args.out, "--out", files=ev.DIRECTORY_FILES, trees=(ev.RESULTS,))
     ckpts = {}
     for item in args.checkpoint or []:
         name, _, path = item.partition("=")
@@ -206,17 +211,30 @@ def cmd_evaluate(args):
             raise UsageError(f"--checkpoint {item}: {name!r} is not one of the learning methods evaluated "
                              f"({', '.join(m for m in args.methods if m in LEARNED) or 'none'})")
         ckpts[name] = path
+    roles = PathRoles().input("--track", track_input(args))
+    for name in (m for m in args.methods if m in LEARNED):
+        roles.input(f"--checkpoint {name}=", ckpts.get(name) or data_path(SHIPPED["race-car"][name]))
+    roles.output_dir("--out", args.out, files=ev.DIRECTORY_FILES, trees=(ev.RESULTS,)).output("--json", args.json)
+    roles.check()
+    if args.scheduler is not None:  # reachable, before the directory is made (exit 2)
+        try:
+            ev.check_scheduler(args.scheduler)
+        except ev.SchedulerError as e:
+            raise UsageError(str(e)) from None
     # a clear error before any worker starts
-    check_rti_tightening(args, load_track(args.track), race_config(args, laps=1, seed=args.seed))
-    for path in ckpts.values():
-        load_model(path)
+    track = load_track(args.track)
+    config = race_config(args, laps=1, seed=args.seed, time_limit=args.time_limit)
+    check_track_band(track, config)
+    check_rti_tightening(args, track, config)
+    for name, path in ckpts.items():
+        load_model(path, system="race-car", method=name, output_dim=2, option=f"--checkpoint {name}=")
     try:
-        config = ev.evaluation_config(args.methods, race_config(args, laps=1, seed=args.seed, time_limit=args.time_limit),
-                                      ckpts)
+        config = ev.evaluation_config(args.methods, config, ckpts)
         summary = ev.evaluate(config, args.realizations, args.out, workers=args.workers,
                               scheduler=args.scheduler, progress=not args.quiet)
     except ev.EvaluationError as e:
         raise UserError(str(e)) from None
+    wrote = write_json(args.json, summary)
     for name, entry in summary["methods"].items():
         if name == "ground-truth":
             lap = entry["lap_time_s"]["median"]
@@ -233,7 +251,7 @@ def cmd_evaluate(args):
               f"IQR [{floor['q1']:.4f}, {floor['q3']:.4f}]")
     print(f"wall time {summary['wall_time_s']:.0f} s for {summary['computed']} realizations ({summary['engine']}, "
           f"{args.workers} workers); wrote {Path(args.out) / 'summary.json'}")
-    write_json(args.json, summary)
+    print_wrote(wrote)
     incomplete = sum(entry["n_incomplete"] for entry in summary["methods"].values())
     if incomplete and args.time_limit is None:
         print(f"metampc evaluate: {incomplete} race(s) did not complete lap 1 (exit {EXIT_NOT_COMPLETED})",
@@ -244,15 +262,18 @@ def cmd_evaluate(args):
 
 def cmd_figures(args):
     single_thread()  # numpy/torch are not loaded yet at this point
-    check_output_dir(args.out, "--out")
+    from ..analysis.figures import FIGURES, FigureConfig, FigureInputError, make_figures
+    check_output_dir(args.out, "--out", files=(*FIGURES.values(), "figures.json"))
     check_output_file(args.json, "--json")
-    from ..analysis.figures import FigureConfig, FigureInputError, make_figures
     only = None if args.only is None else [n.strip() for n in args.only.split(",")]
-    from ..analysis.figures import FIGURES
     unknown = [n for n in only or [] if n not in FIGURES]
     if unknown or only == []:
         raise UsageError(f"--only: unknown figure {', '.join(map(repr, unknown)) or '(none given)'}; "
                          f"choose from {', '.join(FIGURES)}")
+    roles = PathRoles().output_dir("--out", args.out, files=(*FIGURES.values(), "figures.json"))
+    if args.evaluate_dir is not None:
+        roles.input("--evaluate-dir", Path(args.evaluate_dir) / "summary.json")
+    roles.output("--json", args.json).check()
     overrides = {"seed": args.seed} if args.solver is None else {"seed": args.seed, "solver": args.solver}
     config = FigureConfig.quick(**overrides) if args.quick else FigureConfig(**overrides)
     try:
@@ -260,9 +281,10 @@ def cmd_figures(args):
                                 only=only)
     except FigureInputError as e:
         raise UserError(str(e)) from None
+    wrote = write_json(args.json, manifest)
     print(f"{len(manifest['figures'])} figures in {args.out} ({manifest['seconds']:.0f} s)"
           + "".join(f"; skipped {name}: {why}" for name, why in manifest["skipped"].items()))
-    write_json(args.json, manifest)
+    print_wrote(wrote)
 
 
 # ----------------------------------------------------------------------------- parsers

@@ -4,13 +4,16 @@ diagrams).  Library modules are imported inside the commands (see :mod:`.common`
 from __future__ import annotations
 
 from ..bench.variants import RTI_TIGHTENING, SOLVERS
-from .common import (UsageError, UserError, check_output_dir, check_output_file, horizon_arg, int_range, laps_arg,
+from .common import (PathRoles, UsageError, check_output_dir, check_output_file, horizon_arg, int_range, laps_arg,
                      positive_int, seed_arg, single_thread, write_json)
+from .errors import EnvironmentFailure
+from .io import print_wrote
 
 
 def cmd_bench(args):
     single_thread()  # BLAS/OpenMP/torch threads = 1 before numpy loads
     check_output_file(args.json, "--json")
+    PathRoles().output("--json", args.json).check()
     from ..bench import runner as bench
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
     bad = [s for s in solvers if s not in bench.SOLVERS]
@@ -18,23 +21,25 @@ def cmd_bench(args):
         raise UsageError(f"unknown solver(s) {', '.join(bad) or '(none)'}; choose from {', '.join(bench.SOLVERS)}")
     result = bench.run_bench(solvers=solvers, horizon=args.horizon, laps=args.laps, steps=args.steps,
                              seed=args.seed, meta_train=not args.no_meta_train)
-    write_json(args.json, result)
+    print_wrote(write_json(args.json, result))
+
+
+#: the pictures ``diagrams`` writes (the names of analysis.diagram_pictures.DIAGRAMS, which loads Drake)
+DIAGRAM_FILES = ("mountain_car_mmpc.svg", "race_mpcc_ground_truth.svg", "race_mpcc_learned.svg")
 
 
 def cmd_diagrams(args):
-    check_output_dir(args.out, "--out")
+    check_output_dir(args.out, "--out", files=DIAGRAM_FILES)
     check_output_file(args.json, "--json")
+    PathRoles().output_dir("--out", args.out, files=DIAGRAM_FILES).output("--json", args.json).check()
     from ..analysis import diagram_pictures as pics
     try:
         paths = pics.write_svgs(args.out, max_depth=args.max_depth)
     except pics.DotNotFound as e:
-        raise UserError(str(e)) from None
-    except OSError as e:
-        raise UserError(f"cannot write to {args.out}: {e.strerror or e}") from None
-    for path in paths:
-        print(f"wrote {path}")
-    write_json(args.json, {"diagrams": [{"name": p.stem, "svg": str(p)} for p in paths],
-                           "max_depth": args.max_depth})
+        raise EnvironmentFailure(str(e)) from None
+    wrote = write_json(args.json, {"diagrams": [{"name": p.stem, "svg": str(p)} for p in paths],
+                                   "max_depth": args.max_depth})
+    print_wrote(*paths, wrote)
 
 
 def add_bench(sub):

@@ -5,35 +5,41 @@ from __future__ import annotations
 
 import time
 
-from ..data import data_path
-from .common import (UsageError, UserError, add_common, check_npz, check_output_file, int_range, positive_float, seed_arg,
-                     write_json)
+from ..data import SHIPPED_DATASET, data_path
+from .common import (PathRoles, UsageError, UserError, add_common, check_output_file, int_range, positive_float,
+                     seed_arg, write_json)
+from .io import print_wrote
 from .mountain_car import check_data_source, collected_or_shipped
 
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 MOUNTAIN_CAR_PRIOR_SPREAD = 4.0
 
 
+TIRE_DATASET = "race_car_tire_tasks.npz"
+
+
 def _tire_data(args):
     from ..experiments import tires
-    if args.data:
-        check_npz(args.data)
-        try:
-            return tires.load_tire_data(args.data)
-        except (OSError, ValueError, KeyError) as e:
-            raise UserError(f"cannot load dataset {args.data}: {e}") from None
+    from ..experiments.dataset_file import DatasetError
     if args.collect:
         return tires.collect_tire_data(seed0=args.seed, solver=args.solver, progress=not args.quiet)
-    return tires.load_tire_data(data_path("race_car_tire_tasks.npz"))
+    path = args.data or data_path(TIRE_DATASET)
+    try:
+        return tires.load_tire_data(path)
+    except DatasetError as e:  # it names the file itself
+        raise UserError(f"cannot load dataset {e}") from None
 
 
 def cmd_meta_train(args):
     from ..experiments import mountain_car as exp
-    from ..learning.checkpoint import save_checkpoint
+    from ..learning.checkpoint import CheckpointError, save_checkpoint
     from ..learning.training import meta_train
     check_data_source(args)
     check_output_file(args.out, "--out")
     check_output_file(args.json, "--json")
+    data_file = None if args.collect else (args.data or data_path(TIRE_DATASET if args.system == "race-car"
+                                                                  else SHIPPED_DATASET))
+    PathRoles().input("--data", data_file).output("--out", args.out).output("--json", args.json).check()
     t0 = time.perf_counter()
     if args.system == "race-car":
         # 14 single-output tasks (7 front + 7 rear) over one basis -> 2-output checkpoint (experiments/tires.py)
@@ -48,15 +54,19 @@ def cmd_meta_train(args):
         ckpt = meta_train(exp.training_tasks(data), args.method, num_features=args.features, seed=args.seed,
                           system=args.system, progress=not args.quiet,
                           prior_spread=MOUNTAIN_CAR_PRIOR_SPREAD if args.prior_spread is None else args.prior_spread)
-    save_checkpoint(ckpt, args.out)
+    try:
+        save_checkpoint(ckpt, args.out)
+    except CheckpointError as e:  # training gave no usable model (a dataset it could not fit)
+        raise UserError(f"meta-training on {data_file or 'the collected data'} gave no usable checkpoint: {e}") from None
     info = ckpt["training"]
     summary = {"method": args.method, "system": args.system, "features": int(ckpt["num_features"]),
                "seed": args.seed, "steps": int(info["steps"]), "final_loss": float(info["final_loss"]),
                "seconds": float(info["seconds"]), "param_count": int(info["param_count"]),
                "wall_seconds": time.perf_counter() - t0, "out": str(args.out)}
+    wrote = write_json(args.json, summary)
     print(f"{args.method}: {summary['steps']} steps, final loss {summary['final_loss']:.4f}, "
           f"{summary['param_count']} parameters, {summary['seconds']:.1f} s -> {args.out}")
-    write_json(args.json, summary)
+    print_wrote(wrote)
 
 
 def add_meta_train(sub):

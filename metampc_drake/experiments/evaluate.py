@@ -60,7 +60,8 @@ from ..control.mpcc import DEFAULT_QP_WARM_START, default_solver_options
 from ..control.mpcc.cold_starts import ColdStartMemo
 from ..data import SHIPPED, data_path
 from ..config.defaults import RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, SLIP_MAX
-from ..learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
+from ..files import file_kind, open_regular, write_text_atomic
+from ..learning.checkpoint import CheckpointError, feature_model_from_checkpoint, load_checkpoint, read_checkpoint
 from . import race as exp
 from .race import CONTROLLERS, LEARNED
 from .race_config import RaceConfig
@@ -76,10 +77,19 @@ class EvaluationError(Exception):
 
 def _sha256(path) -> str:
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+    try:
+        with open_regular(path) as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as e:
+        raise EvaluationError(f"cannot read {path}: {e.strerror or e}") from None
     return h.hexdigest()
+
+
+def _read_json(path: Path):
+    """The parsed JSON of the regular file ``path`` (a FIFO or device refused at once, not waited on)."""
+    with open_regular(path) as f:
+        return json.loads(f.read().decode("utf-8"))
 
 
 def make_config(methods=DEFAULT_METHODS, *, tire, grip_change=None, solver=RACE_SOLVER, horizon=None,
@@ -122,11 +132,18 @@ def evaluation_config(methods, race: RaceConfig, checkpoints=None) -> dict:
         if m in LEARNED:
             given = (checkpoints or {}).get(m)
             path = Path(given).resolve() if given else data_path(SHIPPED["race-car"][m])
-            if not path.is_file():
+            if not path.exists():
                 raise EvaluationError(f"checkpoint of {m} not found: {path}")
+            try:
+                ckpt, sha = read_checkpoint(path)
+            except CheckpointError as e:
+                raise EvaluationError(str(e)) from None
+            if (ckpt["method"], ckpt["system"]) != (m, "race-car"):
+                raise EvaluationError(f"checkpoint {path} is a {ckpt['system']} checkpoint of method "
+                                      f"{ckpt['method']!r}, not a race-car one of {m!r}")
             # a shipped checkpoint by name, so that workers on other machines find their own copy
             ckpts[m] = {"path": str(path)} if given else {"shipped": SHIPPED["race-car"][m]}
-            ckpts[m]["sha256"] = _sha256(path)
+            ckpts[m]["sha256"] = sha
     config = {"methods": methods, "tire": [float(v) for v in race.tire],
               "grip_change": None if race.grip_change is None else float(race.grip_change), "solver": solver,
               "solver_options": _solver_options(solver, race.qp_solver),
@@ -248,9 +265,7 @@ def _result_path(out: Path, seed: int) -> Path:
 
 
 def _write_atomic(path: Path, payload: dict):
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(payload) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(payload) + "\n")
 
 
 def _number(value, *, none=False) -> bool:
@@ -312,17 +327,38 @@ def _read_result(path: Path, config: dict, seed: int, digest: str | None = None)
     if not path.is_file():
         raise EvaluationError(f"{path}: not a regular file; remove it")
     try:
-        payload = json.loads(path.read_text())
+        payload = _read_json(path)
     except (OSError, ValueError, RecursionError):
         return None, "not readable JSON"
     problem = check_result(payload, config, seed, digest)
     return (None, problem) if problem else (payload, None)
 
 
+#: the files an evaluation writes in its directory (beside the ``results`` folder)
+DIRECTORY_FILES = ("config.json", "summary.json", "rmse_box.png")
+
+
+def check_directory(out) -> None:
+    """Refuse (:class:`EvaluationError`) a directory whose own files are not regular files or whose
+    ``results`` is not a folder: before any race, not after the run."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise EvaluationError(f"{out}: exists and is not a directory")
+    for name in DIRECTORY_FILES:
+        path = out / name
+        if path.exists() and not path.is_file():
+            raise EvaluationError(f"{path} is {file_kind(path.stat().st_mode)}, not a file: remove it or use another "
+                                  "--out")
+    results = out / RESULTS
+    if results.exists() and not results.is_dir():
+        raise EvaluationError(f"{results} is {file_kind(results.stat().st_mode)}, not a directory")
+
+
 def prepare_directory(out, config: dict) -> Path:
     """Create ``out`` or check that its earlier run used the same configuration."""
     out = Path(out)
     cfg_path = out / "config.json"
+    check_directory(out)
     if not cfg_path.exists() and (out / RESULTS).is_dir() and any((out / RESULTS).glob("seed_*.json")):
         raise EvaluationError(f"{out} has results but no config.json: nothing says which configuration they "
                               "belong to; use another --out or remove the directory")
@@ -332,8 +368,10 @@ def prepare_directory(out, config: dict) -> Path:
         raise EvaluationError(f"cannot create {out / RESULTS}: {e.strerror or e}") from None
     if cfg_path.exists():
         try:
-            earlier = json.loads(cfg_path.read_text())
-        except (OSError, ValueError) as e:
+            earlier = _read_json(cfg_path)
+        except OSError as e:
+            raise EvaluationError(f"cannot read {cfg_path}: {e.strerror or e}") from None
+        except (ValueError, RecursionError) as e:
             raise EvaluationError(f"{cfg_path}: not valid JSON ({e})") from None
         if earlier != config:
             diff = sorted(k for k in set(earlier) | set(config) if earlier.get(k) != config.get(k))
@@ -429,6 +467,45 @@ def engine_of(workers: int, scheduler: str | None, realizations: int) -> str:
     return "in-process" if workers <= 1 and realizations <= REALIZATIONS_PER_WORKER else "process-pool"
 
 
+#: s: how long :func:`check_scheduler` waits for the scheduler's port to answer
+SCHEDULER_TIMEOUT_S = 5.0
+#: the schemes of a Dask scheduler address that are reached over TCP (a bare HOST:PORT is tcp)
+SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss")
+
+
+class SchedulerError(EvaluationError):
+    """A ``--scheduler`` address that is malformed or where nothing answers."""
+
+
+def check_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT_S) -> None:
+    """Refuse (:class:`SchedulerError`) a Dask scheduler address that is not ``SCHEME://HOST:PORT``
+    (or ``HOST:PORT``) over TCP, whose port does not accept a connection within ``timeout`` s, or
+    when Dask is not installed: before the evaluation directory is made, not after Dask's own
+    30 s of retries."""
+    import socket
+    from urllib.parse import urlsplit
+    text = address.strip()
+    parts = urlsplit(text if "://" in text else f"tcp://{text}")
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        host = port = None
+    if parts.scheme not in SCHEDULER_SCHEMES or not host or port is None or parts.path not in ("", "/"):
+        raise SchedulerError(f"--scheduler {address!r} is not a Dask scheduler address: expected "
+                             f"SCHEME://HOST:PORT with SCHEME one of {', '.join(SCHEDULER_SCHEMES)} "
+                             "(e.g. tcp://127.0.0.1:8786)")
+    try:
+        import distributed  # noqa: F401  (the [dask] extra)
+    except ImportError:
+        raise SchedulerError("--scheduler needs Dask: pip install 'dask[distributed]' (the dask extra)") from None
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except OSError as e:
+        why = "no answer" if isinstance(e, TimeoutError) else (e.strerror or str(e))
+        raise SchedulerError(f"--scheduler {address}: nothing answers at {host}:{port} within {timeout:g} s "
+                             f"({why}); start `dask scheduler` there, or drop --scheduler") from None
+
+
 def _run_engine(config, seeds, workers, scheduler):
     """Yield finished realizations in completion order."""
     if scheduler is not None:
@@ -454,6 +531,8 @@ def evaluate(config: dict, realizations: int, out, *, workers: int = 1, schedule
     Result files that do not prove their realization are recomputed, and ``log`` says how many."""
     for entry in config["checkpoints"].values():  # before any worker starts
         _checkpoint_path(entry)
+    if scheduler is not None:  # before the directory is made
+        check_scheduler(scheduler)
     out = prepare_directory(out, config)
     todo, refused = audit_results(out, config, realizations)
     if refused:

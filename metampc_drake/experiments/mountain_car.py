@@ -12,11 +12,13 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.stats import multivariate_normal
 
+from ..files import write_atomic
 from ..learning import blr
 from ..builders import build_mountain_car_diagram, make_simulator, perfect_model
 from ..learning.featuremap import FeatureModel
 from ..learning.objectives import neg_elbo_cosine_landscape
 from ..models import mountain_car as mc
+from .dataset_file import MAX_TASKS, DatasetError, NpzReader
 
 MAX_STEPS = 100  #: 20 s; every slope here is climbed in < 40 steps
 DATASET_FORMAT = "metampc_drake.mountain_car_tasks"
@@ -71,25 +73,38 @@ def collect(theta1s, seed0: int = 0, solver: str = "snopt") -> dict:
 
 
 def save_dataset(data: dict, path) -> Path:
+    """Write the dataset of :func:`collect` as an ``.npz`` archive, atomically."""
     path = Path(path)
     arrays = {}
     for i, task in enumerate(data["tasks"]):
         for key in ("x", "u", "X", "y"):
             arrays[f"task{i}_{key}"] = task[key]
         arrays[f"task{i}_meta"] = np.array([task["theta1"], task["seed"], task["steps"] or -1], dtype=float)
-    np.savez(path, format=np.array(DATASET_FORMAT), num_tasks=np.array(len(data["tasks"])), **arrays)
+    write_atomic(path, lambda f: np.savez(f, format=np.array(DATASET_FORMAT), num_tasks=np.array(len(data["tasks"])),
+                                          **arrays))
     return path
 
 
 def load_dataset(path) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        if "format" not in z or str(z["format"]) != DATASET_FORMAT:
-            raise ValueError(f"{path}: not a mountain-car dataset (format {DATASET_FORMAT!r} expected)")
+    """The dataset file ``path``, every array checked (:mod:`.dataset_file`): per task ``x`` (K+1, 2),
+    ``u`` (K,), ``X`` (K, 1), ``y`` (K,), K ≥ 1, finite; ``meta`` = [θ1, seed, steps] with an integral
+    seed in [0, 2**32) and steps ≥ −1 (−1: the goal was not reached).  A :class:`DatasetError`
+    names what is wrong."""
+    with NpzReader(path, DATASET_FORMAT, "mountain-car dataset") as z:
         tasks = []
-        for i in range(int(z["num_tasks"])):
-            theta1, seed, steps = z[f"task{i}_meta"]
+        for i in range(z.integer("num_tasks", 1, MAX_TASKS)):
+            arrays = {"x": z.numbers(f"task{i}_x", (None, 2)), "u": z.numbers(f"task{i}_u", (None,)),
+                      "X": z.numbers(f"task{i}_X", (None, 1)), "y": z.numbers(f"task{i}_y", (None,))}
+            z.same_length(i, {k: arrays[k] for k in ("u", "X", "y")})
+            if len(arrays["x"]) != len(arrays["u"]) + 1:
+                raise DatasetError(f"{path}: task {i}: x holds {len(arrays['x'])} states for {len(arrays['u'])} "
+                                   "inputs (expected one more state than inputs)")
+            theta1, seed, steps = z.numbers(f"task{i}_meta", (3,))
+            if not (seed == int(seed) and 0 <= seed < 2 ** 32 and steps == int(steps) and steps >= -1):
+                raise DatasetError(f"{path}: task{i}_meta = [{theta1:g}, {seed:g}, {steps:g}]: expected "
+                                   "[theta1, an integer seed in [0, 2**32), an integer step count >= -1]")
             tasks.append({"theta1": float(theta1), "seed": int(seed), "steps": None if steps < 0 else int(steps),
-                          **{key: z[f"task{i}_{key}"] for key in ("x", "u", "X", "y")}})
+                          **arrays})
     return {"format": DATASET_FORMAT, "tasks": tasks}
 
 

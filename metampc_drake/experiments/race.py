@@ -52,6 +52,11 @@ def make_controller(name: str, track, tires: TirePair, *, settings: MpccSettings
         settings = MpccSettings.make(**changes)
     elif changes:
         settings = settings.replace(**changes)
+    narrowest = track.narrowest_half_width()
+    if not narrowest > settings.band_margin:
+        raise ValueError(f"track {track.name!r} is narrower than the car's band: its narrowest half width "
+                         f"{1e3 * narrowest:.3g} mm leaves nothing of the MPCC's {1e3 * settings.band_margin:.3g} mm "
+                         "from each edge")
     kwargs = {"params": params, "settings": settings}
     if name in LEARNED:
         if model is None or model.output_dim != 2 or model.features.input_dim != 1:

@@ -64,6 +64,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..files import write_atomic
 from ..learning import blr
 from ..builders import RACE_PLANT_DT
 from ..control.mpcc import MpccSettings
@@ -74,6 +75,7 @@ from ..models.race_car import PAPER_PARAMS, lateral_forces_from_states, slip_ang
 from ..models.tires import all_task_tire_pairs
 from ..models.track import Track
 from . import race
+from .dataset_file import MAX_TASKS, DatasetError, NpzReader
 from .race_config import RaceConfig
 
 DATASET_FORMAT = "metampc_drake.tire_tasks"
@@ -157,29 +159,46 @@ def collect_tire_data(seed0: int = 0, points_per_task: int = 200, solver: str = 
 
 
 def save_tire_data(data: dict, path) -> Path:
+    """Write the dataset of :func:`collect_tire_data` as an ``.npz`` archive, atomically."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {}
     for i, t in enumerate(data["tasks"]):
         for key in ("tires", "index", "s", "F", "state", "u", "t"):
             arrays[f"task{i}_{key}"] = np.asarray(t[key])
         arrays[f"task{i}_seed"] = np.array(int(t["seed"]))
-    with open(path, "wb") as f:
-        np.savez(f, format=np.array(DATASET_FORMAT), version=np.array(DATASET_VERSION),
-                 num_tasks=np.array(len(data["tasks"])), info=np.array(json.dumps(data["info"])), **arrays)
+    write_atomic(path, lambda f: np.savez(f, format=np.array(DATASET_FORMAT), version=np.array(DATASET_VERSION),
+                                          num_tasks=np.array(len(data["tasks"])), info=np.array(json.dumps(data["info"])),
+                                          **arrays))
     return path
 
 
 def load_tire_data(path) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        if "format" not in z or str(z["format"]) != DATASET_FORMAT:
-            raise ValueError(f"{path}: not a tire dataset (format {DATASET_FORMAT!r} expected)")
+    """The tire dataset file ``path``, every array checked (:mod:`.dataset_file`): per task ``tires``
+    (6,) positive, ``index`` (P,) integers ≥ 0, ``s`` and ``F`` (P, 2), P ≥ 1, ``state`` (K, 6),
+    ``u`` (K, 2), ``t`` (K,), all finite, an integer ``seed``; ``info`` a JSON object.  A
+    :class:`DatasetError` names what is wrong."""
+    with NpzReader(path, DATASET_FORMAT, "tire dataset") as z:
+        version = z.integer("version")
+        if version != DATASET_VERSION:
+            raise DatasetError(f"{path}: unsupported tire dataset version {version} (expected {DATASET_VERSION})")
         tasks = []
-        for i in range(int(z["num_tasks"])):
-            t = {key: z[f"task{i}_{key}"] for key in ("tires", "index", "s", "F", "state", "u", "t")}
-            t["seed"] = int(z[f"task{i}_seed"])
+        for i in range(z.integer("num_tasks", 1, MAX_TASKS)):
+            t = {"tires": z.numbers(f"task{i}_tires", (6,)), "index": z.numbers(f"task{i}_index", (None,), integer=True),
+                 "s": z.numbers(f"task{i}_s", (None, 2)), "F": z.numbers(f"task{i}_F", (None, 2)),
+                 "state": z.numbers(f"task{i}_state", (None, 6)), "u": z.numbers(f"task{i}_u", (None, 2)),
+                 "t": z.numbers(f"task{i}_t", (None,))}
+            z.same_length(i, {k: t[k] for k in ("index", "s", "F")})
+            z.same_length(i, {k: t[k] for k in ("state", "u", "t")})
+            if not (t["tires"] > 0).all() or (t["index"] < 0).any():
+                raise DatasetError(f"{path}: task {i}: tires must be positive and step indices >= 0")
+            t["seed"] = z.integer(f"task{i}_seed", 0, 2 ** 32 - 1)
             tasks.append(t)
-        info = json.loads(str(z["info"]))
+        try:
+            info = json.loads(z.text("info"))
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{path}: 'info' is not JSON ({e})") from None
+        if not isinstance(info, dict):
+            raise DatasetError(f"{path}: 'info' is not a JSON object")
     return {"format": DATASET_FORMAT, "version": int(DATASET_VERSION), "info": info, "tasks": tasks}
 
 

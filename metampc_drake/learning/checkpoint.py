@@ -28,12 +28,13 @@ is checked for finiteness and positivity only.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import math
 import os
 import pickle
-import struct
 import re
-import tempfile
+import struct
 import warnings
 import zipfile
 from pathlib import Path
@@ -41,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..files import NotARegularFile, read_regular, write_atomic
 from .featuremap import CosineFeatures, FeatureMap, FeatureModel, NeuralFeatures, SoRFeatures
 
 FORMAT = "metampc_drake.features"
@@ -232,7 +234,10 @@ def validate_checkpoint(ckpt) -> dict:
             raise CheckpointError(f"cosine basis needs num_features = input_dim = 1, got num_features={E}, input_dim={d}")
     elif kind == "sor":
         _tensor(basis["Z"], "basis.Z", (E, d))
-        _num(basis["lengthscale"], "basis.lengthscale", positive=True)
+        ell = _num(basis["lengthscale"], "basis.lengthscale", positive=True)
+        if not (ell * ell > 0.0 and math.isfinite(0.5 / (ell * ell)) and math.isfinite(ell * ell)):
+            raise CheckpointError(f"'basis.lengthscale' {ell:g} is out of range: the kernel's exponent -1/(2 l^2) "
+                                  "is not a finite nonzero number")
         _num(basis["outputscale"], "basis.outputscale", positive=True)
         _num(basis["jitter"], "basis.jitter", nonneg=True)
     else:
@@ -359,22 +364,10 @@ def check_plausible(ckpt) -> None:
 # ----------------------------------------------------------------------------- file I/O
 
 def save_checkpoint(ckpt: dict, path) -> Path:
-    """Validate, then write atomically: ``torch.save`` to a temp file in the same folder, then ``os.replace``."""
+    """Validate, then write atomically (:func:`~metampc_drake.files.write_atomic`: a temporary file
+    in the same folder, renamed into place)."""
     validate_checkpoint(ckpt)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(ckpt, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_atomic(path, lambda f: torch.save(ckpt, f))
 
 
 def _not_torch(head: bytes):
@@ -394,24 +387,37 @@ def _not_torch(head: bytes):
     return f"looks like text: {head[:40].decode('utf-8', 'replace')!r}"
 
 
-def load_checkpoint(path) -> dict:
-    """``torch.load(path, weights_only=True)`` plus :func:`validate_checkpoint`; errors are :class:`CheckpointError`."""
-    path = Path(path)
-    if not path.exists():
+#: largest checkpoint file read (bytes): the shipped ones take 20-80 KB, a 256-feature neural basis
+#: a few MB; only this many bytes (plus one) are ever read
+MAX_CHECKPOINT_BYTES = 256 * 2 ** 20
+
+
+def _read_bytes(path: Path) -> bytes:
+    """The bytes of a checkpoint file: a regular file (a FIFO or device refused at once, not waited
+    on) of at most :data:`MAX_CHECKPOINT_BYTES`."""
+    if not path.exists() and not path.is_symlink():
         raise CheckpointError(f"checkpoint file not found: {path}")
-    if path.is_dir():
-        raise CheckpointError(f"checkpoint path is a directory, not a file: {path}")
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint path is not a regular file: {path}")
     try:
-        size = path.stat().st_size
-        with open(path, "rb") as f:
-            head = f.read(512)
+        blob = read_regular(path, MAX_CHECKPOINT_BYTES)
+    except NotARegularFile as e:
+        what = "a directory, not a file" if path.is_dir() else e.strerror
+        raise CheckpointError(f"checkpoint path is {what}: {path}") from None
     except OSError as e:
-        raise CheckpointError(f"cannot read checkpoint file {path}: {e}") from e
-    if size == 0:
+        raise CheckpointError(f"cannot read checkpoint file {path}: {e.strerror or e}") from None
+    if len(blob) > MAX_CHECKPOINT_BYTES:
+        raise CheckpointError(f"checkpoint file {path} is larger than {MAX_CHECKPOINT_BYTES // 2 ** 20} MB")
+    return blob
+
+
+def read_checkpoint(path) -> tuple[dict, str]:
+    """(:func:`load_checkpoint` of ``path``, the SHA-256 of the bytes it was read from): the file is
+    read once, so the digest is that of the checkpoint loaded."""
+    path = Path(path)
+    blob = _read_bytes(path)
+    head = blob[:512]
+    if not blob:
         raise CheckpointError(f"checkpoint file {path} is empty (truncated?)")
-    if head.startswith(b"PK") and not zipfile.is_zipfile(path):
+    if head.startswith(b"PK") and not zipfile.is_zipfile(io.BytesIO(blob)):
         raise CheckpointError(f"checkpoint file {path} is truncated: its zip archive has no central directory")
     kind = _not_torch(head)
     if kind:
@@ -420,7 +426,7 @@ def load_checkpoint(path) -> dict:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            obj = torch.load(path, map_location="cpu", weights_only=True)
+            obj = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         msg = str(e)
         if "Weights only load failed" in msg or "weights_only" in msg.lower():
@@ -430,13 +436,19 @@ def load_checkpoint(path) -> dict:
                 f"checkpoint file {path} refused: its pickle carries code or non-plain objects ({what}); "
                 "torch.load(weights_only=True) rejected it and nothing in it was executed") from None
         raise CheckpointError(f"checkpoint file {path} is corrupted or truncated: {msg.splitlines()[0] if msg else e!r}") from None
-    except (EOFError, RuntimeError, OSError, ValueError, KeyError, IndexError, struct.error) as e:
+    except (EOFError, RuntimeError, OSError, ValueError, KeyError, IndexError, TypeError, OverflowError,
+            struct.error) as e:
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise CheckpointError(f"checkpoint file {path} is truncated or corrupted: {first}") from None
     try:
-        return validate_checkpoint(obj)
+        return validate_checkpoint(obj), hashlib.sha256(blob).hexdigest()
     except CheckpointError as e:
         raise CheckpointError(f"{path}: {e}") from None
+
+
+def load_checkpoint(path) -> dict:
+    """``torch.load(path, weights_only=True)`` plus :func:`validate_checkpoint`; errors are :class:`CheckpointError`."""
+    return read_checkpoint(path)[0]
 
 
 # ----------------------------------------------------------------------------- run-time model

@@ -40,6 +40,7 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
+from ..files import write_text_atomic
 from . import compiled_kernels
 from .polyline import (PolylineError, closed_segments, cross, crossing_pairs, drop_repeats,
                        first_loop, ray_hits, resample_closed_polyline, signed_area, turn_angles)
@@ -58,12 +59,17 @@ __all__ = [
     "MAX_LENGTH_M",
     "MIN_EXTENT_M",
     "MAX_EXTENT_M",
+    "MAX_PROJECTION_DISTANCE_M",
     "build_paper_track",
     "write_paper_track_json",
 ]
 
 #: Spacing of the dense sampling used for the coarse projection search (m, upper bound).
 _DENSE_SPACING = 0.005
+#: m: the farthest a point may be from the track's bounding box for the global projection search
+#: (:meth:`Track.check_near`).  Tracks span at most MAX_EXTENT_M (10 km); a point 1000 km away is
+#: a diverged simulation, not a car, and beyond about 1e154 m the search's squared distances overflow.
+MAX_PROJECTION_DISTANCE_M = 1e6
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 
@@ -119,6 +125,17 @@ def _crossing(A: np.ndarray, B: np.ndarray, same: bool, what: str):
         return crossing_pairs(*closed_segments(A), *closed_segments(B), same=same, what=what)
     except PolylineError as exc:
         raise TrackError(str(exc)) from None
+
+
+def _real_coordinates(X, Y, what: str):
+    """``X, Y`` as float arrays; TypeError naming ``what`` unless both are real numbers."""
+    out = []
+    for name, v in (("X", X), ("Y", Y)):
+        a = np.asarray(v)
+        if a.dtype.kind not in "iuf":
+            raise TypeError(f"{what}: {name} must be real numbers, got {a.dtype} ({type(v).__name__})")
+        out.append(a.astype(float, copy=False))
+    return out
 
 
 # --------------------------------------------------------------------------- Track
@@ -218,6 +235,8 @@ class Track:
         self._dense_h = self.length / n_dense
         self._dense_xy = self._cs(self._dense_s)
         self._tree = cKDTree(self._dense_xy)
+        self._box = (self._dense_xy.min(axis=0), self._dense_xy.max(axis=0))
+        self._box_floats = tuple(tuple(float(v) for v in corner) for corner in self._box)
         # the pieces of c, c', c'' as Python floats, for the scalar projection (_project_point)
         self._breaks = [float(v) for v in self._cs.x]
         coef = [p.c for p in (self._cs, self._d1, self._d2)]  # (order, pieces, 2) each
@@ -259,10 +278,8 @@ class Track:
                 "X_o": self._outer[:, 0].tolist(), "Y_o": self._outer[:, 1].tolist()}
 
     def to_orca_json(self, path) -> Path:
-        """Write the ORCA format (first point not repeated)."""
-        path = Path(path)
-        path.write_text(json.dumps(self.to_dict()))
-        return path
+        """Write the ORCA format (first point not repeated), atomically."""
+        return write_text_atomic(path, json.dumps(self.to_dict()))
 
     # ---------------------------------------------------------------- properties
     @property
@@ -384,6 +401,33 @@ class Track:
         return e_c, e_l
 
     # ---------------------------------------------------------------- projection
+    def check_near(self, X, Y, what: str = "point") -> None:
+        """Refuse (ValueError naming ``what``) points (X, Y) that are not finite or lie farther than
+        :data:`MAX_PROJECTION_DISTANCE_M` from the track's bounding box; TypeError for values that
+        are not real numbers."""
+        if isinstance(X, (int, float)) and isinstance(Y, (int, float)):  # one point (each control step): floats
+            x, y = float(X), float(Y)
+            if not (math.isfinite(x) and math.isfinite(y)):
+                raise ValueError(f"{what}: not finite: ({x}, {y})")
+            (lx, ly), (hx, hy) = self._box_floats
+            if max(lx - x, x - hx, ly - y, y - hy) > MAX_PROJECTION_DISTANCE_M:
+                raise ValueError(f"{what} ({x:.4g}, {y:.4g}) is farther than {MAX_PROJECTION_DISTANCE_M:g} m "
+                                 "from the track: no meaningful projection")
+            return
+        X, Y = _real_coordinates(X, Y, what)
+        if not (np.isfinite(X).all() and np.isfinite(Y).all()):
+            bad = ~(np.isfinite(X) & np.isfinite(Y))
+            k = np.flatnonzero(bad.ravel())[0]
+            raise ValueError(f"{what}: not finite: ({X.ravel()[k]}, {Y.ravel()[k]})")
+        lo, hi = self._box
+        dx = np.maximum(np.maximum(lo[0] - X, X - hi[0]), 0.0)
+        dy = np.maximum(np.maximum(lo[1] - Y, Y - hi[1]), 0.0)
+        far = (dx > MAX_PROJECTION_DISTANCE_M) | (dy > MAX_PROJECTION_DISTANCE_M)
+        if far.any():
+            k = np.flatnonzero(far.ravel())[0]
+            raise ValueError(f"{what} ({X.ravel()[k]:.4g}, {Y.ravel()[k]:.4g}) is farther than "
+                             f"{MAX_PROJECTION_DISTANCE_M:g} m from the track: no meaningful projection")
+
     def project(self, X, Y, s_guess=None, window: float = 1.0):
         """Closest centre-line point of ``(X, Y)``: returns ``(s, e_contour, e_lag)``.
 
@@ -393,8 +437,14 @@ class Track:
         ``[0, length)``; robust across the start/finish line.  Vectorized over points
         (``s_guess`` broadcast to them); one point given as scalars takes a float path with
         the same result (:meth:`_project_point`; with a guess and numba installed, its compiled
-        twin in :mod:`.compiled_plant`, the same floats again).
+        twin in :mod:`.compiled_plant`, the same floats again).  The global search refuses points
+        that are not finite or far away (:meth:`check_near`); with ``s_guess`` a non-finite point
+        gives NaN (a diverged rollout).  Values that are not real numbers are a TypeError.
         """
+        if s_guess is None:
+            self.check_near(X, Y, "Track.project: the point")
+        elif not (isinstance(window, (int, float, np.integer, np.floating)) and window >= 0.0):
+            raise ValueError(f"Track.project: window must be a number >= 0, got {window!r}")
         if np.ndim(X) == 0 and np.ndim(Y) == 0 and np.ndim(s_guess) == 0:
             kernels = compiled_kernels()
             if (kernels is not None and s_guess is not None and math.isfinite(X) and math.isfinite(Y)
@@ -402,11 +452,12 @@ class Track:
                 s, e_c, e_l = kernels.project_point(float(X), float(Y), float(s_guess), float(window), self.length,
                                                     *self._kernel_data)
                 return np.float64(s), np.float64(e_c), np.float64(e_l)
+            _real_coordinates(X, Y, "Track.project: the point")
             try:
                 return self._project_point(float(X), float(Y), s_guess, window)
             except (OverflowError, ValueError, ZeroDivisionError):
                 pass  # a far-off or non-finite point (a diverged rollout): numpy's inf/nan below
-        X, Y = np.broadcast_arrays(np.asarray(X, float), np.asarray(Y, float))
+        X, Y = np.broadcast_arrays(*_real_coordinates(X, Y, "Track.project: the point"))
         shape = X.shape
         P = np.column_stack([X.ravel(), Y.ravel()])
         if s_guess is None:

@@ -21,6 +21,8 @@ from typing import Dict
 
 import numpy as np
 
+from ..files import NotARegularFile, read_regular
+
 __all__ = [
     "TrackError", "ORCA_KEYS", "CLOSURE_FACTOR", "MIN_POINTS", "MAX_POINTS", "MAX_FILE_BYTES",
     "MAX_LENGTH_M", "MIN_EXTENT_M", "MAX_EXTENT_M", "validate_arrays", "read_track_json",
@@ -48,14 +50,57 @@ class TrackError(ValueError):
     """A track file or track data is unusable; the message names the problem."""
 
 
-def _as_coordinate_array(name: str, value) -> np.ndarray:
+#: JSON values that are not numbers, named as a track file shows them
+_JSON_NAMES = {str: "a string", bool: "true/false", type(None): "null", dict: "an object", list: "an array"}
+
+
+def _fits_float(v: int) -> bool:
     try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TrackError(f"track array {name!r} is not a list of numbers ({exc})") from None
-    if a.ndim != 1:
-        raise TrackError(f"track array {name!r} must be one-dimensional, got shape {a.shape}")
-    return a
+        float(v)
+    except OverflowError:
+        return False
+    return True
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _not_a_number(name: str, index: int, value) -> TrackError:
+    what = "true/false" if isinstance(value, np.bool_) else _JSON_NAMES.get(type(value), f"a {type(value).__name__}")
+    shown = f" ({value!r})" if isinstance(value, str) else ""
+    return TrackError(f"track array {name!r} holds {what}{shown} at index {index}: coordinates are numbers")
+
+
+def _as_coordinate_array(name: str, value) -> np.ndarray:
+    """``value`` as a 1-D float array: a list of numbers (ints and floats, not true/false, null or
+    strings, which numpy would turn into 1.0, NaN or a parsed number), or a real numeric array
+    (not complex, bool, string or object)."""
+    if isinstance(value, (list, tuple)):
+        index = None
+        if not set(map(type, value)) <= {int, float}:  # (the common case checked at once)
+            index = next((i for i, v in enumerate(value) if not _is_number(v)), None)
+        if index is not None:
+            if isinstance(value[index], (list, tuple)):
+                raise TrackError(f"track array {name!r} must be one-dimensional (a list of numbers), "
+                                 f"got a nested list at index {index}")
+            raise _not_a_number(name, index, value[index])
+        try:
+            return np.array(value, dtype=float)
+        except OverflowError:  # an integer beyond float's range (JSON allows 10**400)
+            index = next(i for i, v in enumerate(value) if isinstance(v, int) and not _fits_float(v))
+            raise TrackError(f"track array {name!r} holds an integer too large for a float at index {index} "
+                             f"({len(str(abs(value[index])))} digits)") from None
+    if isinstance(value, np.ndarray) or hasattr(value, "__array__"):
+        a = np.asarray(value)
+        if a.dtype.kind not in "iuf":
+            what = {"c": "complex", "b": "boolean", "U": "string", "S": "bytes", "O": "object"}.get(a.dtype.kind,
+                                                                                               str(a.dtype))
+            raise TrackError(f"track array {name!r} is {what} (dtype {a.dtype}): coordinates are real numbers")
+        if a.ndim != 1:
+            raise TrackError(f"track array {name!r} must be one-dimensional, got shape {a.shape}")
+        return a.astype(float)
+    raise TrackError(f"track array {name!r} is not a list of numbers (got {type(value).__name__})")
 
 
 def validate_arrays(data: Dict[str, object]) -> Dict[str, np.ndarray]:
@@ -66,6 +111,8 @@ def validate_arrays(data: Dict[str, object]) -> Dict[str, np.ndarray]:
         raise TrackError(f"track is missing key(s) {missing}; the ORCA format needs "
                          f"{list(ORCA_KEYS)}")
     for k in ORCA_KEYS:
+        if isinstance(data[k], (str, bytes, dict)):
+            raise TrackError(f"track array {k!r} is not a list of numbers (got {type(data[k]).__name__})")
         if hasattr(data[k], "__len__") and len(data[k]) > MAX_POINTS:
             raise TrackError(f"track has too many points: {len(data[k])} in {k!r} > {MAX_POINTS}")
     arr = {k: _as_coordinate_array(k, data[k]) for k in ORCA_KEYS}
@@ -86,15 +133,13 @@ def validate_arrays(data: Dict[str, object]) -> Dict[str, np.ndarray]:
 
 
 def _read_track_text(path: Path) -> str:
-    """The file's text, refused unread beyond :data:`MAX_FILE_BYTES` (a device such as
-    ``/dev/zero`` included: at most the cap plus one byte is read)."""
+    """The file's text, refused unread beyond :data:`MAX_FILE_BYTES` (at most the cap plus one
+    byte is read) and refused at once if not a regular file (a FIFO is not waited on, a device
+    such as ``/dev/zero`` not read)."""
     try:
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise TrackError(f"track file {path} is larger than {MAX_FILE_BYTES // 2 ** 20} MB "
-                             f"({size} bytes)")
-        with open(path, "rb") as f:
-            raw = f.read(MAX_FILE_BYTES + 1)
+        raw = read_regular(path, MAX_FILE_BYTES)
+    except NotARegularFile as exc:
+        raise TrackError(f"cannot read track file {path}: it is {exc.strerror}") from None
     except OSError as exc:
         raise TrackError(f"cannot read track file {path}: {exc}") from None
     if len(raw) > MAX_FILE_BYTES:

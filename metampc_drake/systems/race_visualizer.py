@@ -25,6 +25,8 @@ from pydrake.geometry import Box, Meshcat, Rgba
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem
 
+from ..files import write_text_atomic
+
 __all__ = ["RaceVisualizer", "horizon_segments", "start_recording", "publish_recording", "save_html", "COLORS", "CAR_SIZE"]
 
 #: colours of the scene (the HTML test looks for them)
@@ -140,6 +142,4 @@ def save_html(meshcat: Meshcat, path) -> Path:
     """Publish the recording and write the scene with its replay as a self-contained HTML file."""
     path = Path(path)
     publish_recording(meshcat)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(meshcat.StaticHtml(), encoding="utf-8")
-    return path
+    return write_text_atomic(path, meshcat.StaticHtml())

@@ -32,6 +32,17 @@ __all__ = ["Mpcc", "ground_truth_mpcc"]
 Backend = Callable[[MpccProgram, Track, Callable], SolveStrategy]
 
 
+def _real_vector(value, name: str, size: int | None = None) -> np.ndarray:
+    """``value`` as a flat float array; TypeError unless real numbers, ValueError unless ``size``."""
+    a = np.asarray(value)
+    if a.dtype.kind not in "iuf":
+        raise TypeError(f"Mpcc.solve: {name} must be real numbers, got dtype {a.dtype}")
+    a = a.astype(float).ravel()
+    if size is not None and a.size != size:
+        raise ValueError(f"Mpcc.solve: {name} must hold {size} numbers, got shape {np.shape(value)}")
+    return a
+
+
 class Mpcc:
     """MPCC of ``track`` with the tire features ``front_features``, ``rear_features`` (1-D slip;
     α = [α_f, α_r] arrives in :meth:`solve`), the car ``params`` and ``settings``
@@ -107,9 +118,11 @@ class Mpcc:
         """
         t_start = time.perf_counter()
         self.strategy.setup_s = 0.0
-        x0 = np.asarray(x0, dtype=float).ravel()
-        alpha = np.asarray(alpha, dtype=float).ravel()
+        x0 = _real_vector(x0, "x0", self.nx)
+        alpha = _real_vector(alpha, "alpha")
         self.model.split_alpha(alpha)
+        if np.isfinite(x0[:2]).all():  # a finite car far off the track has no meaningful plan: refused
+            self.track.check_near(x0[0], x0[1], "Mpcc.solve: x0's position")
         if not (np.isfinite(x0).all() and np.isfinite(alpha).all()):
             z = np.asarray(guess, float) if guess is not None else np.zeros(self.num_vars)
             return self._failure(x0, t_start, "non-finite input"), z
@@ -226,6 +239,11 @@ def ground_truth_mpcc(track: Track, tires: TirePair, params: CarParams = PAPER_P
     """The perfect-model MPCC for ``tires``: Pacejka features of the true (B, C) and
     α = [D_f, D_r].  Returns ``(mpcc, alpha)``; ``changes`` (the names of
     :meth:`MpccSettings.make`) modify ``settings`` (default: :class:`MpccSettings`)."""
+    for name, value, kind in (("track", track, Track), ("tires", tires, TirePair), ("params", params, CarParams)):
+        if not isinstance(value, kind):
+            raise TypeError(f"ground_truth_mpcc: {name} must be a {kind.__name__}, got {type(value).__name__}")
+    if settings is not None and not isinstance(settings, MpccSettings):
+        raise TypeError(f"ground_truth_mpcc: settings must be an MpccSettings or None, got {type(settings).__name__}")
     settings = (settings if settings is not None else MpccSettings()).replace(**changes)
     mpcc = Mpcc(track, PacejkaFeatures.of(tires.front), PacejkaFeatures.of(tires.rear),
                 params=params, settings=settings)

@@ -1,0 +1,92 @@
+"""Atomic output files: every file the package writes (JSON, plots, Meshcat HTML, checkpoints,
+datasets, evaluation files, SVGs) is written to a unique temporary file in its target's directory
+and renamed into place once complete.  An existing file is untouched until the new one is whole;
+on any failure (a full disk, a file-size limit, an interrupt) the temporary file is removed and
+the target is as it was.  A symbolic link is written through (its target replaced, the link
+kept).  Standard library only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+import stat
+from pathlib import Path
+from typing import BinaryIO, Callable, Iterator
+
+__all__ = ["OutputError", "atomic_file", "write_atomic", "write_text_atomic", "write_target", "TEMP_SUFFIX"]
+
+#: the temporary files' names: ``.NAME.<random>.tmp`` beside the target (hidden, never a user's name)
+TEMP_SUFFIX = ".tmp"
+
+
+class OutputError(OSError):
+    """An output file could not be written (its target is as it was, no temporary file is left):
+    the message names the file and the reason (e.g. no space left on the device)."""
+
+
+def write_target(path) -> Path:
+    """The file that writing ``path`` replaces: ``path`` itself, or the file its symbolic link(s)
+    point to."""
+    path = Path(path)
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
+def _temporary(target: Path) -> tuple[int, Path]:
+    """A new file ``.NAME.<random>.tmp`` in the target's directory, opened for writing (mode 0666
+    less the umask, as a new file's)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    for _ in range(100):
+        tmp = target.with_name(f".{target.name}.{secrets.token_hex(4)}{TEMP_SUFFIX}")
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name beside {target}")
+
+
+@contextlib.contextmanager
+def atomic_file(path, what: str | None = None) -> Iterator[BinaryIO]:
+    """``with atomic_file(path) as f: f.write(...)``: ``f`` is a binary file in ``path``'s directory
+    (missing directories are created) that replaces ``path`` when the block ends without an
+    exception; otherwise it is removed.  An :class:`OSError` becomes an :class:`OutputError`
+    naming ``what`` (default: the path)."""
+    path = Path(path)
+    target = write_target(path)
+    name = what or str(path)
+    tmp = None
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = _temporary(target)
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        try:  # an existing file keeps its permissions
+            os.chmod(tmp, stat.S_IMODE(os.stat(target).st_mode))
+        except FileNotFoundError:
+            pass
+        os.replace(tmp, target)
+        tmp = None
+    except OSError as e:
+        if isinstance(e, OutputError):
+            raise
+        raise OutputError(e.errno, f"cannot write {name}: {e.strerror or e}") from None
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def write_atomic(path, write: Callable[[BinaryIO], object], what: str | None = None) -> Path:
+    """Write ``path`` atomically by ``write(f)`` on a binary file (see :func:`atomic_file`)."""
+    with atomic_file(path, what) as f:
+        write(f)
+    return Path(path)
+
+
+def write_text_atomic(path, text: str, what: str | None = None, encoding: str = "utf-8") -> Path:
+    """Write ``text`` to ``path`` atomically (see :func:`atomic_file`)."""
+    data = text.encode(encoding)
+    return write_atomic(path, lambda f: f.write(data), what)
