@@ -15,12 +15,12 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..files import file_kind, identity, write_target, write_text_atomic
+from ..files import OutputError, file_kind, identity, write_target, write_text_atomic
 from ..files.output import TEMP_SUFFIX
 from .errors import UsageError, UserError
 
 __all__ = ["check_output_file", "check_output_dir", "plot_extensions", "check_plot", "PathRoles", "write_json",
-           "print_wrote", "load_model", "load_track", "check_track_band", "file_record"]
+           "naming", "print_wrote", "load_model", "load_track", "check_track_band", "file_record"]
 
 
 # ----------------------------------------------------------------------------- single outputs
@@ -88,7 +88,12 @@ def check_output_dir(path, option, files=(), trees=()):
             raise UsageError(f"{option} {path}: directory is not writable")
         _probe_directory(path, path / "x", option)
         for name in files:
-            check_output_file(path / name, f"{option} {path}: its")
+            target = write_target(path / name)
+            if target.exists() and not target.is_file():
+                raise UsageError(f"{option} {path}: its {name} is {file_kind(target.stat().st_mode)}, not a regular "
+                                 "file (the command writes that file)")
+            if target.exists() and not os.access(target, os.W_OK):
+                raise UsageError(f"{option} {path}: its {name} is not writable")
         for name in trees:
             sub = path / name
             if sub.exists() and not sub.is_dir():
@@ -116,13 +121,16 @@ class _Role:
     path: Path
     output: bool
     tree: bool = False  #: a directory whose whole contents are this output
+    owner: str | None = None  #: the output directory (option and path) that this file belongs to
 
     @property
     def resolved(self) -> Path:
         return Path(os.path.realpath(self.path))
 
     def label(self) -> str:
-        return f"{self.option} {self.path}"
+        if self.owner is None:
+            return f"{self.option} {self.path}"
+        return f"{self.path} ({'the folder' if self.tree else 'the file'} {self.owner} writes)"
 
 
 class PathRoles:
@@ -150,9 +158,9 @@ class PathRoles:
             return self
         path = Path(path)
         for name in files:
-            self.roles.append(_Role(f"{option} {path}'s", path / name, True))
+            self.roles.append(_Role(option, path / name, True, owner=f"{option} {path}"))
         for name in trees:
-            self.roles.append(_Role(f"{option} {path}'s", path / name, True, tree=True))
+            self.roles.append(_Role(option, path / name, True, tree=True, owner=f"{option} {path}"))
         return self
 
     @staticmethod
@@ -175,10 +183,10 @@ class PathRoles:
                 clash = self._clash(a, b)
                 if clash is None:
                     continue
-                out, other = (a, b) if a.output else (b, a)
+                out, other = (a, b) if a.output and (a.owner is None or not b.output) else (b, a)
                 if clash == "inside":
                     inner, tree = (a, b) if b.tree else (b, a)
-                    raise UsageError(f"{inner.label()}: is inside {tree.label()}, which the command writes")
+                    raise UsageError(f"{inner.label()}: is inside {tree.label()}")
                 if other.output:
                     raise UsageError(f"{out.label()} and {other.label()} are the same file: two outputs "
                                      "would overwrite each other")
@@ -211,6 +219,19 @@ def write_json(path, payload, option="--json"):
     if path is None:
         return None
     return write_text_atomic(path, _json_text(payload), what=f"{option} {path}")
+
+
+@contextlib.contextmanager
+def naming(option, path):
+    """An :class:`~metampc_drake.files.OutputError` of writing ``path`` names ``option`` too
+    (the library writers know the path only)."""
+    try:
+        yield
+    except OutputError as e:
+        text = str(e)
+        if text.startswith(f"cannot write {path}"):
+            text = f"cannot write {option} {text[len('cannot write '):]}"
+        raise OutputError(text, e.errno) from None
 
 
 def print_wrote(*paths):

@@ -10,7 +10,7 @@ from ..data import SHIPPED, SHIPPED_DATASET, data_path
 from .common import (EXIT_NOT_COMPLETED, PathRoles, UsageError, UserError, add_common, check_output_file, check_plot,
                      check_seed_range, finite_float, horizon_arg, int_range, load_model, positive_float,
                      realizations_arg, seed_arg, write_json)
-from .io import print_wrote
+from .io import naming, print_wrote
 
 #: ``--theta1``: at most this factor times the steepest training slope (paper §4.1: θ1 of the
 #: training tasks 0.3..0.6; far beyond, the car is not the one the features were learned for)
@@ -71,12 +71,12 @@ def check_elbo_arguments(args):
     prior variance λ outside :data:`ELBO_VARIANCE_RANGE`, a σ range whose width or grid step is
     not a finite number."""
     lo, hi = ELBO_VARIANCE_RANGE
-    for option, value in (("--noise-std", args.noise_std ** 2), ("--prior-var", args.prior_var)):
-        if not lo <= value <= hi:
-            shown = args.noise_std if option == "--noise-std" else args.prior_var
-            what = "its square, the noise variance σ_w²," if option == "--noise-std" else "the prior variance λ"
-            raise UsageError(f"{option} {shown:g}: {what} is outside [{lo:g}, {hi:g}], where the −ELBO is a "
-                             "finite number")
+    if not math.sqrt(lo) <= args.noise_std <= math.sqrt(hi):
+        raise UsageError(f"--noise-std {args.noise_std:g}: its square, the noise variance σ_w², is outside "
+                         f"[{lo:g}, {hi:g}], where the −ELBO is a finite number")
+    if not lo <= args.prior_var <= hi:
+        raise UsageError(f"--prior-var {args.prior_var:g}: the prior variance λ is outside [{lo:g}, {hi:g}], where "
+                         "the −ELBO is a finite number")
     if args.sigma_max <= args.sigma_min:
         raise UsageError("--sigma-max must be greater than --sigma-min")
     width = args.sigma_max - args.sigma_min
@@ -103,7 +103,8 @@ def cmd_elbo_landscape(args):
     wrote = [write_json(args.json, payload)]
     if args.plot:
         from ..analysis.plotting import plot_elbo_landscape
-        plot_elbo_landscape(payload, args.plot)
+        with naming("--plot", args.plot):
+            plot_elbo_landscape(payload, args.plot)
         wrote.append(args.plot)
     print(f"-ELBO minima at sigma = {payload['argmin_negative']}, {payload['argmin_positive']} (two lowest: {minima})")
     print_wrote(*wrote)
@@ -130,7 +131,8 @@ def cmd_mountain_car(args):
     wrote = [write_json(args.json, result)]
     if args.plot:
         from ..analysis.plotting import plot_mountain_car
-        plot_mountain_car(result, args.plot)
+        with naming("--plot", args.plot):
+            plot_mountain_car(result, args.plot)
         wrote.append(args.plot)
     steps = ", ".join(f"{r['steps']}/{r['steps_perfect_model']}" for r in result["realizations"])
     print(f"theta1 = {args.theta1} ({args.realizations} noise realizations): residual RMSE "

@@ -13,7 +13,7 @@ from .common import (EXIT_NOT_COMPLETED, PathRoles, UsageError, UserError, add_m
                      check_seed_range, check_tire, check_track_band, change_alarm_arg, forgetting_arg, grip_change_arg,
                      horizon_arg, int_range, laps_arg, load_model, load_track, methods_arg, positive_float,
                      realizations_arg, seed_arg, single_thread, tire_arg, workers_arg, write_json)
-from .io import print_wrote
+from .io import naming, print_wrote
 from .errors import EnvironmentFailure
 
 
@@ -125,10 +125,12 @@ def cmd_race(args):
     wrote = [write_json(args.json, result)]
     if args.plot:
         from ..analysis.plotting import plot_grip_change, plot_race
-        (plot_grip_change if config.grip_change is not None else plot_race)(track, run, result, args.plot)
+        with naming("--plot", args.plot):
+            (plot_grip_change if config.grip_change is not None else plot_race)(track, run, result, args.plot)
         wrote.append(args.plot)
     if meshcat is not None:
-        wrote.append(finish_meshcat(meshcat, args))
+        with naming("--meshcat-html", args.meshcat_html):
+            wrote.append(finish_meshcat(meshcat, args))
     print_race(result, track, args.laps)
     print_wrote(*wrote)
     if args.meshcat and sys.stdin.isatty():
@@ -201,7 +203,7 @@ def cmd_evaluate(args):
     from ..experiments.race import LEARNED
     check_race_arguments(args, LEARNED)
     check_seed_range(args.seed, args.realizations, "realizations")
-    check_output_dir(args.out, "--out", files=ev.DIRECTORY_FILES, trees=(ev.RESULTS,))
+    check_output_dir(args.out, "--out", files=ev.OUTPUT_FILES, trees=(ev.RESULTS,))  # (config.json: an input too)
     ckpts = {}
     for item in args.checkpoint or []:
         name, _, path = item.partition("=")

@@ -334,8 +334,10 @@ def _read_result(path: Path, config: dict, seed: int, digest: str | None = None)
     return (None, problem) if problem else (payload, None)
 
 
-#: the files an evaluation writes in its directory (beside the ``results`` folder)
-DIRECTORY_FILES = ("config.json", "summary.json", "rmse_box.png")
+#: the files an evaluation only writes in its directory, and all its files there (``config.json`` is
+#: read too, when resuming), beside the ``results`` folder
+OUTPUT_FILES = ("summary.json", "rmse_box.png")
+DIRECTORY_FILES = ("config.json", *OUTPUT_FILES)
 
 
 def check_directory(out) -> None:
@@ -347,7 +349,7 @@ def check_directory(out) -> None:
     for name in DIRECTORY_FILES:
         path = out / name
         if path.exists() and not path.is_file():
-            raise EvaluationError(f"{path} is {file_kind(path.stat().st_mode)}, not a file: remove it or use another "
+            raise EvaluationError(f"{path} is {file_kind(path.stat().st_mode)}, not a regular file: remove it or use another "
                                   "--out")
     results = out / RESULTS
     if results.exists() and not results.is_dir():

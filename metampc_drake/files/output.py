@@ -23,7 +23,15 @@ TEMP_SUFFIX = ".tmp"
 
 class OutputError(OSError):
     """An output file could not be written (its target is as it was, no temporary file is left):
-    the message names the file and the reason (e.g. no space left on the device)."""
+    the message names the file and the reason (e.g. no space left on the device); ``errno`` is the
+    failure's."""
+
+    def __init__(self, message: str, errno: int | None = None):
+        super().__init__(message)
+        self.errno = errno
+
+    def __str__(self):
+        return self.args[0]
 
 
 def write_target(path) -> Path:
@@ -72,7 +80,7 @@ def atomic_file(path, what: str | None = None) -> Iterator[BinaryIO]:
     except OSError as e:
         if isinstance(e, OutputError):
             raise
-        raise OutputError(e.errno, f"cannot write {name}: {e.strerror or e}") from None
+        raise OutputError(f"cannot write {name}: {e.strerror or e}", e.errno) from None
     finally:
         if tmp is not None:
             with contextlib.suppress(OSError):

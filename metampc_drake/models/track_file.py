@@ -141,7 +141,7 @@ def _read_track_text(path: Path) -> str:
     except NotARegularFile as exc:
         raise TrackError(f"cannot read track file {path}: it is {exc.strerror}") from None
     except OSError as exc:
-        raise TrackError(f"cannot read track file {path}: {exc}") from None
+        raise TrackError(f"cannot read track file {path}: {exc.strerror or exc}") from None
     if len(raw) > MAX_FILE_BYTES:
         raise TrackError(f"track file {path} is larger than {MAX_FILE_BYTES // 2 ** 20} MB")
     try:
