@@ -44,6 +44,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import threading
 import time
@@ -401,13 +402,17 @@ def audit_results(out: Path, config: dict, realizations: int) -> tuple[list, dic
 
 def _die_with_parent(parent: int):
     """Pool worker initializer: exit as soon as the parent process is gone (a SIGKILLed parent
-    cannot shut its pool down; the orphaned worker is re-parented, which this thread notices)."""
+    cannot shut its pool down; the orphaned worker is re-parented, which this thread notices);
+    Ctrl-C is the parent's to handle."""
     def watch():
         while os.getppid() == parent:
             time.sleep(0.5)
         os._exit(1)
     if os.getppid() != parent:
         os._exit(1)
+    # a Ctrl-C at a terminal reaches the whole process group: the parent reports it (one line, 130)
+    # and shuts the pool down; a worker's own KeyboardInterrupt would only add a traceback
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
 
 
