@@ -429,27 +429,32 @@ def test_06_a_missing_package_is_one_line_and_exit_5_a_missing_module_of_ours_a_
     assert code == 4 and "unexpected error ImportError" in err
 
 
-def test_06_an_interrupt_that_a_library_turns_into_another_error_is_still_130(monkeypatch, capsys):
-    """pydrake's import turns a KeyboardInterrupt into "ImportError: initialization failed": the
-    guard knows the interrupt came first."""
-    from metampc_drake.cli import errors
-    from metampc_drake.experiments import race as race_exp
-    guards = []
-    enter = errors.ProcessGuard.__enter__
+_INTERRUPTED_WRITE = r"""
+import os, signal, sys
+from metampc_drake.cli import errors
+from metampc_drake.files import write_atomic
 
-    def remember(self):
-        guards.append(self)
-        return enter(self)
-    monkeypatch.setattr(errors.ProcessGuard, "__enter__", remember)
+def write(f):  # 4 MB, then Ctrl-C arrives half-way through the output
+    f.write(b"x" * 2 ** 22)
+    os.kill(os.getpid(), signal.SIGINT)
+    f.write(b"never")
 
-    def import_interrupted(*args, **kwargs):
-        try:
-            guards[-1]._on_sigint(signal.SIGINT, None)
-        except KeyboardInterrupt:
-            raise ImportError("initialization failed") from None
-    monkeypatch.setattr(race_exp, "race", import_interrupted)
-    code, err = run(["race", "--controller", "nominal"], capsys)
-    assert code == 130 and err == "metampc: interrupted\n"
+with errors.ProcessGuard():
+    write_atomic(sys.argv[1], write)
+print("not reached")
+"""
+
+
+@pytest.mark.slow
+def test_06_ctrl_c_in_the_middle_of_an_output_leaves_the_old_file_and_no_temporary(tmp_path):
+    """The guard ends the process at once on Ctrl-C (no KeyboardInterrupt raised into a library)
+    and first removes the temporary file being written: the old file is untouched."""
+    target = tmp_path / "r.json"
+    target.write_text("old")
+    r = subprocess.run([sys.executable, "-c", _INTERRUPTED_WRITE, str(target)], capture_output=True, text=True,
+                       timeout=60, preexec_fn=sigint_default)
+    assert r.returncode == 130 and r.stderr == "metampc: interrupted\n" and r.stdout == ""
+    assert target.read_text() == "old" and listing(tmp_path) == ["r.json"]
 
 
 # ----------------------------------------------------------------------------- 7: bad files are 1, not 4

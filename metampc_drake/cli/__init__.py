@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     """Run one command; returns its exit status (the README's table), every failure one line on
     stderr (:class:`~.errors.ProcessGuard`: Ctrl-C, stdout, imports and bugs included)."""
     command = None
-    with ProcessGuard() as guard:
+    with ProcessGuard(entry=argv is None) as guard:  # (argv None: the process's own command line)
         try:
             parser = build_parser()
             args, extra = parser.parse_known_args(argv)

@@ -2,8 +2,10 @@
 table): every failure is one line on stderr and one status, start-up included.
 
 :class:`ProcessGuard` is entered first in :func:`metampc_drake.cli.main` and covers everything
-after it: a Ctrl-C at any moment (also inside a library's import, which pydrake turns into an
-``ImportError``) is "interrupted", 130; stdout that fails (a closed pipe, a full device) never
+after it: a Ctrl-C at any moment ends the process at once, its temporary files removed, with
+"interrupted" and 130 (no KeyboardInterrupt is raised into whatever runs: inside a library's
+import one is swallowed, turned into pydrake's "ImportError: initialization failed" or aborts
+torch's C++ set-up; every output is atomic, so nothing else is left to undo); stdout that fails (a closed pipe, a full device) never
 stops the work, whose files are written first: a broken pipe ends quietly with 141 (128 +
 SIGPIPE, as a shell reports a command a pipe killed), another failure with one line and 5; a
 package of the environment that does not import is one line and 5; anything unexpected is a bug,
@@ -24,6 +26,7 @@ import traceback
 from pathlib import Path
 
 from ..files import OutputError
+from ..files.output import remove_in_flight
 
 __all__ = ["OneLineParser", "EXIT_OK", "EXIT_BAD_FILE", "EXIT_USAGE", "EXIT_NOT_COMPLETED", "EXIT_INTERNAL", "EXIT_ENVIRONMENT",
            "EXIT_INTERRUPTED", "EXIT_BROKEN_PIPE", "UserError", "UsageError", "EnvironmentFailure", "ProcessGuard"]
@@ -132,8 +135,10 @@ class ProcessGuard:
     """The process around a command (see the module docstring): ``with ProcessGuard() as guard:``
     then ``guard.status(exception, command)`` for whatever ends it and ``guard.finish(status)``."""
 
-    def __init__(self):
-        self.interrupted = False
+    def __init__(self, entry: bool = False):
+        #: the process's entry (``metampc``, ``python -m metampc_drake``): once the command has ended,
+        #: Ctrl-C is ignored, so that the interpreter's shutdown ends with the command's status
+        self.entry = entry
         self.reported = False
         self.stream_errors = {"stdout": None, "stderr": None}
         self._previous_handler = None
@@ -161,16 +166,19 @@ class ProcessGuard:
         logging.getLogger("drake").removeFilter(self._drake_filter)
         sys.stdout, sys.stderr = self._streams
         if self._previous_handler is not None:
-            signal.signal(signal.SIGINT, self._previous_handler)
+            signal.signal(signal.SIGINT, signal.SIG_IGN if self.entry else self._previous_handler)
         return False
 
-    def _on_sigint(self, signum, frame):
-        if self.interrupted:  # a second Ctrl-C while the first one's clean-up runs: leave now
-            if not self.reported:
-                os.write(2, b"metampc: interrupted\n")
-            os._exit(EXIT_INTERRUPTED)
-        self.interrupted = True
-        raise KeyboardInterrupt
+    @staticmethod
+    def _on_sigint(signum, frame):
+        """Ctrl-C: the temporary files being written removed, one line, exit 130 at once (see the
+        module docstring; pool workers end with their parent)."""
+        remove_in_flight()
+        try:
+            os.write(2, b"metampc: interrupted\n")
+        except OSError:
+            pass
+        os._exit(EXIT_INTERRUPTED)
 
     def error(self, line: str):
         """Print one line on stderr (once: the first failure is the one reported)."""
@@ -182,8 +190,7 @@ class ProcessGuard:
     def status(self, e: BaseException, command: str | None) -> int:
         """The exit status of the exception ``e`` that ended ``command``, its one line printed."""
         who = f"metampc {command}" if command else "metampc"
-        if self.interrupted or isinstance(e, KeyboardInterrupt):
-            self.interrupted = True
+        if isinstance(e, KeyboardInterrupt):  # (a SIGINT the guard's handler did not take, or raised)
             self.error("metampc: interrupted")
             return EXIT_INTERRUPTED
         if isinstance(e, SystemExit):  # argparse's --help, or sys.exit inside a command

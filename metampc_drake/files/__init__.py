@@ -2,7 +2,7 @@
 (:mod:`.input`), outputs written atomically (:mod:`.output`).  Standard library only."""
 
 from .input import NotARegularFile, file_kind, identity, open_regular, read_regular
-from .output import OutputError, atomic_file, write_atomic, write_target, write_text_atomic
+from .output import OutputError, atomic_file, remove_in_flight, write_atomic, write_target, write_text_atomic
 
-__all__ = ["NotARegularFile", "file_kind", "identity", "open_regular", "read_regular", "OutputError", "atomic_file",
+__all__ = ["NotARegularFile", "file_kind", "identity", "open_regular", "read_regular", "OutputError", "atomic_file", "remove_in_flight",
            "write_atomic", "write_target", "write_text_atomic"]

@@ -15,7 +15,8 @@ import stat
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
 
-__all__ = ["OutputError", "atomic_file", "write_atomic", "write_text_atomic", "write_target", "TEMP_SUFFIX"]
+__all__ = ["OutputError", "atomic_file", "write_atomic", "write_text_atomic", "write_target", "remove_in_flight",
+           "TEMP_SUFFIX"]
 
 #: the temporary files' names: ``.NAME.<random>.tmp`` beside the target (hidden, never a user's name)
 TEMP_SUFFIX = ".tmp"
@@ -34,6 +35,20 @@ class OutputError(OSError):
         return self.args[0]
 
 
+#: the temporary files being written now: what a process that must end at once (a signal handler)
+#: removes first (:func:`remove_in_flight`)
+_IN_FLIGHT: set = set()
+
+
+def remove_in_flight() -> None:
+    """Remove every temporary file being written (for a process about to end at once, e.g. on
+    Ctrl-C: no temporary is left and no target changes)."""
+    for tmp in list(_IN_FLIGHT):
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+    _IN_FLIGHT.clear()
+
+
 def write_target(path) -> Path:
     """The file that writing ``path`` replaces: ``path`` itself, or the file its symbolic link(s)
     point to."""
@@ -47,10 +62,15 @@ def _temporary(target: Path) -> tuple[int, Path]:
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
     for _ in range(100):
         tmp = target.with_name(f".{target.name}.{secrets.token_hex(4)}{TEMP_SUFFIX}")
+        _IN_FLIGHT.add(tmp)  # (before it exists: a signal between the two finds nothing to remove)
         try:
             return os.open(tmp, flags, 0o666), tmp
         except FileExistsError:
+            _IN_FLIGHT.discard(tmp)
             continue
+        except BaseException:
+            _IN_FLIGHT.discard(tmp)
+            raise
     raise FileExistsError(f"no free temporary name beside {target}")
 
 
@@ -76,6 +96,7 @@ def atomic_file(path, what: str | None = None) -> Iterator[BinaryIO]:
         except FileNotFoundError:
             pass
         os.replace(tmp, target)
+        _IN_FLIGHT.discard(tmp)
         tmp = None
     except OSError as e:
         if isinstance(e, OutputError):
@@ -85,6 +106,7 @@ def atomic_file(path, what: str | None = None) -> Iterator[BinaryIO]:
         if tmp is not None:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
+            _IN_FLIGHT.discard(tmp)
 
 
 def write_atomic(path, write: Callable[[BinaryIO], object], what: str | None = None) -> Path:
