@@ -15,6 +15,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -476,12 +477,18 @@ def run_all(R: Runner, only=None):
 
 # ----------------------------------------------------------------------------- the table
 
+def shown(text: str) -> str:
+    """A message as the table shows it: each case's temporary directory as $TMP, a tree as <tree>."""
+    text = re.sub(r"/tmp/tmp[A-Za-z0-9_]+", "$TMP", text)
+    return re.sub(r"/work/wt/[A-Za-z0-9_-]+", "<tree>", text)
+
+
 def cell(r):
     if r is None:
         return "–"
     text = f"**{r['status']}**"
     if r.get("first"):
-        text += f", {r['stderr_lines']} line{'s' if r['stderr_lines'] != 1 else ''}: `{r['first'][:160]}`"
+        text += f", {r['stderr_lines']} line{'s' if r['stderr_lines'] != 1 else ''}: `{shown(r['first'])[:170]}`"
     elif r.get("stderr_lines") == 0:
         text += ", silent"
     if r.get("note"):

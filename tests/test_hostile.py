@@ -75,8 +75,6 @@ def no_work(monkeypatch):
                          (race_exp, "simulate_race"), (bench, "run_bench"), (tires, "collect_tire_data"),
                          (tires, "meta_train_tires"), (mc_exp, "elbo_landscape")):
         monkeypatch.setattr(module, name, forbidden)
-    import metampc_drake.cli.training as cli_training
-    monkeypatch.setattr(cli_training, "meta_train", forbidden, raising=False)
     monkeypatch.setattr(training, "meta_train", forbidden)
 
 

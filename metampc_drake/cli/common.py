@@ -17,7 +17,7 @@ from ..config.defaults import MODEL_BACKENDS, RACE_BAND, RACE_SOLVER, RACE_V_MAX
 from .errors import (EXIT_BAD_FILE, EXIT_ENVIRONMENT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_COMPLETED,  # noqa: F401
                      EXIT_OK, EXIT_USAGE, UsageError, UserError)
 from .io import (PathRoles, check_output_dir, check_output_file, check_plot, check_track_band,  # noqa: F401
-                 file_record, load_model, load_track, plot_extensions, write_json)
+                 load_model, load_track, plot_extensions, write_json)
 
 #: seeds: Drake's RandomGenerator is a 32-bit Mersenne twister (a larger seed wraps round to a
 #: smaller one), so every seed a command uses (seed + i included) is in [0, 2**32)

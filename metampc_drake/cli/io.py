@@ -20,7 +20,7 @@ from ..files.output import TEMP_SUFFIX
 from .errors import UsageError, UserError
 
 __all__ = ["check_output_file", "check_output_dir", "plot_extensions", "check_plot", "PathRoles", "write_json",
-           "naming", "print_wrote", "load_model", "load_track", "check_track_band", "file_record"]
+           "naming", "print_wrote", "load_model", "load_track", "check_track_band"]
 
 
 # ----------------------------------------------------------------------------- single outputs
@@ -151,9 +151,9 @@ class PathRoles:
             self.roles.append(_Role(option, Path(path), True))
         return self
 
-    def output_dir(self, option, path, files=(), trees=(), reads=False):
+    def output_dir(self, option, path, files=(), trees=()):
         """The files ``files`` and subdirectories ``trees`` that a command writes in the directory
-        ``path`` (``reads``: it reads them too, as ``evaluate`` resumes)."""
+        ``path``."""
         if path is None:
             return self
         path = Path(path)
@@ -243,28 +243,9 @@ def print_wrote(*paths):
 
 # ----------------------------------------------------------------------------- inputs
 
-def file_record(path, method=None, system=None) -> dict:
-    """What a result records of an input file: its resolved path and SHA-256 (and a checkpoint's
-    method and system)."""
-    import hashlib
-
-    from ..files import open_regular
-    h = hashlib.sha256()
-    with open_regular(path) as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    record = {"path": str(Path(path).resolve())}
-    if method is not None:
-        record["method"] = method
-    if system is not None:
-        record["system"] = system
-    record["sha256"] = h.hexdigest()
-    return record
-
-
 def load_model(path, *, system, method=None, input_dim=1, output_dim=None, option="--checkpoint"):
-    """The run-time feature model of the checkpoint ``path`` and its :func:`file_record`: refused
-    (exit 1) unless it is a valid checkpoint of ``system`` (and, given, of ``method``: the
+    """The run-time feature model of the checkpoint ``path`` and what a result records of it (its
+    resolved path, method, system and the SHA-256 of the bytes loaded): refused (exit 1) unless it is a valid checkpoint of ``system`` (and, given, of ``method``: the
     controller it is raced with) with ``input_dim`` inputs and ``output_dim`` outputs."""
     from ..learning.checkpoint import CheckpointError, feature_model_from_checkpoint, read_checkpoint
     try:
