@@ -57,6 +57,8 @@ SEED_TOO_BIG = str(2 ** 32)
 BAD_ARGUMENTS = [
     # seeds: Drake's RandomGenerator is 32-bit (2**32 would repeat seed 0); negative seeds are no seed
     (["collect", "--out", "d.npz", "--seed", "-1"], "argument --seed: must be in [0, 2**32)"),
+    (["meta-test", "--checkpoint", "c.pt"], "the following arguments are required: --data"),
+    (["meta-train", "--out", "c.pt", "--holdout", "0.9"], "argument --holdout: must be in [0, 0.5]"),
     (["collect-tires", "--out", "d.npz", "--seed", SEED_TOO_BIG], "argument --seed: must be in [0, 2**32)"),
     (["meta-train", "--out", "c.pt", "--seed", "-1"], "argument --seed"),
     (["mountain-car", "--seed", "-5"], "argument --seed"),
@@ -155,17 +157,18 @@ def test_implausible_value_or_conflict_exits_2_with_one_line(tmp_path, monkeypat
 
 def test_rti_tightening_wider_than_the_track_exits_2(tmp_path, capsys, no_work):
     """The tightened band must leave room: the paper track's narrowest half width is about 0.227 m, the
-    margin the width less the 0.14 m band (0.087 m), or 0.03 m with ``--band none``; a tightening of
-    0.13 m, or 0.19 m without the band, still leaves a band (and reaches the race, here forbidden)."""
+    band keeps the width less 0.14 m (0.087 m) from each edge, or 0.03 m with ``--band none``, plus
+    the tightening; a tightening of 0.13 m, or 0.19 m without the band, still leaves room (and
+    reaches the race, here forbidden)."""
     code, err = run(["race", "--solver", "rti", "--rti-tightening", "0.15"], capsys)
-    assert code == 2 and "--rti-tightening 0.15 leaves no band" in err and "0.08714 m margin is 0.1400" in err, err
+    assert code == 2 and "the band leaves no room" in err and "keeps 0.2371 m from each edge" in err, err
     code, err = run(["race", "--solver", "rti", "--band", "none", "--rti-tightening", "0.2"], capsys)
-    assert code == 2 and "0.03 m margin is 0.19" in err, err
+    assert code == 2 and "keeps 0.2300 m from each edge" in err, err
     track = tmp_path / "narrow.json"
     track.write_text(json.dumps(_orca_circle(half_width=0.05)))
     for cmd in (["race"], ["evaluate", "--out", tmp_path / "ev"]):
         code, err = run([*cmd, "--track", track, "--solver", "rti", "--rti-tightening", "0.03"], capsys)
-        assert code == 2 and "leaves no band" in err and "is 0.0200 m" in err, err
+        assert code == 2 and "leaves no room" in err and "keeps 0.0600 m" in err, err
     assert not (tmp_path / "ev").exists()
     for argv in (["--rti-tightening", "0.13"], ["--band", "none", "--rti-tightening", "0.19"]):
         code, err = run(["race", "--solver", "rti", *argv, "--controller", "ground-truth"], capsys)
@@ -209,6 +212,8 @@ BAD_OUTPUTS = [
     (["collect", "--out", "{dir}"], "--out {dir}: is a directory"),
     (["collect-tires", "--out", "{file}/d.npz"], "is not a directory"),
     (["meta-train", "--out", "{dir}"], "--out {dir}: is a directory"),
+    (["meta-test", "--checkpoint", "c.pt", "--data", "d.npz", "--json", "{dir}"], "--json {dir}: is a directory"),
+    (["meta-test", "--checkpoint", "c.pt", "--data", "d.npz", "--plot", "{dir}/m.docx"], "cannot write .docx"),
     (["mountain-car", "--plot", "{dir}/m.docx"], "cannot write .docx"),
     (["mountain-car", "--json", "{dir}"], "is a directory"),
     (["elbo-landscape", "--plot", "{dir}/e.unknown"], "cannot write .unknown"),
@@ -258,6 +263,8 @@ BAD_FILES = [
     (["meta-train", "--out", "{tmp}/c.pt", "--data", "{garbage}"], "cannot load dataset {garbage}: not an .npz archive"),
     (["meta-train", "--out", "{tmp}/c.pt", "--system", "race-car", "--data", "{json}"], "not an .npz archive"),
     (["elbo-landscape", "--data", "{json}"], "cannot load dataset {json}: not an .npz archive"),
+    (["meta-test", "--checkpoint", "{json}", "--data", "{garbage}"], "checkpoint file {json} is not a torch checkpoint"),
+    (["meta-test", "--checkpoint", "{json}", "--data", "{missing}"], "cannot load dataset {missing}: no such file"),
     (["race", "--track", "{tmp}"], "cannot read track file"),
     (["elbo-landscape", "--data", "{missing}"], "cannot load dataset"),
     (["figures", "--out", "{tmp}/f", "--evaluate-dir", "{missing}"], "no such directory"),
@@ -414,7 +421,7 @@ def test_every_subcommand_is_covered():
     """Every subcommand has cases of a bad argument and of an output it cannot write; every one that
     reads an input file has a bad-file case (a new command must join the rule)."""
     commands = set(cli.build_parser()._subparsers._group_actions[0].choices)
-    assert commands == {"collect", "meta-train", "elbo-landscape", "mountain-car", "collect-tires", "race",
+    assert commands == {"collect", "meta-train", "meta-test", "elbo-landscape", "mountain-car", "collect-tires", "race",
                         "evaluate", "figures", "bench", "diagrams"}
     usage = {argv[0] for argv, _ in BAD_ARGUMENTS + IMPLAUSIBLE_OR_CONFLICTING}
     outputs = {argv[0] for argv, _ in BAD_OUTPUTS}
@@ -427,7 +434,7 @@ def test_every_subcommand_is_covered():
 @pytest.mark.parametrize("argv, code, needle", [
     (["race", "--seed", "-1"], 2, "argument --seed: must be in [0, 2**32)"),
     (["race", "--horizon", "100000"], 2, "argument --horizon: must be in 2..200"),
-    (["race", "--solver", "rti", "--rti-tightening", "0.5"], 2, "leaves no band"),
+    (["race", "--solver", "rti", "--rti-tightening", "0.5"], 2, "leaves no room"),
     (["race", "--track", "/dev/zero"], 1, "a character device, not a regular file"),
 ])
 def test_a_real_interpreter_gives_the_same_status_and_no_traceback(tmp_path, argv, code, needle):

@@ -137,6 +137,9 @@ OUTPUT_ON_INPUT = [
     (["elbo-landscape", "--data", "{D}", "--json", "{D}"], "--json {D}: is the input --data {D}"),
     (["collect", "--out", "{X}.npz", "--json", "{X}.npz"], "are the same file"),
     (["mountain-car", "--checkpoint", "{C}", "--json", "{C}"], "is the input --checkpoint {C}"),
+    (["meta-test", "--checkpoint", "{C}", "--data", "{D}", "--plot", "{D}.png", "--json", "{D}.png"],
+     "are the same file"),
+    (["meta-test", "--checkpoint", "{C}", "--data", "{D}", "--json", "{C}"], "is the input --checkpoint {C}"),
 ]
 
 
@@ -156,7 +159,7 @@ def test_01_evaluate_json_on_its_own_config_leaves_the_directory_resumable(tmp_p
     """The issue's case: ``evaluate --json DIR/config.json`` overwrote the configuration with the
     summary, so that DIR could not be resumed.  Refused now; DIR as it was."""
     from metampc_drake.experiments import evaluate as ev
-    config = ev.make_config(["ground-truth"], tire=(3.98, 1.27, 0.25), solver="rti", time_limit=0.1)
+    config = ev.make_config(["ground-truth"], tire=(3.98, 1.27, 0.25), time_limit=0.1)
     ev.prepare_directory(tmp_path / "ev", config)
     saved = digest(tmp_path / "ev" / "config.json")
     code, err = run(["evaluate", "--out", tmp_path / "ev", "--json", tmp_path / "ev" / "config.json"], capsys)
@@ -296,6 +299,7 @@ from metampc_drake.cli import main
 tmp = Path(sys.argv[1])
 fifo = tmp / "fifo"
 os.mkfifo(fifo)
+os.mkfifo(tmp / "fifo.csv")
 (tmp / "ev").mkdir()
 os.mkfifo(tmp / "ev" / "summary.json")
 (tmp / "ev2").mkdir()
@@ -304,23 +308,28 @@ cases = [["race", "--track", fifo], ["meta-train", "--out", tmp / "c.pt", "--dat
          ["elbo-landscape", "--data", fifo], ["race", "--controller", "mmpc", "--checkpoint", fifo],
          ["mountain-car", "--checkpoint", fifo], ["race", "--track", "/dev/zero"],
          ["figures", "--out", tmp / "f", "--evaluate-dir", tmp / "ev", "--only", "rmse_boxplot"],
-         ["evaluate", "--out", tmp / "ev2", "--methods", "ground-truth", "--realizations", "1", "--quiet"]]
+         ["evaluate", "--out", tmp / "ev2", "--methods", "ground-truth", "--realizations", "1", "--quiet"],
+         ["meta-train", "--out", tmp / "c.pt", "--data", tmp / "fifo.csv", "--inputs", "x", "--outputs", "y",
+          "--task-column", "task"],
+         ["meta-test", "--checkpoint", fifo, "--data", fifo],
+         ["meta-test", "--checkpoint", sys.argv[2], "--data", tmp / "fifo.csv", "--inputs", "x", "--outputs", "y",
+          "--task-column", "task"]]
 print(json.dumps([main([str(a) for a in argv]) for argv in cases]))
 """
 
 
 @pytest.mark.slow
 def test_04_fifos_and_devices_as_inputs_are_refused_at_once(tmp_path):
-    """A FIFO as ``--track``, ``--data``, ``--checkpoint``, an evaluation's ``summary.json`` or its
-    ``config.json`` (open() would block until a writer comes), and ``/dev/zero``: exit 1 each, one
-    line each, in a real process that a hang would time out."""
-    r = subprocess.run([sys.executable, "-c", _FIFO_CASES, str(tmp_path)], capture_output=True, text=True,
-                       timeout=180, cwd=tmp_path)
+    """A FIFO as ``--track``, ``--data`` (an .npz or a CSV task dataset), ``--checkpoint``, an
+    evaluation's ``summary.json`` or its ``config.json`` (open() would block until a writer comes),
+    and ``/dev/zero``: exit 1 each, one line each, in a real process that a hang would time out."""
+    r = subprocess.run([sys.executable, "-c", _FIFO_CASES, str(tmp_path), str(MC_CKPT)], capture_output=True,
+                       text=True, timeout=180, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout.splitlines()[-1]) == [1] * 8, r.stderr
+    assert json.loads(r.stdout.splitlines()[-1]) == [1] * 11, r.stderr
     lines = r.stderr.splitlines()
-    assert len(lines) == 8 and all(line.startswith("metampc: error: ") for line in lines), r.stderr
-    assert sum("a FIFO (named pipe), not a regular file" in line for line in lines) == 7, r.stderr
+    assert len(lines) == 11 and all(line.startswith("metampc: error: ") for line in lines), r.stderr
+    assert sum("a FIFO (named pipe), not a regular file" in line for line in lines) == 10, r.stderr
     assert "/dev/zero: it is a character device, not a regular file" in lines[5]
     assert not (tmp_path / "c.pt").exists() and not (tmp_path / "f").exists()
 
@@ -601,7 +610,7 @@ def test_09_a_summary_json_that_is_a_directory_is_refused_before_any_race(tmp_pa
 
 def test_09_the_library_refuses_it_before_the_races_too(tmp_path, monkeypatch):
     from metampc_drake.experiments import evaluate as ev
-    config = ev.make_config(["ground-truth"], tire=(3.98, 1.27, 0.25), solver="rti", time_limit=0.1)
+    config = ev.make_config(["ground-truth"], tire=(3.98, 1.27, 0.25), time_limit=0.1)
     monkeypatch.setattr(ev, "realization", lambda *a: pytest.fail("raced"))
     (tmp_path / "ev" / "summary.json").mkdir(parents=True)
     with pytest.raises(ev.EvaluationError, match="summary.json is a directory, not a regular file"):
@@ -643,27 +652,28 @@ def test_10_json_outputs_never_hold_bare_nan_tokens(tmp_path):
 
 # ----------------------------------------------------------------------------- 11: a track narrower than the band
 
-def test_11_a_track_narrower_than_the_cars_band_exits_1(tmp_path, capsys, no_work):
-    """1.5 mm wide: the MPCC keeps the car's centre 30 mm from each edge, no band is left; raced it
-    "completed" with the car up to 3 cm outside."""
+def test_11_a_track_narrower_than_the_cars_band_exits_2_before_any_work(tmp_path, capsys, no_work):
+    """1.5 mm wide: the MPCC keeps the car's centre 30 mm from each edge, no band is left (raced, it
+    "completed" with the car up to 3 cm outside).  ``RaceConfig.check_track`` refuses it, as it
+    refuses a tightening that leaves no room: an argument the track cannot take (exit 2)."""
     track = write_track(tmp_path / "t.json", half_width=0.00075)
     for argv in (["race", "--track", track], ["race", "--track", track, "--band", "none"],
                  ["evaluate", "--out", tmp_path / "ev", "--track", track]):
         code, err = run(argv, capsys)
-        assert code == 1 and one_line(err) and "narrowest half width 0.75 mm leaves no band" in err, err
+        assert code == 2 and one_line(err) and "the band leaves no room on track t" in err, err
+        assert "its narrowest half width is 0.0007 m, the band keeps 0.0300 m from each edge" in err
     assert listing(tmp_path) == ["t.json"]
     code, err = run(["race", "--track", write_track(tmp_path / "w.json", half_width=0.05), "--band", "none",
                      "--controller", "ground-truth"], capsys)
     assert code == 4 and "Forbidden" in err  # 50 mm leaves a 20 mm band: accepted (the race is forbidden here)
 
 
-def test_11_the_controller_refuses_it_in_the_library(tmp_path):
-    from metampc_drake.experiments.race import make_controller
-    from metampc_drake.models.tires import base_tire_pair
+def test_11_the_race_configuration_refuses_it_in_the_library():
+    from metampc_drake.experiments.race_config import RaceConfig
     from metampc_drake.models.track import Track
-    narrow = Track.from_dict(circle(half_width=0.00075))
-    with pytest.raises(ValueError, match="narrower than the car's band"):
-        make_controller("ground-truth", narrow, base_tire_pair(), solver="rti")
+    with pytest.raises(ValueError, match="the band leaves no room"):
+        RaceConfig().check_track(Track.from_dict(circle(half_width=0.00075)))
+    RaceConfig().check_track(Track.from_dict(circle(half_width=0.05)))  # 20 mm of band: accepted
 
 
 # ----------------------------------------------------------------------------- 12: numbers only
@@ -734,7 +744,7 @@ def test_13_the_race_json_records_the_checkpoints_path_method_and_sha256(tmp_pat
 
 def test_13_an_evaluation_records_the_checkpoints_and_refuses_a_mismatch(tmp_path):
     from metampc_drake.experiments import evaluate as ev
-    config = ev.make_config(["mmpc", "alpaca"], tire=(3.98, 1.27, 0.25), solver="rti", time_limit=0.1,
+    config = ev.make_config(["mmpc", "alpaca"], tire=(3.98, 1.27, 0.25), time_limit=0.1,
                             checkpoints={"alpaca": str(RACE_CKPT["alpaca"])})
     assert config["checkpoints"]["mmpc"] == {"shipped": SHIPPED["race-car"]["mmpc"],
                                              "sha256": hashlib.sha256(RACE_CKPT["mmpc"].read_bytes()).hexdigest()}

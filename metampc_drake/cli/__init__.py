@@ -28,13 +28,13 @@ from .errors import EXIT_OK, OneLineParser, ProcessGuard, UsageError
 
 __all__ = ["SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
 #: commands that run MPCs in this process: one BLAS/OpenMP/torch thread, set before numpy loads
-SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate")
+SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate", "meta-test")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="metampc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (mountain_car.add_collect, race.add_collect_tires, training.add_meta_train,
+    for add in (mountain_car.add_collect, race.add_collect_tires, training.add_meta_train, training.add_meta_test,
                 mountain_car.add_elbo_landscape, mountain_car.add_mountain_car, race.add_race, race.add_evaluate,
                 tools.add_bench, tools.add_diagrams, race.add_figures):
         add(sub)

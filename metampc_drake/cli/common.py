@@ -16,7 +16,7 @@ from ..bench.variants import RTI_TIGHTENING
 from ..config.defaults import MODEL_BACKENDS, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_SOLVERS, SLIP_MAX
 from .errors import (EXIT_BAD_FILE, EXIT_ENVIRONMENT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_COMPLETED,  # noqa: F401
                      EXIT_OK, EXIT_USAGE, UsageError, UserError)
-from .io import (PathRoles, check_output_dir, check_output_file, check_plot, check_track_band,  # noqa: F401
+from .io import (PathRoles, check_output_dir, check_output_file, check_plot,  # noqa: F401
                  load_model, load_track, plot_extensions, write_json)
 
 #: seeds: Drake's RandomGenerator is a 32-bit Mersenne twister (a larger seed wraps round to a
@@ -279,15 +279,12 @@ def check_rti_options(args):
 
 
 def check_rti_tightening(args, track, config):
-    """The tightened band must leave room: M < the track's narrowest half width − the MPCC's margin
-    (``config``: the race's :class:`~metampc_drake.experiments.race_config.RaceConfig`)."""
-    if not args.rti_tightening:
-        return
-    margin = config.margin(track)
-    room = track.narrowest_half_width() - margin
-    if args.rti_tightening >= room:
-        raise UsageError(f"--rti-tightening {args.rti_tightening:g} leaves no band: the track's narrowest half width "
-                         f"minus the {margin:.4g} m margin is {room:.4f} m")
+    """The band must leave room on the track (``config``: the race's
+    :class:`~metampc_drake.experiments.race_config.RaceConfig`; exit 2 otherwise)."""
+    try:
+        config.check_track(track)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 #: plausible tires: each of B, C, D within this factor of the paper's base rear tire

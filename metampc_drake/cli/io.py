@@ -20,7 +20,7 @@ from ..files.output import TEMP_SUFFIX
 from .errors import UsageError, UserError
 
 __all__ = ["check_output_file", "check_output_dir", "plot_extensions", "check_plot", "PathRoles", "write_json",
-           "naming", "print_wrote", "load_model", "load_track", "check_track_band"]
+           "naming", "print_wrote", "load_model", "load_track"]
 
 
 # ----------------------------------------------------------------------------- single outputs
@@ -245,21 +245,23 @@ def print_wrote(*paths):
 
 def load_model(path, *, system, method=None, input_dim=1, output_dim=None, option="--checkpoint"):
     """The run-time feature model of the checkpoint ``path`` and what a result records of it (its
-    resolved path, method, system and the SHA-256 of the bytes loaded): refused (exit 1) unless it is a valid checkpoint of ``system`` (and, given, of ``method``: the
-    controller it is raced with) with ``input_dim`` inputs and ``output_dim`` outputs."""
+    resolved path, method, system and the SHA-256 of the bytes loaded): refused (exit 1) unless it
+    is a valid checkpoint of ``system`` (None: any) and, given, of ``method`` (the controller it is
+    raced with), with ``input_dim`` inputs and ``output_dim`` outputs (None: any)."""
     from ..learning.checkpoint import CheckpointError, feature_model_from_checkpoint, read_checkpoint
     try:
         ckpt, sha = read_checkpoint(path)
     except CheckpointError as e:
         raise UserError(str(e)) from None
-    if ckpt["system"] != system:
+    if system is not None and ckpt["system"] != system:
         raise UserError(f"{option} {path}: a checkpoint for the {ckpt['system']!r} system, not the {system!r} one "
                         "this command runs")
     if method is not None and ckpt["method"] != method:
         raise UserError(f"{option} {path}: a checkpoint of method {ckpt['method']!r}, not {method!r} (the controller "
                         "given): pass the checkpoint of that method")
     model = feature_model_from_checkpoint(ckpt)
-    if model.features.input_dim != input_dim or (output_dim is not None and model.output_dim != output_dim):
+    if ((input_dim is not None and model.features.input_dim != input_dim)
+            or (output_dim is not None and model.output_dim != output_dim)):
         raise UserError(f"{option} {path}: not a {system} checkpoint (input_dim {model.features.input_dim}, output_dim "
                         f"{model.output_dim}; expected {input_dim} and {output_dim})")
     return model, {"path": str(Path(path).resolve()), "method": ckpt["method"], "system": ckpt["system"],
@@ -277,15 +279,3 @@ def load_track(path):
         raise UserError(str(e)) from None
     except (ValueError, FloatingPointError, OverflowError, ZeroDivisionError) as e:  # geometry failures, named
         raise UserError(f"track {path}: degenerate geometry: {type(e).__name__}: {e}") from None
-
-
-def check_track_band(track, config, option="--track"):
-    """A track narrower than the car's band is refused (exit 1): the MPCC keeps the car's centre
-    :meth:`~metampc_drake.experiments.race_config.RaceConfig.margin` from each edge, and at its
-    narrowest the track must leave room for the centre beyond that."""
-    margin = config.margin(track)
-    narrowest = track.narrowest_half_width()
-    if not narrowest - margin > 0.0 or not math.isfinite(narrowest):
-        where = "the paper's track" if config.track is None else f"{option} {config.track}"
-        raise UserError(f"{where}: its narrowest half width {1e3 * narrowest:.3g} mm leaves no band for the car's "
-                        f"centre: the MPCC keeps {1e3 * margin:.3g} mm from each edge")

@@ -54,6 +54,25 @@ class NpzReader:
             raise DatasetError(f"{self.path}: not a {self.what} (format {self.fmt!r} expected)")
         return self
 
+    @staticmethod
+    def format_of(path) -> str | None:
+        """The ``format`` string of the ``.npz`` archive ``path`` (None: it has none); a file that is not
+        a regular file or not an archive is a :class:`DatasetError`."""
+        path = Path(path)
+        try:
+            with open_regular(path) as f:
+                if not zipfile.is_zipfile(f):
+                    raise DatasetError(f"{path}: not an .npz archive (the format `metampc collect` writes)")
+                f.seek(0)
+                with np.load(f, allow_pickle=False) as z:
+                    return str(z["format"]) if "format" in z.files and z["format"].shape == () else None
+        except NotARegularFile as e:
+            raise DatasetError(f"{path}: it is {e.strerror}") from None
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+            if isinstance(e, DatasetError):
+                raise
+            raise DatasetError(f"{path}: not a readable .npz archive ({e})") from None
+
     def __exit__(self, *exc):
         self.close()
         return False
