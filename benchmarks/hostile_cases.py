@@ -502,7 +502,7 @@ def table(before: dict, after: dict) -> str:
     lines = ["| case | what | before | after |", "|---|---|---|---|"]
     for k in keys:
         what = (after.get(k) or before.get(k))["what"]
-        lines.append(f"| {k} | {what} | {cell(before.get(k))} | {cell(after.get(k))} |")
+        lines.append(f"| {k} | {what.replace('|', chr(92) + '|')} | {cell(before.get(k))} | {cell(after.get(k))} |")
     return "\n".join(lines) + "\n"
 
 
