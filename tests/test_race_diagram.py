@@ -454,7 +454,7 @@ def test_cli_bad_tire_exits_2(tmp_path, value):
                 cwd=tmp_path)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
-    assert r.stderr.lstrip().startswith("usage: metampc race")
+    assert r.stderr.startswith("metampc race: error: ") and r.stderr.count("\n") == 1  # one line, no usage
     assert f"argument --tire: expected three positive numbers B,C,D, got {value!r}" in r.stderr
     assert list(tmp_path.iterdir()) == []
 
