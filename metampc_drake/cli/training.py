@@ -7,41 +7,45 @@ from __future__ import annotations
 
 import time
 
-from ..data import data_path
-from .common import (UsageError, UserError, add_common, check_npz, check_output_file, check_plot, int_range,
+from ..data import SHIPPED_DATASET, data_path
+from .common import (PathRoles, UsageError, UserError, add_common, check_output_file, check_plot, int_range,
                      nonnegative_float, positive_float, positive_int, seed_arg, write_json)
+from .io import naming, print_wrote
 from .mountain_car import check_data_source, collected_or_shipped
 
 METHODS = ("cosine", "mmpc", "mmpc-gp", "alpaca")
 #: the methods of ``--data`` with a task dataset
 DATA_METHODS = ("mmpc", "mmpc-gp", "alpaca")
 MOUNTAIN_CAR_PRIOR_SPREAD = 4.0
+TIRE_DATASET = "race_car_tire_tasks.npz"
 
 
 def _tire_data(args):
     from ..experiments import tires
-    if args.data:
-        check_npz(args.data)
-        try:
-            return tires.load_tire_data(args.data)
-        except (OSError, ValueError, KeyError) as e:
-            raise UserError(f"cannot load dataset {args.data}: {e}") from None
+    from ..experiments.dataset_file import DatasetError
     if args.collect:
         return tires.collect_tire_data(seed0=args.seed, solver=args.solver, progress=not args.quiet)
-    return tires.load_tire_data(data_path("race_car_tire_tasks.npz"))
+    path = args.data or data_path(TIRE_DATASET)
+    try:
+        return tires.load_tire_data(path)
+    except DatasetError as e:  # it names the file itself
+        raise UserError(f"cannot load dataset {e}") from None
 
 
 def cmd_meta_train(args):
     from ..experiments import mountain_car as exp
-    from ..learning.checkpoint import save_checkpoint
     from ..learning.training import meta_train
     check_data_source(args)
     check_output_file(args.out, "--out")
     check_output_file(args.json, "--json")
+    system = args.system or "mountain-car"
+    data_file = None if args.collect else (args.data or data_path(TIRE_DATASET if system == "race-car"
+                                                                  else SHIPPED_DATASET))
+    PathRoles().input("--data", data_file).output("--out", args.out).output("--json", args.json).check()
     if _is_user_data(args):
         return _meta_train_data(args)
     _refuse_data_options(args)
-    args.system = args.system or "mountain-car"
+    args.system = system
     t0 = time.perf_counter()
     if args.system == "race-car":
         # 14 single-output tasks (7 front + 7 rear) over one basis -> 2-output checkpoint (experiments/tires.py)
@@ -56,15 +60,26 @@ def cmd_meta_train(args):
         ckpt = meta_train(exp.training_tasks(data), args.method, num_features=args.features, seed=args.seed,
                           system=args.system, progress=not args.quiet,
                           prior_spread=MOUNTAIN_CAR_PRIOR_SPREAD if args.prior_spread is None else args.prior_spread)
-    save_checkpoint(ckpt, args.out)
+    _save(ckpt, args, data_file)
     info = ckpt["training"]
     summary = {"method": args.method, "system": args.system, "features": int(ckpt["num_features"]),
                "seed": args.seed, "steps": int(info["steps"]), "final_loss": float(info["final_loss"]),
                "seconds": float(info["seconds"]), "param_count": int(info["param_count"]),
                "wall_seconds": time.perf_counter() - t0, "out": str(args.out)}
+    wrote = write_json(args.json, summary)
     print(f"{args.method}: {summary['steps']} steps, final loss {summary['final_loss']:.4f}, "
           f"{summary['param_count']} parameters, {summary['seconds']:.1f} s -> {args.out}")
-    write_json(args.json, summary)
+    print_wrote(wrote)
+
+
+def _save(ckpt, args, data_file):
+    """Write the checkpoint (atomically); a checkpoint that training made unusable (a dataset it could
+    not fit) is the data's fault: exit 1."""
+    from ..learning.checkpoint import CheckpointError, save_checkpoint
+    try:
+        save_checkpoint(ckpt, args.out)
+    except CheckpointError as e:
+        raise UserError(f"meta-training on {data_file or 'the collected data'} gave no usable checkpoint: {e}") from None
 
 
 def _is_user_data(args) -> bool:
@@ -76,6 +91,9 @@ def _is_user_data(args) -> bool:
     path = Path(args.data)
     if not path.exists():
         raise UserError(f"cannot load dataset {path}: no such file")
+    if not path.is_file():  # a FIFO, a device, a directory: refused at once, never opened
+        from ..files import file_kind
+        raise UserError(f"cannot load dataset {path}: it is {file_kind(path.stat().st_mode)}, not a regular file")
     return path.suffix.lower() == ".csv" or is_task_dataset(path)
 
 
@@ -112,7 +130,6 @@ def _meta_train_data(args):
     if args.collect or args.no_mirror:
         raise UsageError("--collect and --no-mirror are for --system mountain-car / race-car")
     ds = load_task_data(args)  # exit 1 on bad data, before any training
-    from ..learning.checkpoint import save_checkpoint
     from ..learning.training import DATA_SETTINGS, meta_train
     over = {"num_features": args.features, "seed": args.seed}
     for key in ("max_steps", "batch_size", "gp_points", "holdout"):
@@ -126,7 +143,7 @@ def _meta_train_data(args):
                       task_labels=[lab for _, _, lab in ds.tasks()], **over)
     ckpt["training"]["dataset"] = {"path": str(args.data), "input_names": list(ds.input_names),
                                    "output_names": list(ds.output_names), "task_ids": ds.task_ids}
-    save_checkpoint(ckpt, args.out)
+    _save(ckpt, args, args.data)
     info = ckpt["training"]
     hold = info.get("holdout")
     sub = info.get("subsample")
@@ -139,24 +156,27 @@ def _meta_train_data(args):
                "held_out": None if hold is None else {"best_step": hold["best_step"],
                                                       "best_score": hold["best_score"], "rule": hold["rule"]},
                "subsample": sub, "minibatch": None if mb is None else {k: v for k, v in mb.items()}}
+    wrote = write_json(args.json, summary)
     stop = info["stopped"] + (f"; the held-out score's best step {hold['best_step']} kept" if hold else "")
     print(f"{args.method}: {summary['steps']} steps ({stop}), {summary['param_count']} parameters, "
           f"{summary['seconds']:.1f} s -> {args.out}")
     if sub:
         print(f"{args.method}: the exact GP is trained on subsets: {sub['rule']}")
     print(f"online prior: {ckpt['prior']['rule']}")
-    write_json(args.json, summary)
+    print_wrote(wrote)
 
 
 def cmd_meta_test(args):
     """Replay the checkpoint's online regression on every task of ``--data`` beside both baselines."""
     check_output_file(args.json, "--json")
     check_plot(args.plot)
+    (PathRoles().input("--checkpoint", args.checkpoint).input("--data", args.data).output("--json", args.json)
+     .output("--plot", args.plot).check())
     from .common import load_model
     from pathlib import Path
     if not Path(args.data).exists():
         raise UserError(f"cannot load dataset {args.data}: no such file")
-    model = load_model(args.checkpoint)
+    model, record = load_model(args.checkpoint, system=None, input_dim=None)  # (any system: the data's dims below)
     ds = _meta_test_data(args)
     if ds.input_dim != model.features.input_dim or ds.output_dim != model.output_dim:
         raise UserError(f"{args.data}: {ds.input_dim} inputs and {ds.output_dim} outputs, but {args.checkpoint} "
@@ -181,15 +201,10 @@ def cmd_meta_test(args):
     def mean(key):
         vals = [row[key] for row in rows]
         return None if any(v is None for v in vals) else float(np.mean(vals))
-    payload = {"checkpoint": str(args.checkpoint), "data": str(args.data), "method": ck["method"],
+    payload = {"checkpoint": record, "data": str(args.data), "method": ck["method"],
                "tasks": rows, "mean": {"rmse": mean("rmse"), "baseline_zero_rmse": mean("baseline_zero_rmse"),
                                        "baseline_linear_rmse": mean("baseline_linear_rmse"),
                                        "coverage_2sigma": mean("coverage_2sigma")}}
-    print(f"{'task':>12} {'n':>7} {'RMSE':>10} {'±2σ cov.':>9} {'linear BLR':>11} {'zero':>10}")
-    for row in rows:
-        lin_txt = "n/a" if row["baseline_linear_rmse"] is None else f"{row['baseline_linear_rmse']:.5g}"
-        print(f"{row['task']:>12} {row['n']:>7} {row['rmse']:>10.5g} {100 * row['coverage_2sigma']:>8.1f}% "
-              f"{lin_txt:>11} {row['baseline_zero_rmse']:>10.5g}")
     m = payload["mean"]
     cands = {ck["method"]: m["rmse"], "linear BLR": m["baseline_linear_rmse"], "zero": m["baseline_zero_rmse"]}
     cands = {k: v for k, v in cands.items() if v is not None}
@@ -198,16 +213,23 @@ def cmd_meta_test(args):
                for row in rows)
     payload["winner"] = winner
     payload["tasks_won"] = int(wins)
-    print(f"mean over {len(rows)} tasks: {ck['method']} {m['rmse']:.5g}, linear BLR "
-          f"{'n/a (the checkpoint stores no linear baseline)' if m['baseline_linear_rmse'] is None else format(m['baseline_linear_rmse'], '.5g')}"
-          f", zero {m['baseline_zero_rmse']:.5g}: {winner} won ({ck['method']} best on {wins} of {len(rows)} tasks)")
-    write_json(args.json, payload)
+    wrote = [write_json(args.json, payload)]
     if args.plot:
         from ..analysis.plotting import plot_meta_test
         r0 = results[0]
-        plot_meta_test(payload, {"y": r0.y[:, 0].tolist(), "mean": r0.mean[:, 0].tolist(), "var": r0.var[:, 0].tolist(),
-                                 "output": ds.output_names[0]}, args.plot)
-        print(f"wrote {args.plot}")
+        with naming("--plot", args.plot):
+            plot_meta_test(payload, {"y": r0.y[:, 0].tolist(), "mean": r0.mean[:, 0].tolist(),
+                                     "var": r0.var[:, 0].tolist(), "output": ds.output_names[0]}, args.plot)
+        wrote.append(args.plot)
+    print(f"{'task':>12} {'n':>7} {'RMSE':>10} {'±2σ cov.':>9} {'linear BLR':>11} {'zero':>10}")
+    for row in rows:
+        lin_txt = "n/a" if row["baseline_linear_rmse"] is None else f"{row['baseline_linear_rmse']:.5g}"
+        print(f"{row['task']:>12} {row['n']:>7} {row['rmse']:>10.5g} {100 * row['coverage_2sigma']:>8.1f}% "
+              f"{lin_txt:>11} {row['baseline_zero_rmse']:>10.5g}")
+    print(f"mean over {len(rows)} tasks: {ck['method']} {m['rmse']:.5g}, linear BLR "
+          f"{'n/a (the checkpoint stores no linear baseline)' if m['baseline_linear_rmse'] is None else format(m['baseline_linear_rmse'], '.5g')}"
+          f", zero {m['baseline_zero_rmse']:.5g}: {winner} won ({ck['method']} best on {wins} of {len(rows)} tasks)")
+    print_wrote(*wrote)
 
 
 def _meta_test_data(args):
@@ -215,15 +237,14 @@ def _meta_test_data(args):
         return load_task_data(args)
     # the package's own layouts: the mountain car's tasks, the tires' 14 single-output tasks
     from ..learning.datasets import DatasetError, make_dataset
-    check_npz(args.data)
     import numpy as np
-    try:
-        with np.load(args.data, allow_pickle=False) as z:
-            fmt = str(z["format"]) if "format" in z.files else None
-    except (OSError, ValueError) as e:
-        raise UserError(f"cannot load dataset {args.data}: {e}") from None
     from ..experiments import mountain_car as exp
     from ..experiments import tires
+    from ..experiments.dataset_file import DatasetError as FileError, NpzReader
+    try:
+        fmt = NpzReader.format_of(args.data)
+    except FileError as e:
+        raise UserError(f"cannot load dataset {e}") from None
     try:
         if fmt == exp.DATASET_FORMAT:
             tasks = exp.training_tasks(exp.load_dataset(args.data))

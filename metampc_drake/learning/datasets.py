@@ -25,6 +25,7 @@ take), :func:`make_dataset`, :func:`save_dataset`, :func:`load_dataset`, :func:`
 from __future__ import annotations
 
 import csv
+import io
 import json
 import zipfile
 from dataclasses import dataclass
@@ -32,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import write_atomically
+from ..files import NotARegularFile, open_regular, write_atomic
 
 __all__ = ["MAX_INPUTS", "MAX_OUTPUTS", "FORMAT", "DatasetError", "TaskDataset", "make_dataset", "save_dataset",
            "load_dataset", "read_csv", "is_task_dataset"]
@@ -184,24 +185,44 @@ def save_dataset(ds: TaskDataset, path) -> Path:
               "input_names": np.array(ds.input_names), "output_names": np.array(ds.output_names)}
     if ds.t is not None:
         arrays["t"] = ds.t
-    return write_atomically(path, lambda f: np.savez(f, **arrays))
+    return write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
 def is_task_dataset(path) -> bool:
     """True for an ``.npz`` holding ``x``, ``y`` and ``task`` (not the mountain-car or tire layouts)."""
-    path = Path(path)
-    if not (path.is_file() and zipfile.is_zipfile(path)):
+    try:
+        with open_regular(path) as f:
+            if not zipfile.is_zipfile(f):
+                return False
+            f.seek(0)
+            with np.load(f, allow_pickle=False) as z:
+                return {"x", "y", "task"} <= set(z.files)
+    except (OSError, ValueError, zipfile.BadZipFile):
         return False
-    with np.load(path, allow_pickle=False) as z:
-        return {"x", "y", "task"} <= set(z.files)
+
+
+def _open(path: Path, src: str):
+    """``path`` opened for binary reading, a regular file only (a FIFO or device refused at once)."""
+    try:
+        return open_regular(path)
+    except NotARegularFile as e:
+        raise DatasetError(f"{src}: it is {e.strerror}") from None
+    except OSError as e:
+        raise DatasetError(f"{src}: cannot read: {e.strerror or e}") from None
 
 
 def _load_npz(path: Path) -> TaskDataset:
     src = str(path)
-    if not zipfile.is_zipfile(path):
-        raise DatasetError(f"{src}: not an .npz archive")
+    with _open(path, src) as f:
+        if not zipfile.is_zipfile(f):
+            raise DatasetError(f"{src}: not an .npz archive")
+        f.seek(0)
+        return _load_npz_file(f, src)
+
+
+def _load_npz_file(f, src: str) -> TaskDataset:
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with np.load(f, allow_pickle=False) as z:
             files = set(z.files)
             missing = [k for k in ("x", "y", "task") if k not in files]
             if missing:
@@ -257,7 +278,7 @@ def read_csv(path, inputs, outputs, task_column, time_column=None) -> TaskDatase
     if not inputs or not outputs:
         raise DatasetError(f"{src}: give at least one input and one output column")
     try:
-        with open(path, newline="") as f:
+        with io.TextIOWrapper(_open(path, src), newline="") as f:
             reader = csv.reader(f)
             header = next(reader, None)
             if header is None:
