@@ -46,6 +46,18 @@ class FeatureMap:
             raise ValueError("batch_derivative is defined for 1-D inputs only")
         return self._batch_derivative(np.asarray(x, dtype=float).reshape(-1, 1))
 
+    def batch_jacobian(self, X) -> np.ndarray:
+        """∂Φ/∂x (N, E, d) at N inputs X (N, d): analytic, for an MPC's constraint Jacobians."""
+        X = np.asarray(X, dtype=float)
+        if X.ndim == 1 and self.input_dim == 1:
+            X = X[:, None]
+        if X.ndim != 2 or X.shape[1] != self.input_dim:
+            raise ValueError(f"batch input must have shape (N, {self.input_dim}), got {X.shape}")
+        return self._batch_jacobian(X)
+
+    def _batch_jacobian(self, X):  # pragma: no cover - abstract
+        raise NotImplementedError
+
     def _eval(self, x):  # pragma: no cover - abstract
         raise NotImplementedError
 
@@ -75,6 +87,9 @@ class CosineFeatures(FeatureMap):
 
     def _batch_derivative(self, X):
         return self.Ts * self.omega * np.sin(self.omega * X)
+
+    def _batch_jacobian(self, X):
+        return self._batch_derivative(X)[:, :, None]
 
 
 class SoRFeatures(FeatureMap):
@@ -106,6 +121,11 @@ class SoRFeatures(FeatureMap):
     def _batch_derivative(self, X):
         diff = X - self.Z[:, 0][None, :]  # (N, E)
         return self._batch(X) * (2.0 * self._c) * diff
+
+    def _batch_jacobian(self, X):
+        diff = X[:, None, :] - self.Z[None, :, :]  # (N, E, d)
+        sq = (diff**2).sum(-1)
+        return (self.outputscale * np.exp(self._c * sq) * (2.0 * self._c))[:, :, None] * diff
 
 
 class NeuralFeatures(FeatureMap):
@@ -148,6 +168,17 @@ class NeuralFeatures(FeatureMap):
                 h = np.tanh(h)
                 dh = dh * (1.0 - h * h)
         return dh
+
+    def _batch_jacobian(self, X):
+        h = X  # forward mode: J = ∂h/∂x, (N, width, d)
+        J = np.broadcast_to(np.eye(X.shape[1]), (X.shape[0], X.shape[1], X.shape[1]))
+        last = len(self.weights) - 1
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h, J = h @ W.T + b, W @ J
+            if i < last:
+                h = np.tanh(h)
+                J = (1.0 - h * h)[:, :, None] * J
+        return J
 
 
 class FeatureModel:
