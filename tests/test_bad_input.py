@@ -37,6 +37,7 @@ def no_work(monkeypatch):
     patching, so that none binds a patched name for good."""
     from metampc_drake.analysis import figures
     from metampc_drake.bench import runner as bench
+    from metampc_drake.experiments import cart_pole as cp_exp
     from metampc_drake.experiments import evaluate as ev
     from metampc_drake.experiments import mountain_car as mc_exp
     from metampc_drake.experiments import race as race_exp
@@ -46,7 +47,8 @@ def no_work(monkeypatch):
         raise Forbidden("work started before the arguments were checked")
 
     for module, name in ((race_exp, "race"), (ev, "evaluate"), (mc_exp, "evaluate"), (mc_exp, "collect"),
-                         (race_exp, "simulate_race"), (bench, "run_bench"), (tires, "collect_tire_data")):
+                         (race_exp, "simulate_race"), (bench, "run_bench"), (tires, "collect_tire_data"),
+                         (cp_exp, "evaluate"), (cp_exp, "collect"), (cp_exp, "CartPoleSetup")):
         monkeypatch.setattr(module, name, forbidden)
 
 
@@ -58,6 +60,13 @@ BAD_ARGUMENTS = [
     # seeds: Drake's RandomGenerator is 32-bit (2**32 would repeat seed 0); negative seeds are no seed
     (["collect", "--out", "d.npz", "--seed", "-1"], "argument --seed: must be in [0, 2**32)"),
     (["collect-tires", "--out", "d.npz", "--seed", SEED_TOO_BIG], "argument --seed: must be in [0, 2**32)"),
+    (["collect-cart-pole", "--out", "d.npz", "--seed", "-1"], "argument --seed: must be in [0, 2**32)"),
+    (["collect-cart-pole", "--out", "d.npz", "--tasks", "all"], "argument --tasks: invalid choice: 'all'"),
+    (["cart-pole", "--tasks", "5"], "argument --tasks: held-out task indices are 0, 1 and 2, got '5'"),
+    (["cart-pole", "--controllers", "mmpc,lqr"], "argument --controllers: unknown controller(s) lqr"),
+    (["cart-pole", "--seeds", "0"], "argument --seeds: must be in 1..1000"),
+    (["cart-pole", "--seed", str(2 ** 32 - 5), "--seeds", "10"], "uses seeds up to 4294967300, beyond 2**32 - 1"),
+    (["cart-pole", "--checkpoint", "cosine=c.pt"], "--checkpoint 'cosine=c.pt': expected METHOD=CKPT"),
     (["meta-train", "--out", "c.pt", "--seed", "-1"], "argument --seed"),
     (["mountain-car", "--seed", "-5"], "argument --seed"),
     (["race", "--seed", "-1"], "argument --seed: must be in [0, 2**32)"),
@@ -212,6 +221,9 @@ BAD_OUTPUTS = [
     (["collect", "--out", "{dir}"], "--out {dir}: is a directory"),
     (["collect-tires", "--out", "{file}/d.npz"], "is not a directory"),
     (["meta-train", "--out", "{dir}"], "--out {dir}: is a directory"),
+    (["collect-cart-pole", "--out", "{dir}"], "--out {dir}: is a directory"),
+    (["cart-pole", "--json", "{dir}"], "--json {dir}: is a directory"),
+    (["cart-pole", "--plot", "{dir}/c.docx"], "cannot write .docx"),
     (["mountain-car", "--plot", "{dir}/m.docx"], "cannot write .docx"),
     (["mountain-car", "--json", "{dir}"], "is a directory"),
     (["elbo-landscape", "--plot", "{dir}/e.unknown"], "cannot write .unknown"),
@@ -251,6 +263,8 @@ def test_missing_parent_directories_are_created_when_the_output_is_written(tmp_p
 # ----------------------------------------------------------------------------- exit 1: files
 
 BAD_FILES = [
+    (["cart-pole", "--controllers", "mmpc", "--checkpoint", "mmpc={garbage}"], "{garbage}"),
+    (["cart-pole", "--checkpoint", "alpaca={missing}"], "checkpoint file not found: {missing}"),
     (["race", "--track", "{missing}"], "{missing}"),
     (["race", "--track", "{garbage}"], "{garbage}"),
     (["race", "--checkpoint", "{json}"], "checkpoint file {json} is not a torch checkpoint (looks like JSON)"),
@@ -416,12 +430,12 @@ def test_every_subcommand_is_covered():
     reads an input file has a bad-file case (a new command must join the rule)."""
     commands = set(cli.build_parser()._subparsers._group_actions[0].choices)
     assert commands == {"collect", "meta-train", "elbo-landscape", "mountain-car", "collect-tires", "race",
-                        "evaluate", "figures", "bench", "diagrams"}
+                        "evaluate", "figures", "bench", "diagrams", "collect-cart-pole", "cart-pole"}
     usage = {argv[0] for argv, _ in BAD_ARGUMENTS + IMPLAUSIBLE_OR_CONFLICTING}
     outputs = {argv[0] for argv, _ in BAD_OUTPUTS}
     files = {argv[0] for argv, _ in BAD_FILES}
     assert usage == commands and outputs == commands
-    assert files == commands - {"collect", "collect-tires", "bench", "diagrams"}  # these read no file
+    assert files == commands - {"collect", "collect-tires", "bench", "diagrams", "collect-cart-pole"}  # no file read
 
 
 @pytest.mark.slow

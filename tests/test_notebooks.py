@@ -65,7 +65,7 @@ def _kernel_prefix(nb) -> str:
     raise AssertionError("the injected cell did not run")
 
 
-@pytest.mark.parametrize("name", ["mountain_car.ipynb", "race_car.ipynb", "monte_carlo.ipynb"])
+@pytest.mark.parametrize("name", ["mountain_car.ipynb", "race_car.ipynb", "monte_carlo.ipynb", "cart_pole.ipynb"])
 def test_notebook_is_committed_clean(name):
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     nbformat.validate(nb)
@@ -154,3 +154,33 @@ def test_monte_carlo_notebook_reads_an_evaluation_and_agrees_with_its_summary(tm
         assert out["methods"][m]["rmse_median"] == summary["methods"][m]["median"]
         assert out["methods"][m]["solver_failures"] == summary["methods"][m]["solver_failures"]
     assert out["methods"]["mmpc"]["rmse_median"] < out["methods"]["nominal"]["rmse_median"]
+
+
+@pytest.mark.slow
+def test_cart_pole_notebook(tmp_path):
+    nb = execute_notebook("cart_pole.ipynb", {"TASK": 0, "SEED": 2, "DURATION": 3.0, "OUT_DIR": str(tmp_path)},
+                          tmp_path)
+    assert Path(_kernel_prefix(nb)).resolve() == Path(sys.prefix).resolve()
+    summary = json.loads((tmp_path / "cart_pole_summary.json").read_text())
+    # independent path: the experiment runs the same diagram with the same seed
+    from metampc_drake.data import data_path
+    from metampc_drake.experiments import cart_pole as cp
+    from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
+    model = feature_model_from_checkpoint(data_path("cart_pole_mmpc.pt"))
+    setup = cp.CartPoleSetup()
+    run = cp.closed_loop(setup, "mmpc", cp.TEST_TASKS[0], 2, model, duration=3.0)
+    assert summary["time_to_balance"] == run["time_to_balance"] < 3.0
+    assert summary["solver_failures"] == run["failures"]
+    # the notebook's one-step predictions, recomputed from the experiment's logs: each step's
+    # estimate is the batch posterior of the measurements before it (the BLR estimator's math)
+    from metampc_drake.learning import blr
+    residual = setup.residual.with_features(model.features)
+    Z, Y = residual.measurements(run["x"], run["u"])
+    Phi = model.features.batch(Z)
+    pred = np.empty_like(Y)
+    for k in range(len(Y)):
+        for d in range(2):
+            mean, _ = blr.batch_posterior(model.prior_mean[d], model.prior_cov[d], model.noise_var[d], Phi[:k], Y[:k, d])
+            pred[k, d] = Phi[k] @ mean
+    assert math.isclose(summary["residual_rmse_online"], float(np.sqrt(np.mean((pred - Y) ** 2))), rel_tol=1e-6)
+    assert summary["residual_rmse_online"] < summary["residual_rmse_prior"] < summary["residual_rmse_zero"]

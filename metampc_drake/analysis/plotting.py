@@ -194,3 +194,25 @@ def draw_track(ax, track, *, highlight=None, highlight_color="tab:orange", centr
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
+
+
+def plot_cart_pole(payload: dict, path):
+    """Time to swing up and balance per held-out task and controller (``metampc cart-pole``): one
+    dot per noise seed, the median as a bar; runs that never balance sit on the top line."""
+    runs, tasks = payload["runs"], payload["tasks"]
+    names = list(dict.fromkeys(r["controller"] for r in runs))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(3.6 * len(tasks), 3.4), squeeze=False)
+    finite = [r["time_to_balance"] for r in runs if np.isfinite(r["time_to_balance"])]
+    top = 1.1 * max(finite + [1.0])
+    for ti, ax in enumerate(axes[0]):
+        for j, name in enumerate(names):
+            t = np.array([r["time_to_balance"] for r in runs if r["task"] == ti and r["controller"] == name])
+            shown = np.where(np.isfinite(t), t, top)
+            ax.scatter(np.full(len(t), j) + np.linspace(-0.15, 0.15, len(t)), shown, s=10, alpha=0.7)
+            ax.hlines(np.median(shown), j - 0.3, j + 0.3, color="k")
+        ax.axhline(top, color="0.6", lw=0.8, ls="--")
+        ax.set_xticks(range(len(names)), names, rotation=30)
+        task = tasks[ti]
+        ax.set_title(f"task {ti}: cart +{task['cart_payload']:g} kg, pole +{task['pole_payload']:g} kg", fontsize=9)
+        ax.set_ylabel("time to swing up and balance (s)" if ti == 0 else "")
+    save_figure(fig, path)

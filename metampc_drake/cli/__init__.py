@@ -8,7 +8,7 @@ evaluation directory); 3 the run finished but its result is not what was asked f
 did not complete its laps, a mountain car that did not always reach the goal, an evaluation with
 races that did not complete); 4 an unexpected error (a bug: ``METAMPC_DEBUG=1`` shows its
 traceback); 130 interrupted.  Every error is one line on stderr, never a traceback.  One module
-per command family: :mod:`.mountain_car`, :mod:`.training`, :mod:`.race`, :mod:`.tools`; shared
+per command family: :mod:`.mountain_car`, :mod:`.training`, :mod:`.race`, :mod:`.cart_pole`, :mod:`.tools`; shared
 argument types, checks and loaders in :mod:`.common`.
 """
 
@@ -20,13 +20,13 @@ import sys
 
 from ..data import SHIPPED, SHIPPED_DATASET, data_path
 from ..config.defaults import UNSEEN_TIRE
-from . import mountain_car, race, tools, training
+from . import cart_pole, mountain_car, race, tools, training
 from .common import (EXIT_BAD_FILE, EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, UsageError, UserError,
                      single_thread)
 
 __all__ = ["SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
 #: commands that run MPCs in this process: one BLAS/OpenMP/torch thread, set before numpy loads
-SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate")
+SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate", "collect-cart-pole", "cart-pole")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (mountain_car.add_collect, race.add_collect_tires, training.add_meta_train,
                 mountain_car.add_elbo_landscape, mountain_car.add_mountain_car, race.add_race, race.add_evaluate,
-                tools.add_bench, tools.add_diagrams, race.add_figures):
+                cart_pole.add_collect_cart_pole, cart_pole.add_cart_pole, tools.add_bench, tools.add_diagrams,
+                race.add_figures):
         add(sub)
     return parser
 

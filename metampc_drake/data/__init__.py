@@ -9,9 +9,12 @@ from pathlib import Path
 
 #: shipped checkpoints, per system and method (files in ``metampc_drake/data``)
 SHIPPED = {"mountain-car": {"mmpc": "mountain_car_mmpc.pt"},
-           "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
+           "race-car": {m: f"race_car_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")},
+           "cart-pole": {m: f"cart_pole_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}}
 #: the shipped mountain-car meta-training dataset
 SHIPPED_DATASET = "mountain_car_tasks.npz"
+#: the shipped cart-pole task datasets (the third system): 7 training and 3 held-out tasks
+CART_POLE_DATASETS = {"train": "cart_pole_tasks.npz", "test": "cart_pole_test_tasks.npz"}
 
 
 def data_path(name: str) -> Path:

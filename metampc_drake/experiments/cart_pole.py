@@ -99,7 +99,8 @@ class CartPoleSetup:
                                   cold_starts=COLD_STARTS, options=SOLVER_OPTIONS[self.solver])
 
     def controller(self, name: str, task: CartPoleTask, model: FeatureModel | None = None):
-        """(problem, feature model or None) of controller ``name`` ∈ CONTROLLERS on ``task``."""
+        """(problem, feature model or None) of controller ``name`` ∈ CONTROLLERS (or ``oracle``:
+        the features with α fixed, see :func:`oracle_alpha`) on ``task``."""
         if name == "nominal":
             return self.problem(self.nominal), None
         if name == "perfect":
@@ -107,6 +108,16 @@ class CartPoleSetup:
         if model is None:
             raise ValueError(f"controller {name!r} needs its feature model")
         return self.problem(self.residual.with_features(model.features)), model
+
+
+def oracle_alpha(model: FeatureModel, X, Y) -> np.ndarray:
+    """The weights an oracle would use: the batch BLR posterior mean from the model's prior on a
+    task's own data (X, Y), stacked (D·E).  An MPC with these α fixed shows what the basis can do
+    when adaptation is perfect: what MMPC loses beyond it is the online adaptation's."""
+    from ..learning import blr
+    Phi = model.features.batch(X)
+    return np.concatenate([blr.batch_posterior(model.prior_mean[d], model.prior_cov[d], model.noise_var[d],
+                                               Phi, Y[:, d])[0] for d in range(model.output_dim)])
 
 
 def time_to_balance(x, dt: float = DT, tolerance: float = UPRIGHT) -> float:
@@ -133,18 +144,21 @@ def collect(setup: CartPoleSetup, tasks=TRAIN_TASKS, *, seed: int = 0, out=None)
 
 
 def closed_loop(setup: CartPoleSetup, name: str, task: CartPoleTask, seed: int, model: FeatureModel | None = None,
-                duration: float = DURATION, log_plans: bool = False) -> dict:
-    """One swing-up run of controller ``name`` on ``task`` from rest hanging down: the logs and figures."""
+                duration: float = DURATION, log_plans: bool = False, alpha=None) -> dict:
+    """One swing-up run of controller ``name`` on ``task`` from rest hanging down: the logs and
+    figures.  ``alpha``: fixed weights instead of online learning (``name`` then names the
+    basis, e.g. an oracle's; :func:`oracle_alpha`)."""
     problem, fm = setup.controller(name, task, model)
     bundle = build_learned_mpc_diagram(setup.plant, problem, fm, plant_context=task_context(setup.plant, task),
-                                       x0=np.zeros(4), noise_std=NOISE_STD, log_plans=log_plans)
+                                       x0=np.zeros(4), noise_std=NOISE_STD, log_plans=log_plans,
+                                       learn=alpha is None, alpha=alpha)
     t0 = time.perf_counter()
     run = simulate(bundle, duration, seed)
     run["wall_s"] = time.perf_counter() - t0
     stats = run["solve_stats"]
     Q, R = np.diag(COST.Q), np.diag(COST.R)
     dx = run["x"] - np.asarray(COST.x_ref)
-    run.update(controller=name, task=task.as_dict(), time_to_balance=time_to_balance(run["x"]),
+    run.update(controller=name if alpha is None else f"{name} (alpha fixed)", task=task.as_dict(), time_to_balance=time_to_balance(run["x"]),
                cost=float(np.einsum("ki,ij,kj->", dx[1:], Q, dx[1:]) + np.einsum("ki,ij,kj->", run["u"], R, run["u"])),
                max_cart=float(np.abs(run["x"][:, 0]).max()), failures=int(stats[-1, 2]),
                solve_ms=stats[:, 0].copy())

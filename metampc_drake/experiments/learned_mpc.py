@@ -95,6 +95,9 @@ def save_task_dataset(data: dict, path) -> Path:
             np.savez(f, format=np.array(DATASET_FORMAT), **data)
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 is for the temporary file, not the dataset
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

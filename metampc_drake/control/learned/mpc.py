@@ -143,7 +143,7 @@ class LearnedResidualMpc:
         self.cold_starts = [_vector(u, nu, "cold start") for u in cold_starts]
         if not self.cold_starts:
             raise ValueError("cold_starts needs at least one input")
-        self._jacobian_evaluations = 0
+        self._jacobian_evaluations, self._callback_s, self.last_callback_ms = 0, 0.0, 0.0
 
     # ------------------------------------------------------------------ dynamics constraint
 
@@ -190,13 +190,17 @@ class LearnedResidualMpc:
         return (X[1:] - pred).ravel(), J
 
     def _dynamics_constraint(self, z):
+        t0 = time.perf_counter()
         if z.dtype != object:
-            return self.dynamics_values(np.asarray(z, dtype=float))
-        self._jacobian_evaluations += 1
-        r, J = self.dynamics_values(ExtractValue(z).ravel(), True)
-        if not self._seeded_by_identity(z):
-            J = J @ ExtractGradient(z)
-        return InitializeAutoDiff(r, J)[:, 0]
+            out = self.dynamics_values(np.asarray(z, dtype=float))
+        else:
+            self._jacobian_evaluations += 1
+            r, J = self.dynamics_values(ExtractValue(z).ravel(), True)
+            if not self._seeded_by_identity(z):
+                J = J @ ExtractGradient(z)
+            out = InitializeAutoDiff(r, J)[:, 0]
+        self._callback_s += time.perf_counter() - t0
+        return out
 
     @staticmethod
     def _seeded_by_identity(z) -> bool:
@@ -238,6 +242,11 @@ class LearnedResidualMpc:
         """Set one option of the solver by its own name (SNOPT's or IPOPT's)."""
         self._options.SetOption(self._solver.solver_id(), name, value)
 
+    @property
+    def alpha(self) -> np.ndarray:
+        """The stacked weights α (D·E) of the last solve (a copy)."""
+        return self._alpha.copy()
+
     def set_alpha(self, alpha) -> None:
         """The residual's stacked weights α (D·E) the next solves use."""
         alpha = np.asarray(alpha, dtype=float).reshape(-1)
@@ -263,10 +272,12 @@ class LearnedResidualMpc:
         return (retry, z_retry) if retry.success else (sol, z)
 
     def _solve_from(self, guess):
-        self._jacobian_evaluations = 0
+        self._jacobian_evaluations, self._callback_s = 0, 0.0
         t0 = time.perf_counter()
         result = self._solver.Solve(self.prog, np.asarray(guess, dtype=float), self._options)
         solve_ms = 1e3 * (time.perf_counter() - t0)
+        #: wall time of the last Solve spent in the dynamics constraint's Python evaluations
+        self.last_callback_ms = 1e3 * self._callback_s
         z = result.GetSolution()
         ok = bool(result.is_success()) and bool(np.isfinite(z).all())
         U, X = self.inputs_of(z), self.states_of(z)

@@ -1,0 +1,152 @@
+"""Cart-pole commands (the third system, Drake's own cart-pole; docs/your_own_system.md):
+``collect-cart-pole`` and ``cart-pole``.  Library modules are imported inside the commands (see
+:mod:`.common`)."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+from ..data import SHIPPED, data_path
+from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, check_output_file, check_plot,
+                     check_seed_range, int_range, load_model, seed_arg, write_json)
+
+CONTROLLERS = ("nominal", "mmpc", "mmpc-gp", "alpaca", "perfect")
+LEARNED = ("mmpc", "mmpc-gp", "alpaca")
+MAX_SEEDS = 1000
+
+
+def _list_arg(choices, what):
+    def parse(text):
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        bad = [t for t in items if t not in choices]
+        if bad or not items:
+            import argparse
+            raise argparse.ArgumentTypeError(f"unknown {what} {', '.join(bad) or '(none)'}; choose from "
+                                             f"{', '.join(choices)}")
+        return list(dict.fromkeys(items))
+    return parse
+
+
+def _tasks_arg(text):
+    import argparse
+    try:
+        items = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected held-out task indices like 0,1,2, got {text!r}") from None
+    if not items or any(not 0 <= i < 3 for i in items):
+        raise argparse.ArgumentTypeError(f"held-out task indices are 0, 1 and 2, got {text!r}")
+    return list(dict.fromkeys(items))
+
+
+def _json_ready(obj):
+    """Non-finite floats (a run that never balanced: t = ∞) as null, for strict JSON."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_ready(v) for v in obj]
+    return obj
+
+
+def _checkpoints(args):
+    """method -> checkpoint path: the shipped ones, overridden by ``--checkpoint METHOD=CKPT``."""
+    paths = {m: data_path(f) for m, f in SHIPPED["cart-pole"].items()}
+    for item in args.checkpoint or []:
+        method, sep, path = item.partition("=")
+        if not sep or method not in LEARNED or not path:
+            raise UsageError(f"--checkpoint {item!r}: expected METHOD=CKPT with METHOD one of {', '.join(LEARNED)}")
+        paths[method] = path
+    return paths
+
+
+def cmd_collect_cart_pole(args):
+    from ..experiments import cart_pole as exp
+    tasks = exp.TRAIN_TASKS if args.tasks == "train" else exp.TEST_TASKS
+    check_seed_range(args.seed, len(tasks) * len(exp.COLLECT_X0), "runs")
+    check_output_file(args.out, "--out")
+    check_output_file(args.json, "--json")
+    setup = exp.CartPoleSetup(args.solver)
+    data = exp.collect(setup, tasks, seed=args.seed, out=args.out)
+    summary = {"tasks": data["tasks"], "samples": int(len(data["y"])), "inputs": list(map(str, data["input_names"])),
+               "outputs": list(map(str, data["output_names"])), "out": str(args.out)}
+    print(f"collected {len(tasks)} {args.tasks} tasks, {summary['samples']} samples -> {args.out}")
+    write_json(args.json, summary)
+
+
+def cmd_cart_pole(args):
+    """Exit 3 when MMPC (if run) did not swing up and balance in every run."""
+    from ..experiments import cart_pole as exp
+    check_seed_range(args.seed, args.seeds, "seeds")
+    check_output_file(args.json, "--json")
+    check_plot(args.plot)
+    paths = _checkpoints(args)
+    models = {}
+    for name in args.controllers:
+        if name in LEARNED:
+            model = load_model(paths[name])
+            if model.features.input_dim != len(exp.INPUT_NAMES) or model.output_dim != len(exp.OUTPUT_NAMES):
+                raise UserError(f"{paths[name]}: not a cart-pole checkpoint (input_dim {model.features.input_dim}, "
+                                f"output_dim {model.output_dim}; expected {len(exp.INPUT_NAMES)} and "
+                                f"{len(exp.OUTPUT_NAMES)})")
+            models[name] = model
+    setup = exp.CartPoleSetup(args.solver)
+    tasks = [exp.TEST_TASKS[i] for i in args.tasks]
+
+    def progress(row):
+        if not args.quiet:
+            print(f"  task {args.tasks[row['task']]} {row['controller']:8s} seed {row['seed']}: "
+                  f"t = {row['time_to_balance']:.1f} s, cost {row['cost']:.0f}", file=sys.stderr, flush=True)
+
+    result = exp.evaluate(setup, models, tasks, range(args.seed, args.seed + args.seeds), args.controllers,
+                          progress=progress)
+    summary = exp.summarize(result)
+    for entry, index in zip(summary["tasks"], args.tasks):
+        print(f"held-out task {index} ({exp.TEST_TASKS[index].label}):")
+        for name, c in entry["controllers"].items():
+            print(f"  {name:8s} time to swing up and balance {c['time_median']:.1f} s "
+                  f"[{c['time_q1']:.1f}, {c['time_q3']:.1f}], balanced {c['balanced']}/{c['runs']}, "
+                  f"median cost {c['cost_median']:.0f}, {c['failures']} failed solves")
+    payload = {"summary": summary, "runs": result["rows"], "checkpoints": {m: str(paths[m]) for m in models},
+               "seed": args.seed, "seeds": args.seeds, "solver": args.solver,
+               "tasks": [exp.TEST_TASKS[i].as_dict() for i in args.tasks]}
+    write_json(args.json, _json_ready(payload))
+    if args.plot:
+        from ..analysis.plotting import plot_cart_pole
+        plot_cart_pole(payload, args.plot)
+        print(f"wrote {args.plot}")
+    if "mmpc" in args.controllers and any(e["controllers"]["mmpc"]["balanced"] < e["controllers"]["mmpc"]["runs"]
+                                          for e in summary["tasks"]):
+        print(f"metampc cart-pole: MMPC did not swing up and balance in every run (exit {EXIT_NOT_COMPLETED})",
+              file=sys.stderr)
+        return EXIT_NOT_COMPLETED
+    return None
+
+
+def add_collect_cart_pole(sub):
+    p = sub.add_parser("collect-cart-pole", help="collect cart-pole task data (Drake's cart-pole, the perfect-model "
+                                                 "MPC on each task) in the task-dataset format")
+    p.add_argument("--out", required=True, metavar="NPZ")
+    p.add_argument("--tasks", choices=("train", "test"), default="train",
+                   help="the 7 training tasks (default) or the 3 held-out ones")
+    p.add_argument("--seed", type=seed_arg, default=0, help="noise seed of the first run (run i uses seed+i)")
+    add_common(p)
+    p.set_defaults(func=cmd_collect_cart_pole)
+
+
+def add_cart_pole(sub):
+    p = sub.add_parser("cart-pole", help="swing-up and balance of Drake's cart-pole on the held-out tasks: nominal, "
+                                         "MMPC, MMPC-GP, ALPaCA and the perfect-model MPC over noise seeds")
+    p.add_argument("--controllers", type=_list_arg(CONTROLLERS, "controller(s)"), default=list(CONTROLLERS),
+                   metavar="A,B", help=f"default {','.join(CONTROLLERS)}")
+    p.add_argument("--tasks", type=_tasks_arg, default=[0, 1, 2], metavar="I,J",
+                   help="held-out task indices (0, 1: inside the training ranges, 2: outside; default all)")
+    p.add_argument("--seeds", type=int_range(1, MAX_SEEDS), default=10, metavar="N",
+                   help=f"noise seeds seed..seed+N-1, 1..{MAX_SEEDS} (default 10)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="first noise seed (default 0)")
+    p.add_argument("--checkpoint", action="append", metavar="METHOD=CKPT", help="override a shipped checkpoint")
+    p.add_argument("--plot", metavar="PNG")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    add_common(p)
+    p.set_defaults(func=cmd_cart_pole)
