@@ -138,3 +138,20 @@ def test_cli_cart_pole_writes_its_figures(tmp_path):
     run = payload["runs"][0]
     direct = cp.closed_loop(cp.CartPoleSetup(), "perfect", cp.TEST_TASKS[0], seed=0)
     assert run["time_to_balance"] == direct["time_to_balance"] and run["cost"] == pytest.approx(direct["cost"])
+
+
+def test_oracle_alpha_is_the_batch_posterior_by_plain_inverses():
+    """The oracle's weights (the basis with perfect adaptation to a task's own data) are the batch
+    BLR posterior mean from the checkpoint's prior, here by the textbook inverses,
+    μ = (Σ_p⁻¹ + ΦᵀΦ/σ²)⁻¹(Σ_p⁻¹μ_p + ΦᵀY/σ²) per output."""
+    model = feature_model_from_checkpoint(data_path(SHIPPED["mmpc"]))
+    tasks, _ = _tasks(data_path("cart_pole_test_tasks.npz"))
+    X, Y = tasks[1]
+    Phi = model.features.batch(X)
+    fitted = cp.oracle_alpha(model, X, Y).reshape(2, -1)
+    for d in range(2):
+        P = np.linalg.inv(model.prior_cov[d])
+        mean = np.linalg.solve(P + Phi.T @ Phi / model.noise_var[d],
+                               P @ model.prior_mean[d] + Phi.T @ Y[:, d] / model.noise_var[d])
+        # the plain inverse of the ill-conditioned SoR prior (E = 32) costs digits: 1e-5 of the outputs
+        np.testing.assert_allclose(Phi @ fitted[d], Phi @ mean, rtol=1e-5, atol=1e-5 * np.abs(Y[:, d]).max())

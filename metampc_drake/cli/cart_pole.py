@@ -7,12 +7,14 @@ from __future__ import annotations
 import math
 import sys
 
-from ..data import SHIPPED, data_path
+from ..data import CART_POLE_DATASETS, SHIPPED, data_path
 from .common import (EXIT_NOT_COMPLETED, UsageError, UserError, add_common, check_output_file, check_plot,
                      check_seed_range, int_range, load_model, seed_arg, write_json)
 
 CONTROLLERS = ("nominal", "mmpc", "mmpc-gp", "alpaca", "perfect")
 LEARNED = ("mmpc", "mmpc-gp", "alpaca")
+#: MMPC's basis with α fixed: at the best fit to the task's own data, at the prior mean
+SPLIT = ("mmpc-oracle", "mmpc-prior")
 MAX_SEEDS = 1000
 
 
@@ -61,6 +63,25 @@ def _checkpoints(args):
     return paths
 
 
+def _oracle_data(path, indices):
+    """(X, Y) of each held-out task in ``indices`` from a task dataset whose task ids are the
+    held-out tasks' indices (``collect-cart-pole --tasks test``)."""
+    import numpy as np
+    from .common import check_npz
+    check_npz(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            x, y, task = z["x"], z["y"], z["task"]
+    except (OSError, ValueError, KeyError) as e:
+        raise UserError(f"cannot load dataset {path}: {e}") from None
+    if x.ndim != 2 or x.shape[1] != 5 or y.ndim != 2 or y.shape[1] != 2:
+        raise UserError(f"{path}: not a cart-pole task dataset (x {x.shape}, y {y.shape}; expected 5 and 2 columns)")
+    missing = [i for i in indices if not (task == i).any()]
+    if missing:
+        raise UserError(f"{path}: no data of held-out task {missing[0]}")
+    return [(x[task == i], y[task == i]) for i in indices]
+
+
 def cmd_collect_cart_pole(args):
     from ..experiments import cart_pole as exp
     tasks = exp.TRAIN_TASKS if args.tasks == "train" else exp.TEST_TASKS
@@ -83,7 +104,7 @@ def cmd_cart_pole(args):
     check_plot(args.plot)
     paths = _checkpoints(args)
     models = {}
-    for name in args.controllers:
+    for name in dict.fromkeys("mmpc" if c in SPLIT else c for c in args.controllers):
         if name in LEARNED:
             model = load_model(paths[name])
             if model.features.input_dim != len(exp.INPUT_NAMES) or model.output_dim != len(exp.OUTPUT_NAMES):
@@ -91,6 +112,9 @@ def cmd_cart_pole(args):
                                 f"output_dim {model.output_dim}; expected {len(exp.INPUT_NAMES)} and "
                                 f"{len(exp.OUTPUT_NAMES)})")
             models[name] = model
+    oracle_data = None
+    if "mmpc-oracle" in args.controllers:
+        oracle_data = _oracle_data(args.oracle_data or data_path(CART_POLE_DATASETS["test"]), args.tasks)
     setup = exp.CartPoleSetup(args.solver)
     tasks = [exp.TEST_TASKS[i] for i in args.tasks]
 
@@ -100,7 +124,7 @@ def cmd_cart_pole(args):
                   f"t = {row['time_to_balance']:.1f} s, cost {row['cost']:.0f}", file=sys.stderr, flush=True)
 
     result = exp.evaluate(setup, models, tasks, range(args.seed, args.seed + args.seeds), args.controllers,
-                          progress=progress)
+                          progress=progress, oracle_data=oracle_data)
     summary = exp.summarize(result)
     for entry, index in zip(summary["tasks"], args.tasks):
         print(f"held-out task {index} ({exp.TEST_TASKS[index].label}):")
@@ -138,8 +162,12 @@ def add_collect_cart_pole(sub):
 def add_cart_pole(sub):
     p = sub.add_parser("cart-pole", help="swing-up and balance of Drake's cart-pole on the held-out tasks: nominal, "
                                          "MMPC, MMPC-GP, ALPaCA and the perfect-model MPC over noise seeds")
-    p.add_argument("--controllers", type=_list_arg(CONTROLLERS, "controller(s)"), default=list(CONTROLLERS),
-                   metavar="A,B", help=f"default {','.join(CONTROLLERS)}")
+    p.add_argument("--controllers", type=_list_arg(CONTROLLERS + SPLIT, "controller(s)"), default=list(CONTROLLERS),
+                   metavar="A,B", help=f"default {','.join(CONTROLLERS)}; the oracle split of MMPC's error: "
+                                       "mmpc-oracle (its basis, alpha fixed at the batch posterior of the task's own "
+                                       "data, --oracle-data) and mmpc-prior (alpha fixed at the prior mean)")
+    p.add_argument("--oracle-data", metavar="NPZ", help="task data of the held-out tasks for mmpc-oracle (default: "
+                                                        "the shipped cart_pole_test_tasks.npz)")
     p.add_argument("--tasks", type=_tasks_arg, default=[0, 1, 2], metavar="I,J",
                    help="held-out task indices (0, 1: inside the training ranges, 2: outside; default all)")
     p.add_argument("--seeds", type=int_range(1, MAX_SEEDS), default=10, metavar="N",

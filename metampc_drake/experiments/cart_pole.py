@@ -29,7 +29,7 @@ from ..systems.cart_pole import CartPoleTask, cart_pole_plant, task_context
 from .learned_mpc import collect_task_data, simulate
 
 __all__ = ["DT", "HORIZON", "U_MAX", "X_MAX", "COST", "NOISE_STD", "DURATION", "TRAIN_TASKS", "TEST_TASKS",
-           "CONTROLLERS", "feature_input", "CartPoleSetup", "time_to_balance", "collect", "closed_loop",
+           "CONTROLLERS", "SPLIT", "feature_input", "oracle_alpha", "CartPoleSetup", "time_to_balance", "collect", "closed_loop",
            "evaluate", "summarize"]
 
 DT = 0.1  #: control period and model step (s)
@@ -59,10 +59,16 @@ TEST_TASKS = (
     CartPoleTask(4.5, 0.9, 4.5, 0.18),
     CartPoleTask(8.0, 1.5, 8.0, 0.30),
 )
-#: initial states of the data-collection episodes (each task runs all of them)
-COLLECT_X0 = ((0.0, 0.0, 0.0, 0.0), (0.5, 0.3, -0.5, 0.0), (-0.5, -0.4, 0.5, 1.0))
+#: initial states of the data-collection episodes (each task runs all of them): at rest, and two
+#: pairs of mirror images (x, θ, ẋ, θ̇) -> (−x, −θ, −ẋ, −θ̇), so that the data hold swings either
+#: way (the cart-pole is symmetric; from one side only, the basis has no data for the other)
+COLLECT_X0 = ((0.0, 0.0, 0.0, 0.0), (0.5, 0.3, -0.5, 0.0), (-0.5, -0.3, 0.5, 0.0), (0.0, 0.6, 0.0, -1.0),
+              (0.0, -0.6, 0.0, 1.0))
 COLLECT_DURATION = 5.0
 CONTROLLERS = ("nominal", "mmpc", "mmpc-gp", "alpaca", "perfect")
+#: the oracle split of MMPC's error: its basis with α fixed at the best fit to the task's own data,
+#: and at the prior mean (``evaluate``)
+SPLIT = ("mmpc-oracle", "mmpc-prior")
 INPUT_NAMES = ("sin_theta", "cos_theta", "cart_velocity/2", "pole_rate/8", "force/u_max")
 OUTPUT_NAMES = ("cart_velocity_residual", "pole_rate_residual")
 
@@ -166,13 +172,21 @@ def closed_loop(setup: CartPoleSetup, name: str, task: CartPoleTask, seed: int, 
 
 
 def evaluate(setup: CartPoleSetup, models: dict, tasks=TEST_TASKS, seeds=range(10), controllers=CONTROLLERS,
-             progress=None) -> dict:
-    """Closed-loop figures of every controller on every task and seed (``models``: method -> FeatureModel)."""
+             progress=None, oracle_data=None) -> dict:
+    """Closed-loop figures of every controller on every task and seed (``models``: method ->
+    FeatureModel).  The oracle split of MMPC's error (:data:`SPLIT`): ``mmpc-oracle`` fixes α at
+    :func:`oracle_alpha` of each task's ``oracle_data[i]`` = (X, Y) (what the basis can do),
+    ``mmpc-prior`` at the prior mean (no adaptation)."""
     rows = []
     for ti, task in enumerate(tasks):
         for name in controllers:
+            base, alpha = name, None
+            if name in SPLIT:
+                base, model = "mmpc", models["mmpc"]
+                alpha = (model.prior_mean.ravel() if name == "mmpc-prior"
+                         else oracle_alpha(model, *oracle_data[ti]))
             for seed in seeds:
-                run = closed_loop(setup, name, task, int(seed), models.get(name))
+                run = closed_loop(setup, base, task, int(seed), models.get(base), alpha=alpha)
                 rows.append({"task": ti, "controller": name, "seed": int(seed),
                              "time_to_balance": run["time_to_balance"], "cost": run["cost"],
                              "max_cart": run["max_cart"], "failures": run["failures"],
@@ -194,10 +208,11 @@ def summarize(result: dict) -> dict:
             if not rows:
                 continue
             t = np.array([r["time_to_balance"] for r in rows])
+            with np.errstate(invalid="ignore"):  # ∞ − ∞ between two runs that never balance: ∞
+                q1, median, q3 = np.nan_to_num(np.percentile(t, [25, 50, 75]), nan=math.inf)
             entry["controllers"][name] = {
                 "runs": len(rows), "balanced": int(np.isfinite(t).sum()),
-                "time_median": float(np.median(t)), "time_q1": float(np.percentile(t, 25)),
-                "time_q3": float(np.percentile(t, 75)),
+                "time_median": float(median), "time_q1": float(q1), "time_q3": float(q3),
                 "cost_median": float(np.median([r["cost"] for r in rows])),
                 "failures": int(sum(r["failures"] for r in rows)),
                 "solve_ms_median": float(np.median([r["solve_ms_median"] for r in rows]))}

@@ -16,6 +16,8 @@ import numpy as np
 from pydrake.systems.analysis import InitializeParams, Simulator
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from ..control.learned.dynamics import input_port_of
+
 __all__ = ["SampledPlant"]
 
 
@@ -31,8 +33,6 @@ class SampledPlant(LeafSystem):
     def __init__(self, system, period: float, *, context=None, input_port=None, substeps: int = 1,
                  noise_std=None, x0=None, offset: float = 0.0):
         super().__init__()
-        from ..control.learned.dynamics import input_port_of
-
         self.system, self.period, self.substeps = system, float(period), int(substeps)
         if not (np.isfinite(self.period) and self.period > 0):
             raise ValueError(f"period must be positive, got {period!r}")
