@@ -155,3 +155,21 @@ def test_oracle_alpha_is_the_batch_posterior_by_plain_inverses():
                                P @ model.prior_mean[d] + Phi.T @ Y[:, d] / model.noise_var[d])
         # the plain inverse of the ill-conditioned SoR prior (E = 32) costs digits: 1e-5 of the outputs
         np.testing.assert_allclose(Phi @ fitted[d], Phi @ mean, rtol=1e-5, atol=1e-5 * np.abs(Y[:, d]).max())
+
+
+@pytest.mark.slow
+def test_shipped_training_data_are_reproduced_by_the_collection():
+    """The first run of the shipped training dataset (task 0 from rest, noise seed 0) collected
+    again by the same code: the same rows to the bit (the seed fixes the noise; SNOPT is
+    deterministic)."""
+    from metampc_drake.experiments.learned_mpc import collect_task_data
+    setup = cp.CartPoleSetup()
+    task = cp.TRAIN_TASKS[0]
+    data = collect_task_data(setup.plant, [task_context(setup.plant, task)],
+                             lambda i, _: setup.problem(setup.perfect_dynamics(task)), setup.residual,
+                             duration=cp.COLLECT_DURATION, x0s=cp.COLLECT_X0[:1], seed=0, noise_std=cp.NOISE_STD)
+    z = np.load(data_path("cart_pole_tasks.npz"))
+    n = len(data["y"])
+    np.testing.assert_array_equal(data["x"], z["x"][:n])
+    np.testing.assert_array_equal(data["y"], z["y"][:n])
+    np.testing.assert_array_equal(data["t"], z["t"][:n])

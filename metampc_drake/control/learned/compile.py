@@ -59,8 +59,7 @@ class CompiledExpressions:
         N, m, n = V.shape[0], self.num_outputs, self.num_inputs
         if jacobian and not self.has_jacobian:
             raise ValueError("these expressions were compiled without their Jacobian")
-        with np.errstate(all="ignore"):  # a non-finite value is the caller's to judge
-            out = (self._full if jacobian else self._values)(*V.T)
+        out = (self._full if jacobian else self._values)(*V.T)
         flat = np.empty((N, len(out)))
         for i, value in enumerate(out):  # constant entries come back as scalars
             flat[:, i] = value

@@ -211,19 +211,30 @@ class NominalDynamics:
     def _rk4(self, X, U, h, jacobian: bool = False):
         """One classic RK4 step of length h, input held; with ``jacobian`` the chain rule through
         its four stages (k_i = f(x + c_i h k_{i-1}, u))."""
+        nx = self.nx
+        V = np.empty((X.shape[0], nx + self.nu))  # [x, u] of the stage, u written once
+        V[:, nx:] = U
+
+        def f(x):
+            V[:, :nx] = x
+            if not jacobian:
+                return self._f(V)
+            values, J = self._f(V, jacobian=True)
+            return values, J[:, :, :nx], J[:, :, nx:]
+
         if not jacobian:
-            k1 = self.derivatives(X, U)
-            k2 = self.derivatives(X + 0.5 * h * k1, U)
-            k3 = self.derivatives(X + 0.5 * h * k2, U)
-            k4 = self.derivatives(X + h * k3, U)
+            k1 = f(X)
+            k2 = f(X + 0.5 * h * k1)
+            k3 = f(X + 0.5 * h * k2)
+            k4 = f(X + h * k3)
             return X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        eye = np.eye(self.nx)
-        k1, A1, B1 = self.derivatives(X, U, True)
-        k2, A2, B2 = self.derivatives(X + 0.5 * h * k1, U, True)
+        eye = np.eye(nx)
+        k1, A1, B1 = f(X)
+        k2, A2, B2 = f(X + 0.5 * h * k1)
         dk2x, dk2u = A2 @ (eye + 0.5 * h * A1), A2 @ (0.5 * h * B1) + B2
-        k3, A3, B3 = self.derivatives(X + 0.5 * h * k2, U, True)
+        k3, A3, B3 = f(X + 0.5 * h * k2)
         dk3x, dk3u = A3 @ (eye + 0.5 * h * dk2x), A3 @ (0.5 * h * dk2u) + B3
-        k4, A4, B4 = self.derivatives(X + h * k3, U, True)
+        k4, A4, B4 = f(X + h * k3)
         dk4x, dk4u = A4 @ (eye + h * dk3x), A4 @ (h * dk3u) + B4
         c = h / 6.0
         Xn = X + c * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
