@@ -90,8 +90,6 @@ def main():
     callback_variant(setup, callback)
     bundle = build_learned_mpc_diagram(setup.plant, analytic, model, plant_context=task_context(setup.plant, task),
                                           x0=np.zeros(4), noise_std=cp.NOISE_STD)
-    simulator, context = make_simulator(bundle.diagram, args.seed)
-    controller = bundle.controller
     rows = []
     original_solve = analytic.solve
 
@@ -106,6 +104,7 @@ def main():
         return sol, z
 
     analytic.solve = solve_both
+    simulator, _ = make_simulator(bundle.diagram, args.seed)  # the first (cold) solve, at initialization
     t0 = time.perf_counter()
     for k in range(args.steps):
         simulator.AdvanceTo((k + 1) * cp.DT)
@@ -118,6 +117,7 @@ def main():
                 "max": float(v.max())}
 
     out = {"task": task.as_dict(), "seed": args.seed, "steps": args.steps, "period_ms": 1e3 * cp.DT,
+           "checkpoint": str(args.checkpoint or data_path("cart_pole_mmpc.pt")),
            "horizon": cp.HORIZON, "solves": len(rows), "warm_solves": len(warm),
            "analytic_ms": stats("analytic_ms", rows), "callback_ms": stats("callback_ms", rows),
            "analytic_ms_warm": stats("analytic_ms", warm), "callback_ms_warm": stats("callback_ms", warm),

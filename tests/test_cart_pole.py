@@ -24,6 +24,11 @@ def _tasks(path):
     return [(z["x"][z["task"] == i], z["y"][z["task"] == i]) for i in np.unique(z["task"])], z
 
 
+def _dataset(name):
+    from metampc_drake.learning.datasets import load_dataset
+    return load_dataset(data_path(name))
+
+
 def test_task_parameters_are_the_plants_own():
     """A task's payloads add to the model file's masses and its friction is the joints' damping;
     the mass matrix Drake computes with them is the closed form of a cart with a point-mass pole."""
@@ -60,13 +65,12 @@ def test_shipped_data_are_the_nominal_models_residual():
     input g(x, u), outputs of size about the true parameters' effect (not noise alone) except for
     the nominal task itself, whose residual is the process noise (σ = 0.02 per step)."""
     for name, count in (("cart_pole_tasks.npz", 7), ("cart_pole_test_tasks.npz", 3)):
-        tasks, z = _tasks(data_path(name))
-        assert len(tasks) == count and str(z["format"]) == "metampc_drake.task_dataset"
-        assert z["x"].shape[1] == 5 and z["y"].shape[1] == 2
+        ds = _dataset(name)  # the task-dataset loader's checks pass
+        assert ds.task_ids == list(range(count)) and (ds.input_dim, ds.output_dim) == (5, 2)
+        assert ds.input_names == cp.INPUT_NAMES and ds.output_names == cp.OUTPUT_NAMES
         for i in range(count):
-            t = z["t"][z["task"] == i]
-            assert (np.diff(t) > 0).all()
-        np.testing.assert_allclose(z["x"][:, 0] ** 2 + z["x"][:, 1] ** 2, 1.0, rtol=1e-12)  # sin², cos² of θ
+            assert (np.diff(ds.t[ds.rows(i)]) > 0).all()
+        np.testing.assert_allclose(ds.x[:, 0] ** 2 + ds.x[:, 1] ** 2, 1.0, rtol=1e-12)  # sin², cos² of θ
     tasks, _ = _tasks(data_path("cart_pole_tasks.npz"))
     rms = [float(np.sqrt(np.mean(Y**2))) for _, Y in tasks]
     assert rms[0] == pytest.approx(0.02, rel=0.15)  # the file's own parameters: the noise alone
@@ -75,22 +79,14 @@ def test_shipped_data_are_the_nominal_models_residual():
 
 @pytest.mark.parametrize("method", ["mmpc", "mmpc-gp", "alpaca"])
 def test_meta_test_beats_the_prior_on_held_out_tasks(method):
-    """Online BLR from the checkpoint's prior, each prediction before its sample updates the
-    estimate (the Drake estimator's update), beats the prior alone and no model on every held-out
-    task of the shipped test dataset."""
+    """Online BLR from the checkpoint's prior (``learning.blr.replay``: each prediction before its
+    sample updates the estimate, the Drake estimator's update) beats the prior alone and no model on
+    every held-out task of the shipped test dataset; the prior alone is recomputed here."""
     model = feature_model_from_checkpoint(data_path(SHIPPED[method]))
-    tasks, _ = _tasks(data_path("cart_pole_test_tasks.npz"))
-    for X, Y in tasks:
-        Phi = model.features.batch(X)
-        est = [blr.RecursiveBLR(model.prior_mean[d], model.prior_cov[d], model.noise_var[d]) for d in range(2)]
-        pred = np.empty_like(Y)
-        for k in range(len(Y)):
-            for d in range(2):
-                pred[k, d] = Phi[k] @ est[d].mean
-                est[d].update(Phi[k], Y[k, d])
-        rmse = lambda e: float(np.sqrt(np.mean(e**2)))
-        online, prior = rmse(pred - Y), rmse(Phi @ model.prior_mean.T - Y)
-        assert online < prior and online < rmse(Y)
+    ds = _dataset("cart_pole_test_tasks.npz")
+    for (X, Y, _), result in zip(ds.tasks(), blr.replay(model, ds)):
+        prior = float(np.sqrt(np.mean((model.features.batch(X) @ model.prior_mean.T - Y) ** 2)))
+        assert result.rmse < prior and result.rmse < float(np.sqrt(np.mean(Y ** 2)))
 
 
 def test_cli_refuses_bad_arguments_before_work(capsys, tmp_path):
@@ -114,16 +110,18 @@ def test_cli_refuses_bad_arguments_before_work(capsys, tmp_path):
 
 @pytest.mark.slow
 def test_perfect_model_and_mmpc_swing_up_and_balance():
-    """On the held-out task inside the training ranges (task 1) the perfect-model MPC and MMPC
-    (online from the shipped checkpoint) swing the pole up and keep it up; the nominal model does
-    not within the same 8 s (its failure is the point of learning)."""
+    """On held-out task 0 the perfect-model MPC swings the pole up and keeps it up within 2 s and
+    MMPC (online from the shipped checkpoint) within 20 % of it; the nominal model, which does not
+    know the payloads and friction, takes more than twice as long."""
     setup = cp.CartPoleSetup()
-    task = cp.TEST_TASKS[1]
+    task = cp.TEST_TASKS[0]
     model = feature_model_from_checkpoint(data_path(SHIPPED["mmpc"]))
     perfect = cp.closed_loop(setup, "perfect", task, seed=0)
     mmpc = cp.closed_loop(setup, "mmpc", task, seed=0, model=model)
+    nominal = cp.closed_loop(setup, "nominal", task, seed=0)
     assert perfect["time_to_balance"] < 2.0 and perfect["failures"] == 0
-    assert mmpc["time_to_balance"] < 1.2 * perfect["time_to_balance"] + 0.1
+    assert mmpc["time_to_balance"] <= 1.2 * perfect["time_to_balance"] + 1e-9
+    assert nominal["time_to_balance"] > 2 * perfect["time_to_balance"]
     # the estimate the MPC used moved off the prior toward the task
     assert np.abs(mmpc["alpha_mean"][-1] - model.prior_mean.ravel()).max() > 0
 
@@ -168,8 +166,8 @@ def test_shipped_training_data_are_reproduced_by_the_collection():
     data = collect_task_data(setup.plant, [task_context(setup.plant, task)],
                              lambda i, _: setup.problem(setup.perfect_dynamics(task)), setup.residual,
                              duration=cp.COLLECT_DURATION, x0s=cp.COLLECT_X0[:1], seed=0, noise_std=cp.NOISE_STD)
-    z = np.load(data_path("cart_pole_tasks.npz"))
-    n = len(data["y"])
-    np.testing.assert_array_equal(data["x"], z["x"][:n])
-    np.testing.assert_array_equal(data["y"], z["y"][:n])
-    np.testing.assert_array_equal(data["t"], z["t"][:n])
+    shipped = _dataset("cart_pole_tasks.npz")
+    n = data.n
+    np.testing.assert_array_equal(data.x, shipped.x[:n])
+    np.testing.assert_array_equal(data.y, shipped.y[:n])
+    np.testing.assert_array_equal(data.t, shipped.t[:n])

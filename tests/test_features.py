@@ -214,3 +214,21 @@ def test_featuremap_batch_derivative_matches_torch_autograd():
                         for e in range(out.shape[1])], axis=1)
         np.testing.assert_allclose(fm.batch(x), out.detach().numpy(), rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(fm.batch_derivative(x), jac, rtol=1e-10, atol=1e-13)
+
+
+def test_batch_jacobian_is_the_derivative_of_every_feature_map():
+    """∂Φ/∂x of every map (what the generic MPC's constraint Jacobian uses) against central finite
+    differences of ``batch``: SoR isotropic and per-dimension, neural, linear, cosine."""
+    from metampc_drake.learning.featuremap import CosineFeatures, LinearFeatures, NeuralFeatures, SoRFeatures
+    rng = np.random.default_rng(11)
+    maps = [SoRFeatures(rng.normal(size=(6, 3)), 0.7, 1.3), SoRFeatures(rng.normal(size=(6, 3)), [0.5, 1.2, 2.0], 1.3),
+            NeuralFeatures([rng.normal(size=(5, 3)), rng.normal(size=(4, 5))], [rng.normal(size=5), rng.normal(size=4)]),
+            LinearFeatures(rng.normal(size=3), [0.5, 2.0, 3.0]), CosineFeatures(3.0, 0.2)]
+    for fm in maps:
+        d = fm.input_dim
+        X = rng.normal(size=(7, d))
+        J = fm.batch_jacobian(X)
+        assert J.shape == (7, fm.num_features, d)
+        eps = 1e-6
+        fd = np.stack([(fm.batch(X + eps * e) - fm.batch(X - eps * e)) / (2 * eps) for e in np.eye(d)], -1)
+        np.testing.assert_allclose(J, fd, atol=1e-8 * max(1.0, np.abs(fd).max()))

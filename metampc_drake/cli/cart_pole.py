@@ -66,20 +66,18 @@ def _checkpoints(args):
 def _oracle_data(path, indices):
     """(X, Y) of each held-out task in ``indices`` from a task dataset whose task ids are the
     held-out tasks' indices (``collect-cart-pole --tasks test``)."""
-    import numpy as np
-    from .common import check_npz
-    check_npz(path)
+    from ..learning.datasets import DatasetError, load_dataset
     try:
-        with np.load(path, allow_pickle=False) as z:
-            x, y, task = z["x"], z["y"], z["task"]
-    except (OSError, ValueError, KeyError) as e:
-        raise UserError(f"cannot load dataset {path}: {e}") from None
-    if x.ndim != 2 or x.shape[1] != 5 or y.ndim != 2 or y.shape[1] != 2:
-        raise UserError(f"{path}: not a cart-pole task dataset (x {x.shape}, y {y.shape}; expected 5 and 2 columns)")
-    missing = [i for i in indices if not (task == i).any()]
+        ds = load_dataset(path)
+    except DatasetError as e:
+        raise UserError(f"bad dataset: {e}") from None
+    if ds.input_dim != 5 or ds.output_dim != 2:
+        raise UserError(f"{path}: not a cart-pole task dataset ({ds.input_dim} inputs, {ds.output_dim} outputs; "
+                        "expected 5 and 2)")
+    missing = [i for i in indices if i not in ds.task_ids]
     if missing:
         raise UserError(f"{path}: no data of held-out task {missing[0]}")
-    return [(x[task == i], y[task == i]) for i in indices]
+    return [(ds.x[ds.rows(i)], ds.y[ds.rows(i)]) for i in indices]
 
 
 def cmd_collect_cart_pole(args):
@@ -90,9 +88,9 @@ def cmd_collect_cart_pole(args):
     check_output_file(args.json, "--json")
     setup = exp.CartPoleSetup(args.solver)
     data = exp.collect(setup, tasks, seed=args.seed, out=args.out)
-    summary = {"tasks": data["tasks"], "samples": int(len(data["y"])), "inputs": list(map(str, data["input_names"])),
-               "outputs": list(map(str, data["output_names"])), "out": str(args.out)}
-    print(f"collected {len(tasks)} {args.tasks} tasks, {summary['samples']} samples -> {args.out}")
+    summary = {"tasks": [task.as_dict() for task in tasks], "samples": data.n, "inputs": list(data.input_names),
+               "outputs": list(data.output_names), "out": str(args.out)}
+    print(f"collected {len(tasks)} {args.tasks} tasks: {data.summary()} -> {args.out}")
     write_json(args.json, summary)
 
 

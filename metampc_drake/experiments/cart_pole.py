@@ -137,16 +137,15 @@ def time_to_balance(x, dt: float = DT, tolerance: float = UPRIGHT) -> float:
     return 0.0 if last_off.size == 0 else float((last_off[-1] + 1) * dt)
 
 
-def collect(setup: CartPoleSetup, tasks=TRAIN_TASKS, *, seed: int = 0, out=None) -> dict:
+def collect(setup: CartPoleSetup, tasks=TRAIN_TASKS, *, seed: int = 0, out=None):
     """Task data of the perfect-model MPC on each task (paper Algorithm 1 line 1), as measurements
-    of the nominal model's residual (``experiments.learned_mpc.collect_task_data``)."""
+    of the nominal model's residual (``experiments.learned_mpc.collect_task_data``): a TaskDataset
+    whose task ids are the indices into ``tasks``."""
     contexts = [task_context(setup.plant, task) for task in tasks]
-    data = collect_task_data(setup.plant, contexts,
+    return collect_task_data(setup.plant, contexts,
                              lambda i, _: setup.problem(setup.perfect_dynamics(tasks[i])), setup.residual,
                              duration=COLLECT_DURATION, x0s=COLLECT_X0, seed=seed, noise_std=NOISE_STD,
                              input_names=INPUT_NAMES, output_names=OUTPUT_NAMES, out=out)
-    data["tasks"] = [task.as_dict() for task in tasks]
-    return data
 
 
 def closed_loop(setup: CartPoleSetup, name: str, task: CartPoleTask, seed: int, model: FeatureModel | None = None,

@@ -3,24 +3,18 @@
 :func:`simulate` advances a :class:`~metampc_drake.builders.learned_mpc.LearnedMpcDiagram` and
 returns its logged signals aligned at t_k = k·T; :func:`collect_task_data` runs the user's plant
 under a controller across tasks and turns each run into residual measurements of the nominal
-model, (z_k, y_k) = (g(x_k, u_k), B_d⁺(x_{k+1} − F(x_k, u_k))), written in the task-dataset format
-(``x``, ``y``, ``task``, ``t``, ``input_names``, ``output_names``; docs/your_own_system.md).
+model, (z_k, y_k) = (g(x_k, u_k), B_d⁺(x_{k+1} − F(x_k, u_k))), in the task-dataset format
+(``learning.datasets``: ``x``, ``y``, ``task``, ``t``, ``input_names``, ``output_names``).
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
-from pathlib import Path
-
 import numpy as np
 
 from ..builders.simulator import make_simulator
+from ..learning.datasets import TaskDataset, make_dataset, save_dataset
 
-__all__ = ["simulate", "collect_task_data", "save_task_dataset", "DATASET_FORMAT"]
-
-#: the ``format`` entry of a task dataset
-DATASET_FORMAT = "metampc_drake.task_dataset"
+__all__ = ["simulate", "collect_task_data"]
 
 
 def simulate(bundle, duration: float, seed: int, stop=None) -> dict:
@@ -49,9 +43,11 @@ def simulate(bundle, duration: float, seed: int, stop=None) -> dict:
 
 
 def collect_task_data(plant, task_contexts, controller_for, residual_model, *, duration: float, x0s,
-                      seed: int = 0, noise_std=None, input_names=None, output_names=None, out=None) -> dict:
-    """Run ``plant`` under a controller on every task and return (and with ``out`` write) the
-    residual measurements as a task dataset (module docstring).
+                      seed: int = 0, noise_std=None, input_names=None, output_names=None,
+                      out=None) -> TaskDataset:
+    """Run ``plant`` under a controller on every task and return (and with ``out`` write, atomically)
+    the residual measurements as a :class:`~metampc_drake.learning.datasets.TaskDataset` (module
+    docstring; task ids 0, 1, … in the order of ``task_contexts``).
 
     ``task_contexts``: one context of ``plant`` per task (its parameters are the task);
     ``controller_for(i, context)``: the MPC problem that drives task i (e.g. its perfect-model MPC,
@@ -75,32 +71,8 @@ def collect_task_data(plant, task_contexts, controller_for, residual_model, *, d
             ids.append(np.full(len(Y), i, dtype=np.int64))
             ts.append(t0 + run["t"][:-1])
             t0 += run["t"][-1]
-    data = {"x": np.concatenate(xs), "y": np.concatenate(ys), "task": np.concatenate(ids), "t": np.concatenate(ts),
-            "input_names": np.array(input_names if input_names is not None
-                                    else [f"z{i}" for i in range(residual_model.input_dim)]),
-            "output_names": np.array(output_names if output_names is not None
-                                     else [f"r{i}" for i in range(residual_model.output_dim)])}
+    data = make_dataset(np.concatenate(xs), np.concatenate(ys), np.concatenate(ids), np.concatenate(ts),
+                        input_names, output_names, source=str(out or ""))
     if out is not None:
-        save_task_dataset(data, out)
+        save_dataset(data, out)
     return data
-
-
-def save_task_dataset(data: dict, path) -> Path:
-    """Write a task dataset ``.npz`` atomically (a temporary file in the folder, then a rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, format=np.array(DATASET_FORMAT), **data)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 is for the temporary file, not the dataset
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
