@@ -162,12 +162,13 @@ def test_shipped_training_data_are_reproduced_by_the_collection():
     deterministic)."""
     from metampc_drake.experiments.learned_mpc import collect_task_data
     setup = cp.CartPoleSetup()
-    task = cp.TRAIN_TASKS[0]
-    data = collect_task_data(setup.plant, [task_context(setup.plant, task)],
-                             lambda i, _: setup.problem(setup.perfect_dynamics(task)), setup.residual,
+    tasks = cp.TRAIN_TASKS[:2]  # a dataset holds two tasks at least; task 0's first run is compared
+    data = collect_task_data(setup.plant, [task_context(setup.plant, task) for task in tasks],
+                             lambda i, _: setup.problem(setup.perfect_dynamics(tasks[i])), setup.residual,
                              duration=cp.COLLECT_DURATION, x0s=cp.COLLECT_X0[:1], seed=0, noise_std=cp.NOISE_STD)
     shipped = _dataset("cart_pole_tasks.npz")
-    n = data.n
-    np.testing.assert_array_equal(data.x, shipped.x[:n])
-    np.testing.assert_array_equal(data.y, shipped.y[:n])
-    np.testing.assert_array_equal(data.t, shipped.t[:n])
+    n = len(data.rows(0))
+    assert n == int(round(cp.COLLECT_DURATION / cp.DT))
+    np.testing.assert_array_equal(data.x[:n], shipped.x[:n])
+    np.testing.assert_array_equal(data.y[:n], shipped.y[:n])
+    np.testing.assert_array_equal(data.t[:n], shipped.t[:n])

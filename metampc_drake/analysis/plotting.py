@@ -211,6 +211,7 @@ def plot_cart_pole(payload: dict, path):
             ax.scatter(np.full(len(t), j) + np.linspace(-0.15, 0.15, len(t)), shown, s=10, alpha=0.7)
             ax.hlines(np.median(shown), j - 0.3, j + 0.3, color="k")
         ax.axhline(top, color="0.6", lw=0.8, ls="--")
+        ax.text(-0.4, top, "never balanced", fontsize=7, va="bottom", color="0.4")
         ax.set_xticks(range(len(names)), names, rotation=30)
         task = tasks[ti]
         ax.set_title(f"task {ti}: cart +{task['cart_payload']:g} kg, pole +{task['pole_payload']:g} kg", fontsize=9)
