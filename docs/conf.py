@@ -42,6 +42,7 @@ NOTEBOOK_PARAMETERS = {
     "mountain_car.ipynb": {},
     "race_car.ipynb": {"LAPS": 1, "SOLVER": "rti"},
     "monte_carlo.ipynb": {"REALIZATIONS": 2, "METHODS": ["ground-truth", "nominal", "mmpc"]},
+    "cart_pole.ipynb": {"DURATION": 3.0},
 }
 
 # the notebooks' kernels run MPC: one BLAS/OpenMP thread, as every MPC process of the package

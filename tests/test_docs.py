@@ -33,7 +33,7 @@ def test_every_notebook_has_a_site_configuration(conf):
     assert sorted(conf.NOTEBOOK_PARAMETERS) == sorted(p.name for p in (ROOT / "notebooks").glob("*.ipynb"))
 
 
-@pytest.mark.parametrize("name", ["mountain_car.ipynb", "race_car.ipynb", "monte_carlo.ipynb"])
+@pytest.mark.parametrize("name", ["mountain_car.ipynb", "race_car.ipynb", "monte_carlo.ipynb", "cart_pole.ipynb"])
 def test_the_site_notebook_is_the_notebook_with_its_overrides(conf, name):
     overrides = conf.NOTEBOOK_PARAMETERS[name]
     original = json.loads((ROOT / "notebooks" / name).read_text(encoding="utf-8"))

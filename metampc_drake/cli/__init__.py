@@ -12,7 +12,7 @@ shows its traceback); 5 the environment failed (a package that does not import, 
 could not be written after the work); 130 interrupted; 141 stdout's reader went away.  Every
 error is one line on stderr, never a traceback.  One module per command family:
 :mod:`~metampc_drake.cli.mountain_car`, :mod:`~metampc_drake.cli.training`,
-:mod:`~metampc_drake.cli.race`, :mod:`~metampc_drake.cli.tools`; shared argument types and
+:mod:`~metampc_drake.cli.race`, :mod:`~metampc_drake.cli.cart_pole`, :mod:`~metampc_drake.cli.tools`; shared argument types and
 checks in :mod:`~metampc_drake.cli.common`,
 files in :mod:`~metampc_drake.cli.io`.
 """
@@ -24,13 +24,13 @@ import sys
 
 from ..data import SHIPPED, SHIPPED_DATASET, data_path
 from ..config.defaults import UNSEEN_TIRE
-from . import mountain_car, race, tools, training
+from . import cart_pole, mountain_car, race, tools, training
 from .common import single_thread
 from .errors import EXIT_OK, OneLineParser, ProcessGuard, UsageError
 
 __all__ = ["SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
 #: commands that run MPCs in this process: one BLAS/OpenMP/torch thread, set before numpy loads
-SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate", "meta-test")
+SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate", "meta-test", "collect-cart-pole", "cart-pole")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (mountain_car.add_collect, race.add_collect_tires, training.add_meta_train, training.add_meta_test,
                 mountain_car.add_elbo_landscape, mountain_car.add_mountain_car, race.add_race, race.add_evaluate,
-                tools.add_bench, tools.add_diagrams, race.add_figures):
+                cart_pole.add_collect_cart_pole, cart_pole.add_cart_pole, tools.add_bench, tools.add_diagrams,
+                race.add_figures):
         add(sub)
     return parser
 

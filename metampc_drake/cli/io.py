@@ -243,11 +243,12 @@ def print_wrote(*paths):
 
 # ----------------------------------------------------------------------------- inputs
 
-def load_model(path, *, system, method=None, input_dim=1, output_dim=None, option="--checkpoint"):
+def load_model(path, *, system, method=None, input_dim=1, output_dim=None, option="--checkpoint", label=None):
     """The run-time feature model of the checkpoint ``path`` and what a result records of it (its
     resolved path, method, system and the SHA-256 of the bytes loaded): refused (exit 1) unless it
     is a valid checkpoint of ``system`` (None: any) and, given, of ``method`` (the controller it is
-    raced with), with ``input_dim`` inputs and ``output_dim`` outputs (None: any)."""
+    raced with), with ``input_dim`` inputs and ``output_dim`` outputs (None: any); ``label`` names
+    the system in that message (default ``system``)."""
     from ..learning.checkpoint import CheckpointError, feature_model_from_checkpoint, read_checkpoint
     try:
         ckpt, sha = read_checkpoint(path)
@@ -262,7 +263,7 @@ def load_model(path, *, system, method=None, input_dim=1, output_dim=None, optio
     model = feature_model_from_checkpoint(ckpt)
     if ((input_dim is not None and model.features.input_dim != input_dim)
             or (output_dim is not None and model.output_dim != output_dim)):
-        raise UserError(f"{option} {path}: not a {system} checkpoint (input_dim {model.features.input_dim}, output_dim "
+        raise UserError(f"{option} {path}: not a {label or system} checkpoint (input_dim {model.features.input_dim}, output_dim "
                         f"{model.output_dim}; expected {input_dim} and {output_dim})")
     return model, {"path": str(Path(path).resolve()), "method": ckpt["method"], "system": ckpt["system"],
                    "sha256": sha}
