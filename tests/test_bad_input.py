@@ -301,10 +301,11 @@ def test_bad_input_file_exits_1_with_one_line(tmp_path, capsys, no_work, argv, n
 # ----------------------------------------------------------------------------- exit 3 and 4; outputs
 
 def _fake_race(completed, calls=None):
-    def race(controller, config, *, model=None, track=None, meshcat=None):
+    def race(controller, config, *, model=None, track=None, meshcat=None, announce=None):
         if calls is not None:
             calls.append(meshcat)
-        result = {"controller": controller, "completed": completed, "laps_completed": config.laps if completed else 0}
+        result = {"controller": controller, "completed": completed, "laps_completed": config.laps if completed else 0,
+                  "verdict": {"within_band": True}}
         return result, {}
     return race
 

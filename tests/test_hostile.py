@@ -217,7 +217,8 @@ class FakeMeshcat:  # records nothing, serves nothing: its replay is 200 KB of H
     def StaticHtml(self): return "<html>" + "x" * 200_000 + "</html>"
 
 pydrake.geometry.Meshcat = FakeMeshcat
-exp.race = lambda controller, config, **kw: ({"controller": controller, "completed": True, "laps_completed": 2}, {})
+exp.race = lambda controller, config, **kw: ({"controller": controller, "completed": True, "laps_completed": 2,
+                                              "verdict": {"within_band": True}}, {})
 import metampc_drake.cli.race as cli_race
 cli_race.print_race = lambda *a: print("summary")
 from metampc_drake.cli import main
@@ -728,7 +729,8 @@ def test_13_the_race_json_records_the_checkpoints_path_method_and_sha256(tmp_pat
     from metampc_drake.experiments import race as race_exp
     from metampc_drake.cli import race as race_cli
     monkeypatch.setattr(race_exp, "race", lambda controller, config, **kw: (
-        {"controller": controller, "completed": True, "laps_completed": config.laps}, {}))
+        {"controller": controller, "completed": True, "laps_completed": config.laps, "verdict": {"within_band": True}},
+        {}))
     monkeypatch.setattr(race_cli, "print_race", lambda *a: None)
     mine = tmp_path / "mine.pt"
     mine.write_bytes(RACE_CKPT["mmpc-gp"].read_bytes())

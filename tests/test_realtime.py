@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from metampc_drake.analysis.metrics import over_budget
+from metampc_drake.analysis.metrics import over_budget, solve_times
 
 
 def _log(ms, repeat):
@@ -15,13 +15,18 @@ def _log(ms, repeat):
     return np.array(rows)
 
 
-def test_over_budget_counts_each_solve_once_against_the_period():
+def test_over_budget_counts_each_warm_solve_once_against_the_period():
     ms = [120.0, 10.0, 33.0, 34.0, 5.0, 40.0, 33.4, 1.0]
     stats = _log(ms, [1, 3, 1, 2, 1, 1, 1, 4])  # repeated samples must not weigh a solve more
-    out = over_budget(stats, 1.0 / 30.0)  # 33.33 ms: 120, 34, 40, 33.4 exceed it
-    assert out == {"over_budget_steps": 4, "over_budget_share": 4 / 8}
-    assert over_budget(stats, 0.2) == {"over_budget_steps": 0, "over_budget_share": 0.0}
-    assert over_budget(stats[:2], 1.0 / 30.0) == {"over_budget_steps": 0, "over_budget_share": None}
+    assert solve_times(stats).tolist() == ms
+    out = over_budget(stats, 1.0 / 30.0)  # 33.33 ms: the first (cold) 120 apart; 34, 40, 33.4 exceed it
+    assert out == {"over_budget_steps": 3, "over_budget_share": 3 / 7, "first_solve_over_period": True}
+    assert over_budget(stats, 0.2) == {"over_budget_steps": 0, "over_budget_share": 0.0,
+                                       "first_solve_over_period": False}
+    assert over_budget(stats[:3], 1.0 / 30.0) == {"over_budget_steps": 0, "over_budget_share": None,
+                                                  "first_solve_over_period": True}  # one solve: no warm step
+    assert over_budget(stats[:2], 1.0 / 30.0) == {"over_budget_steps": 0, "over_budget_share": None,
+                                                  "first_solve_over_period": None}
 
 
 @pytest.mark.slow
@@ -33,10 +38,11 @@ def test_race_reports_the_over_budget_share_and_evaluate_does_not(capsys):
     config = RaceConfig(laps=1, time_limit=0.5, mpcc={"solver": "rti", "horizon": 8})
     result, run = exp.race("ground-truth", config)
     ms = run["solve_stats"][run["solve_stats"][:, 3] > 0, 0]  # one sample per solve at 30 Hz
-    assert result["over_budget_steps"] == int(np.sum(ms > 1e3 / 30))
-    assert result["over_budget_share"] == pytest.approx(result["over_budget_steps"] / ms.size)
+    assert result["over_budget_steps"] == int(np.sum(ms[1:] > 1e3 / 30))  # the warm steps
+    assert result["over_budget_share"] == pytest.approx(result["over_budget_steps"] / (ms.size - 1))
+    assert result["first_solve_ms"] == ms[0] and result["solve_ms"]["max"] == ms[1:].max()
     print_race(result, config.load_track(), 1)
-    assert "control period 33.3 ms exceeded by" in capsys.readouterr().out
+    assert f"over the 33.3 ms control period" in capsys.readouterr().out
     # the per-realization results of `metampc evaluate` (compared bit for bit) stay as they are
     fig = race_figures(config.load_track(), run, None, 0.0)
     assert not any(k.startswith("over_budget") for k in fig)

@@ -14,11 +14,20 @@ Figures of one race (``metampc race`` JSON, :func:`figures`):
   pulled in by the MPCC's car margin, ``max(0, e_c − (w_left − margin), −e_c − (w_right −
   margin))`` over the 120 Hz samples of the race's laps (not those logged after the finish, before
   the simulation stopped); 0 if the centre never left the allowed band.
-* ``solve_ms``: median, p95, p99, max of the controller's per-step solve time (all tries of a
-  step included); ``solver_failures``: steps whose solve failed (the fallback plan was applied).
-* ``over_budget_share`` (``metampc race`` only, :func:`over_budget`): the share of control
-  steps whose solve took longer than the control period (a 30 Hz controller that misses its
-  period applies its input late); ``over_budget_steps``: how many.
+* ``solve_ms``: median, p95, p99, max of the controller's per-step solve time (ms, all tries of a
+  step included) over the WARM steps: every solve but the first, each counted once
+  (:func:`solve_times`); ``warm_solves``: how many.  ``first_solve_ms``: the first solve apart,
+  the cold start at the initialization, before the car moves (no plan to start from; in a new
+  process it also loads numba's cached kernels).  ``solver_failures``: steps whose solve failed
+  (the fallback plan was applied).
+* ``over_budget_share`` (``metampc race`` only, :func:`over_budget`): the share of the warm
+  control steps whose solve took longer than the control period (a 30 Hz controller that misses
+  its period applies its input late); ``over_budget_steps``: how many.
+* ``peak_speed`` (m/s): the largest speed |v| = √(v_x² + v_y²) of the car's centre of gravity;
+  ``peak_v_x`` (m/s): the largest longitudinal velocity v_x, the one the MPCC bounds by
+  ``bounds.v_max`` (stages 1..N; the measured state is never bounded), both over the race's laps.
+* ``verdict`` (:func:`verdict`): the laps completed, the largest excursion beyond the enforced
+  band against :data:`BAND_TOLERANCE_M`, and the warm steps' p99 against the control period.
 * ``rmse_vs_ground_truth`` (m): first-lap cumulative RMSE with respect to the ground-truth MPCC
   under the same noise realization, at EQUAL PROGRESS: over the run's 120 Hz samples of lap 1
   (cumulative progress ``s_k < L``), the difference of the car's lateral (contouring) offset
@@ -34,7 +43,8 @@ Figures of one race (``metampc race`` JSON, :func:`figures`):
   also charges being a few ms ahead or behind (at 3 m/s, 10 ms is 3 cm), so it is larger.
 * ``grip`` (grip-change races only): see :func:`grip_change_figures`.
 * ``planned_force_error`` (a learning controller, ``metampc race`` with 2 laps or more):
-  :func:`planned_force_error` after lap 1.
+  :func:`planned_force_error` over the plans of laps 2 to the last (from the end of lap 1 to the
+  finish); null with 1 lap.
 """
 
 from __future__ import annotations
@@ -42,6 +52,11 @@ from __future__ import annotations
 import numpy as np
 
 LAP_TIME_LIMIT_S = 30.0  #: a lap slower than this counts as not completed
+#: a race is within the band when its car's centre never went further than this beyond the
+#: enforced band (m): 1 mm, four standard deviations of the lateral drift that the process noise
+#: alone causes between two 30 Hz solves (about 0.25 mm at 3 m/s: σ_ω = 0.05 rad/s and
+#: σ_vy = 5 mm/s per 120 Hz step, integrated over the 4 steps), which no plan can foresee
+BAND_TOLERANCE_M = 1e-3
 
 
 def lap_times(t, s_cum, length: float, laps: int) -> list:
@@ -79,6 +94,29 @@ def first_lap_span(run: dict, length: float) -> int:
     the lap is not complete)."""
     idx = np.flatnonzero(run["progress"][:, 1] >= length)
     return int(idx[0]) + 1 if idx.size else len(run["progress"])
+
+
+def path_to_finish(run: dict, length: float, laps: int) -> dict:
+    """The car's path of a race of ``laps`` laps up to its finish, as a plot draws it: the logged
+    samples before the finish (cumulative progress below ``laps · length``) and the point where
+    it crosses the finish line, interpolated linearly between the samples either side (none of
+    the samples logged after the finish, before the simulation stopped); every sample if the
+    race did not finish.  ``X``, ``Y`` (m), ``speed`` |v| (m/s), ``s`` the cumulative progress (m)."""
+    x, s_cum = run["state"], run["progress"][:, 1]
+    speed = np.hypot(x[:, 3], x[:, 4])
+    cols = np.column_stack([x[:, 0], x[:, 1], speed, s_cum])
+    goal = laps * length
+    past = np.flatnonzero(s_cum >= goal)
+    if past.size:
+        i = int(past[0])
+        if i == 0:
+            cols = cols[:1]
+        else:
+            frac = (goal - s_cum[i - 1]) / (s_cum[i] - s_cum[i - 1])
+            cross = cols[i - 1] + frac * (cols[i] - cols[i - 1])
+            cross[3] = goal
+            cols = np.vstack([cols[:i], cross])
+    return {"X": cols[:, 0], "Y": cols[:, 1], "speed": cols[:, 2], "s": cols[:, 3]}
 
 
 def contouring_error(track, run: dict) -> np.ndarray:
@@ -135,14 +173,14 @@ def tire_prediction_error(run: dict, model, window: float = 0.25) -> np.ndarray:
     return np.sqrt((csum[hi] - csum[lo]) / count)
 
 
-def planned_force_error(run: dict, mpcc, model, tires, t_from: float) -> dict:
+def planned_force_error(run: dict, mpcc, model, tires, t_from: float, t_to: float = np.inf) -> dict:
     """The learned tire model's force error where the MPCC plans: at the slips of every stage of
-    every plan logged from ``t_from`` on (``plan`` log; ``mpcc``: the controller, for its plan's
+    every plan logged from ``t_from`` until before ``t_to`` (``plan`` log; ``mpcc``: the controller, for its plan's
     layout and its model's slip angles), ``Φ(s)ᵀα`` at the weights α the plan was computed with
     (its own α entries) against the true Pacejka ``tires`` (N; no grip change).  RMS and max over
     stages, plans and both tires, and the largest planned slip."""
     t_plan, plans = run["t_control"], run["plan"]
-    keep = t_plan >= t_from
+    keep = (t_plan >= t_from) & (t_plan < t_to)
     errors, slips = [], []
     L = mpcc.layout
     for z in plans[keep]:
@@ -203,26 +241,52 @@ def grip_change_figures(run: dict, track, grip, error=None, window: float = 1.0,
     return out
 
 
-def over_budget(solve_stats, period_s: float) -> dict:
-    """Whether a controller kept its period: of the control steps in the ``solve_stats`` log
-    (one row per sample: solve ms, success, failures, solves, ...), the number and share whose
-    solve took longer than ``period_s``.  Each solve is counted once (the first sample after the
-    solve counter ``solves`` moves); no solve: share None."""
+def solve_times(solve_stats) -> np.ndarray:
+    """Each solve's time (ms) once, in order, from the ``solve_stats`` log (one row per sample:
+    solve ms, success, failures, solves, ...): the first sample after the solve counter
+    ``solves`` moves.  Element 0 is the first (cold) solve."""
     stats = np.asarray(solve_stats, dtype=float)
     count = stats[:, 3]
     new = (count > 0) & (count != np.r_[0.0, count[:-1]])
-    ms = stats[new, 0]
-    over = int(np.count_nonzero(ms > 1e3 * period_s))
-    return {"over_budget_steps": over, "over_budget_share": over / ms.size if ms.size else None}
+    return stats[new, 0]
+
+
+def over_budget(solve_stats, period_s: float) -> dict:
+    """Whether a controller kept its period: of the warm control steps (every solve but the
+    first, :func:`solve_times`), the number and share whose solve took longer than ``period_s``;
+    no warm solve: share None.  ``first_solve_over_period``: whether the first (cold) solve did,
+    which runs at the initialization, before the car moves."""
+    ms = solve_times(solve_stats)
+    warm = ms[1:]
+    over = int(np.count_nonzero(warm > 1e3 * period_s))
+    return {"over_budget_steps": over, "over_budget_share": over / warm.size if warm.size else None,
+            "first_solve_over_period": bool(ms[0] > 1e3 * period_s) if ms.size else None}
+
+
+def verdict(result: dict, laps: int, period_s: float, tolerance_m: float | None = None) -> dict:
+    """One race's verdict from its figures (:func:`figures`): the laps completed of ``laps``, the
+    largest excursion of the car's centre beyond the enforced band (``within_band``: at most
+    ``tolerance_m``, default :data:`BAND_TOLERANCE_M`), and the warm steps' p99 solve time
+    against the control period ``period_s`` (None: no warm solve).  ``as_asked``: completed and
+    within the band (the solve times depend on the machine and its load, the rest is
+    reproducible)."""
+    tolerance = BAND_TOLERANCE_M if tolerance_m is None else tolerance_m
+    excursion = float(result["max_boundary_violation_m"])
+    p99 = (result["solve_ms"] or {}).get("p99")
+    within_band = excursion <= tolerance
+    return {"laps": int(laps), "laps_completed": int(result["laps_completed"]), "completed": bool(result["completed"]),
+            "band_excursion_mm": 1e3 * excursion, "band_tolerance_mm": 1e3 * tolerance, "within_band": within_band,
+            "p99_ms": p99, "control_period_ms": 1e3 * period_s,
+            "within_period_p99": None if p99 is None else bool(p99 <= 1e3 * period_s),
+            "as_asked": bool(result["completed"]) and within_band}
 
 
 def figures(run: dict, track, laps: int, margin: float) -> dict:
     """The race JSON figures of one simulated race (module docstring)."""
     x, progress = run["state"], run["progress"]
     times = lap_times(run["t"], progress[:, 1], track.length, laps)
-    stats = run["solve_stats"]
-    solved = stats[:, 3] > 0  # samples taken after at least one solve
-    ms = stats[solved, 0]
+    ms = solve_times(run["solve_stats"])
+    warm = ms[1:]
     final = run["final_solve_stats"]
     racing = progress[:, 1] < laps * track.length  # the samples before the finish
     racing[0] = True
@@ -232,10 +296,13 @@ def figures(run: dict, track, laps: int, margin: float) -> dict:
         "laps_completed": len(times),
         "lap_times": times,
         "max_boundary_violation_m": float(np.max(boundary_violation(track, x[racing], progress[racing, 0], margin))),
-        "solve_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
-                     "p99": float(np.percentile(ms, 99)), "max": float(np.max(ms))} if ms.size else None,
+        "solve_ms": {"median": float(np.median(warm)), "p95": float(np.percentile(warm, 95)),
+                     "p99": float(np.percentile(warm, 99)), "max": float(np.max(warm))} if warm.size else None,
+        "warm_solves": int(warm.size),
+        "first_solve_ms": float(ms[0]) if ms.size else None,
         "solver_failures": int(final[2]),
         "solves": int(final[3]),
-        "peak_speed": float(np.max(np.hypot(x[:, 3], x[:, 4]))),
+        "peak_speed": float(np.max(np.hypot(x[racing, 3], x[racing, 4]))),
+        "peak_v_x": float(np.max(x[racing, 3])),
         "simulated_s": float(run["t"][-1]),
     }

@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 
 from ..files import write_atomic  # noqa: E402
 from ..models.tires import GripSchedule  # noqa: E402
-from .metrics import contouring_error  # noqa: E402
+from .metrics import contouring_error, path_to_finish  # noqa: E402
 
 
 def save_figure(fig, path):
@@ -57,21 +57,56 @@ def plot_mountain_car(result: dict, path):
     save_figure(fig, path)
 
 
+def race_plot_data(track, run: dict, result: dict, points: int = 800) -> dict:
+    """What :func:`plot_race` draws, as data: the car's ``path`` to the finish of its laps
+    (:func:`~metampc_drake.analysis.metrics.path_to_finish`), the ground truth's lap 1 (the RMSE's
+    reference; None for the ground truth itself), the track's ``edges``, the ``band`` the MPCC
+    enforces (the edges pulled in by the result's ``margin_m``: the band the boundary violation is
+    measured from), the ``centre`` line and the ``finish`` line (left and right edge at s = 0)."""
+    laps = result["verdict"]["laps"]
+    reference = run.get("reference")
+    s = np.linspace(0.0, track.length, points + 1)
+    left, right = track_edges(track, s)
+    c, n = track.position(s), track.normal(s)
+    w_left, w_right = (np.asarray(w, dtype=float) for w in track.half_widths(s))
+    margin = float(result["margin_m"])
+    return {"path": path_to_finish(run, track.length, laps), "laps": laps,
+            "reference": None if reference is None else path_to_finish(reference, track.length, 1),
+            "edges": (left, right), "band": (c + n * (w_left - margin)[:, None], c - n * (w_right - margin)[:, None]),
+            "centre": c, "finish": np.array([left[0], right[0]])}
+
+
 def plot_race(track, run: dict, result: dict, path):
-    """The car's path over the track (boundaries, centre line), coloured by speed."""
-    fig, ax = plt.subplots(figsize=(7, 6))
-    for poly, style in ((track.inner, "k-"), (track.outer, "k-"), (track.centre, "k:")):
-        P = np.vstack([poly, poly[:1]])
-        ax.plot(P[:, 0], P[:, 1], style, lw=0.8)
-    x = run["state"]
-    speed = np.hypot(x[:, 3], x[:, 4])
-    sc = ax.scatter(x[:, 0], x[:, 1], c=speed, s=2, cmap="viridis")
-    fig.colorbar(sc, ax=ax, label="speed (m/s)")
-    laps = ", ".join(f"{t:.2f}" for t in result["lap_times"])
-    ax.set_title(f"{result['controller']}: laps [{laps}] s, max violation {result['max_boundary_violation_m']:.3f} m")
+    """The car's path over the track to the finish, coloured by speed, beside the ground truth's
+    lap 1, the band the MPCC enforces, the track's edges and the finish line (:func:`race_plot_data`)."""
+    data = race_plot_data(track, run, result)
+    fig, ax = plt.subplots(figsize=(8, 6.4))
+    for i, edge in enumerate(data["edges"]):
+        ax.plot(edge[:, 0], edge[:, 1], "k-", lw=0.9, label="track edges" if i == 0 else None)
+    band = (f"±{result['band_m']:g} m about the centre line" if result.get("band_m") is not None
+            else f"{result['margin_m']:.3g} m inside the edges")
+    for i, edge in enumerate(data["band"]):
+        ax.plot(edge[:, 0], edge[:, 1], "--", color="tab:orange", lw=0.9,
+                label=f"band the MPCC enforces ({band})" if i == 0 else None)
+    ax.plot(data["centre"][:, 0], data["centre"][:, 1], ":", color="0.6", lw=0.6, label="centre line")
+    ax.plot(data["finish"][:, 0], data["finish"][:, 1], "-", color="k", lw=3.0, label="start and finish")
+    p = data["path"]
+    sc = ax.scatter(p["X"], p["Y"], c=p["speed"], s=2, cmap="viridis", zorder=3,
+                    label=f"{result['controller']}, {data['laps']} lap{'s' if data['laps'] > 1 else ''} to the finish")
+    fig.colorbar(sc, ax=ax, label="speed |v| (m/s)", shrink=0.8)
+    if data["reference"] is not None:
+        r = data["reference"]
+        ax.plot(r["X"], r["Y"], "-", color="tab:red", lw=0.8, zorder=4,
+                label="ground-truth MPCC, lap 1 (the RMSE's reference)")
+    laps = ", ".join(f"{t:.2f}" for t in result["lap_times"]) or "none"
+    title = f"{result['controller']}: laps [{laps}] s, {result['verdict']['band_excursion_mm']:.1f} mm beyond the band"
+    if result.get("rmse_vs_ground_truth") is not None:
+        title += f", path RMSE {1e3 * result['rmse_vs_ground_truth']:.1f} mm (lap 1)"
+    ax.set_title(title, fontsize=10)
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, fontsize=8, markerscale=4, frameon=False)
     save_figure(fig, path)
 
 
@@ -138,11 +173,11 @@ def plot_grip_change(track, run: dict, result: dict, path):
         ax.plot(P[:, 0], P[:, 1], "k-", lw=0.8)
     c = track.position(s)
     ax.scatter(c[low, 0], c[low, 1], s=4, color="tab:orange", label=f"grip × {grip['factor']:g}")
-    x = run["state"]
-    ax.plot(x[:, 0], x[:, 1], "-", color="tab:blue", lw=1.0, label=result["controller"])
+    x = path_to_finish(run, track.length, result["verdict"]["laps"])
+    ax.plot(x["X"], x["Y"], "-", color="tab:blue", lw=1.0, label=result["controller"])
     if "reference" in run:
-        r = run["reference"]["state"]
-        ax.plot(r[:, 0], r[:, 1], "--", color="tab:red", lw=1.0, label="ground truth (lap 1)")
+        r = path_to_finish(run["reference"], track.length, 1)
+        ax.plot(r["X"], r["Y"], "--", color="tab:red", lw=1.0, label="ground truth (lap 1)")
     ax.set_aspect("equal")
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title("grip change: " + ", ".join(f"{t:.2f}" for t in result["lap_times"]) + " s")

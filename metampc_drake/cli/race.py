@@ -15,6 +15,7 @@ from .common import (EXIT_NOT_COMPLETED, PathRoles, UsageError, UserError, add_m
                      realizations_arg, seed_arg, single_thread, tire_arg, workers_arg, write_json)
 from .io import naming, print_wrote
 from .errors import EnvironmentFailure
+from ..provenance import provenance
 
 
 def race_config(args, **fields):
@@ -133,8 +134,10 @@ def cmd_race(args):
     if learned:
         model, record = load_model(ckpt, system="race-car", method=args.controller, output_dim=2)
     meshcat = race_meshcat(args)
-    result, run = exp.race(args.controller, config, model=model, track=track, meshcat=meshcat)
+    result, run = exp.race(args.controller, config, model=model, track=track, meshcat=meshcat, announce=announce)
     result["checkpoint"] = record  # path, method, system and SHA-256 of a learning controller's checkpoint
+    result["config"] = config.to_dict()  # the resolved configuration: RaceConfig with its MpccSettings
+    result["provenance"] = provenance()  # the package's version, the checkout's commit, the libraries
     wrote = [write_json(args.json, result)]
     if args.plot:
         from ..analysis.plotting import plot_grip_change, plot_race
@@ -148,10 +151,27 @@ def cmd_race(args):
     print_wrote(*wrote)
     if args.meshcat and sys.stdin.isatty():
         input(f"Meshcat replay at {meshcat.web_url()}; press Enter to quit ")
-    if not result["completed"]:
-        print(f"metampc race: the race did not complete: {result['laps_completed']}/{args.laps} laps "
-              f"(exit {EXIT_NOT_COMPLETED})", file=sys.stderr)
+    problem = not_as_asked(result, args.laps)
+    if problem is not None:
+        print(f"metampc race: {problem} (exit {EXIT_NOT_COMPLETED})", file=sys.stderr)
         return EXIT_NOT_COMPLETED
+    return None
+
+
+def announce(message: str):
+    """A library's notice before a long step (numba compiling its kernels), on stderr at once."""
+    print(f"metampc race: {message}", file=sys.stderr, flush=True)
+
+
+def not_as_asked(result, laps) -> str | None:
+    """Why a finished race is not what was asked (exit 3), or None: it did not complete its laps,
+    or it completed them outside the band the MPCC enforces (its verdict's ``within_band``)."""
+    if not result["completed"]:
+        return f"the race did not complete: {result['laps_completed']}/{laps} laps"
+    v = result["verdict"]
+    if not v["within_band"]:
+        return (f"the race completed {v['laps_completed']}/{laps} laps but left the band the MPCC enforces by "
+                f"{v['band_excursion_mm']:.1f} mm (more than the {v['band_tolerance_mm']:g} mm tolerance)")
     return None
 
 
@@ -176,26 +196,45 @@ def mpcc_configuration(result) -> str:
     return ", ".join(parts)
 
 
+def _mm(metres) -> str:
+    return f"{1e3 * metres:.1f} mm"
+
+
 def print_race(result, track, laps):
-    names = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
-    ms = result["solve_ms"] or {}
-    print(f"{result['controller']} on {track.name} ({track.length:.2f} m): "
+    """The race's summary on stdout: what was raced, each figure with its unit and meaning, and
+    one verdict line last (:func:`~metampc_drake.analysis.metrics.verdict`)."""
+    v = result["verdict"]
+    times = ", ".join(f"{t:.2f} s" for t in result["lap_times"]) or "none"
+    print(f"{result['controller']} on {track.name} ({track.length:.2f} m a lap), seed {result['seed']}: "
           f"{'completed' if result['completed'] else 'did NOT complete'} {result['laps_completed']}/{laps} laps "
-          f"[{names}], peak speed {result['peak_speed']:.2f} m/s, max boundary violation "
-          f"{result['max_boundary_violation_m']:.4f} m, solve ms median {ms.get('median', float('nan')):.1f} "
-          f"p95 {ms.get('p95', float('nan')):.1f} max {ms.get('max', float('nan')):.1f}, "
-          f"{result['solver_failures']} solver failures")
-    if result.get("over_budget_share") is not None:
-        print(f"control period {1e3 * result['control_period_s']:.1f} ms exceeded by {result['over_budget_steps']} "
-              f"solves ({100 * result['over_budget_share']:.1f} % of steps), "
-              f"solve p99 {ms.get('p99', float('nan')):.1f} ms")
+          f"[{times}]{' (crashed)' if result.get('crashed') else ''}; lap 1 from a standing start")
     if result["rmse_vs_ground_truth"] is not None:
-        print(f"first-lap RMSE vs ground truth: {result['rmse_vs_ground_truth']:.4f} m at equal progress, "
-              f"{result['rmse_vs_ground_truth_time']:.4f} m at equal time (the reference: the ground-truth "
-              f"MPCC in the same configuration: {mpcc_configuration(result)})")
+        print(f"headline: path RMSE against the ground truth's path {_mm(result['rmse_vs_ground_truth'])} (lap 1, at "
+              f"equal progress: how far apart the two paths are across the track); at equal time "
+              f"{_mm(result['rmse_vs_ground_truth_time'])} (also charges being ahead or behind)")
+        print(f"  the ground truth: the MPCC that knows the plant's tires, in the same configuration and noise "
+              f"({mpcc_configuration(result)})")
+    band = (f"±{result['band_m']:g} m about the centre line" if result.get("band_m") is not None
+            else f"{result['margin_m']:.3g} m inside the edges")
+    print(f"band: the car's centre at most {v['band_excursion_mm']:.1f} mm beyond the band the MPCC enforces "
+          f"({band}), over the race's laps")
+    print(f"speed: peak |v| = √(v_x² + v_y²) {result['peak_speed']:.2f} m/s; peak v_x {result['peak_v_x']:.2f} m/s, "
+          f"which the MPCC bounds by v_x ≤ {result['v_max']:g} m/s in its plans (the measured state is not bounded)")
+    ms, period = result["solve_ms"], 1e3 * result["control_period_s"]
+    if ms is not None:
+        print(f"solve time, {result['warm_solves']} warm steps: median {ms['median']:.1f} ms, p95 {ms['p95']:.1f} ms, "
+              f"p99 {ms['p99']:.1f} ms, max {ms['max']:.1f} ms; {result['over_budget_steps']} over the {period:.1f} ms "
+              f"control period ({100 * result['over_budget_share']:.1f} %)")
+    if result.get("first_solve_ms") is not None:
+        print(f"first solve {result['first_solve_ms']:.1f} ms: the cold start at the initialization, before the car "
+              f"moves (no plan to start from; not in the statistics above)")
+    print(f"solver failures: {result['solver_failures']} of {result['solves']} solves (each applied the previous "
+          f"plan's next input)")
     pfe = result.get("planned_force_error")
     if pfe and pfe["plans"]:
-        print(f"tire force error where the MPCC plans after lap 1: RMS {1e3 * pfe['rms_N']:.1f} mN, max "
+        lo, hi = pfe["laps"]
+        print(f"tire force error where the MPCC plans, lap{'s' if hi > lo else ''} {lo}{f'–{hi}' if hi > lo else ''} "
+              f"(the learned model against the true tires at the planned slips): RMS {1e3 * pfe['rms_N']:.1f} mN, max "
               f"{1e3 * pfe['max_N']:.1f} mN over {pfe['plans']} plans (planned slips up to "
               f"{pfe['max_planned_slip_rad']:.2f} rad)")
     if result.get("change_test"):
@@ -208,6 +247,22 @@ def print_race(result, track, laps):
                else f"{ev['recovery_s']:.2f} s")
         pre = "n/a" if ev["pre_error_N"] is None else f"{ev['pre_error_N']:.4f} N"
         print(f"grip -> {ev['grip_to']:g} at t = {ev['t_s']:.2f} s: tire error before {pre}, back within 2x after {rec}")
+    print(verdict_line(v))
+
+
+def verdict_line(v) -> str:
+    """``verdict: ...``: the laps, the band (within its tolerance) and the period at p99."""
+    laps = f"{v['laps_completed']}/{v['laps']} laps completed" + ("" if v["completed"] else " (NOT all)")
+    band = (f"within the band ({v['band_excursion_mm']:.1f} mm beyond it, tolerance {v['band_tolerance_mm']:g} mm)"
+            if v["within_band"] else
+            f"OUTSIDE the band ({v['band_excursion_mm']:.1f} mm beyond it, more than the {v['band_tolerance_mm']:g} mm "
+            "tolerance)")
+    if v["within_period_p99"] is None:
+        period = "no warm solve timed"
+    else:
+        period = (f"{'within' if v['within_period_p99'] else 'OVER'} the {v['control_period_ms']:.1f} ms control "
+                  f"period at p99 ({v['p99_ms']:.1f} ms{'' if v['within_period_p99'] else ': on this machine, now'})")
+    return f"verdict: {laps}; {band}; {period}"
 
 
 def cmd_evaluate(args):

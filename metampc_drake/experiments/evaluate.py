@@ -172,7 +172,8 @@ def race_figures(track, run: dict, reference: dict | None, margin: float) -> dic
     out = {"completed": fig["completed"], "crashed": fig["crashed"], "lap_time_s": fig["lap_times"][0] if fig["lap_times"] else None,
            "max_boundary_violation_m": fig["max_boundary_violation_m"],
            "solver_failures": fig["solver_failures"], "solves": fig["solves"],
-           "timing": {"solve_ms": fig["solve_ms"]},  # the only wall-clock figure (not reproducible)
+           # the only wall-clock figures (not reproducible): the warm steps, the first solve apart
+           "timing": {"solve_ms": fig["solve_ms"], "first_solve_ms": fig["first_solve_ms"]},
            "rmse_vs_ground_truth": None, "rmse_vs_ground_truth_time": None,
            "path": {"X": run["state"][:end:PATH_STRIDE, 0].tolist(), "Y": run["state"][:end:PATH_STRIDE, 1].tolist(),
                     "s": run["progress"][:end:PATH_STRIDE, 1].tolist(), "e_c": e_c.tolist()}}
@@ -491,6 +492,26 @@ def _run_engine(config, seeds, workers, scheduler):
         yield from recycled_map(realization, [(config, seed) for seed in seeds], workers, REALIZATIONS_PER_WORKER)
 
 
+def compile_kernels(config: dict, log=None) -> dict:
+    """Compile what numba's cache lacks of the evaluation's kernels once, in this process, before
+    any worker starts (every worker would compile them again, at once): a warm-up race of a
+    learning method (its kernels include the ground truth's) when a kernel is not cached,
+    announced through ``log`` (:func:`metampc_drake.experiments.race.warm_up`)."""
+    race = race_config_of(config, config["race"]["seed"])
+    learned = [m for m in config["methods"] if m in LEARNED]
+    controller = learned[0] if learned else "ground-truth"
+    model = None
+    track, tires = race.load_track(), race.plant_tires()
+    if learned:
+        from ..compiled import cache
+        cold = cache.cold_kernels(exp.kernel_modules(race.mpcc, True))
+        if cold is not None and not cold:
+            return {"backend": race.mpcc.model_backend, "cold_kernels": 0, "warm_up_s": None}
+        model = feature_model_from_checkpoint(load_checkpoint(_checkpoint_path(config["checkpoints"][controller])))
+    return exp.warm_up(controller, race, track, tires, model=model, only_if_cold=True,
+                       announce=None if log is None else (lambda message: log(f"evaluate: {message}")))
+
+
 def _stderr(message: str):
     print(message, file=sys.stderr)
 
@@ -510,6 +531,8 @@ def evaluate(config: dict, realizations: int, out, *, workers: int = 1, schedule
         log(f"evaluate: recomputing {len(refused)} result file(s) that do not prove their realization: "
             + "; ".join(f"{n} × {why}" for why, n in reasons.items()))
     digest = config_sha256(config)
+    if todo and scheduler is None:  # (a scheduler's workers have their own caches)
+        compile_kernels(config, log)
     start = time.perf_counter()
     bar = tqdm(total=realizations, initial=realizations - len(todo), unit="realization",
                disable=not progress, desc="evaluate")

@@ -23,13 +23,21 @@ from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, TirePair, base_tire_pair
 from ..analysis.metrics import (LAP_TIME_LIMIT_S, boundary_violation, first_lap_end, figures, grip_change_figures,
                             over_budget, planned_force_error, rmse_equal_progress, rmse_equal_time,
-                            tire_prediction_error)
+                            tire_prediction_error, verdict)
 from .race_config import RaceConfig
 
 CONTROLLERS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 LEARNED = ("mmpc", "mmpc-gp", "alpaca")
 #: a car whose centre is this far (m) beyond a track edge has crashed: the race stops there
 CRASH_DISTANCE_M = 0.5
+#: simulated seconds of the warm-up race (:func:`warm_up`): the initialization's cold start and
+#: three control steps, which call every kernel a race calls
+WARM_UP_S = 0.1
+#: wall seconds numba took to compile every kernel of the main job (all of
+#: :func:`kernel_modules`' for MMPC, RTI, the Riccati QP) with its cache empty, on the 2-core
+#: machine of 2026-12-26 (load about 3): the announcement's estimate scales it by the share of
+#: kernels to compile
+COMPILE_ALL_S = 40.0
 
 
 def make_controller(name: str, track, tires: TirePair, *, settings: MpccSettings | None = None,
@@ -122,6 +130,56 @@ def run_controller(controller: str, config: RaceConfig, track, tires: TirePair, 
     return run, mpcc
 
 
+def kernel_modules(settings: MpccSettings, learned: bool) -> tuple:
+    """The compiled twin modules (:data:`metampc_drake.compiled.TWINS`) a race of ``settings``
+    calls: none on the numpy backend; else the plant's, the track's and the MPCC's, the Riccati
+    QP's when it is the QP solver (the NLP solvers' cold starts use it too), and the BLR's for a
+    learning controller (tested against the kernels a race leaves in numba's cache)."""
+    if settings.model_backend != "numba":
+        return ()
+    modules = ("race_car", "track", "model", "contouring", "guesses", "rti_qp")
+    if settings.rti.qp_solver == "riccati":
+        modules += ("riccati_ip",)
+    return modules + (("blr",) if learned else ())
+
+
+def warm_up(controller: str, config: RaceConfig, track, tires: TirePair, *, model=None, params=PAPER_PARAMS,
+            announce=None, only_if_cold: bool = False) -> dict:
+    """Call every kernel of ``controller``'s race once before it is timed: a race of
+    :data:`WARM_UP_S` simulated seconds (the same controller, configuration and noise seed; a
+    race leaves no state behind, so the timed race's floats are unchanged: tested).  When numba's
+    cache lacks kernels of the race (:func:`metampc_drake.compiled.cache.cold_kernels`) numba
+    compiles them here, and ``announce(message)`` is called first with how many and about how long
+    (:data:`COMPILE_ALL_S`), and again after it with the seconds it took.  ``only_if_cold``: no
+    warm-up race when every kernel is cached.  Returns what a result records: the backend, the
+    kernels of the race and how many were not cached (None: cannot tell), the warm-up's wall
+    seconds (None: not run) and numba's cache directory; nothing is run on the numpy backend."""
+    modules = kernel_modules(config.mpcc, controller in LEARNED)
+    record = {"backend": config.mpcc.model_backend, "kernels": 0, "cold_kernels": 0, "warm_up_s": None,
+              "cache_directory": None}
+    if not modules:
+        return record
+    from ..compiled import cache
+    everything = cache.kernels(modules)
+    cold = cache.cold_kernels(modules)
+    record.update(kernels=len(everything), cold_kernels=None if cold is None else len(cold),
+                  cache_directory=cache.cache_directory(modules))
+    if cold and announce is not None:
+        share = len(cold) / max(1, len(cache.kernels(kernel_modules(config.mpcc, True))))
+        estimate = max(5, int(round(COMPILE_ALL_S * share / 5.0)) * 5)
+        announce(f"compiling {len(cold)} numba kernels once, about {estimate} s (not in numba's cache "
+                 f"{record['cache_directory']}; later runs load them from there)")
+    if only_if_cold and cold is not None and not cold:
+        return record
+    start = time.perf_counter()
+    run_controller(controller, replace(config, laps=1, time_limit=WARM_UP_S), track, tires, model=model,
+                   params=params, full_logs=False)
+    record["warm_up_s"] = time.perf_counter() - start
+    if cold and announce is not None:
+        announce(f"compiled in {record['warm_up_s']:.0f} s")
+    return record
+
+
 def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_PARAMS, cold_start_memo=None,
                    full_logs: bool = True):
     """The reference of the RMSE figures: one lap of the ground-truth MPCC (which knows the grip
@@ -132,21 +190,27 @@ def reference_race(config: RaceConfig, track, tires: TirePair, *, params=PAPER_P
 
 
 def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: TirePair | None = None,
-         meshcat=None) -> tuple[dict, dict]:
-    """One ``metampc race``: returns (figures (:func:`~metampc_drake.analysis.metrics.figures` and
-    :func:`~metampc_drake.analysis.metrics.over_budget`), logged run).
+         meshcat=None, warm: bool = True, announce=None) -> tuple[dict, dict]:
+    """One ``metampc race``: returns (figures (:func:`~metampc_drake.analysis.metrics.figures`,
+    :func:`~metampc_drake.analysis.metrics.over_budget` and the
+    :func:`~metampc_drake.analysis.metrics.verdict`), logged run).
 
     ``track``, ``tires``: already built (default: ``config.load_track()``, ``config.plant_tires()``).
-    A learning controller's run is compared with the ground-truth reference race
+    ``warm``: call every kernel first (:func:`warm_up`, which compiles what numba's cache lacks
+    after ``announce(message)``), so that no compilation is timed as a solve; ``result["compiled"]``
+    records it.  A learning controller's run is compared with the ground-truth reference race
     (:func:`reference_race`); ``run["reference"]`` holds it.
     """
     track = config.load_track() if track is None else track
     tires = config.plant_tires() if tires is None else tires
     grip = config.grip_schedule()
     learned = controller in LEARNED
+    compiled_record = warm_up(controller, config, track, tires, model=model, announce=announce) if warm else None
     run, mpcc = run_controller(controller, config, track, tires, model=model, meshcat=meshcat)
     result = figures(run, track, config.laps, mpcc.margin)
     result.update(over_budget(run["solve_stats"], mpcc.Ts))  # whether the controller kept its period
+    result["verdict"] = verdict(result, config.laps, mpcc.Ts)
+    result["compiled"] = compiled_record
     result["rmse_vs_ground_truth"] = result["rmse_vs_ground_truth_time"] = None
     if controller != "ground-truth":
         reference, _ = reference_race(config, track, tires)
@@ -155,8 +219,11 @@ def race(controller: str, config: RaceConfig, *, model=None, track=None, tires: 
         run["reference"] = reference
     result["planned_force_error"] = None
     end = first_lap_end(run, track.length)
-    if learned and grip is None and end is not None and end < len(run["t"]):  # where the plans go after lap 1
-        result["planned_force_error"] = planned_force_error(run, mpcc, model, tires, float(run["t"][end]))
+    if learned and grip is None and config.laps >= 2 and end is not None:  # where the plans go in laps 2..
+        finish = np.flatnonzero(run["progress"][:, 1] >= config.laps * track.length)
+        t_to = float(run["t"][finish[0]]) if finish.size else np.inf
+        result["planned_force_error"] = {**planned_force_error(run, mpcc, model, tires, float(run["t"][end]), t_to),
+                                         "laps": [2, config.laps]}
     test = config.blr_change_test() if learned else None
     result["change_test"] = None
     if test is not None:  # when the BLR's change test fired (to the 30 Hz log's resolution)
