@@ -12,8 +12,8 @@ import pytest
 from metampc_drake.cli import main
 from metampc_drake.data import data_path
 from metampc_drake.experiments import cart_pole as cp
-from metampc_drake.learning import blr
 from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
+from metampc_drake.learning.replay import replay
 from metampc_drake.systems.cart_pole import CartPoleTask, cart_pole_plant, task_context
 
 SHIPPED = {m: f"cart_pole_{m}.pt" for m in ("mmpc", "mmpc-gp", "alpaca")}
@@ -79,12 +79,12 @@ def test_shipped_data_are_the_nominal_models_residual():
 
 @pytest.mark.parametrize("method", ["mmpc", "mmpc-gp", "alpaca"])
 def test_meta_test_beats_the_prior_on_held_out_tasks(method):
-    """Online BLR from the checkpoint's prior (``learning.blr.replay``: each prediction before its
+    """Online BLR from the checkpoint's prior (``learning.replay.replay``: each prediction before its
     sample updates the estimate, the Drake estimator's update) beats the prior alone and no model on
     every held-out task of the shipped test dataset; the prior alone is recomputed here."""
     model = feature_model_from_checkpoint(data_path(SHIPPED[method]))
     ds = _dataset("cart_pole_test_tasks.npz")
-    for (X, Y, _), result in zip(ds.tasks(), blr.replay(model, ds)):
+    for (X, Y, _), result in zip(ds.tasks(), replay(model, ds)):
         prior = float(np.sqrt(np.mean((model.features.batch(X) @ model.prior_mean.T - Y) ** 2)))
         assert result.rmse < prior and result.rmse < float(np.sqrt(np.mean(Y ** 2)))
 

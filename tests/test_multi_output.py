@@ -7,6 +7,7 @@ import pytest
 
 from metampc_drake.learning import blr
 from metampc_drake.learning.featuremap import FeatureModel, SoRFeatures
+from metampc_drake.learning.replay import replay
 
 D, E, d = 3, 5, 2
 
@@ -90,7 +91,7 @@ def test_drake_estimator_runs_the_same_update():
 def test_replay_equals_hand_written_loop():
     model, (X, Y) = _model(), _data(n=25)
     Phi = model.features.batch(X)
-    res = blr.replay(model, [(X, Y, "a")])[0]
+    res = replay(model, [(X, Y, "a")])[0]
     mean, var = np.empty_like(Y), np.empty_like(Y)
     for k in range(len(X)):  # prediction k from the closed-form posterior of samples 0..k-1
         for j in range(D):

@@ -14,7 +14,7 @@ from scipy.stats import multivariate_normal
 
 from metampc_drake.learning.baselines import fit_linear_baseline, linear_model
 from metampc_drake.learning.bases import MetaModel, SoRBasis
-from metampc_drake.learning.blr import replay
+from metampc_drake.learning.replay import replay
 from metampc_drake.learning.checkpoint import feature_model_from_checkpoint
 from metampc_drake.learning.objectives import mmpc_elbo, mmpc_elbo_minibatch
 from metampc_drake.learning.priors import choose_prior, log_evidence, sufficient_stats, task_moments

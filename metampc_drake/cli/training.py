@@ -183,7 +183,7 @@ def cmd_meta_test(args):
                         f"takes {model.features.input_dim} inputs and {model.output_dim} outputs")
     import numpy as np
     from ..learning.baselines import linear_model
-    from ..learning.blr import replay
+    from ..learning.replay import replay
     from ..learning.checkpoint import load_checkpoint
     ck = load_checkpoint(args.checkpoint)
     tasks = ds.tasks()

@@ -18,7 +18,7 @@ problem is refused with a :class:`DatasetError` naming it: a NaN or infinite val
 fewer than two tasks, a task of one sample, d or D out of range, a non-numeric CSV cell.
 
 Public API: :class:`TaskDataset` (``.tasks()`` gives the ``[(X, Y, label)]`` list that
-:func:`~metampc_drake.learning.training.meta_train` and :func:`~metampc_drake.learning.blr.replay`
+:func:`~metampc_drake.learning.training.meta_train` and :func:`~metampc_drake.learning.replay.replay`
 take), :func:`make_dataset`, :func:`save_dataset`, :func:`load_dataset`, :func:`read_csv`.
 """
 

@@ -16,7 +16,7 @@ A 2-D ``z`` is always read as per-output rows (its first dimension must be D).
 Update rules
 ------------
 * default, exact recursive BLR (``blr.multi_info_update``, the update of
-  :class:`~metampc_drake.learning.blr.MultiOutputBLR` and :func:`~metampc_drake.learning.blr.replay`;
+  :class:`~metampc_drake.learning.blr.MultiOutputBLR` and :func:`~metampc_drake.learning.replay.replay`;
   optional exponential forgetting λ = ``forgetting``): the discrete state holds one information state ``[b, vec(Λ)]`` per
   output; ``alpha_mean``/``alpha_cov`` are the exact posterior moments (``blr.info_to_moments``).
 * ``sequential=(eta, sigma_w)``: the paper's sequential mean update
