@@ -7,8 +7,8 @@ Everything here is the generic learned-residual MPC (:mod:`metampc_drake.control
 * residual: r = Φ(z)ᵀα for the two velocities, entering as x⁺ = F(x, u) + B_d r with
   B_d = [T/2·I; I] (an acceleration error held over the step moves the positions by T/2 of the
   velocity change), z = [sin θ, cos θ, ẋ/2, θ̇/8, u/u_max] (the cart's position does not matter);
-* MPC: N = 20 stages (2 s), cost ‖x − x_up‖²_Q + ‖u‖²_R with x_up = [0, π, 0, 0], |u| ≤ 150 N,
-  |cart| ≤ 2 m; SNOPT; process noise 0.02 on both velocities per step;
+* MPC: N = 20 stages (2 s), cost ‖x − x_up‖²_Q + ‖u‖²_R with x_up = [0, π, 0, 0], ``|u| ≤ 150`` N,
+  ``|cart| ≤ 2`` m; SNOPT; process noise 0.02 on both velocities per step;
 * tasks: 7 training tasks and 3 held-out ones (two inside the training ranges, one outside);
 * the figure: the time to swing up and balance, the first t after which the pole stays within
   0.2 rad of upright to the end of the 8 s run (∞: it never settles), per held-out task over 10
@@ -34,8 +34,8 @@ __all__ = ["DT", "HORIZON", "U_MAX", "X_MAX", "COST", "NOISE_STD", "DURATION", "
 
 DT = 0.1  #: control period and model step (s)
 HORIZON = 20  #: MPC stages (2 s)
-U_MAX = 150.0  #: |force| bound (N)
-X_MAX = 2.0  #: |cart position| bound of the MPC (m)
+U_MAX = 150.0  #: the bound on ``|force|`` (N)
+X_MAX = 2.0  #: the MPC's bound on ``|cart position|`` (m)
 COST = QuadraticCost(Q=[1.0, 10.0, 0.01, 0.01], R=[1e-3], Qf=[10.0, 100.0, 1.0, 1.0], x_ref=[0.0, math.pi, 0.0, 0.0])
 NOISE_STD = (0.0, 0.0, 0.02, 0.02)  #: process noise per step on [x, θ, ẋ, θ̇]
 SOLVER_OPTIONS = {"snopt": {"Major optimality tolerance": 1e-4}, "ipopt": {"tol": 1e-6}}
@@ -127,7 +127,7 @@ def oracle_alpha(model: FeatureModel, X, Y) -> np.ndarray:
 
 
 def time_to_balance(x, dt: float = DT, tolerance: float = UPRIGHT) -> float:
-    """The first t_k after which |θ − π| (wrapped) ≤ ``tolerance`` to the end; ∞ if the last state
+    """The first t_k after which ``|θ − π|`` (wrapped) ≤ ``tolerance`` to the end; ∞ if the last state
     is not upright."""
     theta = np.asarray(x)[:, 1]
     off = np.abs(np.angle(np.exp(1j * (theta - math.pi)))) > tolerance

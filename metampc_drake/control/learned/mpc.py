@@ -1,7 +1,7 @@
 """A learned-residual MPC for a user's model, as one Drake MathematicalProgram built once.
 
 Direct multiple shooting over N stages (paper Algorithm 1 line 9 with the residual model of
-:mod:`.residual`):
+:mod:`.residual`)::
 
     min  Σ_{k=1..N-1} ‖x_k − x_ref‖²_Q + Σ_{k=0..N-1} ‖u_k − u_ref‖²_R + ‖x_N − x_ref‖²_Qf
     s.t. x_0 = x̂,   x_{k+1} = F(x_k, u_k) + B_d [Φ(g(x_k, u_k))ᵀα_j]_j,

@@ -1,6 +1,6 @@
 """The MPCC's nonlinear program as one Drake MathematicalProgram, built once and updated in place
 (paper §4.2; Liniger et al. 2015; docs/mpcc.md, "Variables" and "Constraints"), solved by SNOPT or
-IPOPT (the RTI's QP is written in stage form instead: :mod:`.rti_qp`).
+IPOPT (the RTI's QP is written in stage form instead: :mod:`~metampc_drake.control.mpcc.rti_qp`).
 
 The variables are the plan's (:class:`~.layout.PlanLayout`: its decision vector is the plan); the
 measured state, θ_0, the previous input and the tire weights α are variables pinned by bounding
