@@ -21,7 +21,7 @@ def _results(out):
     files = {p.name: json.loads(p.read_text()) for p in sorted((out / ev.RESULTS).glob("seed_*.json"))}
     for payload in files.values():
         for fig in payload["methods"].values():
-            assert fig.pop("timing").keys() == {"solve_ms"}
+            assert fig.pop("timing").keys() == {"solve_ms", "first_solve_ms"}
     return files
 
 

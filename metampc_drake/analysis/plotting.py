@@ -83,8 +83,8 @@ def plot_race(track, run: dict, result: dict, path):
     fig, ax = plt.subplots(figsize=(8, 6.4))
     for i, edge in enumerate(data["edges"]):
         ax.plot(edge[:, 0], edge[:, 1], "k-", lw=0.9, label="track edges" if i == 0 else None)
-    band = (f"±{result['band_m']:g} m about the centre line" if result.get("band_m") is not None
-            else f"{result['margin_m']:.3g} m inside the edges")
+    band = f"the edges pulled in by {result['margin_m']:.3f} m" + (
+        f": ±{result['band_m']:g} m where narrowest" if result.get("band_m") is not None else "")
     for i, edge in enumerate(data["band"]):
         ax.plot(edge[:, 0], edge[:, 1], "--", color="tab:orange", lw=0.9,
                 label=f"band the MPCC enforces ({band})" if i == 0 else None)

@@ -196,6 +196,12 @@ def mpcc_configuration(result) -> str:
     return ", ".join(parts)
 
 
+def band_text(result) -> str:
+    """The band a race's MPCC enforces, in words: the track's edges pulled in by ``margin_m``."""
+    inside = f"{result['margin_m']:.3f} m inside each edge"
+    return inside if result.get("band_m") is None else f"{inside}: ±{result['band_m']:g} m where the track is narrowest"
+
+
 def _mm(metres) -> str:
     return f"{1e3 * metres:.1f} mm"
 
@@ -214,10 +220,8 @@ def print_race(result, track, laps):
               f"{_mm(result['rmse_vs_ground_truth_time'])} (also charges being ahead or behind)")
         print(f"  the ground truth: the MPCC that knows the plant's tires, in the same configuration and noise "
               f"({mpcc_configuration(result)})")
-    band = (f"±{result['band_m']:g} m about the centre line" if result.get("band_m") is not None
-            else f"{result['margin_m']:.3g} m inside the edges")
     print(f"band: the car's centre at most {v['band_excursion_mm']:.1f} mm beyond the band the MPCC enforces "
-          f"({band}), over the race's laps")
+          f"({band_text(result)}), over the race's laps")
     print(f"speed: peak |v| = √(v_x² + v_y²) {result['peak_speed']:.2f} m/s; peak v_x {result['peak_v_x']:.2f} m/s, "
           f"which the MPCC bounds by v_x ≤ {result['v_max']:g} m/s in its plans (the measured state is not bounded)")
     ms, period = result["solve_ms"], 1e3 * result["control_period_s"]
