@@ -80,33 +80,32 @@ def plot_race(track, run: dict, result: dict, path):
     """The car's path over the track to the finish, coloured by speed, beside the ground truth's
     lap 1, the band the MPCC enforces, the track's edges and the finish line (:func:`race_plot_data`)."""
     data = race_plot_data(track, run, result)
-    fig, ax = plt.subplots(figsize=(8, 6.4))
+    fig, ax = plt.subplots(figsize=(8, 6.6))
     for i, edge in enumerate(data["edges"]):
         ax.plot(edge[:, 0], edge[:, 1], "k-", lw=0.9, label="track edges" if i == 0 else None)
-    band = f"the edges pulled in by {result['margin_m']:.3f} m" + (
-        f": ±{result['band_m']:g} m where narrowest" if result.get("band_m") is not None else "")
+    band = f"edges − {result['margin_m']:.3f} m" + (
+        f", ±{result['band_m']:g} m where narrowest" if result.get("band_m") is not None else "")
     for i, edge in enumerate(data["band"]):
         ax.plot(edge[:, 0], edge[:, 1], "--", color="tab:orange", lw=0.9,
-                label=f"band the MPCC enforces ({band})" if i == 0 else None)
+                label=f"band the MPCC enforces\n({band})" if i == 0 else None)
     ax.plot(data["centre"][:, 0], data["centre"][:, 1], ":", color="0.6", lw=0.6, label="centre line")
     ax.plot(data["finish"][:, 0], data["finish"][:, 1], "-", color="k", lw=3.0, label="start and finish")
     p = data["path"]
     sc = ax.scatter(p["X"], p["Y"], c=p["speed"], s=2, cmap="viridis", zorder=3,
                     label=f"{result['controller']}, {data['laps']} lap{'s' if data['laps'] > 1 else ''} to the finish")
-    fig.colorbar(sc, ax=ax, label="speed |v| (m/s)", shrink=0.8)
+    fig.colorbar(sc, ax=ax, label="speed |v| (m/s)", shrink=0.6)
     if data["reference"] is not None:
         r = data["reference"]
-        ax.plot(r["X"], r["Y"], "-", color="tab:red", lw=0.8, zorder=4,
-                label="ground-truth MPCC, lap 1 (the RMSE's reference)")
+        ax.plot(r["X"], r["Y"], "-", color="tab:red", lw=0.8, zorder=4, label="ground-truth MPCC, lap 1\n(the RMSE's reference)")
     laps = ", ".join(f"{t:.2f}" for t in result["lap_times"]) or "none"
-    title = f"{result['controller']}: laps [{laps}] s, {result['verdict']['band_excursion_mm']:.1f} mm beyond the band"
+    title = f"{result['controller']}: laps {laps} s; {result['verdict']['band_excursion_mm']:.1f} mm beyond the band"
     if result.get("rmse_vs_ground_truth") is not None:
-        title += f", path RMSE {1e3 * result['rmse_vs_ground_truth']:.1f} mm (lap 1)"
-    ax.set_title(title, fontsize=10)
+        title += f"; path RMSE {1e3 * result['rmse_vs_ground_truth']:.1f} mm (lap 1)"
+    ax.set_title(title, fontsize=9)
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, fontsize=8, markerscale=4, frameon=False)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, fontsize=7, markerscale=4, frameon=False)
     save_figure(fig, path)
 
 
