@@ -71,23 +71,24 @@ BAD_ARGUMENTS = [
     (["cart-pole", "--checkpoint", "cosine=c.pt"], "--checkpoint 'cosine=c.pt': expected METHOD=CKPT"),
     (["meta-train", "--out", "c.pt", "--seed", "-1"], "argument --seed"),
     (["mountain-car", "--seed", "-5"], "argument --seed"),
-    (["race", "--seed", "-1"], "argument --seed: must be in [0, 2**32)"),
-    (["race", "--seed", SEED_TOO_BIG], "argument --seed"),
-    (["evaluate", "--out", "ev", "--seed", "x"], "expected an integer seed, got 'x'"),
+    (["race", "--seed", "-1"], "--seed: seed must be in 0..4294967295, got -1"),
+    (["race", "--seed", SEED_TOO_BIG], "--seed: seed must be in 0..4294967295"),
+    (["evaluate", "--out", "ev", "--seed", "x"], "--seed: seed must be an integer, got 'x'"),
     (["figures", "--out", "f", "--seed", "-1"], "argument --seed"),
     (["bench", "--seed", "-1"], "argument --seed"),
     # horizons 2..200 (the MPCC needs 2; 100000 stages would allocate hundreds of GiB)
-    (["race", "--horizon", "100000"], "argument --horizon: must be in 2..200"),
-    (["race", "--horizon", "1"], "argument --horizon: must be in 2..200"),
-    (["evaluate", "--out", "ev", "--horizon", "201"], "argument --horizon"),
+    (["race", "--set", "mpcc.horizon=100000"], "--set: mpcc.horizon must be in 2..200, got 100000"),
+    (["race", "--set", "mpcc.horizon=1"], "--set: mpcc.horizon must be in 2..200"),
+    (["evaluate", "--out", "ev", "--set", "mpcc.horizon=201"], "--set: mpcc.horizon must be in 2..200"),
     (["mountain-car", "--horizon", "0"], "argument --horizon"),
     (["bench", "--horizon", "100000"], "argument --horizon"),
     # counts
-    (["race", "--laps", "0"], "argument --laps: must be in 1..20"),
-    (["race", "--laps", "21"], "argument --laps: must be in 1..20"),
+    (["race", "--laps", "0"], "--laps: laps must be in 1..20, got 0"),
+    (["race", "--laps", "21"], "--laps: laps must be in 1..20"),
+    (["race", "--laps", "two"], "--laps: laps must be an integer, got 'two'"),
     (["bench", "--laps", "50"], "argument --laps"),
-    (["evaluate", "--out", "ev", "--realizations", "100001"], "argument --realizations: must be in 1..100000"),
-    (["evaluate", "--out", "ev", "--realizations", "0"], "argument --realizations"),
+    (["evaluate", "--out", "ev", "--realizations", "100001"], "--realizations: realizations must be in 1..100000"),
+    (["evaluate", "--out", "ev", "--realizations", "0"], "--realizations: realizations must be in 1..100000"),
     (["mountain-car", "--realizations", "0"], "argument --realizations"),
     (["evaluate", "--out", "ev", "--workers", "100000"], "argument --workers: must be in 1.."),
     (["evaluate", "--out", "ev", "--workers", "0"], "argument --workers"),
@@ -98,21 +99,30 @@ BAD_ARGUMENTS = [
     (["collect-tires", "--out", "d.npz", "--points", "0"], "argument --points"),
     (["diagrams", "--max-depth", "0"], "argument --max-depth"),
     # physical arguments
-    (["race", "--grip-change", "0"], "argument --grip-change: must be in (0, 1.5]"),
-    (["race", "--grip-change", "1.6"], "argument --grip-change: must be in (0, 1.5]"),
-    (["evaluate", "--out", "ev", "--grip-change", "-0.5"], "argument --grip-change"),
-    (["race", "--forgetting", "0"], "argument --forgetting: must be in (0, 1]"),
-    (["race", "--forgetting", "1.01"], "argument --forgetting: must be in (0, 1]"),
-    (["race", "--change-alarm", "1"], "argument --change-alarm: must be in [0, 1)"),
-    (["evaluate", "--out", "ev", "--change-alarm", "-0.1"], "argument --change-alarm: must be in [0, 1)"),
-    (["race", "--tire", "1,2"], "expected three positive numbers B,C,D"),
-    (["race", "--tire=-1,1,1"], "expected three positive numbers B,C,D"),
-    (["race", "--rti-tightening", "-1", "--solver", "rti"], "must be ≥ 0"),
-    (["race", "--band", "0"], "argument --band: must be positive"),
-    (["evaluate", "--out", "ev", "--band", "nan"], "argument --band"),
-    (["race", "--v-max", "0.1"], "argument --v-max: must be in [0.5, 20] m/s"),
-    (["race", "--rti-extra-iterations", "11"], "argument --rti-extra-iterations: must be in 0..10"),
-    (["evaluate", "--out", "ev", "--v-max", "inf"], "argument --v-max"),
+    (["race", "--grip-change", "0"], "--grip-change: grip_change must be > 0 and ≤ 1.5, got 0"),
+    (["race", "--grip-change", "1.6"], "--grip-change: grip_change must be > 0 and ≤ 1.5"),
+    (["evaluate", "--out", "ev", "--set", "grip_change=-0.5"], "--set: grip_change must be > 0 and ≤ 1.5"),
+    (["race", "--set", "forgetting=0"], "--set: forgetting must be > 0 and ≤ 1, got 0"),
+    (["race", "--set", "forgetting=1.01"], "--set: forgetting must be > 0 and ≤ 1"),
+    (["race", "--set", "change_alarm=1"], "--set: change_alarm must be ≥ 0 and < 1, got 1"),
+    (["evaluate", "--out", "ev", "--set", "change_alarm=-0.1"], "--set: change_alarm must be ≥ 0 and < 1"),
+    (["race", "--tire", "1,2"], "--tire: tire must have 3 numbers, got 2"),
+    (["race", "--tire=-1,1,1"], "--tire: tire must hold numbers > 0, got -1"),
+    (["race", "--tire", "a,b,c"], "--tire: tire must be a number, got 'a'"),
+    (["race", "--set", "mpcc.rti.band_tightening=-1"], "--set: mpcc.rti.band_tightening must be ≥ 0 and ≤ 1 m"),
+    (["race", "--set", "mpcc.band=0"], "--set: mpcc.band must be > 0 m, got 0"),
+    (["evaluate", "--out", "ev", "--set", "mpcc.band=nan"], "--set: mpcc.band must be a finite number"),
+    (["race", "--set", "mpcc.bounds.v_max=0.1"], "--set: mpcc.bounds.v_max must be ≥ 0.5 and ≤ 20 m/s"),
+    (["race", "--set", "mpcc.rti.extra_iterations=11"], "--set: mpcc.rti.extra_iterations must be in 0..10"),
+    (["evaluate", "--out", "ev", "--set", "mpcc.bounds.v_max=inf"], "--set: mpcc.bounds.v_max must be a finite"),
+    (["race", "--solver", "qp"], "--solver: mpcc.solver must be one of snopt, ipopt, rti, got 'qp'"),
+    (["evaluate", "--out", "ev", "--methods", "mmpc,foo"], "--methods: methods: unknown name(s) 'foo'"),
+    # --set itself: its form and its names
+    (["race", "--set", "mpcc.horizon"], "--set 'mpcc.horizon': expected KEY=VALUE"),
+    (["race", "--set", "mpcc.rti.iteration=3"], "--set: unknown setting 'mpcc.rti.iteration' (the settings here: "),
+    (["evaluate", "--out", "ev", "--set", "mpcc.rti=3"], "--set: mpcc.rti is a group of settings"),
+    (["race", "--set", "laps.x=3"], "--set: laps is a setting, not a group"),
+    (["race", "--config", "c.toml", "--set", "nope=1"], "--set: unknown setting 'nope'"),  # before reading the file
     (["race", "--controller", "drunk"], "invalid choice: 'drunk'"),
 ]
 
@@ -130,17 +140,18 @@ IMPLAUSIBLE_OR_CONFLICTING = [
     # implausible physical values, refused with the reason
     (["mountain-car", "--theta1", "1e6"], "--theta1 1e+06 is implausible: |θ1| ≤ 6 (10 × the steepest training slope 0.6)"),
     (["mountain-car", "--theta1", "-6.5"], "is implausible"),
-    (["race", "--tire", "100,1.0617,0.2055"], "--tire: B = 100 is not within a factor 4 of the base tire's 3.3204"),
-    (["race", "--tire", "3.32,1.06,1e-6"], "--tire: D = 1e-06 is not within a factor 4"),
-    (["evaluate", "--out", "ev", "--tire", "3.32,40,0.2"], "--tire: C = 40"),
-    # option conflicts
-    (["race", "--rti-tightening", "0.002", "--solver", "snopt"], "--rti-tightening is for --solver rti"),
-    (["race", "--qp-solver", "piqp", "--solver", "snopt"], "--qp-solver piqp is for --solver rti"),
-    (["race", "--rti-extra-iterations", "0", "--solver", "snopt"], "--rti-extra-iterations is for --solver rti"),
+    (["race", "--tire", "100,1.0617,0.2055"], "tire: B = 100 is not within a factor 4 of the base tire's 3.3204"),
+    (["race", "--tire", "3.32,1.06,1e-6"], "tire: D = 1e-06 is not within a factor 4"),
+    (["evaluate", "--out", "ev", "--set", "tire=3.32,40,0.2"], "tire: C = 40"),
+    # option conflicts (the rules between settings)
+    (["race", "--set", "mpcc.rti.band_tightening=0.002", "--solver", "snopt"],
+     "rti.band_tightening is for solver rti (got solver snopt)"),
+    (["race", "--set", "mpcc.model_backend=numpy"], "rti.qp_solver riccati is compiled (numba)"),
     (["race", "--controller", "nominal", "--checkpoint", "x.pt"], "--checkpoint is for the learning controllers"),
-    (["evaluate", "--out", "ev", "--checkpoint", "mmpc"], "--checkpoint takes METHOD=PATH"),
-    (["evaluate", "--out", "ev", "--methods", "ground-truth,nominal", "--checkpoint", "mmpc=x.pt"],
-     "'mmpc' is not one of the learning methods evaluated"),
+    (["evaluate", "--out", "ev", "--set", "checkpoints=mmpc"], "--set: checkpoints must be a table of options"),
+    (["evaluate", "--out", "ev", "--methods", "ground-truth,nominal", "--set", "checkpoints.mmpc=x.pt"],
+     "checkpoints.mmpc: not one of the learned methods evaluated (none)"),
+    (["evaluate", "--out", "ev", "--set", "laps=2"], "--set: laps must be in 1..1, got 2"),
     (["evaluate", "--out", "ev", "--seed", str(2 ** 32 - 5), "--realizations", "10"],
      "uses seeds up to 4294967300, beyond 2**32 - 1"),
     (["collect", "--out", "d.npz", "--seed", str(2 ** 32 - 2)], "with 7 tasks uses seeds up to"),
@@ -169,17 +180,20 @@ def test_rti_tightening_wider_than_the_track_exits_2(tmp_path, capsys, no_work):
     band keeps the width less 0.14 m (0.087 m) from each edge, or 0.03 m with ``--band none``, plus
     the tightening; a tightening of 0.13 m, or 0.19 m without the band, still leaves room (and
     reaches the race, here forbidden)."""
-    code, err = run(["race", "--solver", "rti", "--rti-tightening", "0.15"], capsys)
+    code, err = run(["race", "--solver", "rti", "--set", "mpcc.rti.band_tightening=0.15"], capsys)
     assert code == 2 and "the band leaves no room" in err and "keeps 0.2371 m from each edge" in err, err
-    code, err = run(["race", "--solver", "rti", "--band", "none", "--rti-tightening", "0.2"], capsys)
+    code, err = run(["race", "--solver", "rti", "--set", "mpcc.band=none", "--set", "mpcc.rti.band_tightening=0.2"],
+                    capsys)
     assert code == 2 and "keeps 0.2300 m from each edge" in err, err
     track = tmp_path / "narrow.json"
     track.write_text(json.dumps(_orca_circle(half_width=0.05)))
     for cmd in (["race"], ["evaluate", "--out", tmp_path / "ev"]):
-        code, err = run([*cmd, "--track", track, "--solver", "rti", "--rti-tightening", "0.03"], capsys)
+        code, err = run([*cmd, *(["--track", track] if cmd == ["race"] else ["--set", f"track={track}"]), "--solver",
+                         "rti", "--set", "mpcc.rti.band_tightening=0.03"], capsys)
         assert code == 2 and "leaves no room" in err and "keeps 0.0600 m" in err, err
     assert not (tmp_path / "ev").exists()
-    for argv in (["--rti-tightening", "0.13"], ["--band", "none", "--rti-tightening", "0.19"]):
+    for argv in (["--set", "mpcc.rti.band_tightening=0.13"],
+                 ["--set", "mpcc.band=none", "--set", "mpcc.rti.band_tightening=0.19"]):
         code, err = run(["race", "--solver", "rti", *argv, "--controller", "ground-truth"], capsys)
         assert code == 4 and "Forbidden: work started" in err  # a tightening that leaves a band is accepted
 
@@ -272,8 +286,12 @@ BAD_FILES = [
     (["race", "--track", "{garbage}"], "{garbage}"),
     (["race", "--checkpoint", "{json}"], "checkpoint file {json} is not a torch checkpoint (looks like JSON)"),
     (["mountain-car", "--checkpoint", "{garbage}"], "{garbage}"),
-    (["evaluate", "--out", "{tmp}/ev", "--checkpoint", "mmpc={garbage}"], "{garbage}"),
-    (["evaluate", "--out", "{tmp}/ev", "--track", "{garbage}"], "{garbage}"),
+    (["evaluate", "--out", "{tmp}/ev", "--set", "checkpoints.mmpc={garbage}"], "{garbage}"),
+    (["evaluate", "--out", "{tmp}/ev", "--set", "track={garbage}"], "{garbage}"),
+    (["race", "--config", "{garbage}"], "--config {garbage}: not a text file"),
+    (["evaluate", "--out", "{tmp}/ev", "--config", "{json}"], "--config {json}: not valid TOML"),
+    (["race", "--config", "{missing}"], "--config {missing}: cannot read it: No such file"),
+    (["race", "--config", "{tmp}", "--print-config"], "--config {tmp}: cannot read it: a directory"),
     (["meta-train", "--out", "{tmp}/c.pt", "--data", "{garbage}"], "cannot load dataset {garbage}: not an .npz archive"),
     (["meta-train", "--out", "{tmp}/c.pt", "--system", "race-car", "--data", "{json}"], "not an .npz archive"),
     (["elbo-landscape", "--data", "{json}"], "cannot load dataset {json}: not an .npz archive"),
@@ -413,7 +431,7 @@ def test_evaluate_with_races_that_did_not_complete_exits_3_unless_a_time_limit_s
     code, err = run(argv, capsys)
     assert code == 3 and "2 race(s) did not complete lap 1" in err
     assert "ground-truth: n 1, lap 1 median none finished" in run.out
-    assert run([*argv, "--time-limit", "1"], capsys)[0] == 0
+    assert run([*argv, "--set", "time_limit=1"], capsys)[0] == 0
 
 
 def test_unexpected_error_is_one_line_exit_4_and_debug_shows_it(monkeypatch, capsys):
@@ -446,9 +464,9 @@ def test_every_subcommand_is_covered():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("argv, code, needle", [
-    (["race", "--seed", "-1"], 2, "argument --seed: must be in [0, 2**32)"),
-    (["race", "--horizon", "100000"], 2, "argument --horizon: must be in 2..200"),
-    (["race", "--solver", "rti", "--rti-tightening", "0.5"], 2, "leaves no room"),
+    (["race", "--seed", "-1"], 2, "--seed: seed must be in 0..4294967295"),
+    (["race", "--set", "mpcc.horizon=100000"], 2, "--set: mpcc.horizon must be in 2..200"),
+    (["race", "--solver", "rti", "--set", "mpcc.rti.band_tightening=0.5"], 2, "leaves no room"),
     (["race", "--track", "/dev/zero"], 1, "a character device, not a regular file"),
 ])
 def test_a_real_interpreter_gives_the_same_status_and_no_traceback(tmp_path, argv, code, needle):

@@ -241,7 +241,7 @@ def test_bench_races_the_main_jobs_controller_and_the_warm_casadi_peer(tmp_path)
     """``mmpc_snopt``/``mmpc_rti`` (the main job's MMPC on the unseen tire) and ``casadi_ipopt_warm``
     carry every figure of a ground-truth entry."""
     from metampc_drake.cli import main
-    from metampc_drake.config.defaults import UNSEEN_TIRE
+    from metampc_drake.experiments.race_config import UNSEEN_TIRE
     out = tmp_path / "bench.json"
     solvers = ["rti", "mmpc_snopt", "mmpc_rti", "casadi_ipopt_warm", "casadi_rti"]
     assert main(["bench", "--steps", "3", "--horizon", "8", "--solvers", ",".join(solvers),

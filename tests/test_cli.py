@@ -258,11 +258,12 @@ def test_races_default_to_the_real_time_iteration():
     """The main job and evaluations race with RTI unless told otherwise (issue 16: SNOPT's warm
     solves miss the 30 Hz period on the learned tire); the mountain-car MPC keeps SNOPT."""
     from metampc_drake.cli import build_parser
+    from metampc_drake.cli.race import evaluation_settings, race_config
     from metampc_drake.experiments.race_config import RaceConfig
     parser = build_parser()
-    assert parser.parse_args(["race"]).solver == "rti"
-    assert parser.parse_args(["evaluate", "--out", "x"]).solver == "rti"
-    assert parser.parse_args(["race", "--solver", "snopt"]).solver == "snopt"
+    assert race_config(parser.parse_args(["race"])).mpcc.solver == "rti"
+    assert evaluation_settings(parser.parse_args(["evaluate", "--out", "x"])).mpcc.solver == "rti"
+    assert race_config(parser.parse_args(["race", "--solver", "snopt"])).mpcc.solver == "snopt"
     assert parser.parse_args(["mountain-car"]).solver == "snopt"
     assert RaceConfig().mpcc.solver == "rti" and RaceConfig().mpcc.is_rti
 
@@ -318,8 +319,9 @@ def test_the_band_sets_the_margin_from_the_narrowest_half_width(tmp_path):
     assert config.mpcc.edge_distance(paper) == pytest.approx(narrowest - config.mpcc.band, abs=1e-5)
     assert config.mpcc.bounds.v_max == 3.5
     assert (config.mpcc.band, config.describe_mpcc(paper)["band_m"]) == (0.14, 0.14)
-    args = build_parser().parse_args(["race", "--band", "none", "--v-max", "4"])
-    assert (args.band, args.v_max) == (None, 4.0)
+    from metampc_drake.cli.race import race_config
+    args = build_parser().parse_args(["race", "--set", "mpcc.band=none", "--set", "mpcc.bounds.v_max=4"])
+    assert (race_config(args).mpcc.band, race_config(args).mpcc.bounds.v_max) == (None, 4.0)
     for path, bad in (("band", 0.0), ("band", float("nan")), ("bounds.v_max", -1.0)):
         with pytest.raises(ValueError, match=path):
             MpccSettings().set(path, bad)

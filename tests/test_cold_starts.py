@@ -9,7 +9,7 @@ import pytest
 
 from metampc_drake.control.mpcc import ground_truth_mpcc
 from metampc_drake.control.mpcc.cold_starts import ColdStartMemo
-from metampc_drake.config.defaults import UNSEEN_TIRE
+from metampc_drake.experiments.race_config import UNSEEN_TIRE
 from metampc_drake.experiments import evaluate as ev
 from metampc_drake.models import tires as tr
 from metampc_drake.models.track import Track

@@ -7,7 +7,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from metampc_drake.cli import UNSEEN_TIRE, main
+from metampc_drake.cli import main
+from metampc_drake.experiments.race_config import UNSEEN_TIRE
 from metampc_drake.experiments import evaluate as ev
 
 # a short configuration: RTI, a short horizon, 1.5 s races (lap 1 unfinished: no RMSE, but every
@@ -79,7 +80,7 @@ def test_a_different_configuration_is_refused_and_nothing_is_lost(tmp_path, conf
     assert _results(out) == before
     # through the CLI: exit 1 with the message
     rc = main(["evaluate", "--out", str(out), "--realizations", "1", "--methods", ",".join(METHODS),
-               "--solver", "ipopt", "--horizon", "10", "--time-limit", "1.5", "--quiet"])
+               "--solver", "ipopt", "--set", "mpcc.horizon=10", "--set", "time_limit=1.5", "--quiet"])
     assert rc == 1
 
 
@@ -199,10 +200,12 @@ class _Stop(Exception):
     pass
 
 
-def test_a_qp_solver_needs_the_rti_solver(capsys):
+def test_rti_settings_conflicting_with_the_solver_are_usage_errors(capsys):
+    """A band tightening is the RTI's: with an NLP solver it is refused before any work (exit 2),
+    in ``race`` and ``evaluate``, by the setting's own check, naming it."""
     for command in (["race"], ["evaluate", "--out", "x"]):
-        assert main([*command, "--qp-solver", "piqp", "--solver", "snopt"]) == 2  # a conflict: a usage error
-        assert "--qp-solver piqp is for --solver rti" in capsys.readouterr().err
+        assert main([*command, "--set", "mpcc.rti.band_tightening=0.001", "--solver", "snopt"]) == 2
+        assert "rti.band_tightening is for solver rti" in capsys.readouterr().err
 
 
 def test_rti_tightening_is_refused_for_an_nlp_solver():
@@ -211,8 +214,8 @@ def test_rti_tightening_is_refused_for_an_nlp_solver():
 
 
 def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
-    """``metampc race --rti-tightening M`` gives the raced controller ``Mpcc.settings.rti.tightening`` = M;
-    refused without ``--solver rti`` and for a negative M."""
+    """``metampc race --set mpcc.rti.band_tightening=M`` gives the raced controller
+    ``Mpcc.settings.rti.band_tightening`` = M; refused without the RTI solver and for a negative M."""
     from metampc_drake.experiments import race as exp
     built = []
 
@@ -221,15 +224,16 @@ def test_rti_tightening_reaches_the_race_controller(monkeypatch, capsys):
         raise _Stop
 
     monkeypatch.setattr(exp, "simulate_race", stop)
-    assert main(["race", "--controller", "ground-truth", "--solver", "rti", "--rti-tightening", "0.0015"]) == 4
+    assert main(["race", "--controller", "ground-truth", "--solver", "rti", "--set",
+                 "mpcc.rti.band_tightening=0.0015"]) == 4
     assert "unexpected error _Stop" in capsys.readouterr().err  # (the race replaced: a "bug")
     from metampc_drake.experiments.race_config import RaceConfig
     from metampc_drake.models.track import Track
     assert built == [(0.0015, RaceConfig().mpcc.edge_distance(Track.paper()))]  # not narrowed by the tightening
-    assert main(["race", "--rti-tightening", "0.002", "--solver", "snopt"]) == 2
-    assert "--rti-tightening is for --solver rti" in capsys.readouterr().err
-    assert main(["race", "--solver", "rti", "--rti-tightening", "-1"]) == 2
-    assert "must be ≥ 0" in capsys.readouterr().err
+    assert main(["race", "--set", "mpcc.rti.band_tightening=0.002", "--solver", "snopt"]) == 2
+    assert "rti.band_tightening is for solver rti" in capsys.readouterr().err
+    assert main(["race", "--solver", "rti", "--set", "mpcc.rti.band_tightening=-1"]) == 2
+    assert "--set: mpcc.rti.band_tightening must be ≥ 0" in capsys.readouterr().err
 
 
 def test_noise_floor_pairs_consecutive_completed_seeds():

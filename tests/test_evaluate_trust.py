@@ -19,7 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from metampc_drake.cli import UNSEEN_TIRE, main
+from metampc_drake.cli import main
+from metampc_drake.experiments.race_config import UNSEEN_TIRE
 from metampc_drake.experiments import evaluate as ev
 
 QUICK = dict(tire=UNSEEN_TIRE, time_limit=1.5, mpcc={"solver": "rti", "horizon": 10})
@@ -121,8 +122,8 @@ def test_results_without_config_json_are_refused(tmp_path, config, computed, cap
     with pytest.raises(ev.EvaluationError, match="has results but no config.json"):
         ev.evaluate(other, 1, out, progress=False, plot=False)
     assert not (out / "config.json").exists()
-    code = main(["evaluate", "--out", str(out), "--methods", ",".join(METHODS), "--solver", "rti", "--horizon", "10",
-                 "--time-limit", "1.5", "--realizations", "1", "--quiet"])
+    code = main(["evaluate", "--out", str(out), "--methods", ",".join(METHODS), "--solver", "rti",
+                 "--set", "mpcc.horizon=10", "--set", "time_limit=1.5", "--realizations", "1", "--quiet"])
     err = capsys.readouterr().err
     assert code == 1 and err.startswith("metampc: error: ") and "has results but no config.json" in err
     assert err.count("\n") == 1 and computed == [0]

@@ -130,7 +130,7 @@ OUTPUT_ON_INPUT = [
     (["race", "--track", "{T}", "--plot", "{L}"], "--plot {L}: is the input --track {T}"),  # a symbolic link
     (["evaluate", "--out", "{EV}", "--json", "{EV}/config.json"], "--json {EV}/config.json and {EV}/config.json"),
     (["evaluate", "--out", "{EV}", "--json", "{EV}/results/seed_000000.json"], "is inside {EV}/results"),
-    (["evaluate", "--out", "{EV}", "--track", "{EV}/summary.json"], "is the input --track {EV}/summary.json"),
+    (["evaluate", "--out", "{EV}", "--set", "track={EV}/summary.json"], "is the input track {EV}/summary.json"),
     (["figures", "--out", "{EV}/f", "--evaluate-dir", "{EV}", "--json", "{EV}/summary.json"],
      "is the input --evaluate-dir {EV}/summary.json"),
     (["meta-train", "--data", "{D}", "--out", "{D}"], "--out {D}: is the input --data {D}"),
@@ -657,13 +657,13 @@ def test_11_a_track_narrower_than_the_cars_band_exits_2_before_any_work(tmp_path
     "completed" with the car up to 3 cm outside).  ``RaceConfig.check_track`` refuses it, as it
     refuses a tightening that leaves no room: an argument the track cannot take (exit 2)."""
     track = write_track(tmp_path / "t.json", half_width=0.00075)
-    for argv in (["race", "--track", track], ["race", "--track", track, "--band", "none"],
-                 ["evaluate", "--out", tmp_path / "ev", "--track", track]):
+    for argv in (["race", "--track", track], ["race", "--track", track, "--set", "mpcc.band=none"],
+                 ["evaluate", "--out", tmp_path / "ev", "--set", f"track={track}"]):
         code, err = run(argv, capsys)
         assert code == 2 and one_line(err) and "the band leaves no room on track t" in err, err
         assert "its narrowest half width is 0.0007 m, the band keeps 0.0300 m from each edge" in err
     assert listing(tmp_path) == ["t.json"]
-    code, err = run(["race", "--track", write_track(tmp_path / "w.json", half_width=0.05), "--band", "none",
+    code, err = run(["race", "--track", write_track(tmp_path / "w.json", half_width=0.05), "--set", "mpcc.band=none",
                      "--controller", "ground-truth"], capsys)
     assert code == 4 and "Forbidden" in err  # 50 mm leaves a 20 mm band: accepted (the race is forbidden here)
 
@@ -714,7 +714,7 @@ def test_13_a_checkpoint_of_another_method_or_system_exits_1(tmp_path, capsys, n
         (["race", "--controller", "alpaca", "--checkpoint", RACE_CKPT["mmpc-gp"]], "method 'mmpc-gp', not 'alpaca'"),
         (["race", "--controller", "mmpc", "--checkpoint", _relabelled(tmp_path / "mc.pt", system="mountain-car")],
          "a checkpoint for the 'mountain-car' system, not the 'race-car' one"),
-        (["evaluate", "--out", tmp_path / "ev", "--methods", "mmpc", "--checkpoint", f"mmpc={RACE_CKPT['alpaca']}"],
+        (["evaluate", "--out", tmp_path / "ev", "--methods", "mmpc", "--set", f"checkpoints.mmpc={RACE_CKPT['alpaca']}"],
          "method 'alpaca', not 'mmpc'"),
         (["mountain-car", "--checkpoint", RACE_CKPT["mmpc"]], "for the 'race-car' system, not the 'mountain-car' one"),
     ]
@@ -757,7 +757,7 @@ def test_13_an_evaluation_records_the_checkpoints_and_refuses_a_mismatch(tmp_pat
 # ----------------------------------------------------------------------------- 14: argparse in one line
 
 @pytest.mark.parametrize("argv, needle", [
-    (["race", "--laps", "x"], "metampc race: error: argument --laps: expected an integer, got 'x' (see metampc race --help)"),
+    (["race", "--laps", "x"], "metampc race: error: --laps: laps must be an integer, got 'x'"),
     (["meta-train", "--method", "maml", "--out", "c.pt"], "metampc meta-train: error: argument --method: invalid choice"),
     (["race", "--bogus"], "metampc race: error: unrecognized arguments: --bogus (see metampc race --help)"),
     ([], "metampc: error: the following arguments are required: COMMAND (see metampc --help)"),

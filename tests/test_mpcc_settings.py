@@ -143,7 +143,12 @@ def test_the_documented_settings_tables_are_the_code():
 
     from metampc_drake.config.fields import markdown_table
     docs = Path(__file__).resolve().parent.parent / "docs"
-    for page, cls, skip in (("mpcc.md", MpccSettings, ()), ("race_car.md", RaceConfig, ("mpcc",))):
+    import dataclasses
+
+    from metampc_drake.experiments.evaluation_config import EvaluationConfig
+    race = tuple(f.name for f in dataclasses.fields(RaceConfig) if f.name != "laps")  # (the race's table has them)
+    for page, cls, skip in (("mpcc.md", MpccSettings, ()), ("race_car.md", RaceConfig, ("mpcc",)),
+                            ("race_car.md", EvaluationConfig, race)):
         text = (docs / page).read_text()
         found = re.search(rf"<!-- settings:{cls.__name__} -->\n(.*?)<!-- /settings -->", text, re.S)
         assert found, page

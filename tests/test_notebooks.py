@@ -112,7 +112,8 @@ def test_race_car_notebook(tmp_path):
     assert summary["simulated_s"] == pytest.approx(1.5)
     assert summary["laps_completed"] == 0 and summary["rmse_vs_ground_truth_first_lap"] is None
     # independent path: experiments.race simulates the same diagram (same seed, same time limit)
-    from metampc_drake.cli import UNSEEN_TIRE, data_path
+    from metampc_drake.cli import data_path
+    from metampc_drake.experiments.race_config import UNSEEN_TIRE
     from metampc_drake.analysis import metrics
     from metampc_drake.experiments import race as exp
     from metampc_drake.learning.checkpoint import feature_model_from_checkpoint, load_checkpoint
@@ -139,7 +140,7 @@ def test_race_car_notebook(tmp_path):
 
 @pytest.mark.slow
 def test_monte_carlo_notebook_reads_an_evaluation_and_agrees_with_its_summary(tmp_path):
-    from metampc_drake.cli import UNSEEN_TIRE
+    from metampc_drake.experiments.race_config import UNSEEN_TIRE
     from metampc_drake.experiments import evaluate as ev
     methods = ["ground-truth", "nominal", "mmpc"]
     config = ev.make_config(methods, tire=UNSEEN_TIRE, mpcc={"solver": "rti", "horizon": 12})

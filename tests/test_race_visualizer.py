@@ -168,7 +168,7 @@ def test_html_replay_renders_in_headless_chromium(track, tmp_path):
 @pytest.mark.slow
 def test_cli_meshcat_html(tmp_path, capsys):
     out = tmp_path / "race.html"
-    code = main(["race", "--controller", "ground-truth", "--solver", "rti", "--laps", "1", "--horizon", "12",
+    code = main(["race", "--controller", "ground-truth", "--solver", "rti", "--laps", "1", "--set", "mpcc.horizon=12",
                  "--meshcat-html", str(out), "--json", str(tmp_path / "race.json"),
                  "--plot", str(tmp_path / "race.png")])
     assert code == 0

@@ -86,7 +86,8 @@ def test_racing_data_cover_the_slip_bound_and_hold_no_spin(data):
     MPCC may plan in is the range the basis and the prior are trained on), and every task's come
     within 10 % of it (at v ≤ 3.5 m/s the grippiest task's front slips stop at 0.37 rad: its racing
     line needs no more); the recorded maximum is the data's."""
-    from metampc_drake.config.defaults import SLIP_MAX
+    from metampc_drake.control.mpcc import MpccSettings
+    SLIP_MAX = MpccSettings().bounds.slip_max  # the races' slip bound
     assert data["info"]["controller"].startswith("each task's own ground-truth MPCC")
     per_task = np.array([np.abs(t["s"]).max(axis=0) for t in data["tasks"]])  # (tasks, [front, rear])
     assert per_task.max() <= T.RACING_SLIP_RANGE

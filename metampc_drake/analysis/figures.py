@@ -49,7 +49,6 @@ import numpy as np
 from . import metrics
 from ..builders import perfect_model
 from ..data import SHIPPED, SHIPPED_DATASET, data_path
-from ..config.defaults import SLIP_MAX
 from ..experiments import mountain_car as mc_exp
 from ..experiments import race as race_exp
 from ..experiments import tires as tire_exp
@@ -464,7 +463,7 @@ def make_figures(out_dir, *, quick: bool = False, evaluate_dir=None, config: Fig
     if "tire_fits" in wanted:
         done("tire_fits", fig_tire_fits(paper, out_dir / FIGURES["tire_fits"], cfg.curve_points))
     if "tire_slips" in wanted:
-        done("tire_slips", fig_tire_slips(out_dir / FIGURES["tire_slips"], SLIP_MAX))
+        done("tire_slips", fig_tire_slips(out_dir / FIGURES["tire_slips"], MpccSettings().bounds.slip_max))
 
     race = cfg.race_config()
     track, tires = race.load_track(), race.plant_tires()

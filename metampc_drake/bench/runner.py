@@ -29,7 +29,7 @@ steps).  Solvers:
 
 The main job's controller (``mmpc_snopt``, ``mmpc_rti``, ``mmpc_rti_piqp``, ``mmpc_rti_fast``): ``metampc race``'s defaults, i.e. MMPC
 from the shipped checkpoint, its tire weights learned online by the BLR, on the unseen tire
-(``defaults.UNSEEN_TIRE``) with the MPCC's default horizon (not ``horizon``), solved by SNOPT
+(``race_config.UNSEEN_TIRE``) with the MPCC's default horizon (not ``horizon``), solved by SNOPT
 (the lean path) or by RTI (``RaceConfig.mpcc``: the races' slip bound, band and speed
 bound; ``mmpc_rti``: by Clarabel with the numpy model, the fallback without the
 ``fast`` extra; ``mmpc_rti_piqp``: solved by PIQP; ``mmpc_rti_fast``: and the model compiled, the

@@ -23,12 +23,11 @@ import argparse
 import sys
 
 from ..data import SHIPPED, SHIPPED_DATASET, data_path
-from ..config.defaults import UNSEEN_TIRE
 from . import cart_pole, mountain_car, race, tools, training
 from .common import single_thread
 from .errors import EXIT_OK, OneLineParser, ProcessGuard, UsageError
 
-__all__ = ["SHIPPED", "SHIPPED_DATASET", "UNSEEN_TIRE", "data_path", "main"]
+__all__ = ["SHIPPED", "SHIPPED_DATASET", "data_path", "main"]
 #: commands that run MPCs in this process: one BLAS/OpenMP/torch thread, set before numpy loads
 SINGLE_THREADED = ("collect", "mountain-car", "race", "evaluate", "meta-test", "collect-cart-pole", "cart-pole")
 

@@ -12,8 +12,6 @@ from __future__ import annotations
 import argparse
 import os
 
-from ..bench.variants import RTI_TIGHTENING
-from ..config.defaults import MODEL_BACKENDS, RACE_BAND, RACE_SOLVER, RACE_V_MAX, RTI_EXTRA_ITERATIONS, RTI_ITERATIONS, RTI_QP_SOLVERS, SLIP_MAX
 from .errors import (EXIT_BAD_FILE, EXIT_ENVIRONMENT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_COMPLETED,  # noqa: F401
                      EXIT_OK, EXIT_USAGE, UsageError, UserError)
 from .io import (PathRoles, check_output_dir, check_output_file, check_plot,  # noqa: F401
@@ -78,7 +76,7 @@ def int_range(lo, hi, why=""):
 
 
 horizon_arg = int_range(*HORIZON_RANGE, " (MPC stages)")
-laps_arg = int_range(1, MAX_LAPS)
+laps_arg = int_range(1, MAX_LAPS)  # (bench's; a race's laps are the setting's)
 realizations_arg = int_range(1, MAX_REALIZATIONS)
 
 
@@ -110,48 +108,6 @@ def nonnegative_float(text):
     return value
 
 
-def grip_change_arg(text):
-    value = finite_float(text)
-    if not 0.0 < value <= 1.5:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1.5] (a factor on the tire's peak force D), got {value}")
-    return value
-
-
-def forgetting_arg(text):
-    value = finite_float(text)
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {value}")
-    return value
-
-
-def change_alarm_arg(text):
-    value = finite_float(text)
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1) (a false-alarm probability; 0: off), got {value}")
-    return value
-
-
-def tire_arg(text):
-    parts = text.split(",")
-    try:
-        values = [float(v) for v in parts]
-    except ValueError:
-        values = []
-    if len(values) != 3 or not all(v == v and abs(v) != float("inf") and v > 0 for v in values):
-        raise argparse.ArgumentTypeError(f"expected three positive numbers B,C,D, got {text!r}")
-    return values
-
-
-def methods_arg(text):
-    from ..experiments.race import CONTROLLERS
-    methods = [m.strip() for m in text.split(",") if m.strip()]
-    bad = [m for m in methods if m not in CONTROLLERS]
-    if bad or not methods:
-        raise argparse.ArgumentTypeError(f"unknown method(s) {', '.join(bad) or '(none)'}; "
-                                         f"choose from {', '.join(CONTROLLERS)}")
-    return methods
-
-
 # ----------------------------------------------------------------------------- shared arguments
 
 def add_common(p, solvers=("snopt", "ipopt"), default="snopt"):
@@ -160,146 +116,6 @@ def add_common(p, solvers=("snopt", "ipopt"), default="snopt"):
     p.add_argument("--solver", choices=solvers, default=default,
                    help="snopt or ipopt: the full NLP" + (", rti: the real-time iteration (QPs per step)"
                                                           if "rti" in solvers else "") + f" (default {default})")
-
-
-def add_rti_tightening(p):
-    p.add_argument("--rti-tightening", type=nonnegative_float, default=0.0, metavar="M",
-                   help="with --solver rti, narrow every controller's track band (the reference's too) by M "
-                        "metres on each side (the violation is still measured against the nominal margin; "
-                        f"{RTI_TIGHTENING} kept the ground-truth RTI within the NLP's violation: docs/results.md; "
-                        "default 0)")
-
-
-def slip_max_arg(text):
-    """``--slip-max``: an angle in (0, 1.5) rad, or ``none``."""
-    if text.strip().lower() == "none":
-        return None
-    value = positive_float(text)
-    if not value < 1.5:
-        raise argparse.ArgumentTypeError(f"a slip angle below 1.5 rad (or none), got {text!r}")
-    return value
-
-
-def add_slip_max(p):
-    p.add_argument("--slip-max", type=slip_max_arg, default=SLIP_MAX, metavar="RAD",
-                   help=f"soft bound on the front and rear slip angles in every controller's MPCC and the "
-                        f"reference's (rad, or none; default {SLIP_MAX}: the slips the meta-training data cover)")
-
-
-def band_arg(text):
-    """``--band``: a positive distance (m), or ``none``."""
-    return None if text.strip().lower() == "none" else positive_float(text)
-
-
-#: m/s, the range of ``--v-max`` (the 1:43 car: below 0.5 it barely leaves the start's low-speed
-#: region, above 20 no bound is active)
-V_MAX_RANGE = (0.5, 20.0)
-
-
-def v_max_arg(text):
-    value = finite_float(text)
-    lo, hi = V_MAX_RANGE
-    if not lo <= value <= hi:
-        raise argparse.ArgumentTypeError(f"must be in [{lo:g}, {hi:g}] m/s, got {value:g}")
-    return value
-
-
-def add_band_and_speed(p):
-    p.add_argument("--band", type=band_arg, default=RACE_BAND, metavar="M",
-                   help=f"every controller's MPCC and the reference's keep the car's centre within M of the "
-                        f"centre line (m, at the track's narrowest; at least 0.03 m from each edge), or none: the "
-                        f"whole track less 0.03 m (default {RACE_BAND:g}: Liniger's ORCA MPCC)")
-    p.add_argument("--v-max", type=v_max_arg, default=RACE_V_MAX, metavar="MPS",
-                   help=f"the MPCC's bound on the speed v_x and the progress speed (m/s, default {RACE_V_MAX:g}: "
-                        f"Liniger's ORCA MPCC)")
-
-
-def add_qp_solver(p):
-    p.add_argument("--qp-solver", choices=RTI_QP_SOLVERS, default=None,
-                   help="with --solver rti, the QP solver of every controller and of the reference: clarabel "
-                        "(through Drake), piqp (on the MPCC's own sparse arrays, no Drake round trip; pip "
-                        "install piqp) or riccati (the same QP in stage form, a Riccati interior point; pip "
-                        "install numba); default: riccati where numba is installed, else piqp if installed, "
-                        "else clarabel")
-
-
-def add_model_backend(p):
-    p.add_argument("--model-backend", choices=MODEL_BACKENDS, default=None,
-                   help="how every controller's RTI (and the reference's) evaluates the model: numpy or numba "
-                        "(compiled, equal to round-off; pip install numba; default with --solver rti: numba "
-                        "if installed, else numpy)")
-
-
-def add_rti_iterations(p):
-    p.add_argument("--rti-iterations", type=int_range(1, 10), default=RTI_ITERATIONS, metavar="K",
-                   help=f"with --solver rti, QPs per control step, 1..10 (default {RTI_ITERATIONS})")
-    p.add_argument("--rti-extra-iterations", type=int_range(0, 10), default=RTI_EXTRA_ITERATIONS, metavar="K",
-                   help=f"with --solver rti, QPs added while a step's plan breaks the model's dynamics (the SQP "
-                        f"continued instead of a failed step), 0..10 (default {RTI_EXTRA_ITERATIONS})")
-
-
-def add_cautious(p):
-    p.add_argument("--cautious", type=nonnegative_float, default=0.0, metavar="K",
-                   help="a learning controller's cautious mode: tighten its slip bound and track band by K "
-                        "standard deviations of the predicted tire force (default 0: off; docs/mpcc.md)")
-
-
-def add_mpcc_configuration(p):
-    """The options of the MPCC configuration that every controller of a race and its reference share:
-    ``--json``, ``--solver`` and the RTI, slip-bound, band, speed and cautious options."""
-    add_rti_tightening(p)
-    add_rti_iterations(p)
-    add_qp_solver(p)
-    add_model_backend(p)
-    add_slip_max(p)
-    add_band_and_speed(p)
-    add_cautious(p)
-    add_common(p, solvers=("snopt", "ipopt", "rti"), default=RACE_SOLVER)
-
-
-def check_rti_options(args):
-    if args.rti_iterations != RTI_ITERATIONS and args.solver != "rti":
-        raise UsageError(f"--rti-iterations is for --solver rti (got --solver {args.solver})")
-    if args.rti_extra_iterations != RTI_EXTRA_ITERATIONS and args.solver != "rti":
-        raise UsageError(f"--rti-extra-iterations is for --solver rti (got --solver {args.solver})")
-    if args.rti_tightening and args.solver != "rti":
-        raise UsageError(f"--rti-tightening is for --solver rti (got --solver {args.solver})")
-    if args.qp_solver not in (None, "clarabel"):
-        if args.solver != "rti":
-            raise UsageError(f"--qp-solver {args.qp_solver} is for --solver rti (got --solver {args.solver})")
-        from ..control.qp import qp_solver_available
-        if args.qp_solver == "piqp" and not qp_solver_available("piqp"):
-            raise UsageError("--qp-solver piqp needs the piqp package: pip install piqp")
-        if args.qp_solver == "riccati" and not qp_solver_available("riccati"):
-            raise UsageError("--qp-solver riccati needs the numba package: pip install numba")
-    if args.model_backend == "numba":
-        from ..compiled import available
-        if not available():
-            raise UsageError("--model-backend numba needs the numba package: pip install numba")
-
-
-def check_rti_tightening(args, track, config):
-    """The band must leave room on the track (``config``: the race's
-    :class:`~metampc_drake.experiments.race_config.RaceConfig`; exit 2 otherwise)."""
-    try:
-        config.check_track(track)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-
-
-#: plausible tires: each of B, C, D within this factor of the paper's base rear tire
-TIRE_FACTOR = 4.0
-
-
-def check_tire(tire):
-    """``--tire B,C,D`` within :data:`TIRE_FACTOR` of the base tire (the 7 training tasks scale it by
-    0.8..1.2; a tire far outside is not a car this model describes)."""
-    from ..models.tires import base_rear_tire
-    base = base_rear_tire()
-    for name, value, ref in zip("BCD", tire, (base.B, base.C, base.D)):
-        if not ref / TIRE_FACTOR <= value <= ref * TIRE_FACTOR:
-            raise UsageError(f"--tire: {name} = {value:g} is not within a factor {TIRE_FACTOR:g} of the base tire's "
-                             f"{ref:g} ({ref / TIRE_FACTOR:.4g}..{ref * TIRE_FACTOR:.4g})")
 
 
 # ----------------------------------------------------------------------------- input and output

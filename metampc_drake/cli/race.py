@@ -7,38 +7,41 @@ import sys
 from pathlib import Path
 
 from ..data import SHIPPED, data_path
-from ..config.defaults import CHANGE_ALARM, CHANGE_WINDOW, UNSEEN_TIRE
-from .common import (EXIT_NOT_COMPLETED, PathRoles, UsageError, UserError, add_mpcc_configuration,
-                     check_output_dir, check_output_file, check_plot, check_rti_options, check_rti_tightening,
-                     check_seed_range, check_tire, change_alarm_arg, forgetting_arg, grip_change_arg,
-                     horizon_arg, int_range, laps_arg, load_model, load_track, methods_arg, positive_float,
-                     realizations_arg, seed_arg, single_thread, tire_arg, workers_arg, write_json)
+from .common import (EXIT_NOT_COMPLETED, PathRoles, UsageError, UserError, check_output_dir, check_output_file,
+                     check_plot, check_seed_range, int_range, load_model, load_track, seed_arg, single_thread,
+                     workers_arg, write_json)
+from .configuration import add_configuration, print_config, resolve
 from .io import naming, print_wrote
 from .errors import EnvironmentFailure
 
+#: ``race``'s everyday flags, each a thin alias of one dotted setting of
+#: :class:`~metampc_drake.experiments.race_config.RaceConfig` (flag: (argument, setting))
+RACE_ALIASES = {"--track": ("track", "track"), "--tire": ("tire", "tire"), "--laps": ("laps", "laps"),
+                "--seed": ("seed", "seed"), "--solver": ("solver", "mpcc.solver"),
+                "--grip-change": ("grip_change", "grip_change")}
+#: ``evaluate``'s, of :class:`~metampc_drake.experiments.evaluation_config.EvaluationConfig`
+EVALUATE_ALIASES = {"--realizations": ("realizations", "realizations"), "--seed": ("seed", "seed"),
+                    "--methods": ("methods", "methods"), "--solver": ("solver", "mpcc.solver")}
 
-def race_config(args, **fields):
-    """The :class:`~metampc_drake.experiments.race_config.RaceConfig` of ``race``/``evaluate``
-    arguments (``fields``: the rest)."""
-    from ..control.mpcc import MpccSettings
+
+def race_config(args):
+    """The :class:`~metampc_drake.experiments.race_config.RaceConfig` of ``race`` arguments
+    (:func:`~.configuration.resolve`)."""
     from ..experiments.race_config import RaceConfig
-    rti = {"band_tightening": args.rti_tightening, "iterations": args.rti_iterations,
-           "extra_iterations": args.rti_extra_iterations}
-    if args.qp_solver is not None:
-        rti["qp_solver"] = args.qp_solver
-    elif args.model_backend == "numpy":  # the numpy backend runs no compiled code: not the Riccati QP
-        from ..control.qp import qp_solver_available
-        rti["qp_solver"] = "piqp" if qp_solver_available("piqp") else "clarabel"
-    changes = {"solver": args.solver, "band": args.band, "cautious": args.cautious, "rti": rti,
-               "bounds": {"slip_max": args.slip_max, "v_max": args.v_max}}
-    if args.horizon is not None:
-        changes["horizon"] = args.horizon
-    if args.model_backend is not None:
-        changes["model_backend"] = args.model_backend
+    return resolve(RaceConfig, args, RACE_ALIASES)
+
+
+def evaluation_settings(args):
+    """The :class:`~metampc_drake.experiments.evaluation_config.EvaluationConfig` of ``evaluate``
+    arguments."""
+    from ..experiments.evaluation_config import EvaluationConfig
+    return resolve(EvaluationConfig, args, EVALUATE_ALIASES, paths=("track", "checkpoints"))
+
+
+def check_track(config, track):
+    """The band must leave room on the track (exit 2 otherwise)."""
     try:
-        return RaceConfig(track=args.track, tire=tuple(args.tire), grip_change=args.grip_change,
-                          forgetting=1.0 if args.forgetting is None else args.forgetting, change_alarm=args.change_alarm,
-                          mpcc=MpccSettings().replace(**changes), **fields)
+        config.check_track(track)
     except ValueError as e:
         raise UsageError(str(e)) from None
 
@@ -101,34 +104,32 @@ def finish_meshcat(meshcat, args):
     return None
 
 
-def check_race_arguments(args, learned):
-    """Everything about ``race``/``evaluate`` arguments that needs no file (exit 2), before any work."""
-    check_rti_options(args)
-    check_tire(args.tire)
-    check_output_file(args.json, "--json")
-    if args.checkpoint and getattr(args, "controller", None) not in (None, *learned):
-        raise UsageError(f"--checkpoint is for the learning controllers ({', '.join(learned)})")
-
-
-def track_input(args):
+def track_input(config):
     """The track file a race reads (the shipped paper track by default)."""
-    return args.track if args.track is not None else data_path("paper_track.json")
+    return config.track if config.track is not None else data_path("paper_track.json")
 
 
 def cmd_race(args):
     """Race; writes only the outputs asked for (``--json``, ``--plot``, ``--meshcat-html``), then
-    prints its summary.  Exit 3 when the car did not complete its laps."""
+    prints its summary.  Exit 3 when the car did not complete its laps.  ``--print-config``: the
+    resolved configuration, nothing raced."""
+    config = race_config(args)
+    if args.print_config:
+        from ..experiments.evaluation_config import RACE_HEADER
+        print_config(config, RACE_HEADER)
+        return None
     from ..experiments import race as exp
-    check_race_arguments(args, exp.LEARNED)
+    if args.checkpoint and args.controller not in exp.LEARNED:
+        raise UsageError(f"--checkpoint is for the learning controllers ({', '.join(exp.LEARNED)})")
+    check_output_file(args.json, "--json")
     check_plot(args.plot)
     check_output_file(args.meshcat_html, "--meshcat-html")
     learned = args.controller in exp.LEARNED
     ckpt = (args.checkpoint or data_path(SHIPPED["race-car"][args.controller])) if learned else None
-    (PathRoles().input("--track", track_input(args)).input("--checkpoint", ckpt).output("--json", args.json)
-     .output("--plot", args.plot).output("--meshcat-html", args.meshcat_html).check())
-    track = load_track(args.track)
-    config = race_config(args, laps=args.laps, seed=args.seed)
-    check_rti_tightening(args, track, config)
+    (PathRoles().input("--config", args.config).input("--track", track_input(config)).input("--checkpoint", ckpt)
+     .output("--json", args.json).output("--plot", args.plot).output("--meshcat-html", args.meshcat_html).check())
+    track = load_track(config.track)
+    check_track(config, track)
     model = record = None
     if learned:
         model, record = load_model(ckpt, system="race-car", method=args.controller, output_dim=2)
@@ -144,12 +145,12 @@ def cmd_race(args):
     if meshcat is not None:
         with naming("--meshcat-html", args.meshcat_html):
             wrote.append(finish_meshcat(meshcat, args))
-    print_race(result, track, args.laps)
+    print_race(result, track, config.laps)
     print_wrote(*wrote)
     if args.meshcat and sys.stdin.isatty():
         input(f"Meshcat replay at {meshcat.web_url()}; press Enter to quit ")
     if not result["completed"]:
-        print(f"metampc race: the race did not complete: {result['laps_completed']}/{args.laps} laps "
+        print(f"metampc race: the race did not complete: {result['laps_completed']}/{config.laps} laps "
               f"(exit {EXIT_NOT_COMPLETED})", file=sys.stderr)
         return EXIT_NOT_COMPLETED
     return None
@@ -211,25 +212,29 @@ def print_race(result, track, laps):
 
 
 def cmd_evaluate(args):
-    """Monte Carlo; exit 3 when races did not complete (not counted when ``--time-limit`` stops them)."""
+    """Monte Carlo; exit 3 when races did not complete (not counted when ``time_limit`` stops them).
+    ``--print-config``: the resolved configuration (what ``DIR/config.toml`` keeps), nothing raced."""
+    settings = evaluation_settings(args)
+    if args.print_config:
+        from ..experiments.evaluation_config import HEADER
+        print_config(settings, HEADER)
+        return None
+    if args.out is None:
+        raise UsageError("the following arguments are required: --out (see metampc evaluate --help)")
     from ..experiments import evaluate as ev
     from ..experiments.race import LEARNED
-    check_race_arguments(args, LEARNED)
-    check_seed_range(args.seed, args.realizations, "realizations")
+    check_seed_range(settings.seed, settings.realizations, "realizations")
+    check_output_file(args.json, "--json")
     check_output_dir(args.out, "--out", files=ev.OUTPUT_FILES, trees=(ev.RESULTS,))  # (config.json: an input too)
-    ckpts = {}
-    for item in args.checkpoint or []:
-        name, _, path = item.partition("=")
-        if not path:
-            raise UsageError(f"--checkpoint takes METHOD=PATH, got {item!r}")
-        if name not in LEARNED or name not in args.methods:
-            raise UsageError(f"--checkpoint {item}: {name!r} is not one of the learning methods evaluated "
-                             f"({', '.join(m for m in args.methods if m in LEARNED) or 'none'})")
-        ckpts[name] = path
-    roles = PathRoles().input("--track", track_input(args))
-    for name in (m for m in args.methods if m in LEARNED):
-        roles.input(f"--checkpoint {name}=", ckpts.get(name) or data_path(SHIPPED["race-car"][name]))
-    roles.output_dir("--out", args.out, files=ev.DIRECTORY_FILES, trees=(ev.RESULTS,)).output("--json", args.json)
+    roles = PathRoles().input("--config", args.config).input("track", track_input(settings))
+    for name in (m for m in settings.methods if m in LEARNED):
+        given = settings.checkpoints.get(name)
+        roles.input(f"checkpoints.{name}" if given else f"the shipped checkpoint of {name}",
+                    given or data_path(SHIPPED["race-car"][name]))
+    own = [f for f in ev.DIRECTORY_FILES  # the directory's own config.toml may be the --config read again
+           if not (f == ev.CONFIG_TOML and args.config is not None
+                   and Path(args.config).resolve() == (Path(args.out) / f).resolve())]
+    roles.output_dir("--out", args.out, files=own, trees=(ev.RESULTS,)).output("--json", args.json)
     roles.check()
     if args.scheduler is not None:  # reachable, before the directory is made (exit 2)
         try:
@@ -237,14 +242,13 @@ def cmd_evaluate(args):
         except ev.SchedulerError as e:
             raise UsageError(str(e)) from None
     # a clear error before any worker starts
-    track = load_track(args.track)
-    config = race_config(args, laps=1, seed=args.seed, time_limit=args.time_limit)
-    check_rti_tightening(args, track, config)
-    for name, path in ckpts.items():
-        load_model(path, system="race-car", method=name, output_dim=2, option=f"--checkpoint {name}=")
+    track = load_track(settings.track)
+    check_track(settings, track)
+    for name, path in settings.checkpoints.items():
+        load_model(path, system="race-car", method=name, output_dim=2, option=f"checkpoints.{name}")
     try:
-        config = ev.evaluation_config(args.methods, config, ckpts)
-        summary = ev.evaluate(config, args.realizations, args.out, workers=args.workers,
+        config = ev.evaluation_config(settings.methods, settings.race_config(), settings.checkpoints)
+        summary = ev.evaluate(config, settings.realizations, args.out, workers=args.workers,
                               scheduler=args.scheduler, progress=not args.quiet)
     except ev.EvaluationError as e:
         raise UserError(str(e)) from None
@@ -267,7 +271,7 @@ def cmd_evaluate(args):
           f"{args.workers} workers); wrote {Path(args.out) / 'summary.json'}")
     print_wrote(wrote)
     incomplete = sum(entry["n_incomplete"] for entry in summary["methods"].values())
-    if incomplete and args.time_limit is None:
+    if incomplete and settings.time_limit is None:
         print(f"metampc evaluate: {incomplete} race(s) did not complete lap 1 (exit {EXIT_NOT_COMPLETED})",
               file=sys.stderr)
         return EXIT_NOT_COMPLETED
@@ -321,71 +325,61 @@ def add_collect_tires(sub):
 
 def add_race(sub):
     p = sub.add_parser("race", help="race the miniature car with an MPCC on a track (the main job: "
-                                    "`metampc race` races an unseen tire with MMPC from the shipped checkpoint)")
+                                    "`metampc race` races an unseen tire with MMPC from the shipped checkpoint)",
+                       description="Race the miniature car (paper §4.2). The configuration (RaceConfig and "
+                                   "its MPCC's settings) comes from the settings' defaults < --config < the flags "
+                                   "below < --set; --print-config shows it (docs/race_car.md).")
     p.add_argument("--controller", choices=("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca"),
                    default="mmpc",
                    help="ground-truth: perfect tire knowledge; nominal: the base tire, no learning; "
-                        "mmpc, mmpc-gp, alpaca: meta-trained tire features adapted online by BLR")
+                        "mmpc, mmpc-gp, alpaca: meta-trained tire features adapted online by BLR (default mmpc)")
     p.add_argument("--checkpoint", metavar="CKPT", help="tire checkpoint of a learning controller "
                                                         "(default: the shipped one of that method)")
-    p.add_argument("--track", metavar="JSON", help="track in the ORCA format {X,Y,X_i,Y_i,X_o,Y_o} "
-                                                   "(default: the paper's track)")
-    p.add_argument("--tire", type=tire_arg, metavar="B,C,D", default=list(UNSEEN_TIRE),
-                   help="rear Pacejka tire of the plant (front: same B, C and D·l_r/l_f); default: "
-                        f"{','.join(map(str, UNSEEN_TIRE))}, the base tire with B, C, D × 1.2, none of the "
-                        "7 meta-training tasks")
-    p.add_argument("--grip-change", type=grip_change_arg, metavar="F",
-                   help="scale tire D by F in (0, 1.5] over the second half of every lap (paper: 0.64)")
-    p.add_argument("--laps", type=laps_arg, default=2, help="1..20 (default 2)")
-    p.add_argument("--seed", type=seed_arg, default=0, help="noise seed in [0, 2**32) (default 0)")
-    p.add_argument("--horizon", type=horizon_arg, metavar="N", help="MPCC horizon, 2..200 (default: the MPCC's)")
-    p.add_argument("--plot", metavar="PNG", help="plot the race here (any extension matplotlib writes; "
-                                                 "default: no plot)")
-    p.add_argument("--forgetting", type=forgetting_arg, metavar="LAMBDA",
-                   help="forgetting factor of the tire BLR per 120 Hz update, in (0, 1] (default 1, no "
-                        "forgetting)")
-    add_change_alarm(p)
+    p.add_argument("--track", metavar="JSON", help="track in the ORCA format {X,Y,X_i,Y_i,X_o,Y_o} (the "
+                                                   "setting track; default: the paper's track)")
+    p.add_argument("--tire", metavar="B,C,D",
+                   help="rear Pacejka tire of the plant, front: the same B, C and D·l_r/l_f (the setting tire; "
+                        "default: the base tire with B, C, D × 1.2, none of the 7 meta-training tasks)")
+    p.add_argument("--laps", metavar="N", help="laps to race, 1..20 (the setting laps)")
+    p.add_argument("--seed", metavar="S", help="process noise seed in [0, 2**32) (the setting seed)")
+    p.add_argument("--solver", metavar="{rti,snopt,ipopt}",
+                   help="the MPCC's solver: rti, the real-time iteration (QPs per step), or the full NLP by "
+                        "snopt or ipopt (the setting mpcc.solver; default rti)")
+    p.add_argument("--grip-change", metavar="F",
+                   help="scale the plant's tire D by F in (0, 1.5] over the second half of every lap (the setting "
+                        "grip_change; paper: 0.64)")
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON here")
+    p.add_argument("--plot", metavar="PNG", help="plot the race here (any extension matplotlib writes)")
     p.add_argument("--meshcat", action="store_true", help="show the race live in Drake's Meshcat (prints its URL)")
     p.add_argument("--meshcat-html", metavar="FILE",
                    help="save a recorded Meshcat replay of the race as a self-contained HTML file (records "
                         "in a Meshcat on localhost, no URL printed)")
-    add_mpcc_configuration(p)
+    add_configuration(p, "race")
     p.set_defaults(func=cmd_race)
-
-
-def add_change_alarm(p):
-    p.add_argument("--change-alarm", type=change_alarm_arg, metavar="P",
-                   help="the tire BLR's change test: false-alarm probability per test of a χ² test on its "
-                        f"last {CHANGE_WINDOW} normalized innovations; when it fires the BLR drops its data "
-                        f"and relearns from the prior (0: off; default {CHANGE_ALARM:g} with --grip-change, "
-                        "else off; docs/method.md)")
 
 
 def add_evaluate(sub):
     p = sub.add_parser("evaluate", help="Monte Carlo over noise realizations: first-lap RMSE of each "
-                                        "controller w.r.t. the ground-truth MPCC (paper Fig. car_lap_rmse)")
-    p.add_argument("--realizations", type=realizations_arg, default=20, metavar="N",
-                   help="noise seeds seed..seed+N-1, N in 1..100000 (default 20)")
-    p.add_argument("--methods", type=methods_arg, default=["ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca"],
-                   metavar="A,B,...", help="default ground-truth,nominal,mmpc,mmpc-gp,alpaca")
+                                        "controller w.r.t. the ground-truth MPCC (paper Fig. car_lap_rmse)",
+                       description="Monte Carlo over noise realizations (paper Fig. car_lap_rmse). The "
+                                   "configuration (a race's, with methods, realizations and checkpoints) comes from "
+                                   "the settings' defaults < --config < the flags below < --set; --print-config shows "
+                                   "it, and DIR/config.toml keeps it (docs/race_car.md).")
+    p.add_argument("--out", metavar="DIR", help="the evaluation's directory (required; an earlier run there with "
+                                                "the same configuration is resumed)")
+    p.add_argument("--realizations", metavar="N", help="noise seeds seed..seed+N-1, N in 1..100000 (the setting "
+                                                       "realizations; default 20)")
     p.add_argument("--workers", type=workers_arg, default=1, metavar="K",
                    help="local processes, 1..4 × the CPUs (default 1)")
+    p.add_argument("--seed", metavar="S", help="the first noise seed (the setting seed; default 0)")
+    p.add_argument("--methods", metavar="A,B,...", help="the controllers raced (the setting methods; default "
+                                                        "ground-truth,nominal,mmpc,mmpc-gp,alpaca)")
+    p.add_argument("--solver", metavar="{rti,snopt,ipopt}", help="the MPCC's solver (the setting mpcc.solver; "
+                                                                 "default rti)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (e.g. tcp://host:8786): run there")
-    p.add_argument("--tire", type=tire_arg, metavar="B,C,D", default=list(UNSEEN_TIRE),
-                   help="rear tire of the plant (default: the unseen tire of `metampc race`)")
-    p.add_argument("--grip-change", type=grip_change_arg, metavar="F", help="in (0, 1.5], as for race")
-    p.add_argument("--track", metavar="JSON")
-    p.add_argument("--checkpoint", action="append", metavar="METHOD=CKPT", help="override a shipped checkpoint")
-    p.add_argument("--forgetting", type=forgetting_arg, metavar="LAMBDA",
-                   help="tire BLR forgetting factor (default 1)")
-    add_change_alarm(p)
-    p.add_argument("--seed", type=seed_arg, default=0, help="first noise seed (default 0)")
-    p.add_argument("--horizon", type=horizon_arg, metavar="N", help="MPCC horizon, 2..200")
-    p.add_argument("--time-limit", type=positive_float, metavar="S",
-                   help="stop every race after S simulated seconds (quick checks: an unfinished lap has no RMSE)")
-    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--json", metavar="PATH", help="also write the summary as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_mpcc_configuration(p)
+    add_configuration(p, "evaluate")
     p.set_defaults(func=cmd_evaluate)
 
 

@@ -5,7 +5,8 @@ floats, a mapping of solver options, or a nested :class:`Settings`), its range o
 ``None`` is allowed, its unit and a one-line doc.  :class:`Settings` checks and coerces every field
 on construction (a ``ValueError`` naming the field, its dotted path included: ``rti.iterations
 must be in 1..10, got 0``), copies with changes (:meth:`Settings.replace`, nested groups as dicts),
-sets one dotted path from text (:meth:`Settings.set`, the command line's ``--set key=value``), and
+sets one dotted path from text (:meth:`Settings.set`; several at once, the rules between fields checked
+on the result, by :meth:`Settings.update`: the command line's ``--set key=value``), and
 turns into plain values (:meth:`Settings.to_dict`) and back (:meth:`Settings.from_dict`), which
 :mod:`.toml` writes and reads.  No imports beyond the standard library.
 """
@@ -16,7 +17,7 @@ import dataclasses
 import math
 from typing import Mapping
 
-__all__ = ["setting", "Settings", "SettingsError", "describe", "markdown_table"]
+__all__ = ["setting", "Settings", "SettingsError", "describe", "markdown_table", "option_value"]
 
 #: the text that stands for None in a TOML file or on the command line (TOML has no null)
 NONE = "none"
@@ -25,18 +26,22 @@ NONE = "none"
 class SettingsError(ValueError):
     """A setting's value is not one it accepts; the message names the setting."""
 
+    #: the index of the change that :meth:`Settings.update` refused (None: a rule between fields)
+    change = None
+
 
 def setting(default=dataclasses.MISSING, *, doc: str, kind=float, lo=None, hi=None, lo_open: bool = False,
             hi_open: bool = False, optional: bool = False, choices=None, length=None, unit: str = "",
-            default_factory=dataclasses.MISSING, default_text: str | None = None):
-    """A dataclass field with what it accepts: ``kind`` (float, int, bool, str, tuple (of floats,
-    ``length`` of them), dict (solver options) or a :class:`Settings` class), an interval
+            default_factory=dataclasses.MISSING, default_text: str | None = None, item=float):
+    """A dataclass field with what it accepts: ``kind`` (float, int, bool, str, tuple (of ``item``:
+    floats, or names from ``choices`` with ``item=str``; ``length`` of them), dict (options by
+    name) or a :class:`Settings` class), an interval
     [``lo``, ``hi``] (open ends by ``lo_open``/``hi_open``), ``choices``, ``optional`` (None
     allowed), ``unit`` and ``doc`` (one line, for the documentation and ``--help``); ``default_text``
     says what a ``default_factory`` gives (the documentation shows it instead of this machine's value)."""
     meta = {"kind": kind, "lo": lo, "hi": hi, "lo_open": lo_open, "hi_open": hi_open, "optional": optional,
             "choices": None if choices is None else tuple(choices), "length": length, "unit": unit, "doc": doc,
-            "default_text": default_text}
+            "default_text": default_text, "item": item}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     if isinstance(kind, type) and issubclass(kind, Settings) and default is dataclasses.MISSING:
@@ -99,6 +104,18 @@ def _coerce(value, m, name: str):
                 raise SettingsError(f"{name}: option {k!r} must have a number, a name or true/false, got {v!r}")
             out[k] = v
         return out
+    if kind is tuple and m.get("item") is str:
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise SettingsError(f"{name} must be a list of names, got {value!r}")
+        bad = [v for v in value if m["choices"] is not None and v not in m["choices"]]
+        if bad or not value:
+            raise SettingsError(f"{name}: unknown name(s) {', '.join(map(repr, bad)) or '(none given)'}; choose from "
+                                f"{', '.join(m['choices'] or ())}")
+        if m["length"] is not None and len(value) != m["length"]:
+            raise SettingsError(f"{name} must have {m['length']} names, got {len(value)}")
+        return tuple(dict.fromkeys(value))
     if kind is tuple:
         if isinstance(value, str):
             value = [v for v in value.replace("(", "").replace(")", "").replace("[", "").replace("]", "").split(",")
@@ -197,6 +214,10 @@ class Settings:
         meta = fields[head].metadata
         kind = meta["kind"]
         group = isinstance(kind, type) and issubclass(kind, Settings)
+        if rest and kind is dict:  # one option of a table of options
+            options = dict(getattr(self, head) or {})
+            options[rest] = option_value(value)
+            return self.replace(**{head: _coerce(options, meta, where)})
         if rest:
             if not group:
                 raise SettingsError(f"{where} is a setting, not a group: cannot set {_where}{path!r}")
@@ -208,6 +229,21 @@ class Settings:
             return self.replace(**{head: value})
         except SettingsError as e:  # a rule between this group's fields
             raise SettingsError(f"{_where}{e}" if _where and not str(e).startswith(_where) else str(e)) from None
+
+    def update(self, changes):
+        """A copy with every ``(dotted path, value)`` of ``changes`` set (values as :meth:`set` takes
+        them), each value checked at once (errors name its path) and the rules between fields
+        checked once, on the result: the order of the changes does not matter (setting
+        ``model_backend`` before the ``rti.qp_solver`` it needs is fine).  A bad value's error has
+        ``change``, the index of its change (a rule between fields: none)."""
+        data = self.to_dict()
+        for index, (path, value) in enumerate(changes):
+            try:
+                _assign(type(self), data, path, value, "")
+            except SettingsError as e:
+                e.change = index  # which change it was (the command line names its option)
+                raise
+        return type(self).from_dict(data, prefix=self._prefix.rstrip("."))
 
     def get(self, path: str):
         """The value at the dotted ``path``."""
@@ -258,6 +294,48 @@ class Settings:
         return obj
 
 
+def option_value(text):
+    """An option's value from text (``--set mpcc.solver_options.max_iter=30``): true/false, an
+    integer, a number, else the text itself; a value that is not text is kept."""
+    if not isinstance(text, str):
+        return text
+    t = text.strip()
+    if t.lower() in ("true", "false"):
+        return t.lower() == "true"
+    for convert in (int, float):
+        try:
+            return convert(t)
+        except ValueError:
+            pass
+    return text
+
+
+def _assign(cls, data: dict, path: str, value, where: str):
+    """Put ``value`` (checked against the field's metadata) at the dotted ``path`` of the plain
+    values ``data`` of the :class:`Settings` class ``cls`` (:meth:`Settings.update`)."""
+    head, _, rest = path.partition(".")
+    fields = {f.name: f for f in dataclasses.fields(cls) if "kind" in f.metadata}
+    name = f"{where}{head}"
+    if head not in fields:
+        raise SettingsError(f"unknown setting {name!r} (the settings here: {', '.join(sorted(fields))})")
+    meta = fields[head].metadata
+    kind = meta["kind"]
+    group = isinstance(kind, type) and issubclass(kind, Settings)
+    if rest and kind is dict:
+        data[head] = _coerce({**(data.get(head) or {}), rest: option_value(value)}, meta, name)
+    elif rest:
+        if not group:
+            raise SettingsError(f"{name} is a setting, not a group: cannot set {where}{path!r}")
+        if not isinstance(data.get(head), dict):
+            data[head] = {}
+        _assign(kind, data[head], rest, value, f"{name}.")
+    elif group:
+        raise SettingsError(f"{name} is a group of settings: set one of its fields ({name}.NAME)")
+    else:
+        value = _coerce(value, meta, name)
+        data[head] = list(value) if isinstance(value, tuple) else value
+
+
 class _Text(str):
     """A default shown as text (what a default factory gives)."""
 
@@ -282,7 +360,8 @@ def describe(cls, prefix: str = "") -> list:
 
 def markdown_table(cls, prefix: str = "", skip=()) -> str:
     """The settings of ``cls`` as a Markdown table (dotted name, default, unit, meaning): what the
-    documentation shows, generated so that it cannot drift from the code (``skip``: groups left out)."""
+    documentation shows, generated so that it cannot drift from the code (``skip``: settings and groups left
+    out)."""
     def fmt(v):
         if isinstance(v, _Text):
             return str(v)
@@ -295,7 +374,7 @@ def markdown_table(cls, prefix: str = "", skip=()) -> str:
         return str(v)
     lines = ["| setting | default | unit | meaning |", "|---|---|---|---|"]
     for name, default, unit, doc in describe(cls, prefix):
-        if any(name.startswith(s + ".") for s in skip):
+        if name in skip or any(name.startswith(s + ".") for s in skip):
             continue
         meaning = doc.replace("|", "\\|")
         shown = fmt(default) if isinstance(default, _Text) else f"`{fmt(default)}`"

@@ -8,11 +8,17 @@ Realization ``i`` of a run uses seed ``seed0 + i``.
 Output directory
 ----------------
 ``DIR/config.json``
-    every argument that changes a result (methods, tire, grip change, solver, horizon, track,
+    every setting that changes a result (methods, tire, grip change, solver, horizon, track,
     checkpoints with their SHA-256 (a shipped one by name, so that every worker loads its own
     installed copy; a given one by path, which the workers must reach), forgetting, seed0).  A later run in the same directory with
     a different configuration is refused; ``--realizations``, ``--workers`` and
     ``--scheduler`` may differ (they change how many and where, not what).
+``DIR/config.toml``
+    the same configuration as the user reads and keeps it: :class:`EvaluationConfig` as TOML,
+    what ``metampc evaluate --print-config`` prints (:func:`settings_of`), realizations included;
+    ``metampc evaluate --config DIR/config.toml --out DIR`` resumes the evaluation (``--out NEW``
+    runs it again).  A later run with other settings is refused by ``config.json``, naming them
+    by their dotted names; the file is rewritten when the realizations differ.
 ``DIR/results/seed_SSSSSS.json``
     one file per realization, written atomically (temporary file + ``os.replace``) as soon as
     it finishes, so a killed run loses at most the realizations in flight.  Contents:
@@ -64,9 +70,11 @@ from ..files import file_kind, open_regular, write_text_atomic
 from ..learning.checkpoint import CheckpointError, feature_model_from_checkpoint, load_checkpoint, read_checkpoint
 from . import race as exp
 from .race import CONTROLLERS, LEARNED
+from ..config.fields import SettingsError
+from ..config.toml import dumps, parse
+from .evaluation_config import DEFAULT_METHODS, HEADER, EvaluationConfig, changed_paths
 from .race_config import RaceConfig
 
-DEFAULT_METHODS = ("ground-truth", "nominal", "mmpc", "mmpc-gp", "alpaca")
 RESULTS = "results"
 PATH_STRIDE = 4  #: keep every 4th 120 Hz sample of the lap-1 path (30 Hz)
 
@@ -147,6 +155,14 @@ def config_sha256(config: dict) -> str:
     """SHA-256 of the canonical JSON of ``config`` (sorted keys, no spaces): what a result file
     carries to prove which configuration it belongs to."""
     return hashlib.sha256(json.dumps(config, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def settings_of(config: dict, realizations: int) -> EvaluationConfig:
+    """The :class:`EvaluationConfig` of an evaluation ``config`` (:func:`evaluation_config`) run
+    over ``realizations`` seeds: what ``DIR/config.toml`` holds."""
+    given = {m: e["path"] for m, e in config["checkpoints"].items() if "path" in e}
+    return EvaluationConfig.from_dict({**config["race"], "methods": config["methods"], "realizations": realizations,
+                                       "checkpoints": given})
 
 
 def race_config_of(config: dict, seed: int) -> RaceConfig:
@@ -298,9 +314,11 @@ def _read_result(path: Path, config: dict, seed: int, digest: str | None = None)
     return (None, problem) if problem else (payload, None)
 
 
-#: the files an evaluation only writes in its directory, and all its files there (``config.json`` is
-#: read too, when resuming), beside the ``results`` folder
-OUTPUT_FILES = ("summary.json", "rmse_box.png")
+#: the files an evaluation only writes in its directory (``config.toml`` rewritten from
+#: ``config.json``), and all its files there (``config.json`` is read too, when resuming), beside the
+#: ``results`` folder
+OUTPUT_FILES = ("config.toml", "summary.json", "rmse_box.png")
+CONFIG_TOML = OUTPUT_FILES[0]
 DIRECTORY_FILES = ("config.json", *OUTPUT_FILES)
 
 
@@ -320,11 +338,28 @@ def check_directory(out) -> None:
         raise EvaluationError(f"{results} is {file_kind(results.stat().st_mode)}, not a directory")
 
 
-def prepare_directory(out, config: dict) -> Path:
-    """Create ``out`` or check that its earlier run used the same configuration."""
+def _difference(earlier: dict, config: dict, realizations: int) -> str:
+    """What differs between an evaluation directory's ``config.json`` and this run's ``config``:
+    the dotted names of the settings (as ``--set`` takes them), else the configuration's keys."""
+    keys = sorted(k for k in set(earlier) | set(config) if earlier.get(k) != config.get(k))
+    try:
+        names = changed_paths(settings_of(earlier, realizations).to_dict(), settings_of(config, realizations).to_dict())
+    except (SettingsError, KeyError, TypeError, AttributeError):  # a configuration of another format
+        return ", ".join(keys)
+    return ", ".join(names + [k for k in keys if k not in ("race", "methods", "checkpoints")] or keys)
+
+
+def prepare_directory(out, config: dict, realizations: int | None = None) -> Path:
+    """Create ``out`` or check that its earlier run used the same configuration (its
+    ``config.json``); write ``config.toml``, the same configuration as TOML, for ``realizations``
+    (None: not)."""
     out = Path(out)
     cfg_path = out / "config.json"
     check_directory(out)
+    try:
+        settings = None if realizations is None else settings_of(config, realizations)
+    except SettingsError as e:
+        raise EvaluationError(f"the evaluation's configuration: {e}") from None
     if not cfg_path.exists() and (out / RESULTS).is_dir() and any((out / RESULTS).glob("seed_*.json")):
         raise EvaluationError(f"{out} has results but no config.json: nothing says which configuration they "
                               "belong to; use another --out or remove the directory")
@@ -340,11 +375,16 @@ def prepare_directory(out, config: dict) -> Path:
         except (ValueError, RecursionError) as e:
             raise EvaluationError(f"{cfg_path}: not valid JSON ({e})") from None
         if earlier != config:
-            diff = sorted(k for k in set(earlier) | set(config) if earlier.get(k) != config.get(k))
-            raise EvaluationError(f"{out} holds an evaluation with different arguments ({', '.join(diff)}); "
-                                  "use another --out or the same arguments")
+            diff = _difference(earlier, config, realizations or 1) if isinstance(earlier, dict) else "all"
+            raise EvaluationError(f"{out} holds an evaluation with other settings ({diff}); use another --out, or "
+                                  f"its configuration (--config {out / CONFIG_TOML}) to resume it")
     else:
         _write_atomic(cfg_path, config)
+    if settings is not None:
+        text = dumps(settings, HEADER)
+        toml_path = out / CONFIG_TOML
+        if not toml_path.exists() or toml_path.read_text(encoding="utf-8") != text:
+            write_text_atomic(toml_path, text, what=str(toml_path))
     for stale in (out / RESULTS).glob(".*.tmp"):  # files of realizations killed in flight
         stale.unlink()
     return out
@@ -503,7 +543,7 @@ def evaluate(config: dict, realizations: int, out, *, workers: int = 1, schedule
         _checkpoint_path(entry)
     if scheduler is not None:  # before the directory is made
         check_scheduler(scheduler)
-    out = prepare_directory(out, config)
+    out = prepare_directory(out, config, realizations)
     todo, refused = audit_results(out, config, realizations)
     if refused:
         reasons = Counter(refused.values())
