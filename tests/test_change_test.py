@@ -144,3 +144,20 @@ def test_race_config_turns_the_test_on_under_a_grip_change_only():
     assert RaceConfig(grip_change=0.64).forgetting == 1.0
     with pytest.raises(ValueError, match="change_alarm"):
         RaceConfig(change_alarm=1.0)
+
+
+def test_the_change_window_is_a_setting():
+    """``change_window`` sets the χ² test's window: its threshold is scipy's χ²_W quantile at the
+    false-alarm probability; ``--set change_window=W`` reaches it; outside 1..1000 it is refused
+    naming the setting."""
+    from scipy.stats import chi2
+
+    from metampc_drake.cli import build_parser
+    from metampc_drake.cli.race import race_config
+    test = RaceConfig(grip_change=0.64, change_window=12).blr_change_test()
+    assert test == ChangeTest(12, 1e-3) and test.threshold == pytest.approx(chi2.isf(1e-3, 12), rel=1e-12)
+    assert RaceConfig().change_window == 6 and RaceConfig(grip_change=0.64).blr_change_test().window == 6
+    config = race_config(build_parser().parse_args(["race", "--set", "change_window=12", "--grip-change", "0.64"]))
+    assert config.blr_change_test() == test
+    with pytest.raises(ValueError, match=r"change_window must be in 1..1000, got 0"):
+        RaceConfig().set("change_window", "0")

@@ -17,17 +17,15 @@ from ..models.race_car import PAPER_PARAMS
 from ..models.tires import GripSchedule, PacejkaTire, TirePair, base_rear_tire, front_from_rear
 from ..models.track import Track
 
-__all__ = ["RaceConfig", "UNSEEN_TIRE", "CHANGE_WINDOW", "CHANGE_ALARM", "GRIP_START", "GRIP_END", "TIRE_FACTOR"]
+__all__ = ["RaceConfig", "UNSEEN_TIRE", "CHANGE_ALARM", "GRIP_START", "GRIP_END", "TIRE_FACTOR"]
 
 #: a grip change scales the plant's tire D over this part of every lap (lap fractions; paper §4.2)
 GRIP_START, GRIP_END = 0.5, 1.0
 #: the main job's rear tire: the base tire (3.3204, 1.0617, 0.2055) with B, C, D each × 1.2, none
 #: of the 7 meta-training tasks
 UNSEEN_TIRE = (3.9846, 1.274, 0.2466)
-#: the tire BLR's change test under a grip change (:class:`~metampc_drake.learning.change_test.ChangeTest`):
-#: the window of normalized innovations (samples at 120 Hz) and the false-alarm probability per test
-#: (docs/results.md, "Grip change")
-CHANGE_WINDOW = 6
+#: the tire BLR's change test's false-alarm probability per test under a grip change
+#: (:class:`~metampc_drake.learning.change_test.ChangeTest`; docs/results.md, "Grip change")
 CHANGE_ALARM = 1e-3
 #: plausible tires: each of B, C, D within this factor of the base rear tire (the 7 training tasks
 #: scale it by 0.8..1.2; a tire far outside is not a car this model describes)
@@ -51,6 +49,8 @@ class RaceConfig(Settings):
     change_alarm: float | None = setting(None, lo=0.0, hi=1.0, hi_open=True, optional=True,
                                          doc="the tire BLR's change test: false-alarm probability per test (0: off; "
                                              f"none: {CHANGE_ALARM:g} under a grip change, else off)")
+    change_window: int = setting(6, kind=int, lo=1, hi=1000, doc="the tire BLR's change test: normalized innovations "
+                                 "(samples at 120 Hz, 6: 50 ms) summed by its χ² test")
     laps: int = setting(2, kind=int, lo=1, hi=20, doc="laps to race")
     seed: int = setting(0, kind=int, lo=0, hi=2 ** 32 - 1, doc="the process noise's seed (Drake's 32-bit generator)")
     time_limit: float | None = setting(None, lo=0.0, lo_open=True, optional=True,
@@ -75,12 +75,12 @@ class RaceConfig(Settings):
         return None if self.grip_change is None else GripSchedule(self.grip_change, GRIP_START, GRIP_END)
 
     def blr_change_test(self) -> ChangeTest | None:
-        """The tire BLR's change test: over ``CHANGE_WINDOW`` samples at the given false-alarm
+        """The tire BLR's change test: over ``change_window`` samples at the given false-alarm
         probability, by default ``CHANGE_ALARM`` under a grip change and none otherwise."""
         p = self.change_alarm
         if p is None:
             p = CHANGE_ALARM if self.grip_change is not None else 0.0
-        return ChangeTest(CHANGE_WINDOW, float(p)) if p > 0.0 else None
+        return ChangeTest(self.change_window, float(p)) if p > 0.0 else None
 
     def check_track(self, track: Track) -> None:
         """Refuse (ValueError) a track on which the band leaves no room: its narrowest half width must
