@@ -151,7 +151,7 @@ def run_all(R: Runner, only=None):
     def _(d):
         ev = d / "ev"
         argv = ["evaluate", "--out", ev, "--methods", "ground-truth,nominal", "--realizations", "1",
-                "--time-limit", "1", "--quiet"]
+                "--set", "time_limit=1", "--quiet"]
         r = R.run([*argv, "--json", ev / "config.json"], d)
         again = R.run(argv, d)
         r["note"] = f"resume afterwards: exit {again['status']}"
@@ -331,7 +331,7 @@ def run_all(R: Runner, only=None):
         @case(key, f"evaluate --scheduler {address}")
         def _(d, address=address):
             r = R.run(["evaluate", "--out", d / "ev", "--scheduler", address, "--realizations", "1", "--methods",
-                       "ground-truth", "--time-limit", "1", "--quiet"], d)
+                       "ground-truth", "--set", "time_limit=1", "--quiet"], d)
             r["note"] = f"DIR created: {(d / 'ev').exists()}"
             return r
 
@@ -340,7 +340,7 @@ def run_all(R: Runner, only=None):
     def _(d):
         (d / "ev" / "summary.json").mkdir(parents=True)
         r = R.run(["evaluate", "--out", d / "ev", "--realizations", "1", "--methods", "ground-truth,nominal",
-                   "--time-limit", "1", "--quiet"], d)
+                   "--set", "time_limit=1", "--quiet"], d)
         r["note"] = f"left in DIR: {leftovers(d / 'ev', ('summary.json',))}"
         return r
 

@@ -19,7 +19,6 @@ NUMBA_SOLVERS = ("rti_fast", "mmpc_rti_fast") + RICCATI_SOLVERS
 #: on its unseen tire and horizon, with this solver
 MAIN_JOB_SOLVERS = {"mmpc_snopt": "snopt", "mmpc_rti": "rti", "mmpc_rti_piqp": "rti", "mmpc_rti_fast": "rti",
                     "mmpc_rti_riccati": "rti"}
-#: ``Mpcc(rti_tightening=...)`` (m) of the bench's ``rti_tight``, also the value the help of
-#: ``--rti-tightening`` suggests: the smallest measured that kept the ground-truth RTI within the
-#: lean SNOPT's boundary violation (see benchmarks/README.md)
+#: ``rti.band_tightening`` (m) of the bench's ``rti_tight``: the smallest measured that kept the
+#: ground-truth RTI within the lean SNOPT's boundary violation (see benchmarks/README.md)
 RTI_TIGHTENING = 0.0015
