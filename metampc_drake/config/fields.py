@@ -202,33 +202,11 @@ class Settings:
             out[name] = value
         return dataclasses.replace(self, **out)
 
-    def set(self, path: str, value, _where: str = ""):
-        """A copy with the setting at the dotted ``path`` (``rti.iterations``) set to ``value``
-        (text as the command line gives it: ``none`` for None, ``a,b`` for a list); errors name the
-        whole path."""
-        head, _, rest = path.partition(".")
-        fields = {f.name: f for f in dataclasses.fields(self) if "kind" in f.metadata}
-        where = f"{_where}{head}"
-        if head not in fields:
-            raise SettingsError(f"unknown setting {where!r} (the settings here: {', '.join(sorted(fields))})")
-        meta = fields[head].metadata
-        kind = meta["kind"]
-        group = isinstance(kind, type) and issubclass(kind, Settings)
-        if rest and kind is dict:  # one option of a table of options
-            options = dict(getattr(self, head) or {})
-            options[rest] = option_value(value)
-            return self.replace(**{head: _coerce(options, meta, where)})
-        if rest:
-            if not group:
-                raise SettingsError(f"{where} is a setting, not a group: cannot set {_where}{path!r}")
-            return self.replace(**{head: getattr(self, head).set(rest, value, f"{where}.")})
-        if group:
-            raise SettingsError(f"{where} is a group of settings: set one of its fields ({where}.NAME)")
-        value = _coerce(value, meta, where)
-        try:
-            return self.replace(**{head: value})
-        except SettingsError as e:  # a rule between this group's fields
-            raise SettingsError(f"{_where}{e}" if _where and not str(e).startswith(_where) else str(e)) from None
+    def set(self, path: str, value):
+        """A copy with the setting at the dotted ``path`` (``rti.iterations``, or one option of a
+        table of options: ``solver_options.max_iter``) set to ``value`` (text as the command line
+        gives it: ``none`` for None, ``a,b`` for a list); errors name the whole path."""
+        return self.update([(path, value)])
 
     def update(self, changes):
         """A copy with every ``(dotted path, value)`` of ``changes`` set (values as :meth:`set` takes
