@@ -322,9 +322,11 @@ def test_a_short_race_from_the_printed_file_has_the_same_floats(tmp_path, capsys
         assert code in (0, 3), err  # (0.5 s: the laps are not completed)
         results.append(json.loads((tmp_path / "r.json").read_text()))
 
-    def floats(result):
-        return {k: v for k, v in result.items() if k not in ("solve_ms", "over_budget_steps", "over_budget_share",
-                                                             "wall_time_s", "advance_wall_s", "initialize_wall_s",
-                                                             "real_time_factor")}
+    def floats(result):  # (the wall-clock figures left out; the verdict's too)
+        verdict = {k: v for k, v in result["verdict"].items() if k not in ("p99_ms", "within_period_p99")}
+        return {**{k: v for k, v in result.items() if k not in (
+            "solve_ms", "over_budget_steps", "over_budget_share", "wall_time_s", "advance_wall_s",
+            "initialize_wall_s", "real_time_factor", "first_solve_ms", "first_solve_over_period", "compiled")},
+            "verdict": verdict}
     assert floats(results[0]) == floats(results[1])
     assert results[0]["simulated_s"] > 0.4 and results[0]["peak_speed"] > 0.3
