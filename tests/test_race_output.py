@@ -341,3 +341,19 @@ def test_the_first_run_announces_the_compilation_and_keeps_it_out_of_the_solve_t
     assert second.stderr == "" and r2["compiled"]["cold_kernels"] == 0
     for key in ("lap_times", "max_boundary_violation_m", "rmse_vs_ground_truth"):
         assert r1[key] == r2[key], key  # compiled or loaded, the same floats
+
+
+def test_a_short_ground_truth_race_prints_no_figure_without_data(capsys):
+    """0.2 s of the ground truth: no lap, so no lap times, no RMSE (it is the reference: said so),
+    no force error; the warm steps' count is the solves but the first; the verdict last."""
+    from metampc_drake.experiments import race as exp
+    from metampc_drake.experiments.race_config import RaceConfig
+    config = RaceConfig(laps=1, time_limit=0.2, mpcc={"horizon": 10})
+    result, _ = exp.race("ground-truth", config)
+    race_cli.print_race(result, config.load_track(), 1)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("ground-truth on paper (11.54 m a lap), seed 0: did NOT complete 0/1 laps [none]")
+    assert lines[1] == "headline: none (the path RMSE of the other controllers is measured against this one's path)"
+    assert f"solve time, {result['solves'] - 1} warm steps: " in "\n".join(lines)
+    assert not any("tire force error" in line for line in lines)
+    assert lines[-1].startswith("verdict: 0/1 laps completed (NOT all); within the band (0.0 mm beyond it")

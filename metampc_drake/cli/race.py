@@ -221,6 +221,10 @@ def print_race(result, track, laps):
               f"{_mm(result['rmse_vs_ground_truth_time'])} (also charges being ahead or behind)")
         print(f"  the ground truth: the MPCC that knows the plant's tires, in the same configuration and noise "
               f"({mpcc_configuration(result)})")
+    elif result["controller"] == "ground-truth":
+        print("headline: none (the path RMSE of the other controllers is measured against this one's path)")
+    else:
+        print("headline: no path RMSE (it needs lap 1 completed by this controller and the ground truth)")
     print(f"band: the car's centre at most {v['band_excursion_mm']:.1f} mm beyond the band the MPCC enforces "
           f"({band_text(result)}), over the race's laps")
     print(f"speed: peak |v| = √(v_x² + v_y²) {result['peak_speed']:.2f} m/s; peak v_x {result['peak_v_x']:.2f} m/s, "
