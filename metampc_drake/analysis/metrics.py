@@ -23,7 +23,7 @@ Figures of one race (``metampc race`` JSON, :func:`figures`):
 * ``over_budget_share`` (``metampc race`` only, :func:`over_budget`): the share of the warm
   control steps whose solve took longer than the control period (a 30 Hz controller that misses
   its period applies its input late); ``over_budget_steps``: how many.
-* ``peak_speed`` (m/s): the largest speed |v| = √(v_x² + v_y²) of the car's centre of gravity;
+* ``peak_speed`` (m/s): the largest speed ``|v| = √(v_x² + v_y²)`` of the car's centre of gravity;
   ``peak_v_x`` (m/s): the largest longitudinal velocity v_x, the one the MPCC bounds by
   ``bounds.v_max`` (stages 1..N; the measured state is never bounded), both over the race's laps.
 * ``verdict`` (:func:`verdict`): the laps completed, the largest excursion beyond the enforced
@@ -101,7 +101,7 @@ def path_to_finish(run: dict, length: float, laps: int) -> dict:
     samples before the finish (cumulative progress below ``laps · length``) and the point where
     it crosses the finish line, interpolated linearly between the samples either side (none of
     the samples logged after the finish, before the simulation stopped); every sample if the
-    race did not finish.  ``X``, ``Y`` (m), ``speed`` |v| (m/s), ``s`` the cumulative progress (m)."""
+    race did not finish.  ``X``, ``Y`` (m), ``speed`` ``|v|`` (m/s), ``s`` the cumulative progress (m)."""
     x, s_cum = run["state"], run["progress"][:, 1]
     speed = np.hypot(x[:, 3], x[:, 4])
     cols = np.column_stack([x[:, 0], x[:, 1], speed, s_cum])
