@@ -448,14 +448,18 @@ def test_cli_bad_track_exits_1(tmp_path, name, content, message):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("value", ["1,2", "a,b,c", "1,2,-3", "1,2,3,4", "1,nan,3", "0,1,1"])
-def test_cli_bad_tire_exits_2(tmp_path, value):
+@pytest.mark.parametrize("value, reason", [("1,2", "must have 3 numbers, got 2"), ("a,b,c", "must be a number, got 'a'"),
+                                           ("1,2,-3", "must hold numbers > 0, got -3"),
+                                           ("1,2,3,4", "must have 3 numbers, got 4"),
+                                           ("1,nan,3", "must be a finite number, got 'nan'"),
+                                           ("0,1,1", "must hold numbers > 0, got 0")])
+def test_cli_bad_tire_exits_2(tmp_path, value, reason):
     r = run_cli("race", "--tire", value, "--laps", "1", "--solver", "rti", "--json", "out.json",
                 cwd=tmp_path)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     assert r.stderr.startswith("metampc race: error: ") and r.stderr.count("\n") == 1  # one line, no usage
-    assert f"argument --tire: expected three positive numbers B,C,D, got {value!r}" in r.stderr
+    assert f"--tire: tire {reason}" in r.stderr  # the flag and the setting it sets, and why
     assert list(tmp_path.iterdir()) == []
 
 
