@@ -17,7 +17,7 @@ ROOT = Path(metampc_drake.__file__).parent
 #: layer of each subpackage or module (dotted below the package; the longest prefix applies); a
 #: module may import its own layer and those below
 LAYERS = {
-    "data": 0, "files": 0, "config": 0, "compiled": 0, "bench.variants": 0, "provenance": 0,  # the standard library and numba only
+    "data": 0, "files": 0, "config": 0, "compiled": 0, "bench.variants": 0,  # the standard library and numba only
     "models": 1, "learning": 1, "control": 1, "analysis": 1, "analysis.metrics": 1,  # numpy on logged runs
     "systems": 2, "builders": 3,
     "analysis.plotting": 4,  # drawing, used by experiments.evaluate

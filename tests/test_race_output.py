@@ -20,7 +20,7 @@ from metampc_drake.analysis.metrics import BAND_TOLERANCE_M, boundary_violation,
 from metampc_drake.cli import main
 from metampc_drake.cli import race as race_cli
 from metampc_drake.models.track import Track
-from metampc_drake.provenance import git_commit, provenance
+from metampc_drake.cli.provenance import git_commit, provenance
 
 ROOT = Path(metampc_drake.__file__).resolve().parents[1]
 

@@ -13,7 +13,7 @@ from .common import (EXIT_NOT_COMPLETED, PathRoles, UsageError, UserError, check
 from .configuration import add_configuration, print_config, resolve
 from .io import naming, print_wrote
 from .errors import EnvironmentFailure
-from ..provenance import provenance
+from .provenance import provenance
 
 #: ``race``'s everyday flags, each a thin alias of one dotted setting of
 #: :class:`~metampc_drake.experiments.race_config.RaceConfig` (flag: (argument, setting))

@@ -11,7 +11,7 @@ from pathlib import Path
 __all__ = ["package_version", "git_commit", "provenance"]
 
 #: the directory holding the package: a checkout's top level when it runs from one
-_PARENT = Path(__file__).resolve().parents[1]
+_PARENT = Path(__file__).resolve().parents[2]
 #: the distributions whose versions a result records (as pip names them)
 LIBRARIES = ("numpy", "scipy", "drake", "numba", "torch")
 
@@ -21,7 +21,7 @@ def package_version() -> str:
     try:
         return metadata.version("metampc_drake")
     except metadata.PackageNotFoundError:
-        from . import __version__
+        from .. import __version__
         return __version__
 
 
