@@ -73,7 +73,7 @@ def test_a_race_completed_outside_the_band_exits_3_after_its_files(tmp_path, cap
     code, err = run(["race", "--controller", "nominal", "--json", tmp_path / "r.json"], capsys)
     assert code == 3 and err.count("\n") == 1
     assert err == ("metampc race: the race completed 2/2 laps but left the band the MPCC enforces by 4.8 mm "
-                   "(more than the 1 mm tolerance) (exit 3)\n")
+                   "(more than the 2 mm tolerance) (exit 3)\n")
     assert json.loads((tmp_path / "r.json").read_text())["verdict"]["within_band"] is False
     assert run.out == f"summary\nwrote {tmp_path / 'r.json'}\n"  # the files, then the summary
     fake_race(BAND_TOLERANCE_M)  # at the tolerance: within
@@ -82,10 +82,10 @@ def test_a_race_completed_outside_the_band_exits_3_after_its_files(tmp_path, cap
 
 def test_the_verdict_line_says_each_part(capsys):
     line = race_cli.verdict_line(verdict(_figures(0.0048, p99=40.0), 2, 1 / 30))
-    assert line == ("verdict: 2/2 laps completed; OUTSIDE the band (4.8 mm beyond it, more than the 1 mm tolerance); "
+    assert line == ("verdict: 2/2 laps completed; OUTSIDE the band (4.8 mm beyond it, more than the 2 mm tolerance); "
                     "OVER the 33.3 ms control period at p99 (40.0 ms: on this machine, now)")
     line = race_cli.verdict_line(verdict(_figures(0.0, completed=False), 2, 1 / 30))
-    assert line == ("verdict: 1/2 laps completed (NOT all); within the band (0.0 mm beyond it, tolerance 1 mm); "
+    assert line == ("verdict: 1/2 laps completed (NOT all); within the band (0.0 mm beyond it, tolerance 2 mm); "
                     "within the 33.3 ms control period at p99 (5.0 ms)")
 
 
@@ -273,7 +273,7 @@ def test_a_nominal_race_completes_outside_the_band_and_exits_3(tmp_path, capsys)
     assert r["completed"] and not v["within_band"] and v["band_excursion_mm"] > 1e3 * BAND_TOLERANCE_M
     assert v["band_excursion_mm"] == pytest.approx(1e3 * r["max_boundary_violation_m"])
     assert code == 3 and err == (f"metampc race: the race completed 1/1 laps but left the band the MPCC enforces by "
-                                 f"{v['band_excursion_mm']:.1f} mm (more than the 1 mm tolerance) (exit 3)\n")
+                                 f"{v['band_excursion_mm']:.1f} mm (more than the 2 mm tolerance) (exit 3)\n")
     assert "verdict: 1/1 laps completed; OUTSIDE the band" in run.out
 
 

@@ -53,10 +53,12 @@ import numpy as np
 
 LAP_TIME_LIMIT_S = 30.0  #: a lap slower than this counts as not completed
 #: a race is within the band when its car's centre never went further than this beyond the
-#: enforced band (m): 1 mm, four standard deviations of the lateral drift that the process noise
-#: alone causes between two 30 Hz solves (about 0.25 mm at 3 m/s: σ_ω = 0.05 rad/s and
-#: σ_vy = 5 mm/s per 120 Hz step, integrated over the 4 steps), which no plan can foresee
-BAND_TOLERANCE_M = 1e-3
+#: enforced band (m): 2 mm. The band is a soft constraint and the process noise moves the car
+#: between two 30 Hz solves (about 0.25 mm per period at 3 m/s, one standard deviation), so the
+#: controller with perfect tire knowledge leaves it too: by at most 1.3 mm over the 1000 first laps
+#: of docs/results.md. The tolerance lies above that floor, so the perfect model's race passes and
+#: the verdict measures the model, not the noise
+BAND_TOLERANCE_M = 2e-3
 
 
 def lap_times(t, s_cum, length: float, laps: int) -> list:
