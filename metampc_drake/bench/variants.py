@@ -21,5 +21,6 @@ MAIN_JOB_SOLVERS = {"mmpc_snopt": "snopt", "mmpc_rti": "rti", "mmpc_rti_piqp": "
                     "mmpc_rti_riccati": "rti"}
 #: ``Mpcc(rti_tightening=...)`` (m) of the bench's ``rti_tight``, also the value the help of
 #: ``--rti-tightening`` suggests: the smallest measured that kept the ground-truth RTI within the
-#: lean SNOPT's boundary violation (see benchmarks/README.md)
+#: lean SNOPT's boundary violation over seeds 0..6 (measured at commit 4575f6d, in that commit's
+#: benchmarks/README.md)
 RTI_TIGHTENING = 0.0015

@@ -13,8 +13,8 @@ Cost and constraints::
 The input bound is tightened along the horizon (ε = ``tighten``, 0.1): the plan keeps 10 % of the
 actuator in reserve for model error while the applied input u_0 may use all of it (constraint
 tightening of robust MPC).  The hinge cost is the distance still to climb, summed over the horizon:
-a smooth surrogate of the time to reach the goal.  Why both, and what was measured: docs/method.md
-and docs/results.md.
+a smooth surrogate of the time to reach the goal.  Why both: docs/method.md and
+docs/history.md.
 
 α is a vector of decision variables pinned by a bounding box (lower = upper = current estimate), so a
 new estimate only moves two bound vectors (``UpdateLowerBound/UpdateUpperBound``) and the program is

@@ -47,7 +47,7 @@ assembled here:
   the posteriors inside ``meta_train``, BLR being scale-equivariant), then the task-moments rule
   (:func:`~metampc_drake.learning.training.task_moments`, spread = ``prior_spread``, default
   :data:`PRIOR_SPREAD` = 1: a wider prior lets the curve beyond the slips seen so far swing by
-  about the force itself, docs/results.md)
+  about the force itself, docs/history.md, "The tire model")
   over the 7 FRONT posteriors for output 0 and over the 7 REAR posteriors for output 1;
 * ALPaCA prior: the learned ALPaCA prior ``N(ᾱ₀, σ²Λ₀⁻¹)`` (shared by all 14 tasks) for both outputs.
 

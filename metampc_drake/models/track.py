@@ -495,7 +495,7 @@ class Track:
         """:meth:`project` of one point in Python floats (the plant and the controller project
         one point per step): the same coarse search and safeguarded Newton as
         :meth:`_refine`, in the same order of operations: the same floats (tested), faster than
-        the vectorized path for a single point (docs/results.md)."""
+        the vectorized path for a single point."""
         if s_guess is None:
             _, idx = self._tree.query((X, Y))
         else:
