@@ -20,5 +20,6 @@ NUMBA_SOLVERS = ("rti_fast", "mmpc_rti_fast") + RICCATI_SOLVERS
 MAIN_JOB_SOLVERS = {"mmpc_snopt": "snopt", "mmpc_rti": "rti", "mmpc_rti_piqp": "rti", "mmpc_rti_fast": "rti",
                     "mmpc_rti_riccati": "rti"}
 #: ``rti.band_tightening`` (m) of the bench's ``rti_tight``: the smallest measured that kept the
-#: ground-truth RTI within the lean SNOPT's boundary violation (see benchmarks/README.md)
+#: ground-truth RTI within the lean SNOPT's boundary violation over seeds 0..6 (measured at commit
+#: 4575f6d, in that commit's benchmarks/README.md)
 RTI_TIGHTENING = 0.0015
