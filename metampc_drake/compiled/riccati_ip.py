@@ -34,10 +34,10 @@ NX, NW = 10, 3  #: stage states [x, θ, u_prev, v_s,prev] and inputs [T, δ, v_s
 NZ = NX + NW
 NA = 7  #: A_k[:, NA:] = 0 and A_k[NA:, :] = 0: the dynamics act on the first NA states only
 #: the rows' slacks and multipliers at the start: t = max(Dy − f, T0), λ = L0 (t·λ = 1; the
-#: choice is measured in benchmarks/README.md, "eighth measurement")
+#: choice was measured when the interior point was written: git log -p benchmarks/README.md)
 T0, L0 = 0.1, 10.0
 #: a warm start from the multipliers λ' of a QP of the same rows (the RTI's next QP of one control
-#: step): t = max(Dy − f, T_WARM), λ = max(λ', L_WARM) (benchmarks/README.md, "fourteenth measurement")
+#: step): t = max(Dy − f, T_WARM), λ = max(λ', L_WARM) (measured with the warm start: git history)
 T_WARM, L_WARM = 1e-4, 1e-2
 
 
