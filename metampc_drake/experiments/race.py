@@ -35,7 +35,7 @@ CRASH_DISTANCE_M = 0.5
 WARM_UP_S = 0.1
 #: wall seconds numba took to compile every kernel of the main job (all of
 #: :func:`kernel_modules`' for MMPC, RTI, the Riccati QP) with its cache empty, on the 2-core
-#: machine of 2026-12-26 (load about 3): the announcement's estimate scales it by the share of
+#: machine of 2026-12-25 (load about 3): the announcement's estimate scales it by the share of
 #: kernels to compile
 COMPILE_ALL_S = 40.0
 
