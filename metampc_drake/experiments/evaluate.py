@@ -541,13 +541,13 @@ def compile_kernels(config: dict, log=None) -> dict:
     learned = [m for m in config["methods"] if m in LEARNED]
     controller = learned[0] if learned else "ground-truth"
     model = None
-    track, tires = race.load_track(), race.plant_tires()
     if learned:
         from ..compiled import cache
         cold = cache.cold_kernels(exp.kernel_modules(race.mpcc, True))
-        if cold is not None and not cold:
+        if cold is not None and not cold:  # (before the track, the tires and the checkpoint are read)
             return {"backend": race.mpcc.model_backend, "cold_kernels": 0, "warm_up_s": None}
         model = feature_model_from_checkpoint(load_checkpoint(_checkpoint_path(config["checkpoints"][controller])))
+    track, tires = race.load_track(), race.plant_tires()
     return exp.warm_up(controller, race, track, tires, model=model, only_if_cold=True,
                        announce=None if log is None else (lambda message: log(f"evaluate: {message}")))
 

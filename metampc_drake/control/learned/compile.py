@@ -66,3 +66,11 @@ class CompiledExpressions:
         if not jacobian:
             return flat
         return flat[:, :m], flat[:, m:].reshape(N, m, n)
+
+    def split(self, V, nx: int, jacobian: bool = False):
+        """For inputs ordered ``[x, u]`` (V (N, n), x the first ``nx``): the values (N, m), and with
+        ``jacobian`` also ∂f/∂x (N, m, nx) and ∂f/∂u (N, m, n − nx)."""
+        if not jacobian:
+            return self(V)
+        values, J = self(V, jacobian=True)
+        return values, J[:, :, :nx], J[:, :, nx:]

@@ -178,11 +178,7 @@ class NominalDynamics:
     def derivatives(self, X, U, jacobian: bool = False):
         """f at N points (continuous models: ẋ, else x⁺): (N, nx), and with ``jacobian`` also
         ∂f/∂x (N, nx, nx) and ∂f/∂u (N, nx, nu)."""
-        V = np.concatenate([np.atleast_2d(X), np.atleast_2d(U)], axis=1)
-        if not jacobian:
-            return self._f(V)
-        f, J = self._f(V, jacobian=True)
-        return f, J[:, :, :self.nx], J[:, :, self.nx:]
+        return self._f.split(np.concatenate([np.atleast_2d(X), np.atleast_2d(U)], axis=1), self.nx, jacobian)
 
     def batch(self, X, U, jacobian: bool = False):
         """F(x_k, u_k) for X (N, nx), U (N, nu): (N, nx), and with ``jacobian`` also ∂F/∂x
@@ -217,10 +213,7 @@ class NominalDynamics:
 
         def f(x):
             V[:, :nx] = x
-            if not jacobian:
-                return self._f(V)
-            values, J = self._f(V, jacobian=True)
-            return values, J[:, :, :nx], J[:, :, nx:]
+            return self._f.split(V, nx, jacobian)
 
         if not jacobian:
             k1 = f(X)

@@ -73,11 +73,7 @@ class ResidualModel:
     def feature_inputs(self, X, U, jacobian: bool = False):
         """z_k = g(x_k, u_k) for X (N, nx), U (N, nu): (N, d), and with ``jacobian`` ∂z/∂x (N, d, nx)
         and ∂z/∂u (N, d, nu)."""
-        V = np.concatenate([np.atleast_2d(X), np.atleast_2d(U)], axis=1)
-        if not jacobian:
-            return self._g(V)
-        z, G = self._g(V, jacobian=True)
-        return z, G[:, :, :self.nx], G[:, :, self.nx:]
+        return self._g.split(np.concatenate([np.atleast_2d(X), np.atleast_2d(U)], axis=1), self.nx, jacobian)
 
     def residual(self, Z, alpha, jacobian: bool = False):
         """r (N, D) at feature inputs Z (N, d) with stacked weights α (D·E), and with ``jacobian``
